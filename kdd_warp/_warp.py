@@ -1,0 +1,84 @@
+"""Warp set-up and the torch <-> Warp bridge.
+
+Warp is configured to stay quiet and is initialised on first use. Every op hands its torch tensors to
+Warp zero-copy (``wp.from_torch``) and launches on the tensor's own device; on CUDA the launch runs on
+torch's current stream so no extra synchronisation is needed.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import sys
+from collections.abc import Iterator
+
+import torch
+import warp as wp
+
+wp.config.log_level = wp.LOG_ERROR
+
+_TORCH_TO_WARP = {
+    torch.float32: wp.float32,
+    torch.float64: wp.float64,
+    torch.int32: wp.int32,
+    torch.int64: wp.int64,
+    torch.uint8: wp.uint8,
+    torch.bool: wp.bool,
+}
+_initialised = False
+
+
+def init() -> None:
+    """Initialise Warp once, quietly: without a CUDA driver, Warp's native warning about it is muted."""
+    global _initialised
+    if _initialised:
+        return
+    _initialised = True
+    if torch.cuda.is_available():
+        wp.init()
+        return
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "w") as devnull:
+            os.dup2(devnull.fileno(), 2)
+            wp.init()
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
+def device_of(t: torch.Tensor) -> str:
+    """The Warp device name of a tensor's device (``"cpu"`` or ``"cuda:N"``)."""
+    if t.device.type == "cpu":
+        return "cpu"
+    if t.device.type == "cuda":
+        return f"cuda:{t.device.index if t.device.index is not None else torch.cuda.current_device()}"
+    raise ValueError(f"unsupported device {t.device}: kdd_warp runs on cpu or cuda")
+
+
+def to_warp(t: torch.Tensor, dtype=None) -> wp.array:
+    """Zero-copy Warp view of a contiguous tensor; ``dtype`` may be a vector type (e.g. ``wp.vec3``)."""
+    init()
+    if not t.is_contiguous():
+        t = t.contiguous()
+    if dtype is None:
+        dtype = _TORCH_TO_WARP[t.dtype]
+    return wp.from_torch(t, dtype=dtype, requires_grad=False)
+
+
+@contextlib.contextmanager
+def scoped(t: torch.Tensor) -> Iterator[str]:
+    """Run Warp launches on ``t``'s device and, on CUDA, on torch's current stream. Yields the device."""
+    init()
+    device = device_of(t)
+    if device == "cpu":
+        yield device
+        return
+    with wp.ScopedDevice(device), wp.ScopedStream(wp.stream_from_torch(t.device)):
+        yield device
+
+
+def vec3_type(dtype: torch.dtype):
+    """The Warp 3-vector type matching a float tensor dtype."""
+    return wp.vec3d if dtype == torch.float64 else wp.vec3f

@@ -1,0 +1,201 @@
+"""Radius and k-nearest-neighbour search on a Warp hash grid.
+
+Both ops take stacked batches (``lengths``): a query only sees the supports of its own cloud. Neighbour
+indices are global rows of ``supports``, padded with ``N = len(supports)`` (the KPConv convention).
+Distances are computed in float32 from the float32 coordinates.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import warp as wp
+
+from .. import _warp
+from .._checks import (
+    check_lengths,
+    check_points,
+    check_positive,
+    check_same_device,
+    offsets,
+)
+from ..kernels import hashgrid as K
+
+_GRIDS: dict[tuple[str, int], wp.HashGrid] = {}
+_PILOT_QUERIES = 64
+_PILOT_SUPPORTS = 32768
+
+
+def _grid(device: str, n_points: int) -> wp.HashGrid:
+    """A cached hash grid with about two cells per point (dims clamped to [4, 128] per axis)."""
+    dim = min(128, max(4, math.ceil((2 * n_points) ** (1 / 3))))
+    key = (device, dim)
+    if key not in _GRIDS:
+        _GRIDS[key] = wp.HashGrid(dim, dim, dim, device=device)
+    return _GRIDS[key]
+
+
+def _outputs(m: int, h: int, pad: int, device: torch.device):
+    idx = torch.full((m, h), pad, dtype=torch.int64, device=device)
+    d2 = torch.full((m, h), math.inf, dtype=torch.float32, device=device)
+    counts = torch.zeros(m, dtype=torch.int64, device=device)
+    return idx, d2, counts
+
+
+def _check_inputs(queries, supports, query_lengths, support_lengths):
+    check_points("queries", queries)
+    check_points("supports", supports)
+    device = check_same_device(queries=queries, supports=supports)
+    q_len = check_lengths("query_lengths", query_lengths, queries.shape[0], device)
+    s_len = check_lengths("support_lengths", support_lengths, supports.shape[0], device)
+    if len(q_len) != len(s_len):
+        raise ValueError(
+            f"query_lengths has {len(q_len)} clouds but support_lengths has {len(s_len)}"
+        )
+    return q_len, s_len
+
+
+def radius_search(
+    queries: torch.Tensor,
+    supports: torch.Tensor,
+    radius: float,
+    max_neighbors: int,
+    query_lengths: list[int],
+    support_lengths: list[int],
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Unchecked core of :func:`radius_neighbors`: ``(indices, squared distances, counts)``."""
+    n = supports.shape[0]
+    idx, d2, counts = _outputs(queries.shape[0], max_neighbors, n, queries.device)
+    if n == 0 or queries.shape[0] == 0:
+        return idx, d2, counts
+    same = supports is queries and query_lengths == support_lengths
+    q32 = queries.float().contiguous()
+    s32 = q32 if same else supports.float().contiguous()
+    with _warp.scoped(q32) as device:
+        wq, ws = _warp.to_warp(q32, wp.vec3), _warp.to_warp(s32, wp.vec3)
+        w_idx, w_d2, w_counts = _warp.to_warp(idx), _warp.to_warp(d2), _warp.to_warp(counts)
+        for q0, q1, s0, s1 in zip(
+            offsets(query_lengths), offsets(query_lengths)[1:],
+            offsets(support_lengths), offsets(support_lengths)[1:], strict=False,
+        ):
+            if q1 == q0 or s1 == s0:
+                continue
+            grid = _grid(device, s1 - s0)
+            grid.build(ws[s0:s1], radius)
+            if same:
+                wp.launch(K.radius_query_self, q1 - q0, device=device,
+                          inputs=[grid.id, ws, s0, radius, w_idx, w_d2, w_counts, n])
+            else:
+                wp.launch(K.radius_query, q1 - q0, device=device,
+                          inputs=[grid.id, wq, q0, radius, ws, s0, w_idx, w_d2, w_counts, n])
+    return idx, d2, counts
+
+
+def radius_neighbors(
+    queries: torch.Tensor,
+    supports: torch.Tensor,
+    radius: float,
+    max_neighbors: int,
+    query_lengths: torch.Tensor | None = None,
+    support_lengths: torch.Tensor | None = None,
+    return_counts: bool = False,
+):
+    """The nearest ``max_neighbors`` supports within ``radius`` of each query.
+
+    Args:
+        queries: ``[M, 3]`` float32/float64, on ``cpu`` or ``cuda``.
+        supports: ``[N, 3]``, same device.
+        radius: search radius (> 0, Euclidean, inclusive).
+        max_neighbors: row width ``H`` (> 0).
+        query_lengths, support_lengths: optional ``[B]`` int tensors splitting a stacked batch.
+        return_counts: also return the number of supports within the radius, before truncation.
+
+    Returns:
+        ``[M, H]`` int64 global support rows sorted by distance (ties by lower index), padded with ``N``;
+        with ``return_counts`` also ``[M]`` int64 counts. Tensors are on the input device.
+    """
+    q_len, s_len = _check_inputs(queries, supports, query_lengths, support_lengths)
+    radius = check_positive("radius", radius)
+    max_neighbors = check_positive("max_neighbors", max_neighbors, integer=True)
+    idx, _, counts = radius_search(queries, supports, radius, max_neighbors, q_len, s_len)
+    return (idx, counts) if return_counts else idx
+
+
+def _pilot_radius(queries: torch.Tensor, supports: torch.Tensor, k: int) -> float:
+    """A first kNN radius: the median k-th neighbour distance of a few queries, from a subsample."""
+    m = min(_PILOT_QUERIES, queries.shape[0])
+    n = min(_PILOT_SUPPORTS, supports.shape[0])
+    qi = torch.linspace(0, queries.shape[0] - 1, m, device=queries.device).long()
+    si = torch.linspace(0, supports.shape[0] - 1, n, device=supports.device).long()
+    kk = min(n, max(1, round(k * n / supports.shape[0])))
+    d = torch.cdist(queries[qi].float(), supports[si].float())
+    kth = d.kthvalue(kk, dim=1).values.median().item()
+    return max(kth, 1e-6 * (1.0 + supports.abs().max().item()))
+
+
+def knn_search(
+    queries: torch.Tensor,
+    supports: torch.Tensor,
+    k: int,
+    query_lengths: list[int],
+    support_lengths: list[int],
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Unchecked core of :func:`knn`: ``(indices, squared distances)``.
+
+    Radius search with a growing radius: a query that finds ``k`` supports within ``r`` holds its exact
+    ``k`` nearest; the others retry with ``2r`` until they hold ``k`` or the whole cloud.
+    """
+    n = supports.shape[0]
+    idx, d2, counts = _outputs(queries.shape[0], k, n, queries.device)
+    q32 = queries.float().contiguous()
+    s32 = supports.float().contiguous()
+    with _warp.scoped(q32) as device:
+        wq, ws = _warp.to_warp(q32, wp.vec3), _warp.to_warp(s32, wp.vec3)
+        w_idx, w_d2, w_counts = _warp.to_warp(idx), _warp.to_warp(d2), _warp.to_warp(counts)
+        bounds = zip(offsets(query_lengths), offsets(query_lengths)[1:],
+                     offsets(support_lengths), offsets(support_lengths)[1:], strict=False)
+        for q0, q1, s0, s1 in bounds:
+            if q1 == q0 or s1 == s0:
+                continue
+            cloud = s32[s0:s1]
+            extent = (cloud.max(0).values - cloud.min(0).values).norm().item()
+            radius = _pilot_radius(q32[q0:q1], cloud, k)
+            rows = torch.arange(q0, q1, device=queries.device)
+            need = min(k, s1 - s0)
+            grid = _grid(device, s1 - s0)
+            while rows.numel():
+                grid.build(ws[s0:s1], radius)
+                wp.launch(K.radius_query_rows, rows.numel(), device=device,
+                          inputs=[grid.id, wq, _warp.to_warp(rows), radius, ws, s0,
+                                  w_idx, w_d2, w_counts, n])
+                if radius > extent:
+                    break
+                rows = rows[counts[rows] < need]
+                radius *= 2.0
+    return idx, d2
+
+
+def knn(
+    queries: torch.Tensor,
+    supports: torch.Tensor,
+    k: int,
+    query_lengths: torch.Tensor | None = None,
+    support_lengths: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The ``k`` nearest supports of each query (Euclidean).
+
+    Args:
+        queries: ``[M, 3]`` float32/float64, on ``cpu`` or ``cuda``.
+        supports: ``[N, 3]``, same device.
+        k: neighbours per query (> 0).
+        query_lengths, support_lengths: optional ``[B]`` int tensors splitting a stacked batch.
+
+    Returns:
+        ``(indices [M, k] int64, distances [M, k])`` sorted by distance (ties by lower index), distances
+        in the queries' dtype; a cloud with fewer than ``k`` supports pads with ``N`` and ``inf``.
+    """
+    q_len, s_len = _check_inputs(queries, supports, query_lengths, support_lengths)
+    k = check_positive("k", k, integer=True)
+    idx, d2 = knn_search(queries, supports, k, q_len, s_len)
+    return idx, d2.sqrt().to(queries.dtype)

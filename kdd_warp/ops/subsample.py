@@ -1,0 +1,121 @@
+"""Voxel-grid subsampling of stacked point clouds."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import warp as wp
+
+from .. import _warp
+from .._checks import check_lengths, check_points, check_positive, offsets
+from ..kernels import subsample as K
+
+MODES = ("barycenter", "first", "center_nearest")
+_INT32_MAX = 2**31 - 1
+
+
+def _voxel_rows(points: torch.Tensor, voxel_size: float, lengths: list[int]):
+    """Per point, its output row; per output row, its first point. Voxels ordered by first point."""
+    n = points.shape[0]
+    device = points.device
+    inverse = torch.empty(n, dtype=torch.int64, device=device)
+    is_first = torch.zeros(n, dtype=torch.int32, device=device)
+    sub_lengths = []
+    with _warp.scoped(points) as wdevice:
+        wpts = _warp.to_warp(points, wp.vec3)
+        w_inverse = _warp.to_warp(inverse)
+        out_offset = 0
+        for s0, s1 in zip(offsets(lengths), offsets(lengths)[1:], strict=False):
+            m = s1 - s0
+            if m == 0:
+                sub_lengths.append(0)
+                continue
+            cloud = points[s0:s1].double()
+            lo = torch.floor(cloud.min(0).values / voxel_size)
+            hi = torch.floor(cloud.max(0).values / voxel_size)
+            if float((hi - lo).max()) >= 2**K.BITS:
+                raise ValueError(
+                    f"voxel_size {voxel_size} is too small for the cloud's extent: more than 2^{K.BITS} "
+                    "voxels along one axis"
+                )
+            capacity = 1 << max(4, math.ceil(math.log2(2 * m)))
+            keys = torch.full((capacity,), -1, dtype=torch.int64, device=device)
+            first = torch.full((capacity,), _INT32_MAX, dtype=torch.int32, device=device)
+            slot = torch.empty(m, dtype=torch.int32, device=device)
+            rank = torch.empty(m, dtype=torch.int32, device=device)
+            w_first, w_slot, w_flags = _warp.to_warp(first), _warp.to_warp(slot), _warp.to_warp(is_first[s0:s1])
+            origin = wp.vec3l(*(int(v) for v in lo.tolist()))
+            wp.launch(K.insert_voxels, m, device=wdevice,
+                      inputs=[wpts, s0, wp.float64(voxel_size), origin, _warp.to_warp(keys), w_first, w_slot])
+            wp.launch(K.mark_first, m, device=wdevice, inputs=[w_first, w_slot, w_flags])
+            wp.utils.array_scan(w_flags, _warp.to_warp(rank), inclusive=False)
+            wp.launch(K.assign_rows, m, device=wdevice,
+                      inputs=[w_first, w_slot, _warp.to_warp(rank), out_offset, w_inverse, s0])
+            count = int(is_first[s0:s1].sum())
+            sub_lengths.append(count)
+            out_offset += count
+    first_points = torch.nonzero(is_first, as_tuple=True)[0]
+    return inverse, first_points, torch.tensor(sub_lengths, dtype=torch.int64, device=device)
+
+
+def grid_subsample(
+    points: torch.Tensor,
+    voxel_size: float,
+    lengths: torch.Tensor | None = None,
+    mode: str = "barycenter",
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Keep one point per voxel of a regular grid (voxel ``i`` spans ``[i·v, (i+1)·v)`` per axis).
+
+    Args:
+        points: ``[N, 3]`` float32/float64, on ``cpu`` or ``cuda``.
+        voxel_size: voxel edge ``v`` (> 0).
+        lengths: optional ``[B]`` int tensor splitting a stacked batch; voxels never mix clouds.
+        mode: ``"barycenter"`` (mean of the voxel's points, KPConv), ``"first"`` (the lowest-index point
+            of the voxel, KISS-ICP), or ``"center_nearest"`` (the point nearest the voxel centre, ties
+            by lower index).
+
+    Returns:
+        ``(sub_points [S, 3] in the input dtype, sub_lengths [B] int64, inverse [N] int64)``: voxels in
+        the order of their first point, cloud by cloud; ``inverse[i]`` is the output row of point ``i``.
+        Barycentres are accumulated in float32 relative to each voxel's first point.
+    """
+    check_points("points", points)
+    voxel_size = check_positive("voxel_size", voxel_size)
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    cloud_lengths = check_lengths("lengths", lengths, points.shape[0], points.device)
+    return subsample(points, voxel_size, cloud_lengths, mode)
+
+
+def subsample(
+    points: torch.Tensor, voxel_size: float, lengths: list[int], mode: str
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Unchecked core of :func:`grid_subsample`."""
+    p32 = points.float().contiguous()
+    inverse, first_points, sub_lengths = _voxel_rows(p32, voxel_size, lengths)
+    if mode == "first" or first_points.numel() == 0:
+        return points[first_points], sub_lengths, inverse
+    s = first_points.numel()
+    with _warp.scoped(p32) as device:
+        wpts, w_inverse = _warp.to_warp(p32, wp.vec3), _warp.to_warp(inverse)
+        if mode == "barycenter":
+            anchor = p32[first_points].contiguous()
+            sums = torch.zeros_like(anchor)
+            counts = torch.zeros(s, dtype=torch.float32, device=points.device)
+            w_anchor, w_sums = _warp.to_warp(anchor, wp.vec3), _warp.to_warp(sums, wp.vec3)
+            w_counts = _warp.to_warp(counts)
+            wp.launch(K.accumulate_offsets, p32.shape[0], device=device,
+                      inputs=[wpts, w_inverse, w_anchor, w_sums, w_counts])
+            out = torch.empty_like(anchor)
+            wp.launch(K.finish_barycenter, s, device=device,
+                      inputs=[w_anchor, w_sums, w_counts, _warp.to_warp(out, wp.vec3)])
+            return out.to(points.dtype), sub_lengths, inverse
+        best_d2 = torch.full((s,), math.inf, dtype=torch.float32, device=points.device)
+        best_idx = torch.full((s,), _INT32_MAX, dtype=torch.int32, device=points.device)
+        voxel = wp.float64(voxel_size)
+        wp.launch(K.nearest_center_distance, p32.shape[0], device=device,
+                  inputs=[wpts, w_inverse, voxel, _warp.to_warp(best_d2)])
+        wp.launch(K.nearest_center_index, p32.shape[0], device=device,
+                  inputs=[wpts, w_inverse, voxel, _warp.to_warp(best_d2), _warp.to_warp(best_idx)])
+    return points[best_idx.long()], sub_lengths, inverse
