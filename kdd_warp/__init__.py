@@ -1,8 +1,44 @@
-"""kdd_warp: the compute core of KDD-LOAM as NVIDIA Warp kernels behind torch ops."""
+"""kdd_warp: the compute core of KDD-LOAM as NVIDIA Warp kernels behind torch ops.
+
+Public names are imported on first use, so ``import kdd_warp`` stays light (no open3d, no model code).
+"""
+
+from __future__ import annotations
+
+import importlib
 
 __version__ = "0.1.0"
 
-from .ops.neighbors import knn, radius_neighbors
-from .ops.subsample import grid_subsample
+_EXPORTS = {
+    "radius_neighbors": "ops.neighbors",
+    "knn": "ops.neighbors",
+    "grid_subsample": "ops.subsample",
+    "kpconv": "ops.kpconv",
+    "estimate_normals": "ops.normals",
+    "fpfh": "ops.fpfh",
+    "match_descriptors": "ops.matching",
+    "ransac_register": "ops.ransac",
+    "icp_normal_equations": "ops.icp",
+    "icp": "ops.icp",
+    "RegistrationResult": "result",
+    "register": "registration",
+    "select_keypoints": "models.keypoints",
+    "TCKDD": "models.tckdd",
+    "VoxelHashMap": "odometry.voxel_map",
+    "OdometryConfig": "odometry.config",
+    "KDDOdometry": "odometry.pipeline",
+}
 
-__all__ = ["__version__", "grid_subsample", "knn", "radius_neighbors"]
+__all__ = ["__version__", *_EXPORTS]
+
+
+def __getattr__(name: str):
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'kdd_warp' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(__all__)

@@ -1,0 +1,35 @@
+"""Shared fixtures. ``KDD_WARP_TEST_DEVICES`` (comma-separated, e.g. ``cuda``) picks the devices the
+device-parametrised tests run on; by default ``cpu``, plus ``cuda`` when available."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+import torch
+
+
+def _devices() -> list[str]:
+    env = os.environ.get("KDD_WARP_TEST_DEVICES")
+    if env:
+        return [d.strip() for d in env.split(",") if d.strip()]
+    return ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+
+
+DEVICES = _devices()
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+
+@pytest.fixture(params=DEVICES)
+def device(request) -> str:
+    """Every device under test; use it for any test of a kernel."""
+    return request.param
+
+
+@pytest.fixture
+def data_dir() -> Path:
+    """``../shared/data``; the test is skipped when it is absent."""
+    if not DATA.is_dir():
+        pytest.skip(f"real data not found at {DATA}")
+    return DATA
