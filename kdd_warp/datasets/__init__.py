@@ -1,0 +1,46 @@
+"""Scan sequences: KITTI, folders of ``.bin``/``.npy``/``.ply``/``.pcd``, and a synthetic LiDAR generator.
+
+Every reader has ``len``, indexing (``-> Frame``), iteration and ``poses`` (``[M, 4, 4]`` float64
+``T_world_lidar`` or None). Names are imported on first use (the synthetic generator needs Warp).
+"""
+
+from __future__ import annotations
+
+import importlib
+from pathlib import Path
+
+_EXPORTS = {
+    "Frame": "frame",
+    "Sequence": "frame",
+    "KittiSequence": "kitti",
+    "FolderSequence": "folder",
+    "SyntheticScene": "synthetic",
+    "simulate_scan": "synthetic",
+    "generate_sequence": "synthetic",
+}
+
+__all__ = [*_EXPORTS, "open_sequence"]
+
+
+def open_sequence(path: Path | str, sequence: str | int | None = None, columns: int = 4):
+    """The reader for ``path``: :class:`KittiSequence` when a ``sequence`` is given or the folder has a KITTI
+    marker (``sequences/``, ``velodyne/``, ``calib.txt``, ``times.txt``, ``timestamps/``), else
+    :class:`FolderSequence`."""
+    from .folder import FolderSequence
+    from .kitti import KittiSequence
+
+    path = Path(path)
+    if not path.is_dir():
+        raise FileNotFoundError(f"no such sequence folder: {path}")
+    kitti_markers = ("sequences", "velodyne", "calib.txt", "times.txt", "timestamps")
+    if sequence is not None or any((path / m).exists() for m in kitti_markers):
+        return KittiSequence(path, sequence, columns)
+    return FolderSequence(path, columns=columns)
+
+
+def __getattr__(name: str):
+    if name not in _EXPORTS:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
+    globals()[name] = value
+    return value
