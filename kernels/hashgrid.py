@@ -53,7 +53,7 @@ def query_row(
         out_idx[row, h] = pad
         out_d2[row, h] = wp.inf
     r2 = radius * radius
-    n = 0
+    n = int(0)
     for j in wp.hash_grid_query(grid, q, radius):
         d2 = wp.length_sq(supports[support_offset + j] - q)
         if d2 <= r2:

@@ -1,0 +1,103 @@
+"""Brute-force float64 references for neighbour search and voxel subsampling (the test oracles)."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+
+def radius_reference(queries, supports, radius, h, q_len=None, s_len=None):
+    """Indices ``[M, H]`` (padded with N) and float64 distances of the nearest ``h`` within ``radius``,
+    sorted by (distance, index), each query restricted to its own cloud; plus the true counts."""
+    q = np.asarray(queries, dtype=np.float64)
+    s = np.asarray(supports, dtype=np.float64)
+    m, n = len(q), len(s)
+    q_len = [m] if q_len is None else list(q_len)
+    s_len = [n] if s_len is None else list(s_len)
+    idx = np.full((m, h), n, dtype=np.int64)
+    dist = np.full((m, h), np.inf)
+    counts = np.zeros(m, dtype=np.int64)
+    q0 = s0 = 0
+    for lq, ls in zip(q_len, s_len, strict=True):
+        if lq and ls:
+            tree = cKDTree(s[s0 : s0 + ls])
+            for i, cand in enumerate(tree.query_ball_point(q[q0 : q0 + lq], radius * (1 + 1e-9))):
+                cand = np.asarray(cand, dtype=np.int64)
+                d = np.linalg.norm(s[s0 + cand] - q[q0 + i], axis=1)
+                keep = d <= radius
+                cand, d = cand[keep], d[keep]
+                order = np.lexsort((cand, d))[:h]
+                counts[q0 + i] = len(cand)
+                idx[q0 + i, : len(order)] = s0 + cand[order]
+                dist[q0 + i, : len(order)] = d[order]
+        q0 += lq
+        s0 += ls
+    return idx, dist, counts
+
+
+def knn_reference(queries, supports, k, q_len=None, s_len=None):
+    """Indices ``[M, k]`` and float64 distances of the ``k`` nearest, sorted by (distance, index)."""
+    q = np.asarray(queries, dtype=np.float64)
+    s = np.asarray(supports, dtype=np.float64)
+    m, n = len(q), len(s)
+    q_len = [m] if q_len is None else list(q_len)
+    s_len = [n] if s_len is None else list(s_len)
+    idx = np.full((m, k), n, dtype=np.int64)
+    dist = np.full((m, k), np.inf)
+    q0 = s0 = 0
+    for lq, ls in zip(q_len, s_len, strict=True):
+        if lq and ls:
+            d = np.linalg.norm(q[q0 : q0 + lq, None] - s[None, s0 : s0 + ls], axis=2)
+            order = np.lexsort((np.broadcast_to(np.arange(ls), d.shape), d), axis=1)[:, :k]
+            kk = order.shape[1]
+            idx[q0 : q0 + lq, :kk] = s0 + order
+            dist[q0 : q0 + lq, :kk] = np.take_along_axis(d, order, axis=1)
+        q0 += lq
+        s0 += ls
+    return idx, dist
+
+
+def assert_neighbors_match(idx, ref_idx, ref_dist, queries, supports, radius=None, rel=1e-6):
+    """Identical rows except where float32 rounding makes the answer ambiguous: a support within
+    ``rel·scale`` of the radius, or two candidates whose float64 distances differ by less than that."""
+    idx = np.asarray(idx)
+    q = np.asarray(queries, dtype=np.float64)
+    s = np.asarray(supports, dtype=np.float64)
+    n = len(s)
+    assert idx.shape == ref_idx.shape and idx.dtype == np.int64
+    assert ((idx >= 0) & (idx <= n)).all()
+    scale = radius if radius is not None else max(1e-12, float(np.nanmax(np.where(np.isinf(ref_dist), 0, ref_dist))))
+    tol = rel * scale + 1e-7 * (1.0 + np.abs(q).max(initial=0))
+    valid = idx < n
+    safe = np.where(valid, idx, 0)
+    dist = np.where(valid, np.linalg.norm(s[safe] - q[:, None], axis=2), np.inf)
+    for row in np.nonzero((idx != ref_idx).any(axis=1))[0]:
+        got, want = dist[row], ref_dist[row]
+        real = got[np.isfinite(got)]
+        assert len(set(idx[row][valid[row]].tolist())) == len(real), f"row {row}: duplicate neighbours"
+        assert (np.diff(real) >= -tol).all(), f"row {row}: not sorted {real}"
+        both = np.isfinite(got) & np.isfinite(want)
+        assert np.allclose(got[both], want[both], atol=tol, rtol=0), f"row {row}: {got} vs {want}"
+        only = np.isfinite(got) ^ np.isfinite(want)
+        edge = np.where(np.isfinite(got), got, want)[only]
+        assert radius is not None and (np.abs(edge - radius) <= tol).all(), f"row {row}: {got} vs {want}"
+
+
+def subsample_reference(points, voxel, lengths=None):
+    """Voxel of each point (``floor(p / v)`` in float64), output row per point (voxels ordered by
+    their first point, cloud by cloud) and the first point of each voxel."""
+    p = np.asarray(points, dtype=np.float64)
+    lengths = [len(p)] if lengths is None else list(lengths)
+    inverse = np.empty(len(p), dtype=np.int64)
+    firsts, sub_lengths = [], []
+    start = 0
+    for ln in lengths:
+        keys = np.floor(p[start : start + ln] / voxel).astype(np.int64)
+        _, first, inv = np.unique(keys, axis=0, return_index=True, return_inverse=True)
+        rank = np.empty(len(first), dtype=np.int64)
+        rank[np.argsort(first)] = np.arange(len(first))
+        inverse[start : start + ln] = sum(sub_lengths) + rank[inv.reshape(-1)]
+        firsts.extend((start + np.sort(first)).tolist())
+        sub_lengths.append(len(first))
+        start += ln
+    return inverse, np.asarray(firsts, dtype=np.int64), np.asarray(sub_lengths, dtype=np.int64)

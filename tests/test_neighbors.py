@@ -1,0 +1,203 @@
+"""radius_neighbors and knn against float64 brute force / cKDTree."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from clouds import clustered, lidar_scan, uniform, with_duplicates
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from neighbor_reference import assert_neighbors_match, knn_reference, radius_reference
+from scipy.spatial import cKDTree
+
+from kdd_warp import knn, radius_neighbors
+
+CLOUDS = {
+    "uniform": lambda: (uniform(3000, 1, extent=6.0), 0.5),
+    "clustered": lambda: (clustered(3000, 2, spread=0.3), 0.25),
+    "duplicates": lambda: (with_duplicates(2000, 3), 0.4),
+    "negative": lambda: (uniform(2000, 4, extent=5.0, offset=-1000.0), 0.5),
+    "lidar_km": lambda: (lidar_scan(5, beams=16, columns=500, origin=(-812.0, 1000.0, -3.0)), 0.6),
+    "indoor_cm": lambda: (uniform(3000, 6, extent=0.3), 0.01),
+}
+
+
+def _band_counts(q, s, radius, tol):
+    """Supports within ``tol`` of the radius: the slack a float32 count may have."""
+    tree = cKDTree(np.asarray(s, np.float64))
+    hi = tree.query_ball_point(q.astype(np.float64), radius + tol, return_length=True)
+    lo = tree.query_ball_point(q.astype(np.float64), max(radius - tol, 0.0), return_length=True)
+    return hi - lo
+
+
+@pytest.mark.parametrize("name", CLOUDS)
+def test_radius_matches_brute_force(name, device):
+    pts, radius = CLOUDS[name]()
+    supports = pts
+    queries = pts[::3] + np.float32(0.1 * radius)
+    h = 16
+    idx, counts = radius_neighbors(
+        torch.from_numpy(queries).to(device), torch.from_numpy(supports).to(device), radius, h, return_counts=True
+    )
+    assert idx.device.type == device and idx.dtype == torch.int64
+    ref_idx, ref_dist, ref_counts = radius_reference(queries, supports, radius, h)
+    assert_neighbors_match(idx.cpu().numpy(), ref_idx, ref_dist, queries, supports, radius)
+    slack = _band_counts(queries, supports, radius, 1e-6 * radius + 1e-7 * (1 + np.abs(pts).max()))
+    assert (np.abs(counts.cpu().numpy() - ref_counts) <= slack).all()
+
+
+@pytest.mark.parametrize("name", CLOUDS)
+def test_knn_matches_brute_force(name, device):
+    pts, _ = CLOUDS[name]()
+    pts = pts[:1500]
+    queries = pts[::5] + np.float32(0.01)
+    idx, dist = knn(torch.from_numpy(queries).to(device), torch.from_numpy(pts).to(device), 12)
+    assert dist.dtype == torch.float32 and dist.device.type == device
+    ref_idx, ref_dist = knn_reference(queries, pts, 12)
+    assert_neighbors_match(idx.cpu().numpy(), ref_idx, ref_dist, queries, pts)
+    np.testing.assert_allclose(dist.cpu().numpy(), ref_dist, rtol=1e-5, atol=1e-5 * (1 + np.abs(pts).max()))
+
+
+def test_self_query_matches_separate_query(device):
+    pts = torch.from_numpy(clustered(4000, 7)).to(device)
+    same = radius_neighbors(pts, pts, 0.3, 20)
+    separate = radius_neighbors(pts, pts.clone(), 0.3, 20)
+    assert torch.equal(same, separate)
+
+
+def test_exact_arithmetic_ties_and_boundary(device):
+    """Dyadic coordinates make float32 exact: ties go to the lower index, the radius is inclusive."""
+    rng = np.random.default_rng(0)
+    pts = (rng.integers(-6, 6, (1500, 3)) * 0.25).astype(np.float32)
+    t = torch.from_numpy(pts).to(device)
+    idx, counts = radius_neighbors(t, t, 0.5, 40, return_counts=True)
+    ref_idx, _, ref_counts = radius_reference(pts, pts, 0.5, 40)
+    np.testing.assert_array_equal(idx.cpu().numpy(), ref_idx)
+    np.testing.assert_array_equal(counts.cpu().numpy(), ref_counts)
+    kidx, kdist = knn(t, t, 30)
+    ref_kidx, ref_kdist = knn_reference(pts, pts, 30)
+    np.testing.assert_array_equal(kidx.cpu().numpy(), ref_kidx)
+    np.testing.assert_allclose(kdist.cpu().numpy(), ref_kdist, rtol=1e-6)
+
+
+def test_batches_only_see_their_own_cloud(device):
+    a, b = uniform(800, 10, extent=3.0), uniform(600, 11, extent=3.0)  # the same region of space
+    pts = np.concatenate([a, b])
+    lengths = torch.tensor([800, 600], device=device)
+    t = torch.from_numpy(pts).to(device)
+    idx = radius_neighbors(t, t, 0.4, 24, lengths, lengths)
+    ref_idx, ref_dist, _ = radius_reference(pts, pts, 0.4, 24, [800, 600], [800, 600])
+    assert_neighbors_match(idx.cpu().numpy(), ref_idx, ref_dist, pts, pts, 0.4)
+    kidx, _ = knn(t, t, 8, lengths, lengths)
+    ref_kidx, ref_kdist = knn_reference(pts, pts, 8, [800, 600], [800, 600])
+    assert_neighbors_match(kidx.cpu().numpy(), ref_kidx, ref_kdist, pts, pts)
+    got = kidx.cpu().numpy()
+    assert (got[:800] < 800).all() and ((got[800:] >= 800) & (got[800:] < 1400)).all()
+
+
+def test_knn_sparse_outliers_need_growing_radius(device):
+    """A dense blob plus far outliers: the outliers' neighbours lie far beyond the pilot radius."""
+    blob = clustered(2000, 12, clusters=1, spread=0.05)
+    outliers = uniform(20, 13, extent=400.0)
+    pts = np.concatenate([blob, outliers])
+    idx, dist = knn(torch.from_numpy(pts).to(device), torch.from_numpy(pts).to(device), 6)
+    ref_idx, ref_dist = knn_reference(pts, pts, 6)
+    assert_neighbors_match(idx.cpu().numpy(), ref_idx, ref_dist, pts, pts)
+
+
+def test_knn_pads_small_clouds(device):
+    pts = torch.tensor([[0.0, 0, 0], [1, 0, 0], [5, 5, 5], [5, 5, 6], [5, 5, 8]], device=device)
+    lengths = torch.tensor([2, 3], device=device)
+    idx, dist = knn(pts, pts, 3, lengths, lengths)
+    assert idx[:2, 2].tolist() == [5, 5] and math.isinf(dist[0, 2].item())
+    assert idx[0, :2].tolist() == [0, 1] and idx[4].tolist() == [4, 3, 2]
+    np.testing.assert_allclose(dist[4].cpu().numpy(), [0.0, 2.0, 3.0])
+
+
+def test_empty_inputs(device):
+    empty = torch.zeros((0, 3), device=device)
+    pts = torch.from_numpy(uniform(10, 0)).to(device)
+    assert radius_neighbors(empty, pts, 1.0, 4).shape == (0, 4)
+    idx, counts = radius_neighbors(pts, empty, 1.0, 4, return_counts=True)
+    assert (idx == 0).all() and (counts == 0).all()
+    kidx, kdist = knn(pts, empty, 3)
+    assert (kidx == 0).all() and torch.isinf(kdist).all()
+    lengths = torch.tensor([0, 10], device=device)
+    idx = radius_neighbors(pts, pts, 100.0, 4, torch.tensor([10, 0], device=device), lengths)
+    assert (idx == 10).all()
+
+
+def test_float64_input_returns_float64_distances(device):
+    pts = torch.from_numpy(uniform(200, 3)).double().to(device)
+    idx, dist = knn(pts, pts, 4)
+    assert dist.dtype == torch.float64 and (dist[:, 0] == 0).all()
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "error", "match"),
+    [
+        ({"queries": torch.zeros(5, 2)}, ValueError, "queries"),
+        ({"supports": torch.zeros(5, 3, dtype=torch.int32)}, TypeError, "supports"),
+        ({"supports": torch.tensor([[0.0, float("nan"), 0]])}, ValueError, "NaN"),
+        ({"queries": torch.tensor([[0.0, float("inf"), 0]])}, ValueError, "queries"),
+        ({"radius": 0.0}, ValueError, "radius"),
+        ({"radius": -1.0}, ValueError, "radius"),
+        ({"radius": float("nan")}, ValueError, "radius"),
+        ({"radius": float("inf")}, ValueError, "radius"),
+        ({"max_neighbors": 0}, ValueError, "max_neighbors"),
+        ({"max_neighbors": 2.5}, TypeError, "max_neighbors"),
+        ({"query_lengths": torch.tensor([2, 2])}, ValueError, "query_lengths"),
+        ({"support_lengths": torch.tensor([1.0, 3.0])}, TypeError, "support_lengths"),
+        ({"query_lengths": torch.tensor([4]), "support_lengths": torch.tensor([2, 2])}, ValueError, "clouds"),
+        ({"queries": np.zeros((4, 3))}, TypeError, "queries"),
+    ],
+)
+def test_radius_rejects_bad_input(kwargs, error, match):
+    args = {"queries": torch.zeros(4, 3), "supports": torch.zeros(4, 3), "radius": 1.0, "max_neighbors": 4}
+    args.update(kwargs)
+    with pytest.raises(error, match=match):
+        radius_neighbors(**args)
+
+
+@pytest.mark.parametrize("k", [0, -3])
+def test_knn_rejects_bad_k(k):
+    with pytest.raises(ValueError, match="k"):
+        knn(torch.zeros(4, 3), torch.zeros(4, 3), k)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_mixed_devices_rejected():
+    with pytest.raises(ValueError, match="device|cuda|cpu"):
+        radius_neighbors(torch.zeros(4, 3), torch.zeros(4, 3, device="cuda"), 1.0, 4)
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    sizes=st.lists(st.integers(0, 40), min_size=1, max_size=4),
+    h=st.integers(1, 12),
+    radius=st.floats(0.05, 2.0),
+    seed=st.integers(0, 2**16),
+)
+def test_properties_shapes_padding_sorting_isolation(sizes, h, radius, seed):
+    rng = np.random.default_rng(seed)
+    pts = rng.uniform(-1, 1, (sum(sizes), 3)).astype(np.float32)
+    t = torch.from_numpy(pts)
+    lengths = torch.tensor(sizes)
+    idx, counts = radius_neighbors(t, t, radius, h, lengths, lengths, return_counts=True)
+    n = len(pts)
+    assert idx.shape == (n, h)
+    start = 0
+    for ln in sizes:
+        rows = idx[start : start + ln]
+        valid = rows < n
+        # padding only after the real neighbours, exactly min(count, h) of them
+        assert torch.equal(valid.sum(1), counts[start : start + ln].clamp(max=h))
+        assert (valid[:, :-1] | ~valid[:, 1:]).all()
+        assert ((rows[valid] >= start) & (rows[valid] < start + ln)).all()
+        d = torch.where(valid, (t[rows.clamp(max=n - 1)] - t[start : start + ln, None]).norm(dim=2), torch.inf)
+        assert (d[valid] <= radius * (1 + 1e-6)).all()
+        assert (d[:, 1:] >= d[:, :-1] - 1e-6).all()
+        start += ln

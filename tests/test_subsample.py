@@ -1,0 +1,122 @@
+"""grid_subsample against a float64 numpy reference."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from clouds import clustered, lidar_scan, uniform, with_duplicates
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from neighbor_reference import subsample_reference
+
+from kdd_warp import grid_subsample
+
+CLOUDS = {
+    "uniform": lambda: (uniform(5000, 1, extent=6.0), 0.5),
+    "clustered": lambda: (clustered(5000, 2), 0.1),
+    "duplicates": lambda: (with_duplicates(3000, 3), 0.3),
+    "lidar_km": lambda: (lidar_scan(4, beams=16, columns=600, origin=(950.0, -1000.0, 2.0)), 0.3),
+    "indoor_cm": lambda: (uniform(5000, 5, extent=0.5), 0.01),
+}
+
+
+@pytest.mark.parametrize("name", CLOUDS)
+@pytest.mark.parametrize("mode", ["first", "barycenter", "center_nearest"])
+def test_matches_reference(name, mode, device):
+    pts, voxel = CLOUDS[name]()
+    sub, sub_lengths, inverse = grid_subsample(torch.from_numpy(pts).to(device), voxel, mode=mode)
+    ref_inverse, ref_first, ref_lengths = subsample_reference(pts, voxel)
+    assert sub.device.type == device and inverse.dtype == torch.int64 and sub_lengths.dtype == torch.int64
+    np.testing.assert_array_equal(inverse.cpu().numpy(), ref_inverse)
+    np.testing.assert_array_equal(sub_lengths.cpu().numpy(), ref_lengths)
+    got = sub.cpu().numpy()
+    p64 = pts.astype(np.float64)
+    if mode == "first":
+        np.testing.assert_array_equal(got, pts[ref_first])
+    elif mode == "barycenter":
+        counts = np.bincount(ref_inverse)
+        mean = np.stack([np.bincount(ref_inverse, p64[:, i]) for i in range(3)], 1) / counts[:, None]
+        ulp = np.finfo(np.float32).eps * np.abs(p64).max()  # the float32 output's own rounding
+        np.testing.assert_allclose(got, mean, atol=1e-5 * voxel + ulp, rtol=0)
+    else:
+        keys = np.floor(p64 / voxel)
+        d2 = (((keys + 0.5) * voxel - p64) ** 2).sum(1)
+        order = np.lexsort((np.arange(len(pts)), d2, ref_inverse))
+        best = order[np.r_[True, np.diff(ref_inverse[order]) != 0]]
+        d_got = np.linalg.norm(got - (keys[best] + 0.5) * voxel, axis=1)
+        np.testing.assert_allclose(d_got, np.sqrt(d2[best]), atol=1e-6 * (1 + np.abs(p64).max()))
+
+
+def test_floor_cells_around_zero(device):
+    """Cells [-v, 0) and [0, v) are distinct: no double-width cell at the origin."""
+    pts = torch.tensor([[-0.1, 0.0, 0.0], [0.1, 0.0, 0.0], [0.0, 0.0, 0.0], [-0.25, 0.0, 0.0]], device=device)
+    sub, lengths, inverse = grid_subsample(pts, 0.25, mode="first")
+    assert inverse.tolist() == [0, 1, 1, 0] and lengths.tolist() == [2]
+
+
+def test_batches_never_mix(device):
+    a = uniform(1000, 7, extent=2.0)
+    b = uniform(700, 8, extent=2.0)
+    pts = torch.from_numpy(np.concatenate([a, b])).to(device)
+    sub, lengths, inverse = grid_subsample(pts, 0.4, torch.tensor([1000, 700], device=device), mode="barycenter")
+    ra, _, la = subsample_reference(a, 0.4)
+    rb, _, lb = subsample_reference(b, 0.4)
+    assert lengths.tolist() == [int(la[0]), int(lb[0])]
+    np.testing.assert_array_equal(inverse.cpu().numpy(), np.concatenate([ra, rb + la[0]]))
+    assert sub.shape == (int(la[0] + lb[0]), 3)
+
+
+def test_empty_and_float64(device):
+    sub, lengths, inverse = grid_subsample(torch.zeros((0, 3), device=device), 0.1)
+    assert sub.shape == (0, 3) and lengths.tolist() == [0] and inverse.shape == (0,)
+    pts = torch.from_numpy(uniform(300, 9)).double().to(device)
+    sub, lengths, inverse = grid_subsample(pts, 1.0, lengths=torch.tensor([0, 300, 0], device=device), mode="first")
+    assert sub.dtype == torch.float64 and lengths[0] == 0 and lengths[2] == 0
+    _, ref_first, _ = subsample_reference(pts.cpu().numpy(), 1.0)
+    np.testing.assert_array_equal(sub.cpu().numpy(), pts.cpu().numpy()[ref_first])
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "error", "match"),
+    [
+        ({"points": torch.zeros(3, 4)}, ValueError, "points"),
+        ({"points": torch.tensor([[float("nan"), 0, 0]])}, ValueError, "NaN"),
+        ({"voxel_size": 0.0}, ValueError, "voxel_size"),
+        ({"voxel_size": float("inf")}, ValueError, "voxel_size"),
+        ({"mode": "median"}, ValueError, "mode"),
+        ({"lengths": torch.tensor([1, 1])}, ValueError, "lengths"),
+        ({"points": torch.tensor([[-1000.0, 0, 0], [1000.0, 0, 0]]), "voxel_size": 1e-4}, ValueError, "voxel_size"),
+    ],
+)
+def test_rejects_bad_input(kwargs, error, match):
+    args = {"points": torch.zeros(3, 3), "voxel_size": 0.5}
+    args.update(kwargs)
+    with pytest.raises(error, match=match):
+        grid_subsample(**args)
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    sizes=st.lists(st.integers(0, 60), min_size=1, max_size=4),
+    voxel=st.floats(0.05, 1.5),
+    seed=st.integers(0, 2**16),
+    mode=st.sampled_from(["first", "barycenter", "center_nearest"]),
+)
+def test_inverse_consistency(sizes, voxel, seed, mode):
+    rng = np.random.default_rng(seed)
+    pts = torch.from_numpy(rng.uniform(-2, 2, (sum(sizes), 3)).astype(np.float32))
+    sub, lengths, inverse = grid_subsample(pts, voxel, torch.tensor(sizes), mode=mode)
+    assert lengths.sum() == sub.shape[0] and inverse.shape == (len(pts),)
+    keys = torch.floor(pts.double() / voxel)
+    # every output row is one voxel: all its points share a key, and its point lies in that voxel
+    assert torch.equal(torch.floor(sub.double() / voxel)[inverse], keys) or mode == "barycenter"
+    assert torch.equal(torch.unique(inverse), torch.arange(sub.shape[0]))
+    starts = np.cumsum([0, *sizes])
+    out_starts = np.cumsum([0, *lengths.tolist()])
+    for b in range(len(sizes)):
+        rows = inverse[starts[b] : starts[b + 1]]
+        assert ((rows >= out_starts[b]) & (rows < out_starts[b + 1])).all()
+    # output rows are ordered by their first point
+    firsts = torch.full((sub.shape[0],), len(pts)).scatter_reduce(0, inverse, torch.arange(len(pts)), "amin")
+    assert (firsts[1:] > firsts[:-1]).all()
