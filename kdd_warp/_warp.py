@@ -60,7 +60,9 @@ def device_of(t: torch.Tensor) -> str:
 def to_warp(t: torch.Tensor, dtype=None) -> wp.array:
     """Zero-copy Warp view of a contiguous tensor; ``dtype`` may be a vector type (e.g. ``wp.vec3``)."""
     init()
-    if not t.is_contiguous():
+    if t.numel() == 0:  # torch may give empty tensors strides Warp rejects
+        t = torch.empty(t.shape, dtype=t.dtype, device=t.device)
+    elif not t.is_contiguous():
         t = t.contiguous()
     if dtype is None:
         dtype = _TORCH_TO_WARP[t.dtype]
