@@ -1,0 +1,146 @@
+"""Rigid kernel point convolution (KPConv) with linear influence, in float32 and float64.
+
+The influence of support ``j`` on kernel point ``m`` of query ``i`` is
+``h = max(0, 1 - |(s_j - q_i) - k_m| / sigma)``. The kernels compute the kernel-point aggregates
+``A[i, m, c] = sum_j h_ijm f[j, c]`` (the matmul with the weights happens in torch) and their adjoints,
+straight from points, neighbour rows and features: no ``[M, H, K, 3]`` or ``[M, H, C]`` intermediates.
+
+Launch dims are ``(rows, channel_blocks)``: a thread handles one query row of a chunk and a block of
+``c_block`` consecutive channels. On CUDA ``c_block = 1`` (coalesced channel reads, distances recomputed
+per channel); on the CPU back-end, which runs one thread at a time, ``c_block = C`` (distances once per
+neighbour, channels in the inner loop). Neighbour entries ``>= N`` are padding and skipped.
+"""
+
+from typing import Any
+
+import warp as wp
+
+
+@wp.kernel
+def aggregate(
+    queries: wp.array(dtype=Any),
+    supports: wp.array(dtype=Any),
+    neighbors: wp.array2d(dtype=wp.int64),
+    features: wp.array2d(dtype=Any),
+    kernel_points: wp.array(dtype=Any),
+    inv_sigma: Any,
+    row0: int,
+    c_block: int,
+    out: wp.array3d(dtype=Any),
+):
+    """``out[i, m, c] += sum_j h_ijm f[j, c]`` for chunk row ``i`` (global row ``row0 + i``); out zeroed."""
+    i, b = wp.tid()
+    row = row0 + i
+    n = supports.shape[0]
+    c0 = b * c_block
+    c1 = wp.min(features.shape[1], c0 + c_block)
+    one = type(inv_sigma)(1.0)
+    q = queries[row]
+    for h in range(neighbors.shape[1]):
+        j = int(neighbors[row, h])
+        if j >= n:
+            continue
+        d = supports[j] - q
+        for m in range(kernel_points.shape[0]):
+            w = one - wp.length(d - kernel_points[m]) * inv_sigma
+            if w > type(w)(0.0):
+                for c in range(c0, c1):
+                    out[i, m, c] += w * features[j, c]
+
+
+@wp.kernel
+def scatter_features(
+    queries: wp.array(dtype=Any),
+    supports: wp.array(dtype=Any),
+    neighbors: wp.array2d(dtype=wp.int64),
+    grad_agg: wp.array3d(dtype=Any),
+    kernel_points: wp.array(dtype=Any),
+    inv_sigma: Any,
+    row0: int,
+    c_block: int,
+    grad_features: wp.array2d(dtype=Any),
+):
+    """Adjoint of :func:`aggregate` w.r.t. the features: ``dF[j, c] += sum_m h_ijm dA[i, m, c]`` (atomics)."""
+    i, b = wp.tid()
+    row = row0 + i
+    n = supports.shape[0]
+    c0 = b * c_block
+    c1 = wp.min(grad_features.shape[1], c0 + c_block)
+    one = type(inv_sigma)(1.0)
+    zero = type(inv_sigma)(0.0)
+    q = queries[row]
+    for h in range(neighbors.shape[1]):
+        j = int(neighbors[row, h])
+        if j >= n:
+            continue
+        d = supports[j] - q
+        if c1 - c0 == 1:
+            acc = zero
+            for m in range(kernel_points.shape[0]):
+                w = one - wp.length(d - kernel_points[m]) * inv_sigma
+                if w > zero:
+                    acc += w * grad_agg[i, m, c0]
+            if acc != zero:
+                wp.atomic_add(grad_features, j, c0, acc)
+        else:
+            for m in range(kernel_points.shape[0]):
+                w = one - wp.length(d - kernel_points[m]) * inv_sigma
+                if w > zero:
+                    for c in range(c0, c1):
+                        wp.atomic_add(grad_features, j, c, w * grad_agg[i, m, c])
+
+
+@wp.kernel
+def scatter_points(
+    queries: wp.array(dtype=Any),
+    supports: wp.array(dtype=Any),
+    neighbors: wp.array2d(dtype=wp.int64),
+    features: wp.array2d(dtype=Any),
+    grad_agg: wp.array3d(dtype=Any),
+    kernel_points: wp.array(dtype=Any),
+    inv_sigma: Any,
+    row0: int,
+    grad_queries: wp.array(dtype=Any),
+    grad_supports: wp.array(dtype=Any),
+):
+    """Adjoint w.r.t. the coordinates, one thread per chunk row: with ``e = (s_j - q_i) - k_m`` and
+    ``g = sum_c dA[i, m, c] f[j, c]``, ``dL/ds_j += -g e / (sigma |e|)`` and ``dL/dq_i`` gets the opposite.
+    The influence is not differentiable where ``|e| = 0`` or ``|e| = sigma``; there the gradient is 0."""
+    i = wp.tid()
+    row = row0 + i
+    n = supports.shape[0]
+    one = type(inv_sigma)(1.0)
+    zero = type(inv_sigma)(0.0)
+    q = queries[row]
+    gq = q * zero
+    for h in range(neighbors.shape[1]):
+        j = int(neighbors[row, h])
+        if j >= n:
+            continue
+        d = supports[j] - q
+        for m in range(kernel_points.shape[0]):
+            e = d - kernel_points[m]
+            r = wp.length(e)
+            if one - r * inv_sigma > zero and r > zero:
+                g = zero
+                for c in range(features.shape[1]):
+                    g += grad_agg[i, m, c] * features[j, c]
+                gd = e * (-g * inv_sigma / r)
+                wp.atomic_add(grad_supports, j, gd)
+                gq = gq - gd
+    grad_queries[row] = gq
+
+
+def _declare_overloads():
+    for scalar, vec in ((wp.float32, wp.vec3f), (wp.float64, wp.vec3d)):
+        points, rows = wp.array(dtype=vec), wp.array2d(dtype=wp.int64)
+        feats, agg = wp.array2d(dtype=scalar), wp.array3d(dtype=scalar)
+        common = {"queries": points, "supports": points, "neighbors": rows, "kernel_points": points,
+                  "inv_sigma": scalar, "row0": int}
+        wp.overload(aggregate, {**common, "features": feats, "c_block": int, "out": agg})
+        wp.overload(scatter_features, {**common, "grad_agg": agg, "c_block": int, "grad_features": feats})
+        wp.overload(scatter_points, {**common, "features": feats, "grad_agg": agg,
+                                     "grad_queries": points, "grad_supports": points})
+
+
+_declare_overloads()
