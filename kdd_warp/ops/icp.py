@@ -1,0 +1,267 @@
+"""Robust Gauss-Newton ICP: the normal equations in one Warp kernel, and nearest-neighbour ICP on top.
+
+Residuals are ``r = T·p − q``; twists are ``(ρ translation, φ rotation)`` and updates left-multiply,
+``T ← exp(ξ)·T``. Pairs are weighted by Geman-McClure, ``w = κ² / (κ + e²)²`` with ``e²`` the squared
+residual and ``κ`` the kernel scale in metres (KISS-ICP's convention).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import warp as wp
+
+from .. import _warp
+from .._checks import check_points, check_positive, check_same_device
+from ..kernels import icp as K
+from ..result import RegistrationResult
+from .neighbors import radius_search
+
+MIN_PAIRS = 6  # fewer correspondences than unknowns: degenerate
+RANK_TOL = 1e-10  # smallest / largest eigenvalue of JᵀWJ below this: degenerate (e.g. one plane)
+_CUDA_THREADS = 8192
+
+
+def hat(v: np.ndarray) -> np.ndarray:
+    """The skew matrix ``[v]×``."""
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def so3_exp(phi: np.ndarray) -> np.ndarray:
+    """Rodrigues: the rotation ``exp([φ]×)``."""
+    theta = float(np.linalg.norm(phi))
+    K_ = hat(phi)
+    if theta < 1e-8:
+        return np.eye(3) + K_ + 0.5 * K_ @ K_
+    return np.eye(3) + np.sin(theta) / theta * K_ + (1.0 - np.cos(theta)) / theta**2 * K_ @ K_
+
+
+def se3_exp(xi: np.ndarray) -> np.ndarray:
+    """The 4×4 transform ``exp(ξ)`` of a twist ``ξ = (ρ, φ)``."""
+    rho, phi = np.asarray(xi[:3], dtype=np.float64), np.asarray(xi[3:], dtype=np.float64)
+    theta = float(np.linalg.norm(phi))
+    K_ = hat(phi)
+    if theta < 1e-8:
+        V = np.eye(3) + 0.5 * K_ + K_ @ K_ / 6.0
+    else:
+        V = np.eye(3) + (1.0 - np.cos(theta)) / theta**2 * K_ + (theta - np.sin(theta)) / theta**3 * K_ @ K_
+    T = np.eye(4)
+    T[:3, :3] = so3_exp(phi)
+    T[:3, 3] = V @ rho
+    return T
+
+
+def rotation_angle(R: np.ndarray) -> float:
+    """The angle (radians, in [0, π]) of a rotation matrix."""
+    return float(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
+
+
+def se3_log(T: np.ndarray) -> np.ndarray:
+    """The twist ``(ρ, φ)`` with ``exp(ξ) = T`` (rotation angle below π)."""
+    R = T[:3, :3]
+    theta = rotation_angle(R)
+    W = (R - R.T) / 2.0
+    if theta < 1e-8:
+        phi = np.array([W[2, 1], W[0, 2], W[1, 0]])
+        K_ = hat(phi)
+        V_inv = np.eye(3) - 0.5 * K_ + K_ @ K_ / 12.0
+    else:
+        phi = theta / np.sin(theta) * np.array([W[2, 1], W[0, 2], W[1, 0]])
+        K_ = hat(phi)
+        c = (1.0 - theta * np.sin(theta) / (2.0 * (1.0 - np.cos(theta)))) / theta**2
+        V_inv = np.eye(3) - 0.5 * K_ + c * K_ @ K_
+    return np.concatenate([V_inv @ T[:3, 3], phi])
+
+
+def check_transform(name: str, T) -> np.ndarray:
+    """A finite 4×4 array-like with a rotation block; returned as float64 numpy."""
+    try:
+        T = np.asarray(T.detach().cpu() if isinstance(T, torch.Tensor) else T, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise TypeError(f"{name} must be a 4×4 array: {err}") from None
+    if T.shape != (4, 4):
+        raise ValueError(f"{name} must have shape (4, 4), got {T.shape}")
+    if not np.isfinite(T).all():
+        raise ValueError(f"{name} contains NaN or inf")
+    R = T[:3, :3]
+    if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+        raise ValueError(f"{name} must be a rigid transform (its 3×3 block is not a rotation)")
+    return T
+
+
+def normal_equations(
+    src: torch.Tensor,
+    tgt: torch.Tensor,
+    normals: torch.Tensor | None,
+    transform: np.ndarray,
+    kernel_scale: float,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Unchecked core of :func:`icp_normal_equations` (float64 ``[N, 3]`` contiguous inputs)."""
+    device = src.device
+    H = torch.zeros((6, 6), dtype=torch.float64, device=device)
+    g = torch.zeros(6, dtype=torch.float64, device=device)
+    chi2 = torch.zeros((), dtype=torch.float64, device=device)
+    n = src.shape[0]
+    if n == 0:
+        return H, g, chi2
+    if normals is None:
+        normals = torch.empty((0, 3), dtype=torch.float64, device=device)
+    with _warp.scoped(src) as wdevice:
+        threads = 1 if wdevice == "cpu" else min(n, _CUDA_THREADS)
+        wp.launch(
+            K.normal_equations, threads, device=wdevice,
+            inputs=[_warp.to_warp(src, wp.vec3d), _warp.to_warp(tgt, wp.vec3d), _warp.to_warp(normals, wp.vec3d),
+                    wp.mat44d(*transform.ravel().tolist()), wp.float64(kernel_scale), threads,
+                    _warp.to_warp(H.view(1, 6, 6), wp.spatial_matrixd), _warp.to_warp(g.view(1, 6), wp.spatial_vectord),
+                    _warp.to_warp(chi2.view(1))],
+        )
+    return H, g, chi2
+
+
+def icp_normal_equations(
+    src_points: torch.Tensor,
+    tgt_points: torch.Tensor,
+    transform,
+    kernel_scale: float,
+    tgt_normals: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Gauss-Newton normal equations of paired residuals ``r_i = T·src_i − tgt_i``, Geman-McClure weighted.
+
+    Args:
+        src_points, tgt_points: ``[N, 3]`` float32/float64 pairs, one device (``cpu`` or ``cuda``).
+        transform: 4×4 rigid ``T`` (numpy or torch), applied to the source points.
+        kernel_scale: Geman-McClure ``κ`` (metres, > 0).
+        tgt_normals: optional ``[N, 3]`` normals: a pair with a non-zero normal is point-to-plane (residual
+            ``n̂ᵀr`` with ``n̂`` the normalised normal), one with a zero normal point-to-point.
+
+    Returns:
+        ``(JᵀWJ [6, 6], JᵀWr [6], χ² = Σ w·e²)`` float64 tensors on the input device, accumulated in float64;
+        twists are ``(ρ, φ)`` of a left perturbation, so the step is ``ξ = −(JᵀWJ)⁻¹JᵀWr``.
+    """
+    check_points("src_points", src_points)
+    check_points("tgt_points", tgt_points)
+    check_same_device(src_points=src_points, tgt_points=tgt_points, tgt_normals=tgt_normals)
+    if tgt_points.shape[0] != src_points.shape[0]:
+        raise ValueError(f"tgt_points has {tgt_points.shape[0]} rows but src_points has {src_points.shape[0]}")
+    if tgt_normals is not None:
+        check_points("tgt_normals", tgt_normals)
+        if tgt_normals.shape[0] != src_points.shape[0]:
+            raise ValueError(f"tgt_normals has {tgt_normals.shape[0]} rows but src_points has {src_points.shape[0]}")
+        tgt_normals = tgt_normals.double().contiguous()
+    T = check_transform("transform", transform)
+    kernel_scale = check_positive("kernel_scale", kernel_scale)
+    return normal_equations(src_points.double().contiguous(), tgt_points.double().contiguous(), tgt_normals, T,
+                            kernel_scale)
+
+
+@dataclass
+class GaussNewtonResult:
+    transform: np.ndarray
+    iterations: int
+    converged: bool
+    degenerate: bool
+    pairs: int
+
+
+def gauss_newton(
+    system: Callable[[np.ndarray], tuple[torch.Tensor, torch.Tensor, torch.Tensor, int]],
+    init: np.ndarray,
+    max_iterations: int,
+    tolerance: float,
+) -> GaussNewtonResult:
+    """Iterate ``T ← exp(ξ)·T`` with ``ξ = −H⁻¹g`` from ``system(T) = (H, g, χ², pairs)`` until ``‖ξ‖ <
+    tolerance``. A step with fewer than :data:`MIN_PAIRS` pairs or a rank-deficient ``H`` stops the run,
+    flagged degenerate, keeping the last estimate."""
+    T = init.copy()
+    pairs = 0
+    for it in range(1, max_iterations + 1):
+        H, g, _, pairs = system(T)
+        H, g = H.cpu().numpy(), g.cpu().numpy()
+        eig = np.linalg.eigvalsh(H) if pairs >= MIN_PAIRS else np.zeros(6)
+        if pairs < MIN_PAIRS or not eig[-1] > 0 or eig[0] <= RANK_TOL * eig[-1]:
+            return GaussNewtonResult(T, it, False, True, pairs)
+        xi = -np.linalg.solve(H, g)
+        T = se3_exp(xi) @ T
+        if np.linalg.norm(xi) < tolerance:
+            return GaussNewtonResult(T, it, True, False, pairs)
+    return GaussNewtonResult(T, max_iterations, False, False, pairs)
+
+
+def _nearest(src: torch.Tensor, tgt: torch.Tensor, T: np.ndarray, radius: float):
+    """Source rows with a target within ``radius`` after ``T``, their nearest targets and the distances."""
+    Tt = torch.as_tensor(T, dtype=torch.float64, device=src.device)
+    moved = src @ Tt[:3, :3].T + Tt[:3, 3]
+    idx, d2, _ = radius_search(moved, tgt, radius, 1, [src.shape[0]], [tgt.shape[0]])
+    rows = torch.nonzero(idx[:, 0] < tgt.shape[0], as_tuple=True)[0]
+    return rows, idx[rows, 0], d2[rows, 0]
+
+
+def icp(
+    source: torch.Tensor,
+    target: torch.Tensor,
+    init=None,
+    max_correspondence_distance: float = 1.0,
+    kernel_scale: float | None = None,
+    max_iterations: int = 500,
+    tolerance: float = 1e-4,
+    target_normals: torch.Tensor | None = None,
+) -> RegistrationResult:
+    """Robust ICP of ``source`` onto ``target`` with nearest-neighbour correspondences.
+
+    Args:
+        source: ``[M, 3]`` float32/float64; target: ``[N, 3]``, same device (``cpu`` or ``cuda``).
+        init: initial 4×4 ``T_target_source`` (default identity).
+        max_correspondence_distance: pairs farther apart than this (metres, > 0) after the current estimate
+            are dropped; nearest neighbours come from the hash grid.
+        kernel_scale: Geman-McClure ``κ`` (metres, > 0); default ``max_correspondence_distance / 9`` (KISS-ICP:
+            threshold 3σ, kernel σ/3).
+        max_iterations: Gauss-Newton iterations at most (> 0); tolerance: stop when ``‖ξ‖`` falls below it.
+        target_normals: optional ``[N, 3]``: point-to-plane where a target normal is non-zero.
+
+    Returns:
+        :class:`~kdd_warp.result.RegistrationResult` with the 4×4 float64 transformation, the final inlier pairs
+        (within ``max_correspondence_distance``), fitness = inliers / M, inlier RMSE, and ``converged``; a
+        degenerate problem (too few pairs, rank-deficient system such as one plane in point-to-plane) or an
+        empty cloud gives ``converged=False`` with the last finite estimate. ``info`` holds ``iterations`` and
+        ``degenerate``.
+    """
+    check_points("source", source)
+    check_points("target", target)
+    check_same_device(source=source, target=target, target_normals=target_normals)
+    if target_normals is not None:
+        check_points("target_normals", target_normals)
+        if target_normals.shape[0] != target.shape[0]:
+            raise ValueError(f"target_normals has {target_normals.shape[0]} rows but target has {target.shape[0]}")
+    T0 = np.eye(4) if init is None else check_transform("init", init)
+    radius = check_positive("max_correspondence_distance", max_correspondence_distance)
+    kernel = radius / 9.0 if kernel_scale is None else check_positive("kernel_scale", kernel_scale)
+    max_iterations = check_positive("max_iterations", max_iterations, integer=True)
+    tolerance = check_positive("tolerance", tolerance)
+    if source.shape[0] == 0 or target.shape[0] == 0:
+        return RegistrationResult(transformation=T0, info={"iterations": 0, "degenerate": True})
+    start = time.perf_counter()
+    src, tgt = source.double().contiguous(), target.double().contiguous()
+    nrm = None if target_normals is None else target_normals.double().contiguous()
+
+    def system(T: np.ndarray):
+        rows, cols, _ = _nearest(src, tgt, T, radius)
+        normals = None if nrm is None else nrm[cols]
+        H, g, chi2 = normal_equations(src[rows].contiguous(), tgt[cols].contiguous(), normals, T, kernel)
+        return H, g, chi2, rows.numel()
+
+    gn = gauss_newton(system, T0, max_iterations, tolerance)
+    rows, cols, d2 = _nearest(src, tgt, gn.transform, radius)
+    n_in = rows.numel()
+    return RegistrationResult(
+        transformation=gn.transform,
+        inliers=torch.stack([rows, cols], 1).cpu().numpy(),
+        fitness=n_in / source.shape[0],
+        inlier_rmse=float(d2.double().mean().sqrt()) if n_in else 0.0,
+        converged=gn.converged,
+        timings={"icp": time.perf_counter() - start},
+        info={"iterations": gn.iterations, "degenerate": gn.degenerate},
+    )

@@ -1,0 +1,190 @@
+"""ICP: normal equations against a float64 numpy assembly, recovery of rigid transforms, degeneracy, checks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from kdd_warp.ops.icp import icp, icp_normal_equations, se3_exp, se3_log
+
+
+def reference_normal_equations(src, tgt, normals, T, kernel):
+    """Loop-free float64 numpy assembly of Σ w JᵀJ, Σ w Jᵀr, Σ w e² (independent of the kernel's code)."""
+    x = src @ T[:3, :3].T + T[:3, 3]
+    r = x - tgt
+    H, g, chi2 = np.zeros((6, 6)), np.zeros(6), 0.0
+    if normals is None:
+        normals = np.zeros_like(src)
+    norm = np.linalg.norm(normals, axis=1)
+    plane = norm > 0
+    u = normals[plane] / norm[plane, None]
+    res = np.einsum("ij,ij->i", u, r[plane])
+    w = kernel**2 / (kernel + res**2) ** 2
+    J = np.concatenate([u, np.cross(x[plane], u)], 1)
+    H += np.einsum("i,ij,ik->jk", w, J, J)
+    g += np.einsum("i,i,ij->j", w, res, J)
+    chi2 += float(np.sum(w * res**2))
+    e2 = np.sum(r[~plane] ** 2, 1)
+    w = kernel**2 / (kernel + e2) ** 2
+    xp = x[~plane]
+    for axis in range(3):  # three rows per point-to-point pair
+        e = np.zeros((xp.shape[0], 3))
+        e[:, axis] = 1.0
+        J = np.concatenate([e, np.cross(xp, e)], 1)
+        H += np.einsum("i,ij,ik->jk", w, J, J)
+        g += np.einsum("i,i,ij->j", w, r[~plane, axis], J)
+    chi2 += float(np.sum(w * e2))
+    return H, g, chi2
+
+
+def random_transform(rng, angle: float, shift: float) -> np.ndarray:
+    axis = rng.normal(size=3)
+    xi = np.concatenate([rng.uniform(-1, 1, 3) * shift, axis / np.linalg.norm(axis) * angle])
+    return se3_exp(xi)
+
+
+def scene(rng, n: int = 3000) -> tuple[np.ndarray, np.ndarray]:
+    """Points and exact normals on a sphere and three orthogonal plane patches: all six DoF constrained."""
+    m = n // 4
+    d = rng.normal(size=(m, 3))
+    sphere_n = d / np.linalg.norm(d, axis=1, keepdims=True)
+    pts = [sphere_n * 0.8 + [0.3, 0.2, 0.1]]
+    nrm = [sphere_n]
+    for axis in range(3):
+        p = rng.uniform(-2, 2, (m, 3))
+        p[:, axis] = -1.5
+        pts.append(p)
+        e = np.zeros((m, 3))
+        e[:, axis] = 1.0
+        nrm.append(e)
+    return np.concatenate(pts), np.concatenate(nrm)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_normal_equations_match_numpy(device, dtype):
+    rng = np.random.default_rng(0)
+    n = 5000
+    src = rng.normal(scale=20.0, size=(n, 3))
+    T = random_transform(rng, 0.3, 2.0)
+    tgt = src @ T[:3, :3].T + T[:3, 3] + rng.normal(scale=0.3, size=(n, 3))
+    normals = rng.normal(size=(n, 3))
+    normals[rng.random(n) < 0.4] = 0.0  # mixed: zero normal = point-to-point
+    s, t, nm = (torch.tensor(a, dtype=dtype, device=device) for a in (src, tgt, normals))
+    for kernel in (0.05, 1.0):
+        for use_normals in (False, True):
+            H, g, chi2 = icp_normal_equations(s, t, T, kernel, nm if use_normals else None)
+            assert H.device.type == device.split(":")[0] and H.dtype == torch.float64
+            ref = reference_normal_equations(s.double().cpu().numpy(), t.double().cpu().numpy(),
+                                             nm.double().cpu().numpy() if use_normals else None, T, kernel)
+            np.testing.assert_allclose(H.cpu().numpy(), ref[0], rtol=1e-9, atol=1e-9 * np.abs(ref[0]).max())
+            np.testing.assert_allclose(g.cpu().numpy(), ref[1], rtol=1e-9, atol=1e-9 * np.abs(ref[1]).max())
+            np.testing.assert_allclose(float(chi2), ref[2], rtol=1e-9)
+
+
+def test_normal_equations_adversarial(device):
+    """Zero residuals, huge residuals (weights → 0), coordinates at kilometres, a single pair."""
+    rng = np.random.default_rng(1)
+    src = rng.normal(size=(64, 3)) + 5000.0
+    T = random_transform(rng, 0.1, 1.0)
+    tgt = src @ T[:3, :3].T + T[:3, 3]
+    tgt[:8] += 1e6
+    s, t = torch.tensor(src, device=device), torch.tensor(tgt, device=device)
+    H, g, chi2 = icp_normal_equations(s, t, T, 0.5)
+    ref = reference_normal_equations(src, tgt, None, T, 0.5)
+    np.testing.assert_allclose(H.cpu().numpy(), ref[0], rtol=1e-9, atol=1e-9 * np.abs(ref[0]).max())
+    # zero residuals: g is the sum of rounding errors of T·p, bounded by n · |x| · 4 ulp(|x|)
+    x_max = np.abs(tgt[8:]).max()
+    np.testing.assert_allclose(g.cpu().numpy(), ref[1], rtol=1e-9, atol=64 * x_max * 4 * np.spacing(x_max))
+    H1, g1, _ = icp_normal_equations(s[:1], t[:1], T, 0.5)
+    ref1 = reference_normal_equations(src[:1], tgt[:1], None, T, 0.5)
+    np.testing.assert_allclose(H1.cpu().numpy(), ref1[0], rtol=1e-9, atol=1e-9 * np.abs(ref1[0]).max())
+
+
+def test_normal_equations_empty(device):
+    e = torch.zeros((0, 3), device=device)
+    H, g, chi2 = icp_normal_equations(e, e, np.eye(4), 1.0)
+    assert H.shape == (6, 6) and not H.any() and not g.any() and float(chi2) == 0.0
+
+
+def test_normal_equations_bad_input():
+    p = torch.rand(10, 3)
+    with pytest.raises(ValueError, match="tgt_points"):
+        icp_normal_equations(p, p[:5], np.eye(4), 1.0)
+    with pytest.raises(ValueError, match="src_points"):
+        icp_normal_equations(p.new_full((10, 3), float("nan")), p, np.eye(4), 1.0)
+    with pytest.raises(TypeError, match="src_points"):
+        icp_normal_equations(p.int(), p, np.eye(4), 1.0)
+    with pytest.raises(ValueError, match="kernel_scale"):
+        icp_normal_equations(p, p, np.eye(4), 0.0)
+    with pytest.raises(ValueError, match="transform"):
+        icp_normal_equations(p, p, np.eye(3), 1.0)
+    with pytest.raises(ValueError, match="transform"):
+        icp_normal_equations(p, p, 2 * np.eye(4), 1.0)
+    with pytest.raises(ValueError, match="tgt_normals"):
+        icp_normal_equations(p, p, np.eye(4), 1.0, tgt_normals=p[:3])
+
+
+def test_se3_exp_log_roundtrip():
+    rng = np.random.default_rng(2)
+    for angle in (0.0, 1e-9, 0.3, 3.0):
+        T = random_transform(rng, angle, 5.0)
+        np.testing.assert_allclose(se3_exp(se3_log(T)), T, atol=1e-12)
+
+
+@pytest.mark.parametrize("plane", [False, True])
+def test_icp_recovers_rigid_transform(device, plane):
+    rng = np.random.default_rng(3)
+    pts, nrm = scene(rng)
+    for _ in range(3):
+        T = random_transform(rng, np.deg2rad(4.0), 0.15)
+        src = (pts - T[:3, 3]) @ T[:3, :3]  # T · src = pts
+        tgt = torch.tensor(pts, device=device)
+        result = icp(torch.tensor(src, device=device), tgt, np.eye(4), 0.5, max_iterations=100, tolerance=1e-10,
+                     target_normals=torch.tensor(nrm, device=device) if plane else None)
+        assert result.converged and not result.info["degenerate"]
+        E = np.linalg.inv(T) @ result.transformation
+        assert np.linalg.norm(E[:3, 3]) < 1e-5
+        assert np.linalg.norm(se3_log(E)[3:]) < 1e-5
+        assert result.fitness > 0.99 and result.inlier_rmse < 1e-4
+
+
+def test_icp_init_guess_is_used(device):
+    rng = np.random.default_rng(4)
+    pts, _ = scene(rng)
+    T = random_transform(rng, 0.8, 3.0)  # far beyond the basin from identity
+    src = (pts - T[:3, 3]) @ T[:3, :3]
+    init = T @ random_transform(rng, np.deg2rad(1.0), 0.05)
+    result = icp(torch.tensor(src, device=device), torch.tensor(pts, device=device), init, 0.5, tolerance=1e-10)
+    assert result.converged
+    np.testing.assert_allclose(result.transformation, T, atol=1e-5)
+
+
+def test_icp_degenerate_is_flagged(device):
+    rng = np.random.default_rng(5)
+    plane = np.c_[rng.uniform(-5, 5, (2000, 2)), np.zeros(2000)]
+    normals = np.tile([0.0, 0.0, 1.0], (2000, 1))
+    shifted = plane + [0.1, 0.0, 0.05]
+    result = icp(torch.tensor(shifted, device=device), torch.tensor(plane, device=device), None, 0.5,
+                 target_normals=torch.tensor(normals, device=device))
+    assert not result.converged and result.info["degenerate"]
+    assert np.isfinite(result.transformation).all()
+    far = icp(torch.tensor(plane + 100.0, device=device), torch.tensor(plane, device=device), None, 0.5)
+    assert not far.converged and far.info["degenerate"]
+    np.testing.assert_array_equal(far.transformation, np.eye(4))
+    empty = icp(torch.zeros((0, 3), device=device), torch.tensor(plane, device=device))
+    assert not empty.converged and empty.inliers.shape == (0, 2)
+
+
+def test_icp_bad_input():
+    p = torch.rand(10, 3)
+    with pytest.raises(ValueError, match="max_correspondence_distance"):
+        icp(p, p, None, -1.0)
+    with pytest.raises(ValueError, match="init"):
+        icp(p, p, np.full((4, 4), np.nan))
+    with pytest.raises(TypeError, match="max_iterations"):
+        icp(p, p, max_iterations=2.5)
+    with pytest.raises(ValueError, match="target_normals"):
+        icp(p, p, target_normals=p[:2])
+    with pytest.raises(ValueError, match="target"):
+        icp(p, p[:, :2])
