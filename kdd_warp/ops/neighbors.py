@@ -63,8 +63,12 @@ def radius_search(
     max_neighbors: int,
     query_lengths: list[int],
     support_lengths: list[int],
+    exact_counts: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Unchecked core of :func:`radius_neighbors`: ``(indices, squared distances, counts)``."""
+    """Unchecked core of :func:`radius_neighbors`: ``(indices, squared distances, counts)``.
+
+    Counts are exact with ``exact_counts``; otherwise a count ``>= max_neighbors`` may be a lower bound
+    (dense neighbourhoods stop at half the radius once they hold ``max_neighbors`` points)."""
     n = supports.shape[0]
     idx, d2, counts = _outputs(queries.shape[0], max_neighbors, n, queries.device)
     if n == 0 or queries.shape[0] == 0:
@@ -82,13 +86,13 @@ def radius_search(
             if q1 == q0 or s1 == s0:
                 continue
             grid = _grid(device, s1 - s0)
-            grid.build(ws[s0:s1], radius)
+            grid.build(ws[s0:s1], 0.5 * radius)
             if same:
                 wp.launch(K.radius_query_self, q1 - q0, device=device,
-                          inputs=[grid.id, ws, s0, radius, w_idx, w_d2, w_counts, n])
+                          inputs=[grid.id, ws, s0, radius, w_idx, w_d2, w_counts, n, int(exact_counts)])
             else:
                 wp.launch(K.radius_query, q1 - q0, device=device,
-                          inputs=[grid.id, wq, q0, radius, ws, s0, w_idx, w_d2, w_counts, n])
+                          inputs=[grid.id, wq, q0, radius, ws, s0, w_idx, w_d2, w_counts, n, int(exact_counts)])
     return idx, d2, counts
 
 
@@ -118,7 +122,7 @@ def radius_neighbors(
     q_len, s_len = _check_inputs(queries, supports, query_lengths, support_lengths)
     radius = check_positive("radius", radius)
     max_neighbors = check_positive("max_neighbors", max_neighbors, integer=True)
-    idx, _, counts = radius_search(queries, supports, radius, max_neighbors, q_len, s_len)
+    idx, _, counts = radius_search(queries, supports, radius, max_neighbors, q_len, s_len, return_counts)
     return (idx, counts) if return_counts else idx
 
 
@@ -165,10 +169,10 @@ def knn_search(
             need = min(k, s1 - s0)
             grid = _grid(device, s1 - s0)
             while rows.numel():
-                grid.build(ws[s0:s1], radius)
+                grid.build(ws[s0:s1], 0.5 * radius)
                 wp.launch(K.radius_query_rows, rows.numel(), device=device,
                           inputs=[grid.id, wq, _warp.to_warp(rows), radius, ws, s0,
-                                  w_idx, w_d2, w_counts, n])
+                                  w_idx, w_d2, w_counts, n, 0])
                 if radius > extent:
                     break
                 rows = rows[counts[rows] < need]
