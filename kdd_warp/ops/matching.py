@@ -1,0 +1,100 @@
+"""Nearest-neighbour matching of descriptors (L2 or cosine), tiled so no full distance matrix is built.
+
+Dense descriptors (33 to a few hundred dimensions) are matched brute force with torch matmuls over row
+tiles of ``desc_src``: each tile yields its rows' nearest targets and, for the mutual test, updates the
+running nearest source of every target. The tile holds at most ``TILE_ELEMENTS`` distances.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .._checks import check_positive, check_same_device, check_same_dtype, check_tensor
+
+METRICS = ("l2", "cosine")
+TILE_ELEMENTS = 1 << 24
+
+
+def _check_inputs(desc_src, desc_tgt, metric, max_distance) -> float | None:
+    check_tensor("desc_src", desc_src, ndim=2)
+    check_tensor("desc_tgt", desc_tgt, ndim=2)
+    check_same_device(desc_src=desc_src, desc_tgt=desc_tgt)
+    check_same_dtype(desc_src=desc_src, desc_tgt=desc_tgt)
+    if desc_src.shape[1] != desc_tgt.shape[1]:
+        raise ValueError(
+            f"desc_src has {desc_src.shape[1]} dimensions but desc_tgt has {desc_tgt.shape[1]}"
+        )
+    if metric not in METRICS:
+        raise ValueError(f"metric must be one of {METRICS}, got {metric!r}")
+    return None if max_distance is None else check_positive("max_distance", max_distance)
+
+
+def _tile_distances(a: torch.Tensor, b: torch.Tensor, b_sq: torch.Tensor | None) -> torch.Tensor:
+    """L2 distances squared (``b_sq`` given) or cosine distances ``1 − cos`` (unit rows) of a tile."""
+    if b_sq is None:
+        return 1.0 - a @ b.T
+    return (a.square().sum(1, keepdim=True) - 2.0 * (a @ b.T) + b_sq).clamp_min_(0.0)
+
+
+def nearest_pairs(
+    desc_src: torch.Tensor, desc_tgt: torch.Tensor, metric: str
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Unchecked core: ``(nearest target [Ns], its distance [Ns], nearest source of each target [Nt])``.
+
+    Ties go to the lowest index. Distances are Euclidean (``"l2"``) or ``1 − cos`` (``"cosine"``).
+    """
+    a, b = desc_src, desc_tgt
+    if metric == "cosine":
+        a = torch.nn.functional.normalize(a, dim=1)
+        b = torch.nn.functional.normalize(b, dim=1)
+    b_sq = None if metric == "cosine" else b.square().sum(1)[None, :]
+    n_src, n_tgt = a.shape[0], b.shape[0]
+    nearest = torch.empty(n_src, dtype=torch.int64, device=a.device)
+    distance = torch.empty(n_src, dtype=a.dtype, device=a.device)
+    back_distance = torch.full((n_tgt,), torch.inf, dtype=a.dtype, device=a.device)
+    back = torch.zeros(n_tgt, dtype=torch.int64, device=a.device)
+    rows = max(1, TILE_ELEMENTS // max(n_tgt, 1))
+    for r0 in range(0, n_src, rows):
+        d = _tile_distances(a[r0:r0 + rows], b, b_sq)
+        distance[r0:r0 + rows], nearest[r0:r0 + rows] = d.min(1)
+        col_d, col_i = d.min(0)
+        better = col_d < back_distance  # strict: an earlier tile (lower source index) keeps ties
+        back_distance = torch.where(better, col_d, back_distance)
+        back = torch.where(better, col_i + r0, back)
+    if metric == "l2":
+        distance = distance.sqrt()
+    return nearest, distance, back
+
+
+def match_descriptors(
+    desc_src: torch.Tensor,
+    desc_tgt: torch.Tensor,
+    mutual: bool = True,
+    metric: str = "l2",
+    max_distance: float | None = None,
+) -> torch.Tensor:
+    """Nearest-neighbour correspondences between two descriptor sets.
+
+    Args:
+        desc_src: ``[Ns, D]`` float32/float64 descriptors, on ``cpu`` or ``cuda``.
+        desc_tgt: ``[Nt, D]``, same dtype and device.
+        mutual: keep a pair only when each is the other's nearest neighbour.
+        metric: ``"l2"`` (Euclidean) or ``"cosine"`` (distance ``1 − cos``; zero rows have ``cos = 0``).
+        max_distance: drop pairs farther apart than this (> 0), in the metric's distance.
+
+    Returns:
+        ``[C, 2]`` int64 (source index, target index) on the input device, ordered by source index; ties
+        go to the lowest index. Distances are computed in the descriptors' dtype (L2 by the expansion
+        ``|a|² − 2a·b + |b|²``, so float32 near-ties may resolve either way).
+    """
+    max_distance = _check_inputs(desc_src, desc_tgt, metric, max_distance)
+    if desc_src.shape[0] == 0 or desc_tgt.shape[0] == 0:
+        return torch.zeros((0, 2), dtype=torch.int64, device=desc_src.device)
+    nearest, distance, back = nearest_pairs(desc_src, desc_tgt, metric)
+    keep = torch.ones_like(nearest, dtype=torch.bool)
+    if mutual:
+        keep &= back[nearest] == torch.arange(nearest.shape[0], device=nearest.device)
+    if max_distance is not None:
+        keep &= distance <= max_distance
+    source = torch.nonzero(keep, as_tuple=True)[0]
+    return torch.stack([source, nearest[source]], dim=1)

@@ -1,0 +1,218 @@
+"""RANSAC rigid registration over putative correspondences, every hypothesis in parallel."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+import warp as wp
+
+from .. import _warp
+from .._checks import INDEX_LIMIT, check_points, check_positive, check_same_device, check_tensor
+from ..kernels import ransac as K
+from ..result import RegistrationResult
+
+MAX_SAMPLE_SIZE = 64
+_SEED_LIMIT = 2**31
+
+
+def _sync(t: torch.Tensor) -> None:
+    if t.device.type == "cuda":
+        torch.cuda.synchronize(t.device)
+
+
+def _check_inputs(src_points, tgt_points, correspondences) -> None:
+    check_points("src_points", src_points)
+    check_points("tgt_points", tgt_points)
+    check_tensor("correspondences", correspondences, (torch.int32, torch.int64), ndim=2)
+    check_same_device(src_points=src_points, tgt_points=tgt_points, correspondences=correspondences)
+    if correspondences.shape[1] != 2:
+        raise ValueError(f"correspondences must have shape [C, 2], got {tuple(correspondences.shape)}")
+    if correspondences.shape[0] == 0:
+        return
+    if int(correspondences.min()) < 0:
+        raise ValueError("correspondences holds negative indices")
+    if int(correspondences[:, 0].max()) >= src_points.shape[0]:
+        raise ValueError(f"correspondences[:, 0] indexes past src_points ({src_points.shape[0]} rows)")
+    if int(correspondences[:, 1].max()) >= tgt_points.shape[0]:
+        raise ValueError(f"correspondences[:, 1] indexes past tgt_points ({tgt_points.shape[0]} rows)")
+
+
+def _check_int(name: str, value, low: int, high: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise TypeError(f"{name} must be an int, got {type(value).__name__}")
+    if not low <= int(value) <= high:
+        raise ValueError(f"{name} must be in [{low}, {high}], got {value}")
+    return int(value)
+
+
+def _check_ratio(value) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= float(value) <= 1.0:
+        raise ValueError(f"edge_length_ratio must be a number in [0, 1], got {value!r}")
+    return float(value)
+
+
+def hypothesize(
+    src: torch.Tensor, tgt: torch.Tensor, n_hypotheses: int, sample_size: int, edge_ratio: float, seed: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(samples [H, s] int32, rotations [H, 3, 3], translations [H, 3], valid [H] int32)`` (float64 inputs)."""
+    device = src.device
+    samples = torch.empty((n_hypotheses, sample_size), dtype=torch.int32, device=device)
+    rotations = torch.zeros((n_hypotheses, 3, 3), dtype=torch.float64, device=device)
+    translations = torch.zeros((n_hypotheses, 3), dtype=torch.float64, device=device)
+    valid = torch.empty(n_hypotheses, dtype=torch.int32, device=device)
+    with _warp.scoped(src) as wdevice:
+        wp.launch(K.hypothesize, n_hypotheses, device=wdevice, inputs=[
+            seed, sample_size, wp.float64(edge_ratio), _warp.to_warp(src, wp.vec3d), _warp.to_warp(tgt, wp.vec3d),
+            _warp.to_warp(samples), _warp.to_warp(rotations, wp.mat33d), _warp.to_warp(translations, wp.vec3d),
+            _warp.to_warp(valid),
+        ])
+    return samples, rotations, translations, valid
+
+
+def score_hypotheses(
+    rotations: torch.Tensor, translations: torch.Tensor, valid: torch.Tensor,
+    src32: torch.Tensor, tgt32: torch.Tensor, inlier_threshold: float,
+) -> torch.Tensor:
+    """``[H]`` int32 inlier counts (float32 residuals ``< inlier_threshold``; 0 for rejected hypotheses)."""
+    counts = torch.empty(rotations.shape[0], dtype=torch.int32, device=rotations.device)
+    with _warp.scoped(src32) as wdevice:
+        wp.launch(K.score, rotations.shape[0], device=wdevice, inputs=[
+            _warp.to_warp(rotations, wp.mat33d), _warp.to_warp(translations, wp.vec3d), _warp.to_warp(valid),
+            _warp.to_warp(src32, wp.vec3f), _warp.to_warp(tgt32, wp.vec3f), float(inlier_threshold) ** 2,
+            _warp.to_warp(counts),
+        ])
+    return counts
+
+
+def kabsch(src: torch.Tensor, tgt: torch.Tensor) -> torch.Tensor:
+    """``[4, 4]`` float64 least-squares rigid transform mapping ``src`` rows onto ``tgt`` rows (float64)."""
+    src_mean, tgt_mean = src.mean(0, keepdim=True), tgt.mean(0, keepdim=True)
+    cross = ((src - src_mean).T @ (tgt - tgt_mean)).contiguous()
+    transform = torch.empty((1, 4, 4), dtype=torch.float64, device=src.device)
+    with _warp.scoped(src) as wdevice:
+        wp.launch(K.fit_moments, 1, device=wdevice, inputs=[
+            _warp.to_warp(src_mean.contiguous(), wp.vec3d), _warp.to_warp(tgt_mean.contiguous(), wp.vec3d),
+            _warp.to_warp(cross[None], wp.mat33d), _warp.to_warp(transform, wp.mat44d),
+        ])
+    return transform[0]
+
+
+def _residuals2(transform: torch.Tensor, src: torch.Tensor, tgt: torch.Tensor) -> torch.Tensor:
+    return (src @ transform[:3, :3].T + transform[:3, 3] - tgt).square().sum(1)
+
+
+def refine(
+    transform: torch.Tensor, src: torch.Tensor, tgt: torch.Tensor, inlier_threshold: float, iterations: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Refit on the inliers until the inlier set stops changing or shrinks: ``(transform, inlier mask)``."""
+    threshold2 = inlier_threshold**2
+    mask = _residuals2(transform, src, tgt) < threshold2
+    for _ in range(iterations):
+        if int(mask.sum()) < 3:
+            break
+        candidate = kabsch(src[mask], tgt[mask])
+        new_mask = _residuals2(candidate, src, tgt) < threshold2
+        if int(new_mask.sum()) < int(mask.sum()):
+            break
+        transform, unchanged, mask = candidate, bool(torch.equal(new_mask, mask)), new_mask
+        if unchanged:
+            break
+    return transform, mask
+
+
+def ransac(
+    src: torch.Tensor, tgt: torch.Tensor, n_hypotheses: int, sample_size: int, inlier_threshold: float,
+    edge_ratio: float, seed: int, refine_iterations: int,
+) -> tuple[torch.Tensor, torch.Tensor, dict]:
+    """Unchecked core of :func:`ransac_register` on matched point rows ``src[i] <-> tgt[i]`` (float64).
+
+    Returns ``(transform [4, 4] float64, inlier mask [C] bool, info)``; the transform is ``None`` when no
+    hypothesis survived or fewer than ``max(3, sample_size)`` correspondences were given.
+    """
+    info: dict = {"timings": {}}
+    if src.shape[0] < max(3, sample_size):
+        return None, torch.zeros(src.shape[0], dtype=torch.bool, device=src.device), info
+    t0 = time.perf_counter()
+    _, rotations, translations, valid = hypothesize(src, tgt, n_hypotheses, sample_size, edge_ratio, seed)
+    _sync(src)
+    t1 = time.perf_counter()
+    counts = score_hypotheses(rotations, translations, valid, src.float().contiguous(), tgt.float().contiguous(),
+                              inlier_threshold)
+    best = int(torch.argmax(counts))  # the first maximum: ties go to the lowest hypothesis index
+    t2 = time.perf_counter()
+    info.update(best_hypothesis=best, best_count=int(counts[best]), valid_hypotheses=int(valid.sum()))
+    info["timings"].update(hypothesize=t1 - t0, score=t2 - t1)
+    if info["best_count"] == 0:
+        return None, torch.zeros(src.shape[0], dtype=torch.bool, device=src.device), info
+    start = torch.eye(4, dtype=torch.float64, device=src.device)
+    start[:3, :3], start[:3, 3] = rotations[best], translations[best]
+    transform, mask = refine(start, src, tgt, inlier_threshold, refine_iterations)
+    info["timings"]["refine"] = time.perf_counter() - t2
+    return transform, mask, info
+
+
+def ransac_register(
+    src_points: torch.Tensor,
+    tgt_points: torch.Tensor,
+    correspondences: torch.Tensor,
+    n_hypotheses: int = 100_000,
+    sample_size: int = 3,
+    inlier_threshold: float = 0.1,
+    edge_length_ratio: float = 0.8,
+    seed: int = 0,
+    refine_iterations: int = 10,
+) -> RegistrationResult:
+    """Rigid transform from putative correspondences by RANSAC, all hypotheses in parallel.
+
+    Each hypothesis draws ``sample_size`` distinct correspondences (counter-based RNG seeded by
+    ``(seed, hypothesis index)``), is rejected unless every sample edge has similar lengths in both clouds
+    (``min/max length ratio >= edge_length_ratio``) and the sample is non-degenerate, and is fitted by Kabsch
+    in float64. Every correspondence is scored against every hypothesis (float32 residual
+    ``< inlier_threshold``); the hypothesis with most inliers wins (ties: lowest index), then is refitted on
+    its inliers for up to ``refine_iterations`` rounds (float64). Deterministic for a seed, on any device.
+
+    Args:
+        src_points: ``[N, 3]`` float32/float64 source points, on ``cpu`` or ``cuda``.
+        tgt_points: ``[M, 3]`` target points, same device.
+        correspondences: ``[C, 2]`` int32/int64 (source row, target row), same device.
+        n_hypotheses: number of hypotheses (> 0); memory is about 112 bytes each.
+        sample_size: correspondences per hypothesis, in ``[3, 64]``.
+        inlier_threshold: inlier residual distance (> 0, the points' units).
+        edge_length_ratio: edge-length similarity in ``[0, 1]`` (0 disables the check).
+        seed: RNG seed in ``[0, 2^31)``.
+        refine_iterations: refit rounds on the inliers (>= 0).
+
+    Returns:
+        :class:`~kdd_warp.RegistrationResult`: 4×4 float64 ``T_target_source``; ``inliers`` the ``[I, 2]``
+        int64 correspondences within the threshold; ``fitness = I / C``; ``inlier_rmse``; ``converged`` is
+        False (identity transform) when fewer than ``max(3, sample_size)`` correspondences are given or no
+        hypothesis survives; ``info`` holds the best hypothesis index and its float32 count.
+    """
+    _check_inputs(src_points, tgt_points, correspondences)
+    sample_size = _check_int("sample_size", sample_size, 3, MAX_SAMPLE_SIZE)
+    n_hypotheses = _check_int("n_hypotheses", n_hypotheses, 1, INDEX_LIMIT // sample_size)
+    inlier_threshold = check_positive("inlier_threshold", inlier_threshold)
+    edge_length_ratio = _check_ratio(edge_length_ratio)
+    seed = _check_int("seed", seed, 0, _SEED_LIMIT - 1)
+    refine_iterations = _check_int("refine_iterations", refine_iterations, 0, INDEX_LIMIT)
+    pairs = correspondences.long()
+    src = src_points[pairs[:, 0]].double().contiguous()
+    tgt = tgt_points[pairs[:, 1]].double().contiguous()
+    transform, mask, info = ransac(src, tgt, n_hypotheses, sample_size, inlier_threshold, edge_length_ratio, seed,
+                                   refine_iterations)
+    timings = info.pop("timings")
+    n_inliers = int(mask.sum())
+    if transform is None or n_inliers < 3:
+        return RegistrationResult(timings=timings, info=info)
+    residuals2 = _residuals2(transform, src[mask], tgt[mask])
+    return RegistrationResult(
+        transformation=transform.cpu().numpy(),
+        inliers=pairs[mask].cpu().numpy(),
+        fitness=n_inliers / pairs.shape[0],
+        inlier_rmse=float(residuals2.mean().sqrt()),
+        converged=True,
+        timings=timings,
+        info=info,
+    )
