@@ -1,0 +1,107 @@
+"""KPConv network blocks (KPFCNN / GeoTransformer style) on stacked point clouds.
+
+Every block maps ``(features [N_s, C_in], q_points [M, 3], s_points [N_s, 3], neighbors [M, H])`` to
+``[M, C_out]``; non-strided blocks have ``q_points is s_points``. Neighbour rows are padded with ``N_s``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from ..ops.kpconv import kpconv_unchecked
+
+NEGATIVE_SLOPE = 0.1
+
+
+def group_count(channels: int, max_groups: int = 32) -> int:
+    """The largest number of GroupNorm groups ``<= min(max_groups, channels)`` that divides ``channels``."""
+    return max(g for g in range(1, min(max_groups, channels) + 1) if channels % g == 0)
+
+
+def group_norm(channels: int) -> nn.GroupNorm:
+    return nn.GroupNorm(group_count(channels), channels)
+
+
+def _norm(norm: nn.GroupNorm, x: torch.Tensor) -> torch.Tensor:
+    """GroupNorm of ``[N, C]`` rows (as one ``[1, C, N]`` sample, the GeoTransformer convention)."""
+    return norm(x.t().unsqueeze(0)).squeeze(0).t()
+
+
+class UnaryBlock(nn.Module):
+    """Linear + GroupNorm (+ LeakyReLU 0.1)."""
+
+    def __init__(self, in_channels: int, out_channels: int, activation: bool = True):
+        super().__init__()
+        self.linear = nn.Linear(in_channels, out_channels, bias=False)
+        self.norm = group_norm(out_channels)
+        self.activation = activation
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = _norm(self.norm, self.linear(x))
+        return nn.functional.leaky_relu(x, NEGATIVE_SLOPE) if self.activation else x
+
+
+class KPConv(nn.Module):
+    """Rigid KPConv layer: kernel points (a buffer, ``unit_kernel * radius``) and ``[K, C_in, C_out]`` weights;
+    outputs are divided by the number of neighbours with a positive feature sum."""
+
+    def __init__(self, in_channels: int, out_channels: int, unit_kernel: torch.Tensor, radius: float, sigma: float):
+        super().__init__()
+        k = unit_kernel.shape[0]
+        self.sigma = sigma
+        self.register_buffer("kernel_points", unit_kernel.float() * radius)
+        self.weights = nn.Parameter(torch.empty(k, in_channels, out_channels))
+        nn.init.kaiming_uniform_(self.weights, a=math.sqrt(5))
+
+    def forward(self, x, q_points, s_points, neighbors):
+        return kpconv_unchecked(q_points, s_points, neighbors, x, self.kernel_points, self.weights, self.sigma,
+                                "positive")
+
+
+class KPConvBlock(nn.Module):
+    """KPConv + GroupNorm + LeakyReLU 0.1."""
+
+    def __init__(self, in_channels: int, out_channels: int, unit_kernel: torch.Tensor, radius: float, sigma: float):
+        super().__init__()
+        self.conv = KPConv(in_channels, out_channels, unit_kernel, radius, sigma)
+        self.norm = group_norm(out_channels)
+
+    def forward(self, x, q_points, s_points, neighbors):
+        x = _norm(self.norm, self.conv(x, q_points, s_points, neighbors))
+        return nn.functional.leaky_relu(x, NEGATIVE_SLOPE)
+
+
+def max_pool(x: torch.Tensor, neighbors: torch.Tensor) -> torch.Tensor:
+    """Per query row, the channel-wise max over its neighbours' features (padding counts as 0)."""
+    padded = torch.cat([x, x.new_zeros(1, x.shape[1])])
+    return padded[neighbors].max(dim=1).values
+
+
+def nearest_upsample(x: torch.Tensor, upsample: torch.Tensor) -> torch.Tensor:
+    """Features of the nearest coarse point (``upsample [M, >=1]``, padding gives 0)."""
+    padded = torch.cat([x, x.new_zeros(1, x.shape[1])])
+    return padded[upsample[:, 0]]
+
+
+class ResidualBlock(nn.Module):
+    """Bottleneck residual block: unary (C_in -> C_out/4), KPConv block, unary (-> C_out, no activation),
+    plus a shortcut (max-pooled over the pooling neighbours when strided, unary when C_in != C_out)."""
+
+    def __init__(self, in_channels: int, out_channels: int, unit_kernel: torch.Tensor, radius: float, sigma: float,
+                 strided: bool = False):
+        super().__init__()
+        mid = max(1, out_channels // 4)
+        self.strided = strided
+        self.unary1 = UnaryBlock(in_channels, mid) if in_channels != mid else nn.Identity()
+        self.conv = KPConvBlock(mid, mid, unit_kernel, radius, sigma)
+        self.unary2 = UnaryBlock(mid, out_channels, activation=False)
+        self.shortcut = UnaryBlock(in_channels, out_channels, activation=False) \
+            if in_channels != out_channels else nn.Identity()
+
+    def forward(self, x, q_points, s_points, neighbors):
+        y = self.unary2(self.conv(self.unary1(x), q_points, s_points, neighbors))
+        shortcut = self.shortcut(max_pool(x, neighbors) if self.strided else x)
+        return nn.functional.leaky_relu(y + shortcut, NEGATIVE_SLOPE)

@@ -1,0 +1,78 @@
+"""The TCKDD input pyramid, built on the points' device: five grid-subsampled levels with their
+convolution, pooling and upsampling neighbours (KPConv's preprocessing).
+
+Level ``l`` has voxel ``v * 2^l``, convolution radius ``r * 2^l`` and influence ``sigma * 2^l``. Level 0
+is the barycentre subsampling of the input at ``v``. Pooling neighbours (level ``l+1`` queries, level
+``l`` supports) use the radius and limit of level ``l+1``; upsampling takes the 1 nearest coarse point.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from ..ops.neighbors import knn_search, radius_search
+from ..ops.subsample import subsample
+
+LEVELS = 5
+
+
+@dataclass(frozen=True)
+class Preset:
+    voxel_size: float
+    radius: float
+    sigma: float
+    neighbor_limits: tuple[int, ...]
+
+    def radius_at(self, level: int) -> float:
+        return self.radius * 2**level
+
+    def sigma_at(self, level: int) -> float:
+        return self.sigma * 2**level
+
+
+PRESETS = {
+    "kitti": Preset(0.3, 0.9, 0.6, (34, 32, 34, 34, 39)),
+    "3dmatch": Preset(0.03, 0.075, 0.06, (37, 31, 34, 37, 35)),
+}
+
+
+@dataclass
+class Pyramid:
+    """Per level: ``points [N_l, 3]`` float32, ``lengths`` (host ints per cloud), ``neighbors [N_l, H_l]``;
+    between levels: ``pools[l] [N_{l+1}, H_{l+1}]`` into level ``l`` and ``upsamples[l] [N_l, 1]`` into
+    level ``l+1``. All index tensors are int64 on the points' device, padded with the support count."""
+
+    points: list[torch.Tensor]
+    lengths: list[list[int]]
+    neighbors: list[torch.Tensor]
+    pools: list[torch.Tensor]
+    upsamples: list[torch.Tensor]
+
+
+def get_preset(preset: str | Preset) -> Preset:
+    if isinstance(preset, Preset):
+        return preset
+    if preset not in PRESETS:
+        raise ValueError(f"preset must be one of {sorted(PRESETS)} or a Preset, got {preset!r}")
+    return PRESETS[preset]
+
+
+@torch.no_grad()
+def build_pyramid(points: torch.Tensor, lengths: list[int], preset: Preset, levels: int = LEVELS) -> Pyramid:
+    """Unchecked: ``points [N, 3]`` float (a stacked batch split by host ``lengths``)."""
+    pts, lens = [], []
+    current, current_lengths = points.float().contiguous(), lengths
+    for level in range(levels):
+        current, sub_lengths, _ = subsample(current, preset.voxel_size * 2**level, current_lengths, "barycenter")
+        current_lengths = [int(v) for v in sub_lengths.tolist()]
+        pts.append(current.contiguous())
+        lens.append(current_lengths)
+    limits = preset.neighbor_limits
+    neighbors = [radius_search(pts[l], pts[l], preset.radius_at(l), limits[l], lens[l], lens[l])[0]
+                 for l in range(levels)]
+    pools = [radius_search(pts[l + 1], pts[l], preset.radius_at(l + 1), limits[l + 1], lens[l + 1], lens[l])[0]
+             for l in range(levels - 1)]
+    upsamples = [knn_search(pts[l], pts[l + 1], 1, lens[l], lens[l + 1])[0] for l in range(levels - 1)]
+    return Pyramid(pts, lens, neighbors, pools, upsamples)

@@ -1,0 +1,117 @@
+"""TCKDD: the KPConv encoder-decoder of KDD-LOAM that outputs, per level-0 point, a 32-d L2-normalised
+descriptor and a saliency uncertainty ``sigma > 0`` (lower = more salient).
+
+Encoder (widths for ``width = 1``): level 0 KPConv 1->64 and a residual block 64->128; levels 1-4 a
+strided residual block (max-pool shortcut) and two residual blocks doubling the width, up to 2048.
+Decoder: nearest upsampling, concatenation with the encoder skip, a unary block, down to level 0 (128).
+Heads: linear -> 32 then L2 normalisation; unary -> linear -> softplus + ``SIGMA_FLOOR``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from .._checks import check_lengths, check_points
+from .blocks import KPConvBlock, ResidualBlock, UnaryBlock, nearest_upsample
+from .kernel_points import kernel_points
+from .pyramid import LEVELS, PRESETS, Pyramid, build_pyramid, get_preset
+
+SIGMA_FLOOR = 1e-3
+FORMAT = "kdd_warp.tckdd/1"
+
+
+class TCKDD(nn.Module):
+    """TCKDD network. ``preset``: ``"kitti"`` (LiDAR) or ``"3dmatch"`` (RGB-D); ``width`` scales every
+    channel count (first width ``round(64 * width)``, at least 4)."""
+
+    def __init__(self, preset: str = "kitti", width: float = 1.0, descriptor_dim: int = 32, kernel_size: int = 15,
+                 seed: int = 0, generate_kernel: bool = True):
+        super().__init__()
+        if preset not in PRESETS:
+            raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
+        if not width > 0:
+            raise ValueError(f"width must be > 0, got {width}")
+        self.config = {"preset": preset, "width": float(width), "descriptor_dim": int(descriptor_dim),
+                       "kernel_size": int(kernel_size), "seed": int(seed)}
+        self.preset = get_preset(preset)
+        unit = kernel_points(kernel_size, 1.0, seed) if generate_kernel else torch.zeros(kernel_size, 3)
+        base = max(4, round(64 * width))
+        widths = [2 * base * 2**level for level in range(LEVELS)]
+
+        def conv_args(level):
+            return unit, self.preset.radius_at(level), self.preset.sigma_at(level)
+
+        self.encoder = nn.ModuleList([nn.ModuleList([KPConvBlock(1, base, *conv_args(0)),
+                                                     ResidualBlock(base, widths[0], *conv_args(0))])])
+        for level in range(1, LEVELS):
+            c = widths[level - 1]
+            self.encoder.append(nn.ModuleList([
+                ResidualBlock(c, c, *conv_args(level), strided=True),
+                ResidualBlock(c, 2 * c, *conv_args(level)),
+                ResidualBlock(2 * c, 2 * c, *conv_args(level)),
+            ]))
+        self.decoder = nn.ModuleList([UnaryBlock(widths[level + 1] + widths[level], widths[level])
+                                      for level in range(LEVELS - 1)])
+        self.descriptor_head = nn.Linear(widths[0], descriptor_dim)
+        self.saliency_head = nn.Sequential(UnaryBlock(widths[0], widths[0] // 2), nn.Linear(widths[0] // 2, 1))
+
+    def forward_pyramid(self, pyramid: Pyramid) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(descriptors [N0, D], saliency [N0])`` on the pyramid's level-0 points."""
+        p = pyramid.points
+        x = torch.ones(p[0].shape[0], 1, device=p[0].device)
+        skips = []
+        for level, blocks in enumerate(self.encoder):
+            for i, block in enumerate(blocks):
+                if level > 0 and i == 0:
+                    x = block(x, p[level], p[level - 1], pyramid.pools[level - 1])
+                else:
+                    x = block(x, p[level], p[level], pyramid.neighbors[level])
+            skips.append(x)
+        for level in range(LEVELS - 2, -1, -1):
+            x = self.decoder[level](torch.cat([nearest_upsample(x, pyramid.upsamples[level]), skips[level]], 1))
+        descriptors = nn.functional.normalize(self.descriptor_head(x), dim=1)
+        saliency = nn.functional.softplus(self.saliency_head(x)[:, 0]) + SIGMA_FLOOR
+        return descriptors, saliency
+
+    def pyramid(self, points: torch.Tensor, lengths: torch.Tensor | None = None) -> Pyramid:
+        """Checked pyramid construction for ``points [N, 3]`` (a stacked batch with ``lengths``)."""
+        check_points("points", points)
+        return build_pyramid(points, check_lengths("lengths", lengths, points.shape[0], points.device), self.preset)
+
+    def forward(self, points: torch.Tensor, lengths: torch.Tensor | None = None):
+        """Describe a cloud or a stacked batch.
+
+        Args:
+            points: ``[N, 3]`` float32/float64 on the model's device (``cpu`` or ``cuda``).
+            lengths: optional ``[B]`` int tensor splitting a stacked batch (e.g. the two scans of a pair).
+
+        Returns:
+            ``(points_l0 [N0, 3] float32, descriptors [N0, 32] float32, saliency [N0] float32)`` on the
+            level-0 (first-voxel) points; with ``lengths`` also ``lengths_l0 [B]`` int64.
+        """
+        pyramid = self.pyramid(points, lengths)
+        descriptors, saliency = self.forward_pyramid(pyramid)
+        if lengths is None:
+            return pyramid.points[0], descriptors, saliency
+        lengths_l0 = torch.tensor(pyramid.lengths[0], dtype=torch.int64, device=points.device)
+        return pyramid.points[0], descriptors, saliency, lengths_l0
+
+    def save(self, path: str | Path, half: bool = False) -> None:
+        """``torch.save`` of the config and state (learned float tensors as fp16 with ``half``)."""
+        state = {k: v.half() if half and v.is_floating_point() and k.split(".")[-1] != "kernel_points" else v
+                 for k, v in self.state_dict().items()}
+        torch.save({"format": FORMAT, "config": self.config, "state_dict": state}, path)
+
+    @classmethod
+    def load(cls, path: str | Path, map_location: str | torch.device = "cpu") -> TCKDD:
+        """A model saved by :meth:`save`; kernel points come from the file, never regenerated."""
+        blob = torch.load(path, map_location=map_location, weights_only=True)
+        if not isinstance(blob, dict) or blob.get("format") != FORMAT:
+            raise ValueError(f"{path} is not a TCKDD file saved by TCKDD.save")
+        model = cls(**blob["config"], generate_kernel=False)
+        reference = model.state_dict()
+        model.load_state_dict({k: v.to(reference[k].dtype) for k, v in blob["state_dict"].items()})
+        return model.to(map_location)

@@ -1,0 +1,132 @@
+"""TCKDD blocks, pyramid and model: shapes, invariants, brute-force neighbour checks, save/load."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from kdd_warp.models.blocks import ResidualBlock, group_count, max_pool, nearest_upsample
+from kdd_warp.models.kernel_points import kernel_points
+from kdd_warp.models.pyramid import PRESETS, build_pyramid
+from kdd_warp.models.tckdd import TCKDD
+
+
+def scene(n=1500, seed=0, extent=(12.0, 12.0, 2.0)) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    return torch.rand(n, 3, generator=g) * torch.tensor(extent)
+
+
+@pytest.mark.parametrize(("channels", "groups"), [(64, 32), (2048, 32), (48, 24), (12, 12), (34, 17), (7, 7), (1, 1)])
+def test_group_count(channels, groups):
+    assert group_count(channels) == groups
+
+
+def test_max_pool_and_upsample():
+    x = torch.tensor([[1.0, -2.0], [3.0, -1.0], [-5.0, -4.0]])
+    neighbors = torch.tensor([[0, 1, 1], [2, 3, 3], [3, 3, 3]])  # padding counts as 0
+    assert torch.equal(max_pool(x, neighbors), torch.tensor([[3.0, -1.0], [0.0, 0.0], [0.0, 0.0]]))
+    assert torch.equal(nearest_upsample(x, torch.tensor([[2], [0], [3]])), torch.tensor([[-5.0, -4.0], [1.0, -2.0],
+                                                                                         [0.0, 0.0]]))
+
+
+def test_residual_block_shapes_and_gradients(device):
+    pts = scene(300).to(device)
+    pyramid = build_pyramid(pts, [300], PRESETS["kitti"])
+    unit = kernel_points(15)
+    block = ResidualBlock(8, 16, unit, 1.8, 1.2, strided=True).to(device)
+    x = torch.randn(pyramid.points[0].shape[0], 8, device=device, requires_grad=True)
+    y = block(x, pyramid.points[1], pyramid.points[0], pyramid.pools[0])
+    assert y.shape == (pyramid.points[1].shape[0], 16)
+    y.square().sum().backward()
+    assert x.grad.abs().sum() > 0 and all(p.grad is not None for p in block.parameters())
+
+
+def test_pyramid_levels_and_neighbours(device):
+    a, b = scene(800, 1), scene(600, 2) + 100.0
+    pts = torch.cat([a, b]).to(device)
+    preset = PRESETS["kitti"]
+    pyramid = build_pyramid(pts, [800, 600], preset)
+    sizes = [p.shape[0] for p in pyramid.points]
+    assert all(s1 < s0 for s0, s1 in zip(sizes, sizes[1:], strict=False))
+    for level, (p, lens) in enumerate(zip(pyramid.points, pyramid.lengths, strict=True)):
+        assert p.device.type == torch.device(device).type and sum(lens) == p.shape[0] and len(lens) == 2
+        assert pyramid.neighbors[level].shape == (p.shape[0], preset.neighbor_limits[level])
+    for level in range(4):
+        fine, coarse = pyramid.points[level].cpu().double(), pyramid.points[level + 1].cpu().double()
+        pools = pyramid.pools[level].cpu()
+        d = torch.cdist(coarse, fine)
+        # every pooling neighbour is within the next level's radius; rows not truncated hold all of them
+        r = preset.radius_at(level + 1)
+        valid = pools < fine.shape[0]
+        rows = torch.arange(coarse.shape[0])[:, None].expand_as(pools)
+        assert torch.all(d[rows[valid], pools[valid]] <= r * (1 + 1e-5))
+        full = valid.sum(1) < pools.shape[1]
+        counts = valid.sum(1)[full]
+        assert torch.all(counts >= (d[full] <= r * (1 - 1e-5)).sum(1))
+        assert torch.all(counts <= (d[full] <= r * (1 + 1e-5)).sum(1))
+        # neighbours never cross clouds
+        cloud_fine = torch.arange(fine.shape[0]) >= pyramid.lengths[level][0]
+        cloud_coarse = torch.arange(coarse.shape[0]) >= pyramid.lengths[level + 1][0]
+        assert torch.all(cloud_fine[pools[valid]] == cloud_coarse[rows[valid]])
+        up = pyramid.upsamples[level].cpu()[:, 0]
+        assert torch.allclose(d.t()[torch.arange(fine.shape[0]), up], d.min(0).values)
+
+
+@pytest.mark.parametrize("width", [0.0625, 0.1])
+def test_model_outputs(device, width):
+    model = TCKDD("kitti", width=width).to(device)
+    pts = torch.cat([scene(1200, 3), scene(900, 4)]).to(device)
+    lengths = torch.tensor([1200, 900], device=device)
+    p0, desc, sal, len0 = model(pts, lengths)
+    n0 = p0.shape[0]
+    assert desc.shape == (n0, 32) and sal.shape == (n0,) and int(len0.sum()) == n0 and len0.device == p0.device
+    assert torch.allclose(desc.norm(dim=1), torch.ones(n0, device=device), atol=1e-5)
+    assert torch.all(sal > 0) and torch.isfinite(sal).all()
+    (desc[:, 0].sum() + sal.sum()).backward()
+    assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in model.parameters())
+    p0b, desc_b, sal_b = model(pts[:1200])
+    assert p0b.shape[0] == int(len0[0])
+
+
+def test_model_cuda_matches_cpu():
+    if not torch.cuda.is_available():
+        pytest.skip("needs CUDA")
+    model = TCKDD("3dmatch", width=0.0625)
+    pts = scene(1500, 5, (1.0, 1.0, 0.5))
+    _, d_cpu, s_cpu = model(pts)
+    _, d_gpu, s_gpu = model.cuda()(pts.cuda())
+    torch.testing.assert_close(d_gpu.cpu(), d_cpu, rtol=1e-3, atol=1e-3)
+    torch.testing.assert_close(s_gpu.cpu(), s_cpu, rtol=1e-3, atol=1e-3)
+
+
+def test_save_load(tmp_path):
+    model = TCKDD("3dmatch", width=0.0625, seed=2)
+    pts = scene(1000, 6, (1.0, 1.0, 0.5))
+    _, desc, sal = model(pts)
+    model.save(tmp_path / "full.pt")
+    model.save(tmp_path / "half.pt", half=True)
+    loaded = TCKDD.load(tmp_path / "full.pt")
+    assert loaded.config == model.config
+    _, desc2, sal2 = loaded(pts)
+    assert torch.equal(desc, desc2) and torch.equal(sal, sal2)
+    half = TCKDD.load(tmp_path / "half.pt")
+    assert all(v.dtype == torch.float32 for v in half.state_dict().values() if v.is_floating_point())
+    _, desc3, _ = half(pts)
+    assert (desc3 * desc).sum(1).mean() > 0.99
+    torch.save({"state_dict": {}}, tmp_path / "bad.pt")
+    with pytest.raises(ValueError, match="TCKDD"):
+        TCKDD.load(tmp_path / "bad.pt")
+
+
+def test_bad_inputs_and_empty():
+    model = TCKDD(width=0.0625)
+    bad = scene(100)
+    bad[3, 1] = float("nan")
+    with pytest.raises(ValueError, match="points"):
+        model(bad)
+    with pytest.raises(ValueError, match="lengths"):
+        model(scene(100), torch.tensor([50, 40]))
+    with pytest.raises(ValueError, match="preset"):
+        TCKDD("nuscenes")
+    p0, desc, sal = model(torch.zeros(0, 3))
+    assert p0.shape == (0, 3) and desc.shape == (0, 32) and sal.shape == (0,)
