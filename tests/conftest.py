@@ -21,6 +21,14 @@ DEVICES = _devices()
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 
+def pytest_collection_modifyitems(config, items):
+    """Tests of kernels (those taking the ``device`` fixture) carry the ``kernel`` mark: the GPU run
+    selects them with ``-m kernel``."""
+    for item in items:
+        if "device" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.kernel)
+
+
 @pytest.fixture(params=DEVICES)
 def device(request) -> str:
     """Every device under test; use it for any test of a kernel."""
