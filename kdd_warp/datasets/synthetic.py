@@ -1,0 +1,389 @@
+"""A synthetic LiDAR sequence: a procedural street scene ray-cast by a spinning 64-beam sensor.
+
+The scene is one triangle mesh: a road with kerbs and sidewalks, undulating terrain, buildings, poles,
+trees, parked cars and bush-like clutter, laid out along a smooth vehicle trajectory (bounded heading,
+so the path never loops back onto the scene). Scans are cast with Warp's mesh BVH
+(:mod:`kdd_warp.kernels.raycast`) by an HDL-64E-like sensor: 64 rings from +2° to −24.9°, clockwise
+rotation starting behind the vehicle. Column ``j`` of ``n_azimuth`` fires at the normalised sweep time
+``(j + 1) / n_azimuth`` (1 = end of the sweep = the frame's pose); with motion distortion each column is
+cast from the trajectory pose at its own time, as a real sensor on a moving car. Everything is
+deterministic for a seed, and different seeds give different scenes and trajectories.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import warp as wp
+
+from .. import _warp
+from ..kernels import raycast as K
+from .frame import Frame
+from .io import write_bin, write_calib, write_kitti_poses
+
+HDL64_ELEVATIONS_DEG = np.concatenate([np.linspace(2.0, -8.33, 32), np.linspace(-8.87, -24.9, 32)])
+SENSOR_HEIGHT = 1.73
+ROAD_HALF_WIDTH = 7.0
+ALBEDO = {"road": 0.15, "sidewalk": 0.3, "terrain": 0.25, "building": 0.45, "pole": 0.6, "car": 0.8,
+          "tree": 0.35, "bush": 0.3}
+
+
+class Trajectory:
+    """A smooth planar drive with small pitch/roll/height oscillations, ``T_world_lidar`` at any time.
+
+    Heading is a sum of two sinusoids (bounded, so the path goes on in one general direction); speed
+    oscillates ±15 % around ``speed``. Positions are integrated on a 5 ms grid and interpolated.
+    """
+
+    def __init__(self, rng: np.random.Generator, speed: float, t0: float, t1: float):
+        self.heading_amp = rng.uniform([0.25, 0.08], [0.6, 0.2])
+        self.heading_freq = 2 * np.pi / rng.uniform([30.0, 10.0], [60.0, 20.0])
+        self.phases = rng.uniform(0, 2 * np.pi, size=6)
+        self.speed = speed
+        self.grid = np.arange(t0, t1 + 0.005, 0.005)
+        heading = self.heading(self.grid)
+        v = speed * (1 + 0.15 * np.sin(2 * np.pi * self.grid / 17.0 + self.phases[2]))
+        velocity = v[:, None] * _unit(heading)
+        step = np.diff(self.grid)[:, None] * 0.5 * (velocity[1:] + velocity[:-1])
+        xy = np.vstack([[0.0, 0.0], np.cumsum(step, axis=0)])
+        self.xy = xy - xy[np.searchsorted(self.grid, 0.0)]
+
+    def heading(self, t: np.ndarray) -> np.ndarray:
+        a, w, p = self.heading_amp, self.heading_freq, self.phases
+        return a[0] * np.sin(w[0] * t + p[0]) + a[1] * np.sin(w[1] * t + p[1])
+
+    def position_xy(self, t: np.ndarray) -> np.ndarray:
+        return np.stack([np.interp(t, self.grid, self.xy[:, 0]), np.interp(t, self.grid, self.xy[:, 1])], axis=-1)
+
+    def poses(self, t: np.ndarray) -> np.ndarray:
+        """``[T, 4, 4]`` float64 ``T_world_lidar`` at times ``t`` (seconds)."""
+        t = np.atleast_1d(np.asarray(t, dtype=np.float64))
+        p = self.phases
+        yaw = self.heading(t)
+        pitch = 0.008 * np.sin(2 * np.pi * t / 3.1 + p[3])
+        roll = 0.006 * np.sin(2 * np.pi * t / 2.3 + p[4])
+        out = np.tile(np.eye(4), (t.shape[0], 1, 1))
+        out[:, :3, :3] = _rot_z(yaw) @ _rot_y(pitch) @ _rot_x(roll)
+        out[:, :2, 3] = self.position_xy(t)
+        out[:, 2, 3] = SENSOR_HEIGHT + 0.03 * np.sin(2 * np.pi * t / 1.7 + p[5])
+        return out
+
+
+@dataclass
+class _MeshBuilder:
+    vertices: list = field(default_factory=list)
+    faces: list = field(default_factory=list)
+    albedo: list = field(default_factory=list)
+    count: int = 0
+
+    def add(self, vertices: np.ndarray, faces: np.ndarray, material: str | np.ndarray) -> None:
+        """Append a part; ``material`` names an :data:`ALBEDO` entry or gives per-face albedos."""
+        self.vertices.append(np.asarray(vertices, dtype=np.float64))
+        self.faces.append(np.asarray(faces, dtype=np.int64) + self.count)
+        self.albedo.append(np.full(len(faces), ALBEDO[material]) if isinstance(material, str) else material)
+        self.count += len(vertices)
+
+
+class SyntheticScene:
+    """A procedural street scene around a trajectory that covers ``n_frames`` sweeps.
+
+    Args:
+        seed: seeds the layout, the trajectory and the objects.
+        n_frames: sweeps the scene must cover (the mesh extends ``max_range`` beyond both ends).
+        speed: mean vehicle speed (m/s); ``rate_hz``: sweeps per second.
+        max_range: sensor range (m).
+
+    Attributes: ``trajectory`` (:class:`Trajectory`), ``vertices`` ``[V, 3]`` float32, ``faces``
+    ``[F, 3]`` int32, ``albedo`` ``[F]`` float32 per-face reflectance.
+    """
+
+    def __init__(self, seed: int = 0, n_frames: int = 30, speed: float = 10.0, rate_hz: float = 10.0,
+                 max_range: float = 120.0):
+        self.seed, self.n_frames, self.rate_hz, self.max_range = seed, n_frames, rate_hz, max_range
+        rng = np.random.default_rng(seed)
+        margin = (max_range + 10.0) / speed
+        self.t_min, self.t_max = -margin, n_frames / rate_hz + margin
+        self.trajectory = Trajectory(rng, speed, self.t_min, self.t_max)
+        builder = _MeshBuilder()
+        path, tangent = self._path(1.0)
+        self._ground(builder, rng)
+        self._objects(builder, rng, path, tangent)
+        self.vertices = np.concatenate(builder.vertices).astype(np.float32)
+        self.faces = np.concatenate(builder.faces).astype(np.int32)
+        self.albedo = np.concatenate(builder.albedo).astype(np.float32)
+        self._meshes: dict[str, wp.Mesh] = {}
+
+    def frame_time(self, i: int | np.ndarray) -> np.ndarray:
+        """End-of-sweep time (s) of frame ``i``; sweep ``i`` spans ``[i, i + 1] / rate_hz``."""
+        return (np.asarray(i, dtype=np.float64) + 1.0) / self.rate_hz
+
+    def sweep_poses(self, i: int, n_azimuth: int) -> np.ndarray:
+        """``[n_azimuth, 4, 4]`` world poses of the columns of sweep ``i`` (motion distortion)."""
+        s = (np.arange(n_azimuth) + 1.0) / n_azimuth
+        return self.trajectory.poses(self.frame_time(i) - (1.0 - s) / self.rate_hz)
+
+    def mesh(self, device: str) -> wp.Mesh:
+        """The scene's Warp mesh (BVH) on ``device``, built once."""
+        if device not in self._meshes:
+            _warp.init()
+            self._meshes[device] = wp.Mesh(
+                points=wp.array(self.vertices, dtype=wp.vec3, device=device),
+                indices=wp.array(self.faces.reshape(-1), dtype=wp.int32, device=device),
+            )
+        return self._meshes[device]
+
+    def _path(self, spacing: float) -> tuple[np.ndarray, np.ndarray]:
+        """Trajectory samples every ``spacing`` metres of arc length: positions and unit tangents."""
+        xy = self.trajectory.position_xy(self.trajectory.grid)
+        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+        s = np.arange(0.0, arc[-1], spacing)
+        t = np.interp(s, arc, self.trajectory.grid)
+        return self.trajectory.position_xy(t), _unit(self.trajectory.heading(t))
+
+    def _ground(self, b: _MeshBuilder, rng: np.random.Generator) -> None:
+        """Road, kerbs, sidewalks and undulating terrain as a ribbon along the path, over a lower plane."""
+        path, tangent = self._path(2.0)
+        normal = np.stack([-tangent[:, 1], tangent[:, 0]], axis=1)
+        rh = ROAD_HALF_WIDTH
+        side = np.array([rh, rh + 0.02, rh + 3.0, rh + 6.0, rh + 10.0, rh + 15.0, rh + 21.0, rh + 28.0, rh + 38.0])
+        lateral = np.concatenate([-side[::-1], [0.0], side])
+        height = np.where(np.abs(lateral) < rh + 0.01, 0.0, 0.15)
+        xy = path[:, None, :] + lateral[None, :, None] * normal[:, None, :]
+        k, ph = rng.uniform(0.03, 0.12, size=(3, 2)), rng.uniform(0, 2 * np.pi, size=3)
+        waves = sum(np.sin(xy[..., 0] * k[i, 0] + xy[..., 1] * k[i, 1] + ph[i]) for i in range(3)) / 3.0
+        terrain = np.abs(lateral) > rh + 3.5
+        z = height[None, :] + np.where(terrain[None, :], 0.5 * (1.0 + waves), 0.0)
+        vertices = np.concatenate([xy, z[..., None]], axis=-1).reshape(-1, 3)
+        n_lat = lateral.shape[0]
+        r, c = np.meshgrid(np.arange(path.shape[0] - 1), np.arange(n_lat - 1), indexing="ij")
+        v00 = (r * n_lat + c).reshape(-1)
+        v01, v10, v11 = v00 + 1, v00 + n_lat, v00 + n_lat + 1
+        quads = np.concatenate([np.stack([v00, v10, v11], 1), np.stack([v00, v11, v01], 1)])
+        cell_lat = np.abs(np.tile(0.5 * (lateral[:-1] + lateral[1:]), 2 * (path.shape[0] - 1)))
+        albedo = np.where(cell_lat < rh, ALBEDO["road"],
+                          np.where(cell_lat < rh + 3.0, ALBEDO["sidewalk"], ALBEDO["terrain"]))
+        b.add(vertices, quads, albedo)
+        lo, hi = path.min(0) - 200.0, path.max(0) + 200.0
+        plane = np.array([[lo[0], lo[1], -0.3], [hi[0], lo[1], -0.3], [hi[0], hi[1], -0.3], [lo[0], hi[1], -0.3]])
+        b.add(plane, np.array([[0, 1, 2], [0, 2, 3]]), "terrain")
+
+    def _objects(self, b: _MeshBuilder, rng: np.random.Generator, path: np.ndarray, tangent: np.ndarray) -> None:
+        """Buildings, poles, trees, parked cars and bushes on both sides of the road."""
+        normal = np.stack([-tangent[:, 1], tangent[:, 0]], axis=1)
+        n = path.shape[0]
+        rh = ROAD_HALF_WIDTH
+
+        def frame_at(s: float, lateral: float) -> tuple[np.ndarray, float]:
+            k = min(n - 1, max(0, int(round(s))))
+            return path[k] + lateral * normal[k], math.atan2(tangent[k, 1], tangent[k, 0])
+
+        def clear_of_road(footprint: np.ndarray, s: float, clearance: float) -> bool:
+            k = int(round(s))
+            window = path[max(0, k - 80): k + 80]
+            d = np.linalg.norm(footprint[:, None, :] - window[None, :, :], axis=-1)
+            return bool(d.min() >= rh + clearance)
+
+        for sign in (-1.0, 1.0):
+            s = rng.uniform(0, 10)
+            while s < n:  # buildings: a street front with gaps
+                length, depth, h = rng.uniform(8, 25), rng.uniform(8, 15), rng.uniform(4, 20)
+                if rng.random() > 0.15:
+                    setback = rh + rng.uniform(4.0, 12.0)
+                    centre, yaw = frame_at(s + length / 2, sign * (setback + depth / 2))
+                    box = _box(centre, (length, depth, h), yaw, z0=0.0)
+                    if clear_of_road(box[:4, :2], s + length / 2, 3.0):
+                        b.add(box, BOX_FACES, "building")
+                s += length + rng.uniform(2, 12)
+            s = rng.uniform(0, 20)
+            while s < n:  # poles with an arm
+                centre, yaw = frame_at(s, sign * (rh + 1.5))
+                h = rng.uniform(6, 9)
+                b.add(*_cylinder(centre, 0.15, h), "pole")
+                arm = centre - sign * 1.0 * np.array([-math.sin(yaw), math.cos(yaw)])
+                b.add(_box(arm, (0.15, 2.0, 0.15), yaw, z0=h - 0.3), BOX_FACES, "pole")
+                s += rng.uniform(15, 35)
+            s = rng.uniform(0, 15)
+            while s < n:  # parked cars along the kerb
+                if rng.random() < 0.55:
+                    centre, yaw = frame_at(s, sign * (rh - 1.2))
+                    yaw += rng.normal(0, 0.04)
+                    b.add(_box(centre, (4.4, 1.8, 1.0), yaw, z0=0.3), BOX_FACES, "car")
+                    b.add(_box(centre, (2.4, 1.6, 0.55), yaw, z0=1.3), BOX_FACES, "car")
+                s += rng.uniform(5.5, 12)
+            s = rng.uniform(0, 12)
+            while s < n:  # trees
+                centre, _ = frame_at(s, sign * (rh + rng.uniform(3.5, 6.0)))
+                trunk = rng.uniform(2.0, 3.5)
+                radius = rng.uniform(1.5, 3.0)
+                b.add(*_cylinder(centre, 0.2, trunk + radius * 0.5), "tree")
+                b.add(*_blob(np.array([*centre, trunk + radius * 0.8]), radius, rng), "tree")
+                s += rng.uniform(8, 30)
+            s = rng.uniform(0, 6)
+            while s < n:  # bush-like clutter
+                centre, _ = frame_at(s, sign * (rh + rng.uniform(3.5, 11.0)))
+                radius = rng.uniform(0.4, 1.4)
+                if clear_of_road(centre[None], s, 3.5):
+                    b.add(*_blob(np.array([*centre, radius * 0.5]), radius, rng), "bush")
+                s += rng.uniform(3, 12)
+
+
+def _unit(angle: np.ndarray) -> np.ndarray:
+    return np.stack([np.cos(angle), np.sin(angle)], axis=-1)
+
+
+def _rot_z(a: np.ndarray) -> np.ndarray:
+    c, s, o, z = np.cos(a), np.sin(a), np.ones_like(a), np.zeros_like(a)
+    return np.stack([c, -s, z, s, c, z, z, z, o], -1).reshape(-1, 3, 3)
+
+
+def _rot_y(a: np.ndarray) -> np.ndarray:
+    c, s, o, z = np.cos(a), np.sin(a), np.ones_like(a), np.zeros_like(a)
+    return np.stack([c, z, s, z, o, z, -s, z, c], -1).reshape(-1, 3, 3)
+
+
+def _rot_x(a: np.ndarray) -> np.ndarray:
+    c, s, o, z = np.cos(a), np.sin(a), np.ones_like(a), np.zeros_like(a)
+    return np.stack([o, z, z, z, c, -s, z, s, c], -1).reshape(-1, 3, 3)
+
+
+BOX_FACES = np.array([[0, 2, 1], [0, 3, 2], [4, 5, 6], [4, 6, 7], [0, 1, 5], [0, 5, 4],
+                      [1, 2, 6], [1, 6, 5], [2, 3, 7], [2, 7, 6], [3, 0, 4], [3, 4, 7]])
+
+
+def _box(centre_xy: np.ndarray, size: tuple[float, float, float], yaw: float, z0: float) -> np.ndarray:
+    """8 corners of a yawed box standing at height ``z0``: bottom ring first, then top."""
+    lx, ly, h = size[0] / 2, size[1] / 2, size[2]
+    corners = np.array([[-lx, -ly], [lx, -ly], [lx, ly], [-lx, ly]])
+    c, s = math.cos(yaw), math.sin(yaw)
+    xy = corners @ np.array([[c, s], [-s, c]]) + centre_xy
+    return np.vstack([np.column_stack([xy, np.full(4, z0)]), np.column_stack([xy, np.full(4, z0 + h)])])
+
+
+def _cylinder(base_xy: np.ndarray, radius: float, height: float, sides: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    a = np.arange(sides) * 2 * np.pi / sides
+    ring = base_xy + radius * _unit(a)
+    vertices = np.vstack([np.column_stack([ring, np.zeros(sides)]), np.column_stack([ring, np.full(sides, height)])])
+    i, j = np.arange(sides), (np.arange(sides) + 1) % sides
+    faces = np.concatenate([np.stack([i, j, j + sides], 1), np.stack([i, j + sides, i + sides], 1),
+                            np.stack([np.full(sides - 2, sides), j[1:-1] + sides, j[2:] + sides - 1], 1)])
+    return vertices, faces
+
+
+_ICO_T = (1 + 5**0.5) / 2
+_ICO_V = np.array([[-1, _ICO_T, 0], [1, _ICO_T, 0], [-1, -_ICO_T, 0], [1, -_ICO_T, 0], [0, -1, _ICO_T],
+                   [0, 1, _ICO_T], [0, -1, -_ICO_T], [0, 1, -_ICO_T], [_ICO_T, 0, -1], [_ICO_T, 0, 1],
+                   [-_ICO_T, 0, -1], [-_ICO_T, 0, 1]]) / math.sqrt(1 + _ICO_T**2)
+_ICO_F = np.array([[0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4],
+                   [11, 10, 2], [10, 7, 6], [7, 1, 8], [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8],
+                   [3, 8, 9], [4, 9, 5], [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1]])
+
+
+def _blob(centre: np.ndarray, radius: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """An irregular, lumpy ball (foliage): a once-subdivided icosahedron with jittered radii."""
+    edges = np.sort(np.concatenate([_ICO_F[:, [0, 1]], _ICO_F[:, [1, 2]], _ICO_F[:, [2, 0]]]), axis=1)
+    unique, inverse = np.unique(edges, axis=0, return_inverse=True)
+    mid = _ICO_V[unique].mean(axis=1)
+    vertices = np.vstack([_ICO_V, mid / np.linalg.norm(mid, axis=1, keepdims=True)])
+    m = inverse.reshape(3, -1).T + len(_ICO_V)  # midpoints of edges (0,1), (1,2), (2,0) per face
+    f = _ICO_F
+    faces = np.concatenate([np.stack([f[:, 0], m[:, 0], m[:, 2]], 1), np.stack([f[:, 1], m[:, 1], m[:, 0]], 1),
+                            np.stack([f[:, 2], m[:, 2], m[:, 1]], 1), m])
+    scale = radius * rng.uniform(0.7, 1.2, size=(len(vertices), 1)) * np.array([1.0, 1.0, rng.uniform(0.6, 1.0)])
+    return centre + vertices * scale, faces
+
+
+def simulate_scan(
+    scene: SyntheticScene,
+    pose: np.ndarray,
+    column_poses: np.ndarray | None = None,
+    n_azimuth: int = 2000,
+    range_noise: float = 0.0,
+    seed: int = 0,
+    min_range: float = 2.5,
+    device: str = "cpu",
+) -> Frame:
+    """Cast one 64-ring sweep.
+
+    Args:
+        scene: the scene to scan.
+        pose: 4×4 ``T_world_lidar`` at the end of the sweep (the frame's ground truth).
+        column_poses: optional ``[n_azimuth, 4, 4]`` per-column poses (motion distortion, e.g.
+            :meth:`SyntheticScene.sweep_poses`); by default every column is cast from ``pose``.
+        n_azimuth: azimuth steps per revolution; range_noise: Gaussian range noise σ (m).
+        seed: seeds the noise; min_range: returns closer than this (the ego vehicle) are dropped.
+        device: Warp device for the ray cast (``"cpu"`` or ``"cuda:0"``).
+
+    Returns:
+        A :class:`Frame`: points ``[N, 3]`` float32 in each column's sensor frame, column-major (in firing
+        order), per-point ``timestamps`` in ``(0, 1]``, ``intensity``, and ``pose``.
+    """
+    pose = np.asarray(pose, dtype=np.float64)
+    if pose.shape != (4, 4):
+        raise ValueError(f"pose must be 4x4, got shape {pose.shape}")
+    if column_poses is None:
+        column_poses = np.broadcast_to(pose, (n_azimuth, 4, 4))
+    column_poses = np.asarray(column_poses, dtype=np.float64)
+    if column_poses.shape != (n_azimuth, 4, 4):
+        raise ValueError(f"column_poses must have shape ({n_azimuth}, 4, 4), got {column_poses.shape}")
+    if range_noise < 0 or not math.isfinite(range_noise):
+        raise ValueError(f"range_noise must be finite and >= 0, got {range_noise}")
+    mesh = scene.mesh(device)
+    s = (np.arange(n_azimuth) + 1.0) / n_azimuth
+    azimuth = np.pi - 2 * np.pi * s
+    elevation = np.deg2rad(HDL64_ELEVATIONS_DEG)
+    n_rays = n_azimuth * elevation.shape[0]
+    points = wp.empty(n_rays, dtype=wp.vec3, device=device)
+    intensity = wp.empty(n_rays, dtype=float, device=device)
+    hit = wp.empty(n_rays, dtype=wp.int32, device=device)
+    wp.launch(K.cast_sweep, n_rays, device=device, inputs=[
+        mesh.id,
+        wp.array(column_poses[:, :3, :3].astype(np.float32), dtype=wp.mat33, device=device),
+        wp.array(column_poses[:, :3, 3].astype(np.float32), dtype=wp.vec3, device=device),
+        wp.array(azimuth.astype(np.float32), dtype=float, device=device),
+        wp.array(elevation.astype(np.float32), dtype=float, device=device),
+        wp.array(scene.albedo, dtype=float, device=device),
+        float(min_range), float(scene.max_range), float(range_noise), int(seed),
+        points, intensity, hit,
+    ])
+    keep = hit.numpy().astype(bool)
+    stamps = np.repeat(s, elevation.shape[0])[keep]
+    return Frame(points.numpy()[keep], stamps, pose.copy(), 0, None, None, intensity.numpy()[keep])
+
+
+def generate_sequence(
+    out_dir: Path | str,
+    n_frames: int = 30,
+    seed: int = 0,
+    motion_distortion: bool = False,
+    range_noise: float = 0.0,
+    n_azimuth: int = 2000,
+    speed: float = 10.0,
+    rate_hz: float = 10.0,
+    device: str = "cpu",
+) -> Path:
+    """Write a synthetic KITTI-format sequence and return ``out_dir``.
+
+    Layout: ``velodyne/NNNNNN.bin`` (float32 x, y, z, intensity), ``timestamps/NNNNNN.npy`` (float32
+    per-point times in ``(0, 1]``), ``calib.txt`` (``Tr`` = identity, so camera and LiDAR frames agree),
+    ``times.txt`` (seconds, frame 0 at 0) and ``poses.txt`` (ground truth ``T_lidar0_lidar`` at the end
+    of each sweep, frame 0 = identity). Read it back with :class:`kdd_warp.datasets.kitti.KittiSequence`.
+    """
+    if isinstance(n_frames, bool) or not isinstance(n_frames, int) or n_frames <= 0:
+        raise ValueError(f"n_frames must be a positive int, got {n_frames!r}")
+    out = Path(out_dir)
+    (out / "velodyne").mkdir(parents=True, exist_ok=True)
+    (out / "timestamps").mkdir(exist_ok=True)
+    scene = SyntheticScene(seed, n_frames, speed, rate_hz)
+    world = scene.trajectory.poses(scene.frame_time(np.arange(n_frames)))
+    for i in range(n_frames):
+        columns = scene.sweep_poses(i, n_azimuth) if motion_distortion else None
+        frame = simulate_scan(scene, world[i], columns, n_azimuth, range_noise, seed * 100003 + i, device=device)
+        write_bin(out / "velodyne" / f"{i:06d}.bin", frame.points, frame.intensity)
+        np.save(out / "timestamps" / f"{i:06d}.npy", frame.timestamps.astype(np.float32))
+    write_kitti_poses(out / "poses.txt", np.linalg.inv(world[0]) @ world)
+    write_calib(out / "calib.txt", np.eye(4))
+    np.savetxt(out / "times.txt", np.arange(n_frames) / rate_hz, fmt="%.6f")
+    return out
