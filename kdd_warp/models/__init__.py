@@ -1,0 +1,1 @@
+"""TCKDD (KPConv encoder-decoder), its input pyramid, losses, keypoint selection and training."""
