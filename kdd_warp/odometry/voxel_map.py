@@ -1,0 +1,285 @@
+"""VoxelHashMap: the local map of the odometry, a GPU-friendly voxel hash table (see :mod:`kdd_warp.kernels.voxel_map`).
+
+Each voxel of edge ``v`` keeps up to ``N_max`` points at least ``min_point_distance`` apart (by default half
+KISS-ICP's ``sqrt(v² / N_max)``: at KISS-ICP's spacing a planar voxel saturates near 14 points and never fills,
+so it could never become a surfel). A voxel that fills up and whose points all lie within ``plane_tolerance`` of
+their least-squares plane becomes a surfel: the point nearest the centroid plus the plane's normal, and it
+keeps no points. Saliency gating (optional): a point enters only if its uncertainty is at most
+``point_max_uncertainty``, and opens a new voxel only at most ``voxel_max_uncertainty`` (the stricter one);
+without uncertainties (ICP-only / FPFH modes) every point passes.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import torch
+import warp as wp
+
+from .. import _warp
+from .._checks import check_points, check_positive, check_same_device, check_tensor
+from ..kernels import voxel_map as K
+
+LOAD_LIMIT = 0.5  # claimed slots (live + tombstones) per capacity before a rehash
+HARD_LIMIT = 0.75  # claims are refused beyond this (the insert then grows the table and retries)
+_CUDA_THREADS = 8192
+
+
+class VoxelHashMap:
+    """Voxel hash map on one device (``"cpu"`` or ``"cuda[:N]"``); points are float32 world coordinates."""
+
+    def __init__(
+        self,
+        voxel_size: float = 1.0,
+        max_points_per_voxel: int = 20,
+        max_range: float = 100.0,
+        plane_tolerance: float = 0.05,
+        min_point_distance: float | None = None,
+        point_max_uncertainty: float = math.inf,
+        voxel_max_uncertainty: float = math.inf,
+        device: str | torch.device = "cpu",
+        initial_capacity: int = 1 << 12,
+    ):
+        self.voxel_size = check_positive("voxel_size", voxel_size)
+        self.max_points_per_voxel = check_positive("max_points_per_voxel", max_points_per_voxel, integer=True)
+        self.max_range = check_positive("max_range", max_range)
+        self.plane_tolerance = check_positive("plane_tolerance", plane_tolerance)
+        if min_point_distance is None:
+            min_point_distance = 0.5 * math.sqrt(voxel_size**2 / max_points_per_voxel)
+        if not min_point_distance >= 0:
+            raise ValueError(f"min_point_distance must be >= 0, got {min_point_distance}")
+        self.min_point_distance = float(min_point_distance)
+        for name, value in (("point_max_uncertainty", point_max_uncertainty),
+                            ("voxel_max_uncertainty", voxel_max_uncertainty)):
+            if math.isnan(value):
+                raise ValueError(f"{name} must not be NaN")
+        self.point_max_uncertainty = float(point_max_uncertainty)
+        self.voxel_max_uncertainty = float(voxel_max_uncertainty)
+        self.device = torch.device(device)
+        if self.device.type not in ("cpu", "cuda"):
+            raise ValueError(f"device must be cpu or cuda, got {self.device}")
+        self._initial_capacity = 1 << max(4, math.ceil(math.log2(initial_capacity)))
+        self.clear()
+
+    # -- storage -------------------------------------------------------------------------------------------
+    def _allocate(self, capacity: int) -> dict[str, torch.Tensor]:
+        d = self.device
+        return {
+            "keys": torch.full((capacity,), -1, dtype=torch.int64, device=d),
+            "counts": torch.zeros(capacity, dtype=torch.int32, device=d),
+            "flags": torch.zeros(capacity, dtype=torch.int32, device=d),
+            "slots": torch.zeros((capacity, self.max_points_per_voxel, 3), dtype=torch.float32, device=d),
+            "surfel_points": torch.zeros((capacity, 3), dtype=torch.float32, device=d),
+            "surfel_normals": torch.zeros((capacity, 3), dtype=torch.float32, device=d),
+            "used": torch.zeros(1, dtype=torch.int32, device=d),
+        }
+
+    def _warp_table(self, t: dict[str, torch.Tensor]) -> list:
+        return [_warp.to_warp(t["keys"]), _warp.to_warp(t["counts"]), _warp.to_warp(t["flags"]),
+                _warp.to_warp(t["slots"], wp.vec3)]
+
+    def clear(self) -> None:
+        """Drop every voxel."""
+        self._t = self._allocate(self._initial_capacity)
+
+    @property
+    def capacity(self) -> int:
+        return self._t["keys"].shape[0]
+
+    def _rehash(self, capacity: int) -> None:
+        old, new = self._t, self._allocate(capacity)
+        with _warp.scoped(old["keys"]) as device:
+            wp.launch(K.rehash, old["keys"].shape[0], device=device,
+                      inputs=[*self._warp_table(old), _warp.to_warp(old["surfel_points"], wp.vec3),
+                              _warp.to_warp(old["surfel_normals"], wp.vec3), *self._warp_table(new),
+                              _warp.to_warp(new["surfel_points"], wp.vec3),
+                              _warp.to_warp(new["surfel_normals"], wp.vec3), _warp.to_warp(new["used"])])
+        self._t = new
+
+    def _grow_for(self, live: int) -> None:
+        """Rehash into the smallest power-of-two table that holds ``live`` voxels under the load limit."""
+        self._rehash(max(self.capacity, 1 << max(4, math.ceil(math.log2(live / LOAD_LIMIT + 1)))))
+
+    # -- updates -------------------------------------------------------------------------------------------
+    def _check(self, name: str, points: torch.Tensor) -> torch.Tensor:
+        check_points(name, points)
+        if points.device.type != self.device.type or (
+            self.device.index is not None and points.device.index not in (None, self.device.index)
+        ):
+            raise ValueError(f"{name} is on {points.device} but the map is on {self.device}")
+        return points
+
+    def insert(self, points: torch.Tensor, uncertainty: torch.Tensor | None = None) -> None:
+        """Add world points ``[N, 3]`` (float32/float64, on the map's device), optionally gated by per-point
+        uncertainties ``[N]`` (see the module docstring); then fit surfels in voxels that became full."""
+        self._check("points", points)
+        if uncertainty is not None:
+            check_tensor("uncertainty", uncertainty, ndim=1)
+            check_same_device(points=points, uncertainty=uncertainty)
+            if uncertainty.shape[0] != points.shape[0]:
+                raise ValueError(f"uncertainty has {uncertainty.shape[0]} rows but points has {points.shape[0]}")
+        self.insert_unchecked(points, uncertainty)
+
+    def insert_unchecked(self, points: torch.Tensor, uncertainty: torch.Tensor | None = None) -> None:
+        """:meth:`insert` without the checks (the pipeline's hot path)."""
+        p32 = points.float().contiguous()
+        u32 = None if uncertainty is None else uncertainty.float().contiguous()
+        while p32.shape[0]:
+            n, t = p32.shape[0], self._t
+            refused = torch.zeros(n, dtype=torch.int32, device=self.device)
+            with _warp.scoped(p32) as device:
+                wp.launch(K.insert_points, n, device=device,
+                          inputs=[_warp.to_warp(p32, wp.vec3),
+                                  _warp.to_warp(torch.empty(0, device=self.device) if u32 is None else u32),
+                                  self.point_max_uncertainty, self.voxel_max_uncertainty,
+                                  wp.float64(self.voxel_size), self.min_point_distance**2, *self._warp_table(t),
+                                  _warp.to_warp(t["used"]), int(HARD_LIMIT * self.capacity),
+                                  _warp.to_warp(refused)])
+            retry = torch.nonzero(refused, as_tuple=True)[0]
+            if int(t["used"].item()) > LOAD_LIMIT * self.capacity or retry.numel():
+                self._grow_for(self.num_voxels + retry.numel())
+            p32 = p32[retry]  # points refused for lack of space retry in the grown table
+            u32 = None if u32 is None else u32[retry]
+        self._fit_surfels()
+
+    def _fit_surfels(self) -> None:
+        t = self._t
+        with _warp.scoped(t["keys"]) as device:
+            wp.launch(K.fit_surfels, self.capacity, device=device,
+                      inputs=[*self._warp_table(t), wp.float64(self.plane_tolerance),
+                              _warp.to_warp(t["surfel_points"], wp.vec3), _warp.to_warp(t["surfel_normals"], wp.vec3)])
+
+    def remove_far(self, position) -> None:
+        """Drop every voxel whose centre is farther than ``max_range`` from ``position`` (3 floats)."""
+        pos = np.asarray(position, dtype=np.float64).reshape(3)
+        if not np.isfinite(pos).all():
+            raise ValueError("position contains NaN or inf")
+        t = self._t
+        with _warp.scoped(t["keys"]) as device:
+            wp.launch(K.remove_far, self.capacity, device=device,
+                      inputs=[_warp.to_warp(t["keys"]), _warp.to_warp(t["counts"]), _warp.to_warp(t["flags"]),
+                              wp.float64(self.voxel_size), wp.vec3d(*pos.tolist()), wp.float64(self.max_range)])
+
+    def update(self, points: torch.Tensor, pose: np.ndarray, uncertainty: torch.Tensor | None = None) -> None:
+        """KISS-ICP's map update: insert sensor-frame ``points`` moved by ``pose`` (4×4 ``T_world_sensor``), then
+        drop voxels beyond ``max_range`` of the sensor position. Inputs are trusted (the pipeline checks them)."""
+        if points.shape[0]:
+            T = torch.as_tensor(pose, dtype=torch.float64, device=points.device)
+            world = points.double() @ T[:3, :3].T + T[:3, 3]
+            self.insert_unchecked(world, uncertainty)
+        self.remove_far(pose[:3, 3])
+
+    # -- queries -------------------------------------------------------------------------------------------
+    def nearest(self, queries: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Nearest map point and nearest surfel among the 27 voxels around each query.
+
+        Args:
+            queries: ``[M, 3]`` float32/float64 world points on the map's device.
+
+        Returns:
+            dict of tensors on the map's device: ``point`` ``[M, 3]`` float32 and ``distance`` ``[M]`` (``inf``
+            and a zero point where no point is near), ``surfel_point``, ``surfel_normal`` ``[M, 3]`` and
+            ``surfel_distance`` ``[M]`` (distance to the surfel's point; ``inf`` and zeros where none).
+        """
+        self._check("queries", queries)
+        m = queries.shape[0]
+        q32 = queries.float().contiguous()
+        out = {k: torch.zeros((m, 3), dtype=torch.float32, device=self.device)
+               for k in ("point", "surfel_point", "surfel_normal")}
+        d2 = torch.full((m,), math.inf, device=self.device)
+        sd2 = torch.full((m,), math.inf, device=self.device)
+        if m:
+            t = self._t
+            with _warp.scoped(q32) as device:
+                wp.launch(K.nearest, m, device=device,
+                          inputs=[_warp.to_warp(q32, wp.vec3), wp.float64(self.voxel_size), *self._warp_table(t),
+                                  _warp.to_warp(t["surfel_points"], wp.vec3),
+                                  _warp.to_warp(t["surfel_normals"], wp.vec3), _warp.to_warp(out["point"], wp.vec3),
+                                  _warp.to_warp(d2), _warp.to_warp(out["surfel_point"], wp.vec3),
+                                  _warp.to_warp(out["surfel_normal"], wp.vec3), _warp.to_warp(sd2)])
+        return {**out, "distance": d2.sqrt(), "surfel_distance": sd2.sqrt()}
+
+    def icp_system(self, source: torch.Tensor, transform: np.ndarray, max_distance: float, kernel_scale: float,
+                   surfel_range: float):
+        """Scan-to-map Gauss-Newton system at ``transform`` for sensor-frame float32 ``source`` ``[M, 3]``:
+        ``(H, g, χ², pairs)`` (see :func:`kdd_warp.kernels.voxel_map.icp_system`). Unchecked (hot path)."""
+        H = torch.zeros((6, 6), dtype=torch.float64, device=self.device)
+        g = torch.zeros(6, dtype=torch.float64, device=self.device)
+        chi2 = torch.zeros(1, dtype=torch.float64, device=self.device)
+        pairs = torch.zeros(1, dtype=torch.int32, device=self.device)
+        m = source.shape[0]
+        if m:
+            t = self._t
+            with _warp.scoped(source) as device:
+                threads = 1 if device == "cpu" else min(m, _CUDA_THREADS)
+                wp.launch(K.icp_system, threads, device=device,
+                          inputs=[_warp.to_warp(source, wp.vec3), wp.mat44d(*np.asarray(transform).ravel().tolist()),
+                                  wp.float64(self.voxel_size), *self._warp_table(t),
+                                  _warp.to_warp(t["surfel_points"], wp.vec3),
+                                  _warp.to_warp(t["surfel_normals"], wp.vec3), wp.float64(max_distance),
+                                  surfel_range**2, wp.float64(kernel_scale), threads,
+                                  _warp.to_warp(H.view(1, 6, 6), wp.spatial_matrixd),
+                                  _warp.to_warp(g.view(1, 6), wp.spatial_vectord), _warp.to_warp(chi2),
+                                  _warp.to_warp(pairs)])
+        return H, g, chi2[0], int(pairs.item())
+
+    # -- contents ------------------------------------------------------------------------------------------
+    def _live(self) -> torch.Tensor:
+        return self._t["keys"] >= 0
+
+    @property
+    def num_voxels(self) -> int:
+        return int(self._live().sum())
+
+    @property
+    def num_surfels(self) -> int:
+        return int(((self._t["flags"] & int(K.SURFEL)) != 0).sum())
+
+    @property
+    def num_points(self) -> int:
+        return int(self._t["counts"].sum())
+
+    @property
+    def empty(self) -> bool:
+        return self.num_voxels == 0
+
+    def points(self) -> torch.Tensor:
+        """All stored points ``[P, 3]`` float32 (surfel voxels excluded), on the map's device."""
+        t = self._t
+        j = torch.arange(self.max_points_per_voxel, device=self.device)
+        return t["slots"][j[None, :] < t["counts"][:, None]]
+
+    def surfels(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Surfel points and unit normals, ``[S, 3]`` float32 each."""
+        rows = (self._t["flags"] & int(K.SURFEL)) != 0
+        return self._t["surfel_points"][rows], self._t["surfel_normals"][rows]
+
+    def memory_bytes(self) -> int:
+        """float32-equivalent storage: points × 12 + surfels × 24 + index (live voxels × 12: int64 key, int32
+        count and flags)."""
+        return self.num_points * 12 + self.num_surfels * 24 + self.num_voxels * 12
+
+    def export(self, path: str | Path) -> None:
+        """Write the map as binary little-endian PLY: ``x y z nx ny nz`` float32 and ``surfel`` uchar per vertex
+        (points carry a zero normal and ``surfel = 0``)."""
+        points = self.points().cpu().numpy()
+        sp, sn = (t.cpu().numpy() for t in self.surfels())
+        rows = np.zeros(points.shape[0] + sp.shape[0], dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
+                                                                ("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4"),
+                                                                ("surfel", "u1")])
+        xyz = np.concatenate([points, sp])
+        rows["x"], rows["y"], rows["z"] = xyz.T
+        normals = np.concatenate([np.zeros_like(points), sn])
+        rows["nx"], rows["ny"], rows["nz"] = normals.T
+        rows["surfel"][points.shape[0]:] = 1
+        header = (
+            "ply\nformat binary_little_endian 1.0\ncomment kdd_warp VoxelHashMap\n"
+            f"element vertex {rows.shape[0]}\n"
+            "property float x\nproperty float y\nproperty float z\n"
+            "property float nx\nproperty float ny\nproperty float nz\nproperty uchar surfel\nend_header\n"
+        )
+        with open(path, "wb") as f:
+            f.write(header.encode("ascii"))
+            f.write(rows.tobytes())

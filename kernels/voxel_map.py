@@ -1,0 +1,347 @@
+"""A voxel hash map for LiDAR odometry: open addressing on int64 voxel keys, fixed point slots per voxel.
+
+Voxel ``floor(p / v)`` is packed 21 bits per axis (relative to ``ORIGIN``, so ±2^20 voxels around the world
+origin) into an int64 key, hashed and probed linearly. Keys are claimed with ``atomic_cas``; a removed voxel
+leaves a tombstone that lookups probe past and that inserts never reuse (so a key is never stored twice);
+the host rehashes into a fresh table when claimed slots pass its load limit. A voxel holds up to ``N_max``
+points, or, once full and planar, one surfel (a point and its unit normal) and no points.
+"""
+
+import warp as wp
+
+from .icp import add_pair, flush
+from .subsample import BITS, MASK, pack_key, slot_of, voxel_coord
+
+EMPTY = wp.constant(wp.int64(-1))
+TOMBSTONE = wp.constant(wp.int64(-2))
+ORIGIN = wp.constant(wp.vec3l(-(1 << (BITS - 1)), -(1 << (BITS - 1)), -(1 << (BITS - 1))))
+SURFEL = wp.constant(1)  # flag: the voxel holds a surfel
+FITTED = wp.constant(2)  # flag: the full voxel was tested for a plane
+
+
+@wp.func
+def find(keys: wp.array(dtype=wp.int64), key: wp.int64) -> int:
+    """The slot holding ``key``, or -1."""
+    mask = wp.int64(keys.shape[0] - 1)
+    slot = slot_of(key, mask)
+    found = int(-1)
+    while True:
+        k = keys[int(slot)]
+        if k == key:
+            found = int(slot)
+            break
+        if k == EMPTY:
+            break
+        slot = (slot + wp.int64(1)) & mask
+    return found
+
+
+@wp.func
+def find_or_claim(keys: wp.array(dtype=wp.int64), key: wp.int64, used: wp.array(dtype=wp.int32), max_used: int) -> int:
+    """The slot of ``key``, claiming an empty one when absent (while fewer than ``max_used`` slots are claimed);
+    -1 when absent and not claimed."""
+    mask = wp.int64(keys.shape[0] - 1)
+    slot = slot_of(key, mask)
+    found = int(-1)
+    while True:
+        k = keys[int(slot)]
+        if k == key:
+            found = int(slot)
+            break
+        if k == EMPTY:
+            if used[0] >= max_used:
+                break
+            prev = wp.atomic_cas(keys, int(slot), EMPTY, key)
+            if prev == EMPTY:
+                wp.atomic_add(used, 0, 1)
+                found = int(slot)
+                break
+            if prev == key:
+                found = int(slot)
+                break
+        slot = (slot + wp.int64(1)) & mask
+    return found
+
+
+@wp.func
+def unpack_key(key: wp.int64) -> wp.vec3l:
+    return wp.vec3l(key & MASK, (key >> wp.int64(21)) & MASK, (key >> wp.int64(42)) & MASK) + ORIGIN
+
+
+@wp.kernel
+def insert_points(
+    points: wp.array(dtype=wp.vec3),
+    uncertainty: wp.array(dtype=wp.float32),
+    point_max_uncertainty: float,
+    voxel_max_uncertainty: float,
+    voxel: wp.float64,
+    min_distance2: float,
+    keys: wp.array(dtype=wp.int64),
+    counts: wp.array(dtype=wp.int32),
+    flags: wp.array(dtype=wp.int32),
+    slots: wp.array2d(dtype=wp.vec3),
+    used: wp.array(dtype=wp.int32),
+    max_used: int,
+    refused: wp.array(dtype=wp.int32),
+):
+    """Add each point to its voxel unless the voxel is full or a surfel, or a stored point is closer than
+    ``min_distance``. With uncertainties (a non-empty array), a point needs ``u ≤ point_max_uncertainty`` and,
+    to open a new voxel, ``u ≤ voxel_max_uncertainty``. A point refused for lack of table space sets
+    ``refused[i]``."""
+    i = wp.tid()
+    p = points[i]
+    may_open = True
+    if uncertainty.shape[0] > 0:
+        u = uncertainty[i]
+        if u > point_max_uncertainty:
+            return
+        may_open = u <= voxel_max_uncertainty
+    key = pack_key(voxel_coord(p, voxel), ORIGIN)
+    slot = int(-1)
+    if may_open:
+        slot = find_or_claim(keys, key, used, max_used)
+        if slot < 0:
+            refused[i] = 1
+            return
+    else:
+        slot = find(keys, key)
+        if slot < 0:
+            return
+    if (flags[slot] & SURFEL) != 0:
+        return
+    n_max = slots.shape[1]
+    n = wp.min(counts[slot], n_max)
+    for j in range(n):
+        if wp.length_sq(slots[slot, j] - p) < min_distance2:
+            return
+    if n >= n_max:
+        return
+    k = wp.atomic_add(counts, slot, 1)
+    if k < n_max:
+        slots[slot, k] = p
+    else:
+        wp.atomic_sub(counts, slot, 1)
+
+
+@wp.kernel
+def fit_surfels(
+    keys: wp.array(dtype=wp.int64),
+    counts: wp.array(dtype=wp.int32),
+    flags: wp.array(dtype=wp.int32),
+    slots: wp.array2d(dtype=wp.vec3),
+    tolerance: wp.float64,
+    surfel_points: wp.array(dtype=wp.vec3),
+    surfel_normals: wp.array(dtype=wp.vec3),
+):
+    """Test each newly full voxel once: if every point lies within ``tolerance`` of the least-squares plane,
+    the voxel becomes a surfel (its point nearest the centroid and the plane's unit normal) and drops its
+    points."""
+    s = wp.tid()
+    n = slots.shape[1]
+    if keys[s] < wp.int64(0) or counts[s] < n or (flags[s] & FITTED) != 0:
+        return
+    flags[s] = flags[s] | FITTED
+    c = wp.vec3d()
+    for j in range(n):
+        c += wp.vec3d(slots[s, j])
+    c = c / wp.float64(n)
+    cov = wp.mat33d()
+    for j in range(n):
+        d = wp.vec3d(slots[s, j]) - c
+        cov += wp.outer(d, d)
+    Q = wp.mat33d()
+    ev = wp.vec3d()
+    wp.eig3(cov, Q, ev)
+    k = int(0)
+    if ev[1] < ev[k]:
+        k = 1
+    if ev[2] < ev[k]:
+        k = 2
+    normal = wp.vec3d(Q[0, k], Q[1, k], Q[2, k])
+    normal = normal / wp.length(normal)
+    nearest = int(0)
+    best = wp.float64(1e300)
+    for j in range(n):
+        d = wp.vec3d(slots[s, j]) - c
+        if wp.abs(wp.dot(normal, d)) > tolerance:
+            return
+        d2 = wp.dot(d, d)
+        if d2 < best:
+            best = d2
+            nearest = j
+    surfel_points[s] = slots[s, nearest]
+    surfel_normals[s] = wp.vec3(normal)
+    flags[s] = flags[s] | SURFEL
+    counts[s] = 0
+
+
+@wp.kernel
+def remove_far(
+    keys: wp.array(dtype=wp.int64),
+    counts: wp.array(dtype=wp.int32),
+    flags: wp.array(dtype=wp.int32),
+    voxel: wp.float64,
+    position: wp.vec3d,
+    max_range: wp.float64,
+):
+    """Tombstone every voxel whose centre is farther than ``max_range`` from ``position``."""
+    s = wp.tid()
+    key = keys[s]
+    if key < wp.int64(0):
+        return
+    c = unpack_key(key)
+    half = wp.float64(0.5)
+    centre = wp.vec3d(
+        (wp.float64(c[0]) + half) * voxel, (wp.float64(c[1]) + half) * voxel, (wp.float64(c[2]) + half) * voxel
+    )
+    if wp.length(centre - position) > max_range:
+        keys[s] = TOMBSTONE
+        counts[s] = 0
+        flags[s] = 0
+
+
+@wp.kernel
+def rehash(
+    keys: wp.array(dtype=wp.int64),
+    counts: wp.array(dtype=wp.int32),
+    flags: wp.array(dtype=wp.int32),
+    slots: wp.array2d(dtype=wp.vec3),
+    surfel_points: wp.array(dtype=wp.vec3),
+    surfel_normals: wp.array(dtype=wp.vec3),
+    new_keys: wp.array(dtype=wp.int64),
+    new_counts: wp.array(dtype=wp.int32),
+    new_flags: wp.array(dtype=wp.int32),
+    new_slots: wp.array2d(dtype=wp.vec3),
+    new_surfel_points: wp.array(dtype=wp.vec3),
+    new_surfel_normals: wp.array(dtype=wp.vec3),
+    new_used: wp.array(dtype=wp.int32),
+):
+    """Move every live voxel into an empty table (tombstones are dropped)."""
+    s = wp.tid()
+    key = keys[s]
+    if key < wp.int64(0):
+        return
+    t = find_or_claim(new_keys, key, new_used, new_keys.shape[0])
+    new_counts[t] = counts[s]
+    new_flags[t] = flags[s]
+    new_surfel_points[t] = surfel_points[s]
+    new_surfel_normals[t] = surfel_normals[s]
+    for j in range(wp.min(counts[s], slots.shape[1])):
+        new_slots[t, j] = slots[s, j]
+
+
+@wp.func
+def search(
+    q: wp.vec3,
+    voxel: wp.float64,
+    keys: wp.array(dtype=wp.int64),
+    counts: wp.array(dtype=wp.int32),
+    flags: wp.array(dtype=wp.int32),
+    slots: wp.array2d(dtype=wp.vec3),
+    surfel_points: wp.array(dtype=wp.vec3),
+):
+    """Among the 27 voxels around ``q``: the nearest point and its squared distance, and the slot of the
+    surfel whose point is nearest and that squared distance (``inf`` / -1 when there is none)."""
+    c = voxel_coord(q, voxel)
+    best_p = q
+    best_d2 = float(wp.inf)
+    surfel = int(-1)
+    surfel_d2 = float(wp.inf)
+    for dz in range(-1, 2):
+        for dy in range(-1, 2):
+            for dx in range(-1, 2):
+                key = pack_key(c + wp.vec3l(wp.int64(dx), wp.int64(dy), wp.int64(dz)), ORIGIN)
+                s = find(keys, key)
+                if s >= 0:
+                    if (flags[s] & SURFEL) != 0:
+                        d2 = wp.length_sq(surfel_points[s] - q)
+                        if d2 < surfel_d2:
+                            surfel_d2 = d2
+                            surfel = s
+                    else:
+                        for j in range(counts[s]):
+                            p = slots[s, j]
+                            d2 = wp.length_sq(p - q)
+                            if d2 < best_d2:
+                                best_d2 = d2
+                                best_p = p
+    return best_p, best_d2, surfel, surfel_d2
+
+
+@wp.kernel
+def nearest(
+    queries: wp.array(dtype=wp.vec3),
+    voxel: wp.float64,
+    keys: wp.array(dtype=wp.int64),
+    counts: wp.array(dtype=wp.int32),
+    flags: wp.array(dtype=wp.int32),
+    slots: wp.array2d(dtype=wp.vec3),
+    surfel_points: wp.array(dtype=wp.vec3),
+    surfel_normals: wp.array(dtype=wp.vec3),
+    out_points: wp.array(dtype=wp.vec3),
+    out_d2: wp.array(dtype=float),
+    out_surfel_points: wp.array(dtype=wp.vec3),
+    out_surfel_normals: wp.array(dtype=wp.vec3),
+    out_surfel_d2: wp.array(dtype=float),
+):
+    """Per query, :func:`search`'s nearest point and nearest surfel (zero vectors where none)."""
+    i = wp.tid()
+    q = queries[i]
+    p, d2, s, sd2 = search(q, voxel, keys, counts, flags, slots, surfel_points)
+    out_points[i] = wp.where(d2 < wp.inf, p, wp.vec3())
+    out_d2[i] = d2
+    out_surfel_d2[i] = sd2
+    if s >= 0:
+        out_surfel_points[i] = surfel_points[s]
+        out_surfel_normals[i] = surfel_normals[s]
+    else:
+        out_surfel_points[i] = wp.vec3()
+        out_surfel_normals[i] = wp.vec3()
+
+
+@wp.kernel
+def icp_system(
+    source: wp.array(dtype=wp.vec3),
+    transform: wp.mat44d,
+    voxel: wp.float64,
+    keys: wp.array(dtype=wp.int64),
+    counts: wp.array(dtype=wp.int32),
+    flags: wp.array(dtype=wp.int32),
+    slots: wp.array2d(dtype=wp.vec3),
+    surfel_points: wp.array(dtype=wp.vec3),
+    surfel_normals: wp.array(dtype=wp.vec3),
+    max_distance: wp.float64,
+    surfel_range2: float,
+    kernel: wp.float64,
+    stride: int,
+    out_H: wp.array(dtype=wp.spatial_matrixd),
+    out_g: wp.array(dtype=wp.spatial_vectord),
+    out_chi2: wp.array(dtype=wp.float64),
+    out_pairs: wp.array(dtype=wp.int32),
+):
+    """Scan-to-map normal equations: each source point ``x = T·p`` pairs with the nearest surfel's plane when
+    that surfel lies within ``surfel_range`` and ``|n·(x − s)| ≤ max_distance``, else with the nearest point
+    within ``max_distance``; thread ``t`` takes points ``t, t + stride, …``."""
+    H = wp.spatial_matrixd()
+    g = wp.spatial_vectord()
+    chi2 = wp.float64(0.0)
+    pairs = int(0)
+    zero = wp.vec3d()
+    i = wp.tid()
+    while i < source.shape[0]:
+        x = wp.transform_point(transform, wp.vec3d(source[i]))
+        p, d2, s, sd2 = search(wp.vec3(x), voxel, keys, counts, flags, slots, surfel_points)
+        plane = False
+        if s >= 0 and sd2 <= surfel_range2:
+            n = wp.vec3d(surfel_normals[s])
+            q = wp.vec3d(surfel_points[s])
+            plane = wp.abs(wp.dot(n, x - q)) <= max_distance
+        if plane:
+            H, g, chi2 = add_pair(H, g, chi2, x, wp.vec3d(surfel_points[s]), wp.vec3d(surfel_normals[s]), kernel)
+            pairs += 1
+        elif wp.float64(d2) <= max_distance * max_distance:
+            H, g, chi2 = add_pair(H, g, chi2, x, wp.vec3d(p), zero, kernel)
+            pairs += 1
+        i += stride
+    flush(H, g, chi2, out_H, out_g, out_chi2)
+    wp.atomic_add(out_pairs, 0, pairs)

@@ -1,0 +1,262 @@
+"""VoxelHashMap against a sequential numpy/dict reference: insertion, gating, surfels, removal, queries."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from kdd_warp.odometry.voxel_map import VoxelHashMap
+from kdd_warp.ops.icp import icp_normal_equations, se3_exp
+
+
+class ReferenceMap:
+    """The map's rules, one point at a time in Python (the CPU kernel's thread order)."""
+
+    def __init__(self, v, n_max, min_d, tol, point_thr=np.inf, voxel_thr=np.inf):
+        self.v, self.n_max, self.min_d2, self.tol = v, n_max, np.float32(min_d) ** 2, tol
+        self.point_thr, self.voxel_thr = point_thr, voxel_thr
+        self.points: dict[tuple, list] = {}
+        self.surfels: dict[tuple, tuple] = {}
+        self.fitted: set = set()
+
+    def insert(self, pts, unc=None):
+        for i, p in enumerate(pts.astype(np.float32)):
+            if unc is not None and unc[i] > self.point_thr:
+                continue
+            key = tuple(np.floor(p.astype(np.float64) / self.v).astype(np.int64))
+            if key in self.surfels:
+                continue
+            if key not in self.points:
+                if unc is not None and unc[i] > self.voxel_thr:
+                    continue
+                self.points[key] = []
+            stored = self.points[key]
+            if len(stored) >= self.n_max or any(np.sum((q - p) ** 2) < self.min_d2 for q in stored):
+                continue
+            stored.append(p)
+        for key, stored in list(self.points.items()):
+            if len(stored) == self.n_max and key not in self.fitted:
+                self.fitted.add(key)
+                self.fit(key, np.array(stored, dtype=np.float64))
+
+    def fit(self, key, pts):
+        c = pts.mean(0)
+        normal = np.linalg.eigh((pts - c).T @ (pts - c))[1][:, 0]
+        if np.abs((pts - c) @ normal).max() <= self.tol:
+            self.surfels[key] = (pts[np.argmin(np.sum((pts - c) ** 2, 1))], normal)
+            del self.points[key]
+
+    def remove_far(self, pos, max_range):
+        for store in (self.points, self.surfels):
+            for key in [k for k in store if np.linalg.norm((np.array(k) + 0.5) * self.v - pos) > max_range]:
+                del store[key]
+
+    def all_points(self):
+        return np.array([p for s in self.points.values() for p in s]).reshape(-1, 3)
+
+
+def sorted_rows(a):
+    a = np.asarray(a, dtype=np.float64).reshape(-1, 3)
+    return a[np.lexsort(a.T[::-1])]
+
+
+def planar_voxels(rng, n_voxels=6, n=20, noise=0.0):
+    """``n`` points on a random plane through the centre of each of ``n_voxels`` unit voxels."""
+    out = []
+    for k in range(n_voxels):
+        normal = rng.normal(size=3)
+        normal /= np.linalg.norm(normal)
+        a = np.cross(normal, [1.0, 0, 0] if abs(normal[0]) < 0.9 else [0, 1.0, 0])
+        a /= np.linalg.norm(a)
+        b = np.cross(normal, a)
+        uv = rng.uniform(-0.3, 0.3, (n, 2))
+        centre = np.array([3.0 * k + 0.5, 0.5, 0.5])
+        out.append(centre + uv[:, :1] * a + uv[:, 1:] * b + rng.normal(scale=noise, size=(n, 1)) * normal)
+    return np.concatenate(out)
+
+
+def test_insert_matches_reference_on_cpu():
+    rng = np.random.default_rng(0)
+    m = VoxelHashMap(voxel_size=0.7, max_points_per_voxel=5, plane_tolerance=0.01, initial_capacity=16)
+    ref = ReferenceMap(0.7, 5, m.min_point_distance, 0.01)
+    for _ in range(3):  # several inserts: growth by rehash, full voxels, duplicates rejected
+        pts = rng.uniform(-6, 6, (3000, 3))
+        m.insert(torch.tensor(pts))
+        ref.insert(pts)
+    np.testing.assert_array_equal(sorted_rows(m.points().numpy()), sorted_rows(ref.all_points()))
+    assert m.num_voxels == len(ref.points) + len(ref.surfels)
+    assert m.capacity >= 2 * m.num_voxels
+
+
+def test_insert_keeps_every_point_when_voxels_have_room(device):
+    rng = np.random.default_rng(1)
+    pts = rng.uniform(-50, 50, (5000, 3)).astype(np.float32)
+    m = VoxelHashMap(voxel_size=1.0, max_points_per_voxel=20, min_point_distance=0.0, device=device)
+    m.insert(torch.tensor(pts, device=device))
+    assert m.points().device.type == device.split(":")[0]
+    np.testing.assert_array_equal(sorted_rows(m.points().cpu().numpy()), sorted_rows(pts))
+    assert m.num_voxels == len({tuple(k) for k in np.floor(pts.astype(np.float64)).astype(int)})
+
+
+def test_full_voxels_respect_capacity_and_spacing(device):
+    rng = np.random.default_rng(2)
+    pts = rng.uniform(0, 2, (4000, 3))
+    m = VoxelHashMap(voxel_size=1.0, max_points_per_voxel=20, min_point_distance=0.05, plane_tolerance=1e-3,
+                     device=device)
+    m.insert(torch.tensor(pts, device=device))
+    stored = m.points().cpu().numpy()
+    keys = np.floor(stored.astype(np.float64)).astype(int)
+    _, counts = np.unique(keys, axis=0, return_counts=True)
+    assert m.num_voxels == 8 and (counts == 20).all() and m.num_surfels == 0  # volumes are not planar
+    assert np.isin(stored.view("f4,f4,f4"), pts.astype(np.float32).view("f4,f4,f4")).all()
+
+
+def test_surfels_match_numpy_fit(device):
+    rng = np.random.default_rng(3)
+    planar = planar_voxels(rng, noise=0.002)
+    bumpy = planar_voxels(rng, noise=0.05) + [0.0, 6.0, 0.0]
+    pts = np.concatenate([planar, bumpy])
+    m = VoxelHashMap(voxel_size=1.0, max_points_per_voxel=20, min_point_distance=0.0, plane_tolerance=0.02,
+                     device=device)
+    ref = ReferenceMap(1.0, 20, 0.0, 0.02)
+    m.insert(torch.tensor(pts, device=device))
+    ref.insert(pts)
+    sp, sn = (t.cpu().numpy() for t in m.surfels())
+    assert len(ref.surfels) == 6 and m.num_surfels == 6 and m.num_points == 6 * 20
+    ref_sp = np.array([s[0] for s in ref.surfels.values()])
+    ref_sn = np.array([s[1] for s in ref.surfels.values()])
+    order, ref_order = np.lexsort(sp.T[::-1]), np.lexsort(ref_sp.T[::-1])
+    np.testing.assert_array_equal(sp[order], ref_sp[ref_order].astype(np.float32))
+    cos = np.abs(np.sum(sn[order] * ref_sn[ref_order], 1))
+    np.testing.assert_allclose(cos, 1.0, atol=1e-5)
+    np.testing.assert_allclose(np.linalg.norm(sn, axis=1), 1.0, atol=1e-6)
+    m.insert(torch.tensor(planar, device=device))  # surfel voxels accept no more points
+    assert m.num_points == 6 * 20 and m.num_surfels == 6
+
+
+def test_gating_by_uncertainty(device):
+    rng = np.random.default_rng(4)
+    pts = rng.uniform(-5, 5, (2000, 3))
+    unc = rng.uniform(0, 1, 2000)
+    m = VoxelHashMap(min_point_distance=0.0, point_max_uncertainty=0.8, voxel_max_uncertainty=0.3, device=device)
+    ref = ReferenceMap(1.0, 20, 0.0, m.plane_tolerance, 0.8, 0.3)
+    m.insert(torch.tensor(pts, device=device), torch.tensor(unc, device=device))
+    ref.insert(pts, unc)
+    if device == "cpu":
+        np.testing.assert_array_equal(sorted_rows(m.points().numpy()), sorted_rows(ref.all_points()))
+    stored = m.points().cpu().numpy()
+    keep = np.isin(pts.astype(np.float32).view("f4,f4,f4"), stored.view("f4,f4,f4")).ravel()
+    assert (unc[keep] <= 0.8).all()
+    opened = {tuple(k) for k in np.floor(pts[unc <= 0.3]).astype(int)}
+    assert {tuple(k) for k in np.floor(stored.astype(np.float64)).astype(int)} <= opened
+
+
+def test_remove_far_matches_reference(device):
+    rng = np.random.default_rng(5)
+    pts = rng.uniform(-30, 30, (4000, 3))
+    m = VoxelHashMap(voxel_size=2.0, max_range=25.0, min_point_distance=0.0, device=device)
+    ref = ReferenceMap(2.0, 20, 0.0, m.plane_tolerance)
+    m.insert(torch.tensor(pts, device=device))
+    ref.insert(pts)
+    pos = np.array([3.0, -2.0, 1.0])
+    m.remove_far(pos)
+    ref.remove_far(pos, 25.0)
+    np.testing.assert_array_equal(sorted_rows(m.points().cpu().numpy()), sorted_rows(ref.all_points()))
+    m.insert(torch.tensor(pts, device=device))  # tombstones are probed past and re-inserts work
+    ref.insert(pts)
+    np.testing.assert_array_equal(sorted_rows(m.points().cpu().numpy()), sorted_rows(ref.all_points()))
+
+
+def test_nearest_matches_brute_force(device):
+    rng = np.random.default_rng(6)
+    pts = np.concatenate([rng.uniform(-4, 4, (1500, 3)), planar_voxels(rng, noise=0.0) + [0, 10.0, 0]])
+    m = VoxelHashMap(voxel_size=1.0, min_point_distance=0.0, plane_tolerance=0.01, device=device)
+    m.insert(torch.tensor(pts, device=device))
+    stored = m.points().cpu().numpy().astype(np.float64)
+    sp, sn = (t.cpu().numpy().astype(np.float64) for t in m.surfels())
+    queries = np.concatenate([rng.uniform(-5, 5, (400, 3)), rng.uniform([0, 9, 0], [18, 12, 1], (100, 3)),
+                              [[1e4, 1e4, 1e4]]])
+    out = m.nearest(torch.tensor(queries, device=device))
+    qv = np.floor(queries).astype(int)
+
+    def brute(candidates):
+        near = np.abs(np.floor(candidates)[None].astype(int) - qv[:, None]).max(-1) <= 1
+        d = np.linalg.norm(queries[:, None] - candidates[None], axis=-1)
+        d[~near] = np.inf
+        return d.min(1) if candidates.shape[0] else np.full(len(queries), np.inf), d
+
+    dmin, _ = brute(stored)
+    np.testing.assert_allclose(out["distance"].cpu().numpy(), dmin, rtol=1e-5, atol=1e-5)
+    smin, sd = brute(sp)
+    np.testing.assert_allclose(out["surfel_distance"].cpu().numpy(), smin, rtol=1e-5, atol=1e-5)
+    has = np.isfinite(smin)
+    assert 0 < has.sum() < len(queries)
+    np.testing.assert_allclose(out["surfel_normal"].cpu().numpy()[has], sn[sd.argmin(1)[has]], atol=1e-6)
+    assert not out["point"][-1].any() and np.isinf(out["distance"][-1].item())
+
+
+def test_icp_system_equals_normal_equations_of_its_pairs(device):
+    rng = np.random.default_rng(7)
+    pts = np.concatenate([rng.uniform(-4, 4, (1500, 3)), planar_voxels(rng, noise=0.0)])
+    m = VoxelHashMap(voxel_size=1.0, min_point_distance=0.0, plane_tolerance=0.01, device=device)
+    m.insert(torch.tensor(pts, device=device))
+    T = se3_exp(np.array([0.05, -0.02, 0.03, 0.01, 0.02, -0.01]))
+    source = torch.tensor(rng.uniform(-4, 16, (800, 3)), dtype=torch.float32, device=device)
+    tau, kernel, surfel_range = 0.4, 0.1, 1.0
+    H, g, chi2, pairs = m.icp_system(source, T, tau, kernel, surfel_range)
+    x = source.double().cpu().numpy() @ T[:3, :3].T + T[:3, 3]
+    near = m.nearest(torch.tensor(x, dtype=torch.float32, device=device))
+    near = {k: v.double().cpu().numpy() for k, v in near.items()}
+    plane_d = np.abs(np.sum(near["surfel_normal"] * (x - near["surfel_point"]), 1))
+    plane = (near["surfel_distance"] <= surfel_range) & (plane_d <= tau)
+    point = ~plane & (near["distance"] <= tau)
+    assert plane.sum() > 0 and point.sum() > 0 and pairs == plane.sum() + point.sum()
+    use = plane | point
+    tgt = np.where(plane[:, None], near["surfel_point"], near["point"])[use]
+    normals = np.where(plane[:, None], near["surfel_normal"], 0.0)[use]
+    as_t = lambda a: torch.tensor(a, device=device)  # noqa: E731
+    Hr, gr, chi2r = icp_normal_equations(source[as_t(use)], as_t(tgt), T, kernel, as_t(normals))
+    torch.testing.assert_close(H, Hr, rtol=1e-9, atol=1e-9 * float(Hr.abs().max()))
+    torch.testing.assert_close(g, gr, rtol=1e-9, atol=1e-9 * float(gr.abs().max()))
+    assert abs(float(chi2) - float(chi2r)) <= 1e-9 * float(chi2r)
+
+
+def test_memory_and_export(tmp_path, device):
+    rng = np.random.default_rng(8)
+    pts = np.concatenate([rng.uniform(-4, 4, (500, 3)), planar_voxels(rng, noise=0.0) + [0, 10.0, 0]])
+    m = VoxelHashMap(min_point_distance=0.0, plane_tolerance=0.01, device=device)
+    m.insert(torch.tensor(pts, device=device))
+    assert m.memory_bytes() == m.num_points * 12 + m.num_surfels * 24 + m.num_voxels * 12
+    path = tmp_path / "map.ply"
+    m.export(path)
+    raw = path.read_bytes()
+    header, body = raw.split(b"end_header\n", 1)
+    assert f"element vertex {m.num_points + m.num_surfels}".encode() in header
+    rows = np.frombuffer(body, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("nx", "<f4"), ("ny", "<f4"),
+                                      ("nz", "<f4"), ("surfel", "u1")])
+    xyz = np.stack([rows["x"], rows["y"], rows["z"]], 1)
+    np.testing.assert_array_equal(sorted_rows(xyz[rows["surfel"] == 0]), sorted_rows(m.points().cpu().numpy()))
+    assert (rows["surfel"] == 1).sum() == m.num_surfels == 6
+    m.clear()
+    assert m.empty and m.memory_bytes() == 0
+    m.export(path)
+
+
+def test_bad_input():
+    m = VoxelHashMap()
+    with pytest.raises(ValueError, match="points"):
+        m.insert(torch.full((3, 3), float("nan")))
+    with pytest.raises(ValueError, match="points"):
+        m.insert(torch.zeros(3, 2))
+    with pytest.raises(ValueError, match="uncertainty"):
+        m.insert(torch.zeros(3, 3), torch.zeros(2))
+    with pytest.raises(ValueError, match="voxel_size"):
+        VoxelHashMap(voxel_size=0.0)
+    with pytest.raises(ValueError, match="position"):
+        m.remove_far([np.nan, 0, 0])
+    if torch.cuda.is_available():
+        with pytest.raises(ValueError, match="queries"):
+            m.nearest(torch.zeros(2, 3, device="cuda"))
+    m.insert(torch.zeros(0, 3))
+    assert m.empty and m.nearest(torch.zeros(0, 3))["distance"].shape == (0,)
