@@ -1,0 +1,84 @@
+"""Keypoint selection from TCKDD saliency uncertainties (lower = more salient)."""
+
+from __future__ import annotations
+
+import torch
+
+from .._checks import check_points, check_positive, check_same_device, check_tensor
+from ..ops.neighbors import radius_search
+
+METHODS = ("sort", "prob", "nms", "nms_prob")
+_FIRST_ROW_WIDTH = 32
+
+
+def local_minima(points: torch.Tensor, score: torch.Tensor, radius: float) -> torch.Tensor:
+    """Unchecked: indices of points whose score is lower than that of every other point within
+    ``radius`` (ties: the lower index wins), via the hash grid. No two of them lie within ``radius``."""
+    n = points.shape[0]
+    width = _FIRST_ROW_WIDTH
+    while True:
+        neighbors, _, counts = radius_search(points, points, radius, width, [n], [n])
+        if n == 0 or int(counts.max()) <= width:
+            break
+        width = int(counts.max())
+    padded = torch.cat([score, score.new_full((1,), torch.inf)])
+    other = padded[neighbors]
+    rows = torch.arange(n, device=points.device)[:, None]
+    wins = (score[:, None] < other) | ((score[:, None] == other) & (rows < neighbors)) | (neighbors == rows)
+    return torch.nonzero(wins.all(1), as_tuple=True)[0]
+
+
+def _gumbel_top(score: torch.Tensor, n: int, seed: int) -> torch.Tensor:
+    """``n`` rows sampled without replacement with probability proportional to ``exp(-score)``
+    (Gumbel-top-k on ``-score``; exact and free of underflow)."""
+    g = torch.Generator(device=score.device).manual_seed(seed)
+    u = torch.rand(score.shape, generator=g, device=score.device, dtype=torch.float64).clamp(min=1e-300)
+    keys = -score.double() - torch.log(-torch.log(u))
+    return torch.topk(keys, n).indices
+
+
+def select_keypoints(
+    points: torch.Tensor,
+    saliency: torch.Tensor,
+    n: int,
+    method: str = "sort",
+    nms_radius: float | None = None,
+    seed: int = 0,
+) -> torch.Tensor:
+    """Pick up to ``n`` keypoints.
+
+    Args:
+        points: ``[N, 3]`` float32/float64 on ``cpu`` or ``cuda``.
+        saliency: ``[N]`` finite saliency uncertainties (lower = better), same device.
+        n: number of keypoints (>= 0); fewer come back when fewer candidates exist.
+        method: ``"sort"`` (lowest first), ``"prob"`` (sampling without replacement, probability
+            proportional to ``exp(-saliency)``), ``"nms"`` / ``"nms_prob"`` (the same among the local
+            minima of the saliency within ``nms_radius``: no two keypoints closer than it).
+        nms_radius: required (> 0) by the NMS methods, ignored by the others.
+        seed: random seed of the ``prob`` methods (deterministic per device).
+
+    Returns:
+        ``[min(n, candidates)]`` int64 row indices on the points' device, best (or first drawn) first.
+    """
+    check_points("points", points)
+    check_tensor("saliency", saliency, ndim=1)
+    check_same_device(points=points, saliency=saliency)
+    if saliency.shape[0] != points.shape[0]:
+        raise ValueError(f"saliency must have one value per point ({points.shape[0]}), got {saliency.shape[0]}")
+    if isinstance(n, bool) or not isinstance(n, int) or n < 0:
+        raise ValueError(f"n must be an int >= 0, got {n!r}")
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if isinstance(seed, bool) or not isinstance(seed, int):
+        raise TypeError(f"seed must be an int, got {type(seed).__name__}")
+    candidates = torch.arange(points.shape[0], device=points.device)
+    if method.startswith("nms"):
+        radius = check_positive("nms_radius", nms_radius) if nms_radius is not None else None
+        if radius is None:
+            raise ValueError(f"method {method!r} needs nms_radius > 0")
+        candidates = local_minima(points, saliency, radius)
+    score = saliency[candidates]
+    n = min(n, candidates.numel())
+    if method.endswith("prob"):
+        return candidates[_gumbel_top(score, n, seed)]
+    return candidates[torch.argsort(score, stable=True)[:n]]
