@@ -1,0 +1,1 @@
+"""Trajectory evaluation: KITTI odometry errors, ATE, RPE (:mod:`.metrics`) and plots (:mod:`.plots`)."""
