@@ -1,0 +1,110 @@
+"""Fast Point Feature Histograms (Rusu et al. 2009) in Open3D's formulation, float64.
+
+``spfh``: per point, the histogram (3 × 11 bins, each block summing to 100) of the Darboux-frame pair
+features ``(α, φ, θ)`` to its neighbours. ``fpfh``: the point's SPFH plus the neighbours' SPFHs weighted by
+``1 / squared distance``, each 11-bin block normalised to 100. Neighbour rows are sorted by distance and
+padded with ``len(points)``; their first entry is taken to be the point itself and skipped (as Open3D).
+"""
+
+import warp as wp
+
+BINS = 11
+FEATURES = 3 * BINS
+
+
+@wp.func
+def pair_features(p1: wp.vec3d, n1: wp.vec3d, p2: wp.vec3d, n2: wp.vec3d) -> wp.vec3d:
+    """``(α, φ, θ)`` of a point pair: zeros for coincident points or a degenerate frame."""
+    zero = wp.vec3d()
+    d = p2 - p1
+    dist = wp.length(d)
+    if dist == wp.float64(0.0):
+        return zero
+    a1 = wp.dot(n1, d) / dist
+    a2 = wp.dot(n2, d) / dist
+    u = n1
+    other = n2
+    phi = a1
+    if wp.acos(wp.abs(a1)) > wp.acos(wp.abs(a2)):
+        u = n2
+        other = n1
+        d = -d
+        phi = -a2
+    v = wp.cross(d, u)
+    v_norm = wp.length(v)
+    if v_norm == wp.float64(0.0):
+        return zero
+    v = v / v_norm
+    w = wp.cross(u, v)
+    return wp.vec3d(wp.atan2(wp.dot(w, other), wp.dot(u, other)), wp.dot(v, other), phi)
+
+
+@wp.func
+def bin_of(value: wp.float64, low: wp.float64, width: wp.float64) -> int:
+    b = int(wp.floor(wp.float64(BINS) * (value - low) / width))
+    return wp.clamp(b, 0, BINS - 1)
+
+
+@wp.kernel
+def spfh(
+    points: wp.array(dtype=wp.vec3d),
+    normals: wp.array(dtype=wp.vec3d),
+    neighbors: wp.array2d(dtype=wp.int64),
+    out: wp.array2d(dtype=wp.float64),
+):
+    i = wp.tid()
+    n_points = wp.int64(points.shape[0])
+    for b in range(FEATURES):
+        out[i, b] = wp.float64(0.0)
+    count = int(0)
+    for h in range(neighbors.shape[1]):
+        if neighbors[i, h] < n_points:
+            count += 1
+    if count < 2:
+        return
+    increment = wp.float64(100.0) / wp.float64(count - 1)
+    pi = wp.float64(wp.pi)
+    for h in range(1, neighbors.shape[1]):
+        j = neighbors[i, h]
+        if j < n_points:
+            f = pair_features(points[i], normals[i], points[j], normals[j])
+            b0 = bin_of(f[0], -pi, wp.float64(2.0) * pi)
+            b1 = bin_of(f[1], wp.float64(-1.0), wp.float64(2.0))
+            b2 = bin_of(f[2], wp.float64(-1.0), wp.float64(2.0))
+            out[i, b0] = out[i, b0] + increment
+            out[i, BINS + b1] = out[i, BINS + b1] + increment
+            out[i, 2 * BINS + b2] = out[i, 2 * BINS + b2] + increment
+
+
+@wp.kernel
+def fpfh(
+    points: wp.array(dtype=wp.vec3d),
+    neighbors: wp.array2d(dtype=wp.int64),
+    spfh: wp.array2d(dtype=wp.float64),
+    out: wp.array2d(dtype=wp.float64),
+):
+    i = wp.tid()
+    n_points = wp.int64(points.shape[0])
+    for b in range(FEATURES):
+        out[i, b] = wp.float64(0.0)
+    count = int(0)
+    for h in range(neighbors.shape[1]):
+        if neighbors[i, h] < n_points:
+            count += 1
+    if count < 2:
+        return
+    sums = wp.vec3d()
+    for h in range(1, neighbors.shape[1]):
+        j = neighbors[i, h]
+        if j < n_points:
+            d2 = wp.length_sq(points[j] - points[i])
+            if d2 > wp.float64(0.0):
+                for b in range(FEATURES):
+                    value = spfh[j, b] / d2
+                    sums[b // BINS] = sums[b // BINS] + value
+                    out[i, b] = out[i, b] + value
+    for c in range(3):
+        if sums[c] != wp.float64(0.0):
+            sums[c] = wp.float64(100.0) / sums[c]
+    for b in range(FEATURES):
+        out[i, b] = out[i, b] * sums[b // BINS] + spfh[i, b]
