@@ -158,7 +158,7 @@ def cmd_odometry(args) -> int:
             total = time.perf_counter() - t0
             timings.append({"frame": i, "points": int(frame.points.shape[0]), "total_s": total,
                             **{f"{k}_s": float(v) for k, v in getattr(odometry.frames[-1], "timings", {}).items()}})
-            bar.set_postfix(fps=f"{(i + 1) / (time.perf_counter() - start):.1f}")
+            bar.set_postfix(avg_fps=f"{(i + 1) / (time.perf_counter() - start):.1f}")
             bar.update()
     wall = time.perf_counter() - start
     poses = np.stack(poses)

@@ -89,7 +89,7 @@ def kitti_errors(gt: np.ndarray, est: np.ndarray, lengths: tuple[float, ...] | N
         lengths = KITTI_LENGTHS
         if dist[-1] <= lengths[0]:
             standard = False
-            lengths = tuple(float(np.round(dist[-1] * k / 10.0, 3)) for k in range(1, 9))
+            lengths = tuple(float(np.round(dist[-1] * k / 10.0, 1)) for k in range(1, 9))
     if dist[-1] <= 0:
         raise ValueError("the ground truth does not move: no segment can be evaluated")
     starts = np.arange(0, gt.shape[0], step)
