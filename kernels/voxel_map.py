@@ -320,8 +320,9 @@ def icp_system(
     out_pairs: wp.array(dtype=wp.int32),
 ):
     """Scan-to-map normal equations: each source point ``x = T·p`` pairs with the nearest surfel's plane when
-    that surfel lies within ``surfel_range`` and ``|n·(x − s)| ≤ max_distance``, else with the nearest point
-    within ``max_distance``; thread ``t`` takes points ``t, t + stride, …``."""
+    that surfel's point lies within ``surfel_range`` and no farther than the nearest map point, and
+    ``|n·(x − s)| ≤ max_distance``; else with the nearest point within ``max_distance``; thread ``t`` takes
+    points ``t, t + stride, …``."""
     H = wp.spatial_matrixd()
     g = wp.spatial_vectord()
     chi2 = wp.float64(0.0)
@@ -332,7 +333,7 @@ def icp_system(
         x = wp.transform_point(transform, wp.vec3d(source[i]))
         p, d2, s, sd2 = search(wp.vec3(x), voxel, keys, counts, flags, slots, surfel_points)
         plane = False
-        if s >= 0 and sd2 <= surfel_range2:
+        if s >= 0 and sd2 <= surfel_range2 and sd2 <= d2:
             n = wp.vec3d(surfel_normals[s])
             q = wp.vec3d(surfel_points[s])
             plane = wp.abs(wp.dot(n, x - q)) <= max_distance

@@ -209,7 +209,7 @@ def test_icp_system_equals_normal_equations_of_its_pairs(device):
     near = m.nearest(torch.tensor(x, dtype=torch.float32, device=device))
     near = {k: v.double().cpu().numpy() for k, v in near.items()}
     plane_d = np.abs(np.sum(near["surfel_normal"] * (x - near["surfel_point"]), 1))
-    plane = (near["surfel_distance"] <= surfel_range) & (plane_d <= tau)
+    plane = (near["surfel_distance"] <= surfel_range) & (near["surfel_distance"] <= near["distance"]) & (plane_d <= tau)
     point = ~plane & (near["distance"] <= tau)
     assert plane.sum() > 0 and point.sum() > 0 and pairs == plane.sum() + point.sum()
     use = plane | point

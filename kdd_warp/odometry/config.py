@@ -1,0 +1,97 @@
+"""OdometryConfig: every knob of :class:`~kdd_warp.odometry.pipeline.KDDOdometry`, with the paper's defaults."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+MODES = ("icp", "fpfh", "tckdd")
+
+
+@dataclass
+class OdometryConfig:
+    """Odometry settings (lengths in metres).
+
+    Map: ``voxel_size`` v, ``max_points_per_voxel`` N_max, ``max_range`` (points beyond are cropped, voxels
+    beyond are dropped), ``min_range``, ``plane_tolerance`` (surfel fit), ``min_point_distance`` (None: the
+    map's default), uncertainty gates (inf: off). Subsampling: ``alpha``·v for the map update, ``beta``·v for
+    registration. Adaptive threshold: ``initial_threshold``, ``min_motion``. ICP: ``max_iterations``,
+    ``tolerance``, ``surfel_range`` (None: v). Front-end ``mode``: ``"icp"`` (constant velocity only),
+    ``"fpfh"`` (FPFH + RANSAC scan-to-scan guess) or ``"tckdd"`` (learned keypoints, needs ``checkpoint``).
+    """
+
+    voxel_size: float = 1.0
+    max_points_per_voxel: int = 20
+    alpha: float = 0.5
+    beta: float = 1.5
+    max_range: float = 100.0
+    min_range: float = 0.0
+    plane_tolerance: float = 0.05
+    min_point_distance: float | None = None
+    point_max_uncertainty: float = math.inf
+    voxel_max_uncertainty: float = math.inf
+    deskew: bool = True
+    initial_threshold: float = 2.0
+    min_motion: float = 0.1
+    max_iterations: int = 500
+    tolerance: float = 1e-4
+    surfel_range: float | None = None
+    min_points: int = 50
+    mode: str = "icp"
+    checkpoint: str | None = None
+    fpfh_normal_radius: float = 3.0
+    fpfh_radius: float = 7.5
+    fpfh_max_neighbors: int = 64
+    ransac_hypotheses: int = 4000
+    ransac_inlier_threshold: float = 1.0
+    ransac_min_inliers: int = 20
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isnan(value):
+                raise ValueError(f"{f.name} must not be NaN")
+        for name in ("voxel_size", "alpha", "beta", "max_range", "plane_tolerance", "initial_threshold",
+                     "tolerance", "fpfh_normal_radius", "fpfh_radius", "ransac_inlier_threshold"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        for name in ("max_points_per_voxel", "max_iterations", "min_points", "fpfh_max_neighbors",
+                     "ransac_hypotheses", "ransac_min_inliers"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+                raise ValueError(f"{name} must be a positive int, got {value!r}")
+        if not 0 <= self.min_range < self.max_range:
+            raise ValueError(f"min_range must be in [0, max_range), got {self.min_range}")
+        if self.min_motion < 0:
+            raise ValueError(f"min_motion must be >= 0, got {self.min_motion}")
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+        if self.mode == "tckdd" and not self.checkpoint:
+            raise ValueError("mode 'tckdd' needs a checkpoint")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict) -> OdometryConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ValueError(f"unknown odometry config keys: {unknown}")
+        return cls(**values)
+
+    def save_yaml(self, path: str | Path) -> None:
+        import yaml
+
+        Path(path).write_text(yaml.safe_dump(self.to_dict(), sort_keys=False))
+
+    @classmethod
+    def load_yaml(cls, path: str | Path) -> OdometryConfig:
+        import yaml
+
+        values = yaml.safe_load(Path(path).read_text()) or {}
+        if not isinstance(values, dict):
+            raise ValueError(f"{path} must hold a mapping of config keys")
+        return cls.from_dict(values)
