@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
 
 from kdd_warp.datasets import FolderSequence, Frame, KittiSequence, open_sequence
 from kdd_warp.datasets.io import (
@@ -23,6 +22,8 @@ from kdd_warp.datasets.io import (
 
 # A KITTI-like Tr (velodyne -> camera 0): x_cam = -y_velo, y_cam = -z_velo, z_cam = x_velo, plus an offset.
 TR = np.array([[0.0, -1.0, 0.0, 0.1], [0.0, 0.0, -1.0, -0.2], [1.0, 0.0, 0.0, 0.3], [0.0, 0.0, 0.0, 1.0]])
+
+Rotation = pytest.importorskip("scipy.spatial.transform", reason="scipy is a test-only dependency").Rotation
 
 
 def _random_poses(rng, n):
@@ -183,6 +184,7 @@ def test_quaternions_against_scipy():
         np.testing.assert_allclose(np.abs(np.sum(q * ref, axis=1)), 1.0, atol=1e-9)
 
 
+@pytest.mark.data
 def test_real_kitti_pair(data_dir):
     folder = data_dir / "kitti00_pair"
     frame = FolderSequence(folder, pattern="*_xyzi.bin")[0]
@@ -198,6 +200,13 @@ def test_real_kitti_pair(data_dir):
     tr = read_calib(folder / "calib.txt")["Tr"]
     np.testing.assert_allclose(tr[:3, :3] @ tr[:3, :3].T, np.eye(3), atol=1e-6)
     np.testing.assert_allclose(tr[:3, :3], [[0, -1, 0], [0, 0, -1], [1, 0, 0]], atol=0.011)
+    # As a flat KITTI folder: calib's Tr is picked up; the x,y,z-only scan is refused by the 4-column
+    # default with an error naming the file, not misread.
+    kitti = KittiSequence(folder)
+    np.testing.assert_array_equal(kitti.tr, tr)
+    np.testing.assert_array_equal(kitti[0].points, frame.points)
+    with pytest.raises(ValueError, match="000001_xyz.bin.*columns=4"):
+        kitti[1]
     gt = np.loadtxt(folder / "T_0_1_velodyne_gicp_reference.txt")
     # The converted ground truth moves forward (LiDAR x) ~0.7 m between the frames.
     assert 0.5 < gt[0, 3] < 1.0

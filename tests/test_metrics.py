@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
 
 from kdd_warp.evaluation.metrics import (
     KITTI_LENGTHS,
@@ -17,6 +16,8 @@ from kdd_warp.evaluation.metrics import (
     write_tum_poses,
 )
 from kdd_warp.evaluation.plots import plot_trajectories
+
+Rotation = pytest.importorskip("scipy.spatial.transform", reason="scipy is a test-only dependency").Rotation
 
 
 def _straight(n: int, step: float = 1.0) -> np.ndarray:

@@ -223,5 +223,11 @@ def test_bad_arguments(scene, tmp_path):
         simulate_scan(scene, pose, np.zeros((5, 4, 4)), n_azimuth=N_AZ)
     with pytest.raises(ValueError, match="range_noise"):
         simulate_scan(scene, pose, range_noise=-1.0)
+    with pytest.raises(ValueError, match="pose"):
+        simulate_scan(scene, np.full((4, 4), np.nan))
+    with pytest.raises(ValueError, match="n_azimuth"):
+        simulate_scan(scene, pose, n_azimuth=0)
     with pytest.raises(ValueError, match="n_frames"):
         generate_sequence(tmp_path, n_frames=0)
+    with pytest.raises(TypeError, match="n_frames"):
+        generate_sequence(tmp_path, n_frames=2.5)

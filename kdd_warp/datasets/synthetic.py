@@ -20,6 +20,7 @@ import numpy as np
 import warp as wp
 
 from .. import _warp
+from .._checks import check_positive
 from ..kernels import raycast as K
 from .frame import Frame
 from .io import write_bin, write_calib, write_kitti_poses
@@ -320,14 +321,15 @@ def simulate_scan(
         A :class:`Frame`: points ``[N, 3]`` float32 in each column's sensor frame, column-major (in firing
         order), per-point ``timestamps`` in ``(0, 1]``, ``intensity``, and ``pose``.
     """
+    n_azimuth = check_positive("n_azimuth", n_azimuth, integer=True)
     pose = np.asarray(pose, dtype=np.float64)
-    if pose.shape != (4, 4):
-        raise ValueError(f"pose must be 4x4, got shape {pose.shape}")
+    if pose.shape != (4, 4) or not np.isfinite(pose).all():
+        raise ValueError(f"pose must be a finite 4x4 matrix, got shape {pose.shape}")
     if column_poses is None:
         column_poses = np.broadcast_to(pose, (n_azimuth, 4, 4))
     column_poses = np.asarray(column_poses, dtype=np.float64)
-    if column_poses.shape != (n_azimuth, 4, 4):
-        raise ValueError(f"column_poses must have shape ({n_azimuth}, 4, 4), got {column_poses.shape}")
+    if column_poses.shape != (n_azimuth, 4, 4) or not np.isfinite(column_poses).all():
+        raise ValueError(f"column_poses must be finite with shape ({n_azimuth}, 4, 4), got {column_poses.shape}")
     if range_noise < 0 or not math.isfinite(range_noise):
         raise ValueError(f"range_noise must be finite and >= 0, got {range_noise}")
     mesh = scene.mesh(device)
@@ -371,8 +373,7 @@ def generate_sequence(
     ``times.txt`` (seconds, frame 0 at 0) and ``poses.txt`` (ground truth ``T_lidar0_lidar`` at the end
     of each sweep, frame 0 = identity). Read it back with :class:`kdd_warp.datasets.kitti.KittiSequence`.
     """
-    if isinstance(n_frames, bool) or not isinstance(n_frames, int) or n_frames <= 0:
-        raise ValueError(f"n_frames must be a positive int, got {n_frames!r}")
+    check_positive("n_frames", n_frames, integer=True)
     out = Path(out_dir)
     (out / "velodyne").mkdir(parents=True, exist_ok=True)
     (out / "timestamps").mkdir(exist_ok=True)
