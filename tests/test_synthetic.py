@@ -231,3 +231,19 @@ def test_bad_arguments(scene, tmp_path):
         generate_sequence(tmp_path, n_frames=0)
     with pytest.raises(TypeError, match="n_frames"):
         generate_sequence(tmp_path, n_frames=2.5)
+
+
+def test_scan_agrees_across_devices(scene, device):
+    """The same sweep cast on ``device`` and on the CPU (its own BVH build): the same returns."""
+    end = scene.trajectory.poses(scene.frame_time(2))[0]
+    columns = scene.sweep_poses(2, N_AZ)
+    cpu = simulate_scan(scene, end, columns, n_azimuth=N_AZ, device="cpu")
+    other = simulate_scan(scene, end, columns, n_azimuth=N_AZ, device=_wp_device(device))
+    assert abs(len(other.points) - len(cpu.points)) <= 0.001 * len(cpu.points)
+    if len(other.points) == len(cpu.points):
+        np.testing.assert_allclose(other.points, cpu.points, atol=1e-3)
+        np.testing.assert_array_equal(other.timestamps, cpu.timestamps)
+    p = other.points.astype(np.float64)
+    column = np.round(other.timestamps * N_AZ).astype(int) - 1
+    world = np.einsum("nij,nj->ni", columns[column, :3, :3], p) + columns[column, :3, 3]
+    assert surface_distance(scene, world).max() < 1e-3
