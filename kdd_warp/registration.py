@@ -1,0 +1,188 @@
+"""Global registration of two point clouds: voxel downsampling → normals → descriptors → mutual matching →
+RANSAC → point-to-plane ICP refinement."""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ._checks import check_points, check_positive, check_same_device
+from .ops.fpfh import fpfh_from_neighbors
+from .ops.icp import icp
+from .ops.matching import match_descriptors
+from .ops.normals import neighborhoods, normals_from_neighbors
+from .ops.ransac import ransac_register
+from .ops.subsample import subsample
+from .result import RegistrationResult
+
+DESCRIPTORS = ("auto", "fpfh", "tckdd")
+TARGET_POINTS = 5000  # the automatic voxel size leaves about this many source points
+NORMAL_RADIUS, FEATURE_RADIUS, INLIER_THRESHOLD = 2.0, 5.0, 1.5  # in voxels (Open3D's global pipeline)
+NORMAL_NEIGHBORS, FEATURE_NEIGHBORS = 30, 100
+ICP_STAGES = ((0.5, 1.5), (0.25, 0.5))  # (ICP subsampling voxel, correspondence distance) in voxels
+LIDAR_EXTENT = 20.0  # metres: wider clouds use TCKDD's "kitti" preset, smaller ones "3dmatch"
+WEIGHTS = Path(__file__).parent / "models" / "weights"
+
+
+def as_points(cloud, name: str, device: str | torch.device | None) -> torch.Tensor:
+    """A torch ``[N, 3]`` view of a tensor, a numpy array or an Open3D point cloud (no open3d import)."""
+    if type(cloud).__module__.startswith("open3d"):
+        cloud = np.asarray(cloud.points)
+    if isinstance(cloud, np.ndarray):
+        if cloud.dtype not in (np.float32, np.float64):
+            raise TypeError(f"{name} must hold float32 or float64 coordinates, got {cloud.dtype}")
+        cloud = torch.from_numpy(np.ascontiguousarray(cloud)).to(device or "cpu")
+    elif isinstance(cloud, torch.Tensor):
+        if device is not None and cloud.device != torch.device(device):
+            raise ValueError(f"{name} is on {cloud.device} but device={device!r}: move it explicitly")
+    else:
+        raise TypeError(f"{name} must be a torch.Tensor, a numpy array or an open3d PointCloud, "
+                        f"got {type(cloud).__name__}")
+    return check_points(name, cloud)
+
+
+def auto_voxel_size(points: torch.Tensor, target_points: int = TARGET_POINTS) -> float:
+    """The voxel size (bisected in log scale, ±5 %) that leaves about ``target_points`` points."""
+    n = points.shape[0]
+    extent = float((points.max(0).values - points.min(0).values).norm())
+    if n <= target_points or extent == 0.0:
+        return max(extent, 1e-6) / math.sqrt(max(n, 1))
+    lo, hi = math.log(extent * 1e-5), math.log(extent)
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        count = int(subsample(points, math.exp(mid), [n], "first")[1][0])
+        if abs(count - target_points) <= 0.05 * target_points:
+            break
+        lo, hi = (mid, hi) if count > target_points else (lo, mid)
+    return math.exp(mid)
+
+
+def tckdd_weights(points: torch.Tensor) -> Path:
+    """The shipped TCKDD weights for the cloud's scale: ``models/weights/tckdd_{preset}.pt``."""
+    extent = float((points.max(0).values - points.min(0).values).norm()) if points.shape[0] else 0.0
+    return WEIGHTS / f"tckdd_{'kitti' if extent > LIDAR_EXTENT else '3dmatch'}.pt"
+
+
+def _describe_fpfh(points: torch.Tensor, voxel: float):
+    normals = normals_from_neighbors(points, neighborhoods(points, NORMAL_RADIUS * voxel, NORMAL_NEIGHBORS),
+                                     (0.0, 0.0, 0.0)).normals
+    return points, fpfh_from_neighbors(points, normals, neighborhoods(points, FEATURE_RADIUS * voxel,
+                                                                      FEATURE_NEIGHBORS))
+
+
+def _describe_tckdd(points: torch.Tensor, weights: Path):
+    from .models.tckdd import TCKDD
+
+    model = TCKDD.load(weights, map_location=points.device).eval()
+    with torch.no_grad():
+        keypoints, descriptors, _ = model(points)
+    return keypoints, descriptors
+
+
+def _first_rows(points: torch.Tensor, voxel: float) -> torch.Tensor:
+    """Rows of the first point of every voxel (the ``"first"`` subsample, as indices)."""
+    n = points.shape[0]
+    _, _, inverse = subsample(points, voxel, [n], "first")
+    rows = torch.full((int(inverse.max()) + 1 if n else 0,), n, dtype=torch.int64, device=points.device)
+    return rows.scatter_reduce_(0, inverse, torch.arange(n, device=points.device), "amin")
+
+
+def _refine(source, target, init: np.ndarray, voxel: float, distance: float) -> RegistrationResult:
+    src_rows, tgt_rows = _first_rows(source, voxel), _first_rows(target, voxel)
+    tgt = target[tgt_rows]
+    normals = normals_from_neighbors(tgt, neighborhoods(tgt, NORMAL_RADIUS * voxel, NORMAL_NEIGHBORS),
+                                     (0.0, 0.0, 0.0)).normals
+    result = icp(source[src_rows], tgt, init=init, max_correspondence_distance=distance, target_normals=normals)
+    pairs = torch.from_numpy(result.inliers).to(source.device)
+    result.inliers = torch.stack([src_rows[pairs[:, 0]], tgt_rows[pairs[:, 1]]], 1).cpu().numpy()
+    return result
+
+
+def register(
+    source,
+    target,
+    descriptor: str = "auto",
+    voxel_size: float | None = None,
+    *,
+    n_hypotheses: int = 100_000,
+    mutual: bool = True,
+    refine: bool = True,
+    seed: int = 0,
+    device: str | torch.device | None = None,
+) -> RegistrationResult:
+    """Global registration of ``source`` onto ``target``, from no initial guess.
+
+    Pipeline: both clouds are subsampled (voxel barycentres), described (FPFH on normals from a
+    ``2·voxel`` PCA with a ``5·voxel`` feature radius, or TCKDD), matched (mutual nearest neighbours),
+    registered by :func:`~kdd_warp.ransac_register` (inlier threshold ``1.5·voxel``) and refined by two
+    point-to-plane :func:`~kdd_warp.icp` stages on subsamples of the original points (``voxel/2`` with
+    correspondences within ``1.5·voxel``, then ``voxel/4`` within ``0.5·voxel``).
+
+    Args:
+        source, target: ``[N, 3]`` float32/float64 torch tensors (``cpu`` or ``cuda``), numpy arrays or
+            Open3D point clouds.
+        descriptor: ``"fpfh"``, ``"tckdd"`` (shipped TCKDD weights for the cloud's scale, see
+            :func:`tckdd_weights`) or ``"auto"`` (TCKDD when such weights are shipped, else FPFH).
+        voxel_size: subsampling voxel (> 0); default: the size leaving about 5000 source points.
+        n_hypotheses: RANSAC hypotheses; mutual: mutual matching; refine: run ICP; seed: RANSAC seed.
+        device: where numpy/Open3D inputs go (default ``cpu``); torch inputs must already be there.
+
+    Returns:
+        :class:`~kdd_warp.RegistrationResult`: 4×4 float64 ``T_target_source``; after ICP, ``inliers`` are
+        ``(source row, target row)`` pairs of the original clouds with ICP's ``fitness`` and ``inlier_rmse``
+        (without ICP, RANSAC's on the descriptor points). ``converged`` is RANSAC's: False (identity) when
+        too few correspondences support a transform. ``timings`` per stage; ``info`` holds ``voxel_size``,
+        ``descriptor``, ``correspondences`` and the RANSAC and per-stage ICP summaries. A degenerate ICP
+        stage keeps the previous estimate.
+    """
+    t_start = time.perf_counter()
+    src = as_points(source, "source", device)
+    tgt = as_points(target, "target", device)
+    check_same_device(source=src, target=tgt)
+    if descriptor not in DESCRIPTORS:
+        raise ValueError(f"descriptor must be one of {DESCRIPTORS}, got {descriptor!r}")
+    timings: dict[str, float] = {}
+    if min(src.shape[0], tgt.shape[0]) < 3:
+        return RegistrationResult(timings={"total": time.perf_counter() - t_start})
+    voxel = auto_voxel_size(src) if voxel_size is None else check_positive("voxel_size", voxel_size)
+    weights = tckdd_weights(src)
+    if descriptor == "tckdd" and not weights.is_file():
+        raise ValueError(f"descriptor='tckdd' needs shipped weights at {weights}, which do not exist")
+    use_tckdd = descriptor == "tckdd" or (descriptor == "auto" and weights.is_file())
+
+    t = time.perf_counter()
+    src_down = subsample(src, voxel, [src.shape[0]], "barycenter")[0]
+    tgt_down = subsample(tgt, voxel, [tgt.shape[0]], "barycenter")[0]
+    timings["downsample"] = time.perf_counter() - t
+    t = time.perf_counter()
+    if use_tckdd:
+        (src_key, src_desc), (tgt_key, tgt_desc) = _describe_tckdd(src, weights), _describe_tckdd(tgt, weights)
+    else:
+        (src_key, src_desc), (tgt_key, tgt_desc) = _describe_fpfh(src_down, voxel), _describe_fpfh(tgt_down, voxel)
+    timings["describe"] = time.perf_counter() - t
+    t = time.perf_counter()
+    pairs = match_descriptors(src_desc.float(), tgt_desc.float(), mutual=mutual)
+    timings["match"] = time.perf_counter() - t
+    coarse = ransac_register(src_key, tgt_key, pairs, n_hypotheses=n_hypotheses,
+                             inlier_threshold=INLIER_THRESHOLD * voxel, seed=seed)
+    timings["ransac"] = sum(coarse.timings.values())
+    info = {"voxel_size": voxel, "descriptor": "tckdd" if use_tckdd else "fpfh", "correspondences": len(pairs),
+            "ransac": {"fitness": coarse.fitness, "inliers": len(coarse.inliers), **coarse.info}}
+    result = coarse
+    if refine and coarse.converged:
+        t = time.perf_counter()
+        info["icp"] = []
+        for stage_voxel, stage_distance in ICP_STAGES:
+            fine = _refine(src, tgt, result.transformation, stage_voxel * voxel, stage_distance * voxel)
+            info["icp"].append({"fitness": fine.fitness, "converged": fine.converged, **fine.info})
+            if fine.info.get("degenerate", False):
+                break
+            result = RegistrationResult(fine.transformation, fine.inliers, fine.fitness, fine.inlier_rmse, True)
+        timings["icp"] = time.perf_counter() - t
+    timings["total"] = time.perf_counter() - t_start
+    result.timings, result.info = timings, info
+    return result

@@ -1,0 +1,183 @@
+"""register(): synthetic scenes, input kinds, the TCKDD hook, and the real pairs of ../shared/data."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from kdd_warp import register
+from kdd_warp import registration as registration_module
+from kdd_warp.result import RegistrationResult
+
+
+def _scene(n: int, seed: int) -> np.ndarray:
+    """A ground plane with a dozen boxes of random size and yaw (box faces only)."""
+    rng = np.random.default_rng(seed)
+    parts = [np.column_stack([rng.uniform(-20, 20, (n // 3, 2)), np.zeros(n // 3)])]
+    per = (n - n // 3) // 12
+    for _ in range(12):
+        size = rng.uniform(1, 4, 3)
+        p = rng.uniform(-0.5, 0.5, (per, 3))
+        p[np.arange(per), rng.integers(0, 3, per)] = 0.5 * rng.choice([-1.0, 1.0], per)
+        yaw = Rotation.from_euler("z", rng.uniform(0, 2 * np.pi)).as_matrix()
+        parts.append((p * size) @ yaw.T + np.array([*rng.uniform(-15, 15, 2), size[2] / 2]))
+    return np.concatenate(parts)
+
+
+def _transform(seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("zyx", [rng.uniform(-180, 180), *rng.uniform(-5, 5, 2)], degrees=True).as_matrix()
+    T[:3, 3] = rng.uniform(-3, 3, 3)
+    return T
+
+
+def _errors(estimate: np.ndarray, reference: np.ndarray) -> tuple[float, float]:
+    """(translation error m, rotation error deg) of ``estimate`` against ``reference``."""
+    E = np.linalg.inv(reference) @ estimate
+    return float(np.linalg.norm(E[:3, 3])), float(np.degrees(Rotation.from_matrix(E[:3, :3]).magnitude()))
+
+
+def test_recovers_a_synthetic_transform(device):
+    src = _scene(15000, 0)
+    T = _transform(1)
+    tgt = src @ T[:3, :3].T + T[:3, 3]
+    res = register(torch.from_numpy(src).to(device), torch.from_numpy(tgt).to(device))
+    assert isinstance(res, RegistrationResult) and res.converged
+    assert res.transformation.dtype == np.float64 and np.isfinite(res.transformation).all()
+    dt, dr = _errors(res.transformation, T)
+    assert dt < 1e-3 and np.radians(dr) < 1e-4
+    assert res.fitness > 0.99 and res.inlier_rmse < res.info["voxel_size"]  # ICP pairs voxel-subsampled points
+    assert res.inliers.dtype == np.int64 and res.inliers[:, 0].max() < len(src) and res.inliers[:, 1].max() < len(tgt)
+    assert set(res.timings) >= {"downsample", "describe", "match", "ransac", "icp", "total"}
+    assert res.info["descriptor"] == "fpfh"
+
+
+def test_partial_noisy_float32_numpy_and_open3d_inputs():
+    o3d = pytest.importorskip("open3d")
+    rng = np.random.default_rng(2)
+    scene = _scene(20000, 3)
+    T = _transform(4)
+    src = scene[rng.random(len(scene)) < 0.7].astype(np.float32)
+    part = scene[rng.random(len(scene)) < 0.7]
+    tgt = (part @ T[:3, :3].T + T[:3, 3] + rng.normal(0, 0.01, part.shape)).astype(np.float32)
+    res = register(src, tgt, voxel_size=0.4, n_hypotheses=20000)
+    dt, dr = _errors(res.transformation, T)
+    assert res.converged and dt < 0.02 and dr < 0.2
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(src.astype(np.float64)))
+    target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(tgt.astype(np.float64)))
+    res_o3d = register(cloud, target, voxel_size=0.4, n_hypotheses=20000)
+    assert _errors(res_o3d.transformation, T)[0] < 0.02
+
+
+def test_auto_voxel_size_targets_a_point_count():
+    pts = torch.from_numpy(_scene(30000, 5))
+    voxel = registration_module.auto_voxel_size(pts, 4000)
+    count = int(registration_module.subsample(pts, voxel, [len(pts)], "first")[1][0])
+    assert abs(count - 4000) <= 0.05 * 4000
+
+
+def test_too_few_points_or_no_structure_give_identity(device):
+    pts = torch.rand((2, 3), dtype=torch.float64, device=device)
+    res = register(pts, pts)
+    assert not res.converged and np.array_equal(res.transformation, np.eye(4))
+    flat = torch.zeros((400, 3), dtype=torch.float64, device=device)
+    flat[:, :2] = torch.rand((400, 2), dtype=torch.float64, device=device)
+    res = register(flat, flat + 1.0, voxel_size=0.05, n_hypotheses=2000)
+    assert np.isfinite(res.transformation).all()
+    if not res.converged:
+        assert np.array_equal(res.transformation, np.eye(4))
+
+
+def test_bad_input_raises(device):
+    pts = torch.rand((50, 3), device=device)
+    with pytest.raises(ValueError, match="descriptor"):
+        register(pts, pts, descriptor="shot")
+    with pytest.raises(TypeError, match="source"):
+        register([[0.0, 0.0, 0.0]], pts)
+    with pytest.raises(TypeError, match="target"):
+        register(pts, np.zeros((5, 3), dtype=np.int64))
+    with pytest.raises(ValueError, match="target"):
+        register(pts, pts[:, :2])
+    with pytest.raises(ValueError, match="voxel_size"):
+        register(pts, pts, voxel_size=-1.0)
+    if device != "cpu":
+        with pytest.raises(ValueError, match="target"):
+            register(pts, pts.cpu())
+        with pytest.raises(ValueError, match="source"):
+            register(pts, pts, device="cpu")
+
+
+def test_tckdd_hook(tmp_path, monkeypatch):
+    """Without shipped weights "auto" is FPFH and "tckdd" is refused; with a weights file both use it."""
+    from kdd_warp.models.tckdd import TCKDD
+
+    monkeypatch.setattr(registration_module, "WEIGHTS", tmp_path)
+    src = _scene(6000, 6)
+    with pytest.raises(ValueError, match="tckdd"):
+        register(src, src, descriptor="tckdd")
+    assert register(src, src, voxel_size=0.5, n_hypotheses=500, refine=False).info["descriptor"] == "fpfh"
+    TCKDD(preset="kitti", width=0.0625).save(tmp_path / "tckdd_kitti.pt")
+    res = register(src, src, descriptor="auto", n_hypotheses=500, refine=False)
+    assert res.info["descriptor"] == "tckdd" and np.isfinite(res.transformation).all()
+
+
+# --- real pairs (../shared/data) ------------------------------------------------------------------------------
+
+
+def _read_cloud(path: Path) -> np.ndarray:
+    o3d = pytest.importorskip("open3d")
+    return np.asarray(o3d.io.read_point_cloud(str(path)).points)
+
+
+def _small_gicp(d: Path):
+    return _read_cloud(d / "source.ply"), _read_cloud(d / "target.ply"), np.loadtxt(d / "T_target_source.txt")
+
+
+def _car(d: Path):
+    target = np.loadtxt(d / "car_cloud400.csv", delimiter=",", skiprows=1)[:, :3]
+    source = np.loadtxt(d / "car_cloud401.csv")[:, :3]
+    row = next(line for line in (d / "carCloudList.csv").read_text().splitlines() if line.startswith("car_cloud401"))
+    return source, target, np.array([float(v) for v in row.split(",")[1:]]).reshape(4, 4)
+
+
+def _kitti(d: Path):
+    target = np.fromfile(d / "000000_xyzi.bin", dtype=np.float32).reshape(-1, 4)[:, :3]
+    source = np.fromfile(d / "000001_xyz.bin", dtype=np.float32).reshape(-1, 3)
+    return source, target, np.loadtxt(d / "T_0_1_velodyne_gicp_reference.txt")
+
+
+def _match3d(d: Path):
+    return np.load(d / "src.npy"), np.load(d / "ref.npy"), np.load(d / "gt.npy")
+
+
+def _room(d: Path):
+    scan1, scan2 = _read_cloud(d / "room_scan1.pcd"), _read_cloud(d / "room_scan2.pcd")
+    return scan2, scan1, np.loadtxt(d / "T_scan1_scan2_gicp_reference.txt")
+
+
+# (loader, translation tolerance m, rotation tolerance deg). match3d_pair: its reference is not at the
+# point-to-plane optimum (Open3D's ICP started at the reference drifts 8.7 cm / 0.8° to a better-aligned
+# pose), so there it is checked at the RANSAC level of agreement.
+PAIRS = {
+    "small_gicp_pair": (_small_gicp, 0.05, 0.5),
+    "libpointmatcher_car_pair": (_car, 0.05, 0.5),
+    "kitti00_pair": (_kitti, 0.05, 0.5),
+    "pcl_room_scans": (_room, 0.05, 0.5),
+    "match3d_pair": (_match3d, 0.15, 2.0),
+}
+
+
+@pytest.mark.data
+@pytest.mark.parametrize("name", PAIRS)
+def test_real_pairs_from_identity(data_dir, device, name):
+    loader, max_t, max_r = PAIRS[name]
+    source, target, reference = loader(data_dir / name)
+    res = register(torch.from_numpy(source).to(device), torch.from_numpy(target).to(device))
+    assert res.converged
+    dt, dr = _errors(res.transformation, reference)
+    assert dt < max_t and dr < max_r, (dt, dr, res.info)
