@@ -127,19 +127,22 @@ def radius_query_self(
 
 
 @wp.kernel
-def radius_query_rows(
+def extend_rows(
     grid: wp.uint64,
     queries: wp.array(dtype=wp.vec3),
     rows: wp.array(dtype=wp.int64),
+    inner: float,
     radius: float,
     supports: wp.array(dtype=wp.vec3),
     support_offset: int,
     out_idx: wp.array2d(dtype=wp.int64),
     out_d2: wp.array2d(dtype=float),
     counts: wp.array(dtype=wp.int64),
-    pad: wp.int64,
-    exact_counts: int,
 ):
-    """One thread per listed query row (the retries of a growing-radius kNN)."""
+    """Grow listed rows that hold every support within ``inner`` by the shell ``inner < d <= radius``
+    (the retries of a growing-radius kNN)."""
     row = int(rows[wp.tid()])
-    query_row(grid, queries[row], row, radius, supports, support_offset, out_idx, out_d2, counts, pad, exact_counts)
+    n = gather_shell(
+        grid, queries[row], row, inner * inner, radius, supports, support_offset, out_idx, out_d2, int(counts[row])
+    )
+    counts[row] = wp.int64(n)

@@ -22,18 +22,36 @@ from .._checks import (
 )
 from ..kernels import hashgrid as K
 
-_GRIDS: dict[tuple[str, int], wp.HashGrid] = {}
+_GRIDS: dict[tuple[str, int, int, int], wp.HashGrid] = {}
+_GRID_CACHE_SIZE = 8
 _PILOT_QUERIES = 64
 _PILOT_SUPPORTS = 32768
 
 
-def _grid(device: str, n_points: int) -> wp.HashGrid:
-    """A cached hash grid with about two cells per point (dims clamped to [4, 128] per axis)."""
-    dim = min(128, max(4, math.ceil((2 * n_points) ** (1 / 3))))
-    key = (device, dim)
-    if key not in _GRIDS:
-        _GRIDS[key] = wp.HashGrid(dim, dim, dim, device=device)
-    return _GRIDS[key]
+def _pow2(v: float) -> int:
+    return 1 << max(0, math.ceil(math.log2(max(v, 1.0))))
+
+
+def _grid(device: str, cloud: torch.Tensor, cell: float) -> wp.HashGrid:
+    """A cached hash grid whose dimensions follow the cloud's extent in cells.
+
+    Warp hashes a cell by its coordinates modulo the grid dimensions, so a grid much smaller than the
+    cloud (in cells) folds distant cells onto one bucket; a flat LiDAR scan with few z-cells would fold
+    badly into a cubic grid. Dimensions are powers of two, ``≥`` the extent in cells where the bucket
+    budget (``4N``, clamped to [2¹², 2²²]) allows, the largest axis halved first otherwise.
+    """
+    extent = (cloud.max(0).values - cloud.min(0).values).tolist() if cloud.shape[0] else [0.0] * 3
+    dims = [_pow2(e / cell + 1.0) for e in extent]
+    budget = min(2**22, max(2**12, _pow2(4 * cloud.shape[0])))
+    while dims[0] * dims[1] * dims[2] > budget:
+        dims[dims.index(max(dims))] //= 2
+    key = (device, *dims)
+    grid = _GRIDS.get(key)
+    if grid is None:
+        if len(_GRIDS) >= _GRID_CACHE_SIZE:
+            _GRIDS.pop(next(iter(_GRIDS)))
+        grid = _GRIDS[key] = wp.HashGrid(*dims, device=device)
+    return grid
 
 
 def _outputs(m: int, h: int, pad: int, device: torch.device):
@@ -85,7 +103,7 @@ def radius_search(
         ):
             if q1 == q0 or s1 == s0:
                 continue
-            grid = _grid(device, s1 - s0)
+            grid = _grid(device, s32[s0:s1], 0.5 * radius)
             grid.build(ws[s0:s1], 0.5 * radius)
             if same:
                 wp.launch(K.radius_query_self, q1 - q0, device=device,
@@ -148,7 +166,8 @@ def knn_search(
     """Unchecked core of :func:`knn`: ``(indices, squared distances)``.
 
     Radius search with a growing radius: a query that finds ``k`` supports within ``r`` holds its exact
-    ``k`` nearest; the others retry with ``2r`` until they hold ``k`` or the whole cloud.
+    ``k`` nearest; the others add the shell ``r < d <= 2r`` and repeat until they hold ``k`` or the radius
+    exceeds the cloud's extent (then they hold the whole cloud).
     """
     n = supports.shape[0]
     idx, d2, counts = _outputs(queries.shape[0], k, n, queries.device)
@@ -165,18 +184,19 @@ def knn_search(
             cloud = s32[s0:s1]
             extent = (cloud.max(0).values - cloud.min(0).values).norm().item()
             radius = _pilot_radius(q32[q0:q1], cloud, k)
-            rows = torch.arange(q0, q1, device=queries.device)
             need = min(k, s1 - s0)
-            grid = _grid(device, s1 - s0)
-            while rows.numel():
+            grid = _grid(device, cloud, 0.5 * radius)
+            grid.build(ws[s0:s1], 0.5 * radius)
+            wp.launch(K.radius_query, q1 - q0, device=device,
+                      inputs=[grid.id, wq, q0, radius, ws, s0, w_idx, w_d2, w_counts, n, 0])
+            rows = q0 + torch.nonzero(counts[q0:q1] < need).flatten()
+            while rows.numel() and radius <= extent:
+                inner, radius = radius, 2.0 * radius
+                grid = _grid(device, cloud, 0.5 * radius)
                 grid.build(ws[s0:s1], 0.5 * radius)
-                wp.launch(K.radius_query_rows, rows.numel(), device=device,
-                          inputs=[grid.id, wq, _warp.to_warp(rows), radius, ws, s0,
-                                  w_idx, w_d2, w_counts, n, 0])
-                if radius > extent:
-                    break
+                wp.launch(K.extend_rows, rows.numel(), device=device,
+                          inputs=[grid.id, wq, _warp.to_warp(rows), inner, radius, ws, s0, w_idx, w_d2, w_counts])
                 rows = rows[counts[rows] < need]
-                radius *= 2.0
     return idx, d2
 
 
