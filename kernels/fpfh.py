@@ -8,6 +8,8 @@ padded with ``len(points)``; their first entry is taken to be the point itself a
 
 import warp as wp
 
+wp.set_module_options({"enable_backward": False})
+
 BINS = 11
 FEATURES = 3 * BINS
 
@@ -25,7 +27,7 @@ def pair_features(p1: wp.vec3d, n1: wp.vec3d, p2: wp.vec3d, n2: wp.vec3d) -> wp.
     u = n1
     other = n2
     phi = a1
-    if wp.acos(wp.abs(a1)) > wp.acos(wp.abs(a2)):
+    if wp.abs(a1) < wp.abs(a2):  # Open3D's acos(|a1|) > acos(|a2|): acos is decreasing
         u = n2
         other = n1
         d = -d
@@ -93,18 +95,20 @@ def fpfh(
             count += 1
     if count < 2:
         return
-    sums = wp.vec3d()
     for h in range(1, neighbors.shape[1]):
         j = neighbors[i, h]
         if j < n_points:
             d2 = wp.length_sq(points[j] - points[i])
             if d2 > wp.float64(0.0):
+                w = wp.float64(1.0) / d2
                 for b in range(FEATURES):
-                    value = spfh[j, b] / d2
-                    sums[b // BINS] = sums[b // BINS] + value
-                    out[i, b] = out[i, b] + value
+                    out[i, b] = out[i, b] + spfh[j, b] * w
     for c in range(3):
-        if sums[c] != wp.float64(0.0):
-            sums[c] = wp.float64(100.0) / sums[c]
-    for b in range(FEATURES):
-        out[i, b] = out[i, b] * sums[b // BINS] + spfh[i, b]
+        total = wp.float64(0.0)
+        for k in range(BINS):
+            total += out[i, c * BINS + k]
+        scale = wp.float64(0.0)
+        if total != wp.float64(0.0):
+            scale = wp.float64(100.0) / total
+        for k in range(BINS):
+            out[i, c * BINS + k] = out[i, c * BINS + k] * scale + spfh[i, c * BINS + k]

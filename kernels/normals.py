@@ -6,6 +6,8 @@ the viewpoint; the curvature (surface variation) is ``λ_min / (λ0 + λ1 + λ2)
 
 import warp as wp
 
+wp.set_module_options({"enable_backward": False})
+
 
 @wp.kernel
 def pca_normals(

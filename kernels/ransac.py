@@ -11,6 +11,8 @@ import warp as wp
 
 from .linalg import kabsch_rotation, kabsch_singular_values
 
+wp.set_module_options({"enable_backward": False})
+
 DEGENERATE_RATIO = 1.0e-9  # second singular value / first below this: collinear or coincident sample
 
 

@@ -1,0 +1,194 @@
+"""kdd_warp ``fpfh`` / ``ransac_register`` vs Open3D on the same inputs, Open3D also at one thread.
+
+CPU: ``pytest bench/bench_registration.py -s`` (needs open3d and ../shared/data/small_gicp_pair). Both
+sides get the same voxelised clouds, the same normals (Open3D's) and the same mutual FPFH correspondences;
+RANSAC runs the same number of hypotheses (Open3D's early exit is off: confidence 1). Open3D at one thread
+runs in a subprocess with ``OMP_NUM_THREADS=1`` (``python bench/bench_registration.py --open3d-one-thread``).
+
+CUDA: ``python bench/bench_registration.py --cuda`` times hypothesis scoring (100k hypotheses × 5k
+correspondences) and a whole ``ransac_register`` with CUDA events (see :func:`cuda_scoring`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "small_gicp_pair"
+VOXEL, NORMAL_RADIUS, FEATURE_RADIUS, MAX_NN = 0.3, 0.6, 1.5, 100
+HYPOTHESES, THRESHOLD, EDGE_RATIO = 1000, 0.45, 0.8
+ROUNDS = 3
+TIMES: dict[str, dict[str, float]] = {"fpfh": {}, "ransac": {}}
+
+
+def open3d_inputs():
+    """Voxelised small_gicp pair with Open3D normals, FPFH features and mutual correspondences."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    clouds = [o3d.io.read_point_cloud(str(DATA / f)).voxel_down_sample(VOXEL) for f in ("source.ply", "target.ply")]
+    for c in clouds:
+        c.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=NORMAL_RADIUS, max_nn=30))
+    param = o3d.geometry.KDTreeSearchParamHybrid(radius=FEATURE_RADIUS, max_nn=MAX_NN)
+    features = [reg.compute_fpfh_feature(c, param) for c in clouds]
+    corr = reg.correspondences_from_features(*features, mutual_filter=True)
+    return o3d, clouds, param, corr
+
+
+def open3d_runs(o3d, clouds, param, corr):
+    reg = o3d.pipelines.registration
+    checkers = [reg.CorrespondenceCheckerBasedOnEdgeLength(EDGE_RATIO)]
+    criteria = reg.RANSACConvergenceCriteria(HYPOTHESES, 1.0)
+    return {
+        "fpfh": lambda: reg.compute_fpfh_feature(clouds[0], param),
+        "ransac": lambda: reg.registration_ransac_based_on_correspondence(
+            clouds[0], clouds[1], corr, THRESHOLD, reg.TransformationEstimationPointToPoint(), 3, checkers, criteria),
+    }
+
+
+def _median_time(fn, rounds: int = ROUNDS) -> float:
+    fn()
+    times = []
+    for _ in range(rounds):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return statistics.median(times)
+
+
+def _open3d_one_thread() -> dict[str, float]:
+    out = subprocess.run([sys.executable, __file__, "--open3d-one-thread"], capture_output=True, text=True,
+                         env={**os.environ, "OMP_NUM_THREADS": "1"}, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+@pytest.fixture(scope="module")
+def inputs():
+    pytest.importorskip("open3d")
+    if not DATA.is_dir():
+        pytest.skip(f"no data at {DATA}")
+    return open3d_inputs()
+
+
+@pytest.fixture(scope="module")
+def one_thread(inputs):
+    return _open3d_one_thread()
+
+
+def _report(op: str) -> None:
+    times = TIMES[op]
+    if "kdd_warp" in times:
+        for name, t in times.items():
+            print(f"\n{op:7s} {name:16s} {t * 1e3:9.1f} ms  ({t / times['kdd_warp']:.2f}× kdd_warp)", end="")
+
+
+@pytest.mark.parametrize("system", ["open3d", "open3d_1thread", "kdd_warp"])
+def test_fpfh(benchmark, inputs, one_thread, system):
+    from kdd_warp import fpfh
+
+    o3d, clouds, param, _ = inputs
+    benchmark.group = "fpfh"
+    if system == "open3d_1thread":
+        TIMES["fpfh"][system] = one_thread["fpfh"]
+        pytest.skip(f"timed in a one-thread subprocess: {one_thread['fpfh'] * 1e3:.1f} ms")
+    if system == "kdd_warp":
+        points = torch.from_numpy(np.asarray(clouds[0].points))
+        normals = torch.from_numpy(np.asarray(clouds[0].normals))
+        run = lambda: fpfh(points, normals, FEATURE_RADIUS, MAX_NN)  # noqa: E731
+    else:
+        run = open3d_runs(*inputs)["fpfh"]
+    run()
+    benchmark.pedantic(run, rounds=ROUNDS, iterations=1)
+    TIMES["fpfh"][system] = benchmark.stats.stats.median
+    _report("fpfh")
+
+
+@pytest.mark.parametrize("system", ["open3d", "open3d_1thread", "kdd_warp"])
+def test_ransac(benchmark, inputs, one_thread, system):
+    from kdd_warp import ransac_register
+
+    o3d, clouds, _, corr = inputs
+    benchmark.group = "ransac"
+    if system == "open3d_1thread":
+        TIMES["ransac"][system] = one_thread["ransac"]
+        pytest.skip(f"timed in a one-thread subprocess: {one_thread['ransac'] * 1e3:.1f} ms")
+    if system == "kdd_warp":
+        src, tgt = (torch.from_numpy(np.asarray(c.points)) for c in clouds)
+        pairs = torch.from_numpy(np.asarray(corr).astype(np.int64))
+        run = lambda: ransac_register(src, tgt, pairs, HYPOTHESES, 3, THRESHOLD, EDGE_RATIO)  # noqa: E731
+    else:
+        run = open3d_runs(*inputs)["ransac"]
+    run()
+    benchmark.pedantic(run, rounds=ROUNDS, iterations=1)
+    TIMES["ransac"][system] = benchmark.stats.stats.median
+    _report("ransac")
+
+
+def cuda_scoring(n_hypotheses: int = 100_000, n_correspondences: int = 5000, repeats: int = 20,
+                 device: str = "cuda") -> dict[str, float]:
+    """Median milliseconds (CUDA events) of ``score_hypotheses`` for ``n_hypotheses × n_correspondences``
+    (goal ≤ 2 ms on an H100), of ``hypothesize``, and of a whole ``ransac_register``, on 50 % outliers."""
+    from kdd_warp import ransac_register
+    from kdd_warp.ops import ransac as R
+
+    g = torch.Generator(device="cpu").manual_seed(0)
+    src = (torch.rand((n_correspondences, 3), generator=g, dtype=torch.float64) * 20 - 10).to(device)
+    angle = torch.tensor(0.5, dtype=torch.float64)
+    rot = torch.tensor([[angle.cos(), -angle.sin(), 0], [angle.sin(), angle.cos(), 0], [0, 0, 1]],
+                       dtype=torch.float64, device=device)
+    tgt = src @ rot.T + 1.0
+    outliers = torch.rand(n_correspondences, generator=g) < 0.5
+    tgt[outliers.to(device)] = (torch.rand((int(outliers.sum()), 3), generator=g, dtype=torch.float64) * 20 - 10).to(
+        device)
+    pairs = torch.arange(n_correspondences, device=device)[:, None].repeat(1, 2)
+    src32, tgt32 = src.float(), tgt.float()
+
+    def timed(fn) -> float:
+        fn()
+        torch.cuda.synchronize()
+        times = []
+        for _ in range(repeats):
+            start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+            start.record()
+            fn()
+            end.record()
+            torch.cuda.synchronize()
+            times.append(start.elapsed_time(end))
+        return statistics.median(times)
+
+    _, rotations, translations, valid = R.hypothesize(src, tgt, n_hypotheses, 3, EDGE_RATIO, 0)
+    return {
+        "hypotheses": n_hypotheses, "correspondences": n_correspondences,
+        "valid_share": float(valid.float().mean()),
+        "score_ms": timed(lambda: R.score_hypotheses(rotations, translations, valid, src32, tgt32, 0.1)),
+        "score_all_valid_ms": timed(lambda: R.score_hypotheses(rotations, translations, torch.ones_like(valid), src32,
+                                                               tgt32, 0.1)),
+        "hypothesize_ms": timed(lambda: R.hypothesize(src, tgt, n_hypotheses, 3, EDGE_RATIO, 0)),
+        "ransac_register_ms": timed(lambda: ransac_register(src, tgt, pairs, n_hypotheses, 3, 0.1, EDGE_RATIO)),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--open3d-one-thread", action="store_true", help="print Open3D medians as JSON")
+    parser.add_argument("--cuda", action="store_true", help="time RANSAC scoring on CUDA")
+    args = parser.parse_args()
+    if args.open3d_one_thread:
+        runs = open3d_runs(*open3d_inputs())
+        print(json.dumps({op: _median_time(fn) for op, fn in runs.items()}))
+    if args.cuda:
+        print(json.dumps(cuda_scoring(), indent=1))
+
+
+if __name__ == "__main__":
+    main()
