@@ -24,7 +24,7 @@ from .._checks import (
 from ..kernels import kpconv as K
 
 NORMALIZE = (None, "valid", "positive")
-CHUNK_ELEMENTS = 1 << 22  # aggregate entries per chunk: 16 MiB in float32
+CHUNK_ELEMENTS = 1 << 21  # aggregate entries per chunk: 8 MiB in float32
 
 
 def _chunks(m: int, k: int, c: int) -> list[tuple[int, int]]:
