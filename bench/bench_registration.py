@@ -75,6 +75,7 @@ def _open3d_one_thread() -> dict[str, float]:
 @pytest.fixture(scope="module")
 def inputs():
     pytest.importorskip("open3d")
+    torch.set_num_threads(1)  # per-core comparison; on a loaded 2-core host torch's thread pool stalls tiny ops
     if not DATA.is_dir():
         pytest.skip(f"no data at {DATA}")
     return open3d_inputs()
