@@ -3,7 +3,7 @@
 ``wp.HashGrid`` yields every point of the cells overlapping the query ball, in no order; these kernels
 apply the radius test and keep the nearest ``H`` in a sorted row (ties broken by the lower index) by
 insertion, in place in the output arrays; unused slots hold ``inf`` and the pad index. Grids are built
-with cells of half the query radius (see ``query_row``).
+with cells of the query radius (see ``query_row``).
 """
 
 import warp as wp
@@ -75,7 +75,7 @@ def query_row(
     pad: wp.int64,
     exact_counts: int,
 ):
-    """Two shells on a grid of cell ``radius / 2``: the inner ball ``d <= r/2`` visits 27 small cells and,
+    """Two shells on a grid of cell ``radius``: the inner ball ``d <= r/2`` visits at most 8 cells and,
     when it already holds ``H`` points (dense clouds), is the answer; otherwise the outer shell follows.
     ``counts[row]`` is exact with ``exact_counts``, else it is only known to be ``>= H`` after an early exit."""
     H = out_idx.shape[1]

@@ -103,8 +103,8 @@ def radius_search(
         ):
             if q1 == q0 or s1 == s0:
                 continue
-            grid = _grid(device, s32[s0:s1], 0.5 * radius)
-            grid.build(ws[s0:s1], 0.5 * radius)
+            grid = _grid(device, s32[s0:s1], radius)
+            grid.build(ws[s0:s1], radius)
             if same:
                 wp.launch(K.radius_query_self, q1 - q0, device=device,
                           inputs=[grid.id, ws, s0, radius, w_idx, w_d2, w_counts, n, int(exact_counts)])
@@ -185,15 +185,15 @@ def knn_search(
             extent = (cloud.max(0).values - cloud.min(0).values).norm().item()
             radius = _pilot_radius(q32[q0:q1], cloud, k)
             need = min(k, s1 - s0)
-            grid = _grid(device, cloud, 0.5 * radius)
-            grid.build(ws[s0:s1], 0.5 * radius)
+            grid = _grid(device, cloud, radius)
+            grid.build(ws[s0:s1], radius)
             wp.launch(K.radius_query, q1 - q0, device=device,
                       inputs=[grid.id, wq, q0, radius, ws, s0, w_idx, w_d2, w_counts, n, 0])
             rows = q0 + torch.nonzero(counts[q0:q1] < need).flatten()
             while rows.numel() and radius <= extent:
                 inner, radius = radius, 2.0 * radius
-                grid = _grid(device, cloud, 0.5 * radius)
-                grid.build(ws[s0:s1], 0.5 * radius)
+                grid = _grid(device, cloud, radius)
+                grid.build(ws[s0:s1], radius)
                 wp.launch(K.extend_rows, rows.numel(), device=device,
                           inputs=[grid.id, wq, _warp.to_warp(rows), inner, radius, ws, s0, w_idx, w_d2, w_counts])
                 rows = rows[counts[rows] < need]
