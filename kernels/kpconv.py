@@ -1,14 +1,15 @@
 """Rigid kernel point convolution (KPConv) with linear influence, in float32 and float64.
 
 The influence of support ``j`` on kernel point ``m`` of query ``i`` is
-``h = max(0, 1 - |(s_j - q_i) - k_m| / sigma)``. The kernels compute the kernel-point aggregates
-``A[i, m, c] = sum_j h_ijm f[j, c]`` (the matmul with the weights happens in torch) and their adjoints,
-straight from points, neighbour rows and features: no ``[M, H, K, 3]`` or ``[M, H, C]`` intermediates.
+``h = max(0, 1 - |(s_j - q_i) - k_m| / sigma)``. Per chunk of query rows, :func:`influence` tabulates it as
+``[rows, H, K]``; :func:`aggregate` forms the kernel-point aggregates ``A[i, m, c] = sum_j h_ijm f[j, c]``
+(the matmul with the weights happens in torch) and :func:`scatter_features` its adjoint, straight from the
+neighbour rows and features: no ``[M, H, K, 3]`` or ``[M, H, C]`` intermediates.
 
-Launch dims are ``(rows, channel_blocks)``: a thread handles one query row of a chunk and a block of
-``c_block`` consecutive channels. On CUDA ``c_block = 1`` (coalesced channel reads, distances recomputed
-per channel); on the CPU back-end, which runs one thread at a time, ``c_block = C`` (distances once per
-neighbour, channels in the inner loop). Neighbour entries ``>= N`` are padding and skipped.
+Launch dims of the channel kernels are ``(rows, channel_blocks)``: a thread handles one query row of a
+chunk and ``c_block`` consecutive channels. On CUDA ``c_block = 1`` (coalesced channel reads, the
+influence row shared by the warp); on the CPU back-end, which runs one thread at a time, ``c_block = C``.
+Neighbour entries ``>= N`` are padding: zero influence, skipped.
 """
 
 from typing import Any
@@ -17,74 +18,91 @@ import warp as wp
 
 
 @wp.kernel
-def aggregate(
+def influence(
     queries: wp.array(dtype=Any),
     supports: wp.array(dtype=Any),
     neighbors: wp.array2d(dtype=wp.int64),
-    features: wp.array2d(dtype=Any),
     kernel_points: wp.array(dtype=Any),
     inv_sigma: Any,
+    row0: int,
+    out: wp.array3d(dtype=Any),
+):
+    """``out[i, h, m] = h_ijm`` for chunk row ``i`` (global row ``row0 + i``) and its neighbour slot ``h``;
+    0 for padding."""
+    i, h = wp.tid()
+    row = row0 + i
+    j = int(neighbors[row, h])
+    zero = type(inv_sigma)(0.0)
+    if j >= supports.shape[0]:
+        for m in range(kernel_points.shape[0]):
+            out[i, h, m] = zero
+        return
+    d = supports[j] - queries[row]
+    for m in range(kernel_points.shape[0]):
+        out[i, h, m] = wp.max(zero, type(inv_sigma)(1.0) - wp.length(d - kernel_points[m]) * inv_sigma)
+
+
+@wp.kernel
+def aggregate(
+    neighbors: wp.array2d(dtype=wp.int64),
+    features: wp.array2d(dtype=Any),
+    weights: wp.array3d(dtype=Any),
     row0: int,
     c_block: int,
     out: wp.array3d(dtype=Any),
 ):
-    """``out[i, m, c] += sum_j h_ijm f[j, c]`` for chunk row ``i`` (global row ``row0 + i``); out zeroed."""
+    """``out[i, m, c] = sum_h weights[i, h, m] f[j_h, c]`` (``weights`` from :func:`influence`; out zeroed)."""
     i, b = wp.tid()
     row = row0 + i
-    n = supports.shape[0]
     c0 = b * c_block
     c1 = wp.min(features.shape[1], c0 + c_block)
-    one = type(inv_sigma)(1.0)
-    q = queries[row]
-    for h in range(neighbors.shape[1]):
-        j = int(neighbors[row, h])
-        if j >= n:
-            continue
-        d = supports[j] - q
-        for m in range(kernel_points.shape[0]):
-            w = one - wp.length(d - kernel_points[m]) * inv_sigma
-            if w > type(w)(0.0):
-                for c in range(c0, c1):
-                    out[i, m, c] += w * features[j, c]
+    zero = features[0, 0] * type(features[0, 0])(0.0)
+    if c1 - c0 == 1:  # one channel per thread: accumulate each kernel point in a register
+        for m in range(weights.shape[2]):
+            acc = zero
+            for h in range(weights.shape[1]):
+                w = weights[i, h, m]
+                if w > zero:
+                    acc += w * features[int(neighbors[row, h]), c0]
+            out[i, m, c0] = acc
+    else:
+        for h in range(weights.shape[1]):
+            for m in range(weights.shape[2]):
+                w = weights[i, h, m]
+                if w > zero:
+                    j = int(neighbors[row, h])
+                    for c in range(c0, c1):
+                        out[i, m, c] += w * features[j, c]
 
 
 @wp.kernel
 def scatter_features(
-    queries: wp.array(dtype=Any),
-    supports: wp.array(dtype=Any),
     neighbors: wp.array2d(dtype=wp.int64),
     grad_agg: wp.array3d(dtype=Any),
-    kernel_points: wp.array(dtype=Any),
-    inv_sigma: Any,
+    weights: wp.array3d(dtype=Any),
     row0: int,
     c_block: int,
     grad_features: wp.array2d(dtype=Any),
 ):
-    """Adjoint of :func:`aggregate` w.r.t. the features: ``dF[j, c] += sum_m h_ijm dA[i, m, c]`` (atomics)."""
+    """Adjoint of :func:`aggregate` w.r.t. the features: ``dF[j_h, c] += sum_m weights[i, h, m] dA[i, m, c]``."""
     i, b = wp.tid()
     row = row0 + i
-    n = supports.shape[0]
     c0 = b * c_block
     c1 = wp.min(grad_features.shape[1], c0 + c_block)
-    one = type(inv_sigma)(1.0)
-    zero = type(inv_sigma)(0.0)
-    q = queries[row]
-    for h in range(neighbors.shape[1]):
+    zero = grad_agg[0, 0, 0] * type(grad_agg[0, 0, 0])(0.0)
+    for h in range(weights.shape[1]):
         j = int(neighbors[row, h])
-        if j >= n:
+        if j >= grad_features.shape[0]:
             continue
-        d = supports[j] - q
         if c1 - c0 == 1:
             acc = zero
-            for m in range(kernel_points.shape[0]):
-                w = one - wp.length(d - kernel_points[m]) * inv_sigma
-                if w > zero:
-                    acc += w * grad_agg[i, m, c0]
+            for m in range(weights.shape[2]):
+                acc += weights[i, h, m] * grad_agg[i, m, c0]
             if acc != zero:
                 wp.atomic_add(grad_features, j, c0, acc)
         else:
-            for m in range(kernel_points.shape[0]):
-                w = one - wp.length(d - kernel_points[m]) * inv_sigma
+            for m in range(weights.shape[2]):
+                w = weights[i, h, m]
                 if w > zero:
                     for c in range(c0, c1):
                         wp.atomic_add(grad_features, j, c, w * grad_agg[i, m, c])
@@ -135,11 +153,14 @@ def _declare_overloads():
     for scalar, vec in ((wp.float32, wp.vec3f), (wp.float64, wp.vec3d)):
         points, rows = wp.array(dtype=vec), wp.array2d(dtype=wp.int64)
         feats, agg = wp.array2d(dtype=scalar), wp.array3d(dtype=scalar)
-        common = {"queries": points, "supports": points, "neighbors": rows, "kernel_points": points,
-                  "inv_sigma": scalar, "row0": int}
-        wp.overload(aggregate, {**common, "features": feats, "c_block": int, "out": agg})
-        wp.overload(scatter_features, {**common, "grad_agg": agg, "c_block": int, "grad_features": feats})
-        wp.overload(scatter_points, {**common, "features": feats, "grad_agg": agg,
+        wp.overload(influence, {"queries": points, "supports": points, "neighbors": rows, "kernel_points": points,
+                                "inv_sigma": scalar, "row0": int, "out": agg})
+        wp.overload(aggregate, {"neighbors": rows, "features": feats, "weights": agg, "row0": int, "c_block": int,
+                                "out": agg})
+        wp.overload(scatter_features, {"neighbors": rows, "grad_agg": agg, "weights": agg, "row0": int,
+                                       "c_block": int, "grad_features": feats})
+        wp.overload(scatter_points, {"queries": points, "supports": points, "neighbors": rows, "features": feats,
+                                     "grad_agg": agg, "kernel_points": points, "inv_sigma": scalar, "row0": int,
                                      "grad_queries": points, "grad_supports": points})
 
 

@@ -27,32 +27,38 @@ NORMALIZE = (None, "valid", "positive")
 CHUNK_ELEMENTS = 1 << 21  # aggregate entries per chunk: 8 MiB in float32
 
 
-def _chunks(m: int, k: int, c: int) -> list[tuple[int, int]]:
-    rows = max(1, CHUNK_ELEMENTS // max(1, k * c))
+def _chunks(m: int, k: int, c: int, h: int) -> list[tuple[int, int]]:
+    """Row ranges whose aggregates ``[rows, K, C]`` and influences ``[rows, H, K]`` fit the chunk budget."""
+    rows = max(1, CHUNK_ELEMENTS // max(1, k * c, k * h))
     return [(r0, min(m, r0 + rows)) for r0 in range(0, m, rows)]
 
 
 class _Views:
-    """Warp views of the op's constant inputs and the launch parameters shared by all its kernels."""
+    """Warp views of the op's constant inputs and the launches shared by forward and backward."""
 
-    def __init__(self, q, s, neighbors, kernel_points, sigma: float, channels: int):
+    def __init__(self, q, s, neighbors, kernel_points, sigma: float, channels: int, device: str):
         vec = _warp.vec3_type(q.dtype)
         scalar = wp.float64 if q.dtype == torch.float64 else wp.float32
         self.q, self.s = _warp.to_warp(q, vec), _warp.to_warp(s, vec)
         self.neighbors = _warp.to_warp(neighbors)
         self.kernel_points = _warp.to_warp(kernel_points, vec)
         self.inv_sigma = scalar(1.0 / sigma)
-        self.c_block = channels if q.device.type == "cpu" else 1
+        self.c_block = max(1, channels) if q.device.type == "cpu" else 1
+        self.blocks = -(-channels // self.c_block)
         self.empty = s.shape[0] == 0 or neighbors.shape[1] == 0
+        self.device, self.k, self.h = device, kernel_points.shape[0], neighbors.shape[1]
 
-    def aggregate(self, features, r0: int, r1: int, device: str) -> torch.Tensor:
-        k, c = self.kernel_points.shape[0], features.shape[1]
-        agg = torch.zeros((r1 - r0, k, c), dtype=features.dtype, device=features.device)
+    def influence(self, r0: int, r1: int, like: torch.Tensor) -> wp.array:
+        out = torch.empty((r1 - r0, self.h, self.k), dtype=like.dtype, device=like.device)
+        wp.launch(K.influence, (r1 - r0, self.h), device=self.device,
+                  inputs=[self.q, self.s, self.neighbors, self.kernel_points, self.inv_sigma, r0, _warp.to_warp(out)])
+        return _warp.to_warp(out)
+
+    def aggregate(self, w_features, influence, r0: int, r1: int, like: torch.Tensor) -> torch.Tensor:
+        agg = torch.zeros((r1 - r0, self.k, like.shape[1]), dtype=like.dtype, device=like.device)
         if not self.empty:
-            blocks = -(-c // self.c_block)
-            wp.launch(K.aggregate, (r1 - r0, blocks), device=device,
-                      inputs=[self.q, self.s, self.neighbors, _warp.to_warp(features), self.kernel_points,
-                              self.inv_sigma, r0, self.c_block, _warp.to_warp(agg)])
+            wp.launch(K.aggregate, (r1 - r0, self.blocks), device=self.device,
+                      inputs=[self.neighbors, w_features, influence, r0, self.c_block, _warp.to_warp(agg)])
         return agg
 
 
@@ -62,12 +68,14 @@ class _KPConv(torch.autograd.Function):
         k, c_in, c_out = weights.shape
         m = q.shape[0]
         flat_w = weights.reshape(k * c_in, c_out)
-        out = torch.empty((m, c_out), dtype=features.dtype, device=features.device)
+        out = torch.zeros((m, c_out), dtype=features.dtype, device=features.device)
         with _warp.scoped(features) as device:
-            views = _Views(q, s, neighbors, kernel_points, sigma, c_in)
-            for r0, r1 in _chunks(m, k, c_in):
-                agg = views.aggregate(features, r0, r1, device)
-                torch.mm(agg.view(r1 - r0, k * c_in), flat_w, out=out[r0:r1])
+            views = _Views(q, s, neighbors, kernel_points, sigma, c_in, device)
+            if not views.empty:
+                w_features = _warp.to_warp(features)
+                for r0, r1 in _chunks(m, k, c_in, views.h):
+                    agg = views.aggregate(w_features, views.influence(r0, r1, features), r0, r1, features)
+                    torch.mm(agg.view(r1 - r0, k * c_in), flat_w, out=out[r0:r1])
         if scale is not None:
             out *= scale[:, None]
         ctx.save_for_backward(q, s, neighbors, features, kernel_points, weights, scale)
@@ -87,24 +95,23 @@ class _KPConv(torch.autograd.Function):
         grad_q = torch.zeros_like(q) if need_points else None
         grad_s = torch.zeros_like(s) if need_points else None
         with _warp.scoped(features) as device:
-            views = _Views(q, s, neighbors, kernel_points, ctx.sigma, c_in)
+            views = _Views(q, s, neighbors, kernel_points, ctx.sigma, c_in, device)
             if not views.empty:
                 vec = _warp.vec3_type(q.dtype)
                 w_features = _warp.to_warp(features)
-                for r0, r1 in _chunks(q.shape[0], k, c_in):
+                for r0, r1 in _chunks(q.shape[0], k, c_in, views.h):
                     g = grad[r0:r1]
+                    influence = views.influence(r0, r1, features)
                     if need_w:
-                        agg = views.aggregate(features, r0, r1, device)
+                        agg = views.aggregate(w_features, influence, r0, r1, features)
                         grad_w.addmm_(agg.view(r1 - r0, k * c_in).t(), g)
                     if not (need_f or need_points):
                         continue
-                    grad_agg = torch.mm(g, flat_w.t()).view(r1 - r0, k, c_in)
-                    w_grad_agg = _warp.to_warp(grad_agg)
+                    w_grad_agg = _warp.to_warp(torch.mm(g, flat_w.t()).view(r1 - r0, k, c_in))
                     if need_f:
-                        blocks = -(-c_in // views.c_block)
-                        wp.launch(K.scatter_features, (r1 - r0, blocks), device=device,
-                                  inputs=[views.q, views.s, views.neighbors, w_grad_agg, views.kernel_points,
-                                          views.inv_sigma, r0, views.c_block, _warp.to_warp(grad_f)])
+                        wp.launch(K.scatter_features, (r1 - r0, views.blocks), device=device,
+                                  inputs=[views.neighbors, w_grad_agg, influence, r0, views.c_block,
+                                          _warp.to_warp(grad_f)])
                     if need_points:
                         wp.launch(K.scatter_points, r1 - r0, device=device,
                                   inputs=[views.q, views.s, views.neighbors, w_features, w_grad_agg,
