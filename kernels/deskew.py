@@ -5,6 +5,14 @@ import warp as wp
 from .linalg import se3_exp
 
 
+@wp.func
+def deskew_point(p: wp.vec3d, s: wp.float64, rho: wp.vec3d, phi: wp.vec3d) -> wp.vec3d:
+    """``exp((s − 1)·ξ) · p`` with ``ξ = (ρ, φ)`` the sweep's motion and ``s ∈ [0, 1]`` the point's sweep fraction."""
+    a = s - wp.float64(1.0)
+    R, t = se3_exp(a * rho, a * phi)
+    return R * p + t
+
+
 @wp.kernel
 def deskew(
     points: wp.array(dtype=wp.vec3d),
@@ -13,8 +21,5 @@ def deskew(
     phi: wp.vec3d,
     out: wp.array(dtype=wp.vec3d),
 ):
-    """``out_i = exp((s_i − 1)·ξ) · p_i`` with ``ξ = (ρ, φ)`` the sweep's motion and ``s_i ∈ [0, 1]``."""
     i = wp.tid()
-    s = stamps[i] - wp.float64(1.0)
-    R, t = se3_exp(s * rho, s * phi)
-    out[i] = R * points[i] + t
+    out[i] = deskew_point(points[i], stamps[i], rho, phi)

@@ -4,7 +4,8 @@ Voxel ``floor(p / v)`` is packed 21 bits per axis (relative to ``ORIGIN``, so ±
 origin) into an int64 key, hashed and probed linearly. Keys are claimed with ``atomic_cas``; a removed voxel
 leaves a tombstone that lookups probe past and that inserts never reuse (so a key is never stored twice);
 the host rehashes into a fresh table when claimed slots pass its load limit. A voxel holds up to ``N_max``
-points, or, once full and planar, one surfel (a point and its unit normal) and no points.
+points, or, once it holds enough points and they are planar, one surfel (a point and its unit normal) and no
+points.
 """
 
 import warp as wp
@@ -16,7 +17,7 @@ EMPTY = wp.constant(wp.int64(-1))
 TOMBSTONE = wp.constant(wp.int64(-2))
 ORIGIN = wp.constant(wp.vec3l(-(1 << (BITS - 1)), -(1 << (BITS - 1)), -(1 << (BITS - 1))))
 SURFEL = wp.constant(1)  # flag: the voxel holds a surfel
-FITTED = wp.constant(2)  # flag: the full voxel was tested for a plane
+FITTED = wp.constant(2)  # flag: the voxel was tested for a plane
 
 
 @wp.func
@@ -71,6 +72,7 @@ def unpack_key(key: wp.int64) -> wp.vec3l:
 @wp.kernel
 def insert_points(
     points: wp.array(dtype=wp.vec3),
+    transform: wp.mat44d,
     uncertainty: wp.array(dtype=wp.float32),
     point_max_uncertainty: float,
     voxel_max_uncertainty: float,
@@ -84,12 +86,12 @@ def insert_points(
     max_used: int,
     refused: wp.array(dtype=wp.int32),
 ):
-    """Add each point to its voxel unless the voxel is full or a surfel, or a stored point is closer than
-    ``min_distance``. With uncertainties (a non-empty array), a point needs ``u ≤ point_max_uncertainty`` and,
-    to open a new voxel, ``u ≤ voxel_max_uncertainty``. A point refused for lack of table space sets
-    ``refused[i]``."""
+    """Add each point, moved by ``transform``, to its voxel unless the voxel is full or a surfel, or a stored point
+    is closer than ``min_distance``. With uncertainties (a non-empty array), a point needs
+    ``u ≤ point_max_uncertainty`` and, to open a new voxel, ``u ≤ voxel_max_uncertainty``. A point refused for lack
+    of table space sets ``refused[i]``."""
     i = wp.tid()
-    p = points[i]
+    p = wp.vec3(wp.transform_point(transform, wp.vec3d(points[i])))
     may_open = True
     if uncertainty.shape[0] > 0:
         u = uncertainty[i]
@@ -129,16 +131,19 @@ def fit_surfels(
     counts: wp.array(dtype=wp.int32),
     flags: wp.array(dtype=wp.int32),
     slots: wp.array2d(dtype=wp.vec3),
+    min_points: int,
     tolerance: wp.float64,
+    min_spread2: wp.float64,
     surfel_points: wp.array(dtype=wp.vec3),
     surfel_normals: wp.array(dtype=wp.vec3),
 ):
-    """Test each newly full voxel once: if every point lies within ``tolerance`` of the least-squares plane,
-    the voxel becomes a surfel (its point nearest the centroid and the plane's unit normal) and drops its
-    points."""
+    """Test each voxel once, when it first holds ``min_points`` points: if every point lies within ``tolerance``
+    of the least-squares plane and the points spread over it (middle principal variance ``>= min_spread2``, so
+    the normal is well defined), the voxel becomes a surfel (its point nearest the centroid and the plane's unit
+    normal) and drops its points."""
     s = wp.tid()
-    n = slots.shape[1]
-    if keys[s] < wp.int64(0) or counts[s] < n or (flags[s] & FITTED) != 0:
+    n = wp.min(counts[s], slots.shape[1])
+    if keys[s] < wp.int64(0) or n < min_points or (flags[s] & FITTED) != 0:
         return
     flags[s] = flags[s] | FITTED
     c = wp.vec3d()
@@ -157,6 +162,9 @@ def fit_surfels(
         k = 1
     if ev[2] < ev[k]:
         k = 2
+    middle = ev[0] + ev[1] + ev[2] - ev[k] - wp.max(ev[0], wp.max(ev[1], ev[2]))
+    if middle < min_spread2 * wp.float64(n):
+        return
     normal = wp.vec3d(Q[0, k], Q[1, k], Q[2, k])
     normal = normal / wp.length(normal)
     nearest = int(0)

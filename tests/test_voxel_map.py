@@ -13,8 +13,9 @@ from kdd_warp.ops.icp import icp_normal_equations, se3_exp
 class ReferenceMap:
     """The map's rules, one point at a time in Python (the CPU kernel's thread order)."""
 
-    def __init__(self, v, n_max, min_d, tol, point_thr=np.inf, voxel_thr=np.inf):
+    def __init__(self, v, n_max, min_d, tol, point_thr=np.inf, voxel_thr=np.inf, min_points=6):
         self.v, self.n_max, self.min_d2, self.tol = v, n_max, np.float32(min_d) ** 2, tol
+        self.min_points = min_points
         self.point_thr, self.voxel_thr = point_thr, voxel_thr
         self.points: dict[tuple, list] = {}
         self.surfels: dict[tuple, tuple] = {}
@@ -36,14 +37,15 @@ class ReferenceMap:
                 continue
             stored.append(p)
         for key, stored in list(self.points.items()):
-            if len(stored) == self.n_max and key not in self.fitted:
+            if len(stored) >= self.min_points and key not in self.fitted:
                 self.fitted.add(key)
                 self.fit(key, np.array(stored, dtype=np.float64))
 
     def fit(self, key, pts):
         c = pts.mean(0)
-        normal = np.linalg.eigh((pts - c).T @ (pts - c))[1][:, 0]
-        if np.abs((pts - c) @ normal).max() <= self.tol:
+        values, vectors = np.linalg.eigh((pts - c).T @ (pts - c))
+        normal = vectors[:, 0]
+        if np.abs((pts - c) @ normal).max() <= self.tol and values[1] >= (0.1 * self.v) ** 2 * len(pts):
             self.surfels[key] = (pts[np.argmin(np.sum((pts - c) ** 2, 1))], normal)
             del self.points[key]
 

@@ -15,11 +15,13 @@ class OdometryConfig:
     """Odometry settings (lengths in metres).
 
     Map: ``voxel_size`` v, ``max_points_per_voxel`` N_max, ``max_range`` (points beyond are cropped, voxels
-    beyond are dropped), ``min_range``, ``plane_tolerance`` (surfel fit), ``min_point_distance`` (None: the
-    map's default), uncertainty gates (inf: off). Subsampling: ``alpha``·v for the map update, ``beta``·v for
-    registration. Adaptive threshold: ``initial_threshold``, ``min_motion``. ICP: ``max_iterations``,
-    ``tolerance``, ``surfel_range`` (None: v). Front-end ``mode``: ``"icp"`` (constant velocity only),
-    ``"fpfh"`` (FPFH + RANSAC scan-to-scan guess) or ``"tckdd"`` (learned keypoints, needs ``checkpoint``).
+    beyond are dropped), ``min_range``, surfel fit ``plane_tolerance`` and ``surfel_min_points``,
+    ``min_point_distance`` (None: the map's default), uncertainty gates (inf: off). Subsampling: ``alpha``·v for
+    the map update, ``beta``·v for registration. Adaptive threshold: ``initial_threshold``, ``min_motion``. ICP:
+    ``max_iterations``, ``tolerance``, ``surfel_range`` (None: v). Front-end ``mode``: ``"icp"`` (constant
+    velocity; FPFH only to bootstrap the first motion), ``"fpfh"`` (FPFH + RANSAC scan-to-scan guess on the
+    ``fpfh_voxel_size`` subsample) or ``"tckdd"`` (the ``tckdd_keypoints`` most salient TCKDD keypoints and their
+    descriptors, from the checkpoint ``model_path``); ``ransac_*`` configure RANSAC and the guess validation.
     """
 
     voxel_size: float = 1.0
@@ -29,6 +31,7 @@ class OdometryConfig:
     max_range: float = 100.0
     min_range: float = 0.0
     plane_tolerance: float = 0.05
+    surfel_min_points: int = 6
     min_point_distance: float | None = None
     point_max_uncertainty: float = math.inf
     voxel_max_uncertainty: float = math.inf
@@ -40,7 +43,9 @@ class OdometryConfig:
     surfel_range: float | None = None
     min_points: int = 50
     mode: str = "icp"
-    checkpoint: str | None = None
+    model_path: str | None = None
+    tckdd_keypoints: int = 2000
+    fpfh_voxel_size: float = 2.0
     fpfh_normal_radius: float = 3.0
     fpfh_radius: float = 7.5
     fpfh_max_neighbors: int = 64
@@ -54,11 +59,11 @@ class OdometryConfig:
             if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isnan(value):
                 raise ValueError(f"{f.name} must not be NaN")
         for name in ("voxel_size", "alpha", "beta", "max_range", "plane_tolerance", "initial_threshold",
-                     "tolerance", "fpfh_normal_radius", "fpfh_radius", "ransac_inlier_threshold"):
+                     "tolerance", "fpfh_voxel_size", "fpfh_normal_radius", "fpfh_radius", "ransac_inlier_threshold"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        for name in ("max_points_per_voxel", "max_iterations", "min_points", "fpfh_max_neighbors",
-                     "ransac_hypotheses", "ransac_min_inliers"):
+        for name in ("max_points_per_voxel", "surfel_min_points", "max_iterations", "min_points", "fpfh_max_neighbors",
+                     "tckdd_keypoints", "ransac_hypotheses", "ransac_min_inliers"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
                 raise ValueError(f"{name} must be a positive int, got {value!r}")
@@ -68,8 +73,8 @@ class OdometryConfig:
             raise ValueError(f"min_motion must be >= 0, got {self.min_motion}")
         if self.mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
-        if self.mode == "tckdd" and not self.checkpoint:
-            raise ValueError("mode 'tckdd' needs a checkpoint")
+        if self.mode == "tckdd" and not self.model_path:
+            raise ValueError("mode 'tckdd' needs model_path (a TCKDD checkpoint)")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

@@ -1,10 +1,16 @@
 """KDDOdometry: KISS-ICP-style scan-to-map LiDAR odometry with an optional keypoint RANSAC front-end.
 
 ``register_frame`` runs six steps per sweep: (1) range crop and constant-velocity deskew, (2) two-stage voxel
-subsampling (α·v for the map, β·v for registration), (3) the adaptive threshold ``τ = 3σ`` and kernel
-``σ/3``, (4) the initial guess — the constant-velocity prediction, or in ``"fpfh"`` mode a scan-to-scan
-FPFH + RANSAC estimate when it agrees better with the map, (5) scan-to-map Geman-McClure ICP (plane pairs on
-surfels, point pairs elsewhere), (6) the threshold, map and motion-model update.
+subsampling (α·v for the map, β·v for registration) — both one fused Warp pass, (3) the adaptive threshold
+``τ = 3σ`` and Geman-McClure kernel ``σ`` (KISS-ICP 1.x), (4) the initial guess — the constant-velocity
+prediction, or the scan-to-scan front-end's estimate (FPFH or TCKDD + RANSAC) when it is validated: it must put
+more source points within ``ransac_inlier_threshold`` of the map than the prediction does, (5) scan-to-map ICP
+(plane pairs on surfels, point pairs elsewhere), (6) the threshold, map and motion-model update.
+
+Poses are KITTI-style, at the end of each sweep; deskew moves every point to the end-of-sweep frame with the
+previous sweep's motion. The first motion has no prior: in every mode the front-end bootstraps it (frames 0 and 1;
+``"icp"`` mode uses FPFH for this step only), and with timestamps the first two sweeps are then deskewed again with
+the estimated motion, the map rebuilt from them and frame 1 registered again, so no distorted sweep stays in the map.
 """
 
 from __future__ import annotations
@@ -16,10 +22,10 @@ import numpy as np
 import torch
 
 from .._checks import check_points, check_tensor
-from ..ops.icp import MIN_PAIRS, GaussNewtonResult, gauss_newton
-from ..ops.subsample import subsample
+from ..ops.icp import MIN_PAIRS, gauss_newton
 from .config import OdometryConfig
-from .deskew import deskew, normalise_timestamps
+from .frontend import FPFHFrontEnd, TCKDDFrontEnd
+from .preprocess import ScanPreprocessor
 from .threshold import AdaptiveThreshold
 from .voxel_map import VoxelHashMap
 
@@ -31,7 +37,8 @@ class FrameRecord:
     ``lost``: the frame could not be registered (empty/tiny scan, degenerate or failed ICP) and the pose is the
     constant-velocity prediction. ``guess``: ``"constant_velocity"`` or ``"ransac"``. ``inliers``: ICP pairs at
     the last iteration; ``ransac_inliers``: front-end inliers. ``scan``: the cropped, deskewed scan (sensor
-    frame); ``keypoints``: the β·v points registered. ``timings``: seconds per stage.
+    frame); ``keypoints``: the β·v points registered (both kept for the latest frame only, None on older
+    records). ``timings``: seconds per stage.
     """
 
     index: int
@@ -59,23 +66,26 @@ class KDDOdometry:
         self.config = OdometryConfig() if config is None else config
         if not isinstance(self.config, OdometryConfig):
             raise TypeError(f"config must be an OdometryConfig, got {type(self.config).__name__}")
-        if self.config.mode == "tckdd":
-            raise ValueError("mode 'tckdd' is not available yet: kdd_warp.models has no keypoint selection")
         self.device = torch.device(device)
         c = self.config
         self.map = VoxelHashMap(c.voxel_size, c.max_points_per_voxel, c.max_range, c.plane_tolerance,
-                                c.min_point_distance, c.point_max_uncertainty, c.voxel_max_uncertainty, self.device)
+                                c.min_point_distance, c.point_max_uncertainty, c.voxel_max_uncertainty, self.device,
+                                surfel_min_points=c.surfel_min_points)
         self.threshold = AdaptiveThreshold(c.initial_threshold, c.min_motion, c.max_range)
+        self.preprocess = ScanPreprocessor(c.min_range, c.max_range, c.alpha * c.voxel_size, c.beta * c.voxel_size,
+                                           self.device)
+        self.front_end = TCKDDFrontEnd(c, self.device) if c.mode == "tckdd" else FPFHFrontEnd(c)
         self.reset()
 
     def reset(self) -> None:
         """Forget every frame: empty map, identity motion model."""
         self.map.clear()
         self.threshold.reset()
+        self.front_end.reset()
         self.poses: list[np.ndarray] = []
         self.frames: list[FrameRecord] = []
         self._delta = np.eye(4)
-        self._previous_features: tuple[torch.Tensor, torch.Tensor] | None = None
+        self._first_sweep: tuple[torch.Tensor, torch.Tensor] | None = None
 
     # -- inputs --------------------------------------------------------------------------------------------
     def _as_tensor(self, name: str, value, ndim: int) -> torch.Tensor:
@@ -95,45 +105,46 @@ class KDDOdometry:
         return check_tensor(name, value, ndim=1)
 
     # -- steps ---------------------------------------------------------------------------------------------
-    def _preprocess(self, points: torch.Tensor, stamps: torch.Tensor | None) -> torch.Tensor:
-        """Step 1: keep ranges within ``[min_range, max_range]``; deskew with the last sweep's motion."""
-        r = points.norm(dim=1)
-        keep = (r >= self.config.min_range) & (r <= self.config.max_range)
-        points = points[keep]
-        if stamps is not None and self.config.deskew and points.shape[0]:
-            points = deskew(points, normalise_timestamps(stamps)[keep], self._delta)
-        return points
-
-    def _voxelize(self, scan: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Step 2: α·v first-point subsample for the map, β·v of that for registration."""
-        v = self.config.voxel_size
-        n = scan.shape[0]
-        frame = subsample(scan, self.config.alpha * v, [n], "first")[0] if n else scan
-        source = subsample(frame, self.config.beta * v, [frame.shape[0]], "first")[0] if n else scan
-        return frame, source.float().contiguous()
-
-    def _ransac_guess(self, source: torch.Tensor, prediction: np.ndarray, record: FrameRecord) -> np.ndarray | None:
-        """Step 4 (``"fpfh"``): scan-to-scan FPFH + RANSAC, as a world pose guess (None when it fails)."""
-        from ..ops.fpfh import fpfh
-        from ..ops.matching import match_descriptors
-        from ..ops.normals import estimate_normals
-        from ..ops.ransac import ransac_register
-
+    def _icp(self, source: torch.Tensor, guess: np.ndarray, record: FrameRecord) -> np.ndarray | None:
+        """Step 5: scan-to-map ICP from ``guess`` at the current threshold; None when degenerate."""
         c = self.config
-        normals = estimate_normals(source, radius=c.fpfh_normal_radius).normals
-        features = fpfh(source, normals, c.fpfh_radius, c.fpfh_max_neighbors)
-        previous, self._previous_features = self._previous_features, (source, features)
-        if previous is None:
-            return None
-        pairs = match_descriptors(features, previous[1], mutual=True)
-        if pairs.shape[0] < c.ransac_min_inliers:
-            return None
-        result = ransac_register(source, previous[0], pairs, n_hypotheses=c.ransac_hypotheses,
-                                 inlier_threshold=c.ransac_inlier_threshold)
-        record.ransac_inliers = int(result.inliers.shape[0])
-        if not result.converged or record.ransac_inliers < c.ransac_min_inliers:
-            return None
-        return self.poses[-1] @ result.transformation
+        sigma = self.threshold.sigma
+        surfel_range = c.voxel_size if c.surfel_range is None else c.surfel_range
+        gn = gauss_newton(lambda T: self.map.icp_system(source, T, 3.0 * sigma, sigma, surfel_range), guess,
+                          c.max_iterations, c.tolerance)
+        record.iterations, record.inliers, record.degenerate = gn.iterations, gn.pairs, gn.degenerate
+        return None if gn.degenerate or gn.pairs < MIN_PAIRS else gn.transform
+
+    def _support(self, source: torch.Tensor, pose: np.ndarray) -> int:
+        """Source points within ``ransac_inlier_threshold`` of the map at ``pose`` (the guess validation)."""
+        d = self.config.ransac_inlier_threshold
+        return self.map.icp_system(source, pose, d, d, d)[3]
+
+    def _guess(self, source: torch.Tensor, prediction: np.ndarray, record: FrameRecord) -> np.ndarray:
+        """Step 4: the constant-velocity prediction, or the front-end's estimate when it is better supported."""
+        if self.config.mode == "icp" and len(self.poses) > 1:
+            return prediction
+        motion, record.ransac_inliers = self.front_end(source)
+        if motion is None or not self.poses:
+            return prediction
+        candidate = self.poses[-1] @ motion
+        if self._support(source, candidate) > self._support(source, prediction):
+            record.guess = "ransac"
+            return candidate
+        return prediction
+
+    def _redeskew_first_sweeps(self, points: torch.Tensor, stamps: torch.Tensor, pose: np.ndarray,
+                               record: FrameRecord) -> tuple[np.ndarray, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Frame 1 with timestamps: deskew sweeps 0 and 1 with the motion just estimated, rebuild the map from
+        sweep 0 and register sweep 1 again. Returns the new pose and sweep 1's ``(scan, frame, source)``."""
+        delta = pose  # frame 0 is the identity
+        first_points, first_stamps = self._first_sweep
+        self._first_sweep = None
+        self.map.clear()
+        self.map.update(self.preprocess(first_points, first_stamps, delta)[1], np.eye(4))
+        scan, frame, source = self.preprocess(points, stamps, delta)
+        refined = self._icp(source, pose, record)
+        return (pose if refined is None else refined), scan, frame, source
 
     def register_frame(self, points, timestamps=None) -> np.ndarray:
         """Register one sweep and return its pose.
@@ -141,8 +152,8 @@ class KDDOdometry:
         Args:
             points: ``[N, 3]`` float32/float64 sensor-frame points: a torch tensor on the odometry's device, a
                 numpy array, or an Open3D point cloud.
-            timestamps: optional ``[N]`` per-point times, sweep fractions in ``[0, 1]`` or seconds (see
-                :func:`~kdd_warp.odometry.deskew.normalise_timestamps`); they enable deskewing.
+            timestamps: optional ``[N]`` per-point times, sweep fractions in ``[0, 1]`` (1 = end of the sweep) or
+                seconds (rescaled by their own range); they enable deskewing.
 
         Returns:
             4×4 float64 ``T_world_lidar`` at the end of the sweep. An empty, tiny or degenerate scan keeps the
@@ -154,44 +165,35 @@ class KDDOdometry:
         stamps = None if timestamps is None else self._as_tensor("timestamps", timestamps, 1)
         if stamps is not None and stamps.shape[0] != points.shape[0]:
             raise ValueError(f"timestamps has {stamps.shape[0]} rows but points has {points.shape[0]}")
+        if not c.deskew:
+            stamps = None
         last = self.poses[-1] if self.poses else np.eye(4)
         prediction = last @ self._delta
         record = FrameRecord(index=len(self.poses), pose=prediction, sigma=self.threshold.sigma)
         timings = record.timings
 
-        scan = self._preprocess(points, stamps)  # 1. crop + deskew
+        scan, frame, source = self.preprocess(points, stamps, self._delta)  # 1. crop + deskew, 2. subsampling
         timings["preprocess"] = time.perf_counter() - t0
-        t = time.perf_counter()
-        frame, source = self._voxelize(scan)  # 2. two-stage voxel subsampling
-        record.scan, record.keypoints = scan, source
-        timings["voxelize"] = time.perf_counter() - t
-        sigma = self.threshold.sigma  # 3. adaptive threshold
-        tau, kernel = 3.0 * sigma, sigma / 3.0
-        surfel_range = c.voxel_size if c.surfel_range is None else c.surfel_range
-
-        def system(T: np.ndarray):
-            return self.map.icp_system(source, T, tau, kernel, surfel_range)
+        enough = source.shape[0] >= c.min_points
 
         t = time.perf_counter()
-        guess = prediction  # 4. initial guess
-        if source.shape[0] >= c.min_points and c.mode == "fpfh":
-            ransac = self._ransac_guess(source, prediction, record)
-            if ransac is not None and not self.map.empty and system(ransac)[3] > system(prediction)[3]:
-                guess, record.guess = ransac, "ransac"
+        guess = self._guess(source, prediction, record) if enough else prediction  # 3.-4. threshold, guess
         timings["front_end"] = time.perf_counter() - t
 
         t = time.perf_counter()
         pose = guess
-        if source.shape[0] < c.min_points:  # 5. scan-to-map ICP
+        if not enough:  # 5. scan-to-map ICP
             record.lost = bool(self.poses)
         elif not self.map.empty:
-            gn: GaussNewtonResult = gauss_newton(system, guess, c.max_iterations, c.tolerance)
-            record.iterations, record.inliers, record.degenerate = gn.iterations, gn.pairs, gn.degenerate
-            if gn.degenerate or gn.pairs < MIN_PAIRS:
-                record.lost = True
-                pose = prediction
-            else:
-                pose = gn.transform
+            registered = self._icp(source, guess, record)
+            record.lost = registered is None
+            pose = prediction if registered is None else registered
+        if stamps is None or record.lost:
+            self._first_sweep = None
+        elif not self.poses:
+            self._first_sweep = (points.clone(), stamps.clone())
+        elif self._first_sweep is not None:
+            pose, scan, frame, source = self._redeskew_first_sweeps(points, stamps, pose, record)
         timings["icp"] = time.perf_counter() - t
 
         t = time.perf_counter()
@@ -201,7 +203,9 @@ class KDDOdometry:
             self._delta = np.linalg.inv(last) @ pose if self.poses else np.eye(4)
         timings["update"] = time.perf_counter() - t
         timings["total"] = time.perf_counter() - t0
-        record.pose = pose
+        record.pose, record.scan, record.keypoints = pose, scan, source
+        if self.frames:  # only the latest frame keeps its clouds (memory stays flat on long runs)
+            self.frames[-1].scan = self.frames[-1].keypoints = None
         self.poses.append(pose)
         self.frames.append(record)
         return pose

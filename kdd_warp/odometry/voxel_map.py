@@ -1,10 +1,11 @@
 """VoxelHashMap: the local map of the odometry, a GPU-friendly voxel hash table (see :mod:`kdd_warp.kernels.voxel_map`).
 
-Each voxel of edge ``v`` keeps up to ``N_max`` points at least ``min_point_distance`` apart (by default half
-KISS-ICP's ``sqrt(v² / N_max)``: at KISS-ICP's spacing a planar voxel saturates near 14 points and never fills,
-so it could never become a surfel). A voxel that fills up and whose points all lie within ``plane_tolerance`` of
-their least-squares plane becomes a surfel: the point nearest the centroid plus the plane's normal, and it
-keeps no points. Saliency gating (optional): a point enters only if its uncertainty is at most
+Each voxel of edge ``v`` keeps up to ``N_max`` points at least ``min_point_distance`` apart (by default KISS-ICP's
+``sqrt(v² / N_max)``). A voxel that reaches ``surfel_min_points`` points, all within ``plane_tolerance`` of their
+least-squares plane and spread over it (RMS spread along the plane's minor axis at least ``v / 10``), becomes a
+surfel: the point nearest the centroid plus the plane's normal (24 bytes instead of ``N × 12``), and it keeps no
+points; later points falling into it are dropped. Flat ground and walls, most of a street scan, become surfels.
+Saliency gating (optional): a point enters only if its uncertainty is at most
 ``point_max_uncertainty``, and opens a new voxel only at most ``voxel_max_uncertainty`` (the stricter one);
 without uncertainties (ICP-only / FPFH modes) every point passes.
 """
@@ -41,13 +42,17 @@ class VoxelHashMap:
         voxel_max_uncertainty: float = math.inf,
         device: str | torch.device = "cpu",
         initial_capacity: int = 1 << 12,
+        surfel_min_points: int = 6,
     ):
         self.voxel_size = check_positive("voxel_size", voxel_size)
         self.max_points_per_voxel = check_positive("max_points_per_voxel", max_points_per_voxel, integer=True)
         self.max_range = check_positive("max_range", max_range)
         self.plane_tolerance = check_positive("plane_tolerance", plane_tolerance)
+        self.surfel_min_points = check_positive("surfel_min_points", surfel_min_points, integer=True)
+        if self.surfel_min_points < 3:
+            raise ValueError(f"surfel_min_points must be >= 3 (a plane needs three points), got {surfel_min_points}")
         if min_point_distance is None:
-            min_point_distance = 0.5 * math.sqrt(voxel_size**2 / max_points_per_voxel)
+            min_point_distance = math.sqrt(voxel_size**2 / max_points_per_voxel)
         if not min_point_distance >= 0:
             raise ValueError(f"min_point_distance must be >= 0, got {min_point_distance}")
         self.min_point_distance = float(min_point_distance)
@@ -122,8 +127,11 @@ class VoxelHashMap:
                 raise ValueError(f"uncertainty has {uncertainty.shape[0]} rows but points has {points.shape[0]}")
         self.insert_unchecked(points, uncertainty)
 
-    def insert_unchecked(self, points: torch.Tensor, uncertainty: torch.Tensor | None = None) -> None:
-        """:meth:`insert` without the checks (the pipeline's hot path)."""
+    def insert_unchecked(self, points: torch.Tensor, uncertainty: torch.Tensor | None = None,
+                         transform: np.ndarray | None = None) -> None:
+        """:meth:`insert` without the checks (the pipeline's hot path); ``transform`` (4×4, default identity)
+        moves the points first."""
+        T = wp.mat44d(*(np.eye(4) if transform is None else np.asarray(transform, dtype=np.float64)).ravel().tolist())
         p32 = points.float().contiguous()
         u32 = None if uncertainty is None else uncertainty.float().contiguous()
         while p32.shape[0]:
@@ -131,7 +139,7 @@ class VoxelHashMap:
             refused = torch.zeros(n, dtype=torch.int32, device=self.device)
             with _warp.scoped(p32) as device:
                 wp.launch(K.insert_points, n, device=device,
-                          inputs=[_warp.to_warp(p32, wp.vec3),
+                          inputs=[_warp.to_warp(p32, wp.vec3), T,
                                   _warp.to_warp(torch.empty(0, device=self.device) if u32 is None else u32),
                                   self.point_max_uncertainty, self.voxel_max_uncertainty,
                                   wp.float64(self.voxel_size), self.min_point_distance**2, *self._warp_table(t),
@@ -148,7 +156,8 @@ class VoxelHashMap:
         t = self._t
         with _warp.scoped(t["keys"]) as device:
             wp.launch(K.fit_surfels, self.capacity, device=device,
-                      inputs=[*self._warp_table(t), wp.float64(self.plane_tolerance),
+                      inputs=[*self._warp_table(t), self.surfel_min_points, wp.float64(self.plane_tolerance),
+                              wp.float64((0.1 * self.voxel_size) ** 2),
                               _warp.to_warp(t["surfel_points"], wp.vec3), _warp.to_warp(t["surfel_normals"], wp.vec3)])
 
     def remove_far(self, position) -> None:
@@ -166,9 +175,7 @@ class VoxelHashMap:
         """KISS-ICP's map update: insert sensor-frame ``points`` moved by ``pose`` (4×4 ``T_world_sensor``), then
         drop voxels beyond ``max_range`` of the sensor position. Inputs are trusted (the pipeline checks them)."""
         if points.shape[0]:
-            T = torch.as_tensor(pose, dtype=torch.float64, device=points.device)
-            world = points.double() @ T[:3, :3].T + T[:3, 3]
-            self.insert_unchecked(world, uncertainty)
+            self.insert_unchecked(points, uncertainty, pose)
         self.remove_far(pose[:3, 3])
 
     # -- queries -------------------------------------------------------------------------------------------

@@ -1,0 +1,83 @@
+"""ScanPreprocessor: the odometry's per-sweep crop, deskew and two-stage voxel subsampling as one Warp pass.
+
+Buffers (hash tables, flags, outputs) live on the device and are reused across frames, growing only when a larger
+sweep arrives; a frame costs five launches, three scans and one host read (the three output sizes). The outputs
+are fresh tensors.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+import warp as wp
+
+from .. import _warp
+from ..kernels import preprocess as K
+from ..ops.icp import se3_log
+
+_INT32_MAX = 2**31 - 1
+
+
+class ScanPreprocessor:
+    """Crop to ``[min_range, max_range]``, deskew under a constant sweep motion, subsample at ``voxel_a`` (the map
+    points) and, of those, at ``voxel_b`` (the registration points); first point per voxel, in input order."""
+
+    def __init__(self, min_range: float, max_range: float, voxel_a: float, voxel_b: float, device: torch.device):
+        self.min_range, self.max_range = float(min_range), float(max_range)
+        self.voxel_a, self.voxel_b = float(voxel_a), float(voxel_b)
+        self.device = device
+        self._n = -1
+
+    def _allocate(self, n: int) -> None:
+        d = self.device
+        capacity = 1 << max(4, math.ceil(math.log2(2 * n + 1)))
+        self._keys = torch.empty((2, capacity), dtype=torch.int64, device=d)
+        self._first = torch.empty((2, capacity), dtype=torch.int32, device=d)
+        self._ints = torch.empty(8 * n, dtype=torch.int32, device=d)  # slots [2, n], flags [3, n], ranks [3, n]
+        self._moved = torch.empty((n, 3), dtype=torch.float32, device=d)
+        self._counts = torch.zeros(3, dtype=torch.int32, device=d)
+        self._bounds = torch.empty(2, dtype=torch.float64, device=d)
+        self._n = n
+
+    def __call__(self, points: torch.Tensor, stamps: torch.Tensor | None, motion: np.ndarray):
+        """``points`` ``[N, 3]`` float32/float64 and optional per-point ``stamps`` ``[N]`` (sweep fractions in
+        ``[0, 1]`` or seconds; None: no deskew) on the preprocessor's device; ``motion`` the 4×4 sweep motion.
+        Returns float32 ``(scan, frame, source)``: the cropped (deskewed) scan, its ``voxel_a`` subsample and that
+        subsample's ``voxel_b`` subsample. Unchecked (the pipeline validates)."""
+        n = points.shape[0]
+        empty = torch.zeros((0, 3), dtype=torch.float32, device=self.device)
+        if n == 0:
+            return empty, empty, empty
+        if n > self._n:
+            self._allocate(n)
+        p32 = points.float().contiguous()
+        _warp.to_warp(self._keys).fill_(-1)  # Warp fills: no torch thread pool on the hot path
+        _warp.to_warp(self._first).fill_(_INT32_MAX)
+        slots, flags, ranks = self._ints[:8 * n].view(8, n).split([2, 3, 3])
+        xi = se3_log(motion)
+        with _warp.scoped(p32) as device:
+            w = _warp.to_warp
+            if stamps is None:
+                w_stamps = w(torch.empty(0, dtype=torch.float64, device=self.device))
+            else:
+                s64 = stamps.double().contiguous()
+                w_stamps = w(s64)
+                self._bounds[0], self._bounds[1] = math.inf, -math.inf
+                wp.launch(K.stamp_range, n, device=device, inputs=[w_stamps, w(self._bounds)])
+            wp.launch(K.crop_deskew_voxelize, n, device=device,
+                      inputs=[w(p32, wp.vec3), w_stamps, w(self._bounds), wp.vec3d(*xi[:3].tolist()),
+                              wp.vec3d(*xi[3:].tolist()), self.min_range, self.max_range, wp.float64(self.voxel_a),
+                              w(self._keys[0]), w(self._first[0]), w(self._moved[:n], wp.vec3), w(slots[0])])
+            wp.launch(K.voxelize_firsts, n, device=device,
+                      inputs=[w(slots[0]), w(self._first[0]), w(self._moved[:n], wp.vec3), wp.float64(self.voxel_b),
+                              w(self._keys[1]), w(self._first[1]), w(slots[1]), w(flags)])
+            wp.launch(K.mark_stage_b, n, device=device, inputs=[w(slots[1]), w(self._first[1]), w(flags)])
+            for level in range(3):
+                wp.utils.array_scan(w(flags[level]), w(ranks[level]), inclusive=False)
+            out = torch.empty((3, n, 3), dtype=torch.float32, device=self.device)  # the caller keeps the outputs
+            wp.launch(K.compact, n, device=device,
+                      inputs=[w(self._moved[:n], wp.vec3), w(flags), w(ranks), w(out, wp.vec3), w(self._counts)])
+        scan, frame, source = (int(c) for c in self._counts.tolist())
+        return out[0, :scan], out[1, :frame], out[2, :source]

@@ -1,0 +1,131 @@
+"""One pass over a LiDAR sweep for the odometry: range crop, deskew and two-stage first-point voxel subsampling.
+
+Stage A keeps, per voxel of edge ``v_a``, the lowest-index kept point; stage B does the same with ``v_b`` over the
+stage-A points only (KISS-ICP's two-stage subsampling of the deskewed scan). Voxels are hashed by open addressing
+on int64 keys packed around a fixed origin (``voxel_map.ORIGIN``); the tables are reused across frames.
+"""
+
+import warp as wp
+
+from .deskew import deskew_point
+from .subsample import pack_key, slot_of, voxel_coord
+from .voxel_map import EMPTY, ORIGIN
+
+
+@wp.func
+def claim(keys: wp.array(dtype=wp.int64), key: wp.int64) -> int:
+    """The slot of ``key`` (claimed when absent; the table is sized so it never fills)."""
+    mask = wp.int64(keys.shape[0] - 1)
+    slot = slot_of(key, mask)
+    while True:
+        prev = wp.atomic_cas(keys, int(slot), EMPTY, key)
+        if prev == EMPTY or prev == key:
+            break
+        slot = (slot + wp.int64(1)) & mask
+    return int(slot)
+
+
+@wp.kernel
+def stamp_range(stamps: wp.array(dtype=wp.float64), out: wp.array(dtype=wp.float64)):
+    """``out = (min, max)`` of the stamps (``out`` starts at ``(+inf, −inf)``)."""
+    i = wp.tid()
+    wp.atomic_min(out, 0, stamps[i])
+    wp.atomic_max(out, 1, stamps[i])
+
+
+@wp.func
+def sweep_fraction(t: wp.float64, lo: wp.float64, hi: wp.float64) -> wp.float64:
+    """Stamps already in ``[0, 1]`` spanning at least half of it are sweep fractions; others (seconds) are
+    rescaled by their own range (a constant stamp maps to 1, the end of the sweep)."""
+    one = wp.float64(1.0)
+    span = hi - lo
+    if lo >= wp.float64(0.0) and hi <= one and span >= wp.float64(0.5):
+        return t
+    if span > wp.float64(0.0):
+        return (t - lo) / span
+    return one
+
+
+@wp.kernel
+def crop_deskew_voxelize(
+    points: wp.array(dtype=wp.vec3),
+    stamps: wp.array(dtype=wp.float64),
+    stamp_bounds: wp.array(dtype=wp.float64),
+    rho: wp.vec3d,
+    phi: wp.vec3d,
+    min_range: float,
+    max_range: float,
+    voxel: wp.float64,
+    keys: wp.array(dtype=wp.int64),
+    first: wp.array(dtype=wp.int32),
+    out: wp.array(dtype=wp.vec3),
+    slot: wp.array(dtype=wp.int32),
+):
+    """Crop to ``[min_range, max_range]`` (sensor frame), deskew when stamps are given (an empty array: no
+    deskew), and record each kept point's stage-A voxel slot (-1: cropped) and the voxel's lowest point."""
+    i = wp.tid()
+    p = points[i]
+    r = wp.length(p)
+    if r < min_range or r > max_range:
+        slot[i] = -1
+        return
+    if stamps.shape[0] > 0:
+        s = sweep_fraction(stamps[i], stamp_bounds[0], stamp_bounds[1])
+        p = wp.vec3(deskew_point(wp.vec3d(p), s, rho, phi))
+    out[i] = p
+    k = claim(keys, pack_key(voxel_coord(p, voxel), ORIGIN))
+    slot[i] = k
+    wp.atomic_min(first, k, i)
+
+
+@wp.kernel
+def voxelize_firsts(
+    slot_a: wp.array(dtype=wp.int32),
+    first_a: wp.array(dtype=wp.int32),
+    points: wp.array(dtype=wp.vec3),
+    voxel: wp.float64,
+    keys: wp.array(dtype=wp.int64),
+    first_b: wp.array(dtype=wp.int32),
+    slot_b: wp.array(dtype=wp.int32),
+    flags: wp.array2d(dtype=wp.int32),
+):
+    """Stage B over the stage-A points; ``flags[0]``: kept, ``flags[1]``: stage-A point."""
+    i = wp.tid()
+    s = slot_a[i]
+    slot_b[i] = -1
+    flags[0, i] = wp.where(s >= 0, 1, 0)
+    flags[1, i] = 0
+    if s < 0 or first_a[s] != i:
+        return
+    flags[1, i] = 1
+    k = claim(keys, pack_key(voxel_coord(points[i], voxel), ORIGIN))
+    slot_b[i] = k
+    wp.atomic_min(first_b, k, i)
+
+
+@wp.kernel
+def mark_stage_b(slot_b: wp.array(dtype=wp.int32), first_b: wp.array(dtype=wp.int32),
+                 flags: wp.array2d(dtype=wp.int32)):
+    """``flags[2]``: stage-B point."""
+    i = wp.tid()
+    s = slot_b[i]
+    flags[2, i] = wp.where(s >= 0 and first_b[s] == i, 1, 0)
+
+
+@wp.kernel
+def compact(
+    points: wp.array(dtype=wp.vec3),
+    flags: wp.array2d(dtype=wp.int32),
+    ranks: wp.array2d(dtype=wp.int32),
+    out: wp.array2d(dtype=wp.vec3),
+    counts: wp.array(dtype=wp.int32),
+):
+    """Row ``l`` of ``out`` gathers the points flagged at level ``l`` in index order; the last thread writes the
+    three counts."""
+    i = wp.tid()
+    for level in range(3):
+        if flags[level, i] != 0:
+            out[level, ranks[level, i]] = points[i]
+    if i == points.shape[0] - 1:
+        for level in range(3):
+            counts[level] = ranks[level, i] + flags[level, i]
