@@ -1,0 +1,52 @@
+"""Every device reproduces the CPU outputs stored in tests/fixtures/parity.npz (see tests/parity.py)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from neighbor_reference import assert_neighbors_match
+from parity import CASES, FIXTURE, _scan
+
+# float32 kernels may round differently on another device (FMA contraction, atomics order)
+TOLERANCES = {
+    "knn/dist": 1e-5,
+    "subsample/barycenter_points": 1e-5,
+    "kpconv/out": 1e-4,
+    "kpconv/dfeat": 1e-4,
+    "kpconv/dw": 1e-4,
+    "normals_fpfh/normals": 1e-4,
+    "normals_fpfh/curvature": 1e-4,
+    "normals_fpfh/fpfh": 1e-3,
+    "ransac/transformation": 1e-4,
+    "icp/H": 1e-6,
+    "icp/g": 1e-6,
+    "icp/chi2": 1e-6,
+}
+
+
+@pytest.fixture(scope="module")
+def stored():
+    with np.load(FIXTURE) as data:
+        return {k: data[k] for k in data.files}
+
+
+@pytest.mark.parametrize("name", CASES)
+def test_device_matches_stored_cpu_outputs(name, device, stored):
+    got = CASES[name](device)
+    assert {f"{name}/{k}" for k in got} == {k for k in stored if k.startswith(f"{name}/")}
+    scan = _scan()
+    for key, value in got.items():
+        ref = stored[f"{name}/{key}"]
+        full = f"{name}/{key}"
+        if full in ("radius/idx", "knn/idx"):
+            queries = scan if name == "radius" else scan[::4]
+            ref_dist = np.linalg.norm(scan[np.minimum(ref, len(scan) - 1)] - queries[:, None], axis=2)
+            ref_dist = np.where(ref < len(scan), ref_dist, np.inf)
+            assert_neighbors_match(value, ref, ref_dist, queries, scan, 0.6 if name == "radius" else None)
+        elif full == "ransac/n_inliers":
+            assert abs(int(value) - int(ref)) <= max(2, int(ref) // 100)
+        elif full in TOLERANCES:
+            scale = max(1.0, float(np.abs(ref).max(initial=0)))
+            np.testing.assert_allclose(value, ref, rtol=TOLERANCES[full], atol=TOLERANCES[full] * scale)
+        else:
+            np.testing.assert_array_equal(value, ref)
