@@ -1,6 +1,10 @@
-"""KDDOdometry on short synthetic sequences (drift bounds), robustness to bad frames, config YAML."""
+"""KDDOdometry on short synthetic sequences at 10 m/s from a standing start (no motion prior): drift bounds,
+deskew against the simulator's per-column poses, KISS-ICP on the same sequence, the front-ends (FPFH, TCKDD) and
+their validation, robustness to bad frames, config YAML."""
 
 from __future__ import annotations
+
+import functools
 
 import numpy as np
 import pytest
@@ -9,73 +13,172 @@ import torch
 from kdd_warp.datasets.synthetic import SyntheticScene, simulate_scan
 from kdd_warp.odometry.config import OdometryConfig
 from kdd_warp.odometry.pipeline import KDDOdometry
-from kdd_warp.ops.icp import rotation_angle
+from kdd_warp.ops.icp import rotation_angle, se3_exp
 
 N_FRAMES = 8
-SPEED = 4.0  # m/s: the first step (no motion prior yet) must lie in the zero-velocity basin, as for KISS-ICP
+SPEED = 10.0  # m/s at 10 Hz: about 1 m per sweep, the first step without any motion prior
+N_AZIMUTH = 1000  # ~62 k points per sweep
 
 
-def sequence(distorted: bool, n_azimuth: int = 1000):
+@functools.cache
+def sequence(distorted: bool, n_azimuth: int = N_AZIMUTH):
+    """Frames, ground-truth poses relative to frame 0, and per-frame column poses (world, for deskew checks)."""
     scene = SyntheticScene(seed=1, n_frames=N_FRAMES, speed=SPEED, rate_hz=10.0)
     world = scene.trajectory.poses(scene.frame_time(np.arange(N_FRAMES)))
-    frames = [simulate_scan(scene, world[i], scene.sweep_poses(i, n_azimuth) if distorted else None, n_azimuth,
-                            0.01, seed=i) for i in range(N_FRAMES)]
-    return frames, np.linalg.inv(world[0]) @ world
+    columns = [scene.sweep_poses(i, n_azimuth) for i in range(N_FRAMES)]
+    frames = [simulate_scan(scene, world[i], columns[i] if distorted else None, n_azimuth, 0.01, seed=i)
+              for i in range(N_FRAMES)]
+    return frames, np.linalg.inv(world[0]) @ world, world, columns
 
 
-def final_error(poses, gt):
-    """Error of the motion from frame 1 to the last frame (frame 1 is registered without a motion prior)."""
-    E = np.linalg.inv(np.linalg.inv(gt[1]) @ gt[-1]) @ (np.linalg.inv(poses[1]) @ poses[-1])
-    return np.linalg.norm(E[:3, 3]), np.rad2deg(rotation_angle(E[:3, :3]))
+def drift(poses, gt, first: int = 0):
+    """Translation (m) and rotation (deg) error of the motion from frame ``first`` to the last frame."""
+    E = np.linalg.inv(np.linalg.inv(gt[first]) @ gt[-1]) @ (np.linalg.inv(poses[first]) @ poses[-1])
+    return float(np.linalg.norm(E[:3, 3])), float(np.rad2deg(rotation_angle(E[:3, :3])))
 
 
-@pytest.mark.parametrize("distorted", [
-    False,
-    pytest.param(True, marks=pytest.mark.xfail(strict=True, reason="known defect: 0.27 m over 2.1 m with deskew")),
-])
-def test_drift_on_synthetic_sequence(device, distorted):
-    frames, gt = sequence(distorted)
-    odo = KDDOdometry(device=device)
-    for f in frames:
-        pose = odo.register_frame(torch.tensor(f.points, device=device),
-                                  torch.tensor(f.timestamps, device=device) if distorted else None)
-        assert pose.shape == (4, 4) and pose.dtype == np.float64
+def run(frames, config=None, device="cpu", stamps=True, n=N_FRAMES):
+    odo = KDDOdometry(config, device=device)
+    for f in frames[:n]:
+        odo.register_frame(torch.tensor(f.points, device=device),
+                           torch.tensor(f.timestamps, device=device) if stamps else None)
+    return odo
+
+
+@pytest.mark.parametrize("distorted", [False, True])
+def test_drift_at_10_m_s_from_standing_start(device, distorted):
+    frames, gt, _, _ = sequence(distorted)
+    odo = run(frames, device=device, stamps=distorted)
+    assert all(p.shape == (4, 4) and p.dtype == np.float64 for p in odo.poses)
     np.testing.assert_array_equal(odo.poses[0], np.eye(4))
-    travelled = np.linalg.norm(gt[-1][:3, 3] - gt[1][:3, 3])
-    trans, rot = final_error(odo.poses, gt)
-    assert travelled > 2.0
-    assert trans < 0.05 * travelled and rot < 0.5, (trans, rot)
+    travelled = np.linalg.norm(gt[-1][:3, 3])
+    trans, rot = drift(odo.poses, gt)
+    # a lost first step alone costs ~0.9 m; the old deskew defect was 0.27 m over 2.1 m
+    assert travelled > 6.0 and trans < 0.02 * travelled and rot < 0.3, (trans, rot)
+    trans1, rot1 = drift(odo.poses, gt, first=1)  # the first step is the hardest: a single-sweep map
+    assert trans1 < 0.01 * travelled and rot1 < 0.3, (trans1, rot1)
+    steps = [np.linalg.norm((np.linalg.inv(gt[i]) @ gt[i + 1])[:3, 3]
+                            - (np.linalg.inv(odo.poses[i]) @ odo.poses[i + 1])[:3, 3]) for i in range(N_FRAMES - 1)]
+    assert max(steps) < 0.15, steps  # every step, the first (0.87 m, no motion prior) included
     assert not any(r.lost for r in odo.frames)
     assert odo.frames[-1].inliers > 100 and odo.frames[-1].keypoints.shape[0] > 100
+    assert odo.frames[0].scan is None and odo.frames[-1].scan is not None  # only the latest frame keeps clouds
     assert odo.map.num_voxels > 0 and odo.map.num_surfels > 0
 
 
-@pytest.mark.xfail(strict=True, reason="known defect: deskew does not yet reduce drift on this sequence")
-def test_deskew_helps_on_distorted_sequence():
-    frames, gt = sequence(True)
-    errors = []
-    for use_stamps in (False, True):
+def test_deskew_moves_points_to_end_of_sweep():
+    """Each deskewed scan, placed at its ground-truth end-of-sweep pose, matches where the simulator's per-column
+    poses put the points (the raw scan is off by the sweep's motion, ~1 m), and so does the last scan placed at
+    the estimated pose; without timestamps the registered scan stays ~0.45 m off. (On these smooth drives the
+    distortion is nearly the same every sweep, so it barely changes relative drift: both runs meet the drift
+    bounds above; deskew fixes the geometry of the scans and the map.)"""
+    frames, _, world, columns = sequence(True)
+    errors = {}
+    for stamps in (True, False):
         odo = KDDOdometry()
+        for i, f in enumerate(frames):
+            odo.register_frame(f.points, f.timestamps if stamps else None)
+            keep = np.linalg.norm(f.points, axis=1) <= odo.config.max_range
+            C = columns[i][np.round(f.timestamps[keep] * N_AZIMUTH).astype(int) - 1]
+            truth = np.einsum("nij,nj->ni", C[:, :3, :3], f.points[keep]) + C[:, :3, 3]
+            scan = odo.frames[-1].scan.double().numpy()
+            assert scan.shape == truth.shape
+            for name, T in (("end", world[i]), ("estimated", world[0] @ odo.poses[-1])):
+                errors[stamps, name, i] = np.linalg.norm(scan @ T[:3, :3].T + T[:3, 3] - truth, axis=1).mean()
+    assert errors[True, "end", 0] > 0.3  # sweep 0 has no motion estimate yet
+    assert all(errors[True, "end", i] < 0.02 for i in range(1, N_FRAMES)), errors
+    assert errors[True, "estimated", N_FRAMES - 1] < 0.05 and errors[False, "estimated", N_FRAMES - 1] > 0.3
+
+
+@pytest.mark.parametrize("distorted", [False, True])
+def test_drift_not_worse_than_kiss_icp(distorted):
+    """Same sequence, KISS-ICP with its own best deskew setting; measured from frame 1 (KISS-ICP loses the first
+    step at this speed, which would make the comparison trivial)."""
+    kiss_icp = pytest.importorskip("kiss_icp.kiss_icp")
+    from kiss_icp.config import load_config
+
+    frames, gt, _, _ = sequence(distorted)
+    kiss_errors = []
+    for deskew in ([False, True] if distorted else [False]):
+        cfg = load_config(None)
+        cfg.data.deskew = deskew
+        kiss = kiss_icp.KissICP(cfg)
+        poses = []
         for f in frames:
-            odo.register_frame(f.points, f.timestamps if use_stamps else None)
-        errors.append(final_error(odo.poses, gt)[0])
-    assert errors[1] < errors[0]
+            kiss.register_frame(f.points.astype(np.float64), f.timestamps.astype(np.float64) if deskew else np.zeros(0))
+            poses.append(kiss.last_pose.copy())
+        kiss_errors.append(drift(poses, gt, first=1)[0])
+    ours = drift(run(frames, stamps=distorted).poses, gt, first=1)[0]
+    assert ours <= min(kiss_errors), (ours, kiss_errors)
 
 
-@pytest.mark.xfail(strict=True, reason="known defect: FPFH front-end drifts 0.4 m over 3 frames")
-def test_fpfh_front_end_runs_and_tracks():
-    frames, gt = sequence(False, n_azimuth=600)
-    odo = KDDOdometry(OdometryConfig(mode="fpfh"))
-    for f in frames[:4]:
-        odo.register_frame(f.points)
-    trans, rot = final_error(odo.poses, gt[:4])
-    assert trans < 0.1 and rot < 0.5
-    assert all(r.ransac_inliers > 0 for r in odo.frames[1:])
+def test_fpfh_front_end_tracks_and_estimates_motion():
+    frames, gt, _, _ = sequence(False)
+    odo = run(frames, OdometryConfig(mode="fpfh"), stamps=False, n=4)
+    trans, rot = drift(odo.poses, gt[:4])
+    assert trans < 0.05 and rot < 0.3, (trans, rot)
+    assert all(r.ransac_inliers >= odo.config.ransac_min_inliers for r in odo.frames[1:])
+    assert odo.frames[1].guess == "ransac"  # no motion prior yet: the front-end's guess wins
     assert {r.guess for r in odo.frames} <= {"constant_velocity", "ransac"}
+    fe = odo.front_end  # its raw scan-to-scan motion is within the ICP basin
+    fe.reset()
+    fe(odo.preprocess(torch.tensor(frames[2].points), None, np.eye(4))[2])
+    motion, inliers = fe(odo.preprocess(torch.tensor(frames[3].points), None, np.eye(4))[2])
+    true = np.linalg.inv(gt[2]) @ gt[3]
+    assert inliers >= 20 and np.linalg.norm(motion[:3, 3] - true[:3, 3]) < 0.5
+
+
+def test_wrong_front_end_guess_is_rejected():
+    """A front-end that reports a motion 3 m off is outvoted by the map; a correct one is taken."""
+    frames, gt, _, _ = sequence(False)
+    odo = KDDOdometry(OdometryConfig(mode="fpfh"))
+    for f in frames[:3]:
+        odo.register_frame(f.points)
+    wrong = se3_exp(np.array([0.0, 3.0, 0.0, 0.0, 0.0, 0.2])) @ (np.linalg.inv(gt[2]) @ gt[3])
+    odo.front_end = lambda source: (wrong, 100)
+    odo.register_frame(frames[3].points)
+    assert odo.frames[-1].guess == "constant_velocity"
+    assert drift(odo.poses, gt[:4])[0] < 0.05
+    right = np.linalg.inv(gt[3]) @ gt[4]
+    odo._delta = np.eye(4)  # a stale motion model: now the front-end must win
+    odo.front_end = lambda source: (right, 100)
+    odo.register_frame(frames[4].points)
+    assert odo.frames[-1].guess == "ransac" and drift(odo.poses, gt[:5])[0] < 0.05
+
+
+def test_tckdd_mode_runs_with_a_checkpoint(tmp_path):
+    from kdd_warp.models.tckdd import TCKDD
+
+    path = tmp_path / "tiny.pt"
+    TCKDD(width=0.0625, seed=3).save(path)
+    with pytest.raises(ValueError, match="model_path"):
+        OdometryConfig(mode="tckdd")
+    frames, gt, _, _ = sequence(False, n_azimuth=300)
+    odo = run(frames, OdometryConfig(mode="tckdd", model_path=str(path), tckdd_keypoints=300), stamps=False, n=3)
+    assert len(odo.poses) == 3 and all(np.isfinite(p).all() for p in odo.poses)
+    assert not any(r.lost for r in odo.frames)
+    assert {r.guess for r in odo.frames} <= {"constant_velocity", "ransac"}
+    assert drift(odo.poses, gt[:3])[0] < 0.5  # an untrained model may be rejected, never followed blindly
+
+
+def test_map_memory_below_kiss_icp():
+    """Surfels replace the points of planar voxels: the map stays under 0.8× KISS-ICP's points × 12 bytes."""
+    kiss_icp = pytest.importorskip("kiss_icp.kiss_icp")
+    from kiss_icp.config import load_config
+
+    frames, _, _, _ = sequence(False)
+    kiss = kiss_icp.KissICP(load_config(None))
+    for f in frames:
+        kiss.register_frame(f.points.astype(np.float64), np.zeros(0))
+    odo = run(frames, stamps=False)
+    flat = run(frames, OdometryConfig(plane_tolerance=1e-9), stamps=False)  # no voxel passes the surfel test
+    assert flat.map.num_surfels == 0 and odo.map.num_surfels > 1000
+    assert odo.map.memory_bytes() <= 0.8 * kiss.local_map.point_cloud().shape[0] * 12
+    assert odo.map.memory_bytes() < 0.85 * flat.map.memory_bytes()
 
 
 def test_bad_frames_keep_prediction_and_never_crash():
-    frames, _ = sequence(False, n_azimuth=500)
+    frames, _, _, _ = sequence(False, n_azimuth=500)
     odo = KDDOdometry()
     odo.register_frame(frames[0].points)
     odo.register_frame(frames[1].points)
@@ -85,19 +188,34 @@ def test_bad_frames_keep_prediction_and_never_crash():
     np.testing.assert_allclose(pose, prediction)
     odo.register_frame(np.random.default_rng(0).normal(size=(5, 3)))  # tiny
     assert odo.frames[-1].lost and np.isfinite(odo.poses[-1]).all()
+    odo.register_frame(np.full((200, 3), 150.0))  # everything beyond max_range
+    assert odo.frames[-1].lost and odo.frames[-1].scan.shape == (0, 3)
     with pytest.raises(ValueError, match="points"):
         odo.register_frame(np.full((10, 3), np.nan))
     with pytest.raises(ValueError, match="timestamps"):
         odo.register_frame(frames[2].points, np.zeros(3))
+    with pytest.raises(ValueError, match="timestamps"):
+        odo.register_frame(frames[2].points, np.full(frames[2].points.shape[0], np.inf))
     with pytest.raises(TypeError, match="points"):
         odo.register_frame([[0.0, 0.0, 0.0]])
     odo.reset()
     assert odo.poses == [] and odo.map.empty
 
 
+def test_timestamps_in_seconds_equal_fractions():
+    """Seconds are rescaled by their own range: the same as the equivalent sweep fractions."""
+    frames, _, _, _ = sequence(True)
+    a, b = KDDOdometry(), KDDOdometry()
+    for i, f in enumerate(frames[:3]):
+        s = f.timestamps.astype(np.float64)
+        a.register_frame(f.points, (s - s.min()) / (s.max() - s.min()))
+        b.register_frame(f.points, 1000.0 + 0.1 * i + 0.1 * s)
+    np.testing.assert_allclose(a.poses[-1], b.poses[-1], atol=1e-5)
+
+
 def test_open3d_input():
     o3d = pytest.importorskip("open3d")
-    frames, _ = sequence(False, n_azimuth=500)
+    frames, _, _, _ = sequence(False, n_azimuth=500)
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(frames[0].points.astype(np.float64)))
     odo = KDDOdometry()
     np.testing.assert_array_equal(odo.register_frame(pc), np.eye(4))
@@ -117,6 +235,8 @@ def test_config_yaml_roundtrip_and_validation(tmp_path):
         OdometryConfig(mode="gicp")
     with pytest.raises(ValueError, match="min_range"):
         OdometryConfig(min_range=200.0)
+    with pytest.raises(ValueError, match="surfel_min_points"):
+        OdometryConfig(surfel_min_points=0)
     with pytest.raises(TypeError, match="config"):
         KDDOdometry(config={"voxel_size": 1.0})
     d = OdometryConfig()

@@ -18,7 +18,8 @@ class OdometryConfig:
     beyond are dropped), ``min_range``, surfel fit ``plane_tolerance`` and ``surfel_min_points``,
     ``min_point_distance`` (None: the map's default), uncertainty gates (inf: off). Subsampling: ``alpha``·v for
     the map update, ``beta``·v for registration. Adaptive threshold: ``initial_threshold``, ``min_motion``. ICP:
-    ``max_iterations``, ``tolerance``, ``surfel_range`` (None: v). Front-end ``mode``: ``"icp"`` (constant
+    ``max_iterations``, ``tolerance``, ``surfel_range`` (None: v); ``bootstrap_frames``: frames 1 to this one are
+    registered scan-to-scan (point-to-plane) instead of scan-to-map. Front-end ``mode``: ``"icp"`` (constant
     velocity; FPFH only to bootstrap the first motion), ``"fpfh"`` (FPFH + RANSAC scan-to-scan guess on the
     ``fpfh_voxel_size`` subsample) or ``"tckdd"`` (the ``tckdd_keypoints`` most salient TCKDD keypoints and their
     descriptors, from the checkpoint ``model_path``); ``ransac_*`` configure RANSAC and the guess validation.
@@ -42,6 +43,7 @@ class OdometryConfig:
     tolerance: float = 1e-4
     surfel_range: float | None = None
     min_points: int = 50
+    bootstrap_frames: int = 3
     mode: str = "icp"
     model_path: str | None = None
     tckdd_keypoints: int = 2000
@@ -69,6 +71,9 @@ class OdometryConfig:
                 raise ValueError(f"{name} must be a positive int, got {value!r}")
         if not 0 <= self.min_range < self.max_range:
             raise ValueError(f"min_range must be in [0, max_range), got {self.min_range}")
+        if isinstance(self.bootstrap_frames, bool) or not isinstance(self.bootstrap_frames, int) \
+                or self.bootstrap_frames < 1:
+            raise ValueError(f"bootstrap_frames must be an int >= 1, got {self.bootstrap_frames!r}")
         if self.min_motion < 0:
             raise ValueError(f"min_motion must be >= 0, got {self.min_motion}")
         if self.mode not in MODES:

@@ -8,9 +8,11 @@ more source points within ``ransac_inlier_threshold`` of the map than the predic
 (plane pairs on surfels, point pairs elsewhere), (6) the threshold, map and motion-model update.
 
 Poses are KITTI-style, at the end of each sweep; deskew moves every point to the end-of-sweep frame with the
-previous sweep's motion. The first motion has no prior: in every mode the front-end bootstraps it (frames 0 and 1;
-``"icp"`` mode uses FPFH for this step only), and with timestamps the first two sweeps are then deskewed again with
-the estimated motion, the map rebuilt from them and frame 1 registered again, so no distorted sweep stays in the map.
+previous sweep's motion. The first motion has no prior: in every mode the front-end guesses it (``"icp"`` mode
+runs FPFH for frames 0 and 1 only). Frames 1 to ``bootstrap_frames`` are registered scan-to-scan, point-to-plane,
+onto the previous sweep (a map of few sweeps biases point pairs toward zero motion, as the rings of a spinning
+LiDAR move with it); at frame 1 with timestamps both sweeps are then deskewed with that motion and registered
+again, and the map is rebuilt from the deskewed sweep 0, so no distorted sweep stays in the map.
 """
 
 from __future__ import annotations
@@ -22,12 +24,16 @@ import numpy as np
 import torch
 
 from .._checks import check_points, check_tensor
-from ..ops.icp import MIN_PAIRS, gauss_newton
+from ..ops.icp import MIN_PAIRS, gauss_newton, icp
+from ..ops.neighbors import radius_search
+from ..ops.normals import normals_from_neighbors
 from .config import OdometryConfig
 from .frontend import FPFHFrontEnd, TCKDDFrontEnd
 from .preprocess import ScanPreprocessor
 from .threshold import AdaptiveThreshold
 from .voxel_map import VoxelHashMap
+
+_NORMAL_NEIGHBORS = 20
 
 
 @dataclass
@@ -85,7 +91,9 @@ class KDDOdometry:
         self.poses: list[np.ndarray] = []
         self.frames: list[FrameRecord] = []
         self._delta = np.eye(4)
-        self._first_sweep: tuple[torch.Tensor, torch.Tensor] | None = None
+        self._previous_frame: torch.Tensor | None = None  # α·v points of the last sweep, while bootstrapping
+        self._first_points: torch.Tensor | None = None
+        self._first_stamps: torch.Tensor | None = None
 
     # -- inputs --------------------------------------------------------------------------------------------
     def _as_tensor(self, name: str, value, ndim: int) -> torch.Tensor:
@@ -133,18 +141,36 @@ class KDDOdometry:
             return candidate
         return prediction
 
-    def _redeskew_first_sweeps(self, points: torch.Tensor, stamps: torch.Tensor, pose: np.ndarray,
-                               record: FrameRecord) -> tuple[np.ndarray, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Frame 1 with timestamps: deskew sweeps 0 and 1 with the motion just estimated, rebuild the map from
-        sweep 0 and register sweep 1 again. Returns the new pose and sweep 1's ``(scan, frame, source)``."""
-        delta = pose  # frame 0 is the identity
-        first_points, first_stamps = self._first_sweep
-        self._first_sweep = None
-        self.map.clear()
-        self.map.update(self.preprocess(first_points, first_stamps, delta)[1], np.eye(4))
-        scan, frame, source = self.preprocess(points, stamps, delta)
-        refined = self._icp(source, pose, record)
-        return (pose if refined is None else refined), scan, frame, source
+    def _scan_to_scan(self, frame: torch.Tensor, target: torch.Tensor, guess: np.ndarray,
+                      record: FrameRecord) -> np.ndarray | None:
+        """Point-to-plane ICP of a sweep's α·v points onto the previous sweep's (normals within v), from the
+        relative ``guess``; the relative motion, None when degenerate."""
+        c = self.config
+        n = target.shape[0]
+        normals = normals_from_neighbors(target, radius_search(target, target, c.voxel_size, _NORMAL_NEIGHBORS,
+                                                               [n], [n])[0], (0.0, 0.0, 0.0)).normals
+        result = icp(frame, target, guess, c.voxel_size, c.voxel_size / 3.0, c.max_iterations, c.tolerance, normals)
+        record.iterations, record.degenerate = result.info["iterations"], result.info["degenerate"]
+        record.inliers = int(result.inliers.shape[0])
+        return None if record.degenerate or record.inliers < MIN_PAIRS else result.transformation
+
+    def _bootstrap(self, points: torch.Tensor, stamps: torch.Tensor | None, guess: np.ndarray, record: FrameRecord,
+                   clouds: tuple[torch.Tensor, torch.Tensor, torch.Tensor]):
+        """Frames 1 to ``bootstrap_frames`` (a map of few sweeps): scan-to-scan point-to-plane ICP onto the previous
+        sweep from ``guess``, which the sparse map's point pairs would bias toward zero motion. At frame 1 with
+        timestamps, sweeps 0 and 1 are then deskewed with the motion found and registered again, and the map is
+        rebuilt from the deskewed sweep 0. Returns the pose (None: failed) and the sweep's clouds."""
+        last = self.poses[-1]
+        motion = self._scan_to_scan(clouds[1], self._previous_frame, np.linalg.inv(last) @ guess, record)
+        if motion is not None and len(self.poses) == 1 and stamps is not None and self._first_stamps is not None:
+            target = self.preprocess(self._first_points, self._first_stamps, motion)[1]
+            clouds = self.preprocess(points, stamps, motion)
+            again = self._scan_to_scan(clouds[1], target, motion, record)
+            motion = motion if again is None else again
+            self.map.clear()
+            self.map.update(target, np.eye(4))
+        self._first_points = self._first_stamps = None
+        return (None if motion is None else last @ motion), clouds
 
     def register_frame(self, points, timestamps=None) -> np.ndarray:
         """Register one sweep and return its pose.
@@ -182,18 +208,18 @@ class KDDOdometry:
 
         t = time.perf_counter()
         pose = guess
-        if not enough:  # 5. scan-to-map ICP
+        if not enough:  # 5. scan-to-map ICP (frame 1: the scan-to-scan bootstrap)
             record.lost = bool(self.poses)
+        elif len(self.poses) <= c.bootstrap_frames and self._previous_frame is not None:
+            registered, (scan, frame, source) = self._bootstrap(points, stamps, guess, record, (scan, frame, source))
+            record.lost = registered is None
+            pose = prediction if registered is None else registered
         elif not self.map.empty:
             registered = self._icp(source, guess, record)
             record.lost = registered is None
             pose = prediction if registered is None else registered
-        if stamps is None or record.lost:
-            self._first_sweep = None
-        elif not self.poses:
-            self._first_sweep = (points.clone(), stamps.clone())
-        elif self._first_sweep is not None:
-            pose, scan, frame, source = self._redeskew_first_sweeps(points, stamps, pose, record)
+        if not self.poses and stamps is not None:  # keep sweep 0 to deskew it again at frame 1
+            self._first_points, self._first_stamps = points.clone(), stamps.clone()
         timings["icp"] = time.perf_counter() - t
 
         t = time.perf_counter()
@@ -201,6 +227,7 @@ class KDDOdometry:
             self.threshold.update(np.linalg.inv(guess) @ pose)
             self.map.update(frame, pose)
             self._delta = np.linalg.inv(last) @ pose if self.poses else np.eye(4)
+        self._previous_frame = frame if not record.lost and len(self.poses) < c.bootstrap_frames else None
         timings["update"] = time.perf_counter() - t
         timings["total"] = time.perf_counter() - t0
         record.pose, record.scan, record.keypoints = pose, scan, source

@@ -19,7 +19,7 @@ from .. import _warp
 from .._checks import check_points, check_positive, check_same_device
 from ..kernels import icp as K
 from ..result import RegistrationResult
-from .neighbors import radius_search
+from .neighbors import SupportIndex
 
 MIN_PAIRS = 6  # fewer correspondences than unknowns: degenerate
 RANK_TOL = 1e-10  # smallest / largest eigenvalue of JᵀWJ below this: degenerate (e.g. one plane)
@@ -191,12 +191,12 @@ def gauss_newton(
     return GaussNewtonResult(T, max_iterations, False, False, pairs)
 
 
-def _nearest(src: torch.Tensor, tgt: torch.Tensor, T: np.ndarray, radius: float):
-    """Source rows with a target within ``radius`` after ``T``, their nearest targets and the distances."""
+def _nearest(src: torch.Tensor, index: SupportIndex, T: np.ndarray):
+    """Source rows with a target within the index radius after ``T``, their nearest targets and the distances."""
     Tt = torch.as_tensor(T, dtype=torch.float64, device=src.device)
     moved = src @ Tt[:3, :3].T + Tt[:3, 3]
-    idx, d2, _ = radius_search(moved, tgt, radius, 1, [src.shape[0]], [tgt.shape[0]])
-    rows = torch.nonzero(idx[:, 0] < tgt.shape[0], as_tuple=True)[0]
+    idx, d2, _ = index.query(moved, 1)
+    rows = torch.nonzero(idx[:, 0] < index.supports.shape[0], as_tuple=True)[0]
     return rows, idx[rows, 0], d2[rows, 0]
 
 
@@ -216,7 +216,7 @@ def icp(
         source: ``[M, 3]`` float32/float64; target: ``[N, 3]``, same device (``cpu`` or ``cuda``).
         init: initial 4×4 ``T_target_source`` (default identity).
         max_correspondence_distance: pairs farther apart than this (metres, > 0) after the current estimate
-            are dropped; nearest neighbours come from the hash grid.
+            are dropped; nearest neighbours come from a hash grid over the target, built once per call.
         kernel_scale: Geman-McClure ``κ`` (metres, > 0); default ``max_correspondence_distance / 9`` (KISS-ICP:
             threshold 3σ, kernel σ/3).
         max_iterations: Gauss-Newton iterations at most (> 0); tolerance: stop when ``‖ξ‖`` falls below it.
@@ -246,15 +246,16 @@ def icp(
     start = time.perf_counter()
     src, tgt = source.double().contiguous(), target.double().contiguous()
     nrm = None if target_normals is None else target_normals.double().contiguous()
+    index = SupportIndex(tgt, radius)  # the target is fixed: one hash grid for every iteration
 
     def system(T: np.ndarray):
-        rows, cols, _ = _nearest(src, tgt, T, radius)
+        rows, cols, _ = _nearest(src, index, T)
         normals = None if nrm is None else nrm[cols]
         H, g, chi2 = normal_equations(src[rows].contiguous(), tgt[cols].contiguous(), normals, T, kernel)
         return H, g, chi2, rows.numel()
 
     gn = gauss_newton(system, T0, max_iterations, tolerance)
-    rows, cols, d2 = _nearest(src, tgt, gn.transform, radius)
+    rows, cols, d2 = _nearest(src, index, gn.transform)
     n_in = rows.numel()
     return RegistrationResult(
         transformation=gn.transform,

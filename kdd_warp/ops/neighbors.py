@@ -32,6 +32,16 @@ def _pow2(v: float) -> int:
     return 1 << max(0, math.ceil(math.log2(max(v, 1.0))))
 
 
+def _grid_dims(cloud: torch.Tensor, cell: float) -> list[int]:
+    """Hash-grid dimensions for ``cloud`` at cell size ``cell`` (see :func:`_grid`)."""
+    extent = (cloud.max(0).values - cloud.min(0).values).tolist() if cloud.shape[0] else [0.0] * 3
+    dims = [_pow2(e / cell + 1.0) for e in extent]
+    budget = min(2**22, max(2**12, _pow2(4 * cloud.shape[0])))
+    while dims[0] * dims[1] * dims[2] > budget:
+        dims[dims.index(max(dims))] //= 2
+    return dims
+
+
 def _grid(device: str, cloud: torch.Tensor, cell: float) -> wp.HashGrid:
     """A cached hash grid whose dimensions follow the cloud's extent in cells.
 
@@ -40,17 +50,12 @@ def _grid(device: str, cloud: torch.Tensor, cell: float) -> wp.HashGrid:
     badly into a cubic grid. Dimensions are powers of two, ``≥`` the extent in cells where the bucket
     budget (``4N``, clamped to [2¹², 2²²]) allows, the largest axis halved first otherwise.
     """
-    extent = (cloud.max(0).values - cloud.min(0).values).tolist() if cloud.shape[0] else [0.0] * 3
-    dims = [_pow2(e / cell + 1.0) for e in extent]
-    budget = min(2**22, max(2**12, _pow2(4 * cloud.shape[0])))
-    while dims[0] * dims[1] * dims[2] > budget:
-        dims[dims.index(max(dims))] //= 2
-    key = (device, *dims)
+    key = (device, *_grid_dims(cloud, cell))
     grid = _GRIDS.get(key)
     if grid is None:
         if len(_GRIDS) >= _GRID_CACHE_SIZE:
             _GRIDS.pop(next(iter(_GRIDS)))
-        grid = _GRIDS[key] = wp.HashGrid(*dims, device=device)
+        grid = _GRIDS[key] = wp.HashGrid(*key[1:], device=device)
     return grid
 
 
@@ -223,3 +228,32 @@ def knn(
     k = check_positive("k", k, integer=True)
     idx, d2 = knn_search(queries, supports, k, q_len, s_len)
     return idx, d2.sqrt().to(queries.dtype)
+
+
+class SupportIndex:
+    """A hash grid over fixed supports for repeated radius queries at one radius (e.g. ICP's target): built once,
+    owned by the index (never shared with the grid cache). Unchecked: internal callers validate."""
+
+    def __init__(self, supports: torch.Tensor, radius: float):
+        self.supports = supports.float().contiguous()
+        self.radius = float(radius)
+        with _warp.scoped(self.supports) as device:
+            self._device = device
+            self._supports = _warp.to_warp(self.supports, wp.vec3)
+            self._grid = wp.HashGrid(*_grid_dims(self.supports, self.radius), device=device)
+            if self.supports.shape[0]:
+                self._grid.build(self._supports, self.radius)
+
+    def query(self, queries: torch.Tensor, max_neighbors: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """:func:`radius_search` of ``queries`` (one cloud) against the indexed supports: ``(indices, squared
+        distances, counts)``, counts a lower bound once ``>= max_neighbors``."""
+        n = self.supports.shape[0]
+        idx, d2, counts = _outputs(queries.shape[0], max_neighbors, n, queries.device)
+        if n == 0 or queries.shape[0] == 0:
+            return idx, d2, counts
+        q32 = queries.float().contiguous()
+        with _warp.scoped(q32):
+            wp.launch(K.radius_query, q32.shape[0], device=self._device,
+                      inputs=[self._grid.id, _warp.to_warp(q32, wp.vec3), 0, self.radius, self._supports, 0,
+                              _warp.to_warp(idx), _warp.to_warp(d2), _warp.to_warp(counts), n, 0])
+        return idx, d2, counts
