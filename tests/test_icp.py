@@ -188,3 +188,53 @@ def test_icp_bad_input():
         icp(p, p, target_normals=p[:2])
     with pytest.raises(ValueError, match="target"):
         icp(p, p[:, :2])
+
+
+@pytest.mark.parametrize("cloud", ["uniform", "duplicates", "empty_supports", "far_queries"])
+def test_support_index_matches_brute_force(device, cloud):
+    """The index built once answers like a float64 brute-force radius search, query after query."""
+    from kdd_warp.ops.neighbors import SupportIndex
+
+    rng = np.random.default_rng(11)
+    supports = rng.uniform(-5, 5, (2000, 3))
+    if cloud == "duplicates":
+        supports = np.repeat(supports[:300], 4, axis=0)
+    elif cloud == "empty_supports":
+        supports = supports[:0]
+    radius, h = 0.8, 4
+    index = SupportIndex(torch.tensor(supports, device=device), radius)
+    for shift in (0.0, 0.3):  # two query rounds on the same grid
+        queries = rng.uniform(-6, 6, (500, 3)) + shift + (100.0 if cloud == "far_queries" else 0.0)
+        idx, d2, counts = index.query(torch.tensor(queries, device=device), h)
+        assert idx.shape == (500, h) and idx.device.type == device.split(":")[0]
+        s32, q32 = supports.astype(np.float32).astype(np.float64), queries.astype(np.float32).astype(np.float64)
+        d = np.linalg.norm(q32[:, None] - s32[None], axis=-1) if len(supports) else np.zeros((500, 0))
+        idx = idx.cpu().numpy()
+        for i in range(500):
+            within = np.nonzero(d[i] <= radius)[0]
+            expected = within[np.lexsort((within, d[i, within]))][:h]
+            got = idx[i][idx[i] < len(supports)]
+            np.testing.assert_allclose(d[i, got], d[i, expected], atol=1e-5)  # same distances (ties may swap)
+            assert len(got) == len(expected)
+        assert (idx[idx < len(supports)] >= 0).all()
+
+
+def test_icp_builds_one_grid_per_call(device, monkeypatch):
+    """The target's hash grid is built once per icp() call, not once per iteration."""
+    import kdd_warp.ops.icp as icp_module
+
+    built = []
+    real = icp_module.SupportIndex
+
+    def counting(*args, **kwargs):
+        built.append(1)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(icp_module, "SupportIndex", counting)
+    rng = np.random.default_rng(12)
+    tgt = torch.tensor(rng.uniform(-3, 3, (3000, 3)), device=device)
+    T = se3_exp(np.array([0.1, -0.05, 0.02, 0.01, 0.0, 0.02]))
+    src = (tgt - torch.tensor(T[:3, 3], device=device)) @ torch.tensor(T[:3, :3], device=device)
+    result = icp(src, tgt, None, 0.5, max_iterations=30)
+    assert result.info["iterations"] > 2 and len(built) == 1
+    np.testing.assert_allclose(result.transformation, T, atol=1e-4)

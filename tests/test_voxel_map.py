@@ -262,3 +262,19 @@ def test_bad_input():
             m.nearest(torch.zeros(2, 3, device="cuda"))
     m.insert(torch.zeros(0, 3))
     assert m.empty and m.nearest(torch.zeros(0, 3))["distance"].shape == (0,)
+
+
+def test_surfels_need_min_points_and_spread(device):
+    """Six coplanar points spread over a voxel make a surfel; six collinear ones (a single LiDAR ring) or five
+    coplanar ones do not."""
+    rng = np.random.default_rng(9)
+    spread = np.column_stack([rng.uniform(0.1, 0.9, (6, 2)), np.full(6, 0.5)])
+    line = np.column_stack([np.linspace(0.1, 0.9, 6), np.full(6, 0.5), np.full(6, 0.5)]) + [2.0, 0.0, 0.0]
+    five = spread[:5] + [4.0, 0.0, 0.0]
+    m = VoxelHashMap(min_point_distance=0.0, plane_tolerance=0.01, device=device)
+    m.insert(torch.tensor(np.concatenate([spread, line, five]), device=device))
+    sp, sn = (t.cpu().numpy() for t in m.surfels())
+    assert m.num_surfels == 1 and m.num_points == 11 and np.floor(sp[0]).tolist() == [0.0, 0.0, 0.0]
+    np.testing.assert_allclose(np.abs(sn[0]), [0.0, 0.0, 1.0], atol=1e-6)
+    with pytest.raises(ValueError, match="surfel_min_points"):
+        VoxelHashMap(surfel_min_points=2)
