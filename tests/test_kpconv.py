@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import pytest
 import torch
+from kpconv_reference import kpconv_reference
 
 from kdd_warp.ops.kpconv import kpconv
-from tests.kpconv_reference import kpconv_reference
 
 RADIUS = 0.35
 
