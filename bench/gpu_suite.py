@@ -102,7 +102,87 @@ def register_neighbors():
         )
 
 
-REGISTRARS = [register_neighbors]
+def register_kpconv():
+    from kpconv_reference import kpconv_reference
+
+    import kdd_warp
+
+    for m, h, c_in, c_out in ((30_000, 34, 64, 64), (2_000, 39, 512, 512)):
+        def make(seed, m=m, h=h, c_in=c_in, c_out=c_out):
+            g = torch.Generator(device="cuda").manual_seed(seed)
+            pts = torch.rand(m, 3, device="cuda", generator=g) * (m / 30.0) ** (1 / 3)
+            nb = kdd_warp.radius_neighbors(pts, pts, 0.12, h)
+            feats = torch.randn(m, c_in, device="cuda", generator=g).requires_grad_()
+            kp = torch.randn(15, 3, device="cuda", generator=g) * 0.05
+            w = (torch.randn(15, c_in, c_out, device="cuda", generator=g) * 0.05).requires_grad_()
+            return pts, nb, feats, kp, w
+
+        def fwd_bwd(op):
+            def run(pts, nb, feats, kp, w):
+                op(pts, pts, nb, feats, kp, w, 0.08).sum().backward()
+            return run
+
+        k_flops = 2 * m * 15 * c_in * c_out * 3  # matmul forward + two backward products
+        case(
+            name="kpconv fwd+bwd", size=f"M={m // 1000}k H={h} K=15 {c_in}->{c_out}", make=make,
+            run=fwd_bwd(kdd_warp.kpconv), flops=k_flops,
+            bytes_moved=3 * m * h * (8 + c_in * 4) + 2 * m * 15 * c_in * 4, items=m,
+            baseline=fwd_bwd(kpconv_reference), baseline_name="torch gather reference",
+            extra={"peak_memory": True},
+        )
+
+
+def register_registration():
+    import kdd_warp
+    from kdd_warp.ops import ransac
+
+    def make_scan(seed):
+        from clouds import lidar_scan
+
+        return (torch.from_numpy(lidar_scan(seed)).cuda(),)
+
+    case(name="estimate_normals", size="120k, k=16", make=make_scan,
+         run=lambda p: kdd_warp.estimate_normals(p, k=16), bytes_moved=120_000 * (12 + 16 * 20), items=120_000)
+
+    def make_fpfh(seed):
+        (p,) = make_scan(seed)
+        sub = kdd_warp.grid_subsample(p, 0.3)[0]
+        return sub, kdd_warp.estimate_normals(sub, k=16).normals
+
+    case(name="fpfh", size="v=0.3 subsample, r=1.5, 100 nn", make=make_fpfh,
+         run=lambda p, n: kdd_warp.fpfh(p, n, 1.5, 100), bytes_moved=20_000 * 100 * 24, items=20_000)
+
+    def make_desc(seed):
+        g = torch.Generator(device="cuda").manual_seed(seed)
+        a = torch.nn.functional.normalize(torch.randn(50_000, 32, device="cuda", generator=g), dim=1)
+        b = torch.nn.functional.normalize(torch.randn(50_000, 32, device="cuda", generator=g), dim=1)
+        return a, b
+
+    case(name="match_descriptors", size="50k x 50k, 32-d, mutual", make=make_desc,
+         run=lambda a, b: kdd_warp.match_descriptors(a, b), flops=2 * 2 * 50_000**2 * 32, items=50_000)
+
+    def make_hyp(seed, n_corr=5000, n_hyp=100_000):
+        g = torch.Generator(device="cuda").manual_seed(seed)
+        src = torch.rand(n_corr, 3, device="cuda", generator=g, dtype=torch.float64) * 20
+        tgt = src + 0.02 * torch.randn(n_corr, 3, device="cuda", generator=g, dtype=torch.float64)
+        _, rot, trans, valid = ransac.hypothesize(src, tgt, n_hyp, 3, 0.8, seed)
+        return rot, trans, valid, src.float(), tgt.float()
+
+    case(name="ransac scoring", size="100k hypotheses x 5k corr.", make=make_hyp,
+         run=lambda r, t, v, s, q: ransac.score_hypotheses(r, t, v, s, q, 0.1),
+         flops=100_000 * 5000 * 20, bytes_moved=5000 * 24 + 100_000 * 100, items=100_000 * 5000, unit="pairs")
+
+    def make_icp(seed):
+        (p,) = make_scan(seed)
+        return p, p + 0.01, kdd_warp.estimate_normals(p, k=16).normals
+
+    T = __import__("numpy").eye(4)
+    case(name="icp_normal_equations", size="120k pairs, point-to-plane", make=make_icp,
+         run=lambda p, q, n: kdd_warp.icp_normal_equations(p, q, T, 0.3, n),
+         bytes_moved=120_000 * 36, flops=120_000 * 120, items=120_000)
+
+
+REGISTRARS = [register_neighbors, register_kpconv, register_registration]
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -123,6 +203,17 @@ def main(argv: list[str] | None = None) -> None:
             continue
         inputs = [c.make(seed) for seed in range(3)]
         ms = time_ms(c.run, inputs, args.repeats)
+        if c.extra.get("peak_memory"):
+            row_mem = {}
+            for label, fn in (("ours", c.run), ("baseline", c.baseline)):
+                torch.cuda.synchronize()
+                torch.cuda.reset_peak_memory_stats()
+                before = torch.cuda.memory_allocated()
+                fn(*inputs[0])
+                torch.cuda.synchronize()
+                row_mem[label] = (torch.cuda.max_memory_allocated() - before) / 2**20
+            print(f"  peak memory above inputs: ours {row_mem['ours']:.0f} MiB, "
+                  f"baseline {row_mem['baseline']:.0f} MiB (x{row_mem['baseline'] / max(row_mem['ours'], 1e-9):.1f})")
         floor = max(c.bytes_moved / bandwidth, c.flops / FP32_PEAK) * 1e3
         row = {"op": c.name, "size": c.size, "ms": ms, "floor_ms": floor, "throughput": c.items / ms / 1e3}
         base = ""
@@ -132,6 +223,8 @@ def main(argv: list[str] | None = None) -> None:
             base = f"{c.baseline_name}: {bms:.2f} ms (x{bms / ms:.1f})"
         ratio = ms / floor if floor > 0 else math.nan
         print(f"{c.name:22s} {c.size:34s} {ms:9.3f} {floor:9.4f} {ratio:8.1f} {row['throughput']:9.1f}  {base}")
+        if c.extra.get("peak_memory"):
+            row["peak_mib"] = row_mem
         rows.append(row)
         del inputs
         torch.cuda.empty_cache()
