@@ -1,10 +1,17 @@
-"""kdd_warp `icp` vs Open3D `registration_icp` (point-to-plane), same iteration count, Open3D also at one thread.
+"""kdd_warp `icp` vs Open3D `registration_icp` (point-to-plane), same iteration count; Open3D also at one thread.
+
+Open3D's OpenMP pool ignores threadpoolctl, so the one-thread run is a subprocess started with
+``OMP_NUM_THREADS=1`` that times the same registration and prints its mean. kdd_warp builds the target's hash grid
+once per call (``SupportIndex``); Warp's CPU back-end runs one thread.
 
 Run: ``pytest bench/bench_icp.py -s`` (needs open3d and ../shared/data/small_gicp_pair).
 """
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -14,8 +21,24 @@ import torch
 from kdd_warp.ops.icp import icp
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "small_gicp_pair"
-ITERATIONS, RADIUS = 30, 1.0
+ITERATIONS, RADIUS, VOXEL, ROUNDS = 30, 1.0, 0.25, 5
 TIMES: dict[str, float] = {}
+
+OPEN3D_SCRIPT = f"""
+import sys, time
+import numpy as np
+import open3d as o3d
+src, tgt = (o3d.io.read_point_cloud(p).voxel_down_sample({VOXEL}) for p in sys.argv[1:3])
+tgt.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=1.0, max_nn=30))
+est = o3d.pipelines.registration.TransformationEstimationPointToPlane()
+crit = o3d.pipelines.registration.ICPConvergenceCriteria(1e-12, 1e-12, {ITERATIONS})
+reg = lambda: o3d.pipelines.registration.registration_icp(src, tgt, {RADIUS}, np.eye(4), est, crit)
+reg()
+times = []
+for _ in range({ROUNDS}):
+    t = time.perf_counter(); reg(); times.append(time.perf_counter() - t)
+print(sorted(times)[len(times) // 2])
+"""
 
 
 @pytest.fixture(scope="module")
@@ -24,32 +47,35 @@ def pair():
     if not DATA.is_dir():
         pytest.skip(f"no data at {DATA}")
     plys = sorted(DATA.glob("*.ply"))
-    src, tgt = (o3d.io.read_point_cloud(str(p)).voxel_down_sample(0.25) for p in plys[:2])
+    src, tgt = (o3d.io.read_point_cloud(str(p)).voxel_down_sample(VOXEL) for p in plys[:2])
     tgt.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=1.0, max_nn=30))
-    return o3d, src, tgt
+    return o3d, src, tgt, plys[:2]
 
 
 @pytest.mark.parametrize("system", ["open3d", "open3d_1thread", "kdd_warp"])
 def test_icp(benchmark, pair, system):
-    o3d, src, tgt = pair
-    if system == "kdd_warp":
-        s, t = (torch.tensor(np.asarray(c.points)) for c in (src, tgt))
-        n = torch.tensor(np.asarray(tgt.normals))
-        icp(s, t, None, RADIUS, 10.0, 2, 1e-12, n)  # warm-up
-        run = lambda: icp(s, t, None, RADIUS, 10.0, ITERATIONS, 1e-12, n)  # noqa: E731
+    o3d, src, tgt, plys = pair
+    benchmark.group = "icp-point-to-plane"
+    if system == "open3d_1thread":
+        env = {**os.environ, "OMP_NUM_THREADS": "1"}
+        out = subprocess.run([sys.executable, "-c", OPEN3D_SCRIPT, *map(str, plys)], env=env, check=True,
+                             capture_output=True, text=True)
+        TIMES[system] = float(out.stdout.strip().splitlines()[-1])
+        benchmark.extra_info["subprocess_median_s"] = TIMES[system]
+        benchmark.pedantic(lambda: None, rounds=1, iterations=1)  # the timing is the subprocess's
     else:
-        est = o3d.pipelines.registration.TransformationEstimationPointToPlane()
-        crit = o3d.pipelines.registration.ICPConvergenceCriteria(1e-12, 1e-12, ITERATIONS)
-        run = lambda: o3d.pipelines.registration.registration_icp(src, tgt, RADIUS, np.eye(4), est, crit)  # noqa: E731
-        if system == "open3d_1thread":
-            threadpoolctl = pytest.importorskip("threadpoolctl")
-            inner = run
-
-            def run():
-                with threadpoolctl.threadpool_limits(1, "openmp"):
-                    return inner()
-    benchmark.pedantic(run, rounds=3, iterations=1)
-    TIMES[system] = benchmark.stats.stats.mean
-    if {"open3d", "kdd_warp"} <= set(TIMES):
+        if system == "kdd_warp":
+            s, t = (torch.tensor(np.asarray(c.points)) for c in (src, tgt))
+            n = torch.tensor(np.asarray(tgt.normals))
+            icp(s, t, None, RADIUS, 10.0, 2, 1e-12, n)  # warm-up
+            run = lambda: icp(s, t, None, RADIUS, 10.0, ITERATIONS, 1e-12, n)  # noqa: E731
+        else:
+            est = o3d.pipelines.registration.TransformationEstimationPointToPlane()
+            crit = o3d.pipelines.registration.ICPConvergenceCriteria(1e-12, 1e-12, ITERATIONS)
+            run = lambda: o3d.pipelines.registration.registration_icp(src, tgt, RADIUS, np.eye(4), est, crit)  # noqa: E731
+        benchmark.pedantic(run, rounds=ROUNDS, iterations=1)
+        TIMES[system] = benchmark.stats.stats.median
+    if len(TIMES) == 3:
+        print(f"\n{len(src.points)} source / {len(tgt.points)} target points, {ITERATIONS} iterations")
         for name, t in TIMES.items():
-            print(f"{name}: {t * 1e3:.1f} ms ({t / TIMES['kdd_warp']:.2f}× kdd_warp)")
+            print(f"{name}: {t * 1e3:.1f} ms (kdd_warp / {name} = {TIMES['kdd_warp'] / t:.2f})")

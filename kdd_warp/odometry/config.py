@@ -23,6 +23,8 @@ class OdometryConfig:
     velocity; FPFH only to bootstrap the first motion), ``"fpfh"`` (FPFH + RANSAC scan-to-scan guess on the
     ``fpfh_voxel_size`` subsample) or ``"tckdd"`` (the ``tckdd_keypoints`` most salient TCKDD keypoints and their
     descriptors, from the checkpoint ``model_path``); ``ransac_*`` configure RANSAC and the guess validation.
+    ``torch_threads``: torch's intra-op threads while a frame is registered on the CPU (Warp's CPU kernels run one
+    thread; one torch thread avoids thread-pool stalls on a busy machine); None leaves torch's setting alone.
     """
 
     voxel_size: float = 1.0
@@ -43,6 +45,7 @@ class OdometryConfig:
     tolerance: float = 1e-4
     surfel_range: float | None = None
     min_points: int = 50
+    torch_threads: int | None = 1
     bootstrap_frames: int = 3
     mode: str = "icp"
     model_path: str | None = None
@@ -74,6 +77,9 @@ class OdometryConfig:
         if isinstance(self.bootstrap_frames, bool) or not isinstance(self.bootstrap_frames, int) \
                 or self.bootstrap_frames < 1:
             raise ValueError(f"bootstrap_frames must be an int >= 1, got {self.bootstrap_frames!r}")
+        if self.torch_threads is not None and (isinstance(self.torch_threads, bool)
+                                               or not isinstance(self.torch_threads, int) or self.torch_threads < 1):
+            raise ValueError(f"torch_threads must be None or an int >= 1, got {self.torch_threads!r}")
         if self.min_motion < 0:
             raise ValueError(f"min_motion must be >= 0, got {self.min_motion}")
         if self.mode not in MODES:

@@ -173,7 +173,7 @@ class KDDOdometry:
         return (None if motion is None else last @ motion), clouds
 
     def register_frame(self, points, timestamps=None) -> np.ndarray:
-        """Register one sweep and return its pose.
+        """Register one sweep and return its pose (on the CPU with ``config.torch_threads`` torch threads).
 
         Args:
             points: ``[N, 3]`` float32/float64 sensor-frame points: a torch tensor on the odometry's device, a
@@ -185,6 +185,17 @@ class KDDOdometry:
             4×4 float64 ``T_world_lidar`` at the end of the sweep. An empty, tiny or degenerate scan keeps the
             constant-velocity prediction and is flagged in ``frames[-1]``.
         """
+        threads = self.config.torch_threads
+        if self.device.type != "cpu" or threads is None or threads == torch.get_num_threads():
+            return self._register(points, timestamps)
+        saved = torch.get_num_threads()
+        torch.set_num_threads(threads)
+        try:
+            return self._register(points, timestamps)
+        finally:
+            torch.set_num_threads(saved)
+
+    def _register(self, points, timestamps) -> np.ndarray:
         c = self.config
         t0 = time.perf_counter()
         points = self._as_tensor("points", points, 2)
