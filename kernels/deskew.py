@@ -11,15 +11,3 @@ def deskew_point(p: wp.vec3d, s: wp.float64, rho: wp.vec3d, phi: wp.vec3d) -> wp
     a = s - wp.float64(1.0)
     R, t = se3_exp(a * rho, a * phi)
     return R * p + t
-
-
-@wp.kernel
-def deskew(
-    points: wp.array(dtype=wp.vec3d),
-    stamps: wp.array(dtype=wp.float64),
-    rho: wp.vec3d,
-    phi: wp.vec3d,
-    out: wp.array(dtype=wp.vec3d),
-):
-    i = wp.tid()
-    out[i] = deskew_point(points[i], stamps[i], rho, phi)

@@ -73,5 +73,20 @@ def test_seconds_are_rescaled_and_buffers_are_reused(device):
     c = pre(big, (fractions - lo) / (hi - lo), motion)
     torch.testing.assert_close(b[0], c[0], atol=1e-5, rtol=0)
     assert not torch.equal(a[0], pre(big, None, motion)[0])  # deskew happened
+    constant = pre(big, torch.full((5000,), 7.0, dtype=torch.float64, device=device), motion)  # all at the end
+    torch.testing.assert_close(constant[0], pre(big, None, motion)[0], atol=1e-6, rtol=0)
     empty = pre(big[:0], None, motion)
     assert all(t.shape == (0, 3) for t in empty)
+
+
+def test_deskew_is_exact_at_the_sweep_ends(device):
+    """s = 1 leaves a point alone; s = 0 applies the whole inverse sweep motion (float64 reference)."""
+    xi = np.array([1.2, -0.3, 0.05, 0.01, -0.02, 0.15])
+    motion = expm(np.block([[hat(xi[3:]), xi[:3, None]], [np.zeros((1, 4))]]))
+    p = np.array([[10.0, -5.0, 1.0], [3.0, 20.0, -1.5]], dtype=np.float32)
+    pre = ScanPreprocessor(0.0, 100.0, 0.5, 1.5, torch.device(device))
+    for s, T in ((1.0, np.eye(4)), (0.0, np.linalg.inv(motion))):
+        stamps = torch.tensor([s, s, 0.0, 1.0], dtype=torch.float64, device=device)  # pins the range to [0, 1]
+        pts = torch.tensor(np.concatenate([p, [[50.0, 0, 0], [0, 50.0, 0]]]), dtype=torch.float32, device=device)
+        scan = pre(pts, stamps, motion)[0][:2].double().cpu().numpy()
+        np.testing.assert_allclose(scan, p @ T[:3, :3].T + T[:3, 3], atol=2e-5)
