@@ -1,0 +1,286 @@
+"""TCKDD vs FPFH: feature-match recall, inlier ratio and registration recall at 5000 / 2500 / 1000
+keypoints on held-out synthetic pairs and the real LiDAR pairs of ../shared/data, the full ``register``
+pipeline with each descriptor, and odometry drift with each ``KDDOdometry`` front-end.
+
+Every source scan is turned by a random z-rotation (the ground truth follows), so each pair is a global
+registration problem. Both descriptors are computed densely on the same 0.3 m grid (TCKDD's level 0;
+FPFH on the barycentre subsample with ``register``'s radii at that voxel), then K keypoints are kept:
+TCKDD's K most salient (``select_keypoints``), FPFH's a seeded uniform random subset. Mutual nearest
+matches; inlier = closer than 0.6 m under the ground truth; feature-match recall = share of pairs with
+inlier ratio > 5 %; registration = RANSAC (50k hypotheses, 0.6 m) with RTE < 2 m and RRE < 5°.
+
+    python bench/eval_descriptors.py --weights kdd_warp/models/weights/tckdd_kitti_small.pt --json out.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from kdd_warp import registration
+from kdd_warp.evaluation.metrics import absolute_trajectory_error
+from kdd_warp.models.keypoints import select_keypoints
+from kdd_warp.models.tckdd import TCKDD
+from kdd_warp.models.train import SequencePairs
+from kdd_warp.odometry.config import OdometryConfig
+from kdd_warp.odometry.pipeline import KDDOdometry
+from kdd_warp.ops.matching import match_descriptors
+from kdd_warp.ops.ransac import ransac_register
+from kdd_warp.ops.subsample import subsample
+
+sys.path.insert(0, str(Path(__file__).parent))
+from train_tckdd import EVAL_SEEDS, scene_spec, simulate_sequence  # noqa: E402
+
+KEYPOINTS = (5000, 2500, 1000)
+VOXEL = 0.3  # TCKDD "kitti" level-0 grid; FPFH is computed on the same grid
+INLIER_DISTANCE, FMR_RATIO = 0.6, 0.05
+MAX_RTE, MAX_RRE = 2.0, 5.0
+HYPOTHESES = 50_000
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+def rot_z(angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    T = np.eye(4)
+    T[:2, :2] = [[c, -s], [s, c]]
+    return T
+
+
+def errors(T: np.ndarray, T_gt: np.ndarray) -> tuple[float, float]:
+    """(RTE m, RRE °) of an estimate against the ground truth."""
+    d = np.linalg.inv(T_gt) @ T
+    return float(np.linalg.norm(d[:3, 3])), float(np.degrees(np.arccos(np.clip((np.trace(d[:3, :3]) - 1) / 2, -1, 1))))
+
+
+def real_pairs(root: Path) -> list[tuple[str, np.ndarray, np.ndarray, np.ndarray]]:
+    """``(name, source, target, T_target_source)`` of the three outdoor LiDAR pairs."""
+    from kdd_warp.datasets.io import read_open3d
+
+    kitti = root / "kitti00_pair"
+    car = root / "libpointmatcher_car_pair"
+    row = next(line for line in (car / "carCloudList.csv").read_text().splitlines() if line.startswith("car_cloud401"))
+    sg = root / "small_gicp_pair"
+    return [
+        ("kitti00_pair", np.fromfile(kitti / "000001_xyz.bin", dtype=np.float32).reshape(-1, 3),
+         np.fromfile(kitti / "000000_xyzi.bin", dtype=np.float32).reshape(-1, 4)[:, :3],
+         np.loadtxt(kitti / "T_0_1_velodyne_gicp_reference.txt")),
+        ("small_gicp_pair", read_open3d(sg / "source.ply"), read_open3d(sg / "target.ply"),
+         np.loadtxt(sg / "T_target_source.txt")),
+        ("libpointmatcher_car_pair", np.loadtxt(car / "car_cloud401.csv")[:, :3].astype(np.float32),
+         np.loadtxt(car / "car_cloud400.csv", delimiter=",", skiprows=1)[:, :3].astype(np.float32),
+         np.array([float(v) for v in row.split(",")[1:]]).reshape(4, 4)),
+    ]
+
+
+def synthetic_pairs(per_scene: int) -> list[tuple[str, np.ndarray, np.ndarray, np.ndarray]]:
+    """Pairs >= 10 m apart from the held-out scenes, ``per_scene`` evenly spaced ones per scene."""
+    out = []
+    for seed in EVAL_SEEDS:
+        pairs = SequencePairs(simulate_sequence(scene_spec(seed)), 10.0)
+        for k in np.linspace(0, len(pairs) - 1, per_scene).round().astype(int):
+            p = pairs[int(k)]
+            out.append((f"synthetic_{seed}_{pairs.indices[k][0]}", p.src, p.tgt, p.T_tgt_src))
+    return out
+
+
+def rotated(pairs, seed: int = 0):
+    """The pairs with each source turned about z by a random angle (the ground truth follows)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for name, src, tgt, T in pairs:
+        R = rot_z(rng.uniform(0, 2 * np.pi))
+        out.append((name, (src @ R[:3, :3].T).astype(np.float32), tgt.astype(np.float32), T @ np.linalg.inv(R)))
+    return out
+
+
+def dense_tckdd(model: TCKDD, points: torch.Tensor):
+    with torch.no_grad():
+        return model(points)
+
+
+def dense_fpfh(points: torch.Tensor):
+    down = subsample(points, VOXEL, [points.shape[0]], "barycenter")[0]
+    return registration._describe_fpfh(down, VOXEL)
+
+
+def match_metrics(src, tgt, d_src, d_tgt, T_gt: np.ndarray) -> dict:
+    """Inlier ratio of mutual matches and the RANSAC registration of the keypoints."""
+    pairs = match_descriptors(d_src.float(), d_tgt.float(), mutual=True)
+    T = torch.from_numpy(T_gt).float()
+    moved = src[pairs[:, 0]] @ T[:3, :3].T + T[:3, 3]
+    ratio = float(((moved - tgt[pairs[:, 1]]).norm(dim=1) < INLIER_DISTANCE).float().mean()) if len(pairs) else 0.0
+    res = ransac_register(src, tgt, pairs, n_hypotheses=HYPOTHESES, inlier_threshold=INLIER_DISTANCE, seed=0)
+    rte, rre = errors(res.transformation, T_gt)
+    return {"matches": len(pairs), "inlier_ratio": ratio, "fmr": ratio > FMR_RATIO, "rte": rte, "rre": rre,
+            "registered": bool(res.converged and rte < MAX_RTE and rre < MAX_RRE)}
+
+
+def evaluate_pair(model: TCKDD, src: np.ndarray, tgt: np.ndarray, T_gt: np.ndarray, selection: str) -> dict:
+    s, t = torch.from_numpy(src), torch.from_numpy(tgt)
+    out = {}
+    (ps, ds, ss), (pt, dt, st) = dense_tckdd(model, s), dense_tckdd(model, t)
+    (fs, fds), (ft, fdt) = dense_fpfh(s), dense_fpfh(t)
+    gen = torch.Generator().manual_seed(0)
+    for k in KEYPOINTS:
+        rs, rt = (select_keypoints(p, sal, k, method=selection, nms_radius=VOXEL * 1.5 if "nms" in selection else None)
+                  for p, sal in ((ps, ss), (pt, st)))
+        out[("tckdd", k)] = match_metrics(ps[rs], pt[rt], ds[rs], dt[rt], T_gt)
+        rs, rt = (torch.randperm(p.shape[0], generator=gen)[:k] for p in (fs, ft))
+        out[("fpfh", k)] = match_metrics(fs[rs], ft[rt], fds[rs], fdt[rt], T_gt)
+    return out
+
+
+def evaluate_register(weights: Path, src: np.ndarray, tgt: np.ndarray, T_gt: np.ndarray) -> dict:
+    """The full ``register`` pipeline (auto voxel, RANSAC, ICP) with each descriptor; TCKDD through a temporary
+    weights folder holding the checkpoint as ``tckdd_kitti.pt``."""
+    out = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        shutil.copy(weights, Path(tmp) / "tckdd_kitti.pt")
+        shipped, registration.WEIGHTS = registration.WEIGHTS, Path(tmp)
+        try:
+            for descriptor in ("fpfh", "tckdd"):
+                t = time.perf_counter()
+                res = registration.register(src, tgt, descriptor=descriptor)
+                rte, rre = errors(res.transformation, T_gt)
+                out[descriptor] = {"rte": rte, "rre": rre, "registered": bool(rte < MAX_RTE and rre < MAX_RRE),
+                                   "seconds": time.perf_counter() - t}
+        finally:
+            registration.WEIGHTS = shipped
+    return out
+
+
+def odometry_drift(weights: Path, n_frames: int) -> dict:
+    """Final-position drift (% of path) and ATE of each front-end on a held-out synthetic sequence."""
+    spec = scene_spec(EVAL_SEEDS[-1], n_frames)
+    frames = simulate_sequence(spec)
+    gt = np.stack([np.linalg.inv(frames[0].pose) @ f.pose for f in frames])
+    length = float(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1).sum())
+    out = {"spec": spec.__dict__, "path_m": length}
+    for mode in ("icp", "fpfh", "tckdd"):
+        config = OdometryConfig(mode=mode, model_path=str(weights) if mode == "tckdd" else None)
+        odo = KDDOdometry(config)
+        t = time.perf_counter()
+        for f in frames:
+            odo.register_frame(f.points, f.timestamps)
+        est = np.stack(odo.poses)
+        drift = float(np.linalg.norm(est[-1, :3, 3] - gt[-1, :3, 3]))
+        out[mode] = {"final_error_m": drift, "drift_pct": 100 * drift / length,
+                     "ate_rmse_m": absolute_trajectory_error(gt, est)["rmse"],
+                     "lost": sum(r.lost for r in odo.frames), "seconds_per_frame": (time.perf_counter() - t) / n_frames}
+    return out
+
+
+def summarise(results: dict[str, dict]) -> list[dict]:
+    """One row per (group, method, K): FMR, mean inlier ratio, registration recall, mean RTE/RRE of successes."""
+    groups = {"synthetic (held out)": [n for n in results if n.startswith("synthetic")]}
+    groups.update({n: [n] for n in results if not n.startswith("synthetic")})
+    rows = []
+    for group, names in groups.items():
+        for k in KEYPOINTS:
+            for method in ("tckdd", "fpfh"):
+                r = [results[n][(method, k)] for n in names]
+                ok = [x for x in r if x["registered"]]
+                def mean(key, r=r):
+                    return float(np.mean([x[key] for x in r]))
+
+                rows.append({"group": group, "pairs": len(r), "K": k, "method": method, "fmr": mean("fmr"),
+                             "inlier_ratio": mean("inlier_ratio"), "matches": mean("matches"), "rr": mean("registered"),
+                             "rte": np.mean([x["rte"] for x in ok]) if ok else float("nan"),
+                             "rre": np.mean([x["rre"] for x in ok]) if ok else float("nan")})
+    return rows
+
+
+def plot(rows: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups = list(dict.fromkeys(r["group"] for r in rows))
+    fig, axes = plt.subplots(1, len(groups), figsize=(3.2 * len(groups), 3.2), sharey=True)
+    for ax, group in zip(np.atleast_1d(axes), groups, strict=True):
+        for method, style in (("tckdd", "o-"), ("fpfh", "s--")):
+            r = [x for x in rows if x["group"] == group and x["method"] == method]
+            ax.plot([x["K"] for x in r], [100 * x["inlier_ratio"] for x in r], style, label=method.upper())
+        ax.set_title(group, fontsize=9)
+        ax.set_xlabel("keypoints")
+        ax.set_xscale("log")
+    np.atleast_1d(axes)[0].set_ylabel("inlier ratio (%)")
+    np.atleast_1d(axes)[0].legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def markdown(rows: list[dict], pipeline: dict, odometry: dict | None) -> str:
+    lines = ["| data | pairs | K | method | FMR | inlier ratio | mutual matches | RR | RTE (m) | RRE (°) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    lines += [f"| {r['group']} | {r['pairs']} | {r['K']} | {r['method'].upper()} | {r['fmr']:.2f} | "
+              f"{100 * r['inlier_ratio']:.1f} % | {r['matches']:.0f} | {r['rr']:.2f} | {r['rte']:.2f} | "
+              f"{r['rre']:.2f} |"
+              for r in rows]
+    lines += ["", "`register()` pipeline (auto voxel, RANSAC 100k, ICP), per pair:", "",
+              "| pair | FPFH RTE / RRE | FPFH ok | TCKDD RTE / RRE | TCKDD ok | s (FPFH / TCKDD) |",
+              "|---|---|---|---|---|---|"]
+    for name, p in pipeline.items():
+        f, t = p["fpfh"], p["tckdd"]
+        lines.append(f"| {name} | {f['rte']:.3f} m / {f['rre']:.2f}° | {f['registered']} | {t['rte']:.3f} m / "
+                     f"{t['rre']:.2f}° | {t['registered']} | {f['seconds']:.1f} / {t['seconds']:.1f} |")
+    for label in ("fpfh", "tckdd"):
+        lines.append(f"\nregister() recall {label.upper()}: "
+                     f"{np.mean([p[label]['registered'] for p in pipeline.values()]):.2f}")
+    if odometry:
+        lines += ["", f"Odometry on held-out scene {odometry['spec']}: path {odometry['path_m']:.1f} m", "",
+                  "| front-end | final error (m) | drift (% of path) | ATE RMSE (m) | lost frames | s/frame |",
+                  "|---|---|---|---|---|---|"]
+        for mode in ("icp", "fpfh", "tckdd"):
+            o = odometry[mode]
+            lines.append(f"| {mode} | {o['final_error_m']:.3f} | {o['drift_pct']:.2f} | {o['ate_rmse_m']:.3f} | "
+                         f"{o['lost']} | {o['seconds_per_frame']:.2f} |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--weights", type=Path, required=True, help="a TCKDD.save file")
+    parser.add_argument("--data", type=Path, default=DATA)
+    parser.add_argument("--synthetic-per-scene", type=int, default=3)
+    parser.add_argument("--selection", default="sort", help="select_keypoints method for TCKDD")
+    parser.add_argument("--odometry-frames", type=int, default=20, help="0 skips the odometry comparison")
+    parser.add_argument("--plot", type=Path, default=Path(__file__).parent / "tckdd_inlier_ratio.png")
+    parser.add_argument("--json", type=Path, default=None)
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    model = TCKDD.load(args.weights).eval()
+    pairs = synthetic_pairs(args.synthetic_per_scene)
+    if args.data.is_dir():
+        pairs += real_pairs(args.data)
+    results, pipeline = {}, {}
+    for name, src, tgt, T in rotated(pairs):
+        t = time.perf_counter()
+        results[name] = evaluate_pair(model, src, tgt, T, args.selection)
+        pipeline[name] = evaluate_register(args.weights, src, tgt, T)
+        print(f"{name}: {time.perf_counter() - t:.0f} s", {f"{m}@{k}": f"{v['inlier_ratio']:.3f}/{v['registered']}"
+                                                          for (m, k), v in results[name].items()}, flush=True)
+    rows = summarise(results)
+    odometry = odometry_drift(args.weights, args.odometry_frames) if args.odometry_frames else None
+    plot(rows, args.plot)
+    text = markdown(rows, pipeline, odometry)
+    print(text)
+    if args.json:
+        args.json.write_text(json.dumps({"rows": rows, "pipeline": pipeline, "odometry": odometry,
+                                         "pairs": {n: {f"{m}@{k}": v for (m, k), v in r.items()}
+                                                   for n, r in results.items()}}, indent=1, default=float))
+
+
+if __name__ == "__main__":
+    main()

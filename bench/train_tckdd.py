@@ -1,0 +1,118 @@
+"""Reproducible CPU training of the shipped TCKDD weights on synthetic LiDAR sequences.
+
+Training scenes (seeds ``TRAIN_SEEDS``) vary speed, range noise and motion distortion; the evaluation
+scenes (``EVAL_SEEDS``, see ``bench/eval_descriptors.py``) are never trained on. Pairs are frames at
+least ``--min-distance`` metres apart (``SequencePairs``), each scan of a pair rotated about z at random
+(``train(augment=True)``). Resumable: run it again with the same ``--out`` to continue to ``--steps``.
+
+    python bench/train_tckdd.py --out runs/tckdd_small --width 0.25 --steps 400
+    python bench/train_tckdd.py --out runs/tckdd_small --width 0.25 --steps 400 --ship tckdd_kitti_small.pt
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import ConcatDataset
+
+from kdd_warp.datasets.synthetic import SyntheticScene, simulate_scan
+from kdd_warp.models.tckdd import TCKDD
+from kdd_warp.models.train import CHECKPOINT, FINAL_MODEL, SequencePairs, train
+
+TRAIN_SEEDS = tuple(range(12))
+EVAL_SEEDS = (1000, 1001)
+WEIGHTS = Path(__file__).resolve().parents[1] / "kdd_warp" / "models" / "weights"
+
+
+@dataclass
+class SceneSpec:
+    """One synthetic sequence: scene seed and sensor/motion settings."""
+
+    seed: int
+    speed: float
+    range_noise: float
+    motion_distortion: bool
+    n_frames: int = 30
+    n_azimuth: int = 1000
+
+
+def scene_spec(seed: int, n_frames: int = 30, n_azimuth: int = 1000) -> SceneSpec:
+    """Settings drawn from the seed: speed 4-14 m/s, range noise 0-3 cm, motion distortion half the time."""
+    rng = np.random.default_rng([seed, 7])
+    return SceneSpec(seed, float(rng.uniform(4.0, 14.0)), float(rng.choice([0.0, 0.01, 0.02, 0.03])),
+                     bool(rng.random() < 0.5), n_frames, n_azimuth)
+
+
+def simulate_sequence(spec: SceneSpec) -> list:
+    """The spec's frames (:class:`~kdd_warp.datasets.frame.Frame` with ground-truth ``pose``)."""
+    scene = SyntheticScene(spec.seed, spec.n_frames, spec.speed)
+    poses = scene.trajectory.poses(scene.frame_time(np.arange(spec.n_frames)))
+    frames = []
+    for i in range(spec.n_frames):
+        columns = scene.sweep_poses(i, spec.n_azimuth) if spec.motion_distortion else None
+        frames.append(simulate_scan(scene, poses[i], columns, spec.n_azimuth, spec.range_noise,
+                                    spec.seed * 100003 + i))
+    return frames
+
+
+def ship(run_dir: Path, name: str, facts: dict) -> Path:
+    """Copy the run's final model as fp16 into the package weights folder, with a JSON of its facts."""
+    model = TCKDD.load(run_dir / FINAL_MODEL)
+    WEIGHTS.mkdir(parents=True, exist_ok=True)
+    path = WEIGHTS / name
+    model.save(path, half=True)
+    state = torch.load(run_dir / CHECKPOINT, map_location="cpu", weights_only=True)
+    history = state["history"]
+    facts = {**facts, "file": name, "config": model.config, "steps": state["step"],
+             "parameters": sum(p.numel() for p in model.parameters()), "bytes": path.stat().st_size,
+             "loss_first_20": float(np.mean(history[:20])), "loss_last_20": float(np.mean(history[-20:]))}
+    path.with_suffix(".json").write_text(json.dumps(facts, indent=2) + "\n")
+    return path
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", default="runs/tckdd_small")
+    parser.add_argument("--width", type=float, default=0.25)
+    parser.add_argument("--steps", type=int, default=400)
+    parser.add_argument("--lr", type=float, default=1e-3)
+    parser.add_argument("--min-distance", type=float, default=10.0)
+    parser.add_argument("--frames", type=int, default=30, help="frames per training scene")
+    parser.add_argument("--azimuth", type=int, default=1000, help="azimuth steps per sweep")
+    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--checkpoint-every", type=int, default=20)
+    parser.add_argument("--ship", default=None, help="after training, save fp16 weights under this name")
+    parser.add_argument("--ship-only", action="store_true", help="only ship an existing run's final model")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    out = Path(args.out)
+    specs = [scene_spec(s, args.frames, args.azimuth) for s in TRAIN_SEEDS]
+    if not args.ship_only:
+        t = time.perf_counter()
+        pairs = ConcatDataset([SequencePairs(simulate_sequence(s), args.min_distance) for s in specs])
+        print(f"{len(pairs)} pairs from {len(specs)} scenes in {time.perf_counter() - t:.0f} s", flush=True)
+        resume = out / CHECKPOINT if (out / CHECKPOINT).is_file() else None
+        t = time.perf_counter()
+        train(pairs, "kitti", args.width, args.steps, args.lr, 1, args.device, out, args.checkpoint_every,
+              resume, seed=0, augment=True)
+        print(f"trained to step {args.steps} in {time.perf_counter() - t:.0f} s this run", flush=True)
+    if args.ship:
+        n_pairs = sum(len(SequencePairs(simulate_sequence(s), args.min_distance)) for s in specs) \
+            if args.ship_only else len(pairs)
+        facts = {"data": "synthetic (kdd_warp.datasets.synthetic)", "train_scenes": [asdict(s) for s in specs],
+                 "eval_scenes_held_out": list(EVAL_SEEDS), "pairs": n_pairs, "min_distance_m": args.min_distance,
+                 "augmentation": "independent random z-rotation of both scans", "lr": args.lr, "batch_pairs": 1,
+                 "device": args.device, "torch_threads": args.threads, "command": "python bench/train_tckdd.py "
+                 f"--out {args.out} --width {args.width} --steps {args.steps} --ship {args.ship}"}
+        print("shipped", ship(out, args.ship, facts))
+
+
+if __name__ == "__main__":
+    main()
