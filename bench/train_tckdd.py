@@ -23,7 +23,7 @@ from torch.utils.data import ConcatDataset
 
 from kdd_warp.datasets.synthetic import SyntheticScene, simulate_scan
 from kdd_warp.models.tckdd import TCKDD
-from kdd_warp.models.train import CHECKPOINT, FINAL_MODEL, SequencePairs, train
+from kdd_warp.models.train import CHECKPOINT, SequencePairs, train
 
 TRAIN_SEEDS = tuple(range(12))
 EVAL_SEEDS = (1000, 1001)
@@ -62,12 +62,13 @@ def simulate_sequence(spec: SceneSpec) -> list:
 
 
 def ship(run_dir: Path, name: str, facts: dict) -> Path:
-    """Copy the run's final model as fp16 into the package weights folder, with a JSON of its facts."""
-    model = TCKDD.load(run_dir / FINAL_MODEL)
+    """Save the run's latest checkpoint as fp16 weights in the package folder, with a JSON of its facts."""
+    state = torch.load(run_dir / CHECKPOINT, map_location="cpu", weights_only=True)
+    model = TCKDD(**state["config"], generate_kernel=False)
+    model.load_state_dict(state["model"])
     WEIGHTS.mkdir(parents=True, exist_ok=True)
     path = WEIGHTS / name
     model.save(path, half=True)
-    state = torch.load(run_dir / CHECKPOINT, map_location="cpu", weights_only=True)
     history = state["history"]
     facts = {**facts, "file": name, "config": model.config, "steps": state["step"],
              "parameters": sum(p.numel() for p in model.parameters()), "bytes": path.stat().st_size,
@@ -89,7 +90,7 @@ def main() -> None:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--checkpoint-every", type=int, default=20)
     parser.add_argument("--ship", default=None, help="after training, save fp16 weights under this name")
-    parser.add_argument("--ship-only", action="store_true", help="only ship an existing run's final model")
+    parser.add_argument("--ship-only", action="store_true", help="only ship an existing run's latest checkpoint")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     out = Path(args.out)

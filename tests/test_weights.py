@@ -1,0 +1,54 @@
+"""The shipped TCKDD checkpoint(s) in ``kdd_warp/models/weights``: size, storage, parameters, outputs."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from kdd_warp.datasets.synthetic import SyntheticScene, simulate_scan
+from kdd_warp.models.tckdd import FORMAT, TCKDD
+from kdd_warp.registration import WEIGHTS
+
+SHIPPED = sorted(WEIGHTS.glob("*.pt"))
+MAX_BYTES = 8 * 2**20
+MAX_PARAMETERS = 4_000_000
+
+
+def test_a_checkpoint_is_shipped():
+    assert SHIPPED, f"no TCKDD weights in {WEIGHTS}"
+
+
+@pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.name)
+def test_checkpoint_file(path):
+    assert path.stat().st_size <= MAX_BYTES
+    blob = torch.load(path, map_location="cpu", weights_only=True)
+    assert blob["format"] == FORMAT
+    floats = {k: v for k, v in blob["state_dict"].items() if v.is_floating_point()}
+    learned = {k: v for k, v in floats.items() if not k.endswith("kernel_points")}
+    assert learned and all(v.dtype == torch.float16 for v in learned.values())
+    assert all(v.dtype == torch.float32 for k, v in floats.items() if k.endswith("kernel_points"))
+    model = TCKDD.load(path)
+    assert model.config == blob["config"] and model.config["preset"] == "kitti"
+    assert sum(p.numel() for p in model.parameters()) <= MAX_PARAMETERS
+    assert all(p.dtype == torch.float32 and torch.isfinite(p).all() for p in model.parameters())
+    facts = json.loads(path.with_suffix(".json").read_text())
+    assert facts["config"] == model.config and facts["bytes"] == path.stat().st_size
+
+
+@pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.name)
+def test_checkpoint_describes_a_scan(path, device):
+    scene = SyntheticScene(seed=3, n_frames=1)
+    pose = scene.trajectory.poses(scene.frame_time(np.arange(1)))[0]
+    points = torch.from_numpy(simulate_scan(scene, pose, n_azimuth=250, range_noise=0.01).points).to(device)
+    model = TCKDD.load(path, map_location=device).eval()
+    with torch.no_grad():
+        level0, descriptors, saliency = model(points)
+    assert level0.device == descriptors.device == points.device
+    assert descriptors.shape == (level0.shape[0], 32) and level0.shape[0] > 1000
+    assert torch.isfinite(descriptors).all() and torch.isfinite(saliency).all() and (saliency > 0).all()
+    torch.testing.assert_close(descriptors.norm(dim=1), torch.ones(level0.shape[0], device=device))
+    # trained, not constant: descriptors and saliency vary over the scan
+    assert descriptors.std(0).mean() > 0.05 and saliency.std() > 0
