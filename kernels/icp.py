@@ -96,3 +96,68 @@ def normal_equations(
         H, g, chi2 = add_pair(H, g, chi2, wp.transform_point(transform, src[i]), tgt[i], n, kernel)
         i += stride
     flush(H, g, chi2, out_H, out_g, out_chi2)
+
+
+@wp.func
+def nearest_within(grid: wp.uint64, q: wp.vec3, radius: float, points: wp.array(dtype=wp.vec3)) -> int:
+    """The nearest of ``points`` within ``radius`` of ``q`` (float32 distances, ties to the lower index), or -1."""
+    r2 = radius * radius
+    best = int(-1)
+    best_d2 = float(0.0)
+    for j in wp.hash_grid_query(grid, q, radius):
+        d2 = wp.length_sq(points[j] - q)
+        if d2 <= r2:
+            if best < 0 or d2 < best_d2 or (d2 == best_d2 and j < best):
+                best = j
+                best_d2 = d2
+    return best
+
+
+@wp.func
+def nearest_in_grid(grid: wp.uint64, q: wp.vec3, radius: float, points: wp.array(dtype=wp.vec3)) -> int:
+    """:func:`nearest_within` ``radius`` on a grid of cell ``radius``: the half-radius ball (at most 8 cells) first,
+    which holds the nearest point whenever it holds any; the full ball (27 cells) otherwise."""
+    j = nearest_within(grid, q, 0.5 * radius, points)
+    if j < 0:
+        j = nearest_within(grid, q, radius, points)
+    return j
+
+
+@wp.kernel
+def nearest_normal_equations(
+    grid: wp.uint64,
+    src: wp.array(dtype=wp.vec3d),
+    tgt_search: wp.array(dtype=wp.vec3),
+    tgt: wp.array(dtype=wp.vec3d),
+    normals: wp.array(dtype=wp.vec3d),
+    transform: wp.mat44d,
+    radius: float,
+    kernel: wp.float64,
+    stride: int,
+    out_H: wp.array(dtype=wp.spatial_matrixd),
+    out_g: wp.array(dtype=wp.spatial_vectord),
+    out_chi2: wp.array(dtype=wp.float64),
+    out_pairs: wp.array(dtype=wp.int32),
+):
+    """ICP's correspondences and normal equations in one pass: each ``x = T·src[i]`` pairs with its nearest target
+    within ``radius`` (``grid``, of cell ``radius``, over ``tgt_search``, the float32 targets) and adds that pair (point-to-plane where
+    ``normals`` is non-empty and the normal non-zero); thread ``t`` takes points ``t, t + stride, …``."""
+    H = wp.spatial_matrixd()
+    g = wp.spatial_vectord()
+    chi2 = wp.float64(0.0)
+    pairs = int(0)
+    zero = wp.vec3d()
+    has_normals = normals.shape[0] > 0
+    i = wp.tid()
+    while i < src.shape[0]:
+        x = wp.transform_point(transform, src[i])
+        j = nearest_in_grid(grid, wp.vec3(x), radius, tgt_search)
+        if j >= 0:
+            n = zero
+            if has_normals:
+                n = normals[j]
+            H, g, chi2 = add_pair(H, g, chi2, x, tgt[j], n, kernel)
+            pairs += 1
+        i += stride
+    flush(H, g, chi2, out_H, out_g, out_chi2)
+    wp.atomic_add(out_pairs, 0, pairs)

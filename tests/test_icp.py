@@ -202,7 +202,7 @@ def test_support_index_matches_brute_force(device, cloud):
     elif cloud == "empty_supports":
         supports = supports[:0]
     radius, h = 0.8, 4
-    index = SupportIndex(torch.tensor(supports, device=device), radius)
+    index = SupportIndex(torch.tensor(supports, device=device), radius, cell=0.3 if cloud == "uniform" else None)
     for shift in (0.0, 0.3):  # two query rounds on the same grid
         queries = rng.uniform(-6, 6, (500, 3)) + shift + (100.0 if cloud == "far_queries" else 0.0)
         idx, d2, counts = index.query(torch.tensor(queries, device=device), h)
@@ -238,3 +238,32 @@ def test_icp_builds_one_grid_per_call(device, monkeypatch):
     result = icp(src, tgt, None, 0.5, max_iterations=30)
     assert result.info["iterations"] > 2 and len(built) == 1
     np.testing.assert_allclose(result.transformation, T, atol=1e-4)
+
+
+@pytest.mark.parametrize("plane", [False, True])
+def test_fused_nearest_system_equals_brute_force_pairs(device, plane):
+    """icp()'s fused launch = the normal equations of float32 brute-force nearest pairs within the radius."""
+    from kdd_warp.ops.icp import nearest_system
+
+    rng = np.random.default_rng(13)
+    tgt = rng.uniform(-4, 4, (1500, 3))
+    tgt[:100] = tgt[100:200]  # duplicate targets: ties go to the lower index
+    src = rng.uniform(-4.5, 4.5, (700, 3))
+    normals = rng.normal(size=tgt.shape) if plane else None
+    if plane:
+        normals[::7] = 0.0  # mixed point-to-point pairs
+    T = se3_exp(np.array([0.1, -0.2, 0.05, 0.02, -0.01, 0.03]))
+    radius, kernel = 0.35, 0.2
+    t = lambda a: None if a is None else torch.tensor(a, dtype=torch.float64, device=device)  # noqa: E731
+    _, system = nearest_system(t(src), t(tgt), t(normals), radius, kernel)
+    H, g, chi2, pairs = system(T)
+    x = (src @ T[:3, :3].T + T[:3, 3]).astype(np.float32).astype(np.float64)
+    d2 = ((x[:, None] - tgt.astype(np.float32).astype(np.float64)[None]) ** 2).sum(-1)
+    rows = np.nonzero(d2.min(1) <= radius**2)[0]
+    cols = d2[rows].argmin(1)  # first minimum: the lower index
+    assert 50 < pairs == rows.size < 700
+    Hr, gr, chi2r = icp_normal_equations(t(src[rows]), t(tgt[cols]), T, kernel,
+                                         None if normals is None else t(normals[cols]))
+    torch.testing.assert_close(H, Hr, rtol=1e-7, atol=1e-9 * float(Hr.abs().max()))
+    torch.testing.assert_close(g, gr, rtol=1e-7, atol=1e-9 * float(gr.abs().max()))
+    assert abs(float(chi2) - float(chi2r)) <= 1e-7 * float(chi2r)

@@ -200,6 +200,34 @@ def _nearest(src: torch.Tensor, index: SupportIndex, T: np.ndarray):
     return rows, idx[rows, 0], d2[rows, 0]
 
 
+def nearest_system(src: torch.Tensor, tgt: torch.Tensor, normals: torch.Tensor | None, radius: float,
+                   kernel: float) -> tuple[SupportIndex, Callable]:
+    """Unchecked core of :func:`icp`'s iterations on float64 contiguous clouds: a :class:`SupportIndex` over the
+    target (built once) and ``system(T) = (H, g, χ², pairs)`` pairing each ``T·src`` with its nearest target within
+    ``radius``, correspondences and normal equations fused in one launch."""
+    index = SupportIndex(tgt, radius)
+    empty = torch.empty((0, 3), dtype=torch.float64, device=src.device)
+    w_src, w_tgt = _warp.to_warp(src, wp.vec3d), _warp.to_warp(tgt, wp.vec3d)
+    w_nrm = _warp.to_warp(empty if normals is None else normals, wp.vec3d)
+
+    def system(T: np.ndarray):
+        H = torch.zeros((6, 6), dtype=torch.float64, device=src.device)
+        g = torch.zeros(6, dtype=torch.float64, device=src.device)
+        chi2 = torch.zeros(1, dtype=torch.float64, device=src.device)
+        pairs = torch.zeros(1, dtype=torch.int32, device=src.device)
+        with _warp.scoped(src) as wdevice:
+            threads = 1 if wdevice == "cpu" else min(src.shape[0], _CUDA_THREADS)
+            wp.launch(K.nearest_normal_equations, threads, device=wdevice,
+                      inputs=[index.grid.id, w_src, index.warp_supports, w_tgt, w_nrm,
+                              wp.mat44d(*np.asarray(T, dtype=np.float64).ravel().tolist()), float(radius),
+                              wp.float64(kernel), threads, _warp.to_warp(H.view(1, 6, 6), wp.spatial_matrixd),
+                              _warp.to_warp(g.view(1, 6), wp.spatial_vectord), _warp.to_warp(chi2),
+                              _warp.to_warp(pairs)])
+        return H, g, chi2[0], int(pairs.item())
+
+    return index, system
+
+
 def icp(
     source: torch.Tensor,
     target: torch.Tensor,
@@ -246,14 +274,7 @@ def icp(
     start = time.perf_counter()
     src, tgt = source.double().contiguous(), target.double().contiguous()
     nrm = None if target_normals is None else target_normals.double().contiguous()
-    index = SupportIndex(tgt, radius)  # the target is fixed: one hash grid for every iteration
-
-    def system(T: np.ndarray):
-        rows, cols, _ = _nearest(src, index, T)
-        normals = None if nrm is None else nrm[cols]
-        H, g, chi2 = normal_equations(src[rows].contiguous(), tgt[cols].contiguous(), normals, T, kernel)
-        return H, g, chi2, rows.numel()
-
+    index, system = nearest_system(src, tgt, nrm, radius, kernel)
     gn = gauss_newton(system, T0, max_iterations, tolerance)
     rows, cols, d2 = _nearest(src, index, gn.transform)
     n_in = rows.numel()

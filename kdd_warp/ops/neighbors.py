@@ -24,6 +24,7 @@ from ..kernels import hashgrid as K
 
 _GRIDS: dict[tuple[str, int, int, int], wp.HashGrid] = {}
 _GRID_CACHE_SIZE = 8
+_INDEX_BUCKETS = 2**22
 _PILOT_QUERIES = 64
 _PILOT_SUPPORTS = 32768
 
@@ -32,11 +33,13 @@ def _pow2(v: float) -> int:
     return 1 << max(0, math.ceil(math.log2(max(v, 1.0))))
 
 
-def _grid_dims(cloud: torch.Tensor, cell: float) -> list[int]:
-    """Hash-grid dimensions for ``cloud`` at cell size ``cell`` (see :func:`_grid`)."""
+def _grid_dims(cloud: torch.Tensor, cell: float, budget: int | None = None) -> list[int]:
+    """Hash-grid dimensions for ``cloud`` at cell size ``cell`` within ``budget`` buckets (default: see
+    :func:`_grid`)."""
     extent = (cloud.max(0).values - cloud.min(0).values).tolist() if cloud.shape[0] else [0.0] * 3
     dims = [_pow2(e / cell + 1.0) for e in extent]
-    budget = min(2**22, max(2**12, _pow2(4 * cloud.shape[0])))
+    if budget is None:
+        budget = min(2**22, max(2**12, _pow2(4 * cloud.shape[0])))
     while dims[0] * dims[1] * dims[2] > budget:
         dims[dims.index(max(dims))] //= 2
     return dims
@@ -232,17 +235,21 @@ def knn(
 
 class SupportIndex:
     """A hash grid over fixed supports for repeated radius queries at one radius (e.g. ICP's target): built once,
-    owned by the index (never shared with the grid cache). Unchecked: internal callers validate."""
+    owned by the index (never shared with the grid cache); ``grid`` (cells of ``cell``, default ``radius``; any cell
+    size gives the same answers, only the cost changes) and ``warp_supports`` (float32 ``vec3`` view) serve kernels
+    that query it directly. Unchecked: internal callers validate."""
 
-    def __init__(self, supports: torch.Tensor, radius: float):
+    def __init__(self, supports: torch.Tensor, radius: float, cell: float | None = None):
         self.supports = supports.float().contiguous()
         self.radius = float(radius)
+        self.cell = self.radius if cell is None else float(cell)
         with _warp.scoped(self.supports) as device:
             self._device = device
-            self._supports = _warp.to_warp(self.supports, wp.vec3)
-            self._grid = wp.HashGrid(*_grid_dims(self.supports, self.radius), device=device)
+            self.warp_supports = _warp.to_warp(self.supports, wp.vec3)
+            # an index is queried many times: a bucket per cell up to 2^22 (16 MiB), so distant cells rarely share
+            self.grid = wp.HashGrid(*_grid_dims(self.supports, self.cell, _INDEX_BUCKETS), device=device)
             if self.supports.shape[0]:
-                self._grid.build(self._supports, self.radius)
+                self.grid.build(self.warp_supports, self.cell)
 
     def query(self, queries: torch.Tensor, max_neighbors: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """:func:`radius_search` of ``queries`` (one cloud) against the indexed supports: ``(indices, squared
@@ -254,6 +261,6 @@ class SupportIndex:
         q32 = queries.float().contiguous()
         with _warp.scoped(q32):
             wp.launch(K.radius_query, q32.shape[0], device=self._device,
-                      inputs=[self._grid.id, _warp.to_warp(q32, wp.vec3), 0, self.radius, self._supports, 0,
+                      inputs=[self.grid.id, _warp.to_warp(q32, wp.vec3), 0, self.radius, self.warp_supports, 0,
                               _warp.to_warp(idx), _warp.to_warp(d2), _warp.to_warp(counts), n, 0])
         return idx, d2, counts
