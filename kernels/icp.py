@@ -140,8 +140,9 @@ def nearest_normal_equations(
     out_pairs: wp.array(dtype=wp.int32),
 ):
     """ICP's correspondences and normal equations in one pass: each ``x = T·src[i]`` pairs with its nearest target
-    within ``radius`` (``grid``, of cell ``radius``, over ``tgt_search``, the float32 targets) and adds that pair (point-to-plane where
-    ``normals`` is non-empty and the normal non-zero); thread ``t`` takes points ``t, t + stride, …``."""
+    within ``radius`` (``grid``, of cell ``radius``, over ``tgt_search``, the float32 targets) and adds that pair
+    (point-to-plane where ``normals`` is non-empty and the normal non-zero); thread ``t`` takes points ``t, t +
+    stride, …``."""
     H = wp.spatial_matrixd()
     g = wp.spatial_vectord()
     chi2 = wp.float64(0.0)
