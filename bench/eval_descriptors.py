@@ -16,9 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -139,21 +137,14 @@ def evaluate_pair(model: TCKDD, src: np.ndarray, tgt: np.ndarray, T_gt: np.ndarr
 
 
 def evaluate_register(weights: Path, src: np.ndarray, tgt: np.ndarray, T_gt: np.ndarray) -> dict:
-    """The full ``register`` pipeline (auto voxel, RANSAC, ICP) with each descriptor; TCKDD through a temporary
-    weights folder holding the checkpoint as ``tckdd_kitti.pt``."""
+    """The full ``register`` pipeline (auto voxel, RANSAC, ICP) with each descriptor."""
     out = {}
-    with tempfile.TemporaryDirectory() as tmp:
-        shutil.copy(weights, Path(tmp) / "tckdd_kitti.pt")
-        shipped, registration.WEIGHTS = registration.WEIGHTS, Path(tmp)
-        try:
-            for descriptor in ("fpfh", "tckdd"):
-                t = time.perf_counter()
-                res = registration.register(src, tgt, descriptor=descriptor)
-                rte, rre = errors(res.transformation, T_gt)
-                out[descriptor] = {"rte": rte, "rre": rre, "registered": bool(rte < MAX_RTE and rre < MAX_RRE),
-                                   "seconds": time.perf_counter() - t}
-        finally:
-            registration.WEIGHTS = shipped
+    for descriptor in ("fpfh", "tckdd"):
+        t = time.perf_counter()
+        res = registration.register(src, tgt, descriptor=descriptor, weights=weights if descriptor == "tckdd" else None)
+        rte, rre = errors(res.transformation, T_gt)
+        out[descriptor] = {"rte": rte, "rre": rre, "registered": bool(rte < MAX_RTE and rre < MAX_RRE),
+                           "seconds": time.perf_counter() - t}
     return out
 
 

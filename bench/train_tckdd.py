@@ -1,6 +1,6 @@
 """Reproducible CPU training of the shipped TCKDD weights on synthetic LiDAR sequences.
 
-Training scenes (seeds ``TRAIN_SEEDS``) vary speed, range noise and motion distortion; the evaluation
+Training scenes (seeds ``0 .. --scenes - 1``) vary speed, range noise and motion distortion; the evaluation
 scenes (``EVAL_SEEDS``, see ``bench/eval_descriptors.py``) are never trained on. Pairs are frames at
 least ``--min-distance`` metres apart (``SequencePairs``), each scan of a pair rotated about z at random
 (``train(augment=True)``). Resumable: run it again with the same ``--out`` to continue to ``--steps``.
@@ -25,8 +25,7 @@ from kdd_warp.datasets.synthetic import SyntheticScene, simulate_scan
 from kdd_warp.models.tckdd import TCKDD
 from kdd_warp.models.train import CHECKPOINT, SequencePairs, train
 
-TRAIN_SEEDS = tuple(range(12))
-EVAL_SEEDS = (1000, 1001)
+EVAL_SEEDS = (1000, 1001)  # held out; training scenes are seeds 0 .. --scenes - 1
 WEIGHTS = Path(__file__).resolve().parents[1] / "kdd_warp" / "models" / "weights"
 
 
@@ -49,15 +48,16 @@ def scene_spec(seed: int, n_frames: int = 30, n_azimuth: int = 1000) -> SceneSpe
                      bool(rng.random() < 0.5), n_frames, n_azimuth)
 
 
-def simulate_sequence(spec: SceneSpec) -> list:
-    """The spec's frames (:class:`~kdd_warp.datasets.frame.Frame` with ground-truth ``pose``)."""
+def simulate_sequence(spec: SceneSpec, device: str = "cpu") -> list:
+    """The spec's frames (:class:`~kdd_warp.datasets.frame.Frame` with ground-truth ``pose``), ray-cast on the
+    Warp ``device``."""
     scene = SyntheticScene(spec.seed, spec.n_frames, spec.speed)
     poses = scene.trajectory.poses(scene.frame_time(np.arange(spec.n_frames)))
     frames = []
     for i in range(spec.n_frames):
         columns = scene.sweep_poses(i, spec.n_azimuth) if spec.motion_distortion else None
         frames.append(simulate_scan(scene, poses[i], columns, spec.n_azimuth, spec.range_noise,
-                                    spec.seed * 100003 + i))
+                                    spec.seed * 100003 + i, device=device))
     return frames
 
 
@@ -84,6 +84,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=400)
     parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument("--min-distance", type=float, default=10.0)
+    parser.add_argument("--scenes", type=int, default=12, help="training scenes (seeds 0 .. scenes - 1)")
     parser.add_argument("--frames", type=int, default=30, help="frames per training scene")
     parser.add_argument("--azimuth", type=int, default=1000, help="azimuth steps per sweep")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
@@ -94,10 +95,14 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     out = Path(args.out)
-    specs = [scene_spec(s, args.frames, args.azimuth) for s in TRAIN_SEEDS]
+    if not 0 < args.scenes <= min(EVAL_SEEDS):
+        raise ValueError(f"--scenes must be in [1, {min(EVAL_SEEDS)}] (evaluation scenes are held out)")
+    specs = [scene_spec(s, args.frames, args.azimuth) for s in range(args.scenes)]
+    sim_device = "cuda:0" if args.device.startswith("cuda") else "cpu"
     if not args.ship_only:
         t = time.perf_counter()
-        pairs = ConcatDataset([SequencePairs(simulate_sequence(s), args.min_distance) for s in specs])
+        pairs = ConcatDataset([SequencePairs(simulate_sequence(s, sim_device), args.min_distance)
+                                 for s in specs])
         print(f"{len(pairs)} pairs from {len(specs)} scenes in {time.perf_counter() - t:.0f} s", flush=True)
         resume = out / CHECKPOINT if (out / CHECKPOINT).is_file() else None
         t = time.perf_counter()
@@ -105,13 +110,14 @@ def main() -> None:
               resume, seed=0, augment=True)
         print(f"trained to step {args.steps} in {time.perf_counter() - t:.0f} s this run", flush=True)
     if args.ship:
-        n_pairs = sum(len(SequencePairs(simulate_sequence(s), args.min_distance)) for s in specs) \
+        n_pairs = sum(len(SequencePairs(simulate_sequence(s, sim_device), args.min_distance)) for s in specs) \
             if args.ship_only else len(pairs)
         facts = {"data": "synthetic (kdd_warp.datasets.synthetic)", "train_scenes": [asdict(s) for s in specs],
                  "eval_scenes_held_out": list(EVAL_SEEDS), "pairs": n_pairs, "min_distance_m": args.min_distance,
                  "augmentation": "independent random z-rotation of both scans", "lr": args.lr, "batch_pairs": 1,
                  "device": args.device, "torch_threads": args.threads, "command": "python bench/train_tckdd.py "
-                 f"--out {args.out} --width {args.width} --steps {args.steps} --ship {args.ship}"}
+                 f"--out {args.out} --width {args.width} --steps {args.steps} --scenes {args.scenes} "
+                 f"--frames {args.frames} --azimuth {args.azimuth} --device {args.device} --ship {args.ship}"}
         print("shipped", ship(out, args.ship, facts))
 
 

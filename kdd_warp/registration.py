@@ -61,8 +61,12 @@ def auto_voxel_size(points: torch.Tensor, target_points: int = TARGET_POINTS) ->
     return math.exp(mid)
 
 
-def tckdd_weights(points: torch.Tensor) -> Path:
-    """The shipped TCKDD weights for the cloud's scale: ``models/weights/tckdd_{preset}.pt``."""
+def tckdd_weights(points: torch.Tensor, weights: str | Path | None = None) -> Path:
+    """The TCKDD checkpoint to use: ``weights`` (a path; a bare file name is looked up in ``models/weights``),
+    by default the shipped weights for the cloud's scale, ``models/weights/tckdd_{preset}.pt``."""
+    if weights is not None:
+        path = Path(weights)
+        return WEIGHTS / path if path.parent == Path() else path
     extent = float((points.max(0).values - points.min(0).values).norm()) if points.shape[0] else 0.0
     return WEIGHTS / f"tckdd_{'kitti' if extent > LIDAR_EXTENT else '3dmatch'}.pt"
 
@@ -113,6 +117,7 @@ def register(
     refine: bool = True,
     seed: int = 0,
     device: str | torch.device | None = None,
+    weights: str | Path | None = None,
 ) -> RegistrationResult:
     """Global registration of ``source`` onto ``target``, from no initial guess.
 
@@ -127,6 +132,8 @@ def register(
             Open3D point clouds.
         descriptor: ``"fpfh"``, ``"tckdd"`` (shipped TCKDD weights for the cloud's scale, see
             :func:`tckdd_weights`) or ``"auto"`` (TCKDD when such weights are shipped, else FPFH).
+        weights: TCKDD checkpoint for ``"tckdd"``/``"auto"`` instead of the default: a path, or a bare file
+            name in ``kdd_warp/models/weights`` (e.g. ``"tckdd_kitti_small.pt"``).
         voxel_size: subsampling voxel (> 0); default: the size leaving about 5000 source points.
         n_hypotheses: RANSAC hypotheses; mutual: mutual matching; refine: run ICP; seed: RANSAC seed.
         device: where numpy/Open3D inputs go (default ``cpu``); torch inputs must already be there.
@@ -145,13 +152,15 @@ def register(
     check_same_device(source=src, target=tgt)
     if descriptor not in DESCRIPTORS:
         raise ValueError(f"descriptor must be one of {DESCRIPTORS}, got {descriptor!r}")
+    if weights is not None and descriptor == "fpfh":
+        raise ValueError("weights is a TCKDD checkpoint: it needs descriptor='tckdd' or 'auto'")
+    weights = tckdd_weights(src, weights)
+    if descriptor == "tckdd" and not weights.is_file():
+        raise ValueError(f"descriptor='tckdd' needs shipped weights at {weights}, which do not exist")
     timings: dict[str, float] = {}
     if min(src.shape[0], tgt.shape[0]) < 3:
         return RegistrationResult(timings={"total": time.perf_counter() - t_start})
     voxel = auto_voxel_size(src) if voxel_size is None else check_positive("voxel_size", voxel_size)
-    weights = tckdd_weights(src)
-    if descriptor == "tckdd" and not weights.is_file():
-        raise ValueError(f"descriptor='tckdd' needs shipped weights at {weights}, which do not exist")
     use_tckdd = descriptor == "tckdd" or (descriptor == "auto" and weights.is_file())
 
     t = time.perf_counter()

@@ -10,11 +10,19 @@ import torch
 
 from kdd_warp.datasets.synthetic import SyntheticScene, simulate_scan
 from kdd_warp.models.tckdd import FORMAT, TCKDD
-from kdd_warp.registration import WEIGHTS
+from kdd_warp.registration import WEIGHTS, register
 
 SHIPPED = sorted(WEIGHTS.glob("*.pt"))
 MAX_BYTES = 8 * 2**20
 MAX_PARAMETERS = 4_000_000
+
+
+@pytest.fixture(scope="module")
+def scan() -> np.ndarray:
+    """A small synthetic 64-ring sweep, ``[N, 3]`` float32."""
+    scene = SyntheticScene(seed=3, n_frames=1)
+    pose = scene.trajectory.poses(scene.frame_time(np.arange(1)))[0]
+    return simulate_scan(scene, pose, n_azimuth=200, range_noise=0.01).points
 
 
 def test_a_checkpoint_is_shipped():
@@ -39,10 +47,8 @@ def test_checkpoint_file(path):
 
 
 @pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.name)
-def test_checkpoint_describes_a_scan(path, device):
-    scene = SyntheticScene(seed=3, n_frames=1)
-    pose = scene.trajectory.poses(scene.frame_time(np.arange(1)))[0]
-    points = torch.from_numpy(simulate_scan(scene, pose, n_azimuth=250, range_noise=0.01).points).to(device)
+def test_checkpoint_describes_a_scan(path, scan, device):
+    points = torch.from_numpy(scan).to(device)
     model = TCKDD.load(path, map_location=device).eval()
     with torch.no_grad():
         level0, descriptors, saliency = model(points)
@@ -52,3 +58,16 @@ def test_checkpoint_describes_a_scan(path, device):
     torch.testing.assert_close(descriptors.norm(dim=1), torch.ones(level0.shape[0], device=device))
     # trained, not constant: descriptors and saliency vary over the scan
     assert descriptors.std(0).mean() > 0.05 and saliency.std() > 0
+
+
+def test_register_with_named_weights(scan, device):
+    """A shipped checkpoint is used by register() when named; a missing name is refused."""
+    points = torch.from_numpy(scan).to(device)
+    res = register(points, points, descriptor="tckdd", voxel_size=1.0, weights=SHIPPED[0].name, n_hypotheses=2000,
+                   refine=False)
+    assert res.info["descriptor"] == "tckdd" and res.converged
+    assert np.abs(res.transformation - np.eye(4)).max() < 0.05
+    with pytest.raises(ValueError, match="tckdd"):
+        register(points, points, descriptor="tckdd", weights="no_such_weights.pt")
+    with pytest.raises(ValueError, match="weights"):
+        register(points, points, descriptor="fpfh", weights=SHIPPED[0].name)
