@@ -154,11 +154,23 @@ def test_tckdd_mode_runs_with_a_checkpoint(tmp_path):
     with pytest.raises(ValueError, match="model_path"):
         OdometryConfig(mode="tckdd")
     frames, gt, _, _ = sequence(False, n_azimuth=300)
-    odo = run(frames, OdometryConfig(mode="tckdd", model_path=str(path), tckdd_keypoints=300), stamps=False, n=3)
+    config = OdometryConfig(mode="tckdd", model_path=str(path), tckdd_keypoints=300)
+    odo = run(frames, config, stamps=False, n=3)
     assert len(odo.poses) == 3 and all(np.isfinite(p).all() for p in odo.poses)
     assert not any(r.lost for r in odo.frames)
     assert {r.guess for r in odo.frames} <= {"constant_velocity", "ransac"}
     assert drift(odo.poses, gt[:3])[0] < 0.5  # an untrained model may be rejected, never followed blindly
+    # saliency gating: each map point takes the uncertainty of its nearest level-0 point within 2·β·v
+    level0, saliency = (t.double().numpy() for t in odo.front_end._saliency)
+    frame = odo.preprocess(torch.tensor(frames[2].points), None, np.eye(4))[1]
+    u = odo.front_end.uncertainty(frame).numpy()
+    d = np.linalg.norm(frame.double().numpy()[:, None] - level0[None], axis=-1)
+    expected = np.where(d.min(1) <= 2 * config.beta * config.voxel_size, saliency[d.argmin(1)], np.inf)
+    np.testing.assert_allclose(u, expected, rtol=1e-6)
+    gate = float(np.median(saliency))
+    gated = run(frames, OdometryConfig(mode="tckdd", model_path=str(path), tckdd_keypoints=300,
+                                       point_max_uncertainty=gate), stamps=False, n=3)
+    assert 0 < gated.map.num_points + gated.map.num_surfels < odo.map.num_points + odo.map.num_surfels
 
 
 def test_map_memory_below_kiss_icp():

@@ -13,7 +13,7 @@ import torch
 
 from ..ops.fpfh import fpfh_from_neighbors
 from ..ops.matching import nearest_pairs
-from ..ops.neighbors import radius_search
+from ..ops.neighbors import SupportIndex, radius_search
 from ..ops.normals import normals_from_neighbors
 from ..ops.ransac import ransac
 from ..ops.subsample import subsample
@@ -77,12 +77,14 @@ class FPFHFrontEnd(_FrontEnd):
 
 class TCKDDFrontEnd(_FrontEnd):
     """TCKDD (checkpoint ``model_path``) on the registration points: the ``tckdd_keypoints`` most salient
-    level-0 points (lowest saliency uncertainty) and their descriptors."""
+    level-0 points (lowest saliency uncertainty) and their descriptors. The last sweep's level-0 uncertainties
+    also gate the map (:meth:`uncertainty`)."""
 
     def __init__(self, config: OdometryConfig, device: torch.device):
         from ..models.tckdd import TCKDD
 
         self.model = TCKDD.load(config.model_path, map_location=device).eval()
+        self._saliency: tuple[torch.Tensor, torch.Tensor] | None = None
         super().__init__(config)
 
     def features(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -90,5 +92,17 @@ class TCKDDFrontEnd(_FrontEnd):
 
         with torch.no_grad():
             level0, descriptors, saliency = self.model(points)
+        self._saliency = (level0, saliency)
         rows = select_keypoints(level0, saliency, min(self.config.tckdd_keypoints, level0.shape[0]))
         return level0[rows], descriptors[rows]
+
+    def uncertainty(self, points: torch.Tensor) -> torch.Tensor:
+        """``[N]`` float32 saliency uncertainty of each point (sensor frame of the last sweep described): that of
+        its nearest level-0 point within ``2·β·v``, ``inf`` where there is none (an unseen region is not
+        salient)."""
+        level0, saliency = self._saliency
+        c = self.config
+        index = SupportIndex(level0, 2.0 * c.beta * c.voxel_size)
+        nearest = index.query(points, 1)[0][:, 0]
+        padded = torch.cat([saliency.float(), saliency.new_full((1,), torch.inf, dtype=torch.float32)])
+        return padded[nearest]

@@ -236,7 +236,8 @@ class KDDOdometry:
         t = time.perf_counter()
         if not record.lost:  # 6. update the threshold, the map and the motion model
             self.threshold.update(np.linalg.inv(guess) @ pose)
-            self.map.update(frame, pose)
+            gated = c.mode == "tckdd" and enough  # the model's saliency gates the map (KDD-LOAM)
+            self.map.update(frame, pose, self.front_end.uncertainty(frame) if gated else None)
             self._delta = np.linalg.inv(last) @ pose if self.poses else np.eye(4)
         self._previous_frame = frame if not record.lost and len(self.poses) < c.bootstrap_frames else None
         timings["update"] = time.perf_counter() - t
