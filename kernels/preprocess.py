@@ -1,13 +1,17 @@
 """One pass over a LiDAR sweep for the odometry: range crop, deskew and two-stage first-point voxel subsampling.
 
-Stage A keeps, per voxel of edge ``v_a``, the lowest-index kept point; stage B does the same with ``v_b`` over the
-stage-A points only (KISS-ICP's two-stage subsampling of the deskewed scan). Voxels are hashed by open addressing
-on int64 keys packed around a fixed origin (``voxel_map.ORIGIN``); the tables are reused across frames.
+Deskew moves each point to the end-of-sweep frame by ``exp((s − 1)·ξ)`` (``ξ`` the constant sweep motion, ``s``
+the point's sweep fraction), interpolated linearly in a table of ``TABLE`` evenly spaced fractions (samples 1/1024
+of a sweep apart: error ~``(|ξ|/1024)²``, far below float32 rounding for a sweep of metres), so each point costs a
+lookup instead of an exponential. Stage A keeps, per voxel of edge ``v_a``, the lowest-index kept point; stage B
+does the same with ``v_b`` over the stage-A points only (KISS-ICP's two-stage subsampling of the deskewed scan).
+Voxels are hashed by open addressing on int64 keys packed around a fixed origin (``voxel_map.ORIGIN``); the tables
+are reused across frames.
 """
 
 import warp as wp
 
-from .deskew import deskew_point
+from .linalg import se3_exp
 from .subsample import pack_key, slot_of, voxel_coord
 from .voxel_map import EMPTY, ORIGIN
 
@@ -23,6 +27,34 @@ def claim(keys: wp.array(dtype=wp.int64), key: wp.int64) -> int:
             break
         slot = (slot + wp.int64(1)) & mask
     return int(slot)
+
+
+TABLE = 1025
+
+
+@wp.kernel
+def sweep_table(rho: wp.vec3d, phi: wp.vec3d, rotations: wp.array(dtype=wp.mat33d),
+                translations: wp.array(dtype=wp.vec3d)):
+    """Entry ``k``: the pose ``exp((s − 1)·ξ)`` at sweep fraction ``s = k / (TABLE − 1)``."""
+    k = wp.tid()
+    s = wp.float64(k) / wp.float64(rotations.shape[0] - 1)
+    a = s - wp.float64(1.0)
+    R, t = se3_exp(a * rho, a * phi)
+    rotations[k] = R
+    translations[k] = t
+
+
+@wp.func
+def deskew_interpolated(p: wp.vec3, s: wp.float64, rotations: wp.array(dtype=wp.mat33d),
+                        translations: wp.array(dtype=wp.vec3d)) -> wp.vec3:
+    """``p`` moved to the end-of-sweep frame by the table pose at fraction ``s`` (clamped to ``[0, 1]``)."""
+    last = rotations.shape[0] - 1
+    f = wp.clamp(s, wp.float64(0.0), wp.float64(1.0)) * wp.float64(last)
+    k = wp.min(int(wp.floor(f)), last - 1)
+    w = f - wp.float64(k)
+    R = rotations[k] * (wp.float64(1.0) - w) + rotations[k + 1] * w
+    t = translations[k] * (wp.float64(1.0) - w) + translations[k + 1] * w
+    return wp.vec3(R * wp.vec3d(p) + t)
 
 
 @wp.kernel
@@ -51,8 +83,8 @@ def crop_deskew_voxelize(
     points: wp.array(dtype=wp.vec3),
     stamps: wp.array(dtype=wp.float64),
     stamp_bounds: wp.array(dtype=wp.float64),
-    rho: wp.vec3d,
-    phi: wp.vec3d,
+    rotations: wp.array(dtype=wp.mat33d),
+    translations: wp.array(dtype=wp.vec3d),
     min_range: float,
     max_range: float,
     voxel: wp.float64,
@@ -70,8 +102,8 @@ def crop_deskew_voxelize(
         slot[i] = -1
         return
     if stamps.shape[0] > 0:
-        s = sweep_fraction(stamps[i], stamp_bounds[0], stamp_bounds[1])
-        p = wp.vec3(deskew_point(wp.vec3d(p), s, rho, phi))
+        p = deskew_interpolated(p, sweep_fraction(stamps[i], stamp_bounds[0], stamp_bounds[1]), rotations,
+                                translations)
     out[i] = p
     k = claim(keys, pack_key(voxel_coord(p, voxel), ORIGIN))
     slot[i] = k

@@ -1,1 +1,2 @@
-"""LiDAR odometry: configuration, voxel hash map, adaptive threshold, deskew, and the KDDOdometry pipeline."""
+"""LiDAR odometry: configuration, scan preprocessing (crop, deskew, voxels), voxel hash map, adaptive threshold,
+scan-to-scan front-ends, and the KDDOdometry pipeline."""

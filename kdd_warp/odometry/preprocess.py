@@ -39,6 +39,8 @@ class ScanPreprocessor:
         self._moved = torch.empty((n, 3), dtype=torch.float32, device=d)
         self._counts = torch.zeros(3, dtype=torch.int32, device=d)
         self._bounds = torch.empty(2, dtype=torch.float64, device=d)
+        self._rotations = torch.empty((K.TABLE, 3, 3), dtype=torch.float64, device=d)
+        self._translations = torch.empty((K.TABLE, 3), dtype=torch.float64, device=d)
         self._n = n
 
     def __call__(self, points: torch.Tensor, stamps: torch.Tensor | None, motion: np.ndarray):
@@ -66,9 +68,12 @@ class ScanPreprocessor:
                 w_stamps = w(s64)
                 self._bounds[0], self._bounds[1] = math.inf, -math.inf
                 wp.launch(K.stamp_range, n, device=device, inputs=[w_stamps, w(self._bounds)])
+                wp.launch(K.sweep_table, K.TABLE, device=device,
+                          inputs=[wp.vec3d(*xi[:3].tolist()), wp.vec3d(*xi[3:].tolist()),
+                                  w(self._rotations, wp.mat33d), w(self._translations, wp.vec3d)])
             wp.launch(K.crop_deskew_voxelize, n, device=device,
-                      inputs=[w(p32, wp.vec3), w_stamps, w(self._bounds), wp.vec3d(*xi[:3].tolist()),
-                              wp.vec3d(*xi[3:].tolist()), self.min_range, self.max_range, wp.float64(self.voxel_a),
+                      inputs=[w(p32, wp.vec3), w_stamps, w(self._bounds), w(self._rotations, wp.mat33d),
+                              w(self._translations, wp.vec3d), self.min_range, self.max_range, wp.float64(self.voxel_a),
                               w(self._keys[0]), w(self._first[0]), w(self._moved[:n], wp.vec3), w(slots[0])])
             wp.launch(K.voxelize_firsts, n, device=device,
                       inputs=[w(slots[0]), w(self._first[0]), w(self._moved[:n], wp.vec3), wp.float64(self.voxel_b),
