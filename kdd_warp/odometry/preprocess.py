@@ -55,12 +55,12 @@ class ScanPreprocessor:
         if n > self._n:
             self._allocate(n)
         p32 = points.float().contiguous()
-        _warp.to_warp(self._keys).fill_(-1)  # Warp fills: no torch thread pool on the hot path
-        _warp.to_warp(self._first).fill_(_INT32_MAX)
         slots, flags, ranks = self._ints[:8 * n].view(8, n).split([2, 3, 3])
         xi = se3_log(motion)
         with _warp.scoped(p32) as device:
             w = _warp.to_warp
+            w(self._keys).fill_(-1)  # Warp fills on torch's stream: no torch thread pool on the hot path
+            w(self._first).fill_(_INT32_MAX)
             if stamps is None:
                 w_stamps = w(torch.empty(0, dtype=torch.float64, device=self.device))
             else:
