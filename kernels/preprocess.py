@@ -12,24 +12,8 @@ are reused across frames.
 import warp as wp
 
 from .linalg import se3_exp
-from .subsample import pack_key, slot_of, voxel_coord
-from .voxel_map import EMPTY, ORIGIN
-
-
-@wp.func
-def claim(keys: wp.array(dtype=wp.int64), key: wp.int64) -> int:
-    """The slot of ``key`` (claimed when absent; the table is sized so it never fills)."""
-    mask = wp.int64(keys.shape[0] - 1)
-    slot = slot_of(key, mask)
-    while True:
-        prev = wp.atomic_cas(keys, int(slot), EMPTY, key)
-        if prev == EMPTY or prev == key:
-            break
-        slot = (slot + wp.int64(1)) & mask
-    return int(slot)
-
-
-TABLE = 1025
+from .subsample import claim_slot, pack_key, voxel_coord
+from .voxel_map import ORIGIN
 
 
 @wp.kernel
@@ -105,7 +89,7 @@ def crop_deskew_voxelize(
         p = deskew_interpolated(p, sweep_fraction(stamps[i], stamp_bounds[0], stamp_bounds[1]), rotations,
                                 translations)
     out[i] = p
-    k = claim(keys, pack_key(voxel_coord(p, voxel), ORIGIN))
+    k = claim_slot(keys, pack_key(voxel_coord(p, voxel), ORIGIN))
     slot[i] = k
     wp.atomic_min(first, k, i)
 
@@ -130,7 +114,7 @@ def voxelize_firsts(
     if s < 0 or first_a[s] != i:
         return
     flags[1, i] = 1
-    k = claim(keys, pack_key(voxel_coord(points[i], voxel), ORIGIN))
+    k = claim_slot(keys, pack_key(voxel_coord(points[i], voxel), ORIGIN))
     slot_b[i] = k
     wp.atomic_min(first_b, k, i)
 

@@ -33,6 +33,19 @@ def slot_of(key: wp.int64, capacity_mask: wp.int64) -> wp.int64:
     return wp.int64(h >> wp.uint64(29)) & capacity_mask
 
 
+@wp.func
+def claim_slot(keys: wp.array(dtype=wp.int64), key: wp.int64) -> int:
+    """The slot of ``key``, claimed when absent (linear probing; the caller sizes the table so it never fills)."""
+    mask = wp.int64(keys.shape[0] - 1)
+    slot = slot_of(key, mask)
+    while True:
+        prev = wp.atomic_cas(keys, int(slot), EMPTY, key)
+        if prev == EMPTY or prev == key:
+            break
+        slot = (slot + wp.int64(1)) & mask
+    return int(slot)
+
+
 @wp.kernel
 def insert_voxels(
     points: wp.array(dtype=wp.vec3),
@@ -45,16 +58,9 @@ def insert_voxels(
 ):
     """Find or claim each point's voxel slot (linear probing) and keep the lowest point index there."""
     i = wp.tid()
-    key = pack_key(voxel_coord(points[offset + i], voxel), origin)
-    mask = wp.int64(table_keys.shape[0] - 1)
-    slot = slot_of(key, mask)
-    while True:
-        prev = wp.atomic_cas(table_keys, int(slot), EMPTY, key)
-        if prev == EMPTY or prev == key:
-            break
-        slot = (slot + wp.int64(1)) & mask
-    point_slot[i] = int(slot)
-    wp.atomic_min(table_first, int(slot), i)
+    slot = claim_slot(table_keys, pack_key(voxel_coord(points[offset + i], voxel), origin))
+    point_slot[i] = slot
+    wp.atomic_min(table_first, slot, i)
 
 
 @wp.kernel

@@ -11,9 +11,8 @@ points.
 import warp as wp
 
 from .icp import add_pair, flush
-from .subsample import BITS, MASK, pack_key, slot_of, voxel_coord
+from .subsample import BITS, EMPTY, MASK, pack_key, slot_of, voxel_coord
 
-EMPTY = wp.constant(wp.int64(-1))
 TOMBSTONE = wp.constant(wp.int64(-2))
 ORIGIN = wp.constant(wp.vec3l(-(1 << (BITS - 1)), -(1 << (BITS - 1)), -(1 << (BITS - 1))))
 SURFEL = wp.constant(1)  # flag: the voxel holds a surfel
