@@ -15,6 +15,8 @@ from .linalg import se3_exp
 from .subsample import claim_slot, pack_key, voxel_coord
 from .voxel_map import ORIGIN
 
+TABLE = 1025
+
 
 @wp.kernel
 def sweep_table(rho: wp.vec3d, phi: wp.vec3d, rotations: wp.array(dtype=wp.mat33d),
