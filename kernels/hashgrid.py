@@ -1,8 +1,8 @@
 """Hash-grid neighbour queries: the nearest ``H`` supports within a radius, sorted by distance.
 
 ``wp.HashGrid`` yields every point of the cells overlapping the query ball, in no order; these kernels
-apply the radius test and keep the nearest ``H`` in a sorted row (ties broken by the lower index) by
-insertion, in place in the output arrays; unused slots hold ``inf`` and the pad index. Grids are built
+apply the radius test and keep the nearest ``H`` (ties broken by the lower index) in a max-heap held in
+the output row itself, sorted ascending once at the end; unused slots hold ``inf`` and the pad index. Grids are built
 with cells of the query radius (see ``query_row``).
 """
 
@@ -10,7 +10,37 @@ import warp as wp
 
 
 @wp.func
-def insert_sorted(
+def before(da: float, ia: wp.int64, db: float, ib: wp.int64) -> bool:
+    """The total order of neighbours: by distance, ties by lower index."""
+    return da < db or (da == db and ia < ib)
+
+
+@wp.func
+def swap(row: int, a: int, b: int, out_idx: wp.array2d(dtype=wp.int64), out_d2: wp.array2d(dtype=float)):
+    d = out_d2[row, a]
+    j = out_idx[row, a]
+    out_d2[row, a] = out_d2[row, b]
+    out_idx[row, a] = out_idx[row, b]
+    out_d2[row, b] = d
+    out_idx[row, b] = j
+
+
+@wp.func
+def sift_down(row: int, start: int, end: int, out_idx: wp.array2d(dtype=wp.int64), out_d2: wp.array2d(dtype=float)):
+    """Restore the max-heap below ``start`` within the first ``end`` entries of a row."""
+    i = int(start)
+    while 2 * i + 1 < end:
+        c = 2 * i + 1
+        if c + 1 < end and before(out_d2[row, c], out_idx[row, c], out_d2[row, c + 1], out_idx[row, c + 1]):
+            c = c + 1
+        if not before(out_d2[row, i], out_idx[row, i], out_d2[row, c], out_idx[row, c]):
+            break
+        swap(row, i, c, out_idx, out_d2)
+        i = c
+
+
+@wp.func
+def heap_push(
     row: int,
     filled: int,
     d2: float,
@@ -18,22 +48,44 @@ def insert_sorted(
     out_idx: wp.array2d(dtype=wp.int64),
     out_d2: wp.array2d(dtype=float),
 ):
-    """Insert ``(d2, j)`` into the first ``filled`` sorted entries of a row of capacity ``H``."""
+    """Offer ``(d2, j)`` to a row kept as a max-heap of the nearest ``H`` seen (``filled`` entries so far)."""
     H = out_idx.shape[1]
-    if filled == H:
-        last_d = out_d2[row, H - 1]
-        if d2 > last_d or (d2 == last_d and j > out_idx[row, H - 1]):
-            return
-    k = wp.min(filled, H - 1)
-    while k > 0:
-        prev_d = out_d2[row, k - 1]
-        if prev_d < d2 or (prev_d == d2 and out_idx[row, k - 1] < j):
-            break
-        out_d2[row, k] = prev_d
-        out_idx[row, k] = out_idx[row, k - 1]
-        k -= 1
-    out_d2[row, k] = d2
-    out_idx[row, k] = j
+    if filled < H:
+        i = int(filled)
+        while i > 0:
+            parent = (i - 1) // 2
+            if not before(out_d2[row, parent], out_idx[row, parent], d2, j):
+                break
+            out_d2[row, i] = out_d2[row, parent]
+            out_idx[row, i] = out_idx[row, parent]
+            i = parent
+        out_d2[row, i] = d2
+        out_idx[row, i] = j
+    elif before(d2, j, out_d2[row, 0], out_idx[row, 0]):
+        out_d2[row, 0] = d2
+        out_idx[row, 0] = j
+        sift_down(row, 0, H, out_idx, out_d2)
+
+
+@wp.func
+def heap_sort(row: int, m: int, out_idx: wp.array2d(dtype=wp.int64), out_d2: wp.array2d(dtype=float)):
+    """Sort the first ``m`` entries of a max-heap row ascending (in place)."""
+    end = int(m) - 1
+    while end > 0:
+        swap(row, 0, end, out_idx, out_d2)
+        sift_down(row, 0, end, out_idx, out_d2)
+        end -= 1
+
+
+@wp.func
+def reverse(row: int, m: int, out_idx: wp.array2d(dtype=wp.int64), out_d2: wp.array2d(dtype=float)):
+    """An ascending row reversed is a valid max-heap."""
+    lo = int(0)
+    hi = int(m) - 1
+    while lo < hi:
+        swap(row, lo, hi, out_idx, out_d2)
+        lo += 1
+        hi -= 1
 
 
 @wp.func
@@ -56,7 +108,7 @@ def gather_shell(
     for j in wp.hash_grid_query(grid, q, outer):
         d2 = wp.length_sq(supports[support_offset + j] - q)
         if d2 <= outer2 and d2 > inner2:
-            insert_sorted(row, wp.min(count, H), d2, wp.int64(support_offset + j), out_idx, out_d2)
+            heap_push(row, wp.min(count, H), d2, wp.int64(support_offset + j), out_idx, out_d2)
             count += 1
     return count
 
@@ -86,6 +138,7 @@ def query_row(
     n = gather_shell(grid, q, row, -1.0, half, supports, support_offset, out_idx, out_d2, 0)
     if n < H or exact_counts != 0:
         n = gather_shell(grid, q, row, half * half, radius, supports, support_offset, out_idx, out_d2, n)
+    heap_sort(row, wp.min(n, H), out_idx, out_d2)
     counts[row] = wp.int64(n)
 
 
@@ -142,7 +195,9 @@ def extend_rows(
     """Grow listed rows that hold every support within ``inner`` by the shell ``inner < d <= radius``
     (the retries of a growing-radius kNN)."""
     row = int(rows[wp.tid()])
-    n = gather_shell(
-        grid, queries[row], row, inner * inner, radius, supports, support_offset, out_idx, out_d2, int(counts[row])
-    )
+    H = out_idx.shape[1]
+    n = int(counts[row])
+    reverse(row, wp.min(n, H), out_idx, out_d2)
+    n = gather_shell(grid, queries[row], row, inner * inner, radius, supports, support_offset, out_idx, out_d2, n)
+    heap_sort(row, wp.min(n, H), out_idx, out_d2)
     counts[row] = wp.int64(n)
