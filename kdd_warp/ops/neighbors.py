@@ -153,7 +153,8 @@ def radius_neighbors(
 
 
 def _pilot_radius(queries: torch.Tensor, supports: torch.Tensor, k: int) -> float:
-    """A first kNN radius: the median k-th neighbour distance of a few queries, from a subsample."""
+    """A first kNN radius: twice the median k-th neighbour distance of a few queries, from a subsample. The
+    inner half-radius shell then already holds ``k`` for about half of the queries, and few need a retry."""
     m = min(_PILOT_QUERIES, queries.shape[0])
     n = min(_PILOT_SUPPORTS, supports.shape[0])
     qi = torch.linspace(0, queries.shape[0] - 1, m, device=queries.device).long()
@@ -161,7 +162,7 @@ def _pilot_radius(queries: torch.Tensor, supports: torch.Tensor, k: int) -> floa
     kk = min(n, max(1, round(k * n / supports.shape[0])))
     d = torch.cdist(queries[qi].float(), supports[si].float())
     kth = d.kthvalue(kk, dim=1).values.median().item()
-    return max(kth, 1e-6 * (1.0 + supports.abs().max().item()))
+    return max(2.0 * kth, 1e-6 * (1.0 + supports.abs().max().item()))
 
 
 def knn_search(
