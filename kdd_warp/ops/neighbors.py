@@ -25,27 +25,34 @@ from ..kernels import hashgrid as K
 _GRIDS: dict[tuple[str, int, int, int], wp.HashGrid] = {}
 _GRID_CACHE_SIZE = 8
 _INDEX_BUCKETS = 2**22
-_PILOT_QUERIES = 64
-_PILOT_SUPPORTS = 32768
+_PILOT_QUERIES = 32
+_PILOT_SUPPORTS = 8192
 
 
 def _pow2(v: float) -> int:
     return 1 << max(0, math.ceil(math.log2(max(v, 1.0))))
 
 
-def _grid_dims(cloud: torch.Tensor, cell: float, budget: int | None = None) -> list[int]:
-    """Hash-grid dimensions for ``cloud`` at cell size ``cell`` within ``budget`` buckets (default: see
-    :func:`_grid`)."""
-    extent = (cloud.max(0).values - cloud.min(0).values).tolist() if cloud.shape[0] else [0.0] * 3
+def _extent(cloud: torch.Tensor) -> list[float]:
+    """The cloud's bounding-box size per axis (one host read)."""
+    if cloud.shape[0] == 0:
+        return [0.0, 0.0, 0.0]
+    lo_hi = torch.stack([cloud.min(0).values, cloud.max(0).values])
+    return (lo_hi[1] - lo_hi[0]).tolist()
+
+
+def _grid_dims(extent: list[float], n_points: int, cell: float, budget: int | None = None) -> list[int]:
+    """Hash-grid dimensions for a cloud of bounding box ``extent`` at cell size ``cell`` within ``budget``
+    buckets (default: see :func:`_grid`)."""
     dims = [_pow2(e / cell + 1.0) for e in extent]
     if budget is None:
-        budget = min(2**22, max(2**12, _pow2(4 * cloud.shape[0])))
+        budget = min(2**22, max(2**12, _pow2(4 * n_points)))
     while dims[0] * dims[1] * dims[2] > budget:
         dims[dims.index(max(dims))] //= 2
     return dims
 
 
-def _grid(device: str, cloud: torch.Tensor, cell: float) -> wp.HashGrid:
+def _grid(device: str, extent: list[float], n_points: int, cell: float) -> wp.HashGrid:
     """A cached hash grid whose dimensions follow the cloud's extent in cells.
 
     Warp hashes a cell by its coordinates modulo the grid dimensions, so a grid much smaller than the
@@ -53,7 +60,7 @@ def _grid(device: str, cloud: torch.Tensor, cell: float) -> wp.HashGrid:
     badly into a cubic grid. Dimensions are powers of two, ``≥`` the extent in cells where the bucket
     budget (``4N``, clamped to [2¹², 2²²]) allows, the largest axis halved first otherwise.
     """
-    key = (device, *_grid_dims(cloud, cell))
+    key = (device, *_grid_dims(extent, n_points, cell))
     grid = _GRIDS.get(key)
     if grid is None:
         if len(_GRIDS) >= _GRID_CACHE_SIZE:
@@ -71,7 +78,8 @@ def _outputs(m: int, h: int, pad: int, device: torch.device):
 
 def _check_inputs(queries, supports, query_lengths, support_lengths):
     check_points("queries", queries)
-    check_points("supports", supports)
+    if supports is not queries:
+        check_points("supports", supports)
     device = check_same_device(queries=queries, supports=supports)
     q_len = check_lengths("query_lengths", query_lengths, queries.shape[0], device)
     s_len = check_lengths("support_lengths", support_lengths, supports.shape[0], device)
@@ -111,7 +119,7 @@ def radius_search(
         ):
             if q1 == q0 or s1 == s0:
                 continue
-            grid = _grid(device, s32[s0:s1], radius)
+            grid = _grid(device, _extent(s32[s0:s1]), s1 - s0, radius)
             grid.build(ws[s0:s1], radius)
             if same:
                 wp.launch(K.radius_query_self, q1 - q0, device=device,
@@ -152,7 +160,7 @@ def radius_neighbors(
     return (idx, counts) if return_counts else idx
 
 
-def _pilot_radius(queries: torch.Tensor, supports: torch.Tensor, k: int) -> float:
+def _pilot_radius(queries: torch.Tensor, supports: torch.Tensor, k: int, floor: float) -> float:
     """A first kNN radius: twice the median k-th neighbour distance of a few queries, from a subsample. The
     inner half-radius shell then already holds ``k`` for about half of the queries, and few need a retry."""
     m = min(_PILOT_QUERIES, queries.shape[0])
@@ -162,7 +170,7 @@ def _pilot_radius(queries: torch.Tensor, supports: torch.Tensor, k: int) -> floa
     kk = min(n, max(1, round(k * n / supports.shape[0])))
     d = torch.cdist(queries[qi].float(), supports[si].float())
     kth = d.kthvalue(kk, dim=1).values.median().item()
-    return max(2.0 * kth, 1e-6 * (1.0 + supports.abs().max().item()))
+    return max(2.0 * kth, floor)
 
 
 def knn_search(
@@ -191,17 +199,18 @@ def knn_search(
             if q1 == q0 or s1 == s0:
                 continue
             cloud = s32[s0:s1]
-            extent = (cloud.max(0).values - cloud.min(0).values).norm().item()
-            radius = _pilot_radius(q32[q0:q1], cloud, k)
+            box = _extent(cloud)
+            diagonal = math.sqrt(sum(e * e for e in box))
+            radius = _pilot_radius(q32[q0:q1], cloud, k, floor=1e-6 * (1.0 + diagonal))
             need = min(k, s1 - s0)
-            grid = _grid(device, cloud, radius)
+            grid = _grid(device, box, s1 - s0, radius)
             grid.build(ws[s0:s1], radius)
             wp.launch(K.radius_query, q1 - q0, device=device,
                       inputs=[grid.id, wq, q0, radius, ws, s0, w_idx, w_d2, w_counts, n, 0])
             rows = q0 + torch.nonzero(counts[q0:q1] < need).flatten()
-            while rows.numel() and radius <= extent:
+            while rows.numel() and radius <= diagonal:
                 inner, radius = radius, 2.0 * radius
-                grid = _grid(device, cloud, radius)
+                grid = _grid(device, box, s1 - s0, radius)
                 grid.build(ws[s0:s1], radius)
                 wp.launch(K.extend_rows, rows.numel(), device=device,
                           inputs=[grid.id, wq, _warp.to_warp(rows), inner, radius, ws, s0, w_idx, w_d2, w_counts])
@@ -248,7 +257,8 @@ class SupportIndex:
             self._device = device
             self.warp_supports = _warp.to_warp(self.supports, wp.vec3)
             # an index is queried many times: a bucket per cell up to 2^22 (16 MiB), so distant cells rarely share
-            self.grid = wp.HashGrid(*_grid_dims(self.supports, self.cell, _INDEX_BUCKETS), device=device)
+            dims = _grid_dims(_extent(self.supports), self.supports.shape[0], self.cell, _INDEX_BUCKETS)
+            self.grid = wp.HashGrid(*dims, device=device)
             if self.supports.shape[0]:
                 self.grid.build(self.warp_supports, self.cell)
 
