@@ -38,8 +38,8 @@ def o3d_index(scan):
 def test_build_kdd_warp(benchmark, scan):
     t = torch.from_numpy(scan)
     wscan = neighbors._warp.to_warp(t, neighbors.wp.vec3)
-    grid = neighbors._grid("cpu", t, 0.5 * RADIUS)
-    benchmark.pedantic(grid.build, args=(wscan, 0.5 * RADIUS), **ROUNDS)
+    grid = neighbors._grid("cpu", neighbors._extent(t), len(scan), RADIUS)
+    benchmark.pedantic(grid.build, args=(wscan, RADIUS), **ROUNDS)
 
 
 @pytest.mark.benchmark(group="build 120k")
@@ -79,8 +79,8 @@ def test_radius_query_kdd_warp(benchmark, scan):
     """The query kernel alone on a prebuilt grid (what the op does after its build)."""
     t = torch.from_numpy(scan)
     wscan = neighbors._warp.to_warp(t, neighbors.wp.vec3)
-    grid = neighbors._grid("cpu", t, 0.5 * RADIUS)
-    grid.build(wscan, 0.5 * RADIUS)
+    grid = neighbors._grid("cpu", neighbors._extent(t), len(scan), RADIUS)
+    grid.build(wscan, RADIUS)
     idx, d2, counts = neighbors._outputs(len(scan), MAX_NEIGHBORS, len(scan), t.device)
     args = [grid.id, wscan, 0, RADIUS] + [neighbors._warp.to_warp(a) for a in (idx, d2, counts)] + [len(scan), 0]
 
