@@ -47,6 +47,20 @@ def bin_of(value: wp.float64, low: wp.float64, width: wp.float64) -> int:
     return wp.clamp(b, 0, BINS - 1)
 
 
+@wp.func
+def clear_and_count(
+    i: int, neighbors: wp.array2d(dtype=wp.int64), n_points: wp.int64, out: wp.array2d(dtype=wp.float64)
+) -> int:
+    """Zero row ``i`` of the histograms; return its number of real (non-padding) neighbours."""
+    for b in range(FEATURES):
+        out[i, b] = wp.float64(0.0)
+    count = int(0)
+    for h in range(neighbors.shape[1]):
+        if neighbors[i, h] < n_points:
+            count += 1
+    return count
+
+
 @wp.kernel
 def spfh(
     points: wp.array(dtype=wp.vec3d),
@@ -56,12 +70,7 @@ def spfh(
 ):
     i = wp.tid()
     n_points = wp.int64(points.shape[0])
-    for b in range(FEATURES):
-        out[i, b] = wp.float64(0.0)
-    count = int(0)
-    for h in range(neighbors.shape[1]):
-        if neighbors[i, h] < n_points:
-            count += 1
+    count = clear_and_count(i, neighbors, n_points, out)
     if count < 2:
         return
     increment = wp.float64(100.0) / wp.float64(count - 1)
@@ -87,12 +96,7 @@ def fpfh(
 ):
     i = wp.tid()
     n_points = wp.int64(points.shape[0])
-    for b in range(FEATURES):
-        out[i, b] = wp.float64(0.0)
-    count = int(0)
-    for h in range(neighbors.shape[1]):
-        if neighbors[i, h] < n_points:
-            count += 1
+    count = clear_and_count(i, neighbors, n_points, out)
     if count < 2:
         return
     for h in range(1, neighbors.shape[1]):
