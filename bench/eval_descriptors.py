@@ -169,6 +169,10 @@ def odometry_drift(weights: Path, n_frames: int) -> dict:
     return out
 
 
+def _mean(records: list[dict], key: str) -> float:
+    return float(np.mean([x[key] for x in records])) if records else float("nan")
+
+
 def summarise(results: dict[str, dict]) -> list[dict]:
     """One row per (group, method, K): FMR, mean inlier ratio, registration recall, mean RTE/RRE of successes."""
     groups = {"synthetic (held out)": [n for n in results if n.startswith("synthetic")]}
@@ -179,13 +183,9 @@ def summarise(results: dict[str, dict]) -> list[dict]:
             for method in ("tckdd", "fpfh"):
                 r = [results[n][(method, k)] for n in names]
                 ok = [x for x in r if x["registered"]]
-                def mean(key, r=r):
-                    return float(np.mean([x[key] for x in r]))
-
-                rows.append({"group": group, "pairs": len(r), "K": k, "method": method, "fmr": mean("fmr"),
-                             "inlier_ratio": mean("inlier_ratio"), "matches": mean("matches"), "rr": mean("registered"),
-                             "rte": np.mean([x["rte"] for x in ok]) if ok else float("nan"),
-                             "rre": np.mean([x["rre"] for x in ok]) if ok else float("nan")})
+                rows.append({"group": group, "pairs": len(r), "K": k, "method": method, "fmr": _mean(r, "fmr"),
+                             "inlier_ratio": _mean(r, "inlier_ratio"), "matches": _mean(r, "matches"),
+                             "rr": _mean(r, "registered"), "rte": _mean(ok, "rte"), "rre": _mean(ok, "rre")})
     return rows
 
 

@@ -92,6 +92,7 @@ def main() -> None:
     parser.add_argument("--checkpoint-every", type=int, default=20)
     parser.add_argument("--ship", default=None, help="after training, save fp16 weights under this name")
     parser.add_argument("--ship-only", action="store_true", help="only ship an existing run's latest checkpoint")
+    parser.add_argument("--note", default="", help="free text stored in the weights' JSON (machine, wall time)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     out = Path(args.out)
@@ -112,7 +113,8 @@ def main() -> None:
     if args.ship:
         n_pairs = sum(len(SequencePairs(simulate_sequence(s, sim_device), args.min_distance)) for s in specs) \
             if args.ship_only else len(pairs)
-        facts = {"data": "synthetic (kdd_warp.datasets.synthetic)", "train_scenes": [asdict(s) for s in specs],
+        facts = {"note": args.note, "data": "synthetic (kdd_warp.datasets.synthetic)",
+                 "train_scenes": [asdict(s) for s in specs],
                  "eval_scenes_held_out": list(EVAL_SEEDS), "pairs": n_pairs, "min_distance_m": args.min_distance,
                  "augmentation": "independent random z-rotation of both scans", "lr": args.lr, "batch_pairs": 1,
                  "device": args.device, "torch_threads": args.threads, "command": "python bench/train_tckdd.py "

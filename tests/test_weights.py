@@ -56,8 +56,9 @@ def test_checkpoint_describes_a_scan(path, scan, device):
     assert descriptors.shape == (level0.shape[0], 32) and level0.shape[0] > 1000
     assert torch.isfinite(descriptors).all() and torch.isfinite(saliency).all() and (saliency > 0).all()
     torch.testing.assert_close(descriptors.norm(dim=1), torch.ones(level0.shape[0], device=device))
-    # trained, not constant: descriptors and saliency vary over the scan
-    assert descriptors.std(0).mean() > 0.05 and saliency.std() > 0
+    # not collapsed: distinct points get distinct descriptors (mean distance 0.39 for the shipped weights,
+    # 0 for a constant output) and the saliency varies over the scan
+    assert torch.cdist(descriptors[::2][:2000], descriptors[1::2][:2000]).mean() > 0.1 and saliency.std() > 0.01
 
 
 def test_register_with_named_weights(scan, device):
