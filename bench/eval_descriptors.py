@@ -204,6 +204,8 @@ def plot(rows: list[dict], path: Path) -> None:
         ax.set_title(group, fontsize=9)
         ax.set_xlabel("keypoints")
         ax.set_xscale("log")
+        ax.set_xticks(KEYPOINTS, [str(k) for k in KEYPOINTS])
+        ax.minorticks_off()
     np.atleast_1d(axes)[0].set_ylabel("inlier ratio (%)")
     np.atleast_1d(axes)[0].legend()
     fig.tight_layout()

@@ -16,6 +16,7 @@ import json
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import torch
@@ -48,17 +49,26 @@ def scene_spec(seed: int, n_frames: int = 30, n_azimuth: int = 1000) -> SceneSpe
                      bool(rng.random() < 0.5), n_frames, n_azimuth)
 
 
+def _scene(spec: SceneSpec) -> tuple[SyntheticScene, np.ndarray]:
+    scene = SyntheticScene(spec.seed, spec.n_frames, spec.speed)
+    return scene, scene.trajectory.poses(scene.frame_time(np.arange(spec.n_frames)))
+
+
 def simulate_sequence(spec: SceneSpec, device: str = "cpu") -> list:
     """The spec's frames (:class:`~kdd_warp.datasets.frame.Frame` with ground-truth ``pose``), ray-cast on the
     Warp ``device``."""
-    scene = SyntheticScene(spec.seed, spec.n_frames, spec.speed)
-    poses = scene.trajectory.poses(scene.frame_time(np.arange(spec.n_frames)))
+    scene, poses = _scene(spec)
     frames = []
     for i in range(spec.n_frames):
         columns = scene.sweep_poses(i, spec.n_azimuth) if spec.motion_distortion else None
         frames.append(simulate_scan(scene, poses[i], columns, spec.n_azimuth, spec.range_noise,
                                     spec.seed * 100003 + i, device=device))
     return frames
+
+
+def count_pairs(spec: SceneSpec, min_distance: float) -> int:
+    """Training pairs of a scene, from its poses alone (no ray casting)."""
+    return len(SequencePairs(SimpleNamespace(poses=list(_scene(spec)[1])), min_distance))
 
 
 def ship(run_dir: Path, name: str, facts: dict) -> Path:
@@ -111,8 +121,7 @@ def main() -> None:
               resume, seed=0, augment=True)
         print(f"trained to step {args.steps} in {time.perf_counter() - t:.0f} s this run", flush=True)
     if args.ship:
-        n_pairs = sum(len(SequencePairs(simulate_sequence(s, sim_device), args.min_distance)) for s in specs) \
-            if args.ship_only else len(pairs)
+        n_pairs = sum(count_pairs(s, args.min_distance) for s in specs)
         facts = {"note": args.note, "data": "synthetic (kdd_warp.datasets.synthetic)",
                  "train_scenes": [asdict(s) for s in specs],
                  "eval_scenes_held_out": list(EVAL_SEEDS), "pairs": n_pairs, "min_distance_m": args.min_distance,
