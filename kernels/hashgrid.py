@@ -127,17 +127,21 @@ def query_row(
     pad: wp.int64,
     exact_counts: int,
 ):
-    """Two shells on a grid of cell ``radius``: the inner ball ``d <= r/2`` visits at most 8 cells and,
-    when it already holds ``H`` points (dense clouds), is the answer; otherwise the outer shell follows.
-    ``counts[row]`` is exact with ``exact_counts``, else it is only known to be ``>= H`` after an early exit."""
+    """The nearest ``H`` within ``radius`` on a grid of cell ``radius``. With ``exact_counts``, one pass over
+    the ball (exact counts). Without, two shells: the inner ball ``d <= r/2`` (at most 8 cells) and, only
+    when it holds fewer than ``H`` points, the outer shell — in dense clouds with ``H`` far below the count
+    the inner ball is the answer, and ``counts[row]`` is then only known to be ``>= H``."""
     H = out_idx.shape[1]
     for h in range(H):
         out_idx[row, h] = pad
         out_d2[row, h] = wp.inf
-    half = 0.5 * radius
-    n = gather_shell(grid, q, row, -1.0, half, supports, support_offset, out_idx, out_d2, 0)
-    if n < H or exact_counts != 0:
-        n = gather_shell(grid, q, row, half * half, radius, supports, support_offset, out_idx, out_d2, n)
+    if exact_counts != 0:
+        n = gather_shell(grid, q, row, -1.0, radius, supports, support_offset, out_idx, out_d2, 0)
+    else:
+        half = 0.5 * radius
+        n = gather_shell(grid, q, row, -1.0, half, supports, support_offset, out_idx, out_d2, 0)
+        if n < H:
+            n = gather_shell(grid, q, row, half * half, radius, supports, support_offset, out_idx, out_d2, n)
     heap_sort(row, wp.min(n, H), out_idx, out_d2)
     counts[row] = wp.int64(n)
 

@@ -161,8 +161,8 @@ def radius_neighbors(
 
 
 def _pilot_radius(queries: torch.Tensor, supports: torch.Tensor, k: int, floor: float) -> float:
-    """A first kNN radius: twice the median k-th neighbour distance of a few queries, from a subsample. The
-    inner half-radius shell then already holds ``k`` for about half of the queries, and few need a retry."""
+    """A first kNN radius: twice the median k-th neighbour distance of a few queries, from a subsample, so
+    that most queries hold ``k`` after the first pass and few need a retry."""
     m = min(_PILOT_QUERIES, queries.shape[0])
     n = min(_PILOT_SUPPORTS, supports.shape[0])
     qi = torch.linspace(0, queries.shape[0] - 1, m, device=queries.device).long()
@@ -206,7 +206,7 @@ def knn_search(
             grid = _grid(device, box, s1 - s0, radius)
             grid.build(ws[s0:s1], radius)
             wp.launch(K.radius_query, q1 - q0, device=device,
-                      inputs=[grid.id, wq, q0, radius, ws, s0, w_idx, w_d2, w_counts, n, 0])
+                      inputs=[grid.id, wq, q0, radius, ws, s0, w_idx, w_d2, w_counts, n, 1])
             rows = q0 + torch.nonzero(counts[q0:q1] < need).flatten()
             while rows.numel() and radius <= diagonal:
                 inner, radius = radius, 2.0 * radius
