@@ -62,16 +62,25 @@ def read_open3d(path: Path | str) -> np.ndarray:
     return points.reshape(-1, 3)
 
 
-def write_ply(path: Path | str, points: np.ndarray) -> None:
-    """Write ``[N, 3]`` points as a binary little-endian PLY (x, y, z float32), without Open3D."""
-    points = np.asarray(points, dtype="<f4").reshape(-1, 3)
+_PLY_TYPES = {"<f4": "float", "<f8": "double", "|u1": "uchar", "<i4": "int"}
+
+
+def write_ply(path: Path | str, vertices: np.ndarray, comment: str | None = None) -> None:
+    """Write vertices as a binary little-endian PLY, without Open3D: ``[N, 3]`` points (x, y, z float32), or a
+    structured array whose fields (float32/float64/uint8/int32, little-endian) become the vertex properties."""
+    if vertices.dtype.names is None:
+        points = np.asarray(vertices, dtype="<f4").reshape(-1, 3)
+        vertices = np.zeros(points.shape[0], dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4")])
+        vertices["x"], vertices["y"], vertices["z"] = points.T
+    properties = "".join(f"property {_PLY_TYPES[vertices.dtype[n].str]} {n}\n" for n in vertices.dtype.names)
     header = (
         "ply\nformat binary_little_endian 1.0\n"
-        f"element vertex {points.shape[0]}\nproperty float x\nproperty float y\nproperty float z\nend_header\n"
+        + (f"comment {comment}\n" if comment else "")
+        + f"element vertex {vertices.shape[0]}\n{properties}end_header\n"
     )
     with open(path, "wb") as f:
         f.write(header.encode("ascii"))
-        f.write(points.tobytes())
+        f.write(vertices.tobytes())
 
 
 def read_calib(path: Path | str) -> dict[str, np.ndarray]:

@@ -21,6 +21,7 @@ import warp as wp
 
 from .. import _warp
 from .._checks import check_points, check_positive, check_same_device, check_tensor
+from ..datasets.io import write_ply
 from ..kernels import voxel_map as K
 
 LOAD_LIMIT = 0.5  # claimed slots (live + tombstones) per capacity before a rehash
@@ -281,12 +282,4 @@ class VoxelHashMap:
         normals = np.concatenate([np.zeros_like(points), sn])
         rows["nx"], rows["ny"], rows["nz"] = normals.T
         rows["surfel"][points.shape[0]:] = 1
-        header = (
-            "ply\nformat binary_little_endian 1.0\ncomment kdd_warp VoxelHashMap\n"
-            f"element vertex {rows.shape[0]}\n"
-            "property float x\nproperty float y\nproperty float z\n"
-            "property float nx\nproperty float ny\nproperty float nz\nproperty uchar surfel\nend_header\n"
-        )
-        with open(path, "wb") as f:
-            f.write(header.encode("ascii"))
-            f.write(rows.tobytes())
+        write_ply(path, rows, comment="kdd_warp VoxelHashMap")
