@@ -82,3 +82,18 @@ def kabsch_rotation(H: Any):
 def kabsch_singular_values(H: Any):
     U, sigma, V = _svd3d(wp.mat33d(H))
     return wp.vector(type(H[0, 0])(wp.abs(sigma[0])), type(H[0, 0])(wp.abs(sigma[1])), type(H[0, 0])(wp.abs(sigma[2])))
+
+
+@wp.func
+def smallest_eigenvector(cov: wp.mat33d):
+    """Eigen-decomposition of a symmetric 3×3 matrix: ``(v, eigenvalues, k)`` with ``v`` the eigenvector of the
+    smallest eigenvalue ``eigenvalues[k]`` (a plane's normal, for a covariance)."""
+    Q = wp.mat33d()
+    lam = wp.vec3d()
+    wp.eig3(cov, Q, lam)
+    k = int(0)
+    if lam[1] < lam[k]:
+        k = 1
+    if lam[2] < lam[k]:
+        k = 2
+    return wp.vec3d(Q[0, k], Q[1, k], Q[2, k]), lam, k

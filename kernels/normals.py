@@ -6,6 +6,8 @@ the viewpoint; the curvature (surface variation) is ``λ_min / (λ0 + λ1 + λ2)
 
 import warp as wp
 
+from .linalg import smallest_eigenvector
+
 wp.set_module_options({"enable_backward": False})
 
 
@@ -39,15 +41,7 @@ def pca_normals(
         if j < n_points:
             d = points[j] - mean
             cov += wp.outer(d, d)
-    Q = wp.mat33d()
-    lam = wp.vec3d()
-    wp.eig3(cov, Q, lam)
-    k = int(0)
-    if lam[1] < lam[k]:
-        k = 1
-    if lam[2] < lam[k]:
-        k = 2
-    n = wp.vec3d(Q[0, k], Q[1, k], Q[2, k])
+    n, lam, k = smallest_eigenvector(cov)
     if wp.dot(n, viewpoint - points[i]) < wp.float64(0.0):
         n = -n
     normals[i] = n

@@ -11,6 +11,7 @@ points.
 import warp as wp
 
 from .icp import add_pair, flush
+from .linalg import smallest_eigenvector
 from .subsample import BITS, EMPTY, MASK, pack_key, slot_of, voxel_coord
 
 TOMBSTONE = wp.constant(wp.int64(-2))
@@ -153,18 +154,10 @@ def fit_surfels(
     for j in range(n):
         d = wp.vec3d(slots[s, j]) - c
         cov += wp.outer(d, d)
-    Q = wp.mat33d()
-    ev = wp.vec3d()
-    wp.eig3(cov, Q, ev)
-    k = int(0)
-    if ev[1] < ev[k]:
-        k = 1
-    if ev[2] < ev[k]:
-        k = 2
+    normal, ev, k = smallest_eigenvector(cov)
     middle = ev[0] + ev[1] + ev[2] - ev[k] - wp.max(ev[0], wp.max(ev[1], ev[2]))
     if middle < min_spread2 * wp.float64(n):
         return
-    normal = wp.vec3d(Q[0, k], Q[1, k], Q[2, k])
     normal = normal / wp.length(normal)
     nearest = int(0)
     best = wp.float64(1e300)
