@@ -13,6 +13,7 @@ import json
 import math
 import statistics
 import sys
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -185,11 +186,56 @@ def register_registration():
 REGISTRARS = [register_neighbors, register_kpconv, register_registration]
 
 
+def odometry_rates(device: str = "cuda", n_frames: int = 30, n_azimuth: int = 2000) -> list[dict]:
+    """``register_frame`` frames/s of each front-end on one synthetic 64-beam sequence (10 m/s, 10 Hz).
+
+    The scans sit on ``device`` before timing; 3 frames warm up (module load), then the whole sequence is timed
+    with a synchronise at the end; drift is the end-pose error against the generator's poses.
+    """
+    import numpy as np
+
+    from kdd_warp.datasets.synthetic import SyntheticScene, simulate_scan
+    from kdd_warp.odometry.config import OdometryConfig
+    from kdd_warp.odometry.pipeline import KDDOdometry
+    from kdd_warp.registration import WEIGHTS
+
+    scene = SyntheticScene(seed=2, n_frames=n_frames, speed=10.0, rate_hz=10.0)
+    world = scene.trajectory.poses(scene.frame_time(np.arange(n_frames)))
+    gt = np.linalg.inv(world[0]) @ world
+    scans = [torch.from_numpy(simulate_scan(scene, world[i], None, n_azimuth, 0.01, seed=i).points).to(device)
+             for i in range(n_frames)]
+    rows = []
+    for mode in ("icp", "fpfh", "tckdd"):
+        weights = str(WEIGHTS / "tckdd_kitti_small.pt") if mode == "tckdd" else None
+        config = OdometryConfig(mode=mode, model_path=weights)
+        odo = KDDOdometry(config, device=device)
+        for points in scans[:3]:
+            odo.register_frame(points)
+        odo.reset()
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
+        start = time.perf_counter()
+        for points in scans:
+            odo.register_frame(points)
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
+        seconds = time.perf_counter() - start
+        error = np.linalg.norm(odo.poses[-1][:3, 3] - gt[-1][:3, 3])
+        rows.append({"mode": mode, "frames": n_frames, "points": int(sum(len(p) for p in scans) / n_frames),
+                     "fps": n_frames / seconds, "end_error_m": float(error),
+                     "path_m": float(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1).sum())})
+        r = rows[-1]
+        print(f"odometry {mode:6s} {r['points']} pts/frame: {r['fps']:7.1f} frames/s, "
+              f"end error {r['end_error_m']:.3f} m over {r['path_m']:.1f} m")
+    return rows
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--only", nargs="*", default=None, help="case names to run")
     ap.add_argument("--json", default=None, help="write the table as JSON here")
     ap.add_argument("--repeats", type=int, default=20)
+    ap.add_argument("--no-odometry", action="store_true", help="skip the odometry frames/s section")
     args = ap.parse_args(argv)
     name = torch.cuda.get_device_name()
     bandwidth = next((v for k, v in BANDWIDTH.items() if k in name), BANDWIDTH["H100"])
@@ -228,8 +274,9 @@ def main(argv: list[str] | None = None) -> None:
         rows.append(row)
         del inputs
         torch.cuda.empty_cache()
+    odometry = [] if args.no_odometry else odometry_rates()
     if args.json:
-        Path(args.json).write_text(json.dumps({"device": name, "rows": rows}, indent=2))
+        Path(args.json).write_text(json.dumps({"device": name, "rows": rows, "odometry": odometry}, indent=2))
 
 
 if __name__ == "__main__":

@@ -99,11 +99,13 @@ def main() -> None:
     parser.add_argument("--azimuth", type=int, default=1000, help="azimuth steps per sweep")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--minutes", type=float, default=None, help="stop training after this wall time")
     parser.add_argument("--checkpoint-every", type=int, default=20)
     parser.add_argument("--ship", default=None, help="after training, save fp16 weights under this name")
     parser.add_argument("--ship-only", action="store_true", help="only ship an existing run's latest checkpoint")
     parser.add_argument("--note", default="", help="free text stored in the weights' JSON (machine, wall time)")
     args = parser.parse_args()
+    began = time.perf_counter()
     torch.set_num_threads(args.threads)
     out = Path(args.out)
     if not 0 < args.scenes <= min(EVAL_SEEDS):
@@ -117,9 +119,10 @@ def main() -> None:
         print(f"{len(pairs)} pairs from {len(specs)} scenes in {time.perf_counter() - t:.0f} s", flush=True)
         resume = out / CHECKPOINT if (out / CHECKPOINT).is_file() else None
         t = time.perf_counter()
-        train(pairs, "kitti", args.width, args.steps, args.lr, 1, args.device, out, args.checkpoint_every,
-              resume, seed=0, augment=True)
-        print(f"trained to step {args.steps} in {time.perf_counter() - t:.0f} s this run", flush=True)
+        _, history = train(pairs, "kitti", args.width, args.steps, args.lr, 1, args.device, out, args.checkpoint_every,
+              resume, seed=0, augment=True,
+              time_limit=None if args.minutes is None else 60 * args.minutes - (time.perf_counter() - began))
+        print(f"trained to step {len(history)} in {time.perf_counter() - t:.0f} s this run", flush=True)
     if args.ship:
         n_pairs = sum(count_pairs(s, args.min_distance) for s in specs)
         facts = {"note": args.note, "data": "synthetic (kdd_warp.datasets.synthetic)",

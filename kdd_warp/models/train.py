@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import os
 import socket
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -121,6 +122,15 @@ def _save_plot(history: list[float], path: Path) -> None:
     plt.close(fig)
 
 
+def _all_agree(flag: bool, device: str, world: int) -> bool:
+    """``flag`` of rank 0 on every rank (ranks must stop at the same step)."""
+    if world == 1:
+        return flag
+    value = torch.tensor([float(flag)], device=device)
+    dist.broadcast(value, 0)
+    return bool(value.item())
+
+
 def train(
     pairs: Sequence[ScanPair],
     preset: str = "kitti",
@@ -135,12 +145,14 @@ def train(
     seed: int = 0,
     augment: bool = True,
     progress: bool = True,
+    time_limit: float | None = None,
 ) -> tuple[TCKDD, list[float]]:
     """Train (or resume training) TCKDD; returns the model and the per-step mean loss history.
 
     ``out_dir`` receives ``checkpoint.pt`` (every ``checkpoint_every`` steps and at the end), the final
     ``tckdd.pt`` (:meth:`TCKDD.save`) and ``loss.png``. ``resume`` continues from a checkpoint up to
-    ``steps``. Inside an initialised ``torch.distributed`` group, each rank trains on its share of every
+    ``steps``. ``time_limit`` (seconds) stops earlier, after the step that crosses it, and checkpoints there
+    (a later run resumes). Inside an initialised ``torch.distributed`` group, each rank trains on its share of every
     batch (``batch_pairs`` must be a multiple of the world size) with DistributedDataParallel.
     """
     if len(pairs) == 0:
@@ -175,6 +187,7 @@ def train(
 
     from tqdm import tqdm
 
+    began = time.perf_counter()
     bar = tqdm(range(start, steps), disable=not progress or rank != 0, desc="train", initial=start, total=steps)
     for step in bar:
         batch = np.random.default_rng([seed, step]).integers(0, len(pairs), batch_pairs)
@@ -197,7 +210,9 @@ def train(
         bar.set_postfix(loss=f"{history[-1]:.4f}")
         if checkpoint_every and (step + 1) % checkpoint_every == 0:
             checkpoint(step + 1)
-    checkpoint(steps)
+        if time_limit is not None and _all_agree(time.perf_counter() - began > time_limit, device, world):
+            break
+    checkpoint(len(history))  # one history entry per step, resumed ones included
     if out is not None and rank == 0:
         model.save(out / FINAL_MODEL)
         _save_plot(history, out / LOSS_PLOT)
