@@ -11,6 +11,8 @@ the float64 atomics few.
 
 import warp as wp
 
+from .cellgrid import CellGrid, NearestCache, nearest_cached
+
 PLANE_EPS = wp.constant(wp.float64(1e-24))
 
 
@@ -98,34 +100,10 @@ def normal_equations(
     flush(H, g, chi2, out_H, out_g, out_chi2)
 
 
-@wp.func
-def nearest_within(grid: wp.uint64, q: wp.vec3, radius: float, points: wp.array(dtype=wp.vec3)) -> int:
-    """The nearest of ``points`` within ``radius`` of ``q`` (float32 distances, ties to the lower index), or -1."""
-    r2 = radius * radius
-    best = int(-1)
-    best_d2 = float(0.0)
-    for j in wp.hash_grid_query(grid, q, radius):
-        d2 = wp.length_sq(points[j] - q)
-        if d2 <= r2:
-            if best < 0 or d2 < best_d2 or (d2 == best_d2 and j < best):
-                best = j
-                best_d2 = d2
-    return best
-
-
-@wp.func
-def nearest_in_grid(grid: wp.uint64, q: wp.vec3, radius: float, points: wp.array(dtype=wp.vec3)) -> int:
-    """:func:`nearest_within` ``radius`` on a grid of cell ``radius``: the half-radius ball (at most 8 cells) first,
-    which holds the nearest point whenever it holds any; the full ball (27 cells) otherwise."""
-    j = nearest_within(grid, q, 0.5 * radius, points)
-    if j < 0:
-        j = nearest_within(grid, q, radius, points)
-    return j
-
-
 @wp.kernel
 def nearest_normal_equations(
-    grid: wp.uint64,
+    coarse: CellGrid,
+    fine: CellGrid,
     src: wp.array(dtype=wp.vec3d),
     tgt_search: wp.array(dtype=wp.vec3),
     tgt: wp.array(dtype=wp.vec3d),
@@ -134,15 +112,18 @@ def nearest_normal_equations(
     radius: float,
     kernel: wp.float64,
     stride: int,
+    margin: float,
+    cache: NearestCache,
     out_H: wp.array(dtype=wp.spatial_matrixd),
     out_g: wp.array(dtype=wp.spatial_vectord),
     out_chi2: wp.array(dtype=wp.float64),
     out_pairs: wp.array(dtype=wp.int32),
 ):
     """ICP's correspondences and normal equations in one pass: each ``x = T·src[i]`` pairs with its nearest target
-    within ``radius`` (``grid``, of cell ``radius``, over ``tgt_search``, the float32 targets) and adds that pair
-    (point-to-plane where ``normals`` is non-empty and the normal non-zero); thread ``t`` takes points ``t, t +
-    stride, …``."""
+    within ``radius`` (``cellgrid.nearest_cached`` on grids ``coarse``, of cell ``radius``, and ``fine`` over
+    ``tgt_search``, the float32 targets, with the previous passes' answers in ``cache``) and adds
+    that pair (point-to-plane where ``normals`` is non-empty and the normal non-zero); thread ``t`` takes points
+    ``t, t + stride, …``."""
     H = wp.spatial_matrixd()
     g = wp.spatial_vectord()
     chi2 = wp.float64(0.0)
@@ -152,7 +133,7 @@ def nearest_normal_equations(
     i = wp.tid()
     while i < src.shape[0]:
         x = wp.transform_point(transform, src[i])
-        j = nearest_in_grid(grid, wp.vec3(x), radius, tgt_search)
+        j, d2 = nearest_cached(coarse, fine, tgt_search, wp.vec3(x), radius, margin, cache, i)
         if j >= 0:
             n = zero
             if has_normals:

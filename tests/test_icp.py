@@ -220,17 +220,17 @@ def test_support_index_matches_brute_force(device, cloud):
 
 
 def test_icp_builds_one_grid_per_call(device, monkeypatch):
-    """The target's hash grid is built once per icp() call, not once per iteration."""
+    """The target's index is built once per icp() call, not once per iteration."""
     import kdd_warp.ops.icp as icp_module
 
     built = []
-    real = icp_module.SupportIndex
+    real = icp_module.NearestIndex
 
     def counting(*args, **kwargs):
         built.append(1)
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(icp_module, "SupportIndex", counting)
+    monkeypatch.setattr(icp_module, "NearestIndex", counting)
     rng = np.random.default_rng(12)
     tgt = torch.tensor(rng.uniform(-3, 3, (3000, 3)), device=device)
     T = se3_exp(np.array([0.1, -0.05, 0.02, 0.01, 0.0, 0.02]))
@@ -255,7 +255,7 @@ def test_fused_nearest_system_equals_brute_force_pairs(device, plane):
     T = se3_exp(np.array([0.1, -0.2, 0.05, 0.02, -0.01, 0.03]))
     radius, kernel = 0.35, 0.2
     t = lambda a: None if a is None else torch.tensor(a, dtype=torch.float64, device=device)  # noqa: E731
-    _, system = nearest_system(t(src), t(tgt), t(normals), radius, kernel)
+    _, _, system = nearest_system(t(src), t(tgt), t(normals), radius, kernel)
     H, g, chi2, pairs = system(T)
     x = (src @ T[:3, :3].T + T[:3, 3]).astype(np.float32).astype(np.float64)
     d2 = ((x[:, None] - tgt.astype(np.float32).astype(np.float64)[None]) ** 2).sum(-1)

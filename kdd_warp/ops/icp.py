@@ -19,7 +19,7 @@ from .. import _warp
 from .._checks import check_points, check_positive, check_same_device
 from ..kernels import icp as K
 from ..result import RegistrationResult
-from .neighbors import SupportIndex
+from .nearest import NearestCache, NearestIndex
 
 MIN_PAIRS = 6  # fewer correspondences than unknowns: degenerate
 RANK_TOL = 1e-10  # smallest / largest eigenvalue of JᵀWJ below this: degenerate (e.g. one plane)
@@ -191,41 +191,46 @@ def gauss_newton(
     return GaussNewtonResult(T, max_iterations, False, False, pairs)
 
 
-def _nearest(src: torch.Tensor, index: SupportIndex, T: np.ndarray):
+def _nearest(src: torch.Tensor, index: NearestIndex, T: np.ndarray, cache: NearestCache):
     """Source rows with a target within the index radius after ``T``, their nearest targets and the distances."""
     Tt = torch.as_tensor(T, dtype=torch.float64, device=src.device)
-    moved = src @ Tt[:3, :3].T + Tt[:3, 3]
-    idx, d2, _ = index.query(moved, 1)
-    rows = torch.nonzero(idx[:, 0] < index.supports.shape[0], as_tuple=True)[0]
-    return rows, idx[rows, 0], d2[rows, 0]
+    idx, d2 = index.query(src @ Tt[:3, :3].T + Tt[:3, 3], cache)
+    rows = torch.nonzero(idx >= 0, as_tuple=True)[0]
+    return rows, idx[rows], d2[rows]
 
 
 def nearest_system(src: torch.Tensor, tgt: torch.Tensor, normals: torch.Tensor | None, radius: float,
-                   kernel: float) -> tuple[SupportIndex, Callable]:
-    """Unchecked core of :func:`icp`'s iterations on float64 contiguous clouds: a :class:`SupportIndex` over the
-    target (built once) and ``system(T) = (H, g, χ², pairs)`` pairing each ``T·src`` with its nearest target within
-    ``radius``, correspondences and normal equations fused in one launch."""
-    index = SupportIndex(tgt, radius)
+                   kernel: float) -> tuple[NearestIndex, NearestCache, Callable]:
+    """Unchecked core of :func:`icp`'s iterations on float64 contiguous clouds: a :class:`NearestIndex` over the
+    target (built once), the sources' :class:`NearestCache` and ``system(T) = (H, g, χ², pairs)`` pairing each
+    ``T·src`` with its nearest target within ``radius``, correspondences and normal equations fused in one launch
+    (searches that the cache proves unnecessary are skipped)."""
+    index = NearestIndex(tgt, radius)
+    cache = index.cache(src.shape[0], src.device)
     empty = torch.empty((0, 3), dtype=torch.float64, device=src.device)
     w_src, w_tgt = _warp.to_warp(src, wp.vec3d), _warp.to_warp(tgt, wp.vec3d)
     w_nrm = _warp.to_warp(empty if normals is None else normals, wp.vec3d)
+    sums = torch.zeros(6 * 6 + 6 + 1, dtype=torch.float64, device=src.device)  # JᵀWJ, JᵀWr, χ²
+    pairs = torch.zeros(1, dtype=torch.int32, device=src.device)
+    with _warp.scoped(src) as wdevice:
+        threads = 1 if wdevice == "cpu" else min(src.shape[0], _CUDA_THREADS)
+        launch = wp.launch(
+            K.nearest_normal_equations, threads, device=wdevice, record_cmd=True,
+            inputs=[index.coarse, index.fine, w_src, index.points, w_tgt, w_nrm, wp.mat44d(), float(radius),
+                    wp.float64(kernel), threads, cache.margin, cache.state,
+                    _warp.to_warp(sums[:36].view(1, 6, 6), wp.spatial_matrixd),
+                    _warp.to_warp(sums[36:42].view(1, 6), wp.spatial_vectord), _warp.to_warp(sums[42:]),
+                    _warp.to_warp(pairs)])
 
     def system(T: np.ndarray):
-        H = torch.zeros((6, 6), dtype=torch.float64, device=src.device)
-        g = torch.zeros(6, dtype=torch.float64, device=src.device)
-        chi2 = torch.zeros(1, dtype=torch.float64, device=src.device)
-        pairs = torch.zeros(1, dtype=torch.int32, device=src.device)
-        with _warp.scoped(src) as wdevice:
-            threads = 1 if wdevice == "cpu" else min(src.shape[0], _CUDA_THREADS)
-            wp.launch(K.nearest_normal_equations, threads, device=wdevice,
-                      inputs=[index.grid.id, w_src, index.warp_supports, w_tgt, w_nrm,
-                              wp.mat44d(*np.asarray(T, dtype=np.float64).ravel().tolist()), float(radius),
-                              wp.float64(kernel), threads, _warp.to_warp(H.view(1, 6, 6), wp.spatial_matrixd),
-                              _warp.to_warp(g.view(1, 6), wp.spatial_vectord), _warp.to_warp(chi2),
-                              _warp.to_warp(pairs)])
-        return H, g, chi2[0], int(pairs.item())
+        sums.zero_()
+        pairs.zero_()
+        launch.set_param_at_index(6, wp.mat44d(*np.asarray(T, dtype=np.float64).ravel().tolist()))
+        with _warp.scoped(src):
+            launch.launch()
+        return sums[:36].view(6, 6).clone(), sums[36:42].clone(), sums[42].clone(), int(pairs.item())
 
-    return index, system
+    return index, cache, system
 
 
 def icp(
@@ -274,9 +279,9 @@ def icp(
     start = time.perf_counter()
     src, tgt = source.double().contiguous(), target.double().contiguous()
     nrm = None if target_normals is None else target_normals.double().contiguous()
-    index, system = nearest_system(src, tgt, nrm, radius, kernel)
+    index, cache, system = nearest_system(src, tgt, nrm, radius, kernel)
     gn = gauss_newton(system, T0, max_iterations, tolerance)
-    rows, cols, d2 = _nearest(src, index, gn.transform)
+    rows, cols, d2 = _nearest(src, index, gn.transform, cache)
     n_in = rows.numel()
     return RegistrationResult(
         transformation=gn.transform,

@@ -1,0 +1,94 @@
+"""Nearest neighbour within a radius against fixed points, queried many times by moving queries (ICP).
+
+:class:`NearestIndex` builds two :class:`~kdd_warp.kernels.cellgrid.CellGrid` over the points once, of cells
+``radius`` (cold searches) and ``radius / 2`` (searches started from a previous answer). A
+:class:`NearestCache` carries each query's last answer between calls, so an answer that provably still holds
+is not searched again (``cellgrid.nearest_cached``). Kernels call ``nearest_cached`` on the index's ``coarse``,
+``fine`` and ``points`` and a cache's ``state``; Python callers use :meth:`NearestIndex.query`. Distances are
+float32, ties go to the lower row; the answers never depend on the cache.
+"""
+
+from __future__ import annotations
+
+import torch
+import warp as wp
+
+from .. import _warp
+from ..kernels import cellgrid as K
+
+_MIN_BUCKETS = 1024
+
+
+def cell_grid(points: torch.Tensor, cell: float) -> tuple[K.CellGrid, tuple[torch.Tensor, ...]]:
+    """A :class:`~kdd_warp.kernels.cellgrid.CellGrid` of ``cell`` over float32 contiguous ``points`` and the
+    tensors its arrays view (keep them alive as long as the grid)."""
+    n, device = points.shape[0], points.device
+    buckets = max(_MIN_BUCKETS, 1 << (2 * max(n, 1) - 1).bit_length())
+    bucket = torch.empty(n, dtype=torch.int32, device=device)
+    if n:
+        with _warp.scoped(points) as wdevice:
+            wp.launch(K.point_buckets, n, device=wdevice,
+                      inputs=[_warp.to_warp(points, wp.vec3), 1.0 / cell, buckets - 1, _warp.to_warp(bucket)])
+    order = torch.argsort(bucket, stable=True)
+    starts = torch.zeros(buckets + 1, dtype=torch.int32, device=device)
+    starts[1:] = torch.cumsum(torch.bincount(bucket.long(), minlength=buckets), 0)
+    sorted_points = points[order].contiguous()
+    rows = bucket.long()[order].unsqueeze(1).expand(-1, 3)
+    lower = torch.full((buckets, 3), float("inf"), device=device).scatter_reduce_(0, rows, sorted_points, "amin")
+    upper = torch.full((buckets, 3), -float("inf"), device=device).scatter_reduce_(0, rows, sorted_points, "amax")
+    tensors = (sorted_points, order.int().contiguous(), starts, lower, upper)
+    grid = K.CellGrid()
+    grid.points, grid.ids, grid.starts = (_warp.to_warp(sorted_points, wp.vec3), _warp.to_warp(tensors[1]),
+                                          _warp.to_warp(starts))
+    grid.lower, grid.upper = _warp.to_warp(lower, wp.vec3), _warp.to_warp(upper, wp.vec3)
+    grid.inv_cell, grid.mask = 1.0 / cell, buckets - 1
+    return grid, tensors
+
+
+class NearestCache:
+    """Per-query search state for ``m`` queries on ``device`` (see ``kernels.cellgrid.NearestCache``); fresh, it
+    makes every first search cold. ``margin`` (metres) widens searches so later answers can stand unsearched."""
+
+    def __init__(self, m: int, device: torch.device, margin: float):
+        self.margin = float(margin)
+        self._tensors = (torch.full((m,), -1, dtype=torch.int32, device=device),
+                         torch.zeros((m, 3), dtype=torch.float32, device=device),
+                         torch.zeros(m, dtype=torch.float32, device=device))
+        self.state = K.NearestCache()
+        self.state.hint = _warp.to_warp(self._tensors[0])
+        self.state.anchor = _warp.to_warp(self._tensors[1], wp.vec3)
+        self.state.bound = _warp.to_warp(self._tensors[2])
+
+
+class NearestIndex:
+    """Nearest-within-``radius`` index over ``points`` (``[N, 3]`` float, any device), built once; unchecked:
+    internal callers validate. ``points`` (float32 ``vec3``, original order), ``coarse`` and ``fine`` serve
+    kernels that query it directly."""
+
+    def __init__(self, points: torch.Tensor, radius: float):
+        self.radius = float(radius)
+        self.n = points.shape[0]
+        self._points = points.float().contiguous()
+        self.coarse, self._coarse_tensors = cell_grid(self._points, self.radius)
+        self.fine, self._fine_tensors = cell_grid(self._points, 0.5 * self.radius)
+        self.points = _warp.to_warp(self._points, wp.vec3)
+
+    def cache(self, m: int, device: torch.device) -> NearestCache:
+        """A fresh :class:`NearestCache` for ``m`` queries, margin a tenth of the radius."""
+        return NearestCache(m, device, 0.1 * self.radius)
+
+    def query(self, queries: torch.Tensor, cache: NearestCache | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(index [M] int64, squared distance [M] float32)`` of each query's nearest point within the radius,
+        ``index = -1`` (distance meaningless) where there is none. ``cache`` (from :meth:`cache`, for these ``M``
+        queries, e.g. at their previous positions) only saves work, and is updated."""
+        q32 = queries.float().contiguous()
+        m = q32.shape[0]
+        index = torch.full((m,), -1, dtype=torch.int64, device=q32.device)
+        d2 = torch.empty(m, dtype=torch.float32, device=q32.device)
+        cache = self.cache(m, q32.device) if cache is None else cache
+        if m and self.n:
+            with _warp.scoped(q32) as wdevice:
+                wp.launch(K.nearest_query, m, device=wdevice,
+                          inputs=[self.coarse, self.fine, self.points, _warp.to_warp(q32, wp.vec3), self.radius,
+                                  cache.margin, cache.state, _warp.to_warp(index), _warp.to_warp(d2)])
+        return index, d2
