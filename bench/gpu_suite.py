@@ -22,6 +22,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
+DEVICE = "cuda"  # ``--smoke`` runs every case once on the CPU (a check before spending GPU time)
 # nominal H100 SXM figures (H200: 4.8 TB/s); refined from the device name at start
 BANDWIDTH = {"H100": 3.35e12, "H200": 4.8e12}
 FP32_PEAK = 67e12
@@ -43,6 +44,10 @@ class Case:
 
 
 def time_ms(fn: Callable[..., object], inputs: list[tuple], repeats: int = 20, warmup: int = 3) -> float:
+    if DEVICE == "cpu":
+        start = time.perf_counter()
+        fn(*inputs[0])
+        return (time.perf_counter() - start) * 1e3
     for i in range(warmup):
         fn(*inputs[i % len(inputs)])
     torch.cuda.synchronize()
@@ -80,7 +85,7 @@ def register_neighbors():
 
     for n in (100_000, 1_000_000):
         def make(seed, n=n):
-            p = torch.from_numpy(slab(n, seed)).cuda()
+            p = torch.from_numpy(slab(n, seed)).to(DEVICE)
             return (p,)
 
         case(
@@ -110,12 +115,12 @@ def register_kpconv():
 
     for m, h, c_in, c_out in ((30_000, 34, 64, 64), (2_000, 39, 512, 512)):
         def make(seed, m=m, h=h, c_in=c_in, c_out=c_out):
-            g = torch.Generator(device="cuda").manual_seed(seed)
-            pts = torch.rand(m, 3, device="cuda", generator=g) * (m / 30.0) ** (1 / 3)
+            g = torch.Generator(device=DEVICE).manual_seed(seed)
+            pts = torch.rand(m, 3, device=DEVICE, generator=g) * (m / 30.0) ** (1 / 3)
             nb = kdd_warp.radius_neighbors(pts, pts, 0.12, h)
-            feats = torch.randn(m, c_in, device="cuda", generator=g).requires_grad_()
-            kp = torch.randn(15, 3, device="cuda", generator=g) * 0.05
-            w = (torch.randn(15, c_in, c_out, device="cuda", generator=g) * 0.05).requires_grad_()
+            feats = torch.randn(m, c_in, device=DEVICE, generator=g).requires_grad_()
+            kp = torch.randn(15, 3, device=DEVICE, generator=g) * 0.05
+            w = (torch.randn(15, c_in, c_out, device=DEVICE, generator=g) * 0.05).requires_grad_()
             return pts, nb, feats, kp, w
 
         def fwd_bwd(op):
@@ -136,11 +141,12 @@ def register_kpconv():
 def register_registration():
     import kdd_warp
     from kdd_warp.ops import ransac
+    from kdd_warp.ops.icp import se3_exp
 
     def make_scan(seed):
         from clouds import lidar_scan
 
-        return (torch.from_numpy(lidar_scan(seed)).cuda(),)
+        return (torch.from_numpy(lidar_scan(seed)).to(DEVICE),)
 
     case(name="estimate_normals", size="120k, k=16", make=make_scan,
          run=lambda p: kdd_warp.estimate_normals(p, k=16), bytes_moved=120_000 * (12 + 16 * 20), items=120_000)
@@ -154,18 +160,18 @@ def register_registration():
          run=lambda p, n: kdd_warp.fpfh(p, n, 1.5, 100), bytes_moved=20_000 * 100 * 24, items=20_000)
 
     def make_desc(seed):
-        g = torch.Generator(device="cuda").manual_seed(seed)
-        a = torch.nn.functional.normalize(torch.randn(50_000, 32, device="cuda", generator=g), dim=1)
-        b = torch.nn.functional.normalize(torch.randn(50_000, 32, device="cuda", generator=g), dim=1)
+        g = torch.Generator(device=DEVICE).manual_seed(seed)
+        a = torch.nn.functional.normalize(torch.randn(50_000, 32, device=DEVICE, generator=g), dim=1)
+        b = torch.nn.functional.normalize(torch.randn(50_000, 32, device=DEVICE, generator=g), dim=1)
         return a, b
 
     case(name="match_descriptors", size="50k x 50k, 32-d, mutual", make=make_desc,
          run=lambda a, b: kdd_warp.match_descriptors(a, b), flops=2 * 2 * 50_000**2 * 32, items=50_000)
 
     def make_hyp(seed, n_corr=5000, n_hyp=100_000):
-        g = torch.Generator(device="cuda").manual_seed(seed)
-        src = torch.rand(n_corr, 3, device="cuda", generator=g, dtype=torch.float64) * 20
-        tgt = src + 0.02 * torch.randn(n_corr, 3, device="cuda", generator=g, dtype=torch.float64)
+        g = torch.Generator(device=DEVICE).manual_seed(seed)
+        src = torch.rand(n_corr, 3, device=DEVICE, generator=g, dtype=torch.float64) * 20
+        tgt = src + 0.02 * torch.randn(n_corr, 3, device=DEVICE, generator=g, dtype=torch.float64)
         _, rot, trans, valid = ransac.hypothesize(src, tgt, n_hyp, 3, 0.8, seed)
         return rot, trans, valid, src.float(), tgt.float()
 
@@ -176,6 +182,15 @@ def register_registration():
     def make_icp(seed):
         (p,) = make_scan(seed)
         return p, p + 0.01, kdd_warp.estimate_normals(p, k=16).normals
+
+    def make_icp_pair(seed):
+        (p,) = make_scan(seed)
+        sub = kdd_warp.grid_subsample(p, 0.25)[0]
+        moved = sub @ torch.tensor(se3_exp([0.2, -0.1, 0.02, 0.0, 0.0, 0.02])[:3, :3], device=DEVICE).float().T
+        return moved.contiguous(), sub, kdd_warp.estimate_normals(sub, k=16).normals
+
+    case(name="icp", size="v=0.25 scan pair, r=1, 13 it, plane", make=make_icp_pair,
+         run=lambda s, t, n: kdd_warp.icp(s, t, None, 1.0, 10.0, 13, 1e-12, n), items=13 * 20_000, unit="pts·it")
 
     T = __import__("numpy").eye(4)
     case(name="icp_normal_equations", size="120k pairs, point-to-plane", make=make_icp,
@@ -236,8 +251,11 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--json", default=None, help="write the table as JSON here")
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--no-odometry", action="store_true", help="skip the odometry frames/s section")
+    ap.add_argument("--smoke", action="store_true", help="run each case once on the CPU, small odometry")
     args = ap.parse_args(argv)
-    name = torch.cuda.get_device_name()
+    global DEVICE
+    DEVICE = "cpu" if args.smoke else "cuda"
+    name = "cpu (smoke run)" if args.smoke else torch.cuda.get_device_name()
     bandwidth = next((v for k, v in BANDWIDTH.items() if k in name), BANDWIDTH["H100"])
     for register in REGISTRARS:
         register()
@@ -249,7 +267,7 @@ def main(argv: list[str] | None = None) -> None:
             continue
         inputs = [c.make(seed) for seed in range(3)]
         ms = time_ms(c.run, inputs, args.repeats)
-        if c.extra.get("peak_memory"):
+        if c.extra.get("peak_memory") and DEVICE != "cpu":
             row_mem = {}
             for label, fn in (("ours", c.run), ("baseline", c.baseline)):
                 torch.cuda.synchronize()
@@ -263,18 +281,19 @@ def main(argv: list[str] | None = None) -> None:
         floor = max(c.bytes_moved / bandwidth, c.flops / FP32_PEAK) * 1e3
         row = {"op": c.name, "size": c.size, "ms": ms, "floor_ms": floor, "throughput": c.items / ms / 1e3}
         base = ""
-        if c.baseline is not None:
+        if c.baseline is not None and DEVICE != "cpu":
             bms = time_ms(c.baseline, inputs, max(3, args.repeats // 4), warmup=1) * c.extra.get("baseline_scale", 1)
             row.update(baseline=c.baseline_name, baseline_ms=bms, speedup=bms / ms)
             base = f"{c.baseline_name}: {bms:.2f} ms (x{bms / ms:.1f})"
         ratio = ms / floor if floor > 0 else math.nan
         print(f"{c.name:22s} {c.size:34s} {ms:9.3f} {floor:9.4f} {ratio:8.1f} {row['throughput']:9.1f}  {base}")
-        if c.extra.get("peak_memory"):
+        if c.extra.get("peak_memory") and DEVICE != "cpu":
             row["peak_mib"] = row_mem
         rows.append(row)
         del inputs
-        torch.cuda.empty_cache()
-    odometry = [] if args.no_odometry else odometry_rates()
+        if DEVICE != "cpu":
+            torch.cuda.empty_cache()
+    odometry = [] if args.no_odometry else odometry_rates(DEVICE, *((4, 500) if args.smoke else ()))
     if args.json:
         Path(args.json).write_text(json.dumps({"device": name, "rows": rows, "odometry": odometry}, indent=2))
 

@@ -27,6 +27,7 @@ _GRID_CACHE_SIZE = 8
 _INDEX_BUCKETS = 2**22
 _PILOT_QUERIES = 32
 _PILOT_SUPPORTS = 8192
+_PILOT_SUPPORTS_MAX = 2**20
 
 
 def _pow2(v: float) -> int:
@@ -162,9 +163,10 @@ def radius_neighbors(
 
 def _pilot_radius(queries: torch.Tensor, supports: torch.Tensor, k: int, floor: float) -> float:
     """A first kNN radius: twice the median k-th neighbour distance of a few queries, from a subsample, so
-    that most queries hold ``k`` after the first pass and few need a retry."""
+    that most queries hold ``k`` after the first pass and few need a retry. The subsample keeps at least 4
+    points per k nearest (so the k-th distance is not a 1st-of-a-sparser-cloud overestimate on big clouds)."""
     m = min(_PILOT_QUERIES, queries.shape[0])
-    n = min(_PILOT_SUPPORTS, supports.shape[0])
+    n = min(supports.shape[0], max(_PILOT_SUPPORTS, min(_PILOT_SUPPORTS_MAX, math.ceil(4 * supports.shape[0] / k))))
     qi = torch.linspace(0, queries.shape[0] - 1, m, device=queries.device).long()
     si = torch.linspace(0, supports.shape[0] - 1, n, device=supports.device).long()
     kk = min(n, max(1, round(k * n / supports.shape[0])))
@@ -188,8 +190,9 @@ def knn_search(
     """
     n = supports.shape[0]
     idx, d2, counts = _outputs(queries.shape[0], k, n, queries.device)
+    same = supports is queries and query_lengths == support_lengths
     q32 = queries.float().contiguous()
-    s32 = supports.float().contiguous()
+    s32 = q32 if same else supports.float().contiguous()
     with _warp.scoped(q32) as device:
         wq, ws = _warp.to_warp(q32, wp.vec3), _warp.to_warp(s32, wp.vec3)
         w_idx, w_d2, w_counts = _warp.to_warp(idx), _warp.to_warp(d2), _warp.to_warp(counts)
@@ -205,8 +208,12 @@ def knn_search(
             need = min(k, s1 - s0)
             grid = _grid(device, box, s1 - s0, radius)
             grid.build(ws[s0:s1], radius)
-            wp.launch(K.radius_query, q1 - q0, device=device,
-                      inputs=[grid.id, wq, q0, radius, ws, s0, w_idx, w_d2, w_counts, n, 1])
+            if same:  # threads in the grid's cell order: neighbouring threads share cells
+                wp.launch(K.radius_query_self, q1 - q0, device=device,
+                          inputs=[grid.id, ws, s0, radius, w_idx, w_d2, w_counts, n, 1])
+            else:
+                wp.launch(K.radius_query, q1 - q0, device=device,
+                          inputs=[grid.id, wq, q0, radius, ws, s0, w_idx, w_d2, w_counts, n, 1])
             rows = q0 + torch.nonzero(counts[q0:q1] < need).flatten()
             while rows.numel() and radius <= diagonal:
                 inner, radius = radius, 2.0 * radius
