@@ -236,12 +236,17 @@ def odometry_rates(device: str = "cuda", n_frames: int = 30, n_azimuth: int = 20
             torch.cuda.synchronize()
         seconds = time.perf_counter() - start
         error = np.linalg.norm(odo.poses[-1][:3, 3] - gt[-1][:3, 3])
+        stages = {k: 1e3 * float(np.median([f.timings.get(k, 0.0) for f in odo.frames]))
+                  for k in ("preprocess", "front_end", "icp", "update")}
         rows.append({"mode": mode, "frames": n_frames, "points": int(sum(len(p) for p in scans) / n_frames),
-                     "fps": n_frames / seconds, "end_error_m": float(error),
+                     "fps": n_frames / seconds, "end_error_m": float(error), "stage_ms": stages,
+                     "iterations": float(np.mean([f.iterations for f in odo.frames])),
                      "path_m": float(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1).sum())})
         r = rows[-1]
+        split = ", ".join(f"{k} {v:.2f}" for k, v in stages.items())
         print(f"odometry {mode:6s} {r['points']} pts/frame: {r['fps']:7.1f} frames/s, "
-              f"end error {r['end_error_m']:.3f} m over {r['path_m']:.1f} m")
+              f"end error {r['end_error_m']:.3f} m over {r['path_m']:.1f} m; median ms: {split}; "
+              f"{r['iterations']:.1f} GN iterations/frame")
     return rows
 
 

@@ -240,13 +240,16 @@ def search(
     slots: wp.array2d(dtype=wp.vec3),
     surfel_points: wp.array(dtype=wp.vec3),
 ):
-    """Among the 27 voxels around ``q``: the nearest point and its squared distance, and the slot of the
-    surfel whose point is nearest and that squared distance (``inf`` / -1 when there is none)."""
+    """Among the 27 voxels around ``q``: the nearest point and its squared distance, the squared distance of the
+    next nearest point, the slot of the surfel whose point is nearest, that squared distance and the next
+    surfel's (``inf`` / -1 when there is none). On equal distances the first met wins."""
     c = voxel_coord(q, voxel)
     best_p = q
     best_d2 = float(wp.inf)
+    second_d2 = float(wp.inf)
     surfel = int(-1)
     surfel_d2 = float(wp.inf)
+    surfel_second_d2 = float(wp.inf)
     for dz in range(-1, 2):
         for dy in range(-1, 2):
             for dx in range(-1, 2):
@@ -256,16 +259,78 @@ def search(
                     if (flags[s] & SURFEL) != 0:
                         d2 = wp.length_sq(surfel_points[s] - q)
                         if d2 < surfel_d2:
+                            surfel_second_d2 = surfel_d2
                             surfel_d2 = d2
                             surfel = s
+                        elif d2 < surfel_second_d2:
+                            surfel_second_d2 = d2
                     else:
                         for j in range(counts[s]):
                             p = slots[s, j]
                             d2 = wp.length_sq(p - q)
                             if d2 < best_d2:
+                                second_d2 = best_d2
                                 best_d2 = d2
                                 best_p = p
-    return best_p, best_d2, surfel, surfel_d2
+                            elif d2 < second_d2:
+                                second_d2 = d2
+    return best_p, best_d2, second_d2, surfel, surfel_d2, surfel_second_d2
+
+
+@wp.struct
+class SearchCache:
+    """Per source point, the last :func:`search` between Gauss-Newton iterations of one frame (the map is fixed
+    meanwhile): the voxel key searched around (EMPTY: none yet), where, the nearest point, the surfel slot (-1:
+    none), and the distances below which no other point / surfel of that neighbourhood can be (``inf``: it is
+    the only one; a negative point bound: there is no point)."""
+
+    key: wp.array(dtype=wp.int64)
+    anchor: wp.array(dtype=wp.vec3)
+    point: wp.array(dtype=wp.vec3)
+    point_bound: wp.array(dtype=float)
+    surfel: wp.array(dtype=wp.int32)
+    surfel_bound: wp.array(dtype=float)
+
+
+@wp.func
+def cached_search(
+    q: wp.vec3,
+    voxel: wp.float64,
+    keys: wp.array(dtype=wp.int64),
+    counts: wp.array(dtype=wp.int32),
+    flags: wp.array(dtype=wp.int32),
+    slots: wp.array2d(dtype=wp.vec3),
+    surfel_points: wp.array(dtype=wp.vec3),
+    cache: SearchCache,
+    i: int,
+):
+    """:func:`search` for source point ``i`` (nearest point, its squared distance, surfel slot, its squared
+    distance), skipped when ``cache`` proves the answer unchanged: ``q`` is in the voxel last searched around (so
+    the 27 voxels are the same) and the cached nearest point and surfel are each nearer than their bound minus
+    ``‖q − anchor‖``, which no other candidate can undercut (triangle inequality). The answer is the same."""
+    key = pack_key(voxel_coord(q, voxel), ORIGIN)
+    if cache.key[i] == key:
+        drift = wp.length(q - cache.anchor[i])
+        bound = cache.point_bound[i]  # < 0: the neighbourhood has no point, and still has none
+        p = q
+        d2 = float(wp.inf)
+        if bound >= 0.0:
+            p = cache.point[i]
+            d2 = wp.length_sq(p - q)
+        s = cache.surfel[i]
+        sd2 = float(wp.inf)
+        if s >= 0:
+            sd2 = wp.length_sq(surfel_points[s] - q)
+        if (bound < 0.0 or wp.sqrt(d2) < bound - drift) and (s < 0 or wp.sqrt(sd2) < cache.surfel_bound[i] - drift):
+            return p, d2, s, sd2
+    p, d2, second_d2, s, sd2, surfel_second_d2 = search(q, voxel, keys, counts, flags, slots, surfel_points)
+    cache.key[i] = key
+    cache.anchor[i] = q
+    cache.point[i] = p
+    cache.point_bound[i] = wp.where(d2 < wp.inf, wp.sqrt(second_d2), -1.0)
+    cache.surfel[i] = s
+    cache.surfel_bound[i] = wp.sqrt(surfel_second_d2)
+    return p, d2, s, sd2
 
 
 @wp.kernel
@@ -287,7 +352,7 @@ def nearest(
     """Per query, :func:`search`'s nearest point and nearest surfel (zero vectors where none)."""
     i = wp.tid()
     q = queries[i]
-    p, d2, s, sd2 = search(q, voxel, keys, counts, flags, slots, surfel_points)
+    p, d2, _, s, sd2, _ = search(q, voxel, keys, counts, flags, slots, surfel_points)
     out_points[i] = wp.where(d2 < wp.inf, p, wp.vec3())
     out_d2[i] = d2
     out_surfel_d2[i] = sd2
@@ -314,6 +379,7 @@ def icp_system(
     surfel_range2: float,
     kernel: wp.float64,
     stride: int,
+    cache: SearchCache,
     out_H: wp.array(dtype=wp.spatial_matrixd),
     out_g: wp.array(dtype=wp.spatial_vectord),
     out_chi2: wp.array(dtype=wp.float64),
@@ -322,16 +388,22 @@ def icp_system(
     """Scan-to-map normal equations: each source point ``x = T·p`` pairs with the nearest surfel's plane when
     that surfel's point lies within ``surfel_range`` and no farther than the nearest map point, and
     ``|n·(x − s)| ≤ max_distance``; else with the nearest point within ``max_distance``; thread ``t`` takes
-    points ``t, t + stride, …``."""
+    points ``t, t + stride, …``. With a non-empty ``cache`` (one entry per source point) the searches go through
+    :func:`cached_search`."""
     H = wp.spatial_matrixd()
     g = wp.spatial_vectord()
     chi2 = wp.float64(0.0)
     pairs = int(0)
     zero = wp.vec3d()
+    use_cache = cache.key.shape[0] > 0
     i = wp.tid()
     while i < source.shape[0]:
         x = wp.transform_point(transform, wp.vec3d(source[i]))
-        p, d2, s, sd2 = search(wp.vec3(x), voxel, keys, counts, flags, slots, surfel_points)
+        q32 = wp.vec3(x)
+        if use_cache:
+            p, d2, s, sd2 = cached_search(q32, voxel, keys, counts, flags, slots, surfel_points, cache, i)
+        else:
+            p, d2, _, s, sd2, _ = search(q32, voxel, keys, counts, flags, slots, surfel_points)
         plane = False
         if s >= 0 and sd2 <= surfel_range2 and sd2 <= d2:
             n = wp.vec3d(surfel_normals[s])

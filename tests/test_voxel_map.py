@@ -224,6 +224,31 @@ def test_icp_system_equals_normal_equations_of_its_pairs(device):
     assert abs(float(chi2) - float(chi2r)) <= 1e-9 * float(chi2r)
 
 
+@pytest.mark.parametrize("motion", ["converging", "jumps"])
+def test_cached_icp_system_equals_uncached(device, motion):
+    """A search cache carried across Gauss-Newton iterations never changes the system: equal to the uncached one
+    at every step (it only skips searches it proves unchanged), with duplicates, surfels and empty voxels."""
+    rng = np.random.default_rng(17)
+    pts = np.concatenate([rng.uniform(-4, 4, (1500, 3)), planar_voxels(rng, noise=0.0)])
+    pts = np.concatenate([pts, pts[:200]])  # duplicate points: ties
+    m = VoxelHashMap(voxel_size=1.0, min_point_distance=0.0, plane_tolerance=0.01, device=device)
+    m.insert(torch.tensor(pts, device=device))
+    source = torch.tensor(np.concatenate([rng.uniform(-4, 16, (800, 3)), pts[:300]]), dtype=torch.float32,
+                          device=device)
+    cache = m.search_cache(source.shape[0])
+    for step in range(8):
+        if motion == "converging":
+            xi = np.array([0.3, -0.2, 0.1, 0.02, 0.03, -0.02]) * 0.3**step
+        else:
+            xi = rng.normal(0, 0.4, 6) * np.array([1, 1, 1, 0.1, 0.1, 0.1])
+        T = se3_exp(xi)
+        cached = m.icp_system(source, T, 0.4, 0.1, 1.0, cache)
+        fresh = m.icp_system(source, T, 0.4, 0.1, 1.0)
+        assert cached[3] == fresh[3] > 0
+        for a, b in zip(cached[:3], fresh[:3], strict=True):
+            torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12 * float(b.abs().max()))
+
+
 def test_memory_and_export(tmp_path, device):
     rng = np.random.default_rng(8)
     pts = np.concatenate([rng.uniform(-4, 4, (500, 3)), planar_voxels(rng, noise=0.0) + [0, 10.0, 0]])

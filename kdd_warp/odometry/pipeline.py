@@ -118,7 +118,8 @@ class KDDOdometry:
         c = self.config
         sigma = self.threshold.sigma
         surfel_range = c.voxel_size if c.surfel_range is None else c.surfel_range
-        gn = gauss_newton(lambda T: self.map.icp_system(source, T, 3.0 * sigma, sigma, surfel_range), guess,
+        cache = self.map.search_cache(source.shape[0])  # the map is fixed during the iterations
+        gn = gauss_newton(lambda T: self.map.icp_system(source, T, 3.0 * sigma, sigma, surfel_range, cache), guess,
                           c.max_iterations, c.tolerance)
         record.iterations, record.inliers, record.degenerate = gn.iterations, gn.pairs, gn.degenerate
         return None if gn.degenerate or gn.pairs < MIN_PAIRS else gn.transform

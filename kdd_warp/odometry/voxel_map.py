@@ -67,6 +67,7 @@ class VoxelHashMap:
         if self.device.type not in ("cpu", "cuda"):
             raise ValueError(f"device must be cpu or cuda, got {self.device}")
         self._initial_capacity = 1 << max(4, math.ceil(math.log2(initial_capacity)))
+        self._cache_tensors: tuple[torch.Tensor, ...] | None = None
         self.clear()
 
     # -- storage -------------------------------------------------------------------------------------------
@@ -209,10 +210,31 @@ class VoxelHashMap:
                                   _warp.to_warp(out["surfel_normal"], wp.vec3), _warp.to_warp(sd2)])
         return {**out, "distance": d2.sqrt(), "surfel_distance": sd2.sqrt()}
 
+    def search_cache(self, m: int) -> K.SearchCache:
+        """A fresh search cache for ``m`` source points, for :meth:`icp_system` calls while the map is unchanged
+        (one frame's Gauss-Newton iterations; ``m = 0``: an empty cache, every search runs). Its buffers are
+        reused from call to call, grown as needed."""
+        if self._cache_tensors is None or self._cache_tensors[0].shape[0] < m:
+            d = self.device
+            self._cache_tensors = (torch.empty(m, dtype=torch.int64, device=d),
+                                   torch.empty((m, 3), dtype=torch.float32, device=d),
+                                   torch.empty((m, 3), dtype=torch.float32, device=d),
+                                   torch.empty(m, dtype=torch.float32, device=d),
+                                   torch.empty(m, dtype=torch.int32, device=d),
+                                   torch.empty(m, dtype=torch.float32, device=d))
+        key, anchor, point, point_bound, surfel, surfel_bound = (t[:m] for t in self._cache_tensors)
+        key.fill_(-1)  # no search yet (voxel keys are >= 0)
+        cache = K.SearchCache()
+        cache.key, cache.point_bound, cache.surfel, cache.surfel_bound = (
+            _warp.to_warp(t) for t in (key, point_bound, surfel, surfel_bound))
+        cache.anchor, cache.point = _warp.to_warp(anchor, wp.vec3), _warp.to_warp(point, wp.vec3)
+        return cache
+
     def icp_system(self, source: torch.Tensor, transform: np.ndarray, max_distance: float, kernel_scale: float,
-                   surfel_range: float):
+                   surfel_range: float, cache: K.SearchCache | None = None):
         """Scan-to-map Gauss-Newton system at ``transform`` for sensor-frame float32 ``source`` ``[M, 3]``:
-        ``(H, g, χ², pairs)`` (see :func:`kdd_warp.kernels.voxel_map.icp_system`). Unchecked (hot path)."""
+        ``(H, g, χ², pairs)`` (see :func:`kdd_warp.kernels.voxel_map.icp_system`); ``cache`` (from
+        :meth:`search_cache`, for this ``source``) skips the searches it proves unchanged. Unchecked (hot path)."""
         H = torch.zeros((6, 6), dtype=torch.float64, device=self.device)
         g = torch.zeros(6, dtype=torch.float64, device=self.device)
         chi2 = torch.zeros(1, dtype=torch.float64, device=self.device)
@@ -220,6 +242,8 @@ class VoxelHashMap:
         m = source.shape[0]
         if m:
             t = self._t
+            if cache is None:
+                cache = self.search_cache(0)
             with _warp.scoped(source) as device:
                 threads = 1 if device == "cpu" else min(m, _CUDA_THREADS)
                 wp.launch(K.icp_system, threads, device=device,
@@ -227,7 +251,7 @@ class VoxelHashMap:
                                   wp.float64(self.voxel_size), *self._warp_table(t),
                                   _warp.to_warp(t["surfel_points"], wp.vec3),
                                   _warp.to_warp(t["surfel_normals"], wp.vec3), wp.float64(max_distance),
-                                  surfel_range**2, wp.float64(kernel_scale), threads,
+                                  surfel_range**2, wp.float64(kernel_scale), threads, cache,
                                   _warp.to_warp(H.view(1, 6, 6), wp.spatial_matrixd),
                                   _warp.to_warp(g.view(1, 6), wp.spatial_vectord), _warp.to_warp(chi2),
                                   _warp.to_warp(pairs)])
