@@ -12,6 +12,7 @@ the float64 atomics few.
 import warp as wp
 
 from .cellgrid import CellGrid, NearestCache, nearest_cached
+from .gauss_newton import RUNNING
 
 PLANE_EPS = wp.constant(wp.float64(1e-24))
 
@@ -108,7 +109,8 @@ def nearest_normal_equations(
     tgt_search: wp.array(dtype=wp.vec3),
     tgt: wp.array(dtype=wp.vec3d),
     normals: wp.array(dtype=wp.vec3d),
-    transform: wp.mat44d,
+    transform: wp.array(dtype=wp.mat44d),
+    state: wp.array(dtype=wp.int32),
     radius: float,
     kernel: wp.float64,
     stride: int,
@@ -123,7 +125,11 @@ def nearest_normal_equations(
     within ``radius`` (``cellgrid.nearest_cached`` on grids ``coarse``, of cell ``radius``, and ``fine`` over
     ``tgt_search``, the float32 targets, with the previous passes' answers in ``cache``) and adds
     that pair (point-to-plane where ``normals`` is non-empty and the normal non-zero); thread ``t`` takes points
-    ``t, t + stride, …``."""
+    ``t, t + stride, …``. ``T = transform[0]``; nothing is done once ``state`` says the Gauss-Newton run has
+    stopped (``kernels.gauss_newton``)."""
+    if state[1] != RUNNING:
+        return
+    T = transform[0]
     H = wp.spatial_matrixd()
     g = wp.spatial_vectord()
     chi2 = wp.float64(0.0)
@@ -132,7 +138,7 @@ def nearest_normal_equations(
     has_normals = normals.shape[0] > 0
     i = wp.tid()
     while i < src.shape[0]:
-        x = wp.transform_point(transform, src[i])
+        x = wp.transform_point(T, src[i])
         j, d2 = nearest_cached(coarse, fine, tgt_search, wp.vec3(x), radius, margin, cache, i)
         if j >= 0:
             n = zero

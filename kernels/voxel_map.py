@@ -10,6 +10,7 @@ points.
 
 import warp as wp
 
+from .gauss_newton import RUNNING
 from .icp import add_pair, flush
 from .linalg import smallest_eigenvector
 from .subsample import BITS, EMPTY, MASK, pack_key, slot_of, voxel_coord
@@ -367,7 +368,8 @@ def nearest(
 @wp.kernel
 def icp_system(
     source: wp.array(dtype=wp.vec3),
-    transform: wp.mat44d,
+    transform: wp.array(dtype=wp.mat44d),
+    state: wp.array(dtype=wp.int32),
     voxel: wp.float64,
     keys: wp.array(dtype=wp.int64),
     counts: wp.array(dtype=wp.int32),
@@ -389,16 +391,20 @@ def icp_system(
     that surfel's point lies within ``surfel_range`` and no farther than the nearest map point, and
     ``|n·(x − s)| ≤ max_distance``; else with the nearest point within ``max_distance``; thread ``t`` takes
     points ``t, t + stride, …``. With a non-empty ``cache`` (one entry per source point) the searches go through
-    :func:`cached_search`."""
+    :func:`cached_search`. ``T = transform[0]``; nothing is done once ``state`` says the Gauss-Newton run has
+    stopped (``kernels.gauss_newton``)."""
+    if state[1] != RUNNING:
+        return
     H = wp.spatial_matrixd()
     g = wp.spatial_vectord()
     chi2 = wp.float64(0.0)
     pairs = int(0)
     zero = wp.vec3d()
     use_cache = cache.key.shape[0] > 0
+    T = transform[0]
     i = wp.tid()
     while i < source.shape[0]:
-        x = wp.transform_point(transform, wp.vec3d(source[i]))
+        x = wp.transform_point(T, wp.vec3d(source[i]))
         q32 = wp.vec3(x)
         if use_cache:
             p, d2, s, sd2 = cached_search(q32, voxel, keys, counts, flags, slots, surfel_points, cache, i)

@@ -243,6 +243,7 @@ def test_icp_builds_one_grid_per_call(device, monkeypatch):
 @pytest.mark.parametrize("plane", [False, True])
 def test_fused_nearest_system_equals_brute_force_pairs(device, plane):
     """icp()'s fused launch = the normal equations of float32 brute-force nearest pairs within the radius."""
+    from kdd_warp.ops.gauss_newton import DeviceGaussNewton
     from kdd_warp.ops.icp import nearest_system
 
     rng = np.random.default_rng(13)
@@ -255,8 +256,9 @@ def test_fused_nearest_system_equals_brute_force_pairs(device, plane):
     T = se3_exp(np.array([0.1, -0.2, 0.05, 0.02, -0.01, 0.03]))
     radius, kernel = 0.35, 0.2
     t = lambda a: None if a is None else torch.tensor(a, dtype=torch.float64, device=device)  # noqa: E731
-    _, _, system = nearest_system(t(src), t(tgt), t(normals), radius, kernel)
-    H, g, chi2, pairs = system(T)
+    gn = DeviceGaussNewton(device)
+    _, _, system = nearest_system(t(src), t(tgt), t(normals), radius, kernel, gn)
+    H, g, chi2, pairs = gn.evaluate(system, T)
     x = (src @ T[:3, :3].T + T[:3, 3]).astype(np.float32).astype(np.float64)
     d2 = ((x[:, None] - tgt.astype(np.float32).astype(np.float64)[None]) ** 2).sum(-1)
     rows = np.nonzero(d2.min(1) <= radius**2)[0]

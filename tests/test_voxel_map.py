@@ -249,6 +249,56 @@ def test_cached_icp_system_equals_uncached(device, motion):
             torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12 * float(b.abs().max()))
 
 
+def host_gauss_newton(system, T, max_iterations: int, tolerance: float):
+    """The reference loop: ``T ← exp(−H⁻¹g)·T`` from ``system(T) = (H, g, χ², pairs)`` in numpy, stopping at
+    ``‖ξ‖ < tolerance``; fewer than 6 pairs or ``λ_min ≤ 1e-10·λ_max`` stops it as degenerate (T unchanged)."""
+    from kdd_warp.ops.gauss_newton import GaussNewtonResult
+
+    pairs = 0
+    for it in range(1, max_iterations + 1):
+        H, g, _, pairs = system(T)
+        H, g = H.cpu().numpy(), g.cpu().numpy()
+        eig = np.linalg.eigvalsh(H) if pairs >= 6 else np.zeros(6)
+        if pairs < 6 or not eig[-1] > 0 or eig[0] <= 1e-10 * eig[-1]:
+            return GaussNewtonResult(T, it, False, True, pairs)
+        xi = -np.linalg.solve(H, g)
+        T = se3_exp(xi) @ T
+        if np.linalg.norm(xi) < tolerance:
+            return GaussNewtonResult(T, it, True, False, pairs)
+    return GaussNewtonResult(T, max_iterations, False, False, pairs)
+
+
+@pytest.mark.parametrize("case", ["converges", "exhausted", "degenerate", "no_pairs"])
+def test_device_gauss_newton_equals_host_loop(device, case):
+    """Solve and update on the device (DeviceGaussNewton) = the host loop (gauss_newton) on the same system:
+    transform, iterations, flags and pairs."""
+    from kdd_warp.ops.gauss_newton import DeviceGaussNewton
+
+    rng = np.random.default_rng(19)
+    if case == "degenerate":  # one plane: point-to-plane pairs only constrain three of six directions
+        xy = rng.uniform(-4, 4, (3000, 2))
+        pts = np.concatenate([xy, np.full((3000, 1), 0.5)], 1)
+    else:
+        pts = np.concatenate([rng.uniform(-4, 4, (2000, 3)), planar_voxels(rng)])
+    m = VoxelHashMap(voxel_size=1.0, min_point_distance=0.0, plane_tolerance=0.01, device=device)
+    m.insert(torch.tensor(pts, device=device))
+    T_true = se3_exp(np.array([0.08, -0.05, 0.03, 0.01, -0.02, 0.015]))
+    source = torch.tensor((pts[::2] - T_true[:3, 3]) @ T_true[:3, :3], dtype=torch.float32, device=device)
+    if case == "no_pairs":
+        source = source + 100.0
+    iterations = 3 if case == "exhausted" else 50
+    args = (0.5, 0.2, 1.0)
+    host = host_gauss_newton(lambda T: m.icp_system(source, T, *args), np.eye(4), iterations, 1e-8)
+    gn = DeviceGaussNewton(device, check_every=3)
+    dev = gn.run(m.icp_launcher(source, gn, *args, m.search_cache(source.shape[0])), np.eye(4), iterations, 1e-8)
+    assert (dev.iterations, dev.converged, dev.degenerate, dev.pairs) == (
+        host.iterations, host.converged, host.degenerate, host.pairs)
+    np.testing.assert_allclose(dev.transform, host.transform, atol=1e-9)
+    assert dev.converged == (case == "converges") and dev.degenerate == (case in ("degenerate", "no_pairs"))
+    if case == "converges":
+        np.testing.assert_allclose(dev.transform, T_true, atol=1e-3)
+
+
 def test_memory_and_export(tmp_path, device):
     rng = np.random.default_rng(8)
     pts = np.concatenate([rng.uniform(-4, 4, (500, 3)), planar_voxels(rng, noise=0.0) + [0, 10.0, 0]])

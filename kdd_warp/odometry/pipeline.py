@@ -24,7 +24,8 @@ import numpy as np
 import torch
 
 from .._checks import check_points, check_tensor
-from ..ops.icp import MIN_PAIRS, gauss_newton, icp
+from ..ops.gauss_newton import MIN_PAIRS, DeviceGaussNewton
+from ..ops.icp import icp
 from ..ops.neighbors import radius_search
 from ..ops.normals import normals_from_neighbors
 from .config import OdometryConfig
@@ -81,6 +82,7 @@ class KDDOdometry:
         self.preprocess = ScanPreprocessor(c.min_range, c.max_range, c.alpha * c.voxel_size, c.beta * c.voxel_size,
                                            self.device)
         self.front_end = TCKDDFrontEnd(c, self.device) if c.mode == "tckdd" else FPFHFrontEnd(c)
+        self._gauss_newton = DeviceGaussNewton(self.device)  # solve and update on the device, buffers reused
         self.reset()
 
     def reset(self) -> None:
@@ -119,8 +121,8 @@ class KDDOdometry:
         sigma = self.threshold.sigma
         surfel_range = c.voxel_size if c.surfel_range is None else c.surfel_range
         cache = self.map.search_cache(source.shape[0])  # the map is fixed during the iterations
-        gn = gauss_newton(lambda T: self.map.icp_system(source, T, 3.0 * sigma, sigma, surfel_range, cache), guess,
-                          c.max_iterations, c.tolerance)
+        system = self.map.icp_launcher(source, self._gauss_newton, 3.0 * sigma, sigma, surfel_range, cache)
+        gn = self._gauss_newton.run(system, guess, c.max_iterations, c.tolerance)
         record.iterations, record.inliers, record.degenerate = gn.iterations, gn.pairs, gn.degenerate
         return None if gn.degenerate or gn.pairs < MIN_PAIRS else gn.transform
 

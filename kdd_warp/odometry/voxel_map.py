@@ -13,6 +13,7 @@ without uncertainties (ICP-only / FPFH modes) every point passes.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +24,7 @@ from .. import _warp
 from .._checks import check_points, check_positive, check_same_device, check_tensor
 from ..datasets.io import write_ply
 from ..kernels import voxel_map as K
+from ..ops.gauss_newton import DeviceGaussNewton
 
 LOAD_LIMIT = 0.5  # claimed slots (live + tombstones) per capacity before a rehash
 HARD_LIMIT = 0.75  # claims are refused beyond this (the insert then grows the table and retries)
@@ -68,6 +70,7 @@ class VoxelHashMap:
             raise ValueError(f"device must be cpu or cuda, got {self.device}")
         self._initial_capacity = 1 << max(4, math.ceil(math.log2(initial_capacity)))
         self._cache_tensors: tuple[torch.Tensor, ...] | None = None
+        self._evaluation: DeviceGaussNewton | None = None  # buffers of one-off icp_system calls
         self.clear()
 
     # -- storage -------------------------------------------------------------------------------------------
@@ -230,32 +233,37 @@ class VoxelHashMap:
         cache.anchor, cache.point = _warp.to_warp(anchor, wp.vec3), _warp.to_warp(point, wp.vec3)
         return cache
 
+    def icp_launcher(self, source: torch.Tensor, gn: DeviceGaussNewton, max_distance: float, kernel_scale: float,
+                     surfel_range: float, cache: K.SearchCache | None = None) -> Callable[[], None]:
+        """A recorded scan-to-map system launch (see :func:`kdd_warp.kernels.voxel_map.icp_system`) for
+        sensor-frame float32 ``source`` ``[M, 3]`` on ``gn``'s buffers, for :meth:`DeviceGaussNewton.run`;
+        ``cache`` (from :meth:`search_cache`, for this ``source``) skips the searches it proves unchanged.
+        Unchecked (hot path)."""
+        m = source.shape[0]
+        t = self._t
+        cache = self.search_cache(0) if cache is None else cache
+        with _warp.scoped(source) as device:
+            threads = 1 if device == "cpu" else max(1, min(m, _CUDA_THREADS))
+            launch = wp.launch(K.icp_system, threads, device=device, record_cmd=True,
+                               inputs=[_warp.to_warp(source, wp.vec3), gn.transform, gn.state,
+                                       wp.float64(self.voxel_size), *self._warp_table(t),
+                                       _warp.to_warp(t["surfel_points"], wp.vec3),
+                                       _warp.to_warp(t["surfel_normals"], wp.vec3), wp.float64(max_distance),
+                                       surfel_range**2, wp.float64(kernel_scale), threads, cache, gn.H, gn.g,
+                                       gn.chi2, gn.pairs])
+        return launch.launch
+
     def icp_system(self, source: torch.Tensor, transform: np.ndarray, max_distance: float, kernel_scale: float,
                    surfel_range: float, cache: K.SearchCache | None = None):
-        """Scan-to-map Gauss-Newton system at ``transform`` for sensor-frame float32 ``source`` ``[M, 3]``:
-        ``(H, g, χ², pairs)`` (see :func:`kdd_warp.kernels.voxel_map.icp_system`); ``cache`` (from
-        :meth:`search_cache`, for this ``source``) skips the searches it proves unchanged. Unchecked (hot path)."""
-        H = torch.zeros((6, 6), dtype=torch.float64, device=self.device)
-        g = torch.zeros(6, dtype=torch.float64, device=self.device)
-        chi2 = torch.zeros(1, dtype=torch.float64, device=self.device)
-        pairs = torch.zeros(1, dtype=torch.int32, device=self.device)
-        m = source.shape[0]
-        if m:
-            t = self._t
-            if cache is None:
-                cache = self.search_cache(0)
-            with _warp.scoped(source) as device:
-                threads = 1 if device == "cpu" else min(m, _CUDA_THREADS)
-                wp.launch(K.icp_system, threads, device=device,
-                          inputs=[_warp.to_warp(source, wp.vec3), wp.mat44d(*np.asarray(transform).ravel().tolist()),
-                                  wp.float64(self.voxel_size), *self._warp_table(t),
-                                  _warp.to_warp(t["surfel_points"], wp.vec3),
-                                  _warp.to_warp(t["surfel_normals"], wp.vec3), wp.float64(max_distance),
-                                  surfel_range**2, wp.float64(kernel_scale), threads, cache,
-                                  _warp.to_warp(H.view(1, 6, 6), wp.spatial_matrixd),
-                                  _warp.to_warp(g.view(1, 6), wp.spatial_vectord), _warp.to_warp(chi2),
-                                  _warp.to_warp(pairs)])
-        return H, g, chi2[0], int(pairs.item())
+        """The scan-to-map Gauss-Newton system at ``transform``, once: ``(H, g, χ², pairs)`` (see
+        :meth:`icp_launcher`). Unchecked."""
+        if self._evaluation is None:
+            self._evaluation = DeviceGaussNewton(self.device)
+        if source.shape[0] == 0:
+            zero = torch.zeros(43, dtype=torch.float64, device=self.device)
+            return zero[:36].view(6, 6), zero[36:42], zero[42], 0
+        launch = self.icp_launcher(source, self._evaluation, max_distance, kernel_scale, surfel_range, cache)
+        return self._evaluation.evaluate(launch, transform)
 
     # -- contents ------------------------------------------------------------------------------------------
     def _live(self) -> torch.Tensor:

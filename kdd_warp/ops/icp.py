@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -19,10 +18,9 @@ from .. import _warp
 from .._checks import check_points, check_positive, check_same_device
 from ..kernels import icp as K
 from ..result import RegistrationResult
+from .gauss_newton import DeviceGaussNewton
 from .nearest import NearestCache, NearestIndex
 
-MIN_PAIRS = 6  # fewer correspondences than unknowns: degenerate
-RANK_TOL = 1e-10  # smallest / largest eigenvalue of JᵀWJ below this: degenerate (e.g. one plane)
 _CUDA_THREADS = 8192
 
 
@@ -158,39 +156,6 @@ def icp_normal_equations(
                             kernel_scale)
 
 
-@dataclass
-class GaussNewtonResult:
-    transform: np.ndarray
-    iterations: int
-    converged: bool
-    degenerate: bool
-    pairs: int
-
-
-def gauss_newton(
-    system: Callable[[np.ndarray], tuple[torch.Tensor, torch.Tensor, torch.Tensor, int]],
-    init: np.ndarray,
-    max_iterations: int,
-    tolerance: float,
-) -> GaussNewtonResult:
-    """Iterate ``T ← exp(ξ)·T`` with ``ξ = −H⁻¹g`` from ``system(T) = (H, g, χ², pairs)`` until ``‖ξ‖ <
-    tolerance``. A step with fewer than :data:`MIN_PAIRS` pairs or a rank-deficient ``H`` stops the run,
-    flagged degenerate, keeping the last estimate."""
-    T = init.copy()
-    pairs = 0
-    for it in range(1, max_iterations + 1):
-        H, g, _, pairs = system(T)
-        H, g = H.cpu().numpy(), g.cpu().numpy()
-        eig = np.linalg.eigvalsh(H) if pairs >= MIN_PAIRS else np.zeros(6)
-        if pairs < MIN_PAIRS or not eig[-1] > 0 or eig[0] <= RANK_TOL * eig[-1]:
-            return GaussNewtonResult(T, it, False, True, pairs)
-        xi = -np.linalg.solve(H, g)
-        T = se3_exp(xi) @ T
-        if np.linalg.norm(xi) < tolerance:
-            return GaussNewtonResult(T, it, True, False, pairs)
-    return GaussNewtonResult(T, max_iterations, False, False, pairs)
-
-
 def _nearest(src: torch.Tensor, index: NearestIndex, T: np.ndarray, cache: NearestCache):
     """Source rows with a target within the index radius after ``T``, their nearest targets and the distances."""
     Tt = torch.as_tensor(T, dtype=torch.float64, device=src.device)
@@ -200,37 +165,23 @@ def _nearest(src: torch.Tensor, index: NearestIndex, T: np.ndarray, cache: Neare
 
 
 def nearest_system(src: torch.Tensor, tgt: torch.Tensor, normals: torch.Tensor | None, radius: float,
-                   kernel: float) -> tuple[NearestIndex, NearestCache, Callable]:
+                   kernel: float, gn: DeviceGaussNewton) -> tuple[NearestIndex, NearestCache, Callable[[], None]]:
     """Unchecked core of :func:`icp`'s iterations on float64 contiguous clouds: a :class:`NearestIndex` over the
-    target (built once), the sources' :class:`NearestCache` and ``system(T) = (H, g, χ², pairs)`` pairing each
-    ``T·src`` with its nearest target within ``radius``, correspondences and normal equations fused in one launch
-    (searches that the cache proves unnecessary are skipped)."""
+    target (built once), the sources' :class:`NearestCache` and a recorded launch on ``gn``'s buffers that pairs
+    each ``T·src`` with its nearest target within ``radius`` and reduces the normal equations, correspondences and
+    sums fused (searches that the cache proves unnecessary are skipped)."""
     index = NearestIndex(tgt, radius)
     cache = index.cache(src.shape[0], src.device)
     empty = torch.empty((0, 3), dtype=torch.float64, device=src.device)
-    w_src, w_tgt = _warp.to_warp(src, wp.vec3d), _warp.to_warp(tgt, wp.vec3d)
     w_nrm = _warp.to_warp(empty if normals is None else normals, wp.vec3d)
-    sums = torch.zeros(6 * 6 + 6 + 1, dtype=torch.float64, device=src.device)  # JᵀWJ, JᵀWr, χ²
-    pairs = torch.zeros(1, dtype=torch.int32, device=src.device)
     with _warp.scoped(src) as wdevice:
         threads = 1 if wdevice == "cpu" else min(src.shape[0], _CUDA_THREADS)
         launch = wp.launch(
             K.nearest_normal_equations, threads, device=wdevice, record_cmd=True,
-            inputs=[index.coarse, index.fine, w_src, index.points, w_tgt, w_nrm, wp.mat44d(), float(radius),
-                    wp.float64(kernel), threads, cache.margin, cache.state,
-                    _warp.to_warp(sums[:36].view(1, 6, 6), wp.spatial_matrixd),
-                    _warp.to_warp(sums[36:42].view(1, 6), wp.spatial_vectord), _warp.to_warp(sums[42:]),
-                    _warp.to_warp(pairs)])
-
-    def system(T: np.ndarray):
-        sums.zero_()
-        pairs.zero_()
-        launch.set_param_at_index(6, wp.mat44d(*np.asarray(T, dtype=np.float64).ravel().tolist()))
-        with _warp.scoped(src):
-            launch.launch()
-        return sums[:36].view(6, 6).clone(), sums[36:42].clone(), sums[42].clone(), int(pairs.item())
-
-    return index, cache, system
+            inputs=[index.coarse, index.fine, _warp.to_warp(src, wp.vec3d), index.points, _warp.to_warp(tgt, wp.vec3d),
+                    w_nrm, gn.transform, gn.state, float(radius), wp.float64(kernel), threads, cache.margin,
+                    cache.state, gn.H, gn.g, gn.chi2, gn.pairs])
+    return index, cache, launch.launch
 
 
 def icp(
@@ -279,8 +230,9 @@ def icp(
     start = time.perf_counter()
     src, tgt = source.double().contiguous(), target.double().contiguous()
     nrm = None if target_normals is None else target_normals.double().contiguous()
-    index, cache, system = nearest_system(src, tgt, nrm, radius, kernel)
-    gn = gauss_newton(system, T0, max_iterations, tolerance)
+    solver = DeviceGaussNewton(src.device)
+    index, cache, system = nearest_system(src, tgt, nrm, radius, kernel, solver)
+    gn = solver.run(system, T0, max_iterations, tolerance)
     rows, cols, d2 = _nearest(src, index, gn.transform, cache)
     n_in = rows.numel()
     return RegistrationResult(

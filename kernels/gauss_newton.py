@@ -1,0 +1,130 @@
+"""One Gauss-Newton step of a 6-DoF registration, on the device: solve, update the transform, test convergence.
+
+The normal equations ``(JᵀWJ, JᵀWr, pairs)`` stay where a system kernel reduced them; one thread checks the rank
+(cyclic Jacobi eigenvalues of the 6×6 matrix), solves by Cholesky in float64 and left-multiplies
+``exp(ξ)`` onto the transform, so the host reads the state only when it wants to know whether to stop. A system
+kernel that takes ``state`` returns at once when the run has stopped, so extra launches are no-ops.
+
+``state`` (int32): ``[iterations, status, pairs of the last system]``; status RUNNING, CONVERGED (``‖ξ‖ <
+tolerance``), DEGENERATE (too few pairs or ``λ_min ≤ rank_tol·λ_max``: the transform is left as it was) or
+EXHAUSTED (``max_iterations`` reached).
+"""
+
+import warp as wp
+
+from .linalg import se3_exp
+
+RUNNING = wp.constant(0)
+CONVERGED = wp.constant(1)
+DEGENERATE = wp.constant(2)
+EXHAUSTED = wp.constant(3)
+JACOBI_SWEEPS = wp.constant(16)
+
+
+@wp.func
+def eigenvalue_range(A: wp.spatial_matrixd):
+    """``(λ_min, λ_max)`` of the symmetric 6×6 ``A`` by cyclic Jacobi rotations."""
+    zero = wp.float64(0.0)
+    for _sweep in range(JACOBI_SWEEPS):
+        off = zero
+        diag = zero
+        for p in range(6):
+            diag += A[p, p] * A[p, p]
+            for q in range(p + 1, 6):
+                off += A[p, q] * A[p, q]
+        if off <= wp.float64(1.0e-30) * diag:
+            break
+        for p in range(5):
+            for q in range(p + 1, 6):
+                apq = A[p, q]
+                if apq != zero:
+                    theta = (A[q, q] - A[p, p]) / (wp.float64(2.0) * apq)
+                    t = wp.float64(1.0) / (wp.abs(theta) + wp.sqrt(theta * theta + wp.float64(1.0)))
+                    if theta < zero:
+                        t = -t
+                    c = wp.float64(1.0) / wp.sqrt(t * t + wp.float64(1.0))
+                    s = t * c
+                    for k in range(6):
+                        akp = A[k, p]
+                        akq = A[k, q]
+                        A[k, p] = c * akp - s * akq
+                        A[k, q] = s * akp + c * akq
+                    for k in range(6):
+                        apk = A[p, k]
+                        aqk = A[q, k]
+                        A[p, k] = c * apk - s * aqk
+                        A[q, k] = s * apk + c * aqk
+    lo = A[0, 0]
+    hi = A[0, 0]
+    for p in range(1, 6):
+        lo = wp.min(lo, A[p, p])
+        hi = wp.max(hi, A[p, p])
+    return lo, hi
+
+
+@wp.func
+def cholesky_solve(A: wp.spatial_matrixd, b: wp.spatial_vectord):
+    """``A⁻¹b`` for a symmetric positive definite ``A`` (``L Lᵀ`` in place of ``A``'s lower triangle)."""
+    for j in range(6):
+        d = A[j, j]
+        for k in range(j):
+            d -= A[j, k] * A[j, k]
+        d = wp.sqrt(d)
+        A[j, j] = d
+        for i in range(j + 1, 6):
+            v = A[i, j]
+            for k in range(j):
+                v -= A[i, k] * A[j, k]
+            A[i, j] = v / d
+    x = b
+    for i in range(6):  # L y = b
+        v = x[i]
+        for k in range(i):
+            v -= A[i, k] * x[k]
+        x[i] = v / A[i, i]
+    for ii in range(6):  # Lᵀ x = y
+        i = 5 - ii
+        v = x[i]
+        for k in range(i + 1, 6):
+            v -= A[k, i] * x[k]
+        x[i] = v / A[i, i]
+    return x
+
+
+@wp.kernel
+def gauss_newton_step(
+    H: wp.array(dtype=wp.spatial_matrixd),
+    g: wp.array(dtype=wp.spatial_vectord),
+    pairs: wp.array(dtype=wp.int32),
+    transform: wp.array(dtype=wp.mat44d),
+    state: wp.array(dtype=wp.int32),
+    min_pairs: int,
+    rank_tol: wp.float64,
+    tolerance: wp.float64,
+    max_iterations: int,
+):
+    """One thread: ``ξ = −H⁻¹g``, ``T ← exp(ξ)·T``, and the run's status (see the module docstring)."""
+    if state[1] != RUNNING:
+        return
+    iteration = state[0] + 1
+    state[0] = iteration
+    state[2] = pairs[0]
+    A = H[0]
+    lo, hi = eigenvalue_range(A)
+    if pairs[0] < min_pairs or not hi > wp.float64(0.0) or lo <= rank_tol * hi:
+        state[1] = DEGENERATE
+        return
+    xi = cholesky_solve(A, -g[0])
+    R, t = se3_exp(wp.vec3d(xi[0], xi[1], xi[2]), wp.vec3d(xi[3], xi[4], xi[5]))
+    zero = wp.float64(0.0)
+    step = wp.mat44d(
+        R[0, 0], R[0, 1], R[0, 2], t[0],
+        R[1, 0], R[1, 1], R[1, 2], t[1],
+        R[2, 0], R[2, 1], R[2, 2], t[2],
+        zero, zero, zero, wp.float64(1.0),
+    )  # fmt: skip
+    transform[0] = step * transform[0]
+    if wp.length(xi) < tolerance:
+        state[1] = CONVERGED
+    elif iteration >= max_iterations:
+        state[1] = EXHAUSTED
