@@ -36,6 +36,19 @@ def device(request) -> str:
 
 
 @pytest.fixture
+def warp_cpu() -> None:
+    """For tests that compare a device with Warp's CPU back-end: skipped where it is not installed (the GPU
+    machine's bundle is CUDA-only; ``tests/test_parity.py`` compares with stored CPU outputs there)."""
+    import warp as wp
+
+    from kdd_warp import _warp
+
+    _warp.init()
+    if not wp.is_cpu_available():
+        pytest.skip("Warp's CPU back-end is not installed here")
+
+
+@pytest.fixture
 def data_dir() -> Path:
     """``../shared/data``; the test is skipped when it is absent."""
     if not DATA.is_dir():

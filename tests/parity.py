@@ -100,6 +100,26 @@ def icp_case(device: str) -> dict[str, np.ndarray]:
     return {"H": H.cpu().numpy(), "g": g.cpu().numpy(), "chi2": np.array(float(chi2))}
 
 
+def icp_run_case(device: str) -> dict[str, np.ndarray]:
+    src, tgt = _pair(device)
+    res = kdd_warp.icp(src, tgt, None, 1.0, 0.3, 30, 1e-10)
+    return {"transformation": res.transformation, "iterations": np.array(res.info["iterations"])}
+
+
+def odometry_case(device: str) -> dict[str, np.ndarray]:
+    from kdd_warp.datasets.synthetic import SyntheticScene, simulate_scan
+    from kdd_warp.odometry.pipeline import KDDOdometry
+
+    scene = SyntheticScene(seed=4, n_frames=6, speed=8.0)
+    world = scene.trajectory.poses(scene.frame_time(np.arange(6)))
+    odometry = KDDOdometry(device=device)
+    for i in range(6):
+        cast_on = "cuda:0" if device == "cuda" else device
+        frame = simulate_scan(scene, world[i], None, 600, 0.0, seed=i, device=cast_on)
+        odometry.register_frame(_t(frame.points, device))
+    return {"poses": np.stack(odometry.poses)}
+
+
 CASES: dict[str, Callable[[str], dict[str, np.ndarray]]] = {
     "radius": radius_case,
     "knn": knn_case,
@@ -109,6 +129,8 @@ CASES: dict[str, Callable[[str], dict[str, np.ndarray]]] = {
     "matching": matching_case,
     "ransac": ransac_case,
     "icp": icp_case,
+    "icp_run": icp_run_case,
+    "odometry": odometry_case,
 }
 
 

@@ -127,7 +127,7 @@ def test_rigid_invariance(device):
     assert (np.abs(a - b).max(1) < 1e-6).mean() > 0.98
 
 
-def test_devices_agree(device):
+def test_devices_agree(device, warp_cpu):
     if device == "cpu":
         pytest.skip("compares a CUDA run with the CPU run")
     points, normals = (torch.from_numpy(x) for x in _cloud(2000, 4))

@@ -84,7 +84,7 @@ def test_exact_plane_and_line(device):
     np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-9)
 
 
-def test_devices_agree(device):
+def test_devices_agree(device, warp_cpu):
     if device == "cpu":
         pytest.skip("compares a CUDA run with the CPU run")
     pts = torch.from_numpy(_surface(3000, 2))

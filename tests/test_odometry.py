@@ -21,13 +21,15 @@ N_AZIMUTH = 1000  # ~62 k points per sweep
 
 
 @functools.cache
-def sequence(distorted: bool, n_azimuth: int = N_AZIMUTH):
-    """Frames, ground-truth poses relative to frame 0, and per-frame column poses (world, for deskew checks)."""
+def sequence(distorted: bool, n_azimuth: int = N_AZIMUTH, device: str = "cpu"):
+    """Frames (ray-cast on ``device``), ground-truth poses relative to frame 0, and per-frame column poses (world,
+    for deskew checks)."""
     scene = SyntheticScene(seed=1, n_frames=N_FRAMES, speed=SPEED, rate_hz=10.0)
     world = scene.trajectory.poses(scene.frame_time(np.arange(N_FRAMES)))
     columns = [scene.sweep_poses(i, n_azimuth) for i in range(N_FRAMES)]
-    frames = [simulate_scan(scene, world[i], columns[i] if distorted else None, n_azimuth, 0.01, seed=i)
-              for i in range(N_FRAMES)]
+    cast_on = "cuda:0" if device == "cuda" else device
+    frames = [simulate_scan(scene, world[i], columns[i] if distorted else None, n_azimuth, 0.01, seed=i,
+                            device=cast_on) for i in range(N_FRAMES)]
     return frames, np.linalg.inv(world[0]) @ world, world, columns
 
 
@@ -47,7 +49,7 @@ def run(frames, config=None, device="cpu", stamps=True, n=N_FRAMES):
 
 @pytest.mark.parametrize("distorted", [False, True])
 def test_drift_at_10_m_s_from_standing_start(device, distorted):
-    frames, gt, _, _ = sequence(distorted)
+    frames, gt, _, _ = sequence(distorted, device=device)
     odo = run(frames, device=device, stamps=distorted)
     assert all(p.shape == (4, 4) and p.dtype == np.float64 for p in odo.poses)
     np.testing.assert_array_equal(odo.poses[0], np.eye(4))

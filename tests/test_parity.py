@@ -21,6 +21,8 @@ TOLERANCES = {
     "icp/H": 1e-6,
     "icp/g": 1e-6,
     "icp/chi2": 1e-6,
+    "icp_run/transformation": 1e-6,
+    "odometry/poses": 1e-4,
 }
 
 
@@ -43,6 +45,8 @@ def test_device_matches_stored_cpu_outputs(name, device, stored):
             ref_dist = np.linalg.norm(scan[np.minimum(ref, len(scan) - 1)] - queries[:, None], axis=2)
             ref_dist = np.where(ref < len(scan), ref_dist, np.inf)
             assert_neighbors_match(value, ref, ref_dist, queries, scan, 0.6 if name == "radius" else None)
+        elif full == "icp_run/iterations":
+            assert abs(int(value) - int(ref)) <= 1
         elif full == "ransac/n_inliers":
             assert abs(int(value) - int(ref)) <= max(2, int(ref) // 100)
         elif full in TOLERANCES:

@@ -186,7 +186,7 @@ def test_deterministic_and_seed_dependent(device):
     assert np.abs(c.transformation - T).max() < 0.01
 
 
-def test_devices_agree(device):
+def test_devices_agree(device, warp_cpu):
     if device == "cpu":
         pytest.skip("compares a CUDA run with the CPU run")
     src, tgt, corr, _, _ = _problem(500, 0.7, seed=8, noise=0.002)

@@ -233,7 +233,7 @@ def test_bad_arguments(scene, tmp_path):
         generate_sequence(tmp_path, n_frames=2.5)
 
 
-def test_scan_agrees_across_devices(scene, device):
+def test_scan_agrees_across_devices(scene, device, warp_cpu):
     """The same sweep cast on ``device`` and on the CPU (its own BVH build): the same returns."""
     end = scene.trajectory.poses(scene.frame_time(2))[0]
     columns = scene.sweep_poses(2, N_AZ)
