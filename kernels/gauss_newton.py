@@ -3,7 +3,8 @@
 The normal equations ``(JᵀWJ, JᵀWr, pairs)`` stay where a system kernel reduced them; one thread checks the rank
 (cyclic Jacobi eigenvalues of the 6×6 matrix), solves by Cholesky in float64 and left-multiplies
 ``exp(ξ)`` onto the transform, so the host reads the state only when it wants to know whether to stop. A system
-kernel that takes ``state`` returns at once when the run has stopped, so extra launches are no-ops.
+kernel that takes ``state`` returns at once when the run has stopped, so extra launches are no-ops; the step
+zeroes the sums after reading them, so an iteration is exactly two launches.
 
 ``state`` (int32): ``[iterations, status, pairs of the last system]``; status RUNNING, CONVERGED (``‖ξ‖ <
 tolerance``), DEGENERATE (too few pairs or ``λ_min ≤ rank_tol·λ_max``: the transform is left as it was) or
@@ -95,6 +96,7 @@ def cholesky_solve(A: wp.spatial_matrixd, b: wp.spatial_vectord):
 def gauss_newton_step(
     H: wp.array(dtype=wp.spatial_matrixd),
     g: wp.array(dtype=wp.spatial_vectord),
+    chi2: wp.array(dtype=wp.float64),
     pairs: wp.array(dtype=wp.int32),
     transform: wp.array(dtype=wp.mat44d),
     state: wp.array(dtype=wp.int32),
@@ -103,18 +105,25 @@ def gauss_newton_step(
     tolerance: wp.float64,
     max_iterations: int,
 ):
-    """One thread: ``ξ = −H⁻¹g``, ``T ← exp(ξ)·T``, and the run's status (see the module docstring)."""
+    """One thread: ``ξ = −H⁻¹g``, ``T ← exp(ξ)·T``, and the run's status (see the module docstring); the sums are
+    zeroed for the next system launch."""
     if state[1] != RUNNING:
         return
     iteration = state[0] + 1
     state[0] = iteration
-    state[2] = pairs[0]
+    n = pairs[0]
+    state[2] = n
     A = H[0]
+    b = g[0]
+    H[0] = wp.spatial_matrixd()
+    g[0] = wp.spatial_vectord()
+    chi2[0] = wp.float64(0.0)
+    pairs[0] = 0
     lo, hi = eigenvalue_range(A)
-    if pairs[0] < min_pairs or not hi > wp.float64(0.0) or lo <= rank_tol * hi:
+    if n < min_pairs or not hi > wp.float64(0.0) or lo <= rank_tol * hi:
         state[1] = DEGENERATE
         return
-    xi = cholesky_solve(A, -g[0])
+    xi = cholesky_solve(A, -b)
     R, t = se3_exp(wp.vec3d(xi[0], xi[1], xi[2]), wp.vec3d(xi[3], xi[4], xi[5]))
     zero = wp.float64(0.0)
     step = wp.mat44d(

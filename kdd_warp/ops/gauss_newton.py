@@ -34,7 +34,10 @@ class GaussNewtonResult:
 
 class DeviceGaussNewton:
     """Buffers and driver of device-side Gauss-Newton runs on ``device``. ``H, g, chi2, pairs, transform, state``
-    are the Warp views a system kernel takes (``H``/``g``/``chi2``/``pairs`` zeroed before each system launch)."""
+    are the Warp views a system kernel takes (``H``/``g``/``chi2``/``pairs`` are zero when it runs).
+
+    No CUDA graph: the system launch's arguments (source, map, cache) change every frame, so a graph would be
+    captured per run for a handful of two-launch iterations, which costs more than the launches it saves."""
 
     def __init__(self, device: torch.device | str, check_every: int | None = None):
         self.device = torch.device(device)
@@ -66,13 +69,13 @@ class DeviceGaussNewton:
         until convergence, degeneracy or ``max_iterations``."""
         self._transform[0] = torch.as_tensor(init, dtype=torch.float64)
         self._state.zero_()
+        self._sums.zero_()
+        self._pairs.zero_()
         with _warp.scoped(self._state) as device:
             step = wp.launch(K.gauss_newton_step, 1, device=device, record_cmd=True,
-                             inputs=[self.H, self.g, self.pairs, self.transform, self.state, MIN_PAIRS,
+                             inputs=[self.H, self.g, self.chi2, self.pairs, self.transform, self.state, MIN_PAIRS,
                                      wp.float64(RANK_TOL), wp.float64(tolerance), int(max_iterations)])
-            for it in range(1, max_iterations + 1):
-                self._sums.zero_()
-                self._pairs.zero_()
+            for it in range(1, max_iterations + 1):  # two launches per iteration (the step re-zeroes the sums)
                 launch_system()
                 step.launch()
                 if it % self.check_every == 0 and int(self._state[1]) != int(K.RUNNING):
