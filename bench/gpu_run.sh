@@ -11,4 +11,4 @@ OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee "$OUT/gpu.txt"
 python3 -c "import warp, torch; print('warp', warp.__version__, 'torch', torch.__version__)" | tee -a "$OUT/gpu.txt"
 cd /tmp && timeout ${TEST_TIMEOUT:-270} python3 -m pytest "$OLDPWD/tests" -q -p no:cacheprovider --timeout=200 -n ${TEST_WORKERS:-8} -m "kernel and not slow" "$@" 2>&1 | tee "$OUT/tests.log" | tail -30
-cd "$OLDPWD" && timeout ${SUITE_TIMEOUT:-240} python3 bench/gpu_suite.py --json "$OUT/gpu_suite.json" 2>&1 | tee "$OUT/gpu_suite.log"
+cd "$OLDPWD" && timeout ${SUITE_TIMEOUT:-240} python3 bench/gpu_suite.py --json "$OUT/gpu_suite.json" ${SUITE_ARGS:-} 2>&1 | tee "$OUT/gpu_suite.log"

@@ -256,6 +256,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--json", default=None, help="write the table as JSON here")
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--no-odometry", action="store_true", help="skip the odometry frames/s section")
+    ap.add_argument("--odometry-frames", type=int, default=30, help="frames of the odometry sequence")
     ap.add_argument("--smoke", action="store_true", help="run each case once on the CPU, small odometry")
     args = ap.parse_args(argv)
     global DEVICE
@@ -298,7 +299,8 @@ def main(argv: list[str] | None = None) -> None:
         del inputs
         if DEVICE != "cpu":
             torch.cuda.empty_cache()
-    odometry = [] if args.no_odometry else odometry_rates(DEVICE, *((4, 500) if args.smoke else ()))
+    sequence = (4, 500) if args.smoke else (args.odometry_frames,)
+    odometry = [] if args.no_odometry else odometry_rates(DEVICE, *sequence)
     if args.json:
         Path(args.json).write_text(json.dumps({"device": name, "rows": rows, "odometry": odometry}, indent=2))
 
