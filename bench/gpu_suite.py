@@ -252,7 +252,7 @@ def odometry_rates(device: str = "cuda", n_frames: int = 30, n_azimuth: int = 20
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--only", nargs="*", default=None, help="case names to run")
+    ap.add_argument("--only", nargs="*", default=None, help="run the cases whose name contains one of these")
     ap.add_argument("--json", default=None, help="write the table as JSON here")
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--no-odometry", action="store_true", help="skip the odometry frames/s section")
@@ -269,7 +269,7 @@ def main(argv: list[str] | None = None) -> None:
     print(f"device: {name}; torch {torch.__version__}; warp {__import__('warp').__version__}")
     print(f"{'op':22s} {'size':34s} {'ms':>9s} {'floor ms':>9s} {'x floor':>8s} {'Mitems/s':>9s}  baseline")
     for c in CASES:
-        if args.only and c.name not in args.only:
+        if args.only and not any(part in c.name for part in args.only):
             continue
         inputs = [c.make(seed) for seed in range(3)]
         ms = time_ms(c.run, inputs, args.repeats)
