@@ -212,7 +212,6 @@ def odometry_rates(device: str = "cuda", n_frames: int = 30, n_azimuth: int = 20
     from kdd_warp.datasets.synthetic import SyntheticScene, simulate_scan
     from kdd_warp.odometry.config import OdometryConfig
     from kdd_warp.odometry.pipeline import KDDOdometry
-    from kdd_warp.registration import WEIGHTS
 
     scene = SyntheticScene(seed=2, n_frames=n_frames, speed=10.0, rate_hz=10.0)
     world = scene.trajectory.poses(scene.frame_time(np.arange(n_frames)))
@@ -221,8 +220,7 @@ def odometry_rates(device: str = "cuda", n_frames: int = 30, n_azimuth: int = 20
              for i in range(n_frames)]
     rows = []
     for mode in ("icp", "fpfh", "tckdd"):
-        weights = str(WEIGHTS / "tckdd_kitti_small.pt") if mode == "tckdd" else None
-        config = OdometryConfig(mode=mode, model_path=weights)
+        config = OdometryConfig(mode=mode)  # "tckdd": the shipped weights
         odo = KDDOdometry(config, device=device)
         for points in scans[:3]:
             odo.register_frame(points)

@@ -153,8 +153,9 @@ def test_tckdd_mode_runs_with_a_checkpoint(tmp_path):
 
     path = tmp_path / "tiny.pt"
     TCKDD(width=0.0625, seed=3).save(path)
-    with pytest.raises(ValueError, match="model_path"):
-        OdometryConfig(mode="tckdd")
+    with pytest.raises(ValueError, match="checkpoint"):
+        OdometryConfig(mode="tckdd", model_path=str(tmp_path / "missing.pt"))
+    assert OdometryConfig(mode="tckdd").weights_path.endswith(".pt")  # the shipped weights by default
     frames, gt, _, _ = sequence(False, n_azimuth=300)
     config = OdometryConfig(mode="tckdd", model_path=str(path), tckdd_keypoints=300)
     odo = run(frames, config, stamps=False, n=3)

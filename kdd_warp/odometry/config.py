@@ -8,6 +8,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 MODES = ("icp", "fpfh", "tckdd")
+WEIGHTS = Path(__file__).resolve().parents[1] / "models" / "weights"
 
 
 @dataclass
@@ -22,7 +23,8 @@ class OdometryConfig:
     registered scan-to-scan (point-to-plane) instead of scan-to-map. Front-end ``mode``: ``"icp"`` (constant
     velocity; FPFH only to bootstrap the first motion), ``"fpfh"`` (FPFH + RANSAC scan-to-scan guess on the
     ``fpfh_voxel_size`` subsample) or ``"tckdd"`` (the ``tckdd_keypoints`` most salient TCKDD keypoints and their
-    descriptors, from the checkpoint ``model_path``); ``ransac_*`` configure RANSAC and the guess validation.
+    descriptors, from the checkpoint ``model_path``, by default the shipped LiDAR weights, see ``weights_path``);
+    ``ransac_*`` configure RANSAC and the guess validation.
     ``torch_threads``: torch's intra-op threads while a frame is registered on the CPU (Warp's CPU kernels run one
     thread; one torch thread avoids thread-pool stalls on a busy machine); None leaves torch's setting alone.
     """
@@ -84,8 +86,17 @@ class OdometryConfig:
             raise ValueError(f"min_motion must be >= 0, got {self.min_motion}")
         if self.mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
-        if self.mode == "tckdd" and not self.model_path:
-            raise ValueError("mode 'tckdd' needs model_path (a TCKDD checkpoint)")
+        if self.mode == "tckdd" and not Path(self.weights_path).is_file():
+            raise ValueError(f"mode 'tckdd' needs a TCKDD checkpoint: {self.weights_path} does not exist")
+
+    @property
+    def weights_path(self) -> str:
+        """The TCKDD checkpoint of mode ``"tckdd"``: ``model_path``, by default the shipped LiDAR weights
+        (``tckdd_kitti.pt`` once a checkpoint beats FPFH, else ``tckdd_kitti_small.pt``)."""
+        if self.model_path:
+            return self.model_path
+        default = WEIGHTS / "tckdd_kitti.pt"
+        return str(default if default.is_file() else WEIGHTS / "tckdd_kitti_small.pt")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

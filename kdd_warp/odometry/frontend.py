@@ -76,14 +76,14 @@ class FPFHFrontEnd(_FrontEnd):
 
 
 class TCKDDFrontEnd(_FrontEnd):
-    """TCKDD (checkpoint ``model_path``) on the registration points: the ``tckdd_keypoints`` most salient
+    """TCKDD (checkpoint ``config.weights_path``) on the registration points: the ``tckdd_keypoints`` most salient
     level-0 points (lowest saliency uncertainty) and their descriptors. The last sweep's level-0 uncertainties
     also gate the map (:meth:`uncertainty`)."""
 
     def __init__(self, config: OdometryConfig, device: torch.device):
         from ..models.tckdd import TCKDD
 
-        self.model = TCKDD.load(config.model_path, map_location=device).eval()
+        self.model = TCKDD.load(config.weights_path, map_location=device).eval()
         self._saliency: tuple[torch.Tensor, torch.Tensor] | None = None
         super().__init__(config)
 
