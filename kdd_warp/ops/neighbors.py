@@ -28,6 +28,7 @@ _INDEX_BUCKETS = 2**22
 _PILOT_QUERIES = 32
 _PILOT_SUPPORTS = 8192
 _PILOT_SUPPORTS_MAX = 2**20
+_PILOT_FACTOR = 1.25
 
 
 def _pow2(v: float) -> int:
@@ -162,8 +163,9 @@ def radius_neighbors(
 
 
 def _pilot_radius(queries: torch.Tensor, supports: torch.Tensor, k: int, floor: float) -> float:
-    """A first kNN radius: twice the median k-th neighbour distance of a few queries, from a subsample, so
-    that most queries hold ``k`` after the first pass and few need a retry. The subsample keeps at least 4
+    """A first kNN radius: 1.25× the median k-th neighbour distance of a few queries, from a subsample; the
+    queries short of ``k`` retry with a doubled radius (a larger first radius costs every query more candidates
+    than the retries cost the few: measured on a LiDAR scan and a uniform slab). The subsample keeps at least 4
     points per k nearest (so the k-th distance is not a 1st-of-a-sparser-cloud overestimate on big clouds)."""
     m = min(_PILOT_QUERIES, queries.shape[0])
     n = min(supports.shape[0], max(_PILOT_SUPPORTS, min(_PILOT_SUPPORTS_MAX, math.ceil(4 * supports.shape[0] / k))))
@@ -172,7 +174,7 @@ def _pilot_radius(queries: torch.Tensor, supports: torch.Tensor, k: int, floor: 
     kk = min(n, max(1, round(k * n / supports.shape[0])))
     d = torch.cdist(queries[qi].float(), supports[si].float())
     kth = d.kthvalue(kk, dim=1).values.median().item()
-    return max(2.0 * kth, floor)
+    return max(_PILOT_FACTOR * kth, floor)
 
 
 def knn_search(
