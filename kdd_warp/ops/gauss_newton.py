@@ -59,7 +59,8 @@ class DeviceGaussNewton:
         self._state.zero_()
         self._sums.zero_()
         self._pairs.zero_()
-        launch_system()
+        with _warp.scoped(self._state):  # on CUDA: torch's stream, ordered after the fills above
+            launch_system()
         sums = self._sums.clone()
         return sums[:36].view(6, 6), sums[36:42], sums[42], int(self._pairs.item())
 
