@@ -138,22 +138,21 @@ def nearest_cached(
     reach = cache.bound[i] - wp.length(q - cache.anchor[i])
     if hint < 0 and reach > radius:
         return int(-1), FAR
+    d2 = FAR
     if hint >= 0:
         d2 = wp.length_sq(points[hint] - q)
-        if d2 <= radius * radius:
-            d = wp.sqrt(d2)
-            if d < reach:
-                return hint, d2
-            half = wp.min(d * 1.000001 + margin, radius)
-            if half * fine.inv_cell <= 1.0:
-                best, best_d2, second_d2 = nearest_in_box(fine, q, half, hint, d2, FAR)
-            else:
-                best, best_d2, second_d2 = nearest_in_box(coarse, q, half, hint, d2, FAR)
-            cache.hint[i] = best
-            cache.anchor[i] = q
-            cache.bound[i] = wp.min(half, wp.sqrt(second_d2))
-            return best, best_d2
-    best, best_d2, bound = nearest_within(coarse, q, radius, margin)
+    if d2 <= radius * radius:
+        d = wp.sqrt(d2)
+        if d < reach:
+            return hint, d2
+        half = wp.min(d * 1.000001 + margin, radius)
+        if half * fine.inv_cell <= 1.0:
+            best, best_d2, second_d2 = nearest_in_box(fine, q, half, hint, d2, FAR)
+        else:
+            best, best_d2, second_d2 = nearest_in_box(coarse, q, half, hint, d2, FAR)
+        bound = wp.min(half, wp.sqrt(second_d2))
+    else:
+        best, best_d2, bound = nearest_within(coarse, q, radius, margin)
     cache.hint[i] = best
     cache.anchor[i] = q
     cache.bound[i] = bound

@@ -8,7 +8,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 MODES = ("icp", "fpfh", "tckdd")
-WEIGHTS = Path(__file__).resolve().parents[1] / "models" / "weights"
 
 
 @dataclass
@@ -93,6 +92,8 @@ class OdometryConfig:
     def weights_path(self) -> str:
         """The TCKDD checkpoint of mode ``"tckdd"``: ``model_path``, by default the shipped LiDAR weights
         (``tckdd_kitti.pt`` once a checkpoint beats FPFH, else ``tckdd_kitti_small.pt``)."""
+        from ..registration import WEIGHTS
+
         if self.model_path:
             return self.model_path
         default = WEIGHTS / "tckdd_kitti.pt"

@@ -243,7 +243,7 @@ class VoxelHashMap:
         t = self._t
         cache = self.search_cache(0) if cache is None else cache
         with _warp.scoped(source) as device:
-            threads = 1 if device == "cpu" else max(1, min(m, _CUDA_THREADS))
+            threads = 1 if device == "cpu" else min(m, _CUDA_THREADS)
             launch = wp.launch(K.icp_system, threads, device=device, record_cmd=True,
                                inputs=[_warp.to_warp(source, wp.vec3), gn.transform, gn.state,
                                        wp.float64(self.voxel_size), *self._warp_table(t),
@@ -259,10 +259,8 @@ class VoxelHashMap:
         :meth:`icp_launcher`). Unchecked."""
         if self._evaluation is None:
             self._evaluation = DeviceGaussNewton(self.device)
-        if source.shape[0] == 0:
-            zero = torch.zeros(43, dtype=torch.float64, device=self.device)
-            return zero[:36].view(6, 6), zero[36:42], zero[42], 0
-        launch = self.icp_launcher(source, self._evaluation, max_distance, kernel_scale, surfel_range, cache)
+        launch = (self.icp_launcher(source, self._evaluation, max_distance, kernel_scale, surfel_range, cache)
+                  if source.shape[0] else lambda: None)  # an empty source: the zero system
         return self._evaluation.evaluate(launch, transform)
 
     # -- contents ------------------------------------------------------------------------------------------

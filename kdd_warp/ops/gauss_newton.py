@@ -53,12 +53,16 @@ class DeviceGaussNewton:
         self.transform = _warp.to_warp(self._transform, wp.mat44d)
         self.state = _warp.to_warp(self._state)
 
-    def evaluate(self, launch_system: Callable[[], None], transform: np.ndarray):
-        """One system launch at ``transform``, no step: ``(JᵀWJ [6, 6], JᵀWr [6], χ², pairs)`` (copies)."""
+    def _reset(self, transform: np.ndarray) -> None:
+        """Start a run at ``transform``: state RUNNING, sums and pair count zero."""
         self._transform[0] = torch.as_tensor(transform, dtype=torch.float64)
         self._state.zero_()
         self._sums.zero_()
         self._pairs.zero_()
+
+    def evaluate(self, launch_system: Callable[[], None], transform: np.ndarray):
+        """One system launch at ``transform``, no step: ``(JᵀWJ [6, 6], JᵀWr [6], χ², pairs)`` (copies)."""
+        self._reset(transform)
         with _warp.scoped(self._state):  # on CUDA: torch's stream, ordered after the fills above
             launch_system()
         sums = self._sums.clone()
@@ -68,10 +72,7 @@ class DeviceGaussNewton:
             tolerance: float) -> GaussNewtonResult:
         """Iterate ``launch_system()`` (one system launch on these buffers) and the step kernel from ``init``
         until convergence, degeneracy or ``max_iterations``."""
-        self._transform[0] = torch.as_tensor(init, dtype=torch.float64)
-        self._state.zero_()
-        self._sums.zero_()
-        self._pairs.zero_()
+        self._reset(init)
         with _warp.scoped(self._state) as device:
             step = wp.launch(K.gauss_newton_step, 1, device=device, record_cmd=True,
                              inputs=[self.H, self.g, self.chi2, self.pairs, self.transform, self.state, MIN_PAIRS,

@@ -19,9 +19,9 @@ from ..kernels import cellgrid as K
 _MIN_BUCKETS = 1024
 
 
-def cell_grid(points: torch.Tensor, cell: float) -> tuple[K.CellGrid, tuple[torch.Tensor, ...]]:
-    """A :class:`~kdd_warp.kernels.cellgrid.CellGrid` of ``cell`` over float32 contiguous ``points`` and the
-    tensors its arrays view (keep them alive as long as the grid)."""
+def cell_grid(points: torch.Tensor, cell: float) -> K.CellGrid:
+    """A :class:`~kdd_warp.kernels.cellgrid.CellGrid` of ``cell`` over float32 contiguous ``points`` (its Warp
+    arrays hold the tensors they view)."""
     n, device = points.shape[0], points.device
     buckets = max(_MIN_BUCKETS, 1 << (2 * max(n, 1) - 1).bit_length())
     bucket = torch.empty(n, dtype=torch.int32, device=device)
@@ -36,13 +36,12 @@ def cell_grid(points: torch.Tensor, cell: float) -> tuple[K.CellGrid, tuple[torc
     rows = bucket.long()[order].unsqueeze(1).expand(-1, 3)
     lower = torch.full((buckets, 3), float("inf"), device=device).scatter_reduce_(0, rows, sorted_points, "amin")
     upper = torch.full((buckets, 3), -float("inf"), device=device).scatter_reduce_(0, rows, sorted_points, "amax")
-    tensors = (sorted_points, order.int().contiguous(), starts, lower, upper)
     grid = K.CellGrid()
-    grid.points, grid.ids, grid.starts = (_warp.to_warp(sorted_points, wp.vec3), _warp.to_warp(tensors[1]),
+    grid.points, grid.ids, grid.starts = (_warp.to_warp(sorted_points, wp.vec3), _warp.to_warp(order.int()),
                                           _warp.to_warp(starts))
     grid.lower, grid.upper = _warp.to_warp(lower, wp.vec3), _warp.to_warp(upper, wp.vec3)
     grid.inv_cell, grid.mask = 1.0 / cell, buckets - 1
-    return grid, tensors
+    return grid
 
 
 class NearestCache:
@@ -68,10 +67,10 @@ class NearestIndex:
     def __init__(self, points: torch.Tensor, radius: float):
         self.radius = float(radius)
         self.n = points.shape[0]
-        self._points = points.float().contiguous()
-        self.coarse, self._coarse_tensors = cell_grid(self._points, self.radius)
-        self.fine, self._fine_tensors = cell_grid(self._points, 0.5 * self.radius)
-        self.points = _warp.to_warp(self._points, wp.vec3)
+        points = points.float().contiguous()
+        self.coarse = cell_grid(points, self.radius)
+        self.fine = cell_grid(points, 0.5 * self.radius)
+        self.points = _warp.to_warp(points, wp.vec3)
 
     def cache(self, m: int, device: torch.device) -> NearestCache:
         """A fresh :class:`NearestCache` for ``m`` queries, margin a tenth of the radius."""
