@@ -93,46 +93,41 @@ def _report(op: str) -> None:
             print(f"\n{op:7s} {name:16s} {t * 1e3:9.1f} ms  ({t / times['kdd_warp']:.2f}× kdd_warp)", end="")
 
 
+def _time(benchmark, op: str, system: str, inputs, one_thread, kdd_warp_run) -> None:
+    """Time ``op`` for ``system`` (Open3D's runs from :func:`open3d_runs`, the one-thread figure from the
+    subprocess, kdd_warp's ``kdd_warp_run()``) and print the figures so far."""
+    benchmark.group = op
+    if system == "open3d_1thread":
+        TIMES[op][system] = one_thread[op]
+        pytest.skip(f"timed in a one-thread subprocess: {one_thread[op] * 1e3:.1f} ms")
+    run = kdd_warp_run() if system == "kdd_warp" else open3d_runs(*inputs)[op]
+    run()
+    benchmark.pedantic(run, rounds=ROUNDS, iterations=1)
+    TIMES[op][system] = benchmark.stats.stats.median
+    _report(op)
+
+
 @pytest.mark.parametrize("system", ["open3d", "open3d_1thread", "kdd_warp"])
 def test_fpfh(benchmark, inputs, one_thread, system):
     from kdd_warp import fpfh
 
-    o3d, clouds, param, _ = inputs
-    benchmark.group = "fpfh"
-    if system == "open3d_1thread":
-        TIMES["fpfh"][system] = one_thread["fpfh"]
-        pytest.skip(f"timed in a one-thread subprocess: {one_thread['fpfh'] * 1e3:.1f} ms")
-    if system == "kdd_warp":
-        points = torch.from_numpy(np.asarray(clouds[0].points))
-        normals = torch.from_numpy(np.asarray(clouds[0].normals))
-        run = lambda: fpfh(points, normals, FEATURE_RADIUS, MAX_NN)  # noqa: E731
-    else:
-        run = open3d_runs(*inputs)["fpfh"]
-    run()
-    benchmark.pedantic(run, rounds=ROUNDS, iterations=1)
-    TIMES["fpfh"][system] = benchmark.stats.stats.median
-    _report("fpfh")
+    def kdd_warp_run():
+        points, normals = (torch.from_numpy(np.asarray(a)) for a in (inputs[1][0].points, inputs[1][0].normals))
+        return lambda: fpfh(points, normals, FEATURE_RADIUS, MAX_NN)
+
+    _time(benchmark, "fpfh", system, inputs, one_thread, kdd_warp_run)
 
 
 @pytest.mark.parametrize("system", ["open3d", "open3d_1thread", "kdd_warp"])
 def test_ransac(benchmark, inputs, one_thread, system):
     from kdd_warp import ransac_register
 
-    o3d, clouds, _, corr = inputs
-    benchmark.group = "ransac"
-    if system == "open3d_1thread":
-        TIMES["ransac"][system] = one_thread["ransac"]
-        pytest.skip(f"timed in a one-thread subprocess: {one_thread['ransac'] * 1e3:.1f} ms")
-    if system == "kdd_warp":
-        src, tgt = (torch.from_numpy(np.asarray(c.points)) for c in clouds)
-        pairs = torch.from_numpy(np.asarray(corr).astype(np.int64))
-        run = lambda: ransac_register(src, tgt, pairs, HYPOTHESES, 3, THRESHOLD, EDGE_RATIO)  # noqa: E731
-    else:
-        run = open3d_runs(*inputs)["ransac"]
-    run()
-    benchmark.pedantic(run, rounds=ROUNDS, iterations=1)
-    TIMES["ransac"][system] = benchmark.stats.stats.median
-    _report("ransac")
+    def kdd_warp_run():
+        src, tgt = (torch.from_numpy(np.asarray(c.points)) for c in inputs[1])
+        pairs = torch.from_numpy(np.asarray(inputs[3]).astype(np.int64))
+        return lambda: ransac_register(src, tgt, pairs, HYPOTHESES, 3, THRESHOLD, EDGE_RATIO)
+
+    _time(benchmark, "ransac", system, inputs, one_thread, kdd_warp_run)
 
 
 def cuda_scoring(n_hypotheses: int = 100_000, n_correspondences: int = 5000, repeats: int = 20,
