@@ -1,6 +1,7 @@
 """Reproducible CPU training of the shipped TCKDD weights on synthetic LiDAR sequences.
 
-Training scenes (seeds ``0 .. --scenes - 1``) vary speed, range noise and motion distortion; the evaluation
+Training scenes (seeds ``0 .. --scenes - 1``) vary speed, range noise, motion distortion, the sensor's beam
+pattern and height, and the street's width; the evaluation
 scenes (``EVAL_SEEDS``, see ``bench/eval_descriptors.py``) are never trained on. Pairs are frames at
 least ``--min-distance`` metres apart (``SequencePairs``), each scan of a pair rotated about z at random
 (``train(augment=True)``). Resumable: run it again with the same ``--out`` to continue to ``--steps``.
@@ -22,17 +23,17 @@ import numpy as np
 import torch
 from torch.utils.data import ConcatDataset
 
-from kdd_warp.datasets.synthetic import SyntheticScene, simulate_scan
+from kdd_warp.datasets.synthetic import BUILDING_SETBACK, ROAD_HALF_WIDTH, SENSOR_HEIGHT, SyntheticScene, simulate_scan
 from kdd_warp.models.tckdd import TCKDD
 from kdd_warp.models.train import CHECKPOINT, SequencePairs, train
 
-EVAL_SEEDS = (1000, 1001)  # held out; training scenes are seeds 0 .. --scenes - 1
+EVAL_SEEDS = (1000, 1001, 1002)  # held out; training scenes are seeds 0 .. --scenes - 1
 WEIGHTS = Path(__file__).resolve().parents[1] / "kdd_warp" / "models" / "weights"
 
 
 @dataclass
 class SceneSpec:
-    """One synthetic sequence: scene seed and sensor/motion settings."""
+    """One synthetic sequence: scene seed, street shape and sensor/motion settings."""
 
     seed: int
     speed: float
@@ -40,17 +41,29 @@ class SceneSpec:
     motion_distortion: bool
     n_frames: int = 30
     n_azimuth: int = 1000
+    sensor: str = "hdl64"
+    sensor_height: float = SENSOR_HEIGHT
+    road_half_width: float = ROAD_HALF_WIDTH
+    building_setback: tuple[float, float] = BUILDING_SETBACK
 
 
 def scene_spec(seed: int, n_frames: int = 30, n_azimuth: int = 1000) -> SceneSpec:
-    """Settings drawn from the seed: speed 4-14 m/s, range noise 0-3 cm, motion distortion half the time."""
+    """Settings drawn from the seed: speed 4-14 m/s, range noise 0-3 cm, motion distortion half the time, a
+    sensor of :data:`SENSORS` (HDL-64E 35 %, HDL-32E 30 %, OS1-64 20 %, VLP-16 15 %) mounted 1.6-2.0 m high,
+    and a narrow street (road half-width 3.5-5 m, buildings 0.5-3 m from the kerb) 40 % of the time."""
     rng = np.random.default_rng([seed, 7])
-    return SceneSpec(seed, float(rng.uniform(4.0, 14.0)), float(rng.choice([0.0, 0.01, 0.02, 0.03])),
+    spec = SceneSpec(seed, float(rng.uniform(4.0, 14.0)), float(rng.choice([0.0, 0.01, 0.02, 0.03])),
                      bool(rng.random() < 0.5), n_frames, n_azimuth)
+    spec.sensor = str(rng.choice(["hdl64", "hdl32", "os1-64", "vlp16"], p=[0.35, 0.3, 0.2, 0.15]))
+    spec.sensor_height = float(rng.uniform(1.6, 2.0))
+    if rng.random() < 0.4:
+        spec.road_half_width, spec.building_setback = float(rng.uniform(3.5, 5.0)), (0.5, 3.0)
+    return spec
 
 
 def _scene(spec: SceneSpec) -> tuple[SyntheticScene, np.ndarray]:
-    scene = SyntheticScene(spec.seed, spec.n_frames, spec.speed)
+    scene = SyntheticScene(spec.seed, spec.n_frames, spec.speed, sensor_height=spec.sensor_height,
+                           road_half_width=spec.road_half_width, building_setback=spec.building_setback)
     return scene, scene.trajectory.poses(scene.frame_time(np.arange(spec.n_frames)))
 
 
@@ -62,7 +75,7 @@ def simulate_sequence(spec: SceneSpec, device: str = "cpu") -> list:
     for i in range(spec.n_frames):
         columns = scene.sweep_poses(i, spec.n_azimuth) if spec.motion_distortion else None
         frames.append(simulate_scan(scene, poses[i], columns, spec.n_azimuth, spec.range_noise,
-                                    spec.seed * 100003 + i, device=device))
+                                    spec.seed * 100003 + i, device=device, sensor=spec.sensor))
     return frames
 
 

@@ -9,7 +9,7 @@ from kdd_warp.kernels import raycast as K
 
 from kdd_warp import _warp
 from kdd_warp.datasets import KittiSequence, SyntheticScene, generate_sequence, simulate_scan
-from kdd_warp.datasets.synthetic import HDL64_ELEVATIONS_DEG
+from kdd_warp.datasets.synthetic import SENSORS
 
 N_AZ = 600  # coarse sweeps keep the tests fast
 
@@ -150,11 +150,37 @@ def test_scan_shapes_rings_timestamps(scene):
     r = np.linalg.norm(frame.points.astype(np.float64), axis=1)
     assert r.min() >= 2.5 and r.max() <= scene.max_range
     elevation = np.arctan2(frame.points[:, 2], np.linalg.norm(frame.points[:, :2], axis=1))
-    table = np.deg2rad(HDL64_ELEVATIONS_DEG)
+    table = np.deg2rad(SENSORS["hdl64"])
     ring = np.abs(elevation[:, None] - table[None]).argmin(axis=1)
     np.testing.assert_allclose(elevation, table[ring], atol=1e-5)
     assert np.unique(ring).size == 64
     assert 0.0 < frame.intensity.min() and frame.intensity.max() <= 1.0
+
+
+@pytest.mark.parametrize("sensor", sorted(SENSORS))
+def test_sensor_rings(scene, sensor):
+    """Every return lies on one of the sensor's ring elevations, and every ring that looks at the scene returns."""
+    pose = scene.trajectory.poses(scene.frame_time(1))[0]
+    frame = simulate_scan(scene, pose, n_azimuth=N_AZ, sensor=sensor)
+    table = np.deg2rad(SENSORS[sensor])
+    elevation = np.arctan2(frame.points[:, 2], np.linalg.norm(frame.points[:, :2], axis=1))
+    ring = np.abs(elevation[:, None] - table[None]).argmin(axis=1)
+    np.testing.assert_allclose(elevation, table[ring], atol=1e-5)
+    assert np.unique(ring).size >= (table < 0).sum()  # at least every downward ring hits the ground
+    assert frame.points.shape[0] <= N_AZ * table.size
+
+
+def test_narrow_street_is_closer(scene):
+    """A narrow road with buildings at the kerb cuts the far returns of the default street (the ground near the
+    car is the same, so the 90th percentile of the range, not the median, shows it)."""
+    narrow = SyntheticScene(seed=3, n_frames=4, road_half_width=3.5, building_setback=(0.5, 2.0),
+                            sensor_height=1.9)
+    ranges = []
+    for sc in (scene, narrow):
+        pose = sc.trajectory.poses(sc.frame_time(1))[0]
+        ranges.append(np.percentile(np.linalg.norm(simulate_scan(sc, pose, n_azimuth=N_AZ).points, axis=1), 90))
+    assert ranges[1] < 0.8 * ranges[0]
+    assert np.isclose(narrow.trajectory.poses([0.0])[0, 2, 3], 1.9, atol=0.05)
 
 
 def test_deterministic_and_seeded(scene):
@@ -227,6 +253,8 @@ def test_bad_arguments(scene, tmp_path):
         simulate_scan(scene, np.full((4, 4), np.nan))
     with pytest.raises(ValueError, match="n_azimuth"):
         simulate_scan(scene, pose, n_azimuth=0)
+    with pytest.raises(ValueError, match="sensor"):
+        simulate_scan(scene, pose, n_azimuth=N_AZ, sensor="hdl128")
     with pytest.raises(ValueError, match="n_frames"):
         generate_sequence(tmp_path, n_frames=0)
     with pytest.raises(TypeError, match="n_frames"):

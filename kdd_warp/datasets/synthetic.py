@@ -1,12 +1,13 @@
-"""A synthetic LiDAR sequence: a procedural street scene ray-cast by a spinning 64-beam sensor.
+"""A synthetic LiDAR sequence: a procedural street scene ray-cast by a spinning multi-beam sensor.
 
 The scene is one triangle mesh: a road with kerbs and sidewalks, undulating terrain, buildings, poles,
 trees, parked cars and bush-like clutter, laid out along a smooth vehicle trajectory (bounded heading,
 so the path never loops back onto the scene). Scans are cast with Warp's mesh BVH
-(:mod:`kdd_warp.kernels.raycast`) by an HDL-64E-like sensor: 64 rings from +2° to −24.9°, clockwise
-rotation starting behind the vehicle. Column ``j`` of ``n_azimuth`` fires at the normalised sweep time
-``(j + 1) / n_azimuth`` (1 = end of the sweep = the frame's pose); with motion distortion each column is
-cast from the trajectory pose at its own time, as a real sensor on a moving car. Everything is
+(:mod:`kdd_warp.kernels.raycast`) by a spinning sensor with the ring elevations of a :data:`SENSORS` entry
+(HDL-64E by default: 64 rings from +2° to −24.9°), clockwise rotation starting behind the vehicle.
+Column ``j`` of ``n_azimuth`` fires at the normalised sweep time ``(j + 1) / n_azimuth`` (1 = end of the
+sweep = the frame's pose); with motion distortion each column is cast from the trajectory pose at its own
+time, as a real sensor on a moving car. Street width, building setback and sensor height are parameters. Everything is
 deterministic for a seed, and different seeds give different scenes and trajectories.
 """
 
@@ -26,8 +27,15 @@ from .frame import Frame
 from .io import write_bin, write_calib, write_kitti_poses
 
 HDL64_ELEVATIONS_DEG = np.concatenate([np.linspace(2.0, -8.33, 32), np.linspace(-8.87, -24.9, 32)])
+SENSORS = {  # ring elevations (degrees) of common spinning LiDARs, evenly spaced where the datasheet says so
+    "hdl64": HDL64_ELEVATIONS_DEG,
+    "hdl32": np.linspace(10.67, -30.67, 32),
+    "vlp16": np.linspace(15.0, -15.0, 16),
+    "os1-64": np.linspace(16.6, -16.6, 64),
+}
 SENSOR_HEIGHT = 1.73
 ROAD_HALF_WIDTH = 7.0
+BUILDING_SETBACK = (4.0, 12.0)
 ALBEDO = {"road": 0.15, "sidewalk": 0.3, "terrain": 0.25, "building": 0.45, "pole": 0.6, "car": 0.8,
           "tree": 0.35, "bush": 0.3}
 
@@ -39,7 +47,9 @@ class Trajectory:
     oscillates ±15 % around ``speed``. Positions are integrated on a 5 ms grid and interpolated.
     """
 
-    def __init__(self, rng: np.random.Generator, speed: float, t0: float, t1: float):
+    def __init__(self, rng: np.random.Generator, speed: float, t0: float, t1: float,
+                 sensor_height: float = SENSOR_HEIGHT):
+        self.sensor_height = sensor_height
         self.heading_amp = rng.uniform([0.25, 0.08], [0.6, 0.2])
         self.heading_freq = 2 * np.pi / rng.uniform([30.0, 10.0], [60.0, 20.0])
         self.phases = rng.uniform(0, 2 * np.pi, size=6)
@@ -69,7 +79,7 @@ class Trajectory:
         out = np.tile(np.eye(4), (t.shape[0], 1, 1))
         out[:, :3, :3] = _rot_z(yaw) @ _rot_y(pitch) @ _rot_x(roll)
         out[:, :2, 3] = self.position_xy(t)
-        out[:, 2, 3] = SENSOR_HEIGHT + 0.03 * np.sin(2 * np.pi * t / 1.7 + p[5])
+        out[:, 2, 3] = self.sensor_height + 0.03 * np.sin(2 * np.pi * t / 1.7 + p[5])
         return out
 
 
@@ -95,19 +105,23 @@ class SyntheticScene:
         seed: seeds the layout, the trajectory and the objects.
         n_frames: sweeps the scene must cover (the mesh extends ``max_range`` beyond both ends).
         speed: mean vehicle speed (m/s); ``rate_hz``: sweeps per second.
-        max_range: sensor range (m).
+        max_range: sensor range (m); sensor_height: mean height of the sensor over the road (m).
+        road_half_width: half the road's width (m); building_setback: range of the buildings' distance
+            from the road's edge (m), small for narrow streets.
 
     Attributes: ``trajectory`` (:class:`Trajectory`), ``vertices`` ``[V, 3]`` float32, ``faces``
     ``[F, 3]`` int32, ``albedo`` ``[F]`` float32 per-face reflectance.
     """
 
     def __init__(self, seed: int = 0, n_frames: int = 30, speed: float = 10.0, rate_hz: float = 10.0,
-                 max_range: float = 120.0):
+                 max_range: float = 120.0, sensor_height: float = SENSOR_HEIGHT,
+                 road_half_width: float = ROAD_HALF_WIDTH, building_setback: tuple[float, float] = BUILDING_SETBACK):
         self.seed, self.n_frames, self.rate_hz, self.max_range = seed, n_frames, rate_hz, max_range
+        self.road_half_width, self.building_setback = road_half_width, building_setback
         rng = np.random.default_rng(seed)
         margin = (max_range + 10.0) / speed
         self.t_min, self.t_max = -margin, n_frames / rate_hz + margin
-        self.trajectory = Trajectory(rng, speed, self.t_min, self.t_max)
+        self.trajectory = Trajectory(rng, speed, self.t_min, self.t_max, sensor_height)
         builder = _MeshBuilder()
         path, tangent = self._path(1.0)
         self._ground(builder, rng)
@@ -148,7 +162,7 @@ class SyntheticScene:
         """Road, kerbs, sidewalks and undulating terrain as a ribbon along the path, over a lower plane."""
         path, tangent = self._path(2.0)
         normal = np.stack([-tangent[:, 1], tangent[:, 0]], axis=1)
-        rh = ROAD_HALF_WIDTH
+        rh = self.road_half_width
         side = np.array([rh, rh + 0.02, rh + 3.0, rh + 6.0, rh + 10.0, rh + 15.0, rh + 21.0, rh + 28.0, rh + 38.0])
         lateral = np.concatenate([-side[::-1], [0.0], side])
         height = np.where(np.abs(lateral) < rh + 0.01, 0.0, 0.15)
@@ -175,7 +189,7 @@ class SyntheticScene:
         """Buildings, poles, trees, parked cars and bushes on both sides of the road."""
         normal = np.stack([-tangent[:, 1], tangent[:, 0]], axis=1)
         n = path.shape[0]
-        rh = ROAD_HALF_WIDTH
+        rh = self.road_half_width
 
         def frame_at(s: float, lateral: float) -> tuple[np.ndarray, float]:
             k = min(n - 1, max(0, int(round(s))))
@@ -192,10 +206,10 @@ class SyntheticScene:
             while s < n:  # buildings: a street front with gaps
                 length, depth, h = rng.uniform(8, 25), rng.uniform(8, 15), rng.uniform(4, 20)
                 if rng.random() > 0.15:
-                    setback = rh + rng.uniform(4.0, 12.0)
+                    setback = rh + rng.uniform(*self.building_setback)
                     centre, yaw = frame_at(s + length / 2, sign * (setback + depth / 2))
                     box = _box(centre, (length, depth, h), yaw, z0=0.0)
-                    if clear_of_road(box[:4, :2], s + length / 2, 3.0):
+                    if clear_of_road(box[:4, :2], s + length / 2, 0.75 * self.building_setback[0]):
                         b.add(box, BOX_FACES, "building")
                 s += length + rng.uniform(2, 12)
             s = rng.uniform(0, 20)
@@ -305,8 +319,9 @@ def simulate_scan(
     seed: int = 0,
     min_range: float = 2.5,
     device: str = "cpu",
+    sensor: str = "hdl64",
 ) -> Frame:
-    """Cast one 64-ring sweep.
+    """Cast one sweep of a spinning multi-beam sensor.
 
     Args:
         scene: the scene to scan.
@@ -316,6 +331,7 @@ def simulate_scan(
         n_azimuth: azimuth steps per revolution; range_noise: Gaussian range noise σ (m).
         seed: seeds the noise; min_range: returns closer than this (the ego vehicle) are dropped.
         device: Warp device for the ray cast (``"cpu"`` or ``"cuda:0"``).
+        sensor: a :data:`SENSORS` name, the ring elevations.
 
     Returns:
         A :class:`Frame`: points ``[N, 3]`` float32 in each column's sensor frame, column-major (in firing
@@ -332,10 +348,12 @@ def simulate_scan(
         raise ValueError(f"column_poses must be finite with shape ({n_azimuth}, 4, 4), got {column_poses.shape}")
     if range_noise < 0 or not math.isfinite(range_noise):
         raise ValueError(f"range_noise must be finite and >= 0, got {range_noise}")
+    if sensor not in SENSORS:
+        raise ValueError(f"unknown sensor {sensor!r}; known: {sorted(SENSORS)}")
     mesh = scene.mesh(device)
     s = (np.arange(n_azimuth) + 1.0) / n_azimuth
     azimuth = np.pi - 2 * np.pi * s
-    elevation = np.deg2rad(HDL64_ELEVATIONS_DEG)
+    elevation = np.deg2rad(SENSORS[sensor])
     n_rays = n_azimuth * elevation.shape[0]
     points = wp.empty(n_rays, dtype=wp.vec3, device=device)
     intensity = wp.empty(n_rays, dtype=float, device=device)
