@@ -3,7 +3,8 @@ keypoints on held-out synthetic pairs and the real LiDAR pairs of ../shared/data
 pipeline with each descriptor, and odometry drift with each ``KDDOdometry`` front-end.
 
 Every source scan is turned by a random z-rotation (the ground truth follows), so each pair is a global
-registration problem. Both descriptors are computed densely on the same 0.3 m grid (TCKDD's level 0;
+registration problem; each real pair is evaluated under ``--real-rotations`` such rotations (TCKDD is not
+rotation invariant, so one angle is a noisy sample) and its rows are means over them. Both descriptors are computed densely on the same 0.3 m grid (TCKDD's level 0;
 FPFH on the barycentre subsample with ``register``'s radii at that voxel), then K keypoints are kept:
 TCKDD's K most salient (``select_keypoints``), FPFH's a seeded uniform random subset. Mutual nearest
 matches; inlier = closer than 0.6 m under the ground truth; feature-match recall = share of pairs with
@@ -89,14 +90,22 @@ def synthetic_pairs(per_scene: int) -> list[tuple[str, np.ndarray, np.ndarray, n
     return out
 
 
-def rotated(pairs, seed: int = 0):
-    """The pairs with each source turned about z by a random angle (the ground truth follows)."""
+def rotated(pairs, seed: int = 0, copies: int = 1):
+    """Each pair ``copies`` times, its source turned about z by a random angle each time (the ground truth
+    follows); with several copies, names get ``#j``."""
     rng = np.random.default_rng(seed)
     out = []
     for name, src, tgt, T in pairs:
-        R = rot_z(rng.uniform(0, 2 * np.pi))
-        out.append((name, (src @ R[:3, :3].T).astype(np.float32), tgt.astype(np.float32), T @ np.linalg.inv(R)))
+        for j in range(copies):
+            R = rot_z(rng.uniform(0, 2 * np.pi))
+            out.append((name if copies == 1 else f"{name}#{j}", (src @ R[:3, :3].T).astype(np.float32),
+                        tgt.astype(np.float32), T @ np.linalg.inv(R)))
     return out
+
+
+def group_of(name: str) -> str:
+    """The summary row a pair belongs to: the held-out synthetic set, or the real pair (all its rotations)."""
+    return "synthetic (held out)" if name.startswith("synthetic") else name.split("#")[0]
 
 
 def dense_tckdd(model: TCKDD, points: torch.Tensor):
@@ -175,8 +184,9 @@ def _mean(records: list[dict], key: str) -> float:
 
 def summarise(results: dict[str, dict]) -> list[dict]:
     """One row per (group, method, K): FMR, mean inlier ratio, registration recall, mean RTE/RRE of successes."""
-    groups = {"synthetic (held out)": [n for n in results if n.startswith("synthetic")]}
-    groups.update({n: [n] for n in results if not n.startswith("synthetic")})
+    groups: dict[str, list[str]] = {}
+    for n in results:
+        groups.setdefault(group_of(n), []).append(n)
     rows = []
     for group, names in groups.items():
         for k in KEYPOINTS:
@@ -246,6 +256,7 @@ def main() -> None:
     parser.add_argument("--weights", type=Path, required=True, help="a TCKDD.save file")
     parser.add_argument("--data", type=Path, default=DATA)
     parser.add_argument("--synthetic-per-scene", type=int, default=3)
+    parser.add_argument("--real-rotations", type=int, default=4, help="random z-rotations per real pair")
     parser.add_argument("--selection", default="sort", help="select_keypoints method for TCKDD")
     parser.add_argument("--odometry-frames", type=int, default=20, help="0 skips the odometry comparison")
     parser.add_argument("--plot", type=Path, default=Path(__file__).parent / "tckdd_inlier_ratio.png")
@@ -254,11 +265,11 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     model = TCKDD.load(args.weights).eval()
-    pairs = synthetic_pairs(args.synthetic_per_scene)
+    pairs = rotated(synthetic_pairs(args.synthetic_per_scene), seed=0)
     if args.data.is_dir():
-        pairs += real_pairs(args.data)
+        pairs += rotated(real_pairs(args.data), seed=1, copies=args.real_rotations)
     results, pipeline = {}, {}
-    for name, src, tgt, T in rotated(pairs):
+    for name, src, tgt, T in pairs:
         t = time.perf_counter()
         results[name] = evaluate_pair(model, src, tgt, T, args.selection)
         pipeline[name] = evaluate_register(args.weights, src, tgt, T)

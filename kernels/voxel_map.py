@@ -21,6 +21,21 @@ SURFEL = wp.constant(1)  # flag: the voxel holds a surfel
 FITTED = wp.constant(2)  # flag: the voxel was tested for a plane
 
 
+@wp.struct
+class VoxelTable:
+    """The map's storage, one row per hash slot: the voxel key (``EMPTY`` / ``TOMBSTONE`` when free), the
+    number of points, the flags (``SURFEL``, ``FITTED``), the point slots ``[capacity, N_max]``, the surfel's
+    point and unit normal; ``used[0]`` counts claimed slots (live and tombstones)."""
+
+    keys: wp.array(dtype=wp.int64)
+    counts: wp.array(dtype=wp.int32)
+    flags: wp.array(dtype=wp.int32)
+    slots: wp.array2d(dtype=wp.vec3)
+    surfel_points: wp.array(dtype=wp.vec3)
+    surfel_normals: wp.array(dtype=wp.vec3)
+    used: wp.array(dtype=wp.int32)
+
+
 @wp.func
 def find(keys: wp.array(dtype=wp.int64), key: wp.int64) -> int:
     """The slot holding ``key``, or -1."""
@@ -79,11 +94,7 @@ def insert_points(
     voxel_max_uncertainty: float,
     voxel: wp.float64,
     min_distance2: float,
-    keys: wp.array(dtype=wp.int64),
-    counts: wp.array(dtype=wp.int32),
-    flags: wp.array(dtype=wp.int32),
-    slots: wp.array2d(dtype=wp.vec3),
-    used: wp.array(dtype=wp.int32),
+    table: VoxelTable,
     max_used: int,
     refused: wp.array(dtype=wp.int32),
 ):
@@ -102,51 +113,42 @@ def insert_points(
     key = pack_key(voxel_coord(p, voxel), ORIGIN)
     slot = int(-1)
     if may_open:
-        slot = find_or_claim(keys, key, used, max_used)
+        slot = find_or_claim(table.keys, key, table.used, max_used)
         if slot < 0:
             refused[i] = 1
             return
     else:
-        slot = find(keys, key)
+        slot = find(table.keys, key)
         if slot < 0:
             return
-    if (flags[slot] & SURFEL) != 0:
+    if (table.flags[slot] & SURFEL) != 0:
         return
-    n_max = slots.shape[1]
-    n = wp.min(counts[slot], n_max)
+    n_max = table.slots.shape[1]
+    n = wp.min(table.counts[slot], n_max)
     for j in range(n):
-        if wp.length_sq(slots[slot, j] - p) < min_distance2:
+        if wp.length_sq(table.slots[slot, j] - p) < min_distance2:
             return
     if n >= n_max:
         return
-    k = wp.atomic_add(counts, slot, 1)
+    k = wp.atomic_add(table.counts, slot, 1)
     if k < n_max:
-        slots[slot, k] = p
+        table.slots[slot, k] = p
     else:
-        wp.atomic_sub(counts, slot, 1)
+        wp.atomic_sub(table.counts, slot, 1)
 
 
 @wp.kernel
-def fit_surfels(
-    keys: wp.array(dtype=wp.int64),
-    counts: wp.array(dtype=wp.int32),
-    flags: wp.array(dtype=wp.int32),
-    slots: wp.array2d(dtype=wp.vec3),
-    min_points: int,
-    tolerance: wp.float64,
-    min_spread2: wp.float64,
-    surfel_points: wp.array(dtype=wp.vec3),
-    surfel_normals: wp.array(dtype=wp.vec3),
-):
+def fit_surfels(table: VoxelTable, min_points: int, tolerance: wp.float64, min_spread2: wp.float64):
     """Test each voxel once, when it first holds ``min_points`` points: if every point lies within ``tolerance``
     of the least-squares plane and the points spread over it (middle principal variance ``>= min_spread2``, so
     the normal is well defined), the voxel becomes a surfel (its point nearest the centroid and the plane's unit
     normal) and drops its points."""
     s = wp.tid()
-    n = wp.min(counts[s], slots.shape[1])
-    if keys[s] < wp.int64(0) or n < min_points or (flags[s] & FITTED) != 0:
+    slots = table.slots
+    n = wp.min(table.counts[s], slots.shape[1])
+    if table.keys[s] < wp.int64(0) or n < min_points or (table.flags[s] & FITTED) != 0:
         return
-    flags[s] = flags[s] | FITTED
+    table.flags[s] = table.flags[s] | FITTED
     c = wp.vec3d()
     for j in range(n):
         c += wp.vec3d(slots[s, j])
@@ -170,24 +172,17 @@ def fit_surfels(
         if d2 < best:
             best = d2
             nearest = j
-    surfel_points[s] = slots[s, nearest]
-    surfel_normals[s] = wp.vec3(normal)
-    flags[s] = flags[s] | SURFEL
-    counts[s] = 0
+    table.surfel_points[s] = slots[s, nearest]
+    table.surfel_normals[s] = wp.vec3(normal)
+    table.flags[s] = table.flags[s] | SURFEL
+    table.counts[s] = 0
 
 
 @wp.kernel
-def remove_far(
-    keys: wp.array(dtype=wp.int64),
-    counts: wp.array(dtype=wp.int32),
-    flags: wp.array(dtype=wp.int32),
-    voxel: wp.float64,
-    position: wp.vec3d,
-    max_range: wp.float64,
-):
+def remove_far(table: VoxelTable, voxel: wp.float64, position: wp.vec3d, max_range: wp.float64):
     """Tombstone every voxel whose centre is farther than ``max_range`` from ``position``."""
     s = wp.tid()
-    key = keys[s]
+    key = table.keys[s]
     if key < wp.int64(0):
         return
     c = unpack_key(key)
@@ -196,51 +191,29 @@ def remove_far(
         (wp.float64(c[0]) + half) * voxel, (wp.float64(c[1]) + half) * voxel, (wp.float64(c[2]) + half) * voxel
     )
     if wp.length(centre - position) > max_range:
-        keys[s] = TOMBSTONE
-        counts[s] = 0
-        flags[s] = 0
+        table.keys[s] = TOMBSTONE
+        table.counts[s] = 0
+        table.flags[s] = 0
 
 
 @wp.kernel
-def rehash(
-    keys: wp.array(dtype=wp.int64),
-    counts: wp.array(dtype=wp.int32),
-    flags: wp.array(dtype=wp.int32),
-    slots: wp.array2d(dtype=wp.vec3),
-    surfel_points: wp.array(dtype=wp.vec3),
-    surfel_normals: wp.array(dtype=wp.vec3),
-    new_keys: wp.array(dtype=wp.int64),
-    new_counts: wp.array(dtype=wp.int32),
-    new_flags: wp.array(dtype=wp.int32),
-    new_slots: wp.array2d(dtype=wp.vec3),
-    new_surfel_points: wp.array(dtype=wp.vec3),
-    new_surfel_normals: wp.array(dtype=wp.vec3),
-    new_used: wp.array(dtype=wp.int32),
-):
-    """Move every live voxel into an empty table (tombstones are dropped)."""
+def rehash(table: VoxelTable, target: VoxelTable):
+    """Move every live voxel of ``table`` into the empty table ``target`` (tombstones are dropped)."""
     s = wp.tid()
-    key = keys[s]
+    key = table.keys[s]
     if key < wp.int64(0):
         return
-    t = find_or_claim(new_keys, key, new_used, new_keys.shape[0])
-    new_counts[t] = counts[s]
-    new_flags[t] = flags[s]
-    new_surfel_points[t] = surfel_points[s]
-    new_surfel_normals[t] = surfel_normals[s]
-    for j in range(wp.min(counts[s], slots.shape[1])):
-        new_slots[t, j] = slots[s, j]
+    t = find_or_claim(target.keys, key, target.used, target.keys.shape[0])
+    target.counts[t] = table.counts[s]
+    target.flags[t] = table.flags[s]
+    target.surfel_points[t] = table.surfel_points[s]
+    target.surfel_normals[t] = table.surfel_normals[s]
+    for j in range(wp.min(table.counts[s], table.slots.shape[1])):
+        target.slots[t, j] = table.slots[s, j]
 
 
 @wp.func
-def search(
-    q: wp.vec3,
-    voxel: wp.float64,
-    keys: wp.array(dtype=wp.int64),
-    counts: wp.array(dtype=wp.int32),
-    flags: wp.array(dtype=wp.int32),
-    slots: wp.array2d(dtype=wp.vec3),
-    surfel_points: wp.array(dtype=wp.vec3),
-):
+def search(q: wp.vec3, voxel: wp.float64, table: VoxelTable):
     """Among the 27 voxels around ``q``: the nearest point and its squared distance, the squared distance of the
     next nearest point, the slot of the surfel whose point is nearest, that squared distance and the next
     surfel's (``inf`` / -1 when there is none). On equal distances the first met wins."""
@@ -255,10 +228,10 @@ def search(
         for dy in range(-1, 2):
             for dx in range(-1, 2):
                 key = pack_key(c + wp.vec3l(wp.int64(dx), wp.int64(dy), wp.int64(dz)), ORIGIN)
-                s = find(keys, key)
+                s = find(table.keys, key)
                 if s >= 0:
-                    if (flags[s] & SURFEL) != 0:
-                        d2 = wp.length_sq(surfel_points[s] - q)
+                    if (table.flags[s] & SURFEL) != 0:
+                        d2 = wp.length_sq(table.surfel_points[s] - q)
                         if d2 < surfel_d2:
                             surfel_second_d2 = surfel_d2
                             surfel_d2 = d2
@@ -266,8 +239,8 @@ def search(
                         elif d2 < surfel_second_d2:
                             surfel_second_d2 = d2
                     else:
-                        for j in range(counts[s]):
-                            p = slots[s, j]
+                        for j in range(table.counts[s]):
+                            p = table.slots[s, j]
                             d2 = wp.length_sq(p - q)
                             if d2 < best_d2:
                                 second_d2 = best_d2
@@ -294,17 +267,7 @@ class SearchCache:
 
 
 @wp.func
-def cached_search(
-    q: wp.vec3,
-    voxel: wp.float64,
-    keys: wp.array(dtype=wp.int64),
-    counts: wp.array(dtype=wp.int32),
-    flags: wp.array(dtype=wp.int32),
-    slots: wp.array2d(dtype=wp.vec3),
-    surfel_points: wp.array(dtype=wp.vec3),
-    cache: SearchCache,
-    i: int,
-):
+def cached_search(q: wp.vec3, voxel: wp.float64, table: VoxelTable, cache: SearchCache, i: int):
     """:func:`search` for source point ``i`` (nearest point, its squared distance, surfel slot, its squared
     distance), skipped when ``cache`` proves the answer unchanged: ``q`` is in the voxel last searched around (so
     the 27 voxels are the same) and the cached nearest point and surfel are each nearer than their bound minus
@@ -321,10 +284,10 @@ def cached_search(
         s = cache.surfel[i]
         sd2 = float(wp.inf)
         if s >= 0:
-            sd2 = wp.length_sq(surfel_points[s] - q)
+            sd2 = wp.length_sq(table.surfel_points[s] - q)
         if (bound < 0.0 or wp.sqrt(d2) < bound - drift) and (s < 0 or wp.sqrt(sd2) < cache.surfel_bound[i] - drift):
             return p, d2, s, sd2
-    p, d2, second_d2, s, sd2, surfel_second_d2 = search(q, voxel, keys, counts, flags, slots, surfel_points)
+    p, d2, second_d2, s, sd2, surfel_second_d2 = search(q, voxel, table)
     cache.key[i] = key
     cache.anchor[i] = q
     cache.point[i] = p
@@ -338,12 +301,7 @@ def cached_search(
 def nearest(
     queries: wp.array(dtype=wp.vec3),
     voxel: wp.float64,
-    keys: wp.array(dtype=wp.int64),
-    counts: wp.array(dtype=wp.int32),
-    flags: wp.array(dtype=wp.int32),
-    slots: wp.array2d(dtype=wp.vec3),
-    surfel_points: wp.array(dtype=wp.vec3),
-    surfel_normals: wp.array(dtype=wp.vec3),
+    table: VoxelTable,
     out_points: wp.array(dtype=wp.vec3),
     out_d2: wp.array(dtype=float),
     out_surfel_points: wp.array(dtype=wp.vec3),
@@ -353,13 +311,13 @@ def nearest(
     """Per query, :func:`search`'s nearest point and nearest surfel (zero vectors where none)."""
     i = wp.tid()
     q = queries[i]
-    p, d2, _, s, sd2, _ = search(q, voxel, keys, counts, flags, slots, surfel_points)
+    p, d2, _, s, sd2, _ = search(q, voxel, table)
     out_points[i] = wp.where(d2 < wp.inf, p, wp.vec3())
     out_d2[i] = d2
     out_surfel_d2[i] = sd2
     if s >= 0:
-        out_surfel_points[i] = surfel_points[s]
-        out_surfel_normals[i] = surfel_normals[s]
+        out_surfel_points[i] = table.surfel_points[s]
+        out_surfel_normals[i] = table.surfel_normals[s]
     else:
         out_surfel_points[i] = wp.vec3()
         out_surfel_normals[i] = wp.vec3()
@@ -371,12 +329,7 @@ def icp_system(
     transform: wp.array(dtype=wp.mat44d),
     state: wp.array(dtype=wp.int32),
     voxel: wp.float64,
-    keys: wp.array(dtype=wp.int64),
-    counts: wp.array(dtype=wp.int32),
-    flags: wp.array(dtype=wp.int32),
-    slots: wp.array2d(dtype=wp.vec3),
-    surfel_points: wp.array(dtype=wp.vec3),
-    surfel_normals: wp.array(dtype=wp.vec3),
+    table: VoxelTable,
     max_distance: wp.float64,
     surfel_range2: float,
     kernel: wp.float64,
@@ -407,16 +360,17 @@ def icp_system(
         x = wp.transform_point(T, wp.vec3d(source[i]))
         q32 = wp.vec3(x)
         if use_cache:
-            p, d2, s, sd2 = cached_search(q32, voxel, keys, counts, flags, slots, surfel_points, cache, i)
+            p, d2, s, sd2 = cached_search(q32, voxel, table, cache, i)
         else:
-            p, d2, _, s, sd2, _ = search(q32, voxel, keys, counts, flags, slots, surfel_points)
+            p, d2, _, s, sd2, _ = search(q32, voxel, table)
         plane = False
         if s >= 0 and sd2 <= surfel_range2 and sd2 <= d2:
-            n = wp.vec3d(surfel_normals[s])
-            q = wp.vec3d(surfel_points[s])
+            n = wp.vec3d(table.surfel_normals[s])
+            q = wp.vec3d(table.surfel_points[s])
             plane = wp.abs(wp.dot(n, x - q)) <= max_distance
         if plane:
-            H, g, chi2 = add_pair(H, g, chi2, x, wp.vec3d(surfel_points[s]), wp.vec3d(surfel_normals[s]), kernel)
+            H, g, chi2 = add_pair(H, g, chi2, x, wp.vec3d(table.surfel_points[s]), wp.vec3d(table.surfel_normals[s]),
+                                   kernel)
             pairs += 1
         elif wp.float64(d2) <= max_distance * max_distance:
             H, g, chi2 = add_pair(H, g, chi2, x, wp.vec3d(p), zero, kernel)

@@ -86,27 +86,32 @@ class VoxelHashMap:
             "used": torch.zeros(1, dtype=torch.int32, device=d),
         }
 
-    def _warp_table(self, t: dict[str, torch.Tensor]) -> list:
-        return [_warp.to_warp(t["keys"]), _warp.to_warp(t["counts"]), _warp.to_warp(t["flags"]),
-                _warp.to_warp(t["slots"], wp.vec3)]
+    @staticmethod
+    def _warp_table(t: dict[str, torch.Tensor]) -> K.VoxelTable:
+        """The kernels' view of ``t`` (zero-copy; its arrays keep the tensors alive)."""
+        table = K.VoxelTable()
+        table.keys, table.counts, table.flags, table.used = (
+            _warp.to_warp(t[k]) for k in ("keys", "counts", "flags", "used"))
+        table.slots, table.surfel_points, table.surfel_normals = (
+            _warp.to_warp(t[k], wp.vec3) for k in ("slots", "surfel_points", "surfel_normals"))
+        return table
+
+    def _set_table(self, t: dict[str, torch.Tensor]) -> None:
+        self._t, self._table = t, self._warp_table(t)
 
     def clear(self) -> None:
         """Drop every voxel."""
-        self._t = self._allocate(self._initial_capacity)
+        self._set_table(self._allocate(self._initial_capacity))
 
     @property
     def capacity(self) -> int:
         return self._t["keys"].shape[0]
 
     def _rehash(self, capacity: int) -> None:
-        old, new = self._t, self._allocate(capacity)
-        with _warp.scoped(old["keys"]) as device:
-            wp.launch(K.rehash, old["keys"].shape[0], device=device,
-                      inputs=[*self._warp_table(old), _warp.to_warp(old["surfel_points"], wp.vec3),
-                              _warp.to_warp(old["surfel_normals"], wp.vec3), *self._warp_table(new),
-                              _warp.to_warp(new["surfel_points"], wp.vec3),
-                              _warp.to_warp(new["surfel_normals"], wp.vec3), _warp.to_warp(new["used"])])
-        self._t = new
+        new = self._allocate(capacity)
+        with _warp.scoped(new["keys"]) as device:
+            wp.launch(K.rehash, self.capacity, device=device, inputs=[self._table, self._warp_table(new)])
+        self._set_table(new)
 
     def _grow_for(self, live: int) -> None:
         """Rehash into the smallest power-of-two table that holds ``live`` voxels under the load limit."""
@@ -147,9 +152,8 @@ class VoxelHashMap:
                           inputs=[_warp.to_warp(p32, wp.vec3), T,
                                   _warp.to_warp(torch.empty(0, device=self.device) if u32 is None else u32),
                                   self.point_max_uncertainty, self.voxel_max_uncertainty,
-                                  wp.float64(self.voxel_size), self.min_point_distance**2, *self._warp_table(t),
-                                  _warp.to_warp(t["used"]), int(HARD_LIMIT * self.capacity),
-                                  _warp.to_warp(refused)])
+                                  wp.float64(self.voxel_size), self.min_point_distance**2, self._table,
+                                  int(HARD_LIMIT * self.capacity), _warp.to_warp(refused)])
             retry = torch.nonzero(refused, as_tuple=True)[0]
             if int(t["used"].item()) > LOAD_LIMIT * self.capacity or retry.numel():
                 self._grow_for(self.num_voxels + retry.numel())
@@ -158,23 +162,20 @@ class VoxelHashMap:
         self._fit_surfels()
 
     def _fit_surfels(self) -> None:
-        t = self._t
-        with _warp.scoped(t["keys"]) as device:
+        with _warp.scoped(self._t["keys"]) as device:
             wp.launch(K.fit_surfels, self.capacity, device=device,
-                      inputs=[*self._warp_table(t), self.surfel_min_points, wp.float64(self.plane_tolerance),
-                              wp.float64((0.1 * self.voxel_size) ** 2),
-                              _warp.to_warp(t["surfel_points"], wp.vec3), _warp.to_warp(t["surfel_normals"], wp.vec3)])
+                      inputs=[self._table, self.surfel_min_points, wp.float64(self.plane_tolerance),
+                              wp.float64((0.1 * self.voxel_size) ** 2)])
 
     def remove_far(self, position) -> None:
         """Drop every voxel whose centre is farther than ``max_range`` from ``position`` (3 floats)."""
         pos = np.asarray(position, dtype=np.float64).reshape(3)
         if not np.isfinite(pos).all():
             raise ValueError("position contains NaN or inf")
-        t = self._t
-        with _warp.scoped(t["keys"]) as device:
+        with _warp.scoped(self._t["keys"]) as device:
             wp.launch(K.remove_far, self.capacity, device=device,
-                      inputs=[_warp.to_warp(t["keys"]), _warp.to_warp(t["counts"]), _warp.to_warp(t["flags"]),
-                              wp.float64(self.voxel_size), wp.vec3d(*pos.tolist()), wp.float64(self.max_range)])
+                      inputs=[self._table, wp.float64(self.voxel_size), wp.vec3d(*pos.tolist()),
+                              wp.float64(self.max_range)])
 
     def update(self, points: torch.Tensor, pose: np.ndarray, uncertainty: torch.Tensor | None = None) -> None:
         """KISS-ICP's map update: insert sensor-frame ``points`` moved by ``pose`` (4×4 ``T_world_sensor``), then
@@ -203,12 +204,10 @@ class VoxelHashMap:
         d2 = torch.full((m,), math.inf, device=self.device)
         sd2 = torch.full((m,), math.inf, device=self.device)
         if m:
-            t = self._t
             with _warp.scoped(q32) as device:
                 wp.launch(K.nearest, m, device=device,
-                          inputs=[_warp.to_warp(q32, wp.vec3), wp.float64(self.voxel_size), *self._warp_table(t),
-                                  _warp.to_warp(t["surfel_points"], wp.vec3),
-                                  _warp.to_warp(t["surfel_normals"], wp.vec3), _warp.to_warp(out["point"], wp.vec3),
+                          inputs=[_warp.to_warp(q32, wp.vec3), wp.float64(self.voxel_size), self._table,
+                                  _warp.to_warp(out["point"], wp.vec3),
                                   _warp.to_warp(d2), _warp.to_warp(out["surfel_point"], wp.vec3),
                                   _warp.to_warp(out["surfel_normal"], wp.vec3), _warp.to_warp(sd2)])
         return {**out, "distance": d2.sqrt(), "surfel_distance": sd2.sqrt()}
@@ -240,15 +239,12 @@ class VoxelHashMap:
         ``cache`` (from :meth:`search_cache`, for this ``source``) skips the searches it proves unchanged.
         Unchecked (hot path)."""
         m = source.shape[0]
-        t = self._t
         cache = self.search_cache(0) if cache is None else cache
         with _warp.scoped(source) as device:
             threads = 1 if device == "cpu" else min(m, _CUDA_THREADS)
             launch = wp.launch(K.icp_system, threads, device=device, record_cmd=True,
                                inputs=[_warp.to_warp(source, wp.vec3), gn.transform, gn.state,
-                                       wp.float64(self.voxel_size), *self._warp_table(t),
-                                       _warp.to_warp(t["surfel_points"], wp.vec3),
-                                       _warp.to_warp(t["surfel_normals"], wp.vec3), wp.float64(max_distance),
+                                       wp.float64(self.voxel_size), self._table, wp.float64(max_distance),
                                        surfel_range**2, wp.float64(kernel_scale), threads, cache, gn.H, gn.g,
                                        gn.chi2, gn.pairs])
         return launch.launch
