@@ -4,7 +4,8 @@ pipeline with each descriptor, and odometry drift with each ``KDDOdometry`` fron
 
 Every source scan is turned by a random z-rotation (the ground truth follows), so each pair is a global
 registration problem; each real pair is evaluated under ``--real-rotations`` such rotations (TCKDD is not
-rotation invariant, so one angle is a noisy sample) and its rows are means over them. Both descriptors are computed densely on the same 0.3 m grid (TCKDD's level 0;
+rotation invariant, so one angle is a noisy sample) and its rows are means over them.
+Both descriptors are computed densely on the same 0.3 m grid (TCKDD's level 0;
 FPFH on the barycentre subsample with ``register``'s radii at that voxel), then K keypoints are kept:
 TCKDD's K most salient (``select_keypoints``), FPFH's a seeded uniform random subset. Mutual nearest
 matches; inlier = closer than 0.6 m under the ground truth; feature-match recall = share of pairs with
