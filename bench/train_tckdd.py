@@ -27,7 +27,7 @@ from kdd_warp.datasets.synthetic import BUILDING_SETBACK, ROAD_HALF_WIDTH, SENSO
 from kdd_warp.models.tckdd import TCKDD
 from kdd_warp.models.train import CHECKPOINT, SequencePairs, train
 
-EVAL_SEEDS = (1000, 1001, 1002)  # held out; training scenes are seeds 0 .. --scenes - 1
+EVAL_SEEDS = (1000, 1001, 1002, 1003)  # held out; training scenes are seeds 0 .. --scenes - 1
 WEIGHTS = Path(__file__).resolve().parents[1] / "kdd_warp" / "models" / "weights"
 
 
@@ -50,7 +50,8 @@ class SceneSpec:
 def scene_spec(seed: int, n_frames: int = 30, n_azimuth: int = 1000) -> SceneSpec:
     """Settings drawn from the seed: speed 4-14 m/s, range noise 0-3 cm, motion distortion half the time, a
     sensor of :data:`SENSORS` (HDL-64E 35 %, HDL-32E 30 %, OS1-64 20 %, VLP-16 15 %) mounted 1.6-2.0 m high,
-    and a narrow street (road half-width 3.5-5 m, buildings 0.5-3 m from the kerb) 40 % of the time."""
+    a narrow street (road half-width 3.5-5 m, buildings 0.5-3 m from the kerb) 40 % of the time, and of the
+    rest, an alley (half-width 1.8-3.5 m, walls 0.3-1.5 m from its edge, no parked cars) a quarter of the time."""
     rng = np.random.default_rng([seed, 7])
     spec = SceneSpec(seed, float(rng.uniform(4.0, 14.0)), float(rng.choice([0.0, 0.01, 0.02, 0.03])),
                      bool(rng.random() < 0.5), n_frames, n_azimuth)
@@ -58,6 +59,8 @@ def scene_spec(seed: int, n_frames: int = 30, n_azimuth: int = 1000) -> SceneSpe
     spec.sensor_height = float(rng.uniform(1.6, 2.0))
     if rng.random() < 0.4:
         spec.road_half_width, spec.building_setback = float(rng.uniform(3.5, 5.0)), (0.5, 3.0)
+    elif rng.random() < 0.25:
+        spec.road_half_width, spec.building_setback = float(rng.uniform(1.8, 3.5)), (0.3, 1.5)
     return spec
 
 

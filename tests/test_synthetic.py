@@ -9,7 +9,7 @@ from kdd_warp.kernels import raycast as K
 
 from kdd_warp import _warp
 from kdd_warp.datasets import KittiSequence, SyntheticScene, generate_sequence, simulate_scan
-from kdd_warp.datasets.synthetic import SENSORS
+from kdd_warp.datasets.synthetic import ALBEDO, MIN_PARKING_HALF_WIDTH, SENSORS
 
 N_AZ = 600  # coarse sweeps keep the tests fast
 
@@ -181,6 +181,16 @@ def test_narrow_street_is_closer(scene):
         ranges.append(np.percentile(np.linalg.norm(simulate_scan(sc, pose, n_azimuth=N_AZ).points, axis=1), 90))
     assert ranges[1] < 0.8 * ranges[0]
     assert np.isclose(narrow.trajectory.poses([0.0])[0, 2, 3], 1.9, atol=0.05)
+
+
+def test_alley_has_no_parked_cars(scene):
+    car = ALBEDO["car"]
+    assert np.any(scene.albedo == car)
+    alley = SyntheticScene(seed=3, n_frames=4, road_half_width=MIN_PARKING_HALF_WIDTH - 1.0,
+                           building_setback=(0.3, 1.5))
+    assert not np.any(alley.albedo == car)
+    pose = alley.trajectory.poses(alley.frame_time(1))[0]
+    assert simulate_scan(alley, pose, n_azimuth=N_AZ).points.shape[0] > 0.5 * N_AZ * 64  # walls all around
 
 
 def test_deterministic_and_seeded(scene):

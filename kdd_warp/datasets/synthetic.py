@@ -36,6 +36,7 @@ SENSORS = {  # ring elevations (degrees) of common spinning LiDARs, evenly space
 SENSOR_HEIGHT = 1.73
 ROAD_HALF_WIDTH = 7.0
 BUILDING_SETBACK = (4.0, 12.0)
+MIN_PARKING_HALF_WIDTH = 3.5  # narrower roads (alleys) have no parked cars
 ALBEDO = {"road": 0.15, "sidewalk": 0.3, "terrain": 0.25, "building": 0.45, "pole": 0.6, "car": 0.8,
           "tree": 0.35, "bush": 0.3}
 
@@ -220,8 +221,8 @@ class SyntheticScene:
                 arm = centre - sign * 1.0 * np.array([-math.sin(yaw), math.cos(yaw)])
                 b.add(_box(arm, (0.15, 2.0, 0.15), yaw, z0=h - 0.3), BOX_FACES, "pole")
                 s += rng.uniform(15, 35)
-            s = rng.uniform(0, 15)
-            while s < n:  # parked cars along the kerb
+            s = rng.uniform(0, 15) if rh >= MIN_PARKING_HALF_WIDTH else n
+            while s < n:  # parked cars along the kerb (none in alleys too narrow to park in)
                 if rng.random() < 0.55:
                     centre, yaw = frame_at(s, sign * (rh - 1.2))
                     yaw += rng.normal(0, 0.04)
