@@ -237,6 +237,24 @@ def test_open3d_input():
     assert odo.frames[-1].scan.shape[0] > 0
 
 
+def test_auto_mode_follows_the_shipped_weights(tmp_path, monkeypatch):
+    """``mode="auto"`` (the default) is TCKDD when ``tckdd_kitti.pt`` is shipped or a ``model_path`` is given,
+    else ICP; it is resolved at construction."""
+    from kdd_warp import registration
+    from kdd_warp.models.tckdd import TCKDD
+
+    monkeypatch.setattr(registration, "WEIGHTS", tmp_path)
+    assert OdometryConfig().mode == "icp"
+    TCKDD(width=0.0625, seed=3).save(tmp_path / "tckdd_kitti.pt")
+    config = OdometryConfig()
+    assert config.mode == "tckdd" and config.weights_path == str(tmp_path / "tckdd_kitti.pt")
+    assert OdometryConfig(mode="icp").mode == "icp"
+    (tmp_path / "tckdd_kitti.pt").unlink()
+    assert OdometryConfig(model_path=str(tmp_path / "x.pt"), mode="icp").mode == "icp"
+    with pytest.raises(ValueError, match="checkpoint"):
+        OdometryConfig(model_path=str(tmp_path / "missing.pt"))  # auto + a model path = tckdd, which needs it
+
+
 def test_config_yaml_roundtrip_and_validation(tmp_path):
     c = OdometryConfig(voxel_size=0.5, mode="fpfh", max_range=80.0)
     c.save_yaml(tmp_path / "odo.yaml")

@@ -7,7 +7,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
-MODES = ("icp", "fpfh", "tckdd")
+MODES = ("auto", "icp", "fpfh", "tckdd")
 
 
 @dataclass
@@ -19,7 +19,9 @@ class OdometryConfig:
     ``min_point_distance`` (None: the map's default), uncertainty gates (inf: off). Subsampling: ``alpha``·v for
     the map update, ``beta``·v for registration. Adaptive threshold: ``initial_threshold``, ``min_motion``. ICP:
     ``max_iterations``, ``tolerance``, ``surfel_range`` (None: v); ``bootstrap_frames``: frames 1 to this one are
-    registered scan-to-scan (point-to-plane) instead of scan-to-map. Front-end ``mode``: ``"icp"`` (constant
+    registered scan-to-scan (point-to-plane) instead of scan-to-map. Front-end ``mode``: ``"auto"`` (the default:
+    ``"tckdd"`` when the package ships ``tckdd_kitti.pt``, the LiDAR weights that beat FPFH, else ``"icp"``;
+    resolved at construction, so ``mode`` always names what runs), ``"icp"`` (constant
     velocity; FPFH only to bootstrap the first motion), ``"fpfh"`` (FPFH + RANSAC scan-to-scan guess on the
     ``fpfh_voxel_size`` subsample) or ``"tckdd"`` (the ``tckdd_keypoints`` most salient TCKDD keypoints and their
     descriptors, from the checkpoint ``model_path``, by default the shipped LiDAR weights, see ``weights_path``);
@@ -48,7 +50,7 @@ class OdometryConfig:
     min_points: int = 50
     torch_threads: int | None = 1
     bootstrap_frames: int = 3
-    mode: str = "icp"
+    mode: str = "auto"
     model_path: str | None = None
     tckdd_keypoints: int = 2000
     fpfh_voxel_size: float = 2.0
@@ -85,6 +87,8 @@ class OdometryConfig:
             raise ValueError(f"min_motion must be >= 0, got {self.min_motion}")
         if self.mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+        if self.mode == "auto":
+            self.mode = "tckdd" if self.model_path or _default_weights().is_file() else "icp"
         if self.mode == "tckdd" and not Path(self.weights_path).is_file():
             raise ValueError(f"mode 'tckdd' needs a TCKDD checkpoint: {self.weights_path} does not exist")
 
@@ -92,12 +96,10 @@ class OdometryConfig:
     def weights_path(self) -> str:
         """The TCKDD checkpoint of mode ``"tckdd"``: ``model_path``, by default the shipped LiDAR weights
         (``tckdd_kitti.pt`` once a checkpoint beats FPFH, else ``tckdd_kitti_small.pt``)."""
-        from ..registration import WEIGHTS
-
         if self.model_path:
             return self.model_path
-        default = WEIGHTS / "tckdd_kitti.pt"
-        return str(default if default.is_file() else WEIGHTS / "tckdd_kitti_small.pt")
+        default = _default_weights()
+        return str(default if default.is_file() else default.with_name("tckdd_kitti_small.pt"))
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -123,3 +125,10 @@ class OdometryConfig:
         if not isinstance(values, dict):
             raise ValueError(f"{path} must hold a mapping of config keys")
         return cls.from_dict(values)
+
+
+def _default_weights() -> Path:
+    """The shipped LiDAR TCKDD weights that make ``"tckdd"`` the default front-end (present once they beat FPFH)."""
+    from ..registration import WEIGHTS
+
+    return WEIGHTS / "tckdd_kitti.pt"
