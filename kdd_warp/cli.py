@@ -145,7 +145,7 @@ def cmd_odometry(args) -> int:
     if args.config:
         from .odometry.config import OdometryConfig
 
-        config = OdometryConfig.from_yaml(args.config)
+        config = OdometryConfig.load_yaml(args.config)
     odometry = KDDOdometry(config, device=args.device)
 
     poses, timings = [], []

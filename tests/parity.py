@@ -108,11 +108,12 @@ def icp_run_case(device: str) -> dict[str, np.ndarray]:
 
 def odometry_case(device: str) -> dict[str, np.ndarray]:
     from kdd_warp.datasets.synthetic import SyntheticScene, simulate_scan
+    from kdd_warp.odometry.config import OdometryConfig
     from kdd_warp.odometry.pipeline import KDDOdometry
 
     scene = SyntheticScene(seed=4, n_frames=6, speed=8.0)
     world = scene.trajectory.poses(scene.frame_time(np.arange(6)))
-    odometry = KDDOdometry(device=device)
+    odometry = KDDOdometry(OdometryConfig(mode="icp"), device=device)
     for i in range(6):
         cast_on = "cuda:0" if device == "cuda" else device
         frame = simulate_scan(scene, world[i], None, 600, 0.0, seed=i, device=cast_on)

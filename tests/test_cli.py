@@ -77,7 +77,10 @@ def test_demo(device, capsys):
 class _FakeOdometry:
     """Stands in for KDDOdometry to test the CLI's composition: 1 m forward per frame."""
 
+    configs: list = []
+
     def __init__(self, config=None, device="cpu"):
+        self.configs.append(config)
         self.poses, self.frames = [], []
         self.map = types.SimpleNamespace(memory_bytes=lambda: 1024, export=self._export)
 
@@ -101,8 +104,12 @@ def test_odometry_outputs_with_a_stand_in(tmp_path, monkeypatch):
         np.save(seq / f"{i}.npy", np.random.default_rng(i).normal(size=(100, 3)))
     write_kitti_poses(seq / "poses.txt", _straight(4, 1.1))
     out = tmp_path / "out"
-    rc = main(["odometry", str(seq), "--out", str(out), "--no-progress", "--save-map", str(tmp_path / "map.ply")])
+    (tmp_path / "odo.yaml").write_text("voxel_size: 0.5\nmode: icp\n")
+    rc = main(["odometry", str(seq), "--out", str(out), "--no-progress", "--save-map", str(tmp_path / "map.ply"),
+               "--config", str(tmp_path / "odo.yaml")])
     assert rc == 0
+    config = _FakeOdometry.configs[-1]
+    assert (config.voxel_size, config.mode) == (0.5, "icp")
     _, poses = read_poses(out / "poses_kitti.txt")
     np.testing.assert_allclose(poses, _straight(4))
     times, tum = read_poses(out / "poses_tum.txt")

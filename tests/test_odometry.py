@@ -39,7 +39,10 @@ def drift(poses, gt, first: int = 0):
     return float(np.linalg.norm(E[:3, 3])), float(np.rad2deg(rotation_angle(E[:3, :3])))
 
 
-def run(frames, config=None, device="cpu", stamps=True, n=N_FRAMES):
+ICP = OdometryConfig(mode="icp")  # the tests' default front-end, whatever weights the package ships
+
+
+def run(frames, config=ICP, device="cpu", stamps=True, n=N_FRAMES):
     odo = KDDOdometry(config, device=device)
     for f in frames[:n]:
         odo.register_frame(torch.tensor(f.points, device=device),
@@ -77,7 +80,7 @@ def test_deskew_moves_points_to_end_of_sweep():
     frames, _, world, columns = sequence(True)
     errors = {}
     for stamps in (True, False):
-        odo = KDDOdometry()
+        odo = KDDOdometry(ICP)
         for i, f in enumerate(frames):
             odo.register_frame(f.points, f.timestamps if stamps else None)
             keep = np.linalg.norm(f.points, axis=1) <= odo.config.max_range
@@ -194,7 +197,7 @@ def test_map_memory_below_kiss_icp():
 
 def test_bad_frames_keep_prediction_and_never_crash():
     frames, _, _, _ = sequence(False, n_azimuth=500)
-    odo = KDDOdometry()
+    odo = KDDOdometry(ICP)
     odo.register_frame(frames[0].points)
     odo.register_frame(frames[1].points)
     prediction = odo.poses[-1] @ (np.linalg.inv(odo.poses[-2]) @ odo.poses[-1])
@@ -220,7 +223,7 @@ def test_bad_frames_keep_prediction_and_never_crash():
 def test_timestamps_in_seconds_equal_fractions():
     """Seconds are rescaled by their own range: the same as the equivalent sweep fractions."""
     frames, _, _, _ = sequence(True)
-    a, b = KDDOdometry(), KDDOdometry()
+    a, b = KDDOdometry(ICP), KDDOdometry(ICP)
     for i, f in enumerate(frames[:3]):
         s = f.timestamps.astype(np.float64)
         a.register_frame(f.points, (s - s.min()) / (s.max() - s.min()))
@@ -232,7 +235,7 @@ def test_open3d_input():
     o3d = pytest.importorskip("open3d")
     frames, _, _, _ = sequence(False, n_azimuth=500)
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(frames[0].points.astype(np.float64)))
-    odo = KDDOdometry()
+    odo = KDDOdometry(ICP)
     np.testing.assert_array_equal(odo.register_frame(pc), np.eye(4))
     assert odo.frames[-1].scan.shape[0] > 0
 
