@@ -127,10 +127,9 @@ def main() -> None:
     if not 0 < args.scenes <= min(EVAL_SEEDS):
         raise ValueError(f"--scenes must be in [1, {min(EVAL_SEEDS)}] (evaluation scenes are held out)")
     specs = [scene_spec(s, args.frames, args.azimuth) for s in range(args.scenes)]
-    sim_device = "cuda:0" if args.device.startswith("cuda") else "cpu"
     if not args.ship_only:
         t = time.perf_counter()
-        pairs = ConcatDataset([SequencePairs(simulate_sequence(s, sim_device), args.min_distance)
+        pairs = ConcatDataset([SequencePairs(simulate_sequence(s, args.device), args.min_distance)
                                  for s in specs])
         print(f"{len(pairs)} pairs from {len(specs)} scenes in {time.perf_counter() - t:.0f} s", flush=True)
         resume = out / CHECKPOINT if (out / CHECKPOINT).is_file() else None

@@ -48,13 +48,20 @@ def init() -> None:
         os.close(saved)
 
 
+def device_name(device: str | torch.device) -> str:
+    """The Warp device name (``"cpu"`` or ``"cuda:N"``) of a torch-style device (``"cpu"``, ``"cuda"``, ``"cuda:N"``;
+    bare ``"cuda"`` is torch's current CUDA device)."""
+    d = torch.device(device)
+    if d.type == "cpu":
+        return "cpu"
+    if d.type == "cuda":
+        return f"cuda:{d.index if d.index is not None else torch.cuda.current_device()}"
+    raise ValueError(f"unsupported device {d}: kdd_warp runs on cpu or cuda")
+
+
 def device_of(t: torch.Tensor) -> str:
     """The Warp device name of a tensor's device (``"cpu"`` or ``"cuda:N"``)."""
-    if t.device.type == "cpu":
-        return "cpu"
-    if t.device.type == "cuda":
-        return f"cuda:{t.device.index if t.device.index is not None else torch.cuda.current_device()}"
-    raise ValueError(f"unsupported device {t.device}: kdd_warp runs on cpu or cuda")
+    return device_name(t.device)
 
 
 def to_warp(t: torch.Tensor, dtype=None) -> wp.array:

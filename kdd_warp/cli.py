@@ -68,10 +68,6 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
 
-def _warp_device(device: str) -> str:
-    return "cuda:0" if device == "cuda" else device
-
-
 def _metrics(gt, est) -> dict:
     """KITTI errors, ATE and RPE as a JSON-ready dict."""
     from .evaluation.metrics import absolute_trajectory_error, kitti_errors, relative_pose_error
@@ -133,7 +129,7 @@ def cmd_odometry(args) -> int:
         t0 = time.perf_counter()
         path = generate_sequence(out / "synthetic", n_frames=n, seed=args.seed,
                                  motion_distortion=not args.no_distortion, range_noise=args.range_noise,
-                                 device=_warp_device(args.device))
+                                 device=args.device)
         print(f"generated {n} synthetic frames in {path} ({time.perf_counter() - t0:.1f} s)")
         sequence = open_sequence(path)
     else:
@@ -217,7 +213,7 @@ def cmd_demo(args) -> int:
 
     t0 = time.perf_counter()
     scene = SyntheticScene(seed=args.seed, n_frames=1)
-    frame = simulate_scan(scene, scene.trajectory.poses(scene.frame_time(0))[0], device=_warp_device(args.device))
+    frame = simulate_scan(scene, scene.trajectory.poses(scene.frame_time(0))[0], device=args.device)
     print(f"synthetic scan: {frame.points.shape[0]} points ({time.perf_counter() - t0:.2f} s incl. scene)")
     points = torch.from_numpy(frame.points).to(args.device)
 

@@ -115,8 +115,7 @@ def odometry_case(device: str) -> dict[str, np.ndarray]:
     world = scene.trajectory.poses(scene.frame_time(np.arange(6)))
     odometry = KDDOdometry(OdometryConfig(mode="icp"), device=device)
     for i in range(6):
-        cast_on = "cuda:0" if device == "cuda" else device
-        frame = simulate_scan(scene, world[i], None, 600, 0.0, seed=i, device=cast_on)
+        frame = simulate_scan(scene, world[i], None, 600, 0.0, seed=i, device=device)
         odometry.register_frame(_t(frame.points, device))
     return {"poses": np.stack(odometry.poses)}
 

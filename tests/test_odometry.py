@@ -27,9 +27,8 @@ def sequence(distorted: bool, n_azimuth: int = N_AZIMUTH, device: str = "cpu"):
     scene = SyntheticScene(seed=1, n_frames=N_FRAMES, speed=SPEED, rate_hz=10.0)
     world = scene.trajectory.poses(scene.frame_time(np.arange(N_FRAMES)))
     columns = [scene.sweep_poses(i, n_azimuth) for i in range(N_FRAMES)]
-    cast_on = "cuda:0" if device == "cuda" else device
     frames = [simulate_scan(scene, world[i], columns[i] if distorted else None, n_azimuth, 0.01, seed=i,
-                            device=cast_on) for i in range(N_FRAMES)]
+                            device=device) for i in range(N_FRAMES)]
     return frames, np.linalg.inv(world[0]) @ world, world, columns
 
 

@@ -29,8 +29,13 @@ def surface_distance(scene, world_points: np.ndarray) -> np.ndarray:
     return out.numpy()
 
 
-def _wp_device(device: str) -> str:
-    return "cuda:0" if device == "cuda" else device
+def rings(points: np.ndarray, sensor: str) -> np.ndarray:
+    """The ring of each return; asserts that its elevation is the ring's to 1e-5 rad."""
+    table = np.deg2rad(SENSORS[sensor])
+    elevation = np.arctan2(points[:, 2], np.linalg.norm(points[:, :2], axis=1))
+    ring = np.abs(elevation[:, None] - table[None]).argmin(axis=1)
+    np.testing.assert_allclose(elevation, table[ring], atol=1e-5)
+    return ring
 
 
 def _brute_force(origins, dirs, tri, max_t):
@@ -61,7 +66,7 @@ def _brute_force(origins, dirs, tri, max_t):
 
 def test_cast_sweep_matches_brute_force(device):
     _warp.init()
-    wdev = _wp_device(device)
+    wdev = _warp.device_name(device)
     rng = np.random.default_rng(0)
     # Random triangles in a box, plus a large ground triangle and a degenerate (zero-area) one.
     tri = rng.uniform(-5, 5, size=(60, 3, 3))
@@ -110,7 +115,7 @@ def test_cast_sweep_matches_brute_force(device):
 
 def test_cast_sweep_range_noise(device):
     _warp.init()
-    wdev = _wp_device(device)
+    wdev = _warp.device_name(device)
     plane = np.array([[-1e3, -1e3, -2], [1e3, -1e3, -2], [0, 1e3, -2]], dtype=np.float32)
     mesh = wp.Mesh(points=wp.array(plane, dtype=wp.vec3, device=wdev),
                    indices=wp.array(np.arange(3, dtype=np.int32), device=wdev))
@@ -149,11 +154,7 @@ def test_scan_shapes_rings_timestamps(scene):
     np.testing.assert_array_equal(frame.pose, pose)
     r = np.linalg.norm(frame.points.astype(np.float64), axis=1)
     assert r.min() >= 2.5 and r.max() <= scene.max_range
-    elevation = np.arctan2(frame.points[:, 2], np.linalg.norm(frame.points[:, :2], axis=1))
-    table = np.deg2rad(SENSORS["hdl64"])
-    ring = np.abs(elevation[:, None] - table[None]).argmin(axis=1)
-    np.testing.assert_allclose(elevation, table[ring], atol=1e-5)
-    assert np.unique(ring).size == 64
+    assert np.unique(rings(frame.points, "hdl64")).size == 64
     assert 0.0 < frame.intensity.min() and frame.intensity.max() <= 1.0
 
 
@@ -162,11 +163,8 @@ def test_sensor_rings(scene, sensor):
     """Every return lies on one of the sensor's ring elevations, and every ring that looks at the scene returns."""
     pose = scene.trajectory.poses(scene.frame_time(1))[0]
     frame = simulate_scan(scene, pose, n_azimuth=N_AZ, sensor=sensor)
-    table = np.deg2rad(SENSORS[sensor])
-    elevation = np.arctan2(frame.points[:, 2], np.linalg.norm(frame.points[:, :2], axis=1))
-    ring = np.abs(elevation[:, None] - table[None]).argmin(axis=1)
-    np.testing.assert_allclose(elevation, table[ring], atol=1e-5)
-    assert np.unique(ring).size >= (table < 0).sum()  # at least every downward ring hits the ground
+    table = SENSORS[sensor]
+    assert np.unique(rings(frame.points, sensor)).size >= (table < 0).sum()  # every downward ring hits the ground
     assert frame.points.shape[0] <= N_AZ * table.size
 
 
@@ -265,6 +263,9 @@ def test_bad_arguments(scene, tmp_path):
         simulate_scan(scene, pose, n_azimuth=0)
     with pytest.raises(ValueError, match="sensor"):
         simulate_scan(scene, pose, n_azimuth=N_AZ, sensor="hdl128")
+    with pytest.raises(ValueError, match="unsupported device"):
+        simulate_scan(scene, pose, n_azimuth=N_AZ, device="meta")
+    assert [_warp.device_name(d) for d in ("cpu", "cuda:1")] == ["cpu", "cuda:1"]  # torch-style names accepted
     with pytest.raises(ValueError, match="n_frames"):
         generate_sequence(tmp_path, n_frames=0)
     with pytest.raises(TypeError, match="n_frames"):
@@ -276,7 +277,7 @@ def test_scan_agrees_across_devices(scene, device, warp_cpu):
     end = scene.trajectory.poses(scene.frame_time(2))[0]
     columns = scene.sweep_poses(2, N_AZ)
     cpu = simulate_scan(scene, end, columns, n_azimuth=N_AZ, device="cpu")
-    other = simulate_scan(scene, end, columns, n_azimuth=N_AZ, device=_wp_device(device))
+    other = simulate_scan(scene, end, columns, n_azimuth=N_AZ, device=device)
     assert abs(len(other.points) - len(cpu.points)) <= 0.001 * len(cpu.points)
     if len(other.points) == len(cpu.points):
         np.testing.assert_allclose(other.points, cpu.points, atol=1e-3)

@@ -142,7 +142,8 @@ class SyntheticScene:
         return self.trajectory.poses(self.frame_time(i) - (1.0 - s) / self.rate_hz)
 
     def mesh(self, device: str) -> wp.Mesh:
-        """The scene's Warp mesh (BVH) on ``device``, built once."""
+        """The scene's Warp mesh (BVH) on ``device`` (``"cpu"``, ``"cuda"`` or ``"cuda:N"``), built once."""
+        device = _warp.device_name(device)
         if device not in self._meshes:
             _warp.init()
             self._meshes[device] = wp.Mesh(
@@ -331,7 +332,7 @@ def simulate_scan(
             :meth:`SyntheticScene.sweep_poses`); by default every column is cast from ``pose``.
         n_azimuth: azimuth steps per revolution; range_noise: Gaussian range noise σ (m).
         seed: seeds the noise; min_range: returns closer than this (the ego vehicle) are dropped.
-        device: Warp device for the ray cast (``"cpu"`` or ``"cuda:0"``).
+        device: device of the ray cast (``"cpu"``, ``"cuda"`` or ``"cuda:N"``).
         sensor: a :data:`SENSORS` name, the ring elevations.
 
     Returns:
@@ -351,6 +352,7 @@ def simulate_scan(
         raise ValueError(f"range_noise must be finite and >= 0, got {range_noise}")
     if sensor not in SENSORS:
         raise ValueError(f"unknown sensor {sensor!r}; known: {sorted(SENSORS)}")
+    device = _warp.device_name(device)
     mesh = scene.mesh(device)
     s = (np.arange(n_azimuth) + 1.0) / n_azimuth
     azimuth = np.pi - 2 * np.pi * s
