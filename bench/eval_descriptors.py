@@ -32,6 +32,7 @@ from kdd_warp.models.tckdd import TCKDD
 from kdd_warp.models.train import SequencePairs
 from kdd_warp.odometry.config import OdometryConfig
 from kdd_warp.odometry.pipeline import KDDOdometry
+from kdd_warp.ops.icp import rotation_angle
 from kdd_warp.ops.matching import match_descriptors
 from kdd_warp.ops.ransac import ransac_register
 from kdd_warp.ops.subsample import subsample
@@ -57,7 +58,7 @@ def rot_z(angle: float) -> np.ndarray:
 def errors(T: np.ndarray, T_gt: np.ndarray) -> tuple[float, float]:
     """(RTE m, RRE °) of an estimate against the ground truth."""
     d = np.linalg.inv(T_gt) @ T
-    return float(np.linalg.norm(d[:3, 3])), float(np.degrees(np.arccos(np.clip((np.trace(d[:3, :3]) - 1) / 2, -1, 1))))
+    return float(np.linalg.norm(d[:3, 3])), float(np.degrees(rotation_angle(d[:3, :3])))
 
 
 def real_pairs(root: Path) -> list[tuple[str, np.ndarray, np.ndarray, np.ndarray]]:
