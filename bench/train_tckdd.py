@@ -3,8 +3,9 @@
 Training scenes (seeds ``0 .. --scenes - 1``) vary speed, range noise, motion distortion, the sensor's beam
 pattern and height, and the street's width; the evaluation
 scenes (``EVAL_SEEDS``, see ``bench/eval_descriptors.py``) are never trained on. Pairs are frames at
-least ``--min-distance`` metres apart (``SequencePairs``), each scan of a pair rotated about z at random
-(``train(augment=True)``). Resumable: run it again with the same ``--out`` to continue to ``--steps``.
+least ``--min-distance`` metres apart (``SequencePairs``; several distances pool their pairs), each scan of a
+pair rotated about z at random and tilted by up to ``--max-tilt`` degrees (``train(augment=True)``). Resumable:
+run it again with the same ``--out`` to continue to ``--steps`` (at this run's ``--lr``).
 
     python bench/train_tckdd.py --out runs/tckdd_small --width 0.25 --steps 400
     python bench/train_tckdd.py --out runs/tckdd_small --width 0.25 --steps 400 --ship tckdd_kitti_small.pt
@@ -109,7 +110,9 @@ def main() -> None:
     parser.add_argument("--width", type=float, default=0.25)
     parser.add_argument("--steps", type=int, default=400)
     parser.add_argument("--lr", type=float, default=1e-3)
-    parser.add_argument("--min-distance", type=float, default=10.0)
+    parser.add_argument("--min-distance", type=float, nargs="+", default=[10.0],
+                        help="metres between a pair's scans; several values pool the pairs of each")
+    parser.add_argument("--max-tilt", type=float, default=0.0, help="augmentation tilt bound (degrees)")
     parser.add_argument("--scenes", type=int, default=12, help="training scenes (seeds 0 .. scenes - 1)")
     parser.add_argument("--frames", type=int, default=30, help="frames per training scene")
     parser.add_argument("--azimuth", type=int, default=1000, help="azimuth steps per sweep")
@@ -129,23 +132,25 @@ def main() -> None:
     specs = [scene_spec(s, args.frames, args.azimuth) for s in range(args.scenes)]
     if not args.ship_only:
         t = time.perf_counter()
-        pairs = ConcatDataset([SequencePairs(simulate_sequence(s, args.device), args.min_distance)
-                                 for s in specs])
+        sequences = [simulate_sequence(s, args.device) for s in specs]
+        pairs = ConcatDataset([SequencePairs(seq, d) for seq in sequences for d in args.min_distance])
         print(f"{len(pairs)} pairs from {len(specs)} scenes in {time.perf_counter() - t:.0f} s", flush=True)
         resume = out / CHECKPOINT if (out / CHECKPOINT).is_file() else None
         t = time.perf_counter()
         _, history = train(pairs, "kitti", args.width, args.steps, args.lr, 1, args.device, out, args.checkpoint_every,
-              resume, seed=0, augment=True,
+              resume, seed=0, augment=True, max_tilt=args.max_tilt,
               time_limit=None if args.minutes is None else 60 * args.minutes - (time.perf_counter() - began))
         print(f"trained to step {len(history)} in {time.perf_counter() - t:.0f} s this run", flush=True)
     if args.ship:
-        n_pairs = sum(count_pairs(s, args.min_distance) for s in specs)
+        n_pairs = sum(count_pairs(s, d) for s in specs for d in args.min_distance)
         facts = {"note": args.note, "data": "synthetic (kdd_warp.datasets.synthetic)",
                  "train_scenes": [asdict(s) for s in specs],
                  "eval_scenes_held_out": list(EVAL_SEEDS), "pairs": n_pairs, "min_distance_m": args.min_distance,
-                 "augmentation": "independent random z-rotation of both scans", "lr": args.lr, "batch_pairs": 1,
+                 "augmentation": f"independent random z-rotation and a tilt of up to {args.max_tilt} deg of both scans",
+                 "lr": args.lr, "batch_pairs": 1,
                  "device": args.device, "torch_threads": args.threads, "command": "python bench/train_tckdd.py "
-                 f"--out {args.out} --width {args.width} --steps {args.steps} --scenes {args.scenes} "
+                 f"--out {args.out} --width {args.width} --steps {args.steps} --lr {args.lr} --scenes {args.scenes} "
+                 f"--min-distance {' '.join(map(str, args.min_distance))} --max-tilt {args.max_tilt} "
                  f"--frames {args.frames} --azimuth {args.azimuth} --device {args.device} --ship {args.ship}"}
         print("shipped", ship(out, args.ship, facts))
 

@@ -6,13 +6,14 @@ import argparse
 
 import numpy as np
 import pytest
+import torch
 
 from kdd_warp.models.train import (
     ScanPair,
     SequencePairs,
     add_arguments,
     load_pair_folder,
-    rotate_z,
+    random_rotation,
     run,
     save_pair,
     train,
@@ -68,14 +69,19 @@ def test_sequence_pairs():
         SequencePairs(seq)
 
 
-def test_rotate_z_keeps_alignment_and_folder(tmp_path):
+def test_random_rotation_keeps_alignment_and_folder(tmp_path):
     pair = make_pair()
     # a pair whose target is exactly its source mapped by the pose stays exactly aligned
     tgt_pts = pair.src @ pair.T_tgt_src[:3, :3].T + pair.T_tgt_src[:3, 3]
     exact = ScanPair(pair.src, tgt_pts.astype(np.float32), pair.T_tgt_src)
-    r = rotate_z(exact, np.random.default_rng(2))
-    assert np.allclose(r.src @ r.T_tgt_src[:3, :3].T + r.T_tgt_src[:3, 3], r.tgt, atol=1e-4)
-    assert not np.allclose(r.src, exact.src)
+    for max_tilt in (0.0, 10.0):
+        r = random_rotation(exact, np.random.default_rng(2), max_tilt)
+        assert np.allclose(r.src @ r.T_tgt_src[:3, :3].T + r.T_tgt_src[:3, 3], r.tgt, atol=1e-4)
+        assert not np.allclose(r.src, exact.src)
+        # a z-rotation keeps heights; a tilt moves them, at most by the chord of its bound
+        shift = np.abs(r.src[:, 2] - exact.src[:, 2]).max()
+        chord = 2 * np.linalg.norm(exact.src, axis=1).max() * np.sin(np.radians(max_tilt) / 2)
+        assert shift < 1e-4 if max_tilt == 0 else 1e-3 < shift <= chord + 1e-4
     save_pair(tmp_path / "a.npz", pair)
     loaded = load_pair_folder(tmp_path)
     assert len(loaded) == 1 and np.array_equal(loaded[0].src, pair.src) and np.array_equal(loaded[0].T_tgt_src,
@@ -101,6 +107,10 @@ def test_resume_continues_the_same_trajectory(tmp_path):
     train(pairs, steps=2, out_dir=tmp_path, **kwargs)
     _, resumed = train(pairs, steps=3, resume=tmp_path / "checkpoint.pt", **kwargs)
     np.testing.assert_allclose(resumed, straight, rtol=1e-5)
+    # a resumed run trains at its own rate, not at the one stored with the optimizer state
+    train(pairs, steps=4, resume=tmp_path / "checkpoint.pt", out_dir=tmp_path, **{**kwargs, "lr": 2e-4})
+    state = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
+    assert state["step"] == 4 and [g["lr"] for g in state["optimizer"]["param_groups"]] == [2e-4]
 
 
 def test_run_from_pair_folder(tmp_path):

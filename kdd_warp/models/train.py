@@ -2,8 +2,9 @@
 
 Pairs come from any sequence reader with poses (frames at least ``min_distance`` apart, 10 m as in the
 paper), from the synthetic generator, or from a folder of ``.npz`` pairs (``src``, ``tgt``,
-``T_tgt_src``). Each step draws ``batch_pairs`` pairs, applies independent random z-rotations to both
-scans, runs each pair (source and target stacked) through the model and averages the pair losses.
+``T_tgt_src``). Each step draws ``batch_pairs`` pairs, applies an independent random rotation to each scan
+(any angle about z, and a tilt of up to ``max_tilt`` degrees about a random horizontal axis), runs each pair
+(source and target stacked) through the model and averages the pair losses.
 Under ``torch.distributed`` each rank takes every ``world``-th pair of the same global batch and
 DistributedDataParallel averages the gradients, so N processes follow the trajectory of one process with
 the combined batch. CLI hooks: :func:`add_arguments` and :func:`run` (``kdd-warp train``).
@@ -82,13 +83,23 @@ def load_pair_folder(root: str | Path) -> list[ScanPair]:
     return pairs
 
 
-def rotate_z(pair: ScanPair, rng: np.random.Generator) -> ScanPair:
-    """Independent random rotations about z of both scans; the pose follows."""
-    def rot(angle):
-        c, s = np.cos(angle), np.sin(angle)
-        return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+def _rot_z(angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
-    r_src, r_tgt = rot(rng.uniform(0, 2 * np.pi)), rot(rng.uniform(0, 2 * np.pi))
+
+def _tilt(rng: np.random.Generator, max_degrees: float) -> np.ndarray:
+    """Rotation by a uniform angle in ``[0, max_degrees]`` about a uniformly drawn horizontal axis."""
+    axis = _rot_z(rng.uniform(0, 2 * np.pi))[:, 0]
+    angle = np.radians(rng.uniform(0.0, max_degrees))
+    k = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * (k @ k)
+
+
+def random_rotation(pair: ScanPair, rng: np.random.Generator, max_tilt: float = 0.0) -> ScanPair:
+    """Independent random rotations of both scans, each any angle about z followed by a tilt of up to
+    ``max_tilt`` degrees (a sensor mounted askew, a slope); the pose follows."""
+    r_src, r_tgt = (_tilt(rng, max_tilt) @ _rot_z(rng.uniform(0, 2 * np.pi)) for _ in range(2))
     T = pair.T_tgt_src.copy()
     T[:3, :3] = r_tgt @ T[:3, :3] @ r_src.T
     T[:3, 3] = r_tgt @ T[:3, 3]
@@ -144,6 +155,7 @@ def train(
     resume: str | Path | None = None,
     seed: int = 0,
     augment: bool = True,
+    max_tilt: float = 0.0,
     progress: bool = True,
     time_limit: float | None = None,
 ) -> tuple[TCKDD, list[float]]:
@@ -151,7 +163,9 @@ def train(
 
     ``out_dir`` receives ``checkpoint.pt`` (every ``checkpoint_every`` steps and at the end), the final
     ``tckdd.pt`` (:meth:`TCKDD.save`) and ``loss.png``. ``resume`` continues from a checkpoint up to
-    ``steps``. ``time_limit`` (seconds) stops earlier, after the step that crosses it, and checkpoints there
+    ``steps`` at learning rate ``lr``. ``augment`` turns each scan by :func:`random_rotation` (tilts up to
+    ``max_tilt`` degrees). ``time_limit`` (seconds) stops earlier, after the step that crosses it, and
+    checkpoints there
     (a later run resumes). Inside an initialised ``torch.distributed`` group, each rank trains on its share of every
     batch (``batch_pairs`` must be a multiple of the world size) with DistributedDataParallel.
     """
@@ -174,6 +188,8 @@ def train(
     model.to(device)
     if state is not None:
         optimizer.load_state_dict(state["optimizer"])
+        for group in optimizer.param_groups:  # the saved state carries the old rate
+            group["lr"] = lr
     net = torch.nn.parallel.DistributedDataParallel(model) if world > 1 else model
     config = LOSS_PRESETS[preset]
     out = Path(out_dir) if out_dir is not None else None
@@ -197,7 +213,7 @@ def train(
         for slot, index in local:
             pair = pairs[index]
             if augment:
-                pair = rotate_z(pair, np.random.default_rng([seed, step, slot]))
+                pair = random_rotation(pair, np.random.default_rng([seed, step, slot]), max_tilt)
             generator = torch.Generator().manual_seed(seed * 1_000_003 + step * 1009 + slot)
             loss = _pair_losses(net, pair, config, device, generator)["loss"] / len(local)
             loss.backward()
@@ -237,6 +253,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resume", default=None, help="checkpoint to continue from")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-augment", action="store_true")
+    parser.add_argument("--max-tilt", type=float, default=0.0, help="augmentation tilt bound (degrees)")
     parser.add_argument("--nproc", type=int, default=1, help="processes (DistributedDataParallel)")
 
 
@@ -257,7 +274,7 @@ def load_pairs(args: argparse.Namespace):
 def _train_kwargs(args: argparse.Namespace) -> dict:
     return dict(preset=args.preset, width=args.width, steps=args.steps, lr=args.lr, batch_pairs=args.batch_pairs,
                 out_dir=args.out, checkpoint_every=args.checkpoint_every, resume=args.resume, seed=args.seed,
-                augment=not args.no_augment)
+                augment=not args.no_augment, max_tilt=args.max_tilt)
 
 
 def _worker(rank: int, world: int, port: int, device: str, pairs, kwargs: dict, queue) -> None:
