@@ -1,6 +1,6 @@
 """TCKDD vs FPFH: feature-match recall, inlier ratio and registration recall at 5000 / 2500 / 1000
 keypoints on held-out synthetic pairs and the real LiDAR pairs of ../shared/data, the full ``register``
-pipeline with each descriptor, and odometry drift with each ``KDDOdometry`` front-end.
+pipeline with each descriptor, and odometry drift with each ``KDDOdometry`` front-end on every held-out scene.
 
 Every source scan is turned by a random z-rotation (the ground truth follows), so each pair is a global
 registration problem; each real pair is evaluated under ``--real-rotations`` such rotations (TCKDD is not
@@ -45,6 +45,7 @@ VOXEL = 0.3  # TCKDD "kitti" level-0 grid; FPFH is computed on the same grid
 INLIER_DISTANCE, FMR_RATIO = 0.6, 0.05
 MAX_RTE, MAX_RRE = 2.0, 5.0
 HYPOTHESES = 50_000
+MODES = ("icp", "fpfh", "tckdd")  # odometry front-ends
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 
 
@@ -160,23 +161,30 @@ def evaluate_register(weights: Path, src: np.ndarray, tgt: np.ndarray, T_gt: np.
 
 
 def odometry_drift(weights: Path, n_frames: int) -> dict:
-    """Final-position drift (% of path) and ATE of each front-end on a held-out synthetic sequence."""
-    spec = scene_spec(EVAL_SEEDS[-1], n_frames)
-    frames = simulate_sequence(spec)
-    gt = np.stack([np.linalg.inv(frames[0].pose) @ f.pose for f in frames])
-    length = float(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1).sum())
-    out = {"spec": spec.__dict__, "path_m": length}
-    for mode in ("icp", "fpfh", "tckdd"):
-        config = OdometryConfig(mode=mode, model_path=str(weights) if mode == "tckdd" else None)
-        odo = KDDOdometry(config)
-        t = time.perf_counter()
-        for f in frames:
-            odo.register_frame(f.points, f.timestamps)
-        est = np.stack(odo.poses)
-        drift = float(np.linalg.norm(est[-1, :3, 3] - gt[-1, :3, 3]))
-        out[mode] = {"final_error_m": drift, "drift_pct": 100 * drift / length,
-                     "ate_rmse_m": absolute_trajectory_error(gt, est)["rmse"],
-                     "lost": sum(r.lost for r in odo.frames), "seconds_per_frame": (time.perf_counter() - t) / n_frames}
+    """Final-position drift (% of path) and ATE of each front-end on every held-out synthetic sequence, and
+    each front-end's mean over them."""
+    out: dict = {"scenes": {}}
+    for seed in EVAL_SEEDS:
+        spec = scene_spec(seed, n_frames)
+        frames = simulate_sequence(spec)
+        gt = np.stack([np.linalg.inv(frames[0].pose) @ f.pose for f in frames])
+        length = float(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1).sum())
+        scene = out["scenes"][str(seed)] = {"spec": spec.__dict__, "path_m": length}
+        for mode in MODES:
+            config = OdometryConfig(mode=mode, model_path=str(weights) if mode == "tckdd" else None)
+            odo = KDDOdometry(config)
+            t = time.perf_counter()
+            for f in frames:
+                odo.register_frame(f.points, f.timestamps)
+            est = np.stack(odo.poses)
+            drift = float(np.linalg.norm(est[-1, :3, 3] - gt[-1, :3, 3]))
+            scene[mode] = {"final_error_m": drift, "drift_pct": 100 * drift / length,
+                           "ate_rmse_m": absolute_trajectory_error(gt, est)["rmse"],
+                           "lost": sum(r.lost for r in odo.frames),
+                           "seconds_per_frame": (time.perf_counter() - t) / n_frames}
+    out["mean"] = {mode: {key: float(np.mean([sc[mode][key] for sc in out["scenes"].values()]))
+                          for key in ("final_error_m", "drift_pct", "ate_rmse_m", "lost", "seconds_per_frame")}
+                   for mode in MODES}
     return out
 
 
@@ -243,13 +251,17 @@ def markdown(rows: list[dict], pipeline: dict, odometry: dict | None) -> str:
         lines.append(f"\nregister() recall {label.upper()}: "
                      f"{np.mean([p[label]['registered'] for p in pipeline.values()]):.2f}")
     if odometry:
-        lines += ["", f"Odometry on held-out scene {odometry['spec']}: path {odometry['path_m']:.1f} m", "",
-                  "| front-end | final error (m) | drift (% of path) | ATE RMSE (m) | lost frames | s/frame |",
-                  "|---|---|---|---|---|---|"]
-        for mode in ("icp", "fpfh", "tckdd"):
-            o = odometry[mode]
-            lines.append(f"| {mode} | {o['final_error_m']:.3f} | {o['drift_pct']:.2f} | {o['ate_rmse_m']:.3f} | "
-                         f"{o['lost']} | {o['seconds_per_frame']:.2f} |")
+        lines += ["", "Odometry on the held-out scenes (drift = final position error, % of path):", "",
+                  "| scene | sensor | path (m) | " + " | ".join(f"{m} drift / ATE (m)" for m in MODES) + " |",
+                  "|---|---|---|" + "---|" * len(MODES)]
+        for seed, sc in odometry["scenes"].items():
+            lines.append(f"| {seed} | {sc['spec']['sensor']} | {sc['path_m']:.1f} | " + " | ".join(
+                f"{sc[m]['drift_pct']:.2f} % / {sc[m]['ate_rmse_m']:.3f}" for m in MODES) + " |")
+        mean = odometry["mean"]
+        lines.append("| mean | | | " + " | ".join(f"{mean[m]['drift_pct']:.2f} % / {mean[m]['ate_rmse_m']:.3f}"
+                                                 for m in MODES) + " |")
+        lines.append("\ns/frame " + ", ".join(f"{m} {mean[m]['seconds_per_frame']:.2f}" for m in MODES)
+                     + "; lost frames " + ", ".join(f"{m} {mean[m]['lost']:.1f}" for m in MODES))
     return "\n".join(lines)
 
 
@@ -260,7 +272,8 @@ def main() -> None:
     parser.add_argument("--synthetic-per-scene", type=int, default=3)
     parser.add_argument("--real-rotations", type=int, default=4, help="random z-rotations per real pair")
     parser.add_argument("--selection", default="sort", help="select_keypoints method for TCKDD")
-    parser.add_argument("--odometry-frames", type=int, default=20, help="0 skips the odometry comparison")
+    parser.add_argument("--odometry-frames", type=int, default=60,
+                        help="frames per held-out sequence; 0 skips the odometry comparison")
     parser.add_argument("--plot", type=Path, default=Path(__file__).parent / "tckdd_inlier_ratio.png")
     parser.add_argument("--json", type=Path, default=None)
     parser.add_argument("--threads", type=int, default=1)

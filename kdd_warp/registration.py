@@ -61,6 +61,11 @@ def auto_voxel_size(points: torch.Tensor, target_points: int = TARGET_POINTS) ->
     return math.exp(mid)
 
 
+def shipped_weights(preset: str) -> Path:
+    """Where the package keeps its TCKDD weights for a preset (``"kitti"``, ``"3dmatch"``), shipped or not."""
+    return WEIGHTS / f"tckdd_{preset}.pt"
+
+
 def tckdd_weights(points: torch.Tensor, weights: str | Path | None = None) -> Path:
     """The TCKDD checkpoint to use: ``weights`` (a path; a bare file name is looked up in ``models/weights``),
     by default the shipped weights for the cloud's scale, ``models/weights/tckdd_{preset}.pt``."""
@@ -68,7 +73,7 @@ def tckdd_weights(points: torch.Tensor, weights: str | Path | None = None) -> Pa
         path = Path(weights)
         return WEIGHTS / path if path.parent == Path() else path
     extent = float((points.max(0).values - points.min(0).values).norm()) if points.shape[0] else 0.0
-    return WEIGHTS / f"tckdd_{'kitti' if extent > LIDAR_EXTENT else '3dmatch'}.pt"
+    return shipped_weights("kitti" if extent > LIDAR_EXTENT else "3dmatch")
 
 
 def _describe_fpfh(points: torch.Tensor, voxel: float):

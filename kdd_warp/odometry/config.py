@@ -129,6 +129,6 @@ class OdometryConfig:
 
 def _default_weights() -> Path:
     """The shipped LiDAR TCKDD weights that make ``"tckdd"`` the default front-end (present once they beat FPFH)."""
-    from ..registration import WEIGHTS
+    from ..registration import shipped_weights
 
-    return WEIGHTS / "tckdd_kitti.pt"
+    return shipped_weights("kitti")
