@@ -99,14 +99,42 @@ def test_model_cuda_matches_cpu():
     torch.testing.assert_close(s_gpu.cpu(), s_cpu, rtol=1e-3, atol=1e-3)
 
 
+def test_rotation_averaging_is_invariant_to_its_turns():
+    model = TCKDD("kitti", width=0.0625).eval()
+    pts = scene(1500, 7) - torch.tensor([6.0, 6.0, 1.0])
+    quarter = torch.tensor([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+
+    def described(rotations, cloud):
+        model.rotations = rotations
+        with torch.no_grad():
+            return model(cloud)
+
+    p0, d1, s1 = described(1, pts)
+    q0, e1, _ = described(1, pts @ quarter.T)
+    order = torch.cdist(q0 @ quarter, p0).argmin(0)  # the same level-0 points, turned back
+    torch.testing.assert_close((q0 @ quarter)[order], p0, atol=1e-5, rtol=0)
+    assert (d1 * e1[order]).sum(1).mean() < 0.99  # one pass is not invariant
+    _, d4, s4 = described(4, pts)
+    _, e4, t4 = described(4, pts @ quarter.T)
+    torch.testing.assert_close(e4[order], d4, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(t4[order], s4, atol=1e-4, rtol=1e-4)
+    assert torch.allclose(d4.norm(dim=1), torch.ones(d4.shape[0]), atol=1e-5)
+    model.train()  # training always takes one pass
+    _, d_train, _ = model(pts)
+    torch.testing.assert_close(d_train, d1)
+    for bad in (0, 2.0, True):
+        with pytest.raises(ValueError, match="rotations"):
+            model.rotations = bad
+
+
 def test_save_load(tmp_path):
-    model = TCKDD("3dmatch", width=0.0625, seed=2)
+    model = TCKDD("3dmatch", width=0.0625, seed=2, rotations=3)
     pts = scene(1000, 6, (1.0, 1.0, 0.5))
     _, desc, sal = model(pts)
     model.save(tmp_path / "full.pt")
     model.save(tmp_path / "half.pt", half=True)
     loaded = TCKDD.load(tmp_path / "full.pt")
-    assert loaded.config == model.config
+    assert loaded.config == model.config and loaded.rotations == 3
     _, desc2, sal2 = loaded(pts)
     assert torch.equal(desc, desc2) and torch.equal(sal, sal2)
     half = TCKDD.load(tmp_path / "half.pt")

@@ -5,10 +5,17 @@ Encoder (widths for ``width = 1``): level 0 KPConv 1->64 and a residual block 64
 strided residual block (max-pool shortcut) and two residual blocks doubling the width, up to 2048.
 Decoder: nearest upsampling, concatenation with the encoder skip, a unary block, down to level 0 (128).
 Heads: linear -> 32 then L2 normalisation; unary -> linear -> softplus + ``SIGMA_FLOOR``.
+
+KPConv's kernel points have a fixed orientation, so the network is only as invariant to rotations about z as
+its training made it. In evaluation mode, ``rotations = R > 1`` averages it over the rotations by
+``2·pi·r / R`` (frame averaging): the pyramid is built once, its points are turned about z ``R`` times with
+the same neighbourhoods, and the descriptors (re-normalised) and uncertainties are averaged.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from pathlib import Path
 
 import torch
@@ -25,10 +32,11 @@ FORMAT = "kdd_warp.tckdd/1"
 
 class TCKDD(nn.Module):
     """TCKDD network. ``preset``: ``"kitti"`` (LiDAR) or ``"3dmatch"`` (RGB-D); ``width`` scales every
-    channel count (first width ``round(64 * width)``, at least 4)."""
+    channel count (first width ``round(64 * width)``, at least 4); ``rotations``: z-rotations averaged over in
+    evaluation mode (1 = none; saved with the weights, settable on a loaded model)."""
 
     def __init__(self, preset: str = "kitti", width: float = 1.0, descriptor_dim: int = 32, kernel_size: int = 15,
-                 seed: int = 0, generate_kernel: bool = True):
+                 seed: int = 0, generate_kernel: bool = True, rotations: int = 1):
         super().__init__()
         if preset not in PRESETS:
             raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
@@ -36,6 +44,7 @@ class TCKDD(nn.Module):
             raise ValueError(f"width must be > 0, got {width}")
         self.config = {"preset": preset, "width": float(width), "descriptor_dim": int(descriptor_dim),
                        "kernel_size": int(kernel_size), "seed": int(seed)}
+        self.rotations = rotations
         self.preset = get_preset(preset)
         unit = kernel_points(kernel_size, 1.0, seed) if generate_kernel else torch.zeros(kernel_size, 3)
         base = max(4, round(64 * width))
@@ -76,6 +85,26 @@ class TCKDD(nn.Module):
         saliency = nn.functional.softplus(self.saliency_head(x)[:, 0]) + SIGMA_FLOOR
         return descriptors, saliency
 
+    @property
+    def rotations(self) -> int:
+        return self.config["rotations"]
+
+    @rotations.setter
+    def rotations(self, value: int) -> None:
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"rotations must be an int >= 1, got {value!r}")
+        self.config["rotations"] = value
+
+    def forward_averaged(self, pyramid: Pyramid, rotations: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`forward_pyramid` averaged over ``rotations`` evenly spaced turns of the pyramid about z."""
+        descriptors, saliency = 0.0, 0.0
+        for r in range(rotations):
+            c, s = math.cos(2 * math.pi * r / rotations), math.sin(2 * math.pi * r / rotations)
+            turn_t = torch.tensor([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]], device=pyramid.points[0].device)
+            d, sal = self.forward_pyramid(dataclasses.replace(pyramid, points=[p @ turn_t for p in pyramid.points]))
+            descriptors, saliency = descriptors + d, saliency + sal
+        return nn.functional.normalize(descriptors, dim=1), saliency / rotations
+
     def pyramid(self, points: torch.Tensor, lengths: torch.Tensor | None = None) -> Pyramid:
         """Checked pyramid construction for ``points [N, 3]`` (a stacked batch with ``lengths``)."""
         check_points("points", points)
@@ -90,10 +119,14 @@ class TCKDD(nn.Module):
 
         Returns:
             ``(points_l0 [N0, 3] float32, descriptors [N0, 32] float32, saliency [N0] float32)`` on the
-            level-0 (first-voxel) points; with ``lengths`` also ``lengths_l0 [B]`` int64.
+            level-0 (first-voxel) points; with ``lengths`` also ``lengths_l0 [B]`` int64. In evaluation mode
+            with ``rotations > 1``, averaged over that many turns about z (:meth:`forward_averaged`).
         """
         pyramid = self.pyramid(points, lengths)
-        descriptors, saliency = self.forward_pyramid(pyramid)
+        if self.training or self.rotations == 1:
+            descriptors, saliency = self.forward_pyramid(pyramid)
+        else:
+            descriptors, saliency = self.forward_averaged(pyramid, self.rotations)
         if lengths is None:
             return pyramid.points[0], descriptors, saliency
         lengths_l0 = torch.tensor(pyramid.lengths[0], dtype=torch.int64, device=points.device)
