@@ -39,7 +39,7 @@ def test_checkpoint_file(path):
     assert learned and all(v.dtype == torch.float16 for v in learned.values())
     assert all(v.dtype == torch.float32 for k, v in floats.items() if k.endswith("kernel_points"))
     model = TCKDD.load(path)
-    assert model.config == blob["config"] and model.config["preset"] == "kitti"
+    assert model.config == {"rotations": 1, **blob["config"]} and model.config["preset"] == "kitti"
     assert sum(p.numel() for p in model.parameters()) <= MAX_PARAMETERS
     assert all(p.dtype == torch.float32 and torch.isfinite(p).all() for p in model.parameters())
     facts = json.loads(path.with_suffix(".json").read_text())
