@@ -43,7 +43,7 @@ def test_checkpoint_file(path):
     assert sum(p.numel() for p in model.parameters()) <= MAX_PARAMETERS
     assert all(p.dtype == torch.float32 and torch.isfinite(p).all() for p in model.parameters())
     facts = json.loads(path.with_suffix(".json").read_text())
-    assert facts["config"] == model.config and facts["bytes"] == path.stat().st_size
+    assert {"rotations": 1, **facts["config"]} == model.config and facts["bytes"] == path.stat().st_size
 
 
 @pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.name)
