@@ -15,7 +15,7 @@ if [ "${1:-}" = train ]; then
   name=tckdd_kitti_gpu.pt
   python3 bench/train_tckdd.py --out /tmp/run --width "${GPU_TRAIN_WIDTH:-0.39}" --scenes 24 --device cuda \
     --steps 100000 --min-distance 10 3 --max-tilt 8 --minutes "${GPU_TRAIN_MINUTES:-8}" --checkpoint-every 100 \
-    --ship "$name" --note "$(head -1 "$OUT/gpu.txt"), ${GPU_TRAIN_MINUTES:-8} min" 2>&1 | tr '\r' '\n' \
+    --ship "$name" --rotations 8 --note "$(head -1 "$OUT/gpu.txt"), ${GPU_TRAIN_MINUTES:-8} min" 2>&1 | tr '\r' '\n' \
     | awk '!/^train:/ || NR % 500 == 1' | tee "$OUT/train.log"
   cp "kdd_warp/models/weights/$name" "kdd_warp/models/weights/${name%.pt}.json" /tmp/run/loss.png "$OUT/"
   exit

@@ -88,10 +88,11 @@ def count_pairs(spec: SceneSpec, min_distance: float) -> int:
     return len(SequencePairs(SimpleNamespace(poses=list(_scene(spec)[1])), min_distance))
 
 
-def ship(run_dir: Path, name: str, facts: dict) -> Path:
-    """Save the run's latest checkpoint as fp16 weights in the package folder, with a JSON of its facts."""
+def ship(run_dir: Path, name: str, facts: dict, rotations: int = 1) -> Path:
+    """Save the run's latest checkpoint as fp16 weights in the package folder, with a JSON of its facts;
+    ``rotations``: the z-turns the shipped model averages over at inference."""
     state = torch.load(run_dir / CHECKPOINT, map_location="cpu", weights_only=True)
-    model = TCKDD(**state["config"], generate_kernel=False)
+    model = TCKDD(**{**state["config"], "rotations": rotations}, generate_kernel=False)
     model.load_state_dict(state["model"])
     WEIGHTS.mkdir(parents=True, exist_ok=True)
     path = WEIGHTS / name
@@ -122,6 +123,7 @@ def main() -> None:
     parser.add_argument("--checkpoint-every", type=int, default=20)
     parser.add_argument("--ship", default=None, help="after training, save fp16 weights under this name")
     parser.add_argument("--ship-only", action="store_true", help="only ship an existing run's latest checkpoint")
+    parser.add_argument("--rotations", type=int, default=1, help="z-turns the shipped weights average over")
     parser.add_argument("--note", default="", help="free text stored in the weights' JSON (machine, wall time)")
     args = parser.parse_args()
     began = time.perf_counter()
@@ -151,8 +153,9 @@ def main() -> None:
                  "device": args.device, "torch_threads": args.threads, "command": "python bench/train_tckdd.py "
                  f"--out {args.out} --width {args.width} --steps {args.steps} --lr {args.lr} --scenes {args.scenes} "
                  f"--min-distance {' '.join(map(str, args.min_distance))} --max-tilt {args.max_tilt} "
-                 f"--frames {args.frames} --azimuth {args.azimuth} --device {args.device} --ship {args.ship}"}
-        print("shipped", ship(out, args.ship, facts))
+                 f"--frames {args.frames} --azimuth {args.azimuth} --device {args.device} --ship {args.ship} "
+                 f"--rotations {args.rotations}"}
+        print("shipped", ship(out, args.ship, facts, args.rotations))
 
 
 if __name__ == "__main__":
