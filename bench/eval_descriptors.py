@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from kdd_warp import registration
-from kdd_warp.evaluation.metrics import absolute_trajectory_error
+from kdd_warp.evaluation.metrics import absolute_trajectory_error, kitti_errors
 from kdd_warp.models.keypoints import select_keypoints
 from kdd_warp.models.tckdd import TCKDD
 from kdd_warp.models.train import SequencePairs
@@ -161,8 +161,9 @@ def evaluate_register(weights: Path, src: np.ndarray, tgt: np.ndarray, T_gt: np.
 
 
 def odometry_drift(weights: Path, n_frames: int) -> dict:
-    """Final-position drift (% of path) and ATE of each front-end on every held-out synthetic sequence, and
-    each front-end's mean over them."""
+    """Drift of each front-end on every held-out synthetic sequence, and each front-end's mean over them:
+    final position error (% of path), KITTI-style segment drift (translation % and °/100 m over segments of
+    10-80 % of the path, every start frame) and ATE."""
     out: dict = {"scenes": {}}
     for seed in EVAL_SEEDS:
         spec = scene_spec(seed, n_frames)
@@ -178,12 +179,16 @@ def odometry_drift(weights: Path, n_frames: int) -> dict:
                 odo.register_frame(f.points, f.timestamps)
             est = np.stack(odo.poses)
             drift = float(np.linalg.norm(est[-1, :3, 3] - gt[-1, :3, 3]))
+            segments = kitti_errors(gt, est, step=1)
             scene[mode] = {"final_error_m": drift, "drift_pct": 100 * drift / length,
+                           "segment_drift_pct": segments.translation_pct,
+                           "segment_rot_deg_per_100m": segments.rotation_deg_per_100m,
                            "ate_rmse_m": absolute_trajectory_error(gt, est)["rmse"],
                            "lost": sum(r.lost for r in odo.frames),
                            "seconds_per_frame": (time.perf_counter() - t) / n_frames}
     out["mean"] = {mode: {key: float(np.mean([sc[mode][key] for sc in out["scenes"].values()]))
-                          for key in ("final_error_m", "drift_pct", "ate_rmse_m", "lost", "seconds_per_frame")}
+                          for key in ("final_error_m", "drift_pct", "segment_drift_pct", "segment_rot_deg_per_100m",
+                                      "ate_rmse_m", "lost", "seconds_per_frame")}
                    for mode in MODES}
     return out
 
@@ -251,15 +256,18 @@ def markdown(rows: list[dict], pipeline: dict, odometry: dict | None) -> str:
         lines.append(f"\nregister() recall {label.upper()}: "
                      f"{np.mean([p[label]['registered'] for p in pipeline.values()]):.2f}")
     if odometry:
-        lines += ["", "Odometry on the held-out scenes (drift = final position error, % of path):", "",
-                  "| scene | sensor | path (m) | " + " | ".join(f"{m} drift / ATE (m)" for m in MODES) + " |",
+        lines += ["", "Odometry on the held-out scenes (final error and segment drift, % of path; ATE RMSE, m):", "",
+                  "| scene | sensor | path (m) | " + " | ".join(f"{m} final / segment / ATE" for m in MODES) + " |",
                   "|---|---|---|" + "---|" * len(MODES)]
+
+        def cells(row):
+            return " | ".join(f"{row[m]['drift_pct']:.2f} / {row[m]['segment_drift_pct']:.2f} / "
+                              f"{row[m]['ate_rmse_m']:.3f}" for m in MODES)
+
         for seed, sc in odometry["scenes"].items():
-            lines.append(f"| {seed} | {sc['spec']['sensor']} | {sc['path_m']:.1f} | " + " | ".join(
-                f"{sc[m]['drift_pct']:.2f} % / {sc[m]['ate_rmse_m']:.3f}" for m in MODES) + " |")
+            lines.append(f"| {seed} | {sc['spec']['sensor']} | {sc['path_m']:.1f} | {cells(sc)} |")
         mean = odometry["mean"]
-        lines.append("| mean | | | " + " | ".join(f"{mean[m]['drift_pct']:.2f} % / {mean[m]['ate_rmse_m']:.3f}"
-                                                 for m in MODES) + " |")
+        lines.append(f"| mean | | | {cells(mean)} |")
         lines.append("\ns/frame " + ", ".join(f"{m} {mean[m]['seconds_per_frame']:.2f}" for m in MODES)
                      + "; lost frames " + ", ".join(f"{m} {mean[m]['lost']:.1f}" for m in MODES))
     return "\n".join(lines)
