@@ -161,6 +161,7 @@ def test_tckdd_mode_runs_with_a_checkpoint(tmp_path):
     frames, gt, _, _ = sequence(False, n_azimuth=300)
     config = OdometryConfig(mode="tckdd", model_path=str(path), tckdd_keypoints=300)
     odo = run(frames, config, stamps=False, n=3)
+    assert odo.front_end.model.rotations == 1 and not odo.front_end.model.training
     assert len(odo.poses) == 3 and all(np.isfinite(p).all() for p in odo.poses)
     assert not any(r.lost for r in odo.frames)
     assert {r.guess for r in odo.frames} <= {"constant_velocity", "ransac"}
@@ -272,6 +273,8 @@ def test_config_yaml_roundtrip_and_validation(tmp_path):
         OdometryConfig(min_range=200.0)
     with pytest.raises(ValueError, match="surfel_min_points"):
         OdometryConfig(surfel_min_points=0)
+    with pytest.raises(ValueError, match="tckdd_rotations"):
+        OdometryConfig(tckdd_rotations=0)
     with pytest.raises(TypeError, match="config"):
         KDDOdometry(config={"voxel_size": 1.0})
     d = OdometryConfig()

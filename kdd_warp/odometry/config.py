@@ -24,8 +24,10 @@ class OdometryConfig:
     resolved at construction, so ``mode`` always names what runs), ``"icp"`` (constant
     velocity; FPFH only to bootstrap the first motion), ``"fpfh"`` (FPFH + RANSAC scan-to-scan guess on the
     ``fpfh_voxel_size`` subsample) or ``"tckdd"`` (the ``tckdd_keypoints`` most salient TCKDD keypoints and their
-    descriptors, from the checkpoint ``model_path``, by default the shipped LiDAR weights, see ``weights_path``);
-    ``ransac_*`` configure RANSAC and the guess validation.
+    descriptors, from the checkpoint ``model_path``, by default the shipped LiDAR weights, see ``weights_path``;
+    ``tckdd_rotations`` z-turns averaged over, 1 by default whatever the weights say: consecutive sweeps differ by
+    small turns, so the averaging that global registration needs buys nothing here); ``ransac_*`` configure RANSAC
+    and the guess validation.
     ``torch_threads``: torch's intra-op threads while a frame is registered on the CPU (Warp's CPU kernels run one
     thread; one torch thread avoids thread-pool stalls on a busy machine); None leaves torch's setting alone.
     """
@@ -53,6 +55,7 @@ class OdometryConfig:
     mode: str = "auto"
     model_path: str | None = None
     tckdd_keypoints: int = 2000
+    tckdd_rotations: int = 1
     fpfh_voxel_size: float = 2.0
     fpfh_normal_radius: float = 3.0
     fpfh_radius: float = 7.5
@@ -71,7 +74,7 @@ class OdometryConfig:
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         for name in ("max_points_per_voxel", "surfel_min_points", "max_iterations", "min_points", "fpfh_max_neighbors",
-                     "tckdd_keypoints", "ransac_hypotheses", "ransac_min_inliers"):
+                     "tckdd_keypoints", "tckdd_rotations", "ransac_hypotheses", "ransac_min_inliers"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
                 raise ValueError(f"{name} must be a positive int, got {value!r}")

@@ -76,14 +76,15 @@ class FPFHFrontEnd(_FrontEnd):
 
 
 class TCKDDFrontEnd(_FrontEnd):
-    """TCKDD (checkpoint ``config.weights_path``) on the registration points: the ``tckdd_keypoints`` most salient
-    level-0 points (lowest saliency uncertainty) and their descriptors. The last sweep's level-0 uncertainties
-    also gate the map (:meth:`uncertainty`)."""
+    """TCKDD (checkpoint ``config.weights_path``, averaged over ``tckdd_rotations`` z-turns) on the registration
+    points: the ``tckdd_keypoints`` most salient level-0 points (lowest saliency uncertainty) and their descriptors.
+    The last sweep's level-0 uncertainties also gate the map (:meth:`uncertainty`)."""
 
     def __init__(self, config: OdometryConfig, device: torch.device):
         from ..models.tckdd import TCKDD
 
         self.model = TCKDD.load(config.weights_path, map_location=device).eval()
+        self.model.rotations = config.tckdd_rotations
         self._saliency: tuple[torch.Tensor, torch.Tensor] | None = None
         super().__init__(config)
 
