@@ -46,7 +46,7 @@ def test_recovers_a_synthetic_transform(device):
     src = _scene(15000, 0)
     T = _transform(1)
     tgt = src @ T[:3, :3].T + T[:3, 3]
-    res = register(torch.from_numpy(src).to(device), torch.from_numpy(tgt).to(device))
+    res = register(torch.from_numpy(src).to(device), torch.from_numpy(tgt).to(device), descriptor="fpfh")
     assert isinstance(res, RegistrationResult) and res.converged
     assert res.transformation.dtype == np.float64 and np.isfinite(res.transformation).all()
     dt, dr = _errors(res.transformation, T)

@@ -128,6 +128,7 @@ def test_rotation_averaging_is_invariant_to_its_turns():
 
 
 def test_save_load(tmp_path):
+    torch.manual_seed(0)  # the learned weights' initial values come from torch's global generator
     model = TCKDD("3dmatch", width=0.0625, seed=2, rotations=3)
     pts = scene(1000, 6, (1.0, 1.0, 0.5))
     _, desc, sal = model(pts)

@@ -100,7 +100,17 @@ def test_loss_decreases_and_outputs(tmp_path):
     assert (tmp_path / "tckdd.pt").is_file()
 
 
-def test_resume_continues_the_same_trajectory(tmp_path):
+@pytest.fixture
+def one_thread():
+    """One torch thread: parallel CPU reductions may sum in another order from run to run, and the
+    hardest-negative mining can turn a last-bit difference into a different loss."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def test_resume_continues_the_same_trajectory(tmp_path, one_thread):
     pairs = [make_pair(0, 1000), make_pair(1, 1000)]
     kwargs = dict(width=0.0625, lr=1e-3, progress=False, preset="kitti")
     _, straight = train(pairs, steps=3, **kwargs)
