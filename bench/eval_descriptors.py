@@ -11,7 +11,7 @@ TCKDD's K most salient (``select_keypoints``), FPFH's a seeded uniform random su
 matches; inlier = closer than 0.6 m under the ground truth; feature-match recall = share of pairs with
 inlier ratio > 5 %; registration = RANSAC (50k hypotheses, 0.6 m) with RTE < 2 m and RRE < 5°.
 
-    python bench/eval_descriptors.py --weights kdd_warp/models/weights/tckdd_kitti_small.pt --json out.json
+    python bench/eval_descriptors.py --weights kdd_warp/models/weights/tckdd_kitti.pt --json out.json
 """
 
 from __future__ import annotations

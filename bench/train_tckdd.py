@@ -8,7 +8,7 @@ pair rotated about z at random and tilted by up to ``--max-tilt`` degrees (``tra
 run it again with the same ``--out`` to continue to ``--steps`` (at this run's ``--lr``).
 
     python bench/train_tckdd.py --out runs/tckdd_small --width 0.25 --steps 400
-    python bench/train_tckdd.py --out runs/tckdd_small --width 0.25 --steps 400 --ship tckdd_kitti_small.pt
+    python bench/train_tckdd.py --out runs/tckdd_small --width 0.25 --steps 400 --ship tckdd_kitti.pt --rotations 8
 """
 
 from __future__ import annotations

@@ -138,7 +138,7 @@ def register(
         descriptor: ``"fpfh"``, ``"tckdd"`` (shipped TCKDD weights for the cloud's scale, see
             :func:`tckdd_weights`) or ``"auto"`` (TCKDD when such weights are shipped, else FPFH).
         weights: TCKDD checkpoint for ``"tckdd"``/``"auto"`` instead of the default: a path, or a bare file
-            name in ``kdd_warp/models/weights`` (e.g. ``"tckdd_kitti_small.pt"``).
+            name in ``kdd_warp/models/weights`` (e.g. ``"tckdd_kitti.pt"``).
         voxel_size: subsampling voxel (> 0); default: the size leaving about 5000 source points.
         n_hypotheses: RANSAC hypotheses; mutual: mutual matching; refine: run ICP; seed: RANSAC seed.
         device: where numpy/Open3D inputs go (default ``cpu``); torch inputs must already be there.

@@ -20,7 +20,7 @@ class OdometryConfig:
     the map update, ``beta``·v for registration. Adaptive threshold: ``initial_threshold``, ``min_motion``. ICP:
     ``max_iterations``, ``tolerance``, ``surfel_range`` (None: v); ``bootstrap_frames``: frames 1 to this one are
     registered scan-to-scan (point-to-plane) instead of scan-to-map. Front-end ``mode``: ``"auto"`` (the default:
-    ``"tckdd"`` when the package ships ``tckdd_kitti.pt``, the LiDAR weights that beat FPFH, else ``"icp"``;
+    ``"tckdd"`` when the package ships ``tckdd_kitti.pt``, the LiDAR weights that beat FPFH — it does — else ``"icp"``;
     resolved at construction, so ``mode`` always names what runs), ``"icp"`` (constant
     velocity; FPFH only to bootstrap the first motion), ``"fpfh"`` (FPFH + RANSAC scan-to-scan guess on the
     ``fpfh_voxel_size`` subsample) or ``"tckdd"`` (the ``tckdd_keypoints`` most salient TCKDD keypoints and their
@@ -98,11 +98,8 @@ class OdometryConfig:
     @property
     def weights_path(self) -> str:
         """The TCKDD checkpoint of mode ``"tckdd"``: ``model_path``, by default the shipped LiDAR weights
-        (``tckdd_kitti.pt`` once a checkpoint beats FPFH, else ``tckdd_kitti_small.pt``)."""
-        if self.model_path:
-            return self.model_path
-        default = _default_weights()
-        return str(default if default.is_file() else default.with_name("tckdd_kitti_small.pt"))
+        (``models/weights/tckdd_kitti.pt``)."""
+        return self.model_path or str(_default_weights())
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -131,7 +128,7 @@ class OdometryConfig:
 
 
 def _default_weights() -> Path:
-    """The shipped LiDAR TCKDD weights that make ``"tckdd"`` the default front-end (present once they beat FPFH)."""
+    """The shipped LiDAR TCKDD weights that make ``"tckdd"`` the default front-end."""
     from ..registration import shipped_weights
 
     return shipped_weights("kitti")
