@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -279,6 +280,7 @@ def main() -> None:
     parser.add_argument("--data", type=Path, default=DATA)
     parser.add_argument("--synthetic-per-scene", type=int, default=3)
     parser.add_argument("--real-rotations", type=int, default=4, help="random z-rotations per real pair")
+    parser.add_argument("--rotations", type=int, default=None, help="override the weights' rotation averaging")
     parser.add_argument("--selection", default="sort", help="select_keypoints method for TCKDD")
     parser.add_argument("--odometry-frames", type=int, default=60,
                         help="frames per held-out sequence; 0 skips the odometry comparison")
@@ -288,6 +290,10 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     model = TCKDD.load(args.weights).eval()
+    if args.rotations is not None:  # every TCKDD use below loads the weights from a file: write one with R set
+        model.rotations = args.rotations
+        args.weights = Path(tempfile.mkdtemp()) / f"rotations{args.rotations}_{args.weights.name}"
+        model.save(args.weights, half=True)
     pairs = rotated(synthetic_pairs(args.synthetic_per_scene), seed=0)
     if args.data.is_dir():
         pairs += rotated(real_pairs(args.data), seed=1, copies=args.real_rotations)
