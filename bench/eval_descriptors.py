@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from kdd_warp import registration
-from kdd_warp.evaluation.metrics import absolute_trajectory_error, kitti_errors
+from kdd_warp.evaluation.metrics import absolute_trajectory_error, kitti_errors, relative_pose_error
 from kdd_warp.models.keypoints import select_keypoints
 from kdd_warp.models.tckdd import TCKDD
 from kdd_warp.models.train import SequencePairs
@@ -164,7 +164,7 @@ def evaluate_register(weights: Path, src: np.ndarray, tgt: np.ndarray, T_gt: np.
 def odometry_drift(weights: Path, n_frames: int) -> dict:
     """Drift of each front-end on every held-out synthetic sequence, and each front-end's mean over them:
     final position error (% of path), KITTI-style segment drift (translation % and °/100 m over segments of
-    10-80 % of the path, every start frame) and ATE."""
+    10-80 % of the path, every start frame), ATE and the frame-to-frame RPE."""
     out: dict = {"scenes": {}}
     for seed in EVAL_SEEDS:
         spec = scene_spec(seed, n_frames)
@@ -185,11 +185,12 @@ def odometry_drift(weights: Path, n_frames: int) -> dict:
                            "segment_drift_pct": segments.translation_pct,
                            "segment_rot_deg_per_100m": segments.rotation_deg_per_100m,
                            "ate_rmse_m": absolute_trajectory_error(gt, est)["rmse"],
+                           "rpe_mm": 1000 * relative_pose_error(gt, est)["translation_rmse"],
                            "lost": sum(r.lost for r in odo.frames),
                            "seconds_per_frame": (time.perf_counter() - t) / n_frames}
     out["mean"] = {mode: {key: float(np.mean([sc[mode][key] for sc in out["scenes"].values()]))
                           for key in ("final_error_m", "drift_pct", "segment_drift_pct", "segment_rot_deg_per_100m",
-                                      "ate_rmse_m", "lost", "seconds_per_frame")}
+                                      "ate_rmse_m", "rpe_mm", "lost", "seconds_per_frame")}
                    for mode in MODES}
     return out
 
@@ -257,13 +258,15 @@ def markdown(rows: list[dict], pipeline: dict, odometry: dict | None) -> str:
         lines.append(f"\nregister() recall {label.upper()}: "
                      f"{np.mean([p[label]['registered'] for p in pipeline.values()]):.2f}")
     if odometry:
-        lines += ["", "Odometry on the held-out scenes (final error and segment drift, % of path; ATE RMSE, m):", "",
-                  "| scene | sensor | path (m) | " + " | ".join(f"{m} final / segment / ATE" for m in MODES) + " |",
+        lines += ["", "Odometry on the held-out scenes (final error and segment drift, % of path; ATE RMSE, m; "
+                  "frame-to-frame RPE, mm):", "",
+                  "| scene | sensor | path (m) | " + " | ".join(f"{m} final / segment / ATE / RPE" for m in MODES)
+                  + " |",
                   "|---|---|---|" + "---|" * len(MODES)]
 
         def cells(row):
             return " | ".join(f"{row[m]['drift_pct']:.2f} / {row[m]['segment_drift_pct']:.2f} / "
-                              f"{row[m]['ate_rmse_m']:.3f}" for m in MODES)
+                              f"{row[m]['ate_rmse_m']:.3f} / {row[m]['rpe_mm']:.1f}" for m in MODES)
 
         for seed, sc in odometry["scenes"].items():
             lines.append(f"| {seed} | {sc['spec']['sensor']} | {sc['path_m']:.1f} | {cells(sc)} |")
@@ -306,7 +309,8 @@ def main() -> None:
                                                           for (m, k), v in results[name].items()}, flush=True)
     rows = summarise(results)
     odometry = odometry_drift(args.weights, args.odometry_frames) if args.odometry_frames else None
-    plot(rows, args.plot)
+    if rows:  # no pairs (an odometry-only run): no plot
+        plot(rows, args.plot)
     text = markdown(rows, pipeline, odometry)
     print(text)
     if args.json:
