@@ -188,9 +188,8 @@ def odometry_drift(weights: Path, n_frames: int) -> dict:
                            "rpe_mm": 1000 * relative_pose_error(gt, est)["translation_rmse"],
                            "lost": sum(r.lost for r in odo.frames),
                            "seconds_per_frame": (time.perf_counter() - t) / n_frames}
-    out["mean"] = {mode: {key: float(np.mean([sc[mode][key] for sc in out["scenes"].values()]))
-                          for key in ("final_error_m", "drift_pct", "segment_drift_pct", "segment_rot_deg_per_100m",
-                                      "ate_rmse_m", "rpe_mm", "lost", "seconds_per_frame")}
+    scenes = list(out["scenes"].values())
+    out["mean"] = {mode: {key: float(np.mean([sc[mode][key] for sc in scenes])) for key in scenes[0][mode]}
                    for mode in MODES}
     return out
 

@@ -24,6 +24,7 @@ import numpy as np
 import torch
 from torch import distributed as dist
 
+from ..ops.icp import so3_exp
 from .losses import LOSS_PRESETS, pair_loss
 from .tckdd import TCKDD
 
@@ -83,23 +84,17 @@ def load_pair_folder(root: str | Path) -> list[ScanPair]:
     return pairs
 
 
-def _rot_z(angle: float) -> np.ndarray:
-    c, s = np.cos(angle), np.sin(angle)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
 def _tilt(rng: np.random.Generator, max_degrees: float) -> np.ndarray:
     """Rotation by a uniform angle in ``[0, max_degrees]`` about a uniformly drawn horizontal axis."""
-    axis = _rot_z(rng.uniform(0, 2 * np.pi))[:, 0]
-    angle = np.radians(rng.uniform(0.0, max_degrees))
-    k = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
-    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * (k @ k)
+    heading = rng.uniform(0, 2 * np.pi)
+    return so3_exp(np.radians(rng.uniform(0.0, max_degrees)) * np.array([np.cos(heading), np.sin(heading), 0.0]))
 
 
 def random_rotation(pair: ScanPair, rng: np.random.Generator, max_tilt: float = 0.0) -> ScanPair:
     """Independent random rotations of both scans, each any angle about z followed by a tilt of up to
     ``max_tilt`` degrees (a sensor mounted askew, a slope); the pose follows."""
-    r_src, r_tgt = (_tilt(rng, max_tilt) @ _rot_z(rng.uniform(0, 2 * np.pi)) for _ in range(2))
+    r_src, r_tgt = (_tilt(rng, max_tilt) @ so3_exp(np.array([0.0, 0.0, rng.uniform(0, 2 * np.pi)]))
+                    for _ in range(2))
     T = pair.T_tgt_src.copy()
     T[:3, :3] = r_tgt @ T[:3, :3] @ r_src.T
     T[:3, 3] = r_tgt @ T[:3, 3]
