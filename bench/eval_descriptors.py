@@ -1,6 +1,7 @@
 """TCKDD vs FPFH: feature-match recall, inlier ratio and registration recall at 5000 / 2500 / 1000
 keypoints on held-out synthetic pairs and the real LiDAR pairs of ../shared/data, the full ``register``
-pipeline with each descriptor, and odometry drift with each ``KDDOdometry`` front-end on every held-out scene.
+pipeline with each descriptor, and odometry drift with each ``KDDOdometry`` front-end on every held-out scene,
+with every sweep and through two sensor dropouts (``dropout_frames``).
 
 Every source scan is turned by a random z-rotation (the ground truth follows), so each pair is a global
 registration problem; each real pair is evaluated under ``--real-rotations`` such rotations (TCKDD is not
@@ -161,37 +162,86 @@ def evaluate_register(weights: Path, src: np.ndarray, tgt: np.ndarray, T_gt: np.
     return out
 
 
+def dropout_frames(n_frames: int, seed: int) -> list[int]:
+    """Frames a sequence keeps through two sensor dropouts of 4-8 sweeps each, one starting in frames 8-27 and
+    one in 32-51, drawn from the seed (the odometry is not told: its constant-velocity prediction is then short
+    by the whole dropout, several metres)."""
+    rng = np.random.default_rng([seed, 13])
+    keep = set(range(n_frames))
+    for first, last in ((8, 28), (32, 52)):
+        start = int(rng.integers(first, last))
+        keep -= set(range(start, start + int(rng.integers(4, 9))))
+    return sorted(keep)
+
+
+REGIMES = ("smooth", "dropout")  # every sweep; two sensor dropouts (dropout_frames)
+
+
 def odometry_drift(weights: Path, n_frames: int) -> dict:
-    """Drift of each front-end on every held-out synthetic sequence, and each front-end's mean over them:
-    final position error (% of path), KITTI-style segment drift (translation % and °/100 m over segments of
-    10-80 % of the path, every start frame), ATE and the frame-to-frame RPE."""
-    out: dict = {"scenes": {}}
+    """Drift of each front-end on every held-out synthetic sequence, in each of :data:`REGIMES`, and each
+    front-end's mean over the sequences of a regime: final position error (% of path), KITTI-style segment drift
+    (translation % and °/100 m over segments of 10-80 % of the path, every start frame), ATE, the frame-to-frame
+    RPE, and the poses (for :func:`plot_dropout`). Per-point timestamps (deskewing) only for sequences with motion
+    distortion."""
+    out: dict = {regime: {} for regime in REGIMES}
     for seed in EVAL_SEEDS:
         spec = scene_spec(seed, n_frames)
         frames = simulate_sequence(spec)
-        gt = np.stack([np.linalg.inv(frames[0].pose) @ f.pose for f in frames])
-        length = float(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1).sum())
-        scene = out["scenes"][str(seed)] = {"spec": spec.__dict__, "path_m": length}
-        for mode in MODES:
-            config = OdometryConfig(mode=mode, model_path=str(weights) if mode == "tckdd" else None)
-            odo = KDDOdometry(config)
-            t = time.perf_counter()
-            for f in frames:
-                odo.register_frame(f.points, f.timestamps)
-            est = np.stack(odo.poses)
-            drift = float(np.linalg.norm(est[-1, :3, 3] - gt[-1, :3, 3]))
-            segments = kitti_errors(gt, est, step=1)
-            scene[mode] = {"final_error_m": drift, "drift_pct": 100 * drift / length,
-                           "segment_drift_pct": segments.translation_pct,
-                           "segment_rot_deg_per_100m": segments.rotation_deg_per_100m,
-                           "ate_rmse_m": absolute_trajectory_error(gt, est)["rmse"],
-                           "rpe_mm": 1000 * relative_pose_error(gt, est)["translation_rmse"],
-                           "lost": sum(r.lost for r in odo.frames),
-                           "seconds_per_frame": (time.perf_counter() - t) / n_frames}
-    scenes = list(out["scenes"].values())
-    out["mean"] = {mode: {key: float(np.mean([sc[mode][key] for sc in scenes])) for key in scenes[0][mode]}
-                   for mode in MODES}
+        for regime in REGIMES:
+            kept = [frames[i] for i in (range(n_frames) if regime == "smooth" else dropout_frames(n_frames, seed))]
+            gt = np.stack([np.linalg.inv(kept[0].pose) @ f.pose for f in kept])
+            length = float(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1).sum())
+            scene = out[regime][str(seed)] = {"spec": spec.__dict__, "path_m": length, "frames": len(kept),
+                                              "gt": gt[:, :3, 3].tolist()}
+            for mode in MODES:
+                config = OdometryConfig(mode=mode, model_path=str(weights) if mode == "tckdd" else None)
+                odo = KDDOdometry(config)
+                t = time.perf_counter()
+                for f in kept:
+                    odo.register_frame(f.points, f.timestamps if spec.motion_distortion else None)
+                est = np.stack(odo.poses)
+                drift = float(np.linalg.norm(est[-1, :3, 3] - gt[-1, :3, 3]))
+                segments = kitti_errors(gt, est, step=1)
+                scene[mode] = {"final_error_m": drift, "drift_pct": 100 * drift / length,
+                               "segment_drift_pct": segments.translation_pct,
+                               "segment_rot_deg_per_100m": segments.rotation_deg_per_100m,
+                               "ate_rmse_m": absolute_trajectory_error(gt, est)["rmse"],
+                               "rpe_mm": 1000 * relative_pose_error(gt, est)["translation_rmse"],
+                               "lost": sum(r.lost for r in odo.frames),
+                               "ransac_guesses": sum(r.guess == "ransac" for r in odo.frames),
+                               "seconds_per_frame": (time.perf_counter() - t) / len(kept),
+                               "positions": est[:, :3, 3].tolist()}
+    for regime in REGIMES:
+        scenes = list(out[regime].values())
+        keys = [k for k in scenes[0][MODES[0]] if k != "positions"]
+        out[regime]["mean"] = {mode: {k: float(np.mean([sc[mode][k] for sc in scenes])) for k in keys}
+                               for mode in MODES}
     return out
+
+
+def plot_dropout(odometry: dict, path: Path) -> None:
+    """Top view of every held-out sequence with dropouts: ground truth and each front-end's positions."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    scenes = {k: v for k, v in odometry["dropout"].items() if k != "mean"}
+    fig, axes = plt.subplots(1, len(scenes), figsize=(3.6 * len(scenes), 3.4))
+    for ax, (seed, sc) in zip(np.atleast_1d(axes), scenes.items(), strict=True):
+        gt = np.asarray(sc["gt"])
+        ax.plot(gt[:, 0], gt[:, 1], "k-", lw=3, alpha=0.3, label="ground truth")
+        for mode, style in zip(MODES, ("C0.--", "C1s-", "C2o-"), strict=True):
+            p = np.asarray(sc[mode]["positions"])
+            ax.plot(p[:, 0], p[:, 1], style, ms=2.5, lw=1, label=f"{mode} ({sc[mode]['drift_pct']:.1f} %)")
+        ax.set_title(f"scene {seed} ({sc['frames']} of {sc['spec']['n_frames']} sweeps)", fontsize=9)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_xlabel("x (m)")
+        ax.legend(fontsize=7)
+    np.atleast_1d(axes)[0].set_ylabel("y (m)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
 
 
 def _mean(records: list[dict], key: str) -> float:
@@ -259,20 +309,27 @@ def markdown(rows: list[dict], pipeline: dict, odometry: dict | None) -> str:
     if odometry:
         lines += ["", "Odometry on the held-out scenes (final error and segment drift, % of path; ATE RMSE, m; "
                   "frame-to-frame RPE, mm):", "",
-                  "| scene | sensor | path (m) | " + " | ".join(f"{m} final / segment / ATE / RPE" for m in MODES)
-                  + " |",
-                  "|---|---|---|" + "---|" * len(MODES)]
+                  "| regime | scene | sensor | sweeps | path (m) | "
+                  + " | ".join(f"{m} final / segment / ATE / RPE" for m in MODES) + " |",
+                  "|---|---|---|---|---|" + "---|" * len(MODES)]
 
         def cells(row):
             return " | ".join(f"{row[m]['drift_pct']:.2f} / {row[m]['segment_drift_pct']:.2f} / "
                               f"{row[m]['ate_rmse_m']:.3f} / {row[m]['rpe_mm']:.1f}" for m in MODES)
 
-        for seed, sc in odometry["scenes"].items():
-            lines.append(f"| {seed} | {sc['spec']['sensor']} | {sc['path_m']:.1f} | {cells(sc)} |")
-        mean = odometry["mean"]
-        lines.append(f"| mean | | | {cells(mean)} |")
-        lines.append("\ns/frame " + ", ".join(f"{m} {mean[m]['seconds_per_frame']:.2f}" for m in MODES)
-                     + "; lost frames " + ", ".join(f"{m} {mean[m]['lost']:.1f}" for m in MODES))
+        for regime in REGIMES:
+            for seed, sc in odometry[regime].items():
+                if seed != "mean":
+                    lines.append(f"| {regime} | {seed} | {sc['spec']['sensor']} | {sc['frames']} | "
+                                 f"{sc['path_m']:.1f} | {cells(sc)} |")
+            mean = odometry[regime]["mean"]
+            lines.append(f"| {regime} | **mean** | | | | {cells(mean)} |")
+        for regime in REGIMES:
+            mean = odometry[regime]["mean"]
+            lines.append(f"\n{regime}: s/frame " + ", ".join(f"{m} {mean[m]['seconds_per_frame']:.2f}" for m in MODES)
+                         + "; lost frames " + ", ".join(f"{m} {mean[m]['lost']:.1f}" for m in MODES)
+                         + "; front-end guesses taken " + ", ".join(f"{m} {mean[m]['ransac_guesses']:.1f}"
+                                                                    for m in MODES))
     return "\n".join(lines)
 
 
@@ -287,6 +344,7 @@ def main() -> None:
     parser.add_argument("--odometry-frames", type=int, default=60,
                         help="frames per held-out sequence; 0 skips the odometry comparison")
     parser.add_argument("--plot", type=Path, default=Path(__file__).parent / "tckdd_inlier_ratio.png")
+    parser.add_argument("--dropout-plot", type=Path, default=Path(__file__).parent / "odometry_dropout.png")
     parser.add_argument("--json", type=Path, default=None)
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
@@ -310,6 +368,8 @@ def main() -> None:
     odometry = odometry_drift(args.weights, args.odometry_frames) if args.odometry_frames else None
     if rows:  # no pairs (an odometry-only run): no plot
         plot(rows, args.plot)
+    if odometry:
+        plot_dropout(odometry, args.dropout_plot)
     text = markdown(rows, pipeline, odometry)
     print(text)
     if args.json:

@@ -150,6 +150,25 @@ def test_wrong_front_end_guess_is_rejected():
     assert odo.frames[-1].guess == "ransac" and drift(odo.poses, gt[:5])[0] < 0.05
 
 
+def test_front_end_guess_needs_the_support_margin():
+    """Once there is a motion model, the front-end's guess must beat the prediction's map support by the factor
+    1 + ransac_support_margin; at frame 1 (no model) any gain will do."""
+    frames, gt, _, _ = sequence(False)
+    odo = KDDOdometry(OdometryConfig(mode="fpfh", ransac_support_margin=0.05))
+    odo.register_frame(frames[0].points)
+    right = np.linalg.inv(gt[0]) @ gt[1]
+    odo.front_end = lambda source: (right, 100)
+    prediction_support = 1000
+    odo._support = lambda source, pose: prediction_support if np.allclose(pose, odo.poses[-1] @ odo._delta) else 1001
+    odo.register_frame(frames[1].points)
+    assert odo.frames[-1].guess == "ransac"
+    for candidate_support, taken in ((1049, False), (1051, True)):
+        odo._support = lambda source, pose, c=candidate_support: (
+            prediction_support if np.allclose(pose, odo.poses[-1] @ odo._delta) else c)
+        odo.register_frame(frames[len(odo.poses)].points)
+        assert (odo.frames[-1].guess == "ransac") == taken, candidate_support
+
+
 def test_tckdd_mode_runs_with_a_checkpoint(tmp_path):
     from kdd_warp.models.tckdd import TCKDD
 
@@ -275,6 +294,8 @@ def test_config_yaml_roundtrip_and_validation(tmp_path):
         OdometryConfig(surfel_min_points=0)
     with pytest.raises(ValueError, match="tckdd_rotations"):
         OdometryConfig(tckdd_rotations=0)
+    with pytest.raises(ValueError, match="ransac_support_margin"):
+        OdometryConfig(ransac_support_margin=-0.1)
     with pytest.raises(TypeError, match="config"):
         KDDOdometry(config={"voxel_size": 1.0})
     d = OdometryConfig()

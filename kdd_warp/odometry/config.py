@@ -27,7 +27,10 @@ class OdometryConfig:
     descriptors, from the checkpoint ``model_path``, by default the shipped LiDAR weights, see ``weights_path``;
     ``tckdd_rotations`` z-turns averaged over, 1 by default whatever the weights say: consecutive sweeps differ by
     small turns, so the averaging that global registration needs buys nothing here); ``ransac_*`` configure RANSAC
-    and the guess validation.
+    and the guess validation: once a motion model exists, the front-end's guess replaces the prediction only when it
+    puts more than ``1 + ransac_support_margin`` times as many points within ``ransac_inlier_threshold`` of the map
+    (0.05, set on training scenes 0-5: a good prediction and the guess differ by a few keypoint-noise points, and
+    ICP refines either, while a prediction a dropout or a jerk has broken loses far more support).
     ``torch_threads``: torch's intra-op threads while a frame is registered on the CPU (Warp's CPU kernels run one
     thread; one torch thread avoids thread-pool stalls on a busy machine); None leaves torch's setting alone.
     """
@@ -63,6 +66,7 @@ class OdometryConfig:
     ransac_hypotheses: int = 4000
     ransac_inlier_threshold: float = 1.0
     ransac_min_inliers: int = 20
+    ransac_support_margin: float = 0.05
 
     def __post_init__(self):
         for f in dataclasses.fields(self):
@@ -86,8 +90,9 @@ class OdometryConfig:
         if self.torch_threads is not None and (isinstance(self.torch_threads, bool)
                                                or not isinstance(self.torch_threads, int) or self.torch_threads < 1):
             raise ValueError(f"torch_threads must be None or an int >= 1, got {self.torch_threads!r}")
-        if self.min_motion < 0:
-            raise ValueError(f"min_motion must be >= 0, got {self.min_motion}")
+        for name in ("min_motion", "ransac_support_margin"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
         if self.mode == "auto":

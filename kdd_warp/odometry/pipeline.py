@@ -4,7 +4,9 @@
 subsampling (α·v for the map, β·v for registration) — both one fused Warp pass, (3) the adaptive threshold
 ``τ = 3σ`` and Geman-McClure kernel ``σ`` (KISS-ICP 1.x), (4) the initial guess — the constant-velocity
 prediction, or the scan-to-scan front-end's estimate (FPFH or TCKDD + RANSAC) when it is validated: it must put
-more source points within ``ransac_inlier_threshold`` of the map than the prediction does, (5) scan-to-map ICP
+more source points within ``ransac_inlier_threshold`` of the map than the prediction does, by the factor
+``1 + ransac_support_margin`` once there is a motion model (a sensor dropout or a jerk breaks the prediction; a
+good one is kept, as ICP refines it anyway), (5) scan-to-map ICP
 (plane pairs on surfels, point pairs elsewhere), (6) the threshold, map and motion-model update.
 
 Poses are KITTI-style, at the end of each sweep; deskew moves every point to the end-of-sweep frame with the
@@ -132,14 +134,15 @@ class KDDOdometry:
         return self.map.icp_system(source, pose, d, d, d)[3]
 
     def _guess(self, source: torch.Tensor, prediction: np.ndarray, record: FrameRecord) -> np.ndarray:
-        """Step 4: the constant-velocity prediction, or the front-end's estimate when it is better supported."""
+        """Step 4: the constant-velocity prediction, or the front-end's estimate when it is clearly better supported."""
         if self.config.mode == "icp" and len(self.poses) > 1:
             return prediction
         motion, record.ransac_inliers = self.front_end(source)
         if motion is None or not self.poses:
             return prediction
         candidate = self.poses[-1] @ motion
-        if self._support(source, candidate) > self._support(source, prediction):
+        margin = self.config.ransac_support_margin if len(self.poses) > 1 else 0.0  # frame 1: no motion model
+        if self._support(source, candidate) > (1.0 + margin) * self._support(source, prediction):
             record.guess = "ransac"
             return candidate
         return prediction
@@ -218,6 +221,8 @@ class KDDOdometry:
 
         t = time.perf_counter()
         guess = self._guess(source, prediction, record) if enough else prediction  # 3.-4. threshold, guess
+        if record.guess == "ransac" and stamps is not None and self.poses:  # not the predicted motion: deskew again
+            scan, frame, source = self.preprocess(points, stamps, np.linalg.inv(last) @ guess)
         timings["front_end"] = time.perf_counter() - t
 
         t = time.perf_counter()
