@@ -1,6 +1,6 @@
 """TCKDD vs FPFH: feature-match recall, inlier ratio and registration recall at 5000 / 2500 / 1000
 keypoints on held-out synthetic pairs and the real LiDAR pairs of ../shared/data, the full ``register``
-pipeline with each descriptor, and odometry drift with each ``KDDOdometry`` front-end on every held-out scene,
+pipeline with each descriptor, and odometry drift with each ``KDDOdometry`` front-end on eight held-out sequences,
 with every sweep and through two sensor dropouts (``dropout_frames``).
 
 Every source scan is turned by a random z-rotation (the ground truth follows), so each pair is a global
@@ -175,6 +175,7 @@ def dropout_frames(n_frames: int, seed: int) -> list[int]:
 
 
 REGIMES = ("smooth", "dropout")  # every sweep; two sensor dropouts (dropout_frames)
+ODOMETRY_SEEDS = tuple(range(1000, 1008))  # held-out sequences (EVAL_SEEDS and four more; training: seeds 0-23)
 
 
 def odometry_drift(weights: Path, n_frames: int) -> dict:
@@ -184,7 +185,7 @@ def odometry_drift(weights: Path, n_frames: int) -> dict:
     RPE, and the poses (for :func:`plot_dropout`). Per-point timestamps (deskewing) only for sequences with motion
     distortion."""
     out: dict = {regime: {} for regime in REGIMES}
-    for seed in EVAL_SEEDS:
+    for seed in ODOMETRY_SEEDS:
         spec = scene_spec(seed, n_frames)
         frames = simulate_sequence(spec)
         for regime in REGIMES:
@@ -227,8 +228,12 @@ def plot_dropout(odometry: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     scenes = {k: v for k, v in odometry["dropout"].items() if k != "mean"}
-    fig, axes = plt.subplots(1, len(scenes), figsize=(3.6 * len(scenes), 3.4))
-    for ax, (seed, sc) in zip(np.atleast_1d(axes), scenes.items(), strict=True):
+    columns = min(4, len(scenes))
+    rows = -(-len(scenes) // columns)
+    fig, axes = plt.subplots(rows, columns, figsize=(3.6 * columns, 3.2 * rows), squeeze=False)
+    for ax in axes.flat[len(scenes):]:
+        ax.axis("off")
+    for ax, (seed, sc) in zip(axes.flat, scenes.items(), strict=False):
         gt = np.asarray(sc["gt"])
         ax.plot(gt[:, 0], gt[:, 1], "k-", lw=3, alpha=0.3, label="ground truth")
         for mode, style in zip(MODES, ("C0.--", "C1s-", "C2o-"), strict=True):
@@ -237,8 +242,8 @@ def plot_dropout(odometry: dict, path: Path) -> None:
         ax.set_title(f"scene {seed} ({sc['frames']} of {sc['spec']['n_frames']} sweeps)", fontsize=9)
         ax.set_aspect("equal", adjustable="datalim")
         ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
         ax.legend(fontsize=7)
-    np.atleast_1d(axes)[0].set_ylabel("y (m)")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)

@@ -150,11 +150,52 @@ def test_wrong_front_end_guess_is_rejected():
     assert odo.frames[-1].guess == "ransac" and drift(odo.poses, gt[:5])[0] < 0.05
 
 
+def test_taken_guess_deskews_the_sweep_again():
+    """A sweep whose front-end guess replaces a stale prediction is deskewed with the guessed motion, not the
+    stale one, and registers as well as with a right motion model."""
+    frames, gt, _, _ = sequence(True)
+    odo = run(frames, OdometryConfig(mode="fpfh"), n=4)
+    right = np.linalg.inv(gt[3]) @ gt[4]
+    odo._delta = np.eye(4)  # stale: the sweep would be deskewed (and predicted) as standing still
+    odo.front_end = lambda source: (right, 100)
+    points, stamps = torch.tensor(frames[4].points), torch.tensor(frames[4].timestamps)
+    odo.register_frame(points, stamps)
+    assert odo.frames[-1].guess == "ransac"
+    torch.testing.assert_close(odo.frames[-1].scan, odo.preprocess(points, stamps, right)[0])
+    assert not torch.allclose(odo.frames[-1].scan, odo.preprocess(points, stamps, np.eye(4))[0])
+    assert drift(odo.poses, gt[:5])[0] < 0.05
+
+
+def test_lone_correction_is_a_jump_two_are_a_new_speed():
+    """After a dropout (sweep 4 lost) the front-end's correction moves the pose and the motion model stays, so the
+    next sweep is predicted right without the front-end; two corrections in a row set the model to their motion."""
+    frames, gt, _, _ = sequence(False)
+    odo = run(frames, OdometryConfig(mode="fpfh"), stamps=False, n=4)
+    speed = odo._delta.copy()
+    odo.front_end = lambda source: (np.linalg.inv(gt[3]) @ gt[5], 100)
+    odo.register_frame(frames[5].points)
+    assert odo.frames[-1].guess == "ransac" and np.array_equal(odo._delta, speed)
+    odo.front_end = lambda source: (None, 0)
+    odo.register_frame(frames[6].points)
+    E = np.linalg.inv(gt[6]) @ odo.poses[-1]
+    assert odo.frames[-1].guess == "constant_velocity" and np.linalg.norm(E[:3, 3]) < 0.05
+
+    odo = run(frames, OdometryConfig(mode="fpfh"), stamps=False, n=4)
+    speed = odo._delta.copy()
+    odo._support = lambda source, pose: 1000 if np.allclose(pose, odo.poses[-1] @ odo._delta) else 2000
+    for i, kept in ((4, True), (5, False)):
+        odo.front_end = lambda source, i=i: (np.linalg.inv(gt[i - 1]) @ gt[i], 100)
+        odo.register_frame(frames[i].points)
+        assert odo.frames[-1].guess == "ransac"
+        assert np.array_equal(odo._delta, speed) == kept
+    np.testing.assert_allclose(odo._delta, np.linalg.inv(odo.poses[-2]) @ odo.poses[-1])
+
+
 def test_front_end_guess_needs_the_support_margin():
     """Once there is a motion model, the front-end's guess must beat the prediction's map support by the factor
-    1 + ransac_support_margin; at frame 1 (no model) any gain will do."""
+    1 + guess_support_margin; at frame 1 (no model) any gain will do."""
     frames, gt, _, _ = sequence(False)
-    odo = KDDOdometry(OdometryConfig(mode="fpfh", ransac_support_margin=0.05))
+    odo = KDDOdometry(OdometryConfig(mode="fpfh", guess_support_margin=0.05))
     odo.register_frame(frames[0].points)
     right = np.linalg.inv(gt[0]) @ gt[1]
     odo.front_end = lambda source: (right, 100)
@@ -294,8 +335,8 @@ def test_config_yaml_roundtrip_and_validation(tmp_path):
         OdometryConfig(surfel_min_points=0)
     with pytest.raises(ValueError, match="tckdd_rotations"):
         OdometryConfig(tckdd_rotations=0)
-    with pytest.raises(ValueError, match="ransac_support_margin"):
-        OdometryConfig(ransac_support_margin=-0.1)
+    with pytest.raises(ValueError, match="guess_support_margin"):
+        OdometryConfig(guess_support_margin=-0.1)
     with pytest.raises(TypeError, match="config"):
         KDDOdometry(config={"voxel_size": 1.0})
     d = OdometryConfig()

@@ -27,10 +27,11 @@ class OdometryConfig:
     descriptors, from the checkpoint ``model_path``, by default the shipped LiDAR weights, see ``weights_path``;
     ``tckdd_rotations`` z-turns averaged over, 1 by default whatever the weights say: consecutive sweeps differ by
     small turns, so the averaging that global registration needs buys nothing here); ``ransac_*`` configure RANSAC
-    and the guess validation: once a motion model exists, the front-end's guess replaces the prediction only when it
-    puts more than ``1 + ransac_support_margin`` times as many points within ``ransac_inlier_threshold`` of the map
-    (0.05, set on training scenes 0-5: a good prediction and the guess differ by a few keypoint-noise points, and
-    ICP refines either, while a prediction a dropout or a jerk has broken loses far more support).
+    and ``guess_*`` the guess validation: the front-end's guess, the sweep deskewed with its motion, replaces the
+    prediction when it puts more source points within ``guess_support_radius`` of the map, by the factor
+    ``1 + guess_support_margin`` once a motion model exists (0.5 m and 0.05, set on training scenes 0-5, with and
+    without dropouts: a good prediction and the guess differ by a few points of keypoint noise, and ICP refines
+    either, while a prediction that a dropout or a jerk has broken loses far more support).
     ``torch_threads``: torch's intra-op threads while a frame is registered on the CPU (Warp's CPU kernels run one
     thread; one torch thread avoids thread-pool stalls on a busy machine); None leaves torch's setting alone.
     """
@@ -66,7 +67,8 @@ class OdometryConfig:
     ransac_hypotheses: int = 4000
     ransac_inlier_threshold: float = 1.0
     ransac_min_inliers: int = 20
-    ransac_support_margin: float = 0.05
+    guess_support_radius: float = 0.5
+    guess_support_margin: float = 0.05
 
     def __post_init__(self):
         for f in dataclasses.fields(self):
@@ -74,7 +76,8 @@ class OdometryConfig:
             if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isnan(value):
                 raise ValueError(f"{f.name} must not be NaN")
         for name in ("voxel_size", "alpha", "beta", "max_range", "plane_tolerance", "initial_threshold",
-                     "tolerance", "fpfh_voxel_size", "fpfh_normal_radius", "fpfh_radius", "ransac_inlier_threshold"):
+                     "tolerance", "fpfh_voxel_size", "fpfh_normal_radius", "fpfh_radius", "ransac_inlier_threshold",
+                     "guess_support_radius"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         for name in ("max_points_per_voxel", "surfel_min_points", "max_iterations", "min_points", "fpfh_max_neighbors",
@@ -90,7 +93,7 @@ class OdometryConfig:
         if self.torch_threads is not None and (isinstance(self.torch_threads, bool)
                                                or not isinstance(self.torch_threads, int) or self.torch_threads < 1):
             raise ValueError(f"torch_threads must be None or an int >= 1, got {self.torch_threads!r}")
-        for name in ("min_motion", "ransac_support_margin"):
+        for name in ("min_motion", "guess_support_margin"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.mode not in MODES:

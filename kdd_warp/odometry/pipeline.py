@@ -3,11 +3,14 @@
 ``register_frame`` runs six steps per sweep: (1) range crop and constant-velocity deskew, (2) two-stage voxel
 subsampling (α·v for the map, β·v for registration) — both one fused Warp pass, (3) the adaptive threshold
 ``τ = 3σ`` and Geman-McClure kernel ``σ`` (KISS-ICP 1.x), (4) the initial guess — the constant-velocity
-prediction, or the scan-to-scan front-end's estimate (FPFH or TCKDD + RANSAC) when it is validated: it must put
-more source points within ``ransac_inlier_threshold`` of the map than the prediction does, by the factor
-``1 + ransac_support_margin`` once there is a motion model (a sensor dropout or a jerk breaks the prediction; a
-good one is kept, as ICP refines it anyway), (5) scan-to-map ICP
-(plane pairs on surfels, point pairs elsewhere), (6) the threshold, map and motion-model update.
+prediction, or the scan-to-scan front-end's estimate (FPFH or TCKDD + RANSAC) when it is validated: with the sweep
+deskewed again by its motion, it must put more source points within ``guess_support_radius`` of the map than the
+prediction does, by the factor ``1 + guess_support_margin`` once there is a motion model (a sensor dropout or a jerk
+breaks the prediction; a good one is kept, as ICP refines it anyway), (5) scan-to-map ICP
+(plane pairs on surfels, point pairs elsewhere), (6) the threshold, map and motion-model update. A lone
+front-end correction moves the pose but not the motion model (a dropout's lost sweeps are a jump, not a new speed:
+the next sweep is deskewed and predicted with the old motion); a second correction in a row is a change of speed,
+and the model takes the motion between the two.
 
 Poses are KITTI-style, at the end of each sweep; deskew moves every point to the end-of-sweep frame with the
 previous sweep's motion. The first motion has no prior: in every mode the front-end guesses it (``"icp"`` mode
@@ -95,6 +98,7 @@ class KDDOdometry:
         self.poses: list[np.ndarray] = []
         self.frames: list[FrameRecord] = []
         self._delta = np.eye(4)
+        self._jumped = False  # the last frame's pose came from a front-end correction the motion model ignored
         self._previous_frame: torch.Tensor | None = None  # α·v points of the last sweep, while bootstrapping
         self._first_points: torch.Tensor | None = None
         self._first_stamps: torch.Tensor | None = None
@@ -129,23 +133,29 @@ class KDDOdometry:
         return None if gn.degenerate or gn.pairs < MIN_PAIRS else gn.transform
 
     def _support(self, source: torch.Tensor, pose: np.ndarray) -> int:
-        """Source points within ``ransac_inlier_threshold`` of the map at ``pose`` (the guess validation)."""
-        d = self.config.ransac_inlier_threshold
+        """Source points within ``guess_support_radius`` of the map at ``pose`` (the guess validation)."""
+        d = self.config.guess_support_radius
         return self.map.icp_system(source, pose, d, d, d)[3]
 
-    def _guess(self, source: torch.Tensor, prediction: np.ndarray, record: FrameRecord) -> np.ndarray:
-        """Step 4: the constant-velocity prediction, or the front-end's estimate when it is clearly better supported."""
+    def _guess(self, points: torch.Tensor, stamps: torch.Tensor | None, clouds: tuple[torch.Tensor, ...],
+               prediction: np.ndarray, record: FrameRecord) -> tuple[np.ndarray, tuple[torch.Tensor, ...]]:
+        """Step 4: the constant-velocity prediction and the sweep's ``clouds``, or the front-end's estimate and the
+        sweep deskewed with its motion when that is clearly better supported."""
         if self.config.mode == "icp" and len(self.poses) > 1:
-            return prediction
-        motion, record.ransac_inliers = self.front_end(source)
+            return prediction, clouds
+        motion, record.ransac_inliers = self.front_end(clouds[2])
         if motion is None or not self.poses:
-            return prediction
+            return prediction, clouds
         candidate = self.poses[-1] @ motion
-        margin = self.config.ransac_support_margin if len(self.poses) > 1 else 0.0  # frame 1: no motion model
-        if self._support(source, candidate) > (1.0 + margin) * self._support(source, prediction):
+        if len(self.poses) == 1:  # frame 1: no motion model to beat; the bootstrap deskews sweeps 0 and 1 itself
+            margin, moved = 0.0, clouds
+        else:
+            margin = self.config.guess_support_margin
+            moved = clouds if stamps is None else self.preprocess(points, stamps, motion)
+        if self._support(moved[2], candidate) > (1.0 + margin) * self._support(clouds[2], prediction):
             record.guess = "ransac"
-            return candidate
-        return prediction
+            return candidate, moved
+        return prediction, clouds
 
     def _scan_to_scan(self, frame: torch.Tensor, target: torch.Tensor, guess: np.ndarray,
                       record: FrameRecord) -> np.ndarray | None:
@@ -220,9 +230,9 @@ class KDDOdometry:
         enough = source.shape[0] >= c.min_points
 
         t = time.perf_counter()
-        guess = self._guess(source, prediction, record) if enough else prediction  # 3.-4. threshold, guess
-        if record.guess == "ransac" and stamps is not None and self.poses:  # not the predicted motion: deskew again
-            scan, frame, source = self.preprocess(points, stamps, np.linalg.inv(last) @ guess)
+        guess = prediction  # 3.-4. threshold, guess
+        if enough:
+            guess, (scan, frame, source) = self._guess(points, stamps, (scan, frame, source), prediction, record)
         timings["front_end"] = time.perf_counter() - t
 
         t = time.perf_counter()
@@ -246,7 +256,10 @@ class KDDOdometry:
             self.threshold.update(np.linalg.inv(guess) @ pose)
             gated = c.mode == "tckdd" and enough  # the model's saliency gates the map (KDD-LOAM)
             self.map.update(frame, pose, self.front_end.uncertainty(frame) if gated else None)
-            self._delta = np.linalg.inv(last) @ pose if self.poses else np.eye(4)
+            jump = record.guess == "ransac" and len(self.poses) > 1 and not self._jumped
+            if not jump:  # a lone front-end correction is a jump (a dropout's lost sweeps), not a new speed
+                self._delta = np.linalg.inv(last) @ pose if self.poses else np.eye(4)
+            self._jumped = jump
         self._previous_frame = frame if not record.lost and len(self.poses) < c.bootstrap_frames else None
         timings["update"] = time.perf_counter() - t
         timings["total"] = time.perf_counter() - t0
