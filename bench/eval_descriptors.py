@@ -193,7 +193,7 @@ def odometry_drift(weights: Path, n_frames: int) -> dict:
             gt = np.stack([np.linalg.inv(kept[0].pose) @ f.pose for f in kept])
             length = float(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1).sum())
             scene = out[regime][str(seed)] = {"spec": spec.__dict__, "path_m": length, "frames": len(kept),
-                                              "gt": gt[:, :3, 3].tolist()}
+                                              "gt": gt[:, :3, 3].round(3).tolist()}
             for mode in MODES:
                 config = OdometryConfig(mode=mode, model_path=str(weights) if mode == "tckdd" else None)
                 odo = KDDOdometry(config)
@@ -211,7 +211,7 @@ def odometry_drift(weights: Path, n_frames: int) -> dict:
                                "lost": sum(r.lost for r in odo.frames),
                                "ransac_guesses": sum(r.guess == "ransac" for r in odo.frames),
                                "seconds_per_frame": (time.perf_counter() - t) / len(kept),
-                               "positions": est[:, :3, 3].tolist()}
+                               "positions": est[:, :3, 3].round(3).tolist()}
     for regime in REGIMES:
         scenes = list(out[regime].values())
         keys = [k for k in scenes[0][MODES[0]] if k != "positions"]
