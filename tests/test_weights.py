@@ -72,3 +72,25 @@ def test_register_with_named_weights(scan, device):
         register(points, points, descriptor="tckdd", weights="no_such_weights.pt")
     with pytest.raises(ValueError, match="weights"):
         register(points, points, descriptor="fpfh", weights=SHIPPED[0].name)
+
+
+def test_default_odometry_follows_through_a_dropout():
+    """An alley at 9.5 m/s loses six sweeps (5.6 m): the default odometry (the shipped TCKDD front-end) stays
+    within 0.2 m of the truth through the gap, while the constant-velocity prediction alone is left metres behind
+    (so the scenario needs the front-end)."""
+    from kdd_warp.odometry.config import OdometryConfig
+    from kdd_warp.odometry.pipeline import KDDOdometry
+
+    n = 16
+    scene = SyntheticScene(seed=101, n_frames=n, speed=9.5, road_half_width=2.3, building_setback=(0.3, 1.5))
+    world = scene.trajectory.poses(scene.frame_time(np.arange(n)))
+    kept = [0, 1, 2, 3, 4, 5, 12, 13, 14, 15]
+    errors = {}
+    for mode in ("auto", "icp"):
+        odo = KDDOdometry(OdometryConfig(mode=mode))
+        for i in kept:
+            odo.register_frame(simulate_scan(scene, world[i], None, 1000, 0.01, seed=i, sensor="hdl64").points)
+        errors[odo.config.mode] = [float(np.linalg.norm((np.linalg.inv(world[0] @ p) @ world[i])[:3, 3]))
+                                   for i, p in zip(kept, odo.poses, strict=True)]
+    assert "tckdd" in errors and max(errors["tckdd"]) < 0.2, errors
+    assert min(errors["icp"][6:]) > 1.0, errors
