@@ -126,8 +126,8 @@ def test_fpfh_front_end_tracks_and_estimates_motion():
     assert {r.guess for r in odo.frames} <= {"constant_velocity", "ransac"}
     fe = odo.front_end  # its raw scan-to-scan motion is within the ICP basin
     fe.reset()
-    fe(odo.preprocess(torch.tensor(frames[2].points), None, np.eye(4))[2])
-    motion, inliers = fe(odo.preprocess(torch.tensor(frames[3].points), None, np.eye(4))[2])
+    fe(odo.preprocess(torch.tensor(frames[2].points), None, np.eye(4)))
+    motion, inliers = fe(odo.preprocess(torch.tensor(frames[3].points), None, np.eye(4)))
     true = np.linalg.inv(gt[2]) @ gt[3]
     assert inliers >= 20 and np.linalg.norm(motion[:3, 3] - true[:3, 3]) < 0.5
 
@@ -139,13 +139,13 @@ def test_wrong_front_end_guess_is_rejected():
     for f in frames[:3]:
         odo.register_frame(f.points)
     wrong = se3_exp(np.array([0.0, 3.0, 0.0, 0.0, 0.0, 0.2])) @ (np.linalg.inv(gt[2]) @ gt[3])
-    odo.front_end = lambda source: (wrong, 100)
+    odo.front_end = lambda clouds: (wrong, 100)
     odo.register_frame(frames[3].points)
     assert odo.frames[-1].guess == "constant_velocity"
     assert drift(odo.poses, gt[:4])[0] < 0.05
     right = np.linalg.inv(gt[3]) @ gt[4]
     odo._delta = np.eye(4)  # a stale motion model: now the front-end must win
-    odo.front_end = lambda source: (right, 100)
+    odo.front_end = lambda clouds: (right, 100)
     odo.register_frame(frames[4].points)
     assert odo.frames[-1].guess == "ransac" and drift(odo.poses, gt[:5])[0] < 0.05
 
@@ -157,7 +157,7 @@ def test_taken_guess_deskews_the_sweep_again():
     odo = run(frames, OdometryConfig(mode="fpfh"), n=4)
     right = np.linalg.inv(gt[3]) @ gt[4]
     odo._delta = np.eye(4)  # stale: the sweep would be deskewed (and predicted) as standing still
-    odo.front_end = lambda source: (right, 100)
+    odo.front_end = lambda clouds: (right, 100)
     points, stamps = torch.tensor(frames[4].points), torch.tensor(frames[4].timestamps)
     odo.register_frame(points, stamps)
     assert odo.frames[-1].guess == "ransac"
@@ -172,10 +172,10 @@ def test_lone_correction_is_a_jump_two_are_a_new_speed():
     frames, gt, _, _ = sequence(False)
     odo = run(frames, OdometryConfig(mode="fpfh"), stamps=False, n=4)
     speed = odo._delta.copy()
-    odo.front_end = lambda source: (np.linalg.inv(gt[3]) @ gt[5], 100)
+    odo.front_end = lambda clouds: (np.linalg.inv(gt[3]) @ gt[5], 100)
     odo.register_frame(frames[5].points)
     assert odo.frames[-1].guess == "ransac" and np.array_equal(odo._delta, speed)
-    odo.front_end = lambda source: (None, 0)
+    odo.front_end = lambda clouds: (None, 0)
     odo.register_frame(frames[6].points)
     E = np.linalg.inv(gt[6]) @ odo.poses[-1]
     assert odo.frames[-1].guess == "constant_velocity" and np.linalg.norm(E[:3, 3]) < 0.05
@@ -184,7 +184,7 @@ def test_lone_correction_is_a_jump_two_are_a_new_speed():
     speed = odo._delta.copy()
     odo._support = lambda source, pose: 1000 if np.allclose(pose, odo.poses[-1] @ odo._delta) else 2000
     for i, kept in ((4, True), (5, False)):
-        odo.front_end = lambda source, i=i: (np.linalg.inv(gt[i - 1]) @ gt[i], 100)
+        odo.front_end = lambda clouds, i=i: (np.linalg.inv(gt[i - 1]) @ gt[i], 100)
         odo.register_frame(frames[i].points)
         assert odo.frames[-1].guess == "ransac"
         assert np.array_equal(odo._delta, speed) == kept
@@ -198,7 +198,7 @@ def test_front_end_guess_needs_the_support_margin():
     odo = KDDOdometry(OdometryConfig(mode="fpfh", guess_support_margin=0.05))
     odo.register_frame(frames[0].points)
     right = np.linalg.inv(gt[0]) @ gt[1]
-    odo.front_end = lambda source: (right, 100)
+    odo.front_end = lambda clouds: (right, 100)
     prediction_support = 1000
     odo._support = lambda source, pose: prediction_support if np.allclose(pose, odo.poses[-1] @ odo._delta) else 1001
     odo.register_frame(frames[1].points)

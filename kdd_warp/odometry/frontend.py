@@ -26,7 +26,10 @@ _REFINE_ITERATIONS = 10
 
 
 class _FrontEnd:
-    """Matches each sweep's ``features`` to the previous sweep's and estimates the motion by RANSAC."""
+    """Matches each sweep's ``features`` to the previous sweep's and estimates the motion by RANSAC. ``cloud``:
+    which of the sweep's ``(scan, frame, source)`` clouds (:class:`~.preprocess.ScanPreprocessor`) it describes."""
+
+    cloud = 2
 
     def __init__(self, config: OdometryConfig):
         self.config = config
@@ -38,11 +41,11 @@ class _FrontEnd:
     def features(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         raise NotImplementedError
 
-    def __call__(self, points: torch.Tensor) -> tuple[np.ndarray | None, int]:
-        """``(T_previous_current or None, RANSAC inliers)``; None for the first sweep or when too few matches or
-        inliers support a motion."""
+    def __call__(self, clouds: tuple[torch.Tensor, torch.Tensor, torch.Tensor]) -> tuple[np.ndarray | None, int]:
+        """``(T_previous_current or None, RANSAC inliers)`` of a sweep's ``(scan, frame, source)``; None for the
+        first sweep or when too few matches or inliers support a motion."""
         c = self.config
-        current = self.features(points)
+        current = self.features(clouds[self.cloud])
         previous, self._previous = self._previous, current
         if previous is None or min(current[0].shape[0], previous[0].shape[0]) < c.ransac_min_inliers:
             return None, 0
@@ -76,9 +79,12 @@ class FPFHFrontEnd(_FrontEnd):
 
 
 class TCKDDFrontEnd(_FrontEnd):
-    """TCKDD (checkpoint ``config.weights_path``, averaged over ``tckdd_rotations`` z-turns) on the registration
-    points: the ``tckdd_keypoints`` most salient level-0 points (lowest saliency uncertainty) and their descriptors.
-    The last sweep's level-0 uncertainties also gate the map (:meth:`uncertainty`)."""
+    """TCKDD (checkpoint ``config.weights_path``, averaged over ``tckdd_rotations`` z-turns) on the cropped, deskewed
+    scan, which the network subsamples to its own level-0 grid (0.3 m for the LiDAR weights: the density it was
+    trained at): the ``tckdd_keypoints`` most salient level-0 points (lowest saliency uncertainty) and their
+    descriptors. The last sweep's level-0 uncertainties also gate the map (:meth:`uncertainty`)."""
+
+    cloud = 0
 
     def __init__(self, config: OdometryConfig, device: torch.device):
         from ..models.tckdd import TCKDD

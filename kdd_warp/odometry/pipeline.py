@@ -143,7 +143,7 @@ class KDDOdometry:
         sweep deskewed with its motion when that is clearly better supported."""
         if self.config.mode == "icp" and len(self.poses) > 1:
             return prediction, clouds
-        motion, record.ransac_inliers = self.front_end(clouds[2])
+        motion, record.ransac_inliers = self.front_end(clouds)
         if motion is None or not self.poses:
             return prediction, clouds
         candidate = self.poses[-1] @ motion
