@@ -9,6 +9,8 @@ several cells; candidates are always distance-tested.
 
 import warp as wp
 
+wp.set_module_options({"enable_backward": False})
+
 COORD_LIMIT = wp.constant(1.0e9)  # cell coordinates are clamped here before the int conversion
 FAR = wp.constant(3.0e38)  # squared distance of "no point yet"
 

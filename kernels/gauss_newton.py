@@ -15,6 +15,8 @@ import warp as wp
 
 from .linalg import se3_exp
 
+wp.set_module_options({"enable_backward": False})
+
 RUNNING = wp.constant(0)
 CONVERGED = wp.constant(1)
 DEGENERATE = wp.constant(2)

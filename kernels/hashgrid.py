@@ -8,6 +8,8 @@ with cells of the query radius (see ``query_row``).
 
 import warp as wp
 
+wp.set_module_options({"enable_backward": False})
+
 
 @wp.func
 def before(da: float, ia: wp.int64, db: float, ib: wp.int64) -> bool:

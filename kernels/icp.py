@@ -14,6 +14,8 @@ import warp as wp
 from .cellgrid import CellGrid, NearestCache, nearest_cached
 from .gauss_newton import RUNNING
 
+wp.set_module_options({"enable_backward": False})
+
 PLANE_EPS = wp.constant(wp.float64(1e-24))
 
 

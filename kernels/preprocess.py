@@ -15,6 +15,8 @@ from .linalg import se3_exp
 from .subsample import claim_slot, pack_key, voxel_coord
 from .voxel_map import ORIGIN
 
+wp.set_module_options({"enable_backward": False})
+
 TABLE = 1025
 
 

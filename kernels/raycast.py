@@ -8,6 +8,8 @@ frame of their own column, as a real LiDAR reports them.
 
 import warp as wp
 
+wp.set_module_options({"enable_backward": False})
+
 
 @wp.kernel
 def cast_sweep(

@@ -7,6 +7,8 @@ the result deterministic whatever the thread schedule.
 
 import warp as wp
 
+wp.set_module_options({"enable_backward": False})
+
 EMPTY = wp.constant(wp.int64(-1))
 BITS = 21
 MASK = wp.constant(wp.int64((1 << BITS) - 1))

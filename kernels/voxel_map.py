@@ -15,6 +15,8 @@ from .icp import add_pair, flush
 from .linalg import smallest_eigenvector
 from .subsample import BITS, EMPTY, MASK, pack_key, slot_of, voxel_coord
 
+wp.set_module_options({"enable_backward": False})
+
 TOMBSTONE = wp.constant(wp.int64(-2))
 ORIGIN = wp.constant(wp.vec3l(-(1 << (BITS - 1)), -(1 << (BITS - 1)), -(1 << (BITS - 1))))
 SURFEL = wp.constant(1)  # flag: the voxel holds a surfel
