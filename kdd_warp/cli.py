@@ -7,7 +7,6 @@ The CLI only composes library calls; heavy modules are imported inside the comma
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import sys
 import time
@@ -68,25 +67,6 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
 
-def _metrics(gt, est) -> dict:
-    """KITTI errors, ATE and RPE as a JSON-ready dict."""
-    from .evaluation.metrics import absolute_trajectory_error, kitti_errors, relative_pose_error
-
-    kitti = kitti_errors(gt, est)
-    return {
-        "kitti": {
-            "translation_pct": kitti.translation_pct,
-            "rotation_deg_per_100m": kitti.rotation_deg_per_100m,
-            "segments": kitti.label(),
-            "standard_lengths": kitti.standard,
-            "per_length": {f"{k:g}": {"translation_pct": v[0], "rotation_deg_per_100m": v[1], "count": v[2]}
-                           for k, v in kitti.per_length.items()},
-        },
-        "ate": absolute_trajectory_error(gt, est),
-        "rpe": relative_pose_error(gt, est),
-    }
-
-
 def _print_metrics(m: dict) -> None:
     k, ate, rpe = m["kitti"], m["ate"], m["rpe"]
     print(f"KITTI ({k['segments']}): translation {k['translation_pct']:.3f} %, "
@@ -96,11 +76,11 @@ def _print_metrics(m: dict) -> None:
 
 
 def cmd_eval(args) -> int:
-    from .evaluation.metrics import read_poses
+    from .evaluation.metrics import read_poses, trajectory_metrics
 
     _, est = read_poses(args.est)
     _, gt = read_poses(args.gt)
-    m = _metrics(gt, est)
+    m = trajectory_metrics(gt, est)
     _print_metrics(m)
     if args.json:
         args.json.write_text(json.dumps(m, indent=2))
@@ -112,16 +92,12 @@ def cmd_eval(args) -> int:
 
 
 def cmd_odometry(args) -> int:
-    import numpy as np
     from tqdm import tqdm
 
     from .datasets import open_sequence
-    from .datasets.io import write_kitti_poses, write_tum_poses
-    from .evaluation.plots import plot_trajectories
-    from .odometry.pipeline import KDDOdometry
+    from .runner import run_sequence
 
     out = args.out
-    out.mkdir(parents=True, exist_ok=True)
     if args.synthetic:
         from .datasets.synthetic import generate_sequence
 
@@ -134,63 +110,23 @@ def cmd_odometry(args) -> int:
         sequence = open_sequence(path)
     else:
         sequence = open_sequence(args.path, args.sequence, args.columns)
-    n = len(sequence) if args.frames is None else min(args.frames, len(sequence))
-    if n == 0:
+    if len(sequence) == 0:
         raise ValueError(f"no scans found in {args.path}")
     config = None
     if args.config:
         from .odometry.config import OdometryConfig
 
         config = OdometryConfig.load_yaml(args.config)
-    odometry = KDDOdometry(config, device=args.device)
 
-    poses, timings = [], []
-    start = time.perf_counter()
+    n = len(sequence) if args.frames is None else min(args.frames, len(sequence))
     with tqdm(total=n, unit="frame", disable=args.no_progress, dynamic_ncols=True) as bar:
-        for i in range(n):
-            frame = sequence[i]
-            t0 = time.perf_counter()
-            poses.append(np.asarray(odometry.register_frame(frame.points, frame.timestamps), dtype=np.float64))
-            total = time.perf_counter() - t0
-            timings.append({"frame": i, "points": int(frame.points.shape[0]), "total_s": total,
-                            **{f"{k}_s": float(v) for k, v in getattr(odometry.frames[-1], "timings", {}).items()}})
-            bar.set_postfix(avg_fps=f"{(i + 1) / (time.perf_counter() - start):.1f}")
-            bar.update()
-    wall = time.perf_counter() - start
-    poses = np.stack(poses)
-
-    times = sequence.times[:n] if sequence.times is not None else np.arange(n) * 0.1
-    write_kitti_poses(out / "poses_kitti.txt", poses)
-    write_tum_poses(out / "poses_tum.txt", times, poses)
-    _write_timings(out, timings)
-    summary = {
-        "frames": n,
-        "wall_s": wall,
-        "fps": n / wall,
-        "device": args.device,
-        "map_memory_bytes": int(odometry.map.memory_bytes()),
-    }
-    gt = sequence.poses[:n] if sequence.poses is not None else None
-    if gt is not None and n >= 2:
-        summary["metrics"] = _metrics(gt, poses)
+        summary = run_sequence(sequence, out, config, args.device, max_frames=n,
+                               on_frame=lambda i, n: bar.update(), save_map=args.save_map)
+    if "metrics" in summary:
         _print_metrics(summary["metrics"])
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    plot_trajectories(out / "trajectory.png", poses, gt, title=f"{n} frames")
-    if args.save_map:
-        odometry.map.export(args.save_map)
-    print(f"{n} frames in {wall:.1f} s ({n / wall:.2f} frames/s), map {summary['map_memory_bytes'] / 2**20:.1f} MiB;"
-          f" results in {out}")
+    print(f"{summary['frames']} frames in {summary['wall_s']:.1f} s ({summary['fps']:.2f} frames/s), "
+          f"map {summary['map_memory_bytes'] / 2**20:.1f} MiB; results in {out}")
     return 0
-
-
-def _write_timings(out: Path, timings: list[dict]) -> None:
-    """Per-frame timings as CSV (one column per stage) and JSON."""
-    columns = list(dict.fromkeys(k for row in timings for k in row))
-    with open(out / "timings.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=columns)
-        writer.writeheader()
-        writer.writerows(timings)
-    (out / "timings.json").write_text(json.dumps(timings, indent=1))
 
 
 def cmd_train(args) -> int:

@@ -20,7 +20,8 @@ KITTI_LENGTHS = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0)
 
 __all__ = [
     "KITTI_LENGTHS", "KittiErrors", "kitti_errors", "absolute_trajectory_error", "relative_pose_error",
-    "umeyama", "read_poses", "read_kitti_poses", "write_kitti_poses", "read_tum_poses", "write_tum_poses",
+    "umeyama", "trajectory_metrics", "read_poses", "read_kitti_poses", "write_kitti_poses", "read_tum_poses",
+    "write_tum_poses",
 ]
 
 
@@ -154,6 +155,23 @@ def relative_pose_error(gt: np.ndarray, est: np.ndarray, delta: int = 1) -> dict
     r = np.degrees(_rotation_angle(error[:, :3, :3]))
     return {"translation_rmse": float(np.sqrt((t**2).mean())), "rotation_rmse_deg": float(np.sqrt((r**2).mean())),
             "delta": delta}
+
+
+def trajectory_metrics(gt: np.ndarray, est: np.ndarray) -> dict:
+    """KITTI errors, ATE and RPE of ``est`` against ``gt`` as one JSON-ready dict."""
+    kitti = kitti_errors(gt, est)
+    return {
+        "kitti": {
+            "translation_pct": kitti.translation_pct,
+            "rotation_deg_per_100m": kitti.rotation_deg_per_100m,
+            "segments": kitti.label(),
+            "standard_lengths": kitti.standard,
+            "per_length": {f"{k:g}": {"translation_pct": v[0], "rotation_deg_per_100m": v[1], "count": v[2]}
+                           for k, v in kitti.per_length.items()},
+        },
+        "ate": absolute_trajectory_error(gt, est),
+        "rpe": relative_pose_error(gt, est),
+    }
 
 
 def read_poses(path: Path | str) -> tuple[np.ndarray | None, np.ndarray]:
