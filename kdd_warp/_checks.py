@@ -3,11 +3,24 @@
 from __future__ import annotations
 
 import math
+import numbers
 
+import numpy as np
 import torch
 
 FLOAT_DTYPES = (torch.float32, torch.float64)
 INDEX_LIMIT = 2**31 - 1  # Warp indexes arrays with int32
+MEMORY_LIMIT = 2**31  # bytes: the most one argument may make an op allocate at once (2 GiB)
+
+
+def is_int(value) -> bool:
+    """A Python or numpy integer, not a bool."""
+    return isinstance(value, numbers.Integral) and not isinstance(value, (bool, np.bool_))
+
+
+def is_number(value) -> bool:
+    """A Python or numpy real number, not a bool."""
+    return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
 
 
 def check_tensor(name: str, t, dtypes=FLOAT_DTYPES, ndim: int | None = None) -> torch.Tensor:
@@ -54,20 +67,70 @@ def check_same_dtype(**tensors: torch.Tensor) -> torch.dtype:
     return dtype
 
 
+def check_int(name: str, value, low: int | None = None, high: int | None = None) -> int:
+    """An int (Python or numpy, not a bool or a float) in ``[low, high]``."""
+    if not is_int(value):
+        raise TypeError(f"{name} must be an int, got {type(value).__name__}")
+    value = int(value)
+    if (low is not None and value < low) or (high is not None and value > high):
+        bounds = f"in [{low}, {high}]" if low is not None and high is not None else (
+            f">= {low}" if low is not None else f"<= {high}")
+        raise ValueError(f"{name} must be {bounds}, got {value}")
+    return value
+
+
 def check_positive(name: str, value, integer: bool = False) -> float | int:
     """A finite, strictly positive number (an int when ``integer``)."""
     if integer:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise TypeError(f"{name} must be an int, got {type(value).__name__}")
-        if value <= 0:
-            raise ValueError(f"{name} must be > 0, got {value}")
-        return value
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return check_int(name, value, low=1)
+    if not is_number(value):
         raise TypeError(f"{name} must be a number, got {type(value).__name__}")
     value = float(value)
     if not math.isfinite(value) or value <= 0.0:
         raise ValueError(f"{name} must be finite and > 0, got {value}")
     return value
+
+
+def check_number(name: str, value, low: float, high: float) -> float:
+    """A real number (not a bool) in ``[low, high]``; NaN is out of range."""
+    if not is_number(value):
+        raise TypeError(f"{name} must be a number, got {type(value).__name__}")
+    if not low <= float(value) <= high:
+        raise ValueError(f"{name} must be in [{low}, {high}], got {value}")
+    return float(value)
+
+
+def check_bool(name: str, value) -> bool:
+    """A bool (Python or numpy): a string such as ``"no"`` is not one."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise TypeError(f"{name} must be a bool, got {type(value).__name__} {value!r}")
+    return bool(value)
+
+
+def check_memory(what: str, nbytes: int, cause: str) -> None:
+    """Refuse, before allocating, an allocation of ``nbytes`` over :data:`MEMORY_LIMIT`; ``cause`` names the
+    argument that asks for it."""
+    if nbytes > MEMORY_LIMIT:
+        raise ValueError(f"{cause}: {what} would take {nbytes / 2**30:.3g} GiB, over the limit of "
+                         f"{MEMORY_LIMIT / 2**30:.3g} GiB (kdd_warp._checks.MEMORY_LIMIT)")
+
+
+def check_device(name: str, device) -> torch.device:
+    """A ``cpu`` or available ``cuda[:N]`` device, from a string or a ``torch.device``."""
+    if not isinstance(device, (str, torch.device)):
+        raise TypeError(f"{name} must be a str or torch.device, got {type(device).__name__}")
+    try:
+        device = torch.device(device)
+    except RuntimeError:
+        raise ValueError(f"{name} must be 'cpu' or 'cuda[:N]', got {device!r}") from None
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(f"{name} is {device} but CUDA is not available to torch here")
+        if device.index is not None and device.index >= torch.cuda.device_count():
+            raise ValueError(f"{name} is {device} but there are {torch.cuda.device_count()} CUDA devices")
+    elif device.type != "cpu":
+        raise ValueError(f"{name} must be 'cpu' or 'cuda[:N]', got {device}")
+    return device
 
 
 def check_lengths(name: str, lengths, total: int, device: torch.device) -> list[int]:
@@ -83,6 +146,13 @@ def check_lengths(name: str, lengths, total: int, device: torch.device) -> list[
             raise ValueError(f"{name} is on {lengths.device} but the points are on {device}")
         values = [int(v) for v in lengths.tolist()]
     else:
+        if isinstance(lengths, np.ndarray):
+            lengths = lengths.tolist()
+        if isinstance(lengths, (str, bytes)) or not isinstance(lengths, (list, tuple)):
+            raise TypeError(f"{name} must be an integer tensor or a list of ints, got {type(lengths).__name__}")
+        for v in lengths:
+            if not is_int(v):
+                raise TypeError(f"{name} must hold ints, got {type(v).__name__} {v!r}")
         values = [int(v) for v in lengths]
     if not values:
         raise ValueError(f"{name} must hold at least one cloud")

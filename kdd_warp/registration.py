@@ -10,12 +10,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ._checks import check_points, check_positive, check_same_device
+from ._checks import check_bool, check_device, check_int, check_points, check_positive, check_same_device
 from .ops.fpfh import fpfh_from_neighbors
 from .ops.icp import icp
 from .ops.matching import match_descriptors
 from .ops.normals import neighborhoods, normals_from_neighbors
-from .ops.ransac import ransac_register
+from .ops.ransac import check_hypotheses, ransac_register
 from .ops.subsample import subsample
 from .result import RegistrationResult
 
@@ -70,8 +70,13 @@ def tckdd_weights(points: torch.Tensor, weights: str | Path | None = None) -> Pa
     """The TCKDD checkpoint to use: ``weights`` (a path; a bare file name is looked up in ``models/weights``),
     by default the shipped weights for the cloud's scale, ``models/weights/tckdd_{preset}.pt``."""
     if weights is not None:
+        if not isinstance(weights, (str, Path)):
+            raise TypeError(f"weights must be a path (str or Path), got {type(weights).__name__}")
         path = Path(weights)
-        return WEIGHTS / path if path.parent == Path() else path
+        path = WEIGHTS / path if path.parent == Path() else path
+        if not path.is_file():
+            raise FileNotFoundError(f"weights: TCKDD checkpoint {path} does not exist")
+        return path
     extent = float((points.max(0).values - points.min(0).values).norm()) if points.shape[0] else 0.0
     return shipped_weights("kitti" if extent > LIDAR_EXTENT else "3dmatch")
 
@@ -138,10 +143,14 @@ def register(
         descriptor: ``"fpfh"``, ``"tckdd"`` (shipped TCKDD weights for the cloud's scale, see
             :func:`tckdd_weights`) or ``"auto"`` (TCKDD when such weights are shipped, else FPFH).
         weights: TCKDD checkpoint for ``"tckdd"``/``"auto"`` instead of the default: a path, or a bare file
-            name in ``kdd_warp/models/weights`` (e.g. ``"tckdd_kitti.pt"``).
+            name in ``kdd_warp/models/weights`` (e.g. ``"tckdd_kitti.pt"``); ``FileNotFoundError`` when it does
+            not exist, ``ValueError`` naming it when it is not a TCKDD checkpoint (never a silent FPFH fallback).
         voxel_size: subsampling voxel (> 0); default: the size leaving about 5000 source points.
-        n_hypotheses: RANSAC hypotheses; mutual: mutual matching; refine: run ICP; seed: RANSAC seed.
-        device: where numpy/Open3D inputs go (default ``cpu``); torch inputs must already be there.
+        n_hypotheses: RANSAC hypotheses (an int, at most ``MEMORY_LIMIT`` of buffers, see
+            :func:`~kdd_warp.ransac_register`); mutual: mutual matching, refine: run ICP (bools); seed: RANSAC
+            seed (an int in ``[0, 2^31)``). All are checked before any work.
+        device: where numpy/Open3D inputs go (default ``cpu``; ``cpu`` or an available ``cuda[:N]``); torch
+            inputs must already be there.
 
     Returns:
         :class:`~kdd_warp.RegistrationResult`: 4×4 float64 ``T_target_source``; after ICP, ``inliers`` are
@@ -152,6 +161,10 @@ def register(
         stage keeps the previous estimate.
     """
     t_start = time.perf_counter()
+    device = None if device is None else check_device("device", device)
+    n_hypotheses = check_hypotheses(n_hypotheses, 3)
+    mutual, refine = check_bool("mutual", mutual), check_bool("refine", refine)
+    seed = check_int("seed", seed, 0, 2**31 - 1)
     src = as_points(source, "source", device)
     tgt = as_points(target, "target", device)
     check_same_device(source=src, target=tgt)

@@ -122,8 +122,10 @@ def test_rotation_averaging_is_invariant_to_its_turns():
     model.train()  # training always takes one pass
     _, d_train, _ = model(pts)
     torch.testing.assert_close(d_train, d1)
-    for bad in (0, 2.0, True):
-        with pytest.raises(ValueError, match="rotations"):
+    with pytest.raises(ValueError, match="rotations"):
+        model.rotations = 0
+    for bad in (2.0, True, "2"):
+        with pytest.raises(TypeError, match="rotations"):
             model.rotations = bad
 
 

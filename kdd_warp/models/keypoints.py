@@ -4,28 +4,42 @@ from __future__ import annotations
 
 import torch
 
-from .._checks import check_points, check_positive, check_same_device, check_tensor
+from .._checks import check_int, check_points, check_positive, check_same_device, check_tensor
 from ..ops.neighbors import radius_search
 
 METHODS = ("sort", "prob", "nms", "nms_prob")
 _FIRST_ROW_WIDTH = 32
+NMS_CHUNK_ENTRIES = 1 << 22  # neighbour-table entries per chunk of the wide NMS pass (48 MiB)
+
+
+def _beaten(score: torch.Tensor, rows: torch.Tensor, neighbors: torch.Tensor) -> torch.Tensor:
+    """``[R]``: whether a neighbour of each row has a lower score (ties: the lower index wins); padding never does."""
+    padded = torch.cat([score, score.new_full((1,), torch.inf)])
+    other, own = padded[neighbors], score[rows, None]
+    return ((other < own) | ((other == own) & (neighbors < rows[:, None]))).any(1)
 
 
 def local_minima(points: torch.Tensor, score: torch.Tensor, radius: float) -> torch.Tensor:
     """Unchecked: indices of points whose score is lower than that of every other point within
-    ``radius`` (ties: the lower index wins), via the hash grid. No two of them lie within ``radius``."""
+    ``radius`` (ties: the lower index wins), via the hash grid. No two of them lie within ``radius``.
+
+    A first pass compares every point with its nearest 32 within ``radius``; only the points that win it and
+    have more neighbours are compared with all of them, in chunks of at most ``NMS_CHUNK_ENTRIES`` neighbour
+    slots, so memory stays ``O(32·N)`` whatever the density (never ``N×N``)."""
     n = points.shape[0]
-    width = _FIRST_ROW_WIDTH
-    while True:
-        neighbors, _, counts = radius_search(points, points, radius, width, [n], [n])
-        if n == 0 or int(counts.max()) <= width:
-            break
-        width = int(counts.max())
-    padded = torch.cat([score, score.new_full((1,), torch.inf)])
-    other = padded[neighbors]
-    rows = torch.arange(n, device=points.device)[:, None]
-    wins = (score[:, None] < other) | ((score[:, None] == other) & (rows < neighbors)) | (neighbors == rows)
-    return torch.nonzero(wins.all(1), as_tuple=True)[0]
+    rows = torch.arange(n, device=points.device)
+    if n == 0:
+        return rows
+    neighbors, _, counts = radius_search(points, points, radius, _FIRST_ROW_WIDTH, [n], [n], exact_counts=True)
+    beaten = _beaten(score, rows, neighbors)
+    undecided = rows[~beaten & (counts > _FIRST_ROW_WIDTH)]
+    if undecided.numel():
+        width = int(counts[undecided].max())
+        step = max(1, NMS_CHUNK_ENTRIES // width)
+        for chunk in undecided.split(step):
+            wide = radius_search(points[chunk], points, radius, width, [chunk.numel()], [n], exact_counts=True)[0]
+            beaten[chunk] = _beaten(score, chunk, wide)
+    return rows[~beaten]
 
 
 def _gumbel_top(score: torch.Tensor, n: int, seed: int) -> torch.Tensor:
@@ -54,7 +68,8 @@ def select_keypoints(
         method: ``"sort"`` (lowest first), ``"prob"`` (sampling without replacement, probability
             proportional to ``exp(-saliency)``), ``"nms"`` / ``"nms_prob"`` (the same among the local
             minima of the saliency within ``nms_radius``: no two keypoints closer than it).
-        nms_radius: required (> 0) by the NMS methods, ignored by the others.
+        nms_radius: required (> 0) by the NMS methods, ignored by the others. NMS memory is ``O(32·N)``
+            (a chunked radius search, never an ``N×N`` table).
         seed: random seed of the ``prob`` methods (deterministic per device).
 
     Returns:
@@ -65,12 +80,10 @@ def select_keypoints(
     check_same_device(points=points, saliency=saliency)
     if saliency.shape[0] != points.shape[0]:
         raise ValueError(f"saliency must have one value per point ({points.shape[0]}), got {saliency.shape[0]}")
-    if isinstance(n, bool) or not isinstance(n, int) or n < 0:
-        raise ValueError(f"n must be an int >= 0, got {n!r}")
+    n = check_int("n", n, low=0)
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
-    if isinstance(seed, bool) or not isinstance(seed, int):
-        raise TypeError(f"seed must be an int, got {type(seed).__name__}")
+    seed = check_int("seed", seed, 0, 2**63 - 1)
     candidates = torch.arange(points.shape[0], device=points.device)
     if method.startswith("nms"):
         radius = check_positive("nms_radius", nms_radius) if nms_radius is not None else None

@@ -16,35 +16,63 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import pickle
+import zipfile
 from pathlib import Path
 
 import torch
 from torch import nn
 
-from .._checks import check_lengths, check_points
+from .._checks import check_int, check_lengths, check_memory, check_points, check_positive
 from .blocks import KPConvBlock, ResidualBlock, UnaryBlock, nearest_upsample
 from .kernel_points import kernel_points
 from .pyramid import LEVELS, PRESETS, Pyramid, build_pyramid, get_preset
 
 SIGMA_FLOOR = 1e-3
 FORMAT = "kdd_warp.tckdd/1"
+MAX_KERNEL_SIZE = 256  # kernel points (KPConv uses 15; their repulsion layout is O(K²))
+
+
+def check_config(preset, width, descriptor_dim, kernel_size, seed) -> dict:
+    """A TCKDD config's types and ranges (``TypeError``/``ValueError``), as the dict :class:`TCKDD` keeps."""
+    if preset not in PRESETS:
+        raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
+    return {"preset": preset, "width": check_positive("width", width),
+            "descriptor_dim": check_int("descriptor_dim", descriptor_dim, low=1),
+            "kernel_size": check_int("kernel_size", kernel_size, 1, MAX_KERNEL_SIZE),
+            "seed": check_int("seed", seed, 0, 2**63 - 1)}
+
+
+def model_bytes(config: dict) -> int:
+    """Bytes of the float32 parameters and buffers that ``config`` builds, counted on the meta device (nothing is
+    allocated)."""
+    probe = nn.Module.__new__(TCKDD)
+    nn.Module.__init__(probe)
+    with torch.device("meta"):
+        TCKDD._build(probe, config, generate_kernel=False)
+    return 4 * sum(t.numel() for t in (*probe.parameters(), *probe.buffers()))
 
 
 class TCKDD(nn.Module):
     """TCKDD network. ``preset``: ``"kitti"`` (LiDAR) or ``"3dmatch"`` (RGB-D); ``width`` scales every
-    channel count (first width ``round(64 * width)``, at least 4); ``rotations``: z-rotations averaged over in
-    evaluation mode (1 = none; saved with the weights, settable on a loaded model)."""
+    channel count (first width ``round(64 * width)``, at least 4); ``kernel_size`` in ``[1, 256]``; the
+    parameters may take at most ``MEMORY_LIMIT`` (2 GiB, ``width`` up to about 4.7), checked before anything is
+    allocated; ``rotations``: z-rotations averaged over in evaluation mode (an int >= 1; 1 = none; saved with the
+    weights, settable on a loaded model)."""
 
     def __init__(self, preset: str = "kitti", width: float = 1.0, descriptor_dim: int = 32, kernel_size: int = 15,
                  seed: int = 0, generate_kernel: bool = True, rotations: int = 1):
         super().__init__()
-        if preset not in PRESETS:
-            raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
-        if not width > 0:
-            raise ValueError(f"width must be > 0, got {width}")
-        self.config = {"preset": preset, "width": float(width), "descriptor_dim": int(descriptor_dim),
-                       "kernel_size": int(kernel_size), "seed": int(seed)}
+        config = check_config(preset, width, descriptor_dim, kernel_size, seed)
+        check_memory("its parameters", model_bytes(config), f"TCKDD config {config}")
+        self._build(config, generate_kernel)
         self.rotations = rotations
+
+    def _build(self, config: dict, generate_kernel: bool) -> None:
+        """The layers of a checked ``config`` (on torch's default device)."""
+        preset, width, descriptor_dim, kernel_size, seed = (config[k] for k in (
+            "preset", "width", "descriptor_dim", "kernel_size", "seed"))
+        self.config = dict(config)
         self.preset = get_preset(preset)
         unit = kernel_points(kernel_size, 1.0, seed) if generate_kernel else torch.zeros(kernel_size, 3)
         base = max(4, round(64 * width))
@@ -91,9 +119,7 @@ class TCKDD(nn.Module):
 
     @rotations.setter
     def rotations(self, value: int) -> None:
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-            raise ValueError(f"rotations must be an int >= 1, got {value!r}")
-        self.config["rotations"] = value
+        self.config["rotations"] = check_int("rotations", value, low=1)
 
     def forward_averaged(self, pyramid: Pyramid, rotations: int) -> tuple[torch.Tensor, torch.Tensor]:
         """:meth:`forward_pyramid` averaged over ``rotations`` evenly spaced turns of the pyramid about z."""
@@ -140,11 +166,23 @@ class TCKDD(nn.Module):
 
     @classmethod
     def load(cls, path: str | Path, map_location: str | torch.device = "cpu") -> TCKDD:
-        """A model saved by :meth:`save`; kernel points come from the file, never regenerated."""
-        blob = torch.load(path, map_location=map_location, weights_only=True)
+        """A model saved by :meth:`save`; kernel points come from the file, never regenerated.
+
+        ``FileNotFoundError`` when ``path`` does not exist; ``ValueError`` naming it when it is not such a file
+        (not a torch file, another format, a config out of range or too large, weights that do not fit it)."""
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"TCKDD checkpoint {path} does not exist")
+        try:
+            blob = torch.load(path, map_location=map_location, weights_only=True)
+        except (pickle.UnpicklingError, zipfile.BadZipFile, RuntimeError, EOFError, ValueError) as err:
+            raise ValueError(f"{path} is not a TCKDD checkpoint (torch.load: {err})") from None
         if not isinstance(blob, dict) or blob.get("format") != FORMAT:
             raise ValueError(f"{path} is not a TCKDD file saved by TCKDD.save")
-        model = cls(**blob["config"], generate_kernel=False)
-        reference = model.state_dict()
-        model.load_state_dict({k: v.to(reference[k].dtype) for k, v in blob["state_dict"].items()})
+        try:
+            model = cls(**blob["config"], generate_kernel=False)
+            reference = model.state_dict()
+            model.load_state_dict({k: v.to(reference[k].dtype) for k, v in blob["state_dict"].items()})
+        except (KeyError, TypeError, ValueError, RuntimeError, AttributeError) as err:
+            raise ValueError(f"{path} holds an invalid TCKDD checkpoint: {err}") from None
         return model.to(map_location)

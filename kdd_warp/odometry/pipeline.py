@@ -47,8 +47,9 @@ class FrameRecord:
     """What one ``register_frame`` call did.
 
     ``lost``: the frame could not be registered (empty/tiny scan, degenerate or failed ICP) and the pose is the
-    constant-velocity prediction. ``guess``: ``"constant_velocity"`` or ``"ransac"``. ``inliers``: ICP pairs at
-    the last iteration; ``ransac_inliers``: front-end inliers. ``scan``: the cropped, deskewed scan (sensor
+    constant-velocity prediction; sweeps with fewer than ``min_points`` points before the first one with enough are
+    lost with the identity pose, and the odometry starts at that first usable sweep. ``guess``:
+    ``"constant_velocity"`` or ``"ransac"``. ``inliers``: ICP pairs at the last iteration; ``ransac_inliers``: front-end inliers. ``scan``: the cropped, deskewed scan (sensor
     frame); ``keypoints``: the β·v points registered (both kept for the latest frame only, None on older
     records). ``timings``: seconds per stage.
     """
@@ -97,11 +98,17 @@ class KDDOdometry:
         self.front_end.reset()
         self.poses: list[np.ndarray] = []
         self.frames: list[FrameRecord] = []
+        self._skipped = 0  # sweeps before the first with enough points: lost, identity pose, never the bootstrap target
         self._delta = np.eye(4)
         self._jumped = False  # the last frame's pose came from a front-end correction the motion model ignored
         self._previous_frame: torch.Tensor | None = None  # α·v points of the last sweep, while bootstrapping
         self._first_points: torch.Tensor | None = None
         self._first_stamps: torch.Tensor | None = None
+
+    @property
+    def _started(self) -> int:
+        """Frames registered since the first sweep with ``min_points`` points (the odometry's own frame count)."""
+        return len(self.poses) - self._skipped
 
     # -- inputs --------------------------------------------------------------------------------------------
     def _as_tensor(self, name: str, value, ndim: int) -> torch.Tensor:
@@ -141,13 +148,13 @@ class KDDOdometry:
                prediction: np.ndarray, record: FrameRecord) -> tuple[np.ndarray, tuple[torch.Tensor, ...]]:
         """Step 4: the constant-velocity prediction and the sweep's ``clouds``, or the front-end's estimate and the
         sweep deskewed with its motion when that is clearly better supported."""
-        if self.config.mode == "icp" and len(self.poses) > 1:
+        if self.config.mode == "icp" and self._started > 1:
             return prediction, clouds
         motion, record.ransac_inliers = self.front_end(clouds)
-        if motion is None or not self.poses:
+        if motion is None or not self._started:
             return prediction, clouds
         candidate = self.poses[-1] @ motion
-        if len(self.poses) == 1:  # frame 1: no motion model to beat; the bootstrap deskews sweeps 0 and 1 itself
+        if self._started == 1:  # frame 1: no motion model to beat; the bootstrap deskews sweeps 0 and 1 itself
             margin, moved = 0.0, clouds
         else:
             margin = self.config.guess_support_margin
@@ -178,7 +185,7 @@ class KDDOdometry:
         rebuilt from the deskewed sweep 0. Returns the pose (None: failed) and the sweep's clouds."""
         last = self.poses[-1]
         motion = self._scan_to_scan(clouds[1], self._previous_frame, np.linalg.inv(last) @ guess, record)
-        if motion is not None and len(self.poses) == 1 and stamps is not None and self._first_stamps is not None:
+        if motion is not None and self._started == 1 and stamps is not None and self._first_stamps is not None:
             target = self.preprocess(self._first_points, self._first_stamps, motion)[1]
             clouds = self.preprocess(points, stamps, motion)
             again = self._scan_to_scan(clouds[1], target, motion, record)
@@ -199,7 +206,8 @@ class KDDOdometry:
 
         Returns:
             4×4 float64 ``T_world_lidar`` at the end of the sweep. An empty, tiny or degenerate scan keeps the
-            constant-velocity prediction and is flagged in ``frames[-1]``.
+            constant-velocity prediction (identity before the first usable sweep, which starts the odometry) and is
+            flagged ``lost`` in ``frames[-1]``.
         """
         threads = self.config.torch_threads
         if self.device.type != "cpu" or threads is None or threads == torch.get_num_threads():
@@ -238,8 +246,10 @@ class KDDOdometry:
         t = time.perf_counter()
         pose = guess
         if not enough:  # 5. scan-to-map ICP (frame 1: the scan-to-scan bootstrap)
-            record.lost = bool(self.poses)
-        elif len(self.poses) <= c.bootstrap_frames and self._previous_frame is not None:
+            record.lost = True
+            if not self._started:  # no usable sweep yet: skipped, the next usable one starts the odometry
+                self._skipped += 1
+        elif self._started <= c.bootstrap_frames and self._previous_frame is not None:
             registered, (scan, frame, source) = self._bootstrap(points, stamps, guess, record, (scan, frame, source))
             record.lost = registered is None
             pose = prediction if registered is None else registered
@@ -247,7 +257,7 @@ class KDDOdometry:
             registered = self._icp(source, guess, record)
             record.lost = registered is None
             pose = prediction if registered is None else registered
-        if not self.poses and stamps is not None:  # keep sweep 0 to deskew it again at frame 1
+        if not self._started and stamps is not None:  # keep sweep 0 to deskew it again at frame 1
             self._first_points, self._first_stamps = points.clone(), stamps.clone()
         timings["icp"] = time.perf_counter() - t
 
@@ -256,11 +266,11 @@ class KDDOdometry:
             self.threshold.update(np.linalg.inv(guess) @ pose)
             gated = c.mode == "tckdd" and enough  # the model's saliency gates the map (KDD-LOAM)
             self.map.update(frame, pose, self.front_end.uncertainty(frame) if gated else None)
-            jump = record.guess == "ransac" and len(self.poses) > 1 and not self._jumped
+            jump = record.guess == "ransac" and self._started > 1 and not self._jumped
             if not jump:  # a lone front-end correction is a jump (a dropout's lost sweeps), not a new speed
-                self._delta = np.linalg.inv(last) @ pose if self.poses else np.eye(4)
+                self._delta = np.linalg.inv(last) @ pose if self._started else np.eye(4)
             self._jumped = jump
-        self._previous_frame = frame if not record.lost and len(self.poses) < c.bootstrap_frames else None
+        self._previous_frame = frame if not record.lost and self._started < c.bootstrap_frames else None
         timings["update"] = time.perf_counter() - t
         timings["total"] = time.perf_counter() - t0
         record.pose, record.scan, record.keypoints = pose, scan, source

@@ -21,7 +21,16 @@ import torch
 import warp as wp
 
 from .. import _warp
-from .._checks import check_points, check_positive, check_same_device, check_tensor
+from .._checks import (
+    check_device,
+    check_int,
+    check_memory,
+    check_number,
+    check_points,
+    check_positive,
+    check_same_device,
+    check_tensor,
+)
 from ..datasets.io import write_ply
 from ..kernels import voxel_map as K
 from ..ops.gauss_newton import DeviceGaussNewton
@@ -29,10 +38,16 @@ from ..ops.gauss_newton import DeviceGaussNewton
 LOAD_LIMIT = 0.5  # claimed slots (live + tombstones) per capacity before a rehash
 HARD_LIMIT = 0.75  # claims are refused beyond this (the insert then grows the table and retries)
 _CUDA_THREADS = 8192
+MAX_POINTS_PER_VOXEL = 1024  # KISS-ICP keeps 20; every insert into a voxel scans its points
+VOXEL_BYTES = 40  # per table slot besides its points: key, count, flags, surfel point and normal
 
 
 class VoxelHashMap:
-    """Voxel hash map on one device (``"cpu"`` or ``"cuda[:N]"``); points are float32 world coordinates."""
+    """Voxel hash map on one device (``"cpu"`` or ``"cuda[:N]"``); points are float32 world coordinates.
+
+    ``max_points_per_voxel`` is an int in ``[1, 1024]``; the table starts at ``initial_capacity`` slots (rounded
+    up to a power of two) of ``40 + 12·max_points_per_voxel`` bytes each, at most ``MEMORY_LIMIT`` (2 GiB) in all,
+    checked before allocating."""
 
     def __init__(
         self,
@@ -48,27 +63,23 @@ class VoxelHashMap:
         surfel_min_points: int = 6,
     ):
         self.voxel_size = check_positive("voxel_size", voxel_size)
-        self.max_points_per_voxel = check_positive("max_points_per_voxel", max_points_per_voxel, integer=True)
+        self.max_points_per_voxel = check_int("max_points_per_voxel", max_points_per_voxel, 1, MAX_POINTS_PER_VOXEL)
         self.max_range = check_positive("max_range", max_range)
         self.plane_tolerance = check_positive("plane_tolerance", plane_tolerance)
         self.surfel_min_points = check_positive("surfel_min_points", surfel_min_points, integer=True)
         if self.surfel_min_points < 3:
             raise ValueError(f"surfel_min_points must be >= 3 (a plane needs three points), got {surfel_min_points}")
         if min_point_distance is None:
-            min_point_distance = math.sqrt(voxel_size**2 / max_points_per_voxel)
-        if not min_point_distance >= 0:
-            raise ValueError(f"min_point_distance must be >= 0, got {min_point_distance}")
-        self.min_point_distance = float(min_point_distance)
-        for name, value in (("point_max_uncertainty", point_max_uncertainty),
-                            ("voxel_max_uncertainty", voxel_max_uncertainty)):
-            if math.isnan(value):
-                raise ValueError(f"{name} must not be NaN")
-        self.point_max_uncertainty = float(point_max_uncertainty)
-        self.voxel_max_uncertainty = float(voxel_max_uncertainty)
-        self.device = torch.device(device)
-        if self.device.type not in ("cpu", "cuda"):
-            raise ValueError(f"device must be cpu or cuda, got {self.device}")
-        self._initial_capacity = 1 << max(4, math.ceil(math.log2(initial_capacity)))
+            min_point_distance = math.sqrt(self.voxel_size**2 / self.max_points_per_voxel)
+        self.min_point_distance = check_number("min_point_distance", min_point_distance, 0.0, math.inf)
+        self.point_max_uncertainty = check_number("point_max_uncertainty", point_max_uncertainty, -math.inf, math.inf)
+        self.voxel_max_uncertainty = check_number("voxel_max_uncertainty", voxel_max_uncertainty, -math.inf, math.inf)
+        self.device = check_device("device", device)
+        initial_capacity = check_positive("initial_capacity", initial_capacity, integer=True)
+        self._initial_capacity = 1 << max(4, (initial_capacity - 1).bit_length())
+        check_memory(f"a table of {self._initial_capacity} voxels of {self.max_points_per_voxel} points",
+                     self._initial_capacity * (VOXEL_BYTES + 12 * self.max_points_per_voxel),
+                     f"max_points_per_voxel={self.max_points_per_voxel}, initial_capacity={initial_capacity}")
         self._cache_tensors: tuple[torch.Tensor, ...] | None = None
         self._evaluation: DeviceGaussNewton | None = None  # buffers of one-off icp_system calls
         self.clear()

@@ -8,7 +8,7 @@ import warp as wp
 from .. import _warp
 from .._checks import check_points, check_positive, check_same_device
 from ..kernels import fpfh as K
-from .neighbors import radius_search
+from .neighbors import check_table, radius_search
 
 
 def fpfh_from_neighbors(points: torch.Tensor, normals: torch.Tensor, neighbors: torch.Tensor) -> torch.Tensor:
@@ -40,7 +40,7 @@ def fpfh(points: torch.Tensor, normals: torch.Tensor, radius: float, max_neighbo
         points: ``[N, 3]`` float32/float64, on ``cpu`` or ``cuda``.
         normals: ``[N, 3]`` unit normals, same device (e.g. from :func:`~kdd_warp.estimate_normals`).
         radius: neighbourhood radius (> 0).
-        max_neighbors: neighbourhood cap (> 0).
+        max_neighbors: neighbourhood cap (> 0); ``12·N·max_neighbors`` bytes at most ``MEMORY_LIMIT`` (2 GiB).
 
     Returns:
         ``[N, 33]`` histograms in the points' dtype and device; zero rows for points without neighbours.
@@ -52,6 +52,7 @@ def fpfh(points: torch.Tensor, normals: torch.Tensor, radius: float, max_neighbo
         raise ValueError(f"normals has {normals.shape[0]} rows but points has {points.shape[0]}")
     radius = check_positive("radius", radius)
     max_neighbors = check_positive("max_neighbors", max_neighbors, integer=True)
+    check_table("max_neighbors", max_neighbors, points.shape[0])
     n = points.shape[0]
     neighbors = radius_search(points, points, radius, max_neighbors, [n], [n])[0]
     return fpfh_from_neighbors(points, normals, neighbors)

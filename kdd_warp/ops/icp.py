@@ -75,19 +75,31 @@ def se3_log(T: np.ndarray) -> np.ndarray:
     return np.concatenate([V_inv @ T[:3, 3], phi])
 
 
+TRANSFORM_TOLERANCE = 1e-6  # |RRᵀ − I|, |bottom row − (0, 0, 0, 1)| entrywise
+
+
 def check_transform(name: str, T) -> np.ndarray:
-    """A finite 4×4 array-like with a rotation block; returned as float64 numpy."""
+    """A rigid 4×4 transform (numpy or torch, real entries), returned as float64 numpy: finite, its 3×3 block a
+    rotation (``|RRᵀ − I| ≤ 1e-6`` entrywise, ``det R > 0``) and its bottom row ``[0, 0, 0, 1]`` (within 1e-6).
+    ``TypeError`` for a non-array or a non-real dtype, ``ValueError`` otherwise."""
+    array = T.detach().cpu().numpy() if isinstance(T, torch.Tensor) else T
     try:
-        T = np.asarray(T.detach().cpu() if isinstance(T, torch.Tensor) else T, dtype=np.float64)
+        array = np.asarray(array)
     except (TypeError, ValueError) as err:
         raise TypeError(f"{name} must be a 4×4 array: {err}") from None
+    if array.dtype.kind not in "iuf":
+        raise TypeError(f"{name} must hold real numbers, got dtype {array.dtype}")
+    T = array.astype(np.float64)
     if T.shape != (4, 4):
         raise ValueError(f"{name} must have shape (4, 4), got {T.shape}")
     if not np.isfinite(T).all():
         raise ValueError(f"{name} contains NaN or inf")
     R = T[:3, :3]
-    if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
-        raise ValueError(f"{name} must be a rigid transform (its 3×3 block is not a rotation)")
+    if not np.allclose(R @ R.T, np.eye(3), rtol=0.0, atol=TRANSFORM_TOLERANCE) or np.linalg.det(R) < 0:
+        raise ValueError(f"{name} must be a rigid transform (its 3×3 block is not a rotation within "
+                         f"{TRANSFORM_TOLERANCE})")
+    if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], rtol=0.0, atol=TRANSFORM_TOLERANCE):
+        raise ValueError(f"{name} must be a rigid transform (its bottom row is {T[3].tolist()}, not [0, 0, 0, 1])")
     return T
 
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import torch
 
-from .._checks import check_positive, check_same_device, check_same_dtype, check_tensor
+from .._checks import check_bool, check_positive, check_same_device, check_same_dtype, check_tensor
 
 METRICS = ("l2", "cosine")
 TILE_ELEMENTS = 1 << 24
@@ -78,7 +78,7 @@ def match_descriptors(
     Args:
         desc_src: ``[Ns, D]`` float32/float64 descriptors, on ``cpu`` or ``cuda``.
         desc_tgt: ``[Nt, D]``, same dtype and device.
-        mutual: keep a pair only when each is the other's nearest neighbour.
+        mutual: keep a pair only when each is the other's nearest neighbour (a bool: ``TypeError`` otherwise).
         metric: ``"l2"`` (Euclidean) or ``"cosine"`` (distance ``1 − cos``; zero rows have ``cos = 0``).
         max_distance: drop pairs farther apart than this (> 0), in the metric's distance.
 
@@ -88,6 +88,7 @@ def match_descriptors(
         ``|a|² − 2a·b + |b|²``, so float32 near-ties may resolve either way).
     """
     max_distance = _check_inputs(desc_src, desc_tgt, metric, max_distance)
+    mutual = check_bool("mutual", mutual)
     if desc_src.shape[0] == 0 or desc_tgt.shape[0] == 0:
         return torch.zeros((0, 2), dtype=torch.int64, device=desc_src.device)
     nearest, distance, back = nearest_pairs(desc_src, desc_tgt, metric)

@@ -15,6 +15,7 @@ import warp as wp
 from .. import _warp
 from .._checks import (
     check_lengths,
+    check_memory,
     check_points,
     check_positive,
     check_same_device,
@@ -29,6 +30,7 @@ _PILOT_QUERIES = 32
 _PILOT_SUPPORTS = 8192
 _PILOT_SUPPORTS_MAX = 2**20
 _PILOT_FACTOR = 1.25
+TABLE_ENTRY_BYTES = 12  # an int64 index and a float32 squared distance per neighbour slot
 
 
 def _pow2(v: float) -> int:
@@ -92,6 +94,12 @@ def _check_inputs(queries, supports, query_lengths, support_lengths):
     return q_len, s_len
 
 
+def check_table(name: str, width: int, queries: int) -> None:
+    """Refuse a ``[queries, width]`` neighbour table over :data:`~kdd_warp._checks.MEMORY_LIMIT` before allocating."""
+    check_memory(f"the [{queries}, {width}] neighbour table", queries * width * TABLE_ENTRY_BYTES,
+                 f"{name}={width} for {queries} queries")
+
+
 def radius_search(
     queries: torch.Tensor,
     supports: torch.Tensor,
@@ -147,7 +155,8 @@ def radius_neighbors(
         queries: ``[M, 3]`` float32/float64, on ``cpu`` or ``cuda``.
         supports: ``[N, 3]``, same device.
         radius: search radius (> 0, Euclidean, inclusive).
-        max_neighbors: row width ``H`` (> 0).
+        max_neighbors: row width ``H`` (> 0); the table takes ``12·M·H`` bytes, at most ``MEMORY_LIMIT``
+            (2 GiB), else ``ValueError`` before allocating.
         query_lengths, support_lengths: optional ``[B]`` int tensors splitting a stacked batch.
         return_counts: also return the number of supports within the radius, before truncation.
 
@@ -158,6 +167,7 @@ def radius_neighbors(
     q_len, s_len = _check_inputs(queries, supports, query_lengths, support_lengths)
     radius = check_positive("radius", radius)
     max_neighbors = check_positive("max_neighbors", max_neighbors, integer=True)
+    check_table("max_neighbors", max_neighbors, queries.shape[0])
     idx, _, counts = radius_search(queries, supports, radius, max_neighbors, q_len, s_len, return_counts)
     return (idx, counts) if return_counts else idx
 
@@ -239,7 +249,8 @@ def knn(
     Args:
         queries: ``[M, 3]`` float32/float64, on ``cpu`` or ``cuda``.
         supports: ``[N, 3]``, same device.
-        k: neighbours per query (> 0).
+        k: neighbours per query (> 0); the result takes ``12·M·k`` bytes, at most ``MEMORY_LIMIT`` (2 GiB),
+            else ``ValueError`` before allocating.
         query_lengths, support_lengths: optional ``[B]`` int tensors splitting a stacked batch.
 
     Returns:
@@ -248,6 +259,7 @@ def knn(
     """
     q_len, s_len = _check_inputs(queries, supports, query_lengths, support_lengths)
     k = check_positive("k", k, integer=True)
+    check_table("k", k, queries.shape[0])
     idx, d2 = knn_search(queries, supports, k, q_len, s_len)
     return idx, d2.sqrt().to(queries.dtype)
 

@@ -5,13 +5,14 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import NamedTuple
 
+import numpy as np
 import torch
 import warp as wp
 
 from .. import _warp
-from .._checks import check_points, check_positive
+from .._checks import check_points, check_positive, is_number
 from ..kernels import normals as K
-from .neighbors import knn_search, radius_search
+from .neighbors import check_table, knn_search, radius_search
 
 DEFAULT_NEIGHBORS = 30
 
@@ -24,15 +25,17 @@ class Normals(NamedTuple):
 
 
 def _check_viewpoint(viewpoint) -> tuple[float, float, float]:
-    values = viewpoint.tolist() if isinstance(viewpoint, torch.Tensor) else viewpoint
-    if not isinstance(values, Sequence) or len(values) != 3:
-        raise ValueError(f"viewpoint must be 3 numbers, got {viewpoint!r}")
-    out = []
-    for v in values:
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not float("-inf") < float(v) < float("inf"):
-            raise ValueError(f"viewpoint must be 3 finite numbers, got {viewpoint!r}")
-        out.append(float(v))
-    return out[0], out[1], out[2]
+    """3 finite numbers: ``TypeError`` for anything but a sequence/array of numbers, ``ValueError`` otherwise."""
+    if isinstance(viewpoint, (torch.Tensor, np.ndarray)) and viewpoint.ndim != 1:
+        raise ValueError(f"viewpoint must be 3 numbers, got shape {tuple(viewpoint.shape)}")
+    values = viewpoint.tolist() if isinstance(viewpoint, (torch.Tensor, np.ndarray)) else viewpoint
+    if isinstance(values, (str, bytes)) or not isinstance(values, Sequence):
+        raise TypeError(f"viewpoint must be a sequence of 3 numbers, got {type(viewpoint).__name__}")
+    if not all(is_number(v) for v in values):
+        raise TypeError(f"viewpoint must hold numbers, got {viewpoint!r}")
+    if len(values) != 3 or not all(np.isfinite(float(v)) for v in values):
+        raise ValueError(f"viewpoint must be 3 finite numbers, got {viewpoint!r}")
+    return float(values[0]), float(values[1]), float(values[2])
 
 
 def neighborhoods(points: torch.Tensor, radius: float | None, k: int) -> torch.Tensor:
@@ -75,7 +78,7 @@ def estimate_normals(
     Args:
         points: ``[N, 3]`` float32/float64, on ``cpu`` or ``cuda``.
         radius: optional neighbourhood radius (> 0).
-        k: neighbours per point (> 0; default 30).
+        k: neighbours per point (> 0; default 30); ``12·N·k`` bytes at most ``MEMORY_LIMIT`` (2 GiB).
         viewpoint: 3 finite numbers, the point every normal faces.
 
     Returns:
@@ -85,5 +88,6 @@ def estimate_normals(
     check_points("points", points)
     radius = None if radius is None else check_positive("radius", radius)
     k = DEFAULT_NEIGHBORS if k is None else check_positive("k", k, integer=True)
+    check_table("k", k, points.shape[0])
     viewpoint = _check_viewpoint(viewpoint)
     return normals_from_neighbors(points, neighborhoods(points, radius, k), viewpoint)

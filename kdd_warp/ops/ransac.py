@@ -4,12 +4,20 @@ from __future__ import annotations
 
 import time
 
-import numpy as np
 import torch
 import warp as wp
 
 from .. import _warp
-from .._checks import INDEX_LIMIT, check_points, check_positive, check_same_device, check_tensor
+from .._checks import (
+    INDEX_LIMIT,
+    check_int,
+    check_memory,
+    check_number,
+    check_points,
+    check_positive,
+    check_same_device,
+    check_tensor,
+)
 from ..kernels import ransac as K
 from ..result import RegistrationResult
 
@@ -39,18 +47,17 @@ def _check_inputs(src_points, tgt_points, correspondences) -> None:
         raise ValueError(f"correspondences[:, 1] indexes past tgt_points ({tgt_points.shape[0]} rows)")
 
 
-def _check_int(name: str, value, low: int, high: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        raise TypeError(f"{name} must be an int, got {type(value).__name__}")
-    if not low <= int(value) <= high:
-        raise ValueError(f"{name} must be in [{low}, {high}], got {value}")
-    return int(value)
+def hypothesis_bytes(sample_size: int) -> int:
+    """Device memory per hypothesis: its sample (int32), rotation and translation (float64), flag and count."""
+    return 4 * sample_size + 72 + 24 + 4 + 4
 
 
-def _check_ratio(value) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= float(value) <= 1.0:
-        raise ValueError(f"edge_length_ratio must be a number in [0, 1], got {value!r}")
-    return float(value)
+def check_hypotheses(n_hypotheses, sample_size: int) -> int:
+    """``n_hypotheses`` as an int in ``[1, 2^31 / sample_size]`` whose buffers fit ``MEMORY_LIMIT``."""
+    n_hypotheses = check_int("n_hypotheses", n_hypotheses, 1, INDEX_LIMIT // sample_size)
+    check_memory(f"the buffers of {n_hypotheses} hypotheses", n_hypotheses * hypothesis_bytes(sample_size),
+                 f"n_hypotheses={n_hypotheses}")
+    return n_hypotheses
 
 
 def hypothesize(
@@ -177,7 +184,8 @@ def ransac_register(
         src_points: ``[N, 3]`` float32/float64 source points, on ``cpu`` or ``cuda``.
         tgt_points: ``[M, 3]`` target points, same device.
         correspondences: ``[C, 2]`` int32/int64 (source row, target row), same device.
-        n_hypotheses: number of hypotheses (> 0); memory is about 112 bytes each.
+        n_hypotheses: number of hypotheses (> 0); memory is ``104 + 4·sample_size`` bytes each, at most
+            ``MEMORY_LIMIT`` (2 GiB) in all (about 18 M hypotheses of 3), else ``ValueError`` before allocating.
         sample_size: correspondences per hypothesis, in ``[3, 64]``.
         inlier_threshold: inlier residual distance (> 0, the points' units).
         edge_length_ratio: edge-length similarity in ``[0, 1]`` (0 disables the check).
@@ -191,12 +199,12 @@ def ransac_register(
         hypothesis survives; ``info`` holds the best hypothesis index and its float32 count.
     """
     _check_inputs(src_points, tgt_points, correspondences)
-    sample_size = _check_int("sample_size", sample_size, 3, MAX_SAMPLE_SIZE)
-    n_hypotheses = _check_int("n_hypotheses", n_hypotheses, 1, INDEX_LIMIT // sample_size)
+    sample_size = check_int("sample_size", sample_size, 3, MAX_SAMPLE_SIZE)
+    n_hypotheses = check_hypotheses(n_hypotheses, sample_size)
     inlier_threshold = check_positive("inlier_threshold", inlier_threshold)
-    edge_length_ratio = _check_ratio(edge_length_ratio)
-    seed = _check_int("seed", seed, 0, _SEED_LIMIT - 1)
-    refine_iterations = _check_int("refine_iterations", refine_iterations, 0, INDEX_LIMIT)
+    edge_length_ratio = check_number("edge_length_ratio", edge_length_ratio, 0.0, 1.0)
+    seed = check_int("seed", seed, 0, _SEED_LIMIT - 1)
+    refine_iterations = check_int("refine_iterations", refine_iterations, 0, INDEX_LIMIT)
     pairs = correspondences.long()
     src = src_points[pairs[:, 0]].double().contiguous()
     tgt = tgt_points[pairs[:, 1]].double().contiguous()
