@@ -49,9 +49,9 @@ class FrameRecord:
     ``lost``: the frame could not be registered (empty/tiny scan, degenerate or failed ICP) and the pose is the
     constant-velocity prediction; sweeps with fewer than ``min_points`` points before the first one with enough are
     lost with the identity pose, and the odometry starts at that first usable sweep. ``guess``:
-    ``"constant_velocity"`` or ``"ransac"``. ``inliers``: ICP pairs at the last iteration; ``ransac_inliers``: front-end inliers. ``scan``: the cropped, deskewed scan (sensor
-    frame); ``keypoints``: the β·v points registered (both kept for the latest frame only, None on older
-    records). ``timings``: seconds per stage.
+    ``"constant_velocity"`` or ``"ransac"``. ``inliers``: ICP pairs at the last iteration; ``ransac_inliers``:
+    front-end inliers. ``scan``: the cropped, deskewed scan (sensor frame); ``keypoints``: the β·v points registered
+    (both kept for the latest frame only, None on older records). ``timings``: seconds per stage.
     """
 
     index: int
