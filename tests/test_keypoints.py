@@ -7,6 +7,7 @@ import math
 import pytest
 import torch
 
+from kdd_warp.models import keypoints
 from kdd_warp.models.keypoints import select_keypoints
 
 
@@ -45,6 +46,33 @@ def test_nms_matches_brute_force(device, radius):
     assert dense.numel() >= 1 and int(dense[0]) == int(torch.argmin(sal))
 
 
+def _brute_force_minima(pts: torch.Tensor, sal: torch.Tensor, radius: float) -> torch.Tensor:
+    p, s = pts.cpu().double(), sal.cpu()
+    rows = torch.arange(p.shape[0])
+    better = (s[None, :] < s[:, None]) | ((s[None, :] == s[:, None]) & (rows[None, :] < rows[:, None]))
+    return rows[~((torch.cdist(p, p) <= radius) & better).any(1)]
+
+
+@pytest.mark.parametrize("radius", [1.5, 10.0])  # 10: every point within the radius of every other
+def test_nms_memory_is_not_quadratic(device, monkeypatch, radius):
+    """Dense neighbourhoods never build an ``N×N`` table: the first pass is ``N×32``, the wide pass chunked (a tiny
+    chunk budget here, so chunks of one and of several rows both run); the minima equal brute force's."""
+    n = 3000
+    pts, sal = cloud(device, n=n, seed=3)
+    tables = []
+
+    def recording(queries, supports, radius, max_neighbors, *args, **kwargs):
+        tables.append(queries.shape[0] * max_neighbors)
+        return real(queries, supports, radius, max_neighbors, *args, **kwargs)
+
+    real = keypoints.radius_search
+    monkeypatch.setattr(keypoints, "radius_search", recording)
+    monkeypatch.setattr(keypoints, "NMS_CHUNK_ENTRIES", 8192)
+    minima = keypoints.local_minima(pts, sal, radius)
+    assert torch.equal(minima.cpu(), _brute_force_minima(pts, sal, radius))
+    assert len(tables) > 2 and max(tables) <= 32 * n, (len(tables), max(tables))
+
+
 def test_prob_law_and_determinism(device):
     pts = torch.zeros(3, 3, device=device)
     sal = torch.tensor([0.0, math.log(2.0), math.log(4.0)], device=device)
@@ -77,6 +105,9 @@ def test_errors_and_empty(device):
         select_keypoints(pts, bad, 5)
     with pytest.raises(ValueError, match="n must"):
         select_keypoints(pts, sal, -1)
+    for bad in (5.0, True, "5"):
+        with pytest.raises(TypeError, match="n must be an int"):
+            select_keypoints(pts, sal, bad)
     with pytest.raises(TypeError, match="saliency"):
         select_keypoints(pts, sal.long(), 5)
     empty = torch.zeros(0, 3, device=device)
