@@ -68,8 +68,8 @@ def select_keypoints(
         method: ``"sort"`` (lowest first), ``"prob"`` (sampling without replacement, probability
             proportional to ``exp(-saliency)``), ``"nms"`` / ``"nms_prob"`` (the same among the local
             minima of the saliency within ``nms_radius``: no two keypoints closer than it).
-        nms_radius: required (> 0) by the NMS methods, ignored by the others. NMS memory is ``O(32·N)``
-            (a chunked radius search, never an ``N×N`` table).
+        nms_radius: required (> 0) by the NMS methods, unused (but checked when given) by the others. NMS
+            memory is ``O(32·N)`` (a chunked radius search, never an ``N×N`` table).
         seed: random seed of the ``prob`` methods (deterministic per device).
 
     Returns:
@@ -84,9 +84,9 @@ def select_keypoints(
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     seed = check_int("seed", seed, 0, 2**63 - 1)
+    radius = None if nms_radius is None else check_positive("nms_radius", nms_radius)
     candidates = torch.arange(points.shape[0], device=points.device)
     if method.startswith("nms"):
-        radius = check_positive("nms_radius", nms_radius) if nms_radius is not None else None
         if radius is None:
             raise ValueError(f"method {method!r} needs nms_radius > 0")
         candidates = local_minima(points, saliency, radius)

@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from .._checks import check_points, check_tensor
+from .._checks import check_device, check_points, check_tensor
 from ..ops.gauss_newton import MIN_PAIRS, DeviceGaussNewton
 from ..ops.icp import icp
 from ..ops.neighbors import radius_search
@@ -79,7 +79,7 @@ class KDDOdometry:
         self.config = OdometryConfig() if config is None else config
         if not isinstance(self.config, OdometryConfig):
             raise TypeError(f"config must be an OdometryConfig, got {type(self.config).__name__}")
-        self.device = torch.device(device)
+        self.device = check_device("device", device)
         c = self.config
         self.map = VoxelHashMap(c.voxel_size, c.max_points_per_voxel, c.max_range, c.plane_tolerance,
                                 c.min_point_distance, c.point_max_uncertainty, c.voxel_max_uncertainty, self.device,

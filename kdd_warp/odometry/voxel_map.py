@@ -13,6 +13,7 @@ without uncertainties (ICP-only / FPFH modes) every point passes.
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Callable
 from pathlib import Path
 
@@ -34,6 +35,7 @@ from .._checks import (
 from ..datasets.io import write_ply
 from ..kernels import voxel_map as K
 from ..ops.gauss_newton import DeviceGaussNewton
+from ..ops.icp import check_transform
 
 LOAD_LIMIT = 0.5  # claimed slots (live + tombstones) per capacity before a rehash
 HARD_LIMIT = 0.75  # claims are refused beyond this (the insert then grows the table and retries)
@@ -137,15 +139,18 @@ class VoxelHashMap:
             raise ValueError(f"{name} is on {points.device} but the map is on {self.device}")
         return points
 
-    def insert(self, points: torch.Tensor, uncertainty: torch.Tensor | None = None) -> None:
-        """Add world points ``[N, 3]`` (float32/float64, on the map's device), optionally gated by per-point
-        uncertainties ``[N]`` (see the module docstring); then fit surfels in voxels that became full."""
+    def _check_insert(self, points: torch.Tensor, uncertainty: torch.Tensor | None) -> None:
         self._check("points", points)
         if uncertainty is not None:
             check_tensor("uncertainty", uncertainty, ndim=1)
             check_same_device(points=points, uncertainty=uncertainty)
             if uncertainty.shape[0] != points.shape[0]:
                 raise ValueError(f"uncertainty has {uncertainty.shape[0]} rows but points has {points.shape[0]}")
+
+    def insert(self, points: torch.Tensor, uncertainty: torch.Tensor | None = None) -> None:
+        """Add world points ``[N, 3]`` (float32/float64, on the map's device), optionally gated by per-point
+        uncertainties ``[N]`` (see the module docstring); then fit surfels in voxels that became full."""
+        self._check_insert(points, uncertainty)
         self.insert_unchecked(points, uncertainty)
 
     def insert_unchecked(self, points: torch.Tensor, uncertainty: torch.Tensor | None = None,
@@ -190,7 +195,9 @@ class VoxelHashMap:
 
     def update(self, points: torch.Tensor, pose: np.ndarray, uncertainty: torch.Tensor | None = None) -> None:
         """KISS-ICP's map update: insert sensor-frame ``points`` moved by ``pose`` (4×4 ``T_world_sensor``), then
-        drop voxels beyond ``max_range`` of the sensor position. Inputs are trusted (the pipeline checks them)."""
+        drop voxels beyond ``max_range`` of the sensor position. Checked as :meth:`insert`; ``pose`` a rigid 4×4."""
+        self._check_insert(points, uncertainty)
+        pose = check_transform("pose", pose)
         if points.shape[0]:
             self.insert_unchecked(points, uncertainty, pose)
         self.remove_far(pose[:3, 3])
@@ -227,6 +234,7 @@ class VoxelHashMap:
         """A fresh search cache for ``m`` source points, for :meth:`icp_system` calls while the map is unchanged
         (one frame's Gauss-Newton iterations; ``m = 0``: an empty cache, every search runs). Its buffers are
         reused from call to call, grown as needed."""
+        m = check_int("m", m, low=0)
         if self._cache_tensors is None or self._cache_tensors[0].shape[0] < m:
             d = self.device
             self._cache_tensors = (torch.empty(m, dtype=torch.int64, device=d),
@@ -308,7 +316,10 @@ class VoxelHashMap:
 
     def export(self, path: str | Path) -> None:
         """Write the map as binary little-endian PLY: ``x y z nx ny nz`` float32 and ``surfel`` uchar per vertex
-        (points carry a zero normal and ``surfel = 0``)."""
+        (points carry a zero normal and ``surfel = 0``). ``path``: a str or ``os.PathLike`` (``TypeError`` otherwise:
+        an int would be taken for a file descriptor)."""
+        if not isinstance(path, (str, os.PathLike)):
+            raise TypeError(f"path must be a str or os.PathLike, got {type(path).__name__}")
         points = self.points().cpu().numpy()
         sp, sn = (t.cpu().numpy() for t in self.surfels())
         rows = np.zeros(points.shape[0] + sp.shape[0], dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),

@@ -154,11 +154,12 @@ def icp_normal_equations(
     """
     check_points("src_points", src_points)
     check_points("tgt_points", tgt_points)
+    if tgt_normals is not None:
+        check_points("tgt_normals", tgt_normals)
     check_same_device(src_points=src_points, tgt_points=tgt_points, tgt_normals=tgt_normals)
     if tgt_points.shape[0] != src_points.shape[0]:
         raise ValueError(f"tgt_points has {tgt_points.shape[0]} rows but src_points has {src_points.shape[0]}")
     if tgt_normals is not None:
-        check_points("tgt_normals", tgt_normals)
         if tgt_normals.shape[0] != src_points.shape[0]:
             raise ValueError(f"tgt_normals has {tgt_normals.shape[0]} rows but src_points has {src_points.shape[0]}")
         tgt_normals = tgt_normals.double().contiguous()
@@ -227,9 +228,10 @@ def icp(
     """
     check_points("source", source)
     check_points("target", target)
-    check_same_device(source=source, target=target, target_normals=target_normals)
     if target_normals is not None:
         check_points("target_normals", target_normals)
+    check_same_device(source=source, target=target, target_normals=target_normals)
+    if target_normals is not None:
         if target_normals.shape[0] != target.shape[0]:
             raise ValueError(f"target_normals has {target_normals.shape[0]} rows but target has {target.shape[0]}")
     T0 = np.eye(4) if init is None else check_transform("init", init)

@@ -14,6 +14,7 @@ import warp as wp
 
 from .. import _warp
 from .._checks import (
+    check_bool,
     check_lengths,
     check_memory,
     check_points,
@@ -168,6 +169,7 @@ def radius_neighbors(
     radius = check_positive("radius", radius)
     max_neighbors = check_positive("max_neighbors", max_neighbors, integer=True)
     check_table("max_neighbors", max_neighbors, queries.shape[0])
+    return_counts = check_bool("return_counts", return_counts)
     idx, _, counts = radius_search(queries, supports, radius, max_neighbors, q_len, s_len, return_counts)
     return (idx, counts) if return_counts else idx
 
