@@ -191,7 +191,7 @@ class KDDOdometry:
             again = self._scan_to_scan(clouds[1], target, motion, record)
             motion = motion if again is None else again
             self.map.clear()
-            self.map.update(target, np.eye(4))
+            self.map.update_unchecked(target, np.eye(4))
         self._first_points = self._first_stamps = None
         return (None if motion is None else last @ motion), clouds
 
@@ -265,7 +265,7 @@ class KDDOdometry:
         if not record.lost:  # 6. update the threshold, the map and the motion model
             self.threshold.update(np.linalg.inv(guess) @ pose)
             gated = c.mode == "tckdd" and enough  # the model's saliency gates the map (KDD-LOAM)
-            self.map.update(frame, pose, self.front_end.uncertainty(frame) if gated else None)
+            self.map.update_unchecked(frame, pose, self.front_end.uncertainty(frame) if gated else None)
             jump = record.guess == "ransac" and self._started > 1 and not self._jumped
             if not jump:  # a lone front-end correction is a jump (a dropout's lost sweeps), not a new speed
                 self._delta = np.linalg.inv(last) @ pose if self._started else np.eye(4)

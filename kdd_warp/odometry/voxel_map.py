@@ -197,7 +197,10 @@ class VoxelHashMap:
         """KISS-ICP's map update: insert sensor-frame ``points`` moved by ``pose`` (4×4 ``T_world_sensor``), then
         drop voxels beyond ``max_range`` of the sensor position. Checked as :meth:`insert`; ``pose`` a rigid 4×4."""
         self._check_insert(points, uncertainty)
-        pose = check_transform("pose", pose)
+        self.update_unchecked(points, check_transform("pose", pose), uncertainty)
+
+    def update_unchecked(self, points: torch.Tensor, pose: np.ndarray, uncertainty: torch.Tensor | None = None) -> None:
+        """:meth:`update` without the checks (the pipeline's hot path)."""
         if points.shape[0]:
             self.insert_unchecked(points, uncertainty, pose)
         self.remove_far(pose[:3, 3])

@@ -76,6 +76,7 @@ def se3_log(T: np.ndarray) -> np.ndarray:
 
 
 TRANSFORM_TOLERANCE = 1e-6  # |RRᵀ − I|, |bottom row − (0, 0, 0, 1)| entrywise
+_EYE3, _BOTTOM_ROW = np.eye(3), np.array([0.0, 0.0, 0.0, 1.0])
 
 
 def check_transform(name: str, T) -> np.ndarray:
@@ -95,10 +96,10 @@ def check_transform(name: str, T) -> np.ndarray:
     if not np.isfinite(T).all():
         raise ValueError(f"{name} contains NaN or inf")
     R = T[:3, :3]
-    if not np.allclose(R @ R.T, np.eye(3), rtol=0.0, atol=TRANSFORM_TOLERANCE) or np.linalg.det(R) < 0:
+    if np.abs(R @ R.T - _EYE3).max() > TRANSFORM_TOLERANCE or np.linalg.det(R) < 0:
         raise ValueError(f"{name} must be a rigid transform (its 3×3 block is not a rotation within "
                          f"{TRANSFORM_TOLERANCE})")
-    if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], rtol=0.0, atol=TRANSFORM_TOLERANCE):
+    if np.abs(T[3] - _BOTTOM_ROW).max() > TRANSFORM_TOLERANCE:
         raise ValueError(f"{name} must be a rigid transform (its bottom row is {T[3].tolist()}, not [0, 0, 0, 1])")
     return T
 
