@@ -237,6 +237,11 @@ CASES = [
     ("tckdd-descriptor-dim-float", lambda: TCKDD(descriptor_dim=32.0), TypeError, "descriptor_dim"),
     ("tckdd-kernel-size-1e5", lambda: TCKDD(kernel_size=100_000), ValueError, "kernel_size"),
     ("tckdd-preset", lambda: TCKDD("nuscenes"), ValueError, "preset"),
+    ("tckdd-load-map-location", lambda: TCKDD.load("/no/such.pt", map_location="foo"), ValueError, "map_location"),
+    ("tckdd-load-path-int", lambda: TCKDD.load(3), TypeError, "path"),
+    ("tckdd-forward-lengths-float", lambda: TCKDD(width=0.0625)(PTS, [20.0, 20.0]), TypeError, "lengths"),
+    ("tckdd-forward-lengths-str", lambda: TCKDD(width=0.0625)(PTS, ["40"]), TypeError, "lengths"),
+    ("tckdd-forward-nan", lambda: TCKDD(width=0.0625)(NAN), ValueError, "points"),
     # VoxelHashMap
     ("voxel-map-points-1e6", lambda: VoxelHashMap(max_points_per_voxel=10**6), ValueError, "max_points_per_voxel"),
     ("voxel-map-points-float", lambda: VoxelHashMap(max_points_per_voxel=20.0), TypeError, "max_points_per_voxel"),
@@ -331,6 +336,10 @@ def test_mixed_devices_are_refused():
         grid_subsample(gpu, 0.5, torch.tensor([40]))
     with pytest.raises(ValueError, match="device"):
         _kpconv(neighbors=NEIGHBORS.cuda())
+    with pytest.raises(ValueError, match="the model is on cpu"):
+        TCKDD(width=0.0625)(gpu)
+    with pytest.raises(ValueError, match="map is on cpu"):
+        VoxelHashMap().insert(gpu)
 
 
 def test_checkpoint_errors_name_the_file(tmp_path):

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import pickle
 import zipfile
 from pathlib import Path
@@ -23,7 +24,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from .._checks import check_int, check_lengths, check_memory, check_points, check_positive
+from .._checks import check_device, check_int, check_lengths, check_memory, check_points, check_positive
 from .blocks import KPConvBlock, ResidualBlock, UnaryBlock, nearest_upsample
 from .kernel_points import kernel_points
 from .pyramid import LEVELS, PRESETS, Pyramid, build_pyramid, get_preset
@@ -134,6 +135,9 @@ class TCKDD(nn.Module):
     def pyramid(self, points: torch.Tensor, lengths: torch.Tensor | None = None) -> Pyramid:
         """Checked pyramid construction for ``points [N, 3]`` (a stacked batch with ``lengths``)."""
         check_points("points", points)
+        device = self.descriptor_head.weight.device
+        if points.device != device:
+            raise ValueError(f"points is on {points.device} but the model is on {device}: move one of them")
         return build_pyramid(points, check_lengths("lengths", lengths, points.shape[0], points.device), self.preset)
 
     def forward(self, points: torch.Tensor, lengths: torch.Tensor | None = None):
@@ -170,6 +174,9 @@ class TCKDD(nn.Module):
 
         ``FileNotFoundError`` when ``path`` does not exist; ``ValueError`` naming it when it is not such a file
         (not a torch file, another format, a config out of range or too large, weights that do not fit it)."""
+        map_location = check_device("map_location", map_location)
+        if not isinstance(path, (str, os.PathLike)):
+            raise TypeError(f"path must be a str or os.PathLike, got {type(path).__name__}")
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"TCKDD checkpoint {path} does not exist")
