@@ -1,16 +1,30 @@
 #!/usr/bin/env bash
-# On the GPU machine, from the repo root (after ../shared/device/stage.sh here and carry [".device"]):
-#   bash bench/gpu_run.sh [pytest args...]   the CUDA test subset and the GPU benchmark suite
+# On the GPU machine, from the repo root. Here first: `bash ../shared/device/stage.sh` (the CUDA-only Warp bundle)
+# and `python bench/gpu_cache.py build .device/kernel_cache.tar.xz` (sm_90 cubins of this tree); then `run` with
+# carry [".device"]:
+#   bash bench/gpu_run.sh [pytest args...]   the CUDA test subset, then the GPU benchmark suite
 #   GPU_TRAIN_MINUTES=8 bash bench/gpu_run.sh train
 #                                            TCKDD training on CUDA (bench/train_tckdd.py), weights to $OUT
-# Installs the CUDA-only Warp bundle and kdd_warp into /tmp/site; logs go to $OUT.
+# Every log and result file is written to $OUT as it goes, so a run cut short keeps what it did.
 set -uo pipefail
-bash .device/warp-1.19.0-sm90/install.sh >/dev/null || exit 1
-export PYTHONPATH=/tmp/site:${PYTHONPATH:-} PYTHONUNBUFFERED=1 KDD_WARP_TEST_DEVICES=cuda NCCL_NVLS_ENABLE=0
-python3 -m pip install -q --no-deps --no-build-isolation --target /tmp/site . || exit 1
+WARP_VERSION=1.20.1
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
+bash ".device/warp-$WARP_VERSION-sm90/install.sh" >/dev/null || exit 1
+export PYTHONPATH=/tmp/site:${PYTHONPATH:-} PYTHONUNBUFFERED=1 KDD_WARP_TEST_DEVICES=cuda NCCL_NVLS_ENABLE=0
+export WARP_CACHE_PATH=/tmp/warp-cache
+python3 -m pip install -q --upgrade --no-deps --no-build-isolation --target /tmp/site . || exit 1
+if [ -f .device/kernel_cache.tar.xz ]; then
+  python3 bench/gpu_cache.py unpack .device/kernel_cache.tar.xz "$WARP_CACHE_PATH" | tee "$OUT/cache.txt"
+else
+  echo "no .device/kernel_cache.tar.xz: every module compiles here" | tee "$OUT/cache.txt"
+fi
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee "$OUT/gpu.txt"
-python3 -c "import warp, torch; print('warp', warp.__version__, 'torch', torch.__version__)" | tee -a "$OUT/gpu.txt"
+python3 -c "import warp, torch; print('warp', warp.__version__, 'torch', torch.__version__, 'cuda', torch.version.cuda)" \
+  | tee -a "$OUT/gpu.txt"
+compiled() {  # which modules Warp had to build on this machine (none, when the archive matches the tree)
+  [ -f .device/kernel_cache.tar.xz ] && python3 bench/gpu_cache.py compiled .device/kernel_cache.tar.xz \
+    "$WARP_CACHE_PATH" | tee -a "$OUT/cache.txt"
+}
 if [ "${1:-}" = train ]; then
   name=tckdd_kitti_gpu.pt
   python3 bench/train_tckdd.py --out /tmp/run --width "${GPU_TRAIN_WIDTH:-0.39}" --scenes 24 --device cuda \
@@ -20,5 +34,9 @@ if [ "${1:-}" = train ]; then
   cp "kdd_warp/models/weights/$name" "kdd_warp/models/weights/${name%.pt}.json" /tmp/run/loss.png "$OUT/"
   exit
 fi
-cd /tmp && timeout ${TEST_TIMEOUT:-270} python3 -m pytest "$OLDPWD/tests" -q -p no:cacheprovider --timeout=200 -n ${TEST_WORKERS:-8} -m "kernel and not slow" "$@" 2>&1 | tee "$OUT/tests.log" | tail -30
-cd "$OLDPWD" && timeout ${SUITE_TIMEOUT:-240} python3 bench/gpu_suite.py --json "$OUT/gpu_suite.json" ${SUITE_ARGS:-} 2>&1 | tee "$OUT/gpu_suite.log"
+(cd /tmp && timeout "${TEST_TIMEOUT:-240}" python3 -m pytest "$OLDPWD/tests" -q -p no:cacheprovider --timeout=200 \
+  -n "${TEST_WORKERS:-8}" -m "kernel and not slow" "$@" 2>&1 | tee "$OUT/tests.log" | tail -40)
+compiled
+timeout "${SUITE_TIMEOUT:-240}" python3 bench/gpu_suite.py --json "$OUT/gpu_suite.json" ${SUITE_ARGS:-} 2>&1 \
+  | tee "$OUT/gpu_suite.log"
+compiled

@@ -9,6 +9,7 @@ The floor is max(bytes moved / bandwidth, flops / peak) with the card's nominal 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import statistics
@@ -201,51 +202,56 @@ def register_registration():
 REGISTRARS = [register_neighbors, register_kpconv, register_registration]
 
 
-def odometry_rates(device: str = "cuda", n_frames: int = 30, n_azimuth: int = 2000) -> list[dict]:
-    """``register_frame`` frames/s of each front-end on one synthetic 64-beam sequence (10 m/s, 10 Hz).
+def odometry_rate(mode: str, device: str = "cuda", n_frames: int = 30, n_azimuth: int = 2000) -> dict:
+    """``register_frame`` frames/s of one front-end ``mode`` on one synthetic 64-beam sequence (10 m/s, 10 Hz).
 
     The scans sit on ``device`` before timing; 3 frames warm up (module load), then the whole sequence is timed
     with a synchronise at the end; drift is the end-pose error against the generator's poses.
     """
     import numpy as np
 
-    from kdd_warp.datasets.synthetic import SyntheticScene, simulate_scan
     from kdd_warp.odometry.config import OdometryConfig
     from kdd_warp.odometry.pipeline import KDDOdometry
 
+    scans, gt = odometry_sequence(device, n_frames, n_azimuth)
+    odo = KDDOdometry(OdometryConfig(mode=mode), device=device)  # "tckdd": the shipped weights
+    for points in scans[:3]:
+        odo.register_frame(points)
+    odo.reset()
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+    start = time.perf_counter()
+    for points in scans:
+        odo.register_frame(points)
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+    seconds = time.perf_counter() - start
+    error = np.linalg.norm(odo.poses[-1][:3, 3] - gt[-1][:3, 3])
+    stages = {k: 1e3 * float(np.median([f.timings.get(k, 0.0) for f in odo.frames]))
+              for k in ("preprocess", "front_end", "icp", "update")}
+    r = {"mode": mode, "frames": n_frames, "points": int(sum(len(p) for p in scans) / n_frames),
+         "fps": n_frames / seconds, "end_error_m": float(error), "stage_ms": stages,
+         "iterations": float(np.mean([f.iterations for f in odo.frames])),
+         "path_m": float(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1).sum())}
+    split = ", ".join(f"{k} {v:.2f}" for k, v in stages.items())
+    print(f"odometry {mode:6s} {r['points']} pts/frame: {r['fps']:7.1f} frames/s, "
+          f"end error {r['end_error_m']:.3f} m over {r['path_m']:.1f} m; median ms: {split}; "
+          f"{r['iterations']:.1f} GN iterations/frame")
+    return r
+
+
+@functools.cache
+def odometry_sequence(device: str, n_frames: int, n_azimuth: int) -> tuple[list[torch.Tensor], object]:
+    """The scans (on ``device``, ray-cast there too) and ground-truth poses of the odometry section."""
+    import numpy as np
+
+    from kdd_warp.datasets.synthetic import SyntheticScene, simulate_scan
+
     scene = SyntheticScene(seed=2, n_frames=n_frames, speed=10.0, rate_hz=10.0)
     world = scene.trajectory.poses(scene.frame_time(np.arange(n_frames)))
-    gt = np.linalg.inv(world[0]) @ world
-    scans = [torch.from_numpy(simulate_scan(scene, world[i], None, n_azimuth, 0.01, seed=i).points).to(device)
-             for i in range(n_frames)]
-    rows = []
-    for mode in ("icp", "fpfh", "tckdd"):
-        config = OdometryConfig(mode=mode)  # "tckdd": the shipped weights
-        odo = KDDOdometry(config, device=device)
-        for points in scans[:3]:
-            odo.register_frame(points)
-        odo.reset()
-        if device.startswith("cuda"):
-            torch.cuda.synchronize()
-        start = time.perf_counter()
-        for points in scans:
-            odo.register_frame(points)
-        if device.startswith("cuda"):
-            torch.cuda.synchronize()
-        seconds = time.perf_counter() - start
-        error = np.linalg.norm(odo.poses[-1][:3, 3] - gt[-1][:3, 3])
-        stages = {k: 1e3 * float(np.median([f.timings.get(k, 0.0) for f in odo.frames]))
-                  for k in ("preprocess", "front_end", "icp", "update")}
-        rows.append({"mode": mode, "frames": n_frames, "points": int(sum(len(p) for p in scans) / n_frames),
-                     "fps": n_frames / seconds, "end_error_m": float(error), "stage_ms": stages,
-                     "iterations": float(np.mean([f.iterations for f in odo.frames])),
-                     "path_m": float(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1).sum())})
-        r = rows[-1]
-        split = ", ".join(f"{k} {v:.2f}" for k, v in stages.items())
-        print(f"odometry {mode:6s} {r['points']} pts/frame: {r['fps']:7.1f} frames/s, "
-              f"end error {r['end_error_m']:.3f} m over {r['path_m']:.1f} m; median ms: {split}; "
-              f"{r['iterations']:.1f} GN iterations/frame")
-    return rows
+    scans = [torch.from_numpy(simulate_scan(scene, world[i], None, n_azimuth, 0.01, seed=i, device=device).points)
+             .to(device) for i in range(n_frames)]
+    return scans, np.linalg.inv(world[0]) @ world
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -266,41 +272,63 @@ def main(argv: list[str] | None = None) -> None:
     rows = []
     print(f"device: {name}; torch {torch.__version__}; warp {__import__('warp').__version__}")
     print(f"{'op':22s} {'size':34s} {'ms':>9s} {'floor ms':>9s} {'x floor':>8s} {'Mitems/s':>9s}  baseline")
+    results = {"device": name, "rows": rows, "odometry": [], "errors": []}
+
+    def save() -> None:  # after every case, so a run cut short keeps what it measured
+        if args.json:
+            Path(args.json).write_text(json.dumps(results, indent=2))
+
     for c in CASES:
         if args.only and not any(part in c.name for part in args.only):
             continue
-        inputs = [c.make(seed) for seed in range(3)]
-        ms = time_ms(c.run, inputs, args.repeats)
-        if c.extra.get("peak_memory") and DEVICE != "cpu":
-            row_mem = {}
-            for label, fn in (("ours", c.run), ("baseline", c.baseline)):
-                torch.cuda.synchronize()
-                torch.cuda.reset_peak_memory_stats()
-                before = torch.cuda.memory_allocated()
-                fn(*inputs[0])
-                torch.cuda.synchronize()
-                row_mem[label] = (torch.cuda.max_memory_allocated() - before) / 2**20
-            print(f"  peak memory above inputs: ours {row_mem['ours']:.0f} MiB, "
-                  f"baseline {row_mem['baseline']:.0f} MiB (x{row_mem['baseline'] / max(row_mem['ours'], 1e-9):.1f})")
-        floor = max(c.bytes_moved / bandwidth, c.flops / FP32_PEAK) * 1e3
-        row = {"op": c.name, "size": c.size, "ms": ms, "floor_ms": floor, "throughput": c.items / ms / 1e3}
-        base = ""
-        if c.baseline is not None and DEVICE != "cpu":
-            bms = time_ms(c.baseline, inputs, max(3, args.repeats // 4), warmup=1) * c.extra.get("baseline_scale", 1)
-            row.update(baseline=c.baseline_name, baseline_ms=bms, speedup=bms / ms)
-            base = f"{c.baseline_name}: {bms:.2f} ms (x{bms / ms:.1f})"
-        ratio = ms / floor if floor > 0 else math.nan
-        print(f"{c.name:22s} {c.size:34s} {ms:9.3f} {floor:9.4f} {ratio:8.1f} {row['throughput']:9.1f}  {base}")
-        if c.extra.get("peak_memory") and DEVICE != "cpu":
-            row["peak_mib"] = row_mem
-        rows.append(row)
-        del inputs
+        try:
+            rows.append(run_case(c, args.repeats, bandwidth))
+        except Exception as e:  # one broken case must not cost the others' figures
+            print(f"{c.name:22s} {c.size:34s} FAILED: {type(e).__name__}: {e}")
+            results["errors"].append({"op": c.name, "size": c.size, "error": f"{type(e).__name__}: {e}"})
         if DEVICE != "cpu":
             torch.cuda.empty_cache()
-    sequence = (4, 500) if args.smoke else (args.odometry_frames,)
-    odometry = [] if args.no_odometry else odometry_rates(DEVICE, *sequence)
-    if args.json:
-        Path(args.json).write_text(json.dumps({"device": name, "rows": rows, "odometry": odometry}, indent=2))
+        save()
+    if not args.no_odometry:
+        sequence = (4, 500) if args.smoke else (args.odometry_frames,)
+        for mode in ("icp", "fpfh", "tckdd"):
+            try:
+                results["odometry"].append(odometry_rate(mode, DEVICE, *sequence))
+            except Exception as e:
+                print(f"odometry {mode:6s} FAILED: {type(e).__name__}: {e}")
+                results["errors"].append({"op": f"odometry {mode}", "error": f"{type(e).__name__}: {e}"})
+            save()
+    if results["errors"]:
+        sys.exit(f"{len(results['errors'])} case(s) failed")
+
+
+def run_case(c: Case, repeats: int, bandwidth: float) -> dict:
+    """Time one case (and its baseline, peak memory where asked); print its line; return its row."""
+    inputs = [c.make(seed) for seed in range(3)]
+    ms = time_ms(c.run, inputs, repeats)
+    row_mem = {}
+    if c.extra.get("peak_memory") and DEVICE != "cpu":
+        for label, fn in (("ours", c.run), ("baseline", c.baseline)):
+            torch.cuda.synchronize()
+            torch.cuda.reset_peak_memory_stats()
+            before = torch.cuda.memory_allocated()
+            fn(*inputs[0])
+            torch.cuda.synchronize()
+            row_mem[label] = (torch.cuda.max_memory_allocated() - before) / 2**20
+        print(f"  peak memory above inputs: ours {row_mem['ours']:.0f} MiB, "
+              f"baseline {row_mem['baseline']:.0f} MiB (x{row_mem['baseline'] / max(row_mem['ours'], 1e-9):.1f})")
+    floor = max(c.bytes_moved / bandwidth, c.flops / FP32_PEAK) * 1e3
+    row = {"op": c.name, "size": c.size, "ms": ms, "floor_ms": floor, "throughput": c.items / ms / 1e3}
+    base = ""
+    if c.baseline is not None and DEVICE != "cpu":
+        bms = time_ms(c.baseline, inputs, max(3, repeats // 4), warmup=1) * c.extra.get("baseline_scale", 1)
+        row.update(baseline=c.baseline_name, baseline_ms=bms, speedup=bms / ms)
+        base = f"{c.baseline_name}: {bms:.2f} ms (x{bms / ms:.1f})"
+    ratio = ms / floor if floor > 0 else math.nan
+    print(f"{c.name:22s} {c.size:34s} {ms:9.3f} {floor:9.4f} {ratio:8.1f} {row['throughput']:9.1f}  {base}")
+    if row_mem:
+        row["peak_mib"] = row_mem
+    return row
 
 
 if __name__ == "__main__":

@@ -59,6 +59,13 @@ def device_name(device: str | torch.device) -> str:
     raise ValueError(f"unsupported device {d}: kdd_warp runs on cpu or cuda")
 
 
+def default_host_device() -> str:
+    """``"cpu"``, or ``"cuda:0"`` where this Warp build has no CPU back-end (the GPU machine's CUDA-only bundle):
+    the device of work whose result goes to the host anyway (e.g. ray-casting a synthetic scan)."""
+    init()
+    return "cpu" if wp.is_cpu_available() else "cuda:0"
+
+
 def device_of(t: torch.Tensor) -> str:
     """The Warp device name of a tensor's device (``"cpu"`` or ``"cuda:N"``)."""
     return device_name(t.device)

@@ -320,7 +320,7 @@ def simulate_scan(
     range_noise: float = 0.0,
     seed: int = 0,
     min_range: float = 2.5,
-    device: str = "cpu",
+    device: str | None = None,
     sensor: str = "hdl64",
 ) -> Frame:
     """Cast one sweep of a spinning multi-beam sensor.
@@ -332,7 +332,8 @@ def simulate_scan(
             :meth:`SyntheticScene.sweep_poses`); by default every column is cast from ``pose``.
         n_azimuth: azimuth steps per revolution; range_noise: Gaussian range noise σ (m).
         seed: seeds the noise; min_range: returns closer than this (the ego vehicle) are dropped.
-        device: device of the ray cast (``"cpu"``, ``"cuda"`` or ``"cuda:N"``).
+        device: device of the ray cast (``"cpu"``, ``"cuda"`` or ``"cuda:N"``); by default the CPU, or CUDA where
+            Warp has no CPU back-end (a CUDA-only build). The output is on the host either way.
         sensor: a :data:`SENSORS` name, the ring elevations.
 
     Returns:
@@ -352,7 +353,7 @@ def simulate_scan(
         raise ValueError(f"range_noise must be finite and >= 0, got {range_noise}")
     if sensor not in SENSORS:
         raise ValueError(f"unknown sensor {sensor!r}; known: {sorted(SENSORS)}")
-    device = _warp.device_name(device)
+    device = _warp.default_host_device() if device is None else _warp.device_name(device)
     mesh = scene.mesh(device)
     s = (np.arange(n_azimuth) + 1.0) / n_azimuth
     azimuth = np.pi - 2 * np.pi * s
@@ -385,9 +386,10 @@ def generate_sequence(
     n_azimuth: int = 2000,
     speed: float = 10.0,
     rate_hz: float = 10.0,
-    device: str = "cpu",
+    device: str | None = None,
 ) -> Path:
-    """Write a synthetic KITTI-format sequence and return ``out_dir``.
+    """Write a synthetic KITTI-format sequence and return ``out_dir`` (``device``: of the ray cast, as in
+    :func:`simulate_scan`).
 
     Layout: ``velodyne/NNNNNN.bin`` (float32 x, y, z, intensity), ``timestamps/NNNNNN.npy`` (float32
     per-point times in ``(0, 1]``), ``calib.txt`` (``Tr`` = identity, so camera and LiDAR frames agree),
