@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# On the GPU machine, from the repo root. Here first: `bash ../shared/device/stage.sh` (the CUDA-only Warp bundle)
-# and `python bench/gpu_cache.py build .device/kernel_cache.tar.xz` (sm_90 cubins of this tree); then `run` with
-# carry [".device"]:
+# On the GPU machine, from the repo root. Here first: `bash ../shared/device/stage.sh` (the CUDA-only Warp bundle;
+# where it has none, `python bench/gpu/bundle.py` packs this machine's Warp in two parts, see docs/gpu.md) and
+# `python bench/gpu/cache.py build .device/kernel_cache.tar.xz` (sm_90 cubins of this tree); then `run` with
+# carry [".device/warp-1.20.1-sm90", ".device/kernel_cache.tar.xz"]:
 #   bash bench/gpu_run.sh [pytest args...]   the CUDA test subset, then the GPU benchmark suite
 #   GPU_TRAIN_MINUTES=8 bash bench/gpu_run.sh train
 #                                            TCKDD training on CUDA (bench/train_tckdd.py), weights to $OUT
@@ -9,12 +10,12 @@
 set -uo pipefail
 WARP_VERSION=1.20.1
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
-bash ".device/warp-$WARP_VERSION-sm90/install.sh" >/dev/null || exit 1
+bash ".device/warp-$WARP_VERSION-sm90/install.sh" | tee "$OUT/install.txt" || exit 1
 export PYTHONPATH=/tmp/site:${PYTHONPATH:-} PYTHONUNBUFFERED=1 KDD_WARP_TEST_DEVICES=cuda NCCL_NVLS_ENABLE=0
 export WARP_CACHE_PATH=/tmp/warp-cache
 python3 -m pip install -q --upgrade --no-deps --no-build-isolation --target /tmp/site . || exit 1
 if [ -f .device/kernel_cache.tar.xz ]; then
-  python3 bench/gpu_cache.py unpack .device/kernel_cache.tar.xz "$WARP_CACHE_PATH" | tee "$OUT/cache.txt"
+  python3 bench/gpu/cache.py unpack .device/kernel_cache.tar.xz "$WARP_CACHE_PATH" | tee "$OUT/cache.txt"
 else
   echo "no .device/kernel_cache.tar.xz: every module compiles here" | tee "$OUT/cache.txt"
 fi
@@ -22,7 +23,7 @@ nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | 
 python3 -c "import warp, torch; print('warp', warp.__version__, 'torch', torch.__version__, 'cuda', torch.version.cuda)" \
   | tee -a "$OUT/gpu.txt"
 compiled() {  # which modules Warp had to build on this machine (none, when the archive matches the tree)
-  [ -f .device/kernel_cache.tar.xz ] && python3 bench/gpu_cache.py compiled .device/kernel_cache.tar.xz \
+  [ -f .device/kernel_cache.tar.xz ] && python3 bench/gpu/cache.py compiled .device/kernel_cache.tar.xz \
     "$WARP_CACHE_PATH" | tee -a "$OUT/cache.txt"
 }
 if [ "${1:-}" = train ]; then

@@ -1,8 +1,8 @@
 """Precompiled sm_90 kernels for the GPU machine, built here with NVRTC (no GPU needed).
 
-    python bench/gpu_cache.py build .device/kernel_cache.tar.xz     # here: cubins + .meta of every kernel module
-    python bench/gpu_cache.py unpack .device/kernel_cache.tar.xz DIR  # there: into DIR/<warp version>/ (no xz binary)
-    python bench/gpu_cache.py compiled ARCHIVE DIR                   # there, after a run: modules Warp still built
+    python bench/gpu/cache.py build .device/kernel_cache.tar.xz     # here: cubins + .meta of every kernel module
+    python bench/gpu/cache.py unpack .device/kernel_cache.tar.xz DIR  # there: into DIR/<warp version>/ (no xz binary)
+    python bench/gpu/cache.py compiled ARCHIVE DIR                   # there, after a run: modules Warp still built
 
 Warp looks for ``$WARP_CACHE_PATH/<version>/wp_<module>_<hash>/wp_<module>_<hash>.sm90.cubin`` and its ``.meta``;
 the hash covers the kernel sources and module options, not the device, so an archive built from exactly the tree
