@@ -1,54 +1,127 @@
-"""``kdd-warp``: run odometry on a sequence, evaluate trajectories, train, or demo the neighbour search.
+"""``kdd-warp``: run odometry on a sequence, evaluate trajectories, train, print configs, demo the neighbour search.
 
 The CLI only composes library calls; heavy modules are imported inside the commands so that
-``kdd-warp --help`` is instant and commands work as soon as their modules exist.
+``kdd-warp --help`` is instant and commands work as soon as their modules exist. Error contract: a user's mistake
+prints one line ``kdd-warp <command>: error: ...`` naming the file or argument and exits with 2, never a traceback;
+a run that stops part-way writes the results of the frames done and says so (``docs/cli.md``).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
+import os
+import pickle
 import sys
 import time
 from pathlib import Path
 
+from . import __version__
+
+# What a user's mistake raises inside the library: reported in one line, exit 2 (KDD_WARP_DEBUG=1 re-raises).
+USER_ERRORS = (ValueError, TypeError, OSError, ImportError, EOFError, RuntimeError, pickle.UnpicklingError)
+MODES = ("auto", "icp", "fpfh", "tckdd")  # OdometryConfig.mode (not imported here: the config module is heavier)
+
+
+class _Parser(argparse.ArgumentParser):
+    """An argument parser whose errors are one line: ``prog: error: message (see prog --help)``, exit 2."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def _count(minimum: int):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be an int >= {minimum}, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be an int >= {minimum}, got {value}")
+        return value
+
+    return parse
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number > 0, got {text!r}") from None
+    if not 0 < value < float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    return value
+
+
+def _non_negative_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number >= 0, got {text!r}") from None
+    if not 0 <= value < float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
+    return value
+
+
+def _finite_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+    if not abs(value) < float("inf"):
+        raise argparse.ArgumentTypeError(f"must be finite, got {text}")
+    return value
+
 
 def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="kdd-warp", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="command", required=True)
+    parser = _Parser(prog="kdd-warp", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"kdd-warp {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     odo = sub.add_parser("odometry", help="run KDD odometry on a sequence (or a generated synthetic one)")
     src = odo.add_mutually_exclusive_group(required=True)
     src.add_argument("path", nargs="?", type=Path, help="KITTI sequence or folder of scans")
     src.add_argument("--synthetic", action="store_true", help="generate a synthetic sequence and run on it")
     odo.add_argument("--sequence", help="KITTI sequence id when PATH is a dataset root with sequences/")
-    odo.add_argument("--columns", type=int, default=4, help="float32 values per point in .bin scans (default 4)")
-    odo.add_argument("--frames", type=int, help="process at most N frames (synthetic: generate N, default 30)")
+    odo.add_argument("--columns", type=_count(3), default=4, help="float32 values per point in .bin scans (default 4)")
+    odo.add_argument("--frames", type=_count(1), help="process at most N frames (synthetic: generate N, default 30)")
     odo.add_argument("--seed", type=int, default=0, help="synthetic scene seed")
     odo.add_argument("--no-distortion", action="store_true", help="synthetic: no motion distortion")
-    odo.add_argument("--range-noise", type=float, default=0.02, help="synthetic: range noise sigma (m)")
-    odo.add_argument("--device", default="cpu", help="cpu or cuda")
-    odo.add_argument("--config", type=Path, help="OdometryConfig YAML")
-    odo.add_argument("--out", type=Path, default=Path("out"), help="output folder (default ./out)")
-    odo.add_argument("--save-map", type=Path, help="export the final local map (e.g. map.ply)")
+    odo.add_argument("--range-noise", type=_non_negative_float, default=0.02, help="synthetic: range noise sigma (m)")
+    odo.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
+    odo.add_argument("--config", type=Path, help="OdometryConfig YAML (kdd-warp config --dump writes a template)")
+    odo.add_argument("--mode", choices=MODES, help="front-end, overriding the config's mode (default: auto)")
+    odo.add_argument("--out", type=Path, default=Path("results"),
+                     help="results root: each run writes OUT/<date_time>/ and links OUT/latest (default ./results)")
+    odo.add_argument("--save-map", type=Path, help="also export the final local map as PLY (e.g. map.ply)")
     odo.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     ev = sub.add_parser("eval", help="KITTI errors, ATE and RPE of an estimate against ground truth")
     ev.add_argument("est", type=Path, help="estimated poses (KITTI or TUM format)")
     ev.add_argument("gt", type=Path, help="ground-truth poses (KITTI or TUM format)")
+    ev.add_argument("--align", choices=("se3", "sim3", "none"), default="se3",
+                    help="ATE alignment of the estimate onto the ground truth (default se3)")
+    ev.add_argument("--correct-scale", action="store_true", help="align with scale (the same as --align sim3)")
+    ev.add_argument("--t-max-diff", type=_non_negative_float, default=0.01,
+                    help="TUM files: match poses whose timestamps differ by at most this (s, default 0.01)")
+    ev.add_argument("--t-offset", type=_finite_float, default=0.0,
+                    help="TUM files: seconds added to the estimate's timestamps before matching")
     ev.add_argument("--json", type=Path, help="also write the metrics as JSON")
-    ev.add_argument("--plot", type=Path, help="also write a top-view trajectory PNG")
+    ev.add_argument("--plot", type=Path, help="also write a top-view PNG of the trajectory coloured by its error")
 
     sub.add_parser("train", help="train TCKDD (options: kdd-warp train --help)", add_help=False)
 
+    cfg = sub.add_parser("config", help="print the default odometry config (--dump) or check a config file")
+    cfg.add_argument("file", nargs="?", type=Path, help="a config YAML to check; prints the config it gives")
+    cfg.add_argument("--dump", action="store_true", help="print the default config as YAML (a template)")
+
     demo = sub.add_parser("demo", help="time voxel subsampling, radius and kNN search on a synthetic scan")
-    demo.add_argument("--device", default="cpu", help="cpu or cuda")
+    demo.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
     demo.add_argument("--seed", type=int, default=0)
-    demo.add_argument("--voxel", type=float, default=0.3, help="subsampling voxel (m)")
-    demo.add_argument("--radius-factor", type=float, default=2.5, help="radius = factor x voxel (KPConv)")
-    demo.add_argument("--max-neighbors", type=int, default=32)
-    demo.add_argument("--k", type=int, default=16)
-    demo.add_argument("--repeat", type=int, default=3, help="timed runs per op (after one warm-up)")
+    demo.add_argument("--voxel", type=_positive_float, default=0.3, help="subsampling voxel (m)")
+    demo.add_argument("--radius-factor", type=_positive_float, default=2.5, help="radius = factor x voxel (KPConv)")
+    demo.add_argument("--max-neighbors", type=_count(1), default=32)
+    demo.add_argument("--k", type=_count(1), default=16)
+    demo.add_argument("--repeat", type=_count(1), default=3, help="timed runs per op (after one warm-up)")
     return parser
 
 
@@ -59,73 +132,209 @@ def main(argv: list[str] | None = None) -> int:
         args.train_args = extra  # parsed by kdd_warp.models.train's own options
     elif extra:
         parser.error(f"unrecognized arguments: {' '.join(extra)}")
-    command = {"odometry": cmd_odometry, "eval": cmd_eval, "train": cmd_train, "demo": cmd_demo}[args.command]
+    commands = {"odometry": cmd_odometry, "eval": cmd_eval, "train": cmd_train, "config": cmd_config,
+                "demo": cmd_demo}
+    prefix = f"kdd-warp {args.command}"
     try:
-        return command(args)
-    except (ValueError, TypeError, FileNotFoundError, ImportError) as e:
-        print(f"kdd-warp {args.command}: error: {e}", file=sys.stderr)
+        return commands[args.command](args)
+    except KeyboardInterrupt:
+        print(f"{prefix}: interrupted{_partial(args)}", file=sys.stderr)
+        return 130
+    except USER_ERRORS as e:
+        if os.environ.get("KDD_WARP_DEBUG"):
+            raise
+        from .runner import RunStopped
+
+        partial = f"; results of the {e.summary['frames']} frames done written to {e.out}" \
+            if isinstance(e, RunStopped) else ""
+        print(f"{prefix}: error: {_one_line(e)}{partial}", file=sys.stderr)
         return 2
+
+
+def _one_line(error: BaseException) -> str:
+    lines = [line.strip() for line in str(error).splitlines() if line.strip()]
+    return lines[0] if lines else type(error).__name__
+
+
+def _partial(args) -> str:
+    run = getattr(args, "run_dir", None)
+    return f"; results of the frames done written to {run}" if run is not None and (run / "summary.json").is_file() \
+        else ""
+
+
+def check_device(device: str, argument: str = "--device") -> str:
+    """``device`` as torch reads it (``cpu``, ``cuda``, ``cuda:N``), or a ``ValueError`` saying why it cannot run."""
+    import torch
+
+    try:
+        parsed = torch.device(device)
+    except RuntimeError:
+        raise ValueError(f"{argument} {device}: not a device (cpu, cuda or cuda:N)") from None
+    if parsed.type == "cuda":
+        if not torch.cuda.is_available():
+            build = "has no CUDA support" if torch.version.cuda is None else "sees no CUDA GPU"
+            raise ValueError(f"{argument} {device}: this torch ({torch.__version__}) {build}; use --device cpu")
+        if parsed.index is not None and parsed.index >= torch.cuda.device_count():
+            raise ValueError(f"{argument} {device}: there are {torch.cuda.device_count()} CUDA devices")
+    elif parsed.type != "cpu":
+        raise ValueError(f"{argument} {device}: only cpu and cuda devices are supported")
+    return device
+
+
+def check_checkpoint(path: str | Path, what: str) -> None:
+    """A ``ValueError`` unless ``path`` is a file in ``torch.save``'s format (a zip archive)."""
+    import zipfile
+
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{what} {path}: no such checkpoint file")
+    if not zipfile.is_zipfile(path):
+        raise ValueError(f"{what} {path}: not a PyTorch checkpoint (torch.save writes a zip archive)")
+
+
+def _input_file(path: Path, argument: str) -> Path:
+    if path.is_dir():
+        raise ValueError(f"{argument} {path}: is a folder; pass a pose file")
+    if not path.is_file():
+        raise ValueError(f"{argument} {path}: no such file")
+    return path
+
+
+def _output_file(path: Path | None, argument: str, suffix: str) -> Path | None:
+    if path is None:
+        return None
+    if path.is_dir():
+        raise ValueError(f"{argument} {path}: is a folder; give a file name such as {path / ('metrics' + suffix)}")
+    if path.suffix.lower() != suffix:
+        raise ValueError(f"{argument} {path}: expected a {suffix} file name")
+    if not path.parent.is_dir():
+        raise ValueError(f"{argument} {path}: the folder {path.parent} does not exist")
+    return path
 
 
 def _print_metrics(m: dict) -> None:
     k, ate, rpe = m["kitti"], m["ate"], m["rpe"]
-    print(f"KITTI ({k['segments']}): translation {k['translation_pct']:.3f} %, "
-          f"rotation {k['rotation_deg_per_100m']:.4f} deg/100m")
-    print(f"ATE (SE(3)-aligned): RMSE {ate['rmse']:.4f} m, max {ate['max']:.4f} m")
+    if k["translation_pct"] is None:
+        print(f"KITTI: not computed ({k['reason']})")
+    else:
+        print(f"KITTI ({k['segments']}): translation {k['translation_pct']:.3f} %, "
+              f"rotation {k['rotation_deg_per_100m']:.4f} deg/100m")
+    print(f"ATE ({ate['align']}-aligned): RMSE {ate['rmse']:.4f} m, max {ate['max']:.4f} m")
     print(f"RPE (1 frame): {rpe['translation_rmse']:.4f} m, {rpe['rotation_rmse_deg']:.4f} deg")
 
 
 def cmd_eval(args) -> int:
-    from .evaluation.metrics import read_poses, trajectory_metrics
+    from .evaluation.metrics import associate, read_poses, trajectory_metrics
+    from .runner import write_json
 
-    _, est = read_poses(args.est)
-    _, gt = read_poses(args.gt)
-    m = trajectory_metrics(gt, est)
+    align = "sim3" if args.correct_scale else args.align
+    json_path = _output_file(args.json, "--json", ".json")
+    plot_path = _output_file(args.plot, "--plot", ".png")
+    est_times, est = read_poses(_input_file(args.est, "EST"))
+    gt_times, gt = read_poses(_input_file(args.gt, "GT"))
+    if est_times is not None and gt_times is not None:
+        i_est, i_gt = associate(est_times, gt_times, args.t_max_diff, args.t_offset)
+        if i_est.size < 2:
+            raise ValueError(f"only {i_est.size} of the {len(est)} poses of {args.est} have a pose of {args.gt} within "
+                             f"--t-max-diff {args.t_max_diff:g} s (--t-offset {args.t_offset:g} s)")
+        print(f"matched {i_est.size} of {len(est)} estimated poses by timestamp (max diff {args.t_max_diff:g} s)")
+        est, gt = est[i_est], gt[i_gt]
+    elif len(est) != len(gt):
+        raise ValueError(f"{args.gt} has {len(gt)} poses but {args.est} has {len(est)} (matched by index: KITTI "
+                         "files have no timestamps)")
+    m = trajectory_metrics(gt, est, align)
     _print_metrics(m)
-    if args.json:
-        args.json.write_text(json.dumps(m, indent=2))
-    if args.plot:
+    if json_path:
+        write_json(json_path, m)
+    if plot_path:
         from .evaluation.plots import plot_trajectories
 
-        plot_trajectories(args.plot, est, gt, title=f"{args.est.name} vs {args.gt.name}")
+        plot_trajectories(plot_path, est, gt, title=f"{args.est.name} vs {args.gt.name}", align=align)
     return 0
+
+
+def _odometry_config(args):
+    """The config of ``--config`` and ``--mode``, its checkpoint checked."""
+    import dataclasses
+
+    from .odometry.config import OdometryConfig
+
+    if args.config and not args.config.is_file():
+        raise ValueError(f"--config {args.config}: no such file")
+    config = OdometryConfig.load_yaml(args.config) if args.config else OdometryConfig(mode=args.mode or "auto")
+    if args.mode and config.mode != args.mode:
+        config = dataclasses.replace(config, mode=args.mode)
+    if config.mode == "tckdd":
+        what = f"model_path in {args.config}" if config.model_path and args.config else "the TCKDD weights"
+        check_checkpoint(config.weights_path, what)
+    return config
 
 
 def cmd_odometry(args) -> int:
     from tqdm import tqdm
 
     from .datasets import open_sequence
-    from .runner import run_sequence
+    from .runner import check_map_path, results_dir, run_sequence
 
-    out = args.out
+    device = check_device(args.device)
+    config = _odometry_config(args)
+    if args.save_map is not None:
+        check_map_path(args.save_map)
     if args.synthetic:
         from .datasets.synthetic import generate_sequence
 
+        args.run_dir = out = results_dir(args.out)
         n = args.frames or 30
         t0 = time.perf_counter()
         path = generate_sequence(out / "synthetic", n_frames=n, seed=args.seed,
-                                 motion_distortion=not args.no_distortion, range_noise=args.range_noise,
-                                 device=args.device)
+                                 motion_distortion=not args.no_distortion, range_noise=args.range_noise, device=device)
         print(f"generated {n} synthetic frames in {path} ({time.perf_counter() - t0:.1f} s)")
         sequence = open_sequence(path)
     else:
         sequence = open_sequence(args.path, args.sequence, args.columns)
-    if len(sequence) == 0:
-        raise ValueError(f"no scans found in {args.path}")
-    config = None
-    if args.config:
-        from .odometry.config import OdometryConfig
-
-        config = OdometryConfig.load_yaml(args.config)
-
+        if len(sequence) == 0:
+            raise ValueError(f"no scans found in {args.path}")
+        sequence[0]  # an unreadable first scan fails before a results folder is made
+        args.run_dir = out = results_dir(args.out)
     n = len(sequence) if args.frames is None else min(args.frames, len(sequence))
-    with tqdm(total=n, unit="frame", disable=args.no_progress, dynamic_ncols=True) as bar:
-        summary = run_sequence(sequence, out, config, args.device, max_frames=n,
-                               on_frame=lambda i, n: bar.update(), save_map=args.save_map)
-    if "metrics" in summary:
+    print(f"results in {out}")
+    with tqdm(total=n, unit="frame", disable=args.no_progress, dynamic_ncols=True,
+              desc="frame 0: compiling Warp kernels on a first run (cached afterwards)") as bar:
+        def on_frame(i: int, total: int) -> None:
+            if i == 0:
+                bar.set_description("odometry")
+            bar.update()
+
+        summary = run_sequence(sequence, out, config, device, max_frames=n, on_frame=on_frame,
+                               save_map=args.save_map)
+    if summary.get("metrics"):
         _print_metrics(summary["metrics"])
-    print(f"{summary['frames']} frames in {summary['wall_s']:.1f} s ({summary['fps']:.2f} frames/s), "
+    fps = f"{summary['fps']:.2f} frames/s after frame 0" if summary["fps"] else "1 frame"
+    print(f"{summary['frames']} frames in {summary['wall_s']:.1f} s ({fps}; frame 0 {summary['first_frame_s']:.1f} s), "
           f"map {summary['map_memory_bytes'] / 2**20:.1f} MiB; results in {out}")
+    if summary["lost_frames"]:
+        unread = f", {len(summary['bad_frames'])} of them unreadable" if summary["bad_frames"] else ""
+        print(f"{len(summary['lost_frames'])} frames lost (constant-velocity poses{unread}): "
+              f"see {out / 'summary.json'}")
+    return 0
+
+
+def cmd_config(args) -> int:
+    import dataclasses
+
+    import yaml
+
+    from .odometry.config import OdometryConfig
+
+    if args.file is not None:
+        if not args.file.is_file():
+            raise ValueError(f"{args.file}: no such file")
+        values = OdometryConfig.load_yaml(args.file).to_dict()
+    elif args.dump:
+        values = {f.name: f.default for f in dataclasses.fields(OdometryConfig)}
+    else:
+        raise ValueError("pass --dump (the defaults) or a config file to check")
+    print(yaml.safe_dump(values, sort_keys=False), end="")
     return 0
 
 
@@ -134,9 +343,13 @@ def cmd_train(args) -> int:
         from .models import train
     except ImportError as e:
         raise ImportError(f"kdd-warp train needs kdd_warp.models.train, which is not available ({e})") from e
-    parser = argparse.ArgumentParser(prog="kdd-warp train", description="train TCKDD")
+    parser = _Parser(prog="kdd-warp train", description="train TCKDD")
     train.add_arguments(parser)
-    result = train.run(parser.parse_args(args.train_args))
+    options = parser.parse_args(args.train_args)
+    check_device(options.device)
+    if options.resume is not None:
+        check_checkpoint(options.resume, "--resume")
+    result = train.run(options)
     return result if isinstance(result, int) else 0
 
 
@@ -147,11 +360,12 @@ def cmd_demo(args) -> int:
     from . import grid_subsample, knn, radius_neighbors
     from .datasets.synthetic import SyntheticScene, simulate_scan
 
+    device = check_device(args.device)
     t0 = time.perf_counter()
     scene = SyntheticScene(seed=args.seed, n_frames=1)
-    frame = simulate_scan(scene, scene.trajectory.poses(scene.frame_time(0))[0], device=args.device)
+    frame = simulate_scan(scene, scene.trajectory.poses(scene.frame_time(0))[0], device=device)
     print(f"synthetic scan: {frame.points.shape[0]} points ({time.perf_counter() - t0:.2f} s incl. scene)")
-    points = torch.from_numpy(frame.points).to(args.device)
+    points = torch.from_numpy(frame.points).to(device)
 
     def timed(fn):
         fn()  # warm-up (kernel compilation, grid allocation)

@@ -1,15 +1,25 @@
 """One odometry run over a sequence, with every result file a run leaves: the unit the CLI and batches compose.
 
 ``run_sequence`` registers the frames of a :class:`~kdd_warp.datasets.frame.Sequence` with
-:class:`~kdd_warp.odometry.pipeline.KDDOdometry` and writes into ``out``: ``poses_kitti.txt``, ``poses_tum.txt``,
-``timings.csv``/``timings.json`` (seconds per frame and stage), ``summary.json`` (frames, wall time, frames/s,
-device, map memory and, with ground truth, the KITTI/ATE/RPE metrics) and ``trajectory.png``.
+:class:`~kdd_warp.odometry.pipeline.KDDOdometry` and writes into ``out``: ``config.yaml`` (the configuration that ran,
+front-end resolved), ``poses_kitti.txt``, ``poses_tum.txt``, ``timings.csv``/``timings.json`` (seconds per frame and
+stage, and whether the frame was lost), ``summary.json`` (frames, wall time, frames/s without the first frame,
+device, map memory, lost and unreadable frames, and with ground truth the KITTI/ATE/RPE metrics; strict JSON: a value
+that cannot be computed is null with a reason), ``trajectory.png`` (coloured by error with ground truth) and
+``map.png`` (top view of the final local map).
+
+Work is never lost: a frame that cannot be read or registered (a corrupt file, NaN points) is registered as an empty
+sweep, so it keeps the constant-velocity pose and is flagged lost, and the run goes on; any other error, or Ctrl-C,
+stops the run after the result files of the frames done are written (``summary.json`` says ``"complete": false``).
+:func:`results_dir` is the output-folder policy (a new timestamped folder per run and a ``latest`` link, as KISS-ICP).
 """
 
 from __future__ import annotations
 
 import csv
+import datetime
 import json
+import math
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -19,6 +29,60 @@ import numpy as np
 from .datasets.frame import Sequence
 from .odometry.config import OdometryConfig
 
+FRAME_ERRORS = (ValueError, TypeError, OSError, EOFError)  # a bad frame: flagged lost, the run goes on
+MAP_SUFFIXES = (".ply",)
+
+
+class RunStopped(RuntimeError):
+    """A run that stopped before its last frame; the results of the frames done are in ``out``."""
+
+    def __init__(self, message: str, out: Path, summary: dict):
+        super().__init__(message)
+        self.out, self.summary = out, summary
+
+
+def results_dir(root: Path | str, now: datetime.datetime | None = None) -> Path:
+    """A new, empty folder for one run's results: ``root/YYYY-MM-DD_HH-MM-SS`` (``_2``, ``_3``, ... when taken), with
+    ``root/latest`` a symlink to it, as KISS-ICP's pipeline does, so that no run overwrites another's results."""
+    root = Path(root)
+    if root.exists() and not root.is_dir():
+        raise ValueError(f"{root} is a file; the results folder (--out) must be a folder")
+    stamp = (now or datetime.datetime.now()).strftime("%Y-%m-%d_%H-%M-%S")
+    root.mkdir(parents=True, exist_ok=True)
+    for k in range(1, 1000):
+        run = root / (stamp if k == 1 else f"{stamp}_{k}")
+        try:
+            run.mkdir()
+            break
+        except FileExistsError:
+            continue
+    else:
+        raise ValueError(f"{root}: 999 result folders named {stamp}_*: clean it up")
+    latest = root / "latest"
+    if latest.is_symlink():
+        latest.unlink()
+    if not latest.exists():
+        try:
+            latest.symlink_to(run.name, target_is_directory=True)
+        except OSError:
+            pass  # a file system without symlinks: the timestamped folder is the result
+    return run
+
+
+def check_map_path(path: Path | str) -> Path:
+    """The ``save_map`` destination, checked before a run: a ``.ply`` file name in an existing folder, not a folder,
+    not an existing file (it is never overwritten)."""
+    path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"--save-map {path}: is a folder; give a file name such as {path / 'map.ply'}")
+    if path.suffix.lower() not in MAP_SUFFIXES:
+        raise ValueError(f"--save-map {path}: the map is written as PLY; use a {'/'.join(MAP_SUFFIXES)} file name")
+    if not path.parent.is_dir():
+        raise ValueError(f"--save-map {path}: the folder {path.parent} does not exist")
+    if path.exists():
+        raise ValueError(f"--save-map {path}: exists already; remove it or choose another name")
+    return path
+
 
 def run_sequence(sequence: Sequence, out: Path, config: OdometryConfig | None = None, device: str = "cpu",
                  max_frames: int | None = None, on_frame: Callable[[int, int], None] | None = None,
@@ -26,53 +90,117 @@ def run_sequence(sequence: Sequence, out: Path, config: OdometryConfig | None = 
     """Run odometry over ``sequence`` (at most ``max_frames``), write the results into ``out``; returns the summary.
 
     ``on_frame(i, n)`` is called after frame ``i`` of ``n`` (a progress bar's hook). ``save_map`` exports the final
-    local map (``.ply``/``.pcd``/``.npy``).
+    local map as PLY (checked by :func:`check_map_path` before the run). Frame 0 is read before anything else, so a
+    sequence that cannot be read fails at once; later unreadable frames are flagged lost (see the module docstring).
+    Raises :class:`RunStopped` (results of the frames done written) when the run cannot go on.
     """
-    from .datasets.io import write_kitti_poses, write_tum_poses
-    from .evaluation.metrics import trajectory_metrics
-    from .evaluation.plots import plot_trajectories
     from .odometry.pipeline import KDDOdometry
 
     n = len(sequence) if max_frames is None else min(max_frames, len(sequence))
     if n == 0:
         raise ValueError("the sequence has no scans")
+    if save_map is not None:
+        save_map = check_map_path(save_map)
+    first = sequence[0]
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     odometry = KDDOdometry(config, device=device)
-    poses, timings = [], []
+    odometry.config.save_yaml(out / "config.yaml")
+    poses, timings, bad = [], [], []
     start = time.perf_counter()
-    for i in range(n):
-        frame = sequence[i]
-        t0 = time.perf_counter()
-        poses.append(np.asarray(odometry.register_frame(frame.points, frame.timestamps), dtype=np.float64))
-        timings.append({"frame": i, "points": int(frame.points.shape[0]), "total_s": time.perf_counter() - t0,
-                        **{f"{k}_s": float(v) for k, v in odometry.frames[-1].timings.items()}})
-        if on_frame is not None:
-            on_frame(i, n)
-    wall = time.perf_counter() - start
-    poses = np.stack(poses)
-
-    times = sequence.times[:n] if sequence.times is not None else np.arange(n) * 0.1
-    write_kitti_poses(out / "poses_kitti.txt", poses)
-    write_tum_poses(out / "poses_tum.txt", times, poses)
-    _write_timings(out, timings)
-    summary = {"frames": n, "wall_s": wall, "fps": n / wall, "device": str(device),
-               "map_memory_bytes": int(odometry.map.memory_bytes())}
-    gt = sequence.poses[:n] if sequence.poses is not None else None
-    if gt is not None and n >= 2:
-        summary["metrics"] = trajectory_metrics(gt, poses)
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    plot_trajectories(out / "trajectory.png", poses, gt, title=f"{n} frames")
+    first_s = 0.0
+    try:
+        for i in range(n):
+            t0 = time.perf_counter()
+            try:
+                frame = first if i == 0 else sequence[i]
+                pose = odometry.register_frame(frame.points, frame.timestamps)
+                points = int(frame.points.shape[0])
+            except FRAME_ERRORS as e:
+                bad.append({"frame": i, "file": str(sequence.files[i]), "error": str(e)})
+                pose, points = odometry.register_frame(np.zeros((0, 3), dtype=np.float32)), 0
+            poses.append(np.asarray(pose, dtype=np.float64))
+            record = odometry.frames[-1]
+            timings.append({"frame": i, "points": points, "lost": int(bool(getattr(record, "lost", False))),
+                            "total_s": time.perf_counter() - t0,
+                            **{f"{k}_s": float(v) for k, v in record.timings.items()}})
+            if i == 0:
+                first_s = time.perf_counter() - start
+            if on_frame is not None:
+                on_frame(i, n)
+    except BaseException as e:
+        summary = _write_results(sequence, out, odometry, poses, timings, bad, time.perf_counter() - start, first_s,
+                                 device, stopped=f"{type(e).__name__}: {e}" if str(e) else type(e).__name__)
+        if isinstance(e, Exception):
+            raise RunStopped(f"stopped at frame {len(poses)} of {n}: {e}", out, summary) from e
+        raise
+    summary = _write_results(sequence, out, odometry, poses, timings, bad, time.perf_counter() - start, first_s,
+                             device)
     if save_map is not None:
         odometry.map.export(save_map)
     return summary
 
 
+def _write_results(sequence: Sequence, out: Path, odometry, poses: list[np.ndarray], timings: list[dict],
+                   bad: list[dict], wall: float, first_s: float, device: str, stopped: str | None = None) -> dict:
+    """Every result file of the frames done; returns the summary."""
+    from .datasets.io import write_kitti_poses, write_tum_poses
+    from .evaluation.metrics import trajectory_metrics
+    from .evaluation.plots import plot_map, plot_trajectories
+
+    n = len(poses)
+    poses = np.stack(poses) if poses else np.zeros((0, 4, 4))
+    times = sequence.times[:n] if sequence.times is not None else np.arange(n) * 0.1
+    write_kitti_poses(out / "poses_kitti.txt", poses)
+    write_tum_poses(out / "poses_tum.txt", times, poses)
+    _write_timings(out, timings)
+    steady = wall - first_s
+    summary = {
+        "complete": stopped is None, "frames": n, "wall_s": wall, "first_frame_s": first_s,
+        "fps": (n - 1) / steady if n >= 2 and steady > 0 else None,
+        "fps_note": "frames/s over frames 1..N-1: frame 0 (Warp kernel compilation on a first run) is excluded",
+        "device": str(device), "map_memory_bytes": int(odometry.map.memory_bytes()),
+        "lost_frames": [i for i, f in enumerate(odometry.frames[:n]) if getattr(f, "lost", False)],
+        "bad_frames": bad,
+    }
+    if stopped is not None:
+        summary["stopped"] = stopped
+    gt = sequence.poses[:n] if sequence.poses is not None else None
+    if gt is not None and n >= 2:
+        try:
+            summary["metrics"] = trajectory_metrics(gt, poses)
+        except ValueError as e:
+            summary["metrics"] = None
+            summary["metrics_reason"] = str(e)
+    write_json(out / "summary.json", summary)
+    if n:
+        plot_trajectories(out / "trajectory.png", poses, gt if summary.get("metrics") else None, title=f"{n} frames")
+        plot_map(out / "map.png", odometry.map.points().cpu().numpy(), poses, title="local map")
+    return summary
+
+
+def write_json(path: Path | str, value) -> None:
+    """``value`` as strict JSON (no ``NaN``/``Infinity``: a non-finite float becomes null)."""
+    Path(path).write_text(json.dumps(_finite(value), indent=2, allow_nan=False))
+
+
+def _finite(value):
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite(v) for v in value]
+    if isinstance(value, (float, np.floating)):
+        return float(value) if math.isfinite(value) else None
+    if isinstance(value, np.integer):
+        return int(value)
+    return value
+
+
 def _write_timings(out: Path, timings: list[dict]) -> None:
     """Per-frame timings as CSV (one column per stage) and JSON."""
-    columns = list(dict.fromkeys(k for row in timings for k in row))
+    columns = list(dict.fromkeys(k for row in timings for k in row)) or ["frame"]
     with open(out / "timings.csv", "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=columns)
         writer.writeheader()
         writer.writerows(timings)
-    (out / "timings.json").write_text(json.dumps(timings, indent=1))
+    write_json(out / "timings.json", timings)

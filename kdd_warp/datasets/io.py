@@ -16,19 +16,51 @@ def natural_key(path: Path | str) -> list:
     return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", Path(path).name)]
 
 
+MAX_POINTS = 100_000_000
+"""The most points a scan file may declare (1.2 GB as float32 x, y, z): a header asking for more is refused before
+anything is allocated."""
+
+
 def read_bin(path: Path | str, columns: int = 4) -> tuple[np.ndarray, np.ndarray | None]:
     """A raw float32 scan of ``columns`` values per point (KITTI: 4 = x, y, z, reflectance; 3 = x, y, z).
-
     Returns ``(points [N, 3] float32, intensity [N] float32 or None)``.
+
+    A size that is not a multiple of ``4 * columns`` bytes is a ``ValueError``, and so is a scan read with the wrong
+    width when the file shows it: x, y, z, reflectance read as ``columns=3`` (or x, y, z as 4) gives points that
+    jump across the scene from one to the next, while the other width gives a sweep in firing order.
     """
-    if isinstance(columns, bool) or not isinstance(columns, int) or columns < 3:
+    if isinstance(columns, bool) or not isinstance(columns, int):
+        raise TypeError(f"columns must be an int, got {type(columns).__name__}")
+    if columns < 3:
         raise ValueError(f"columns must be an int >= 3, got {columns!r}")
-    raw = np.fromfile(path, dtype=np.float32)
-    if raw.size % columns:
-        raise ValueError(f"{path}: {raw.size} float32 values are not a multiple of columns={columns}")
-    raw = raw.reshape(-1, columns)
+    size = Path(path).stat().st_size
+    if size % (4 * columns):
+        raise ValueError(f"{path}: {size} bytes are not a multiple of {4 * columns} (float32 x {columns} values per "
+                         f"point, columns={columns})")
+    raw = np.fromfile(path, dtype=np.float32).reshape(-1, columns)
+    other = 3 if columns == 4 else 4 if columns == 3 else None
+    if other is not None and size % (4 * other) == 0 and _reads_better_as(raw, other):
+        layout = "x, y, z, reflectance" if other == 4 else "x, y, z only"
+        raise ValueError(f"{path} looks like {layout} scans (read with {other} columns the points follow the sweep, "
+                         f"with {columns} they jump): pass columns={other} (--columns {other})")
     intensity = np.ascontiguousarray(raw[:, 3]) if columns >= 4 else None
     return np.ascontiguousarray(raw[:, :3]), intensity
+
+
+def _reads_better_as(raw: np.ndarray, other: int, rows: int = 4096) -> bool:
+    """Whether the first ``rows`` points of a scan are a coherent sweep with ``other`` columns and not as read:
+    median step between consecutive points under 1/4 of the read one, and (for 4 columns) reflectance >= 0."""
+    flat = raw.reshape(-1)[: rows * 12]
+    read, alt = raw[: rows, :3], flat[: flat.size // other * other].reshape(-1, other)
+    if read.shape[0] < 64 or not (np.isfinite(read).all() and np.isfinite(alt).all()):
+        return False
+    if other == 4 and alt[:, 3].min() < 0:
+        return False
+
+    def step(xyz):
+        return float(np.median(np.linalg.norm(np.diff(xyz.astype(np.float64), axis=0), axis=1)))
+
+    return step(alt[:, :3]) < 0.25 * step(read)
 
 
 def write_bin(path: Path | str, points: np.ndarray, intensity: np.ndarray | None = None) -> None:
@@ -42,22 +74,110 @@ def write_bin(path: Path | str, points: np.ndarray, intensity: np.ndarray | None
 
 
 def read_npy(path: Path | str) -> np.ndarray:
-    """An ``[N, >=3]`` array saved with ``np.save``; the first three columns as float32."""
-    arr = np.load(path)
-    if arr.ndim != 2 or arr.shape[1] < 3:
-        raise ValueError(f"{path}: expected an [N, >=3] array, got shape {arr.shape}")
+    """An ``[N, >=3]`` numeric array saved with ``np.save``; the first three columns as float32. The header is checked
+    before the data are read: shape, dtype, at most :data:`MAX_POINTS` rows, and the bytes it declares present."""
+    try:
+        with open(path, "rb") as f:
+            version = np.lib.format.read_magic(f)
+            read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else \
+                np.lib.format.read_array_header_2_0
+            shape, _, dtype = read_header(f)
+            offset = f.tell()
+    except (ValueError, EOFError, SyntaxError) as e:
+        raise ValueError(f"{path}: not a .npy array file ({e})") from e
+    if len(shape) != 2 or shape[1] < 3:
+        raise ValueError(f"{path}: expected an [N, >=3] array, got shape {shape}")
+    if dtype.kind not in "fiu":
+        raise ValueError(f"{path}: expected a numeric array, got dtype {dtype}")
+    _check_declared(path, shape[0], shape[0] * shape[1] * dtype.itemsize, Path(path).stat().st_size - offset)
+    arr = np.load(path, allow_pickle=False)
     return np.ascontiguousarray(arr[:, :3], dtype=np.float32)
 
 
+def _check_declared(path: Path | str, points: int, needed: int, available: int) -> None:
+    """A file header that declares ``points`` points in ``needed`` bytes, when ``available`` follow it."""
+    if points > MAX_POINTS:
+        raise ValueError(f"{path}: the header declares {points} points, more than the limit of {MAX_POINTS}")
+    if needed > available:
+        raise ValueError(f"{path}: the header declares {points} points ({needed} bytes) but only {available} bytes "
+                         "follow it (truncated or corrupt file)")
+
+
+_PLY_SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2, "uint16": 2,
+              "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8}
+
+
+def _check_ply_header(path: Path, head: bytes) -> None:
+    end = head.find(b"end_header")
+    if end < 0:
+        raise ValueError(f"{path}: no end_header in the first {len(head)} bytes: not a PLY file")
+    data_start = head.index(b"\n", end) + 1 if b"\n" in head[end:] else len(head)
+    lines = head[:end].decode("ascii", "replace").splitlines()
+    binary = any(line.startswith("format binary") for line in lines)
+    points, row, fixed, in_vertex = 0, 0, True, False
+    for line in lines:
+        words = line.split()
+        if words[:1] == ["element"]:
+            in_vertex = words[1:2] == ["vertex"]
+            if in_vertex:
+                points = _header_int(path, words[-1])
+        elif words[:1] == ["property"] and in_vertex:
+            fixed = fixed and words[1] != "list"
+            row += _PLY_SIZES.get(words[1], 1)
+    needed = points * row if binary and fixed else points * 2 * max(row // 4, 1)
+    _check_declared(path, points, needed, path.stat().st_size - data_start)
+
+
+def _check_pcd_header(path: Path, head: bytes) -> None:
+    fields: dict[str, list[str]] = {}
+    data_start = 0
+    for line in head.split(b"\n"):
+        data_start += len(line) + 1
+        words = line.decode("ascii", "replace").split()
+        if words and not words[0].startswith("#"):
+            fields[words[0].upper()] = words[1:]
+        if words[:1] == ["DATA"]:
+            break
+    else:
+        raise ValueError(f"{path}: no DATA line in the first {len(head)} bytes: not a PCD file")
+    points = _header_int(path, (fields.get("POINTS") or ["0"])[0])
+    sizes = [_header_int(path, v) for v in fields.get("SIZE", [])]
+    counts = [_header_int(path, v) for v in fields.get("COUNT", ["1"] * len(sizes))]
+    row = sum(s * c for s, c in zip(sizes, counts, strict=False))
+    kind = fields["DATA"][0] if fields["DATA"] else "ascii"
+    available = path.stat().st_size - data_start
+    if kind == "binary_compressed":  # uint32 compressed size, uint32 uncompressed size, then LZF data
+        available = 0
+        with open(path, "rb") as f:
+            f.seek(data_start)
+            sizes_raw = f.read(8)
+        if len(sizes_raw) == 8:
+            available = int(np.frombuffer(sizes_raw, dtype="<u4")[1])
+    needed = points * row if kind.startswith("binary") else points * 2 * max(len(sizes), 1)
+    _check_declared(path, points, needed, available)
+
+
+def _header_int(path: Path, word: str) -> int:
+    try:
+        return int(word)
+    except ValueError as e:
+        raise ValueError(f"{path}: header count {word!r} is not an integer") from e
+
+
 def read_open3d(path: Path | str) -> np.ndarray:
-    """A ``.ply`` or ``.pcd`` point cloud through Open3D, as ``[N, 3]`` float32."""
+    """A ``.ply`` or ``.pcd`` point cloud through Open3D, as ``[N, 3]`` float32. The header is read first: a point count
+    over :data:`MAX_POINTS`, or more than the file's bytes can hold, is a ``ValueError`` before Open3D allocates."""
     try:
         import open3d as o3d
     except ImportError as e:
         raise ImportError(f"reading {Path(path).suffix} files needs open3d (pip install open3d)") from e
+    path = Path(path)
+    with open(path, "rb") as f:
+        head = f.read(65536)
+    (_check_ply_header if path.suffix.lower() == ".ply" else _check_pcd_header)(path, head)
     cloud = o3d.io.read_point_cloud(str(path))
     points = np.asarray(cloud.points, dtype=np.float32)
-    if points.size == 0 and Path(path).stat().st_size > 0:
+    if points.size == 0 and path.stat().st_size > 0:
         raise ValueError(f"{path}: Open3D read no points")
     return points.reshape(-1, 3)
 
@@ -84,17 +204,54 @@ def write_ply(path: Path | str, vertices: np.ndarray, comment: str | None = None
 
 
 def read_calib(path: Path | str) -> dict[str, np.ndarray]:
-    """A KITTI ``calib.txt``: each ``KEY: v1 v2 ...`` line as a float64 array (``P*`` 3×4, ``Tr`` 4×4)."""
+    """A KITTI ``calib.txt``: each ``KEY: v1 v2 ...`` line as a float64 array (``P*`` 3×4, ``Tr`` 4×4).
+    A value that is not a number, NaN/inf, or a ``Tr`` that is not a rigid transform is a ``ValueError`` naming the
+    file and line."""
     calib = {}
-    for line in Path(path).read_text().splitlines():
+    for number, line in enumerate(Path(path).read_text().splitlines(), 1):
         if ":" not in line:
             continue
-        key, values = line.split(":", 1)
-        v = np.array([float(x) for x in values.split()], dtype=np.float64)
+        key, values = (part.strip() for part in line.split(":", 1))
+        v = np.array(parse_line(path, number, values), dtype=np.float64)
         if v.size == 12:
-            v = np.vstack([v.reshape(3, 4), [0.0, 0.0, 0.0, 1.0]]) if key.strip() == "Tr" else v.reshape(3, 4)
-        calib[key.strip()] = v
+            v = np.vstack([v.reshape(3, 4), [0.0, 0.0, 0.0, 1.0]]) if key == "Tr" else v.reshape(3, 4)
+        if key == "Tr":
+            if v.shape != (4, 4):
+                raise ValueError(f"{path}:{number}: Tr has 12 numbers (a row-major 3x4), got {v.size}")
+            error = np.abs(v[:3, :3] @ v[:3, :3].T - np.eye(3)).max()
+            if error > 1e-2 or np.linalg.det(v[:3, :3]) < 0:
+                raise ValueError(f"{path}:{number}: Tr is not a rigid transform (its rotation is off a proper "
+                                 f"rotation by {error:.3g})")
+        calib[key] = v
     return calib
+
+
+def parse_line(path: Path | str, number: int, text: str, width: int | None = None) -> list[float]:
+    """The finite floats of line ``number`` of a text file (``width`` of them when given), or a ``ValueError``
+    naming ``path:number``."""
+    try:
+        values = [float(x) for x in text.split()]
+    except ValueError as e:
+        raise ValueError(f"{path}:{number}: not a number ({e})") from e
+    if not np.isfinite(values).all():
+        raise ValueError(f"{path}:{number}: NaN or inf")
+    if width is not None and len(values) != width:
+        raise ValueError(f"{path}:{number}: expected {width} numbers per line, got {len(values)}")
+    return values
+
+
+def _rows(path: Path | str, width: int, layout: str) -> np.ndarray:
+    """The rows of a pose file (``#`` comments and blank lines skipped), each of ``width`` finite numbers."""
+    rows = []
+    for number, line in enumerate(Path(path).read_text().splitlines(), 1):
+        text = line.split("#", 1)[0]
+        if not text.strip():
+            continue
+        values = parse_line(path, number, text)
+        if len(values) != width:
+            raise ValueError(f"{path}:{number}: {layout} poses have {width} numbers per line, got {len(values)}")
+        rows.append(values)
+    return np.array(rows, dtype=np.float64).reshape(-1, width)
 
 
 def write_calib(path: Path | str, tr: np.ndarray) -> None:
@@ -103,12 +260,9 @@ def write_calib(path: Path | str, tr: np.ndarray) -> None:
 
 
 def read_kitti_poses(path: Path | str) -> np.ndarray:
-    """KITTI poses (12 numbers per line, a row-major 3×4) as ``[M, 4, 4]`` float64."""
-    rows = np.loadtxt(path, dtype=np.float64, ndmin=2)
-    if rows.size == 0:
-        return np.zeros((0, 4, 4))
-    if rows.shape[1] != 12:
-        raise ValueError(f"{path}: KITTI poses have 12 numbers per line, got {rows.shape[1]}")
+    """KITTI poses (12 numbers per line, a row-major 3×4) as ``[M, 4, 4]`` float64; a bad line (count, not a number,
+    NaN/inf) is a ``ValueError`` naming ``file:line``."""
+    rows = _rows(path, 12, "KITTI")
     poses = np.tile(np.eye(4), (rows.shape[0], 1, 1))
     poses[:, :3, :] = rows.reshape(-1, 3, 4)
     return poses
@@ -121,16 +275,22 @@ def write_kitti_poses(path: Path | str, poses: np.ndarray) -> None:
 
 
 def read_tum_poses(path: Path | str) -> tuple[np.ndarray, np.ndarray]:
-    """TUM poses (``timestamp tx ty tz qx qy qz qw`` per line, ``#`` comments) as ``(times [M], poses [M, 4, 4])``."""
-    rows = np.loadtxt(path, dtype=np.float64, ndmin=2, comments="#")
-    if rows.size == 0:
-        return np.zeros(0), np.zeros((0, 4, 4))
-    if rows.shape[1] != 8:
-        raise ValueError(f"{path}: TUM poses have 8 numbers per line, got {rows.shape[1]}")
+    """TUM poses (``timestamp tx ty tz qx qy qz qw`` per line, ``#`` comments) as ``(times [M], poses [M, 4, 4])``;
+    a bad line (count, not a number, NaN/inf, a zero quaternion) is a ``ValueError`` naming ``file:line``."""
+    rows = _rows(path, 8, "TUM")
+    zero = np.linalg.norm(rows[:, 4:8], axis=1) < 1e-12
+    if zero.any():
+        number = _data_line_numbers(path)[int(np.argmax(zero))]
+        raise ValueError(f"{path}:{number}: the quaternion is zero: no rotation")
     poses = np.tile(np.eye(4), (rows.shape[0], 1, 1))
     poses[:, :3, :3] = quat_to_matrix(rows[:, 4:8])
     poses[:, :3, 3] = rows[:, 1:4]
     return rows[:, 0], poses
+
+
+def _data_line_numbers(path: Path | str) -> list[int]:
+    lines = Path(path).read_text().splitlines()
+    return [n for n, line in enumerate(lines, 1) if line.split("#", 1)[0].strip()]
 
 
 def write_tum_poses(path: Path | str, times: np.ndarray, poses: np.ndarray) -> None:

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from .frame import Frame, Sequence
-from .io import natural_key, read_bin, read_calib, read_kitti_poses
+from .io import natural_key, parse_line, read_bin, read_calib, read_kitti_poses
 
 
 def lidar_poses(camera_poses: np.ndarray, tr: np.ndarray) -> np.ndarray:
@@ -35,6 +35,8 @@ class KittiSequence(Sequence):
         root = Path(root)
         if sequence is not None:
             name = f"{int(sequence):02d}" if isinstance(sequence, int) else str(sequence)
+            if not name or name in (".", "..") or "/" in name or "\\" in name:
+                raise ValueError(f"sequence must name a folder of {root / 'sequences'} (e.g. '00'), got {name!r}")
             seq_dir, pose_file = root / "sequences" / name, root / "poses" / f"{name}.txt"
         elif (root / "sequences").is_dir():
             raise ValueError(f"{root} holds the official KITTI layout: pass sequence=, e.g. sequence='00'")
@@ -64,7 +66,8 @@ class KittiSequence(Sequence):
     def _load_times(self, path: Path) -> np.ndarray | None:
         if not path.is_file():
             return None
-        times = np.loadtxt(path, dtype=np.float64, ndmin=1)
+        times = np.array([parse_line(path, n, line, width=1)[0]
+                          for n, line in enumerate(path.read_text().splitlines(), 1) if line.strip()], dtype=np.float64)
         if len(times) != len(self.files):
             raise ValueError(f"{path} has {len(times)} times but there are {len(self.files)} scans")
         return times

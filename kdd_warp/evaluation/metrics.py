@@ -1,7 +1,8 @@
 """Trajectory metrics: the KITTI odometry benchmark errors, absolute trajectory error, relative pose error.
 
 Poses are ``[M, 4, 4]`` float64 arrays of ``T_world_sensor``; ground truth and estimate are matched by
-index. The KITTI errors follow the official devkit (``evaluate_odometry.cpp``): segments start every
+index (:func:`associate` pairs them by timestamp first, as evo does for TUM files). The KITTI errors follow the
+official devkit (``evaluate_odometry.cpp``): segments start every
 ``step`` frames, a segment of length ``L`` ends at the first frame whose travelled distance exceeds
 the start's by more than ``L``, and per segment the relative pose error is divided by ``L``; the
 averages are over all segments of all lengths.
@@ -17,10 +18,12 @@ import numpy as np
 from ..datasets.io import read_kitti_poses, read_tum_poses, write_kitti_poses, write_tum_poses
 
 KITTI_LENGTHS = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0)
+ALIGNMENTS = ("se3", "sim3", "none")  # ATE alignment of the estimate onto the ground truth (evo: -a, -a -s, none)
 
 __all__ = [
     "KITTI_LENGTHS", "KittiErrors", "kitti_errors", "absolute_trajectory_error", "relative_pose_error",
-    "umeyama", "trajectory_metrics", "read_poses", "read_kitti_poses", "write_kitti_poses", "read_tum_poses",
+    "umeyama", "trajectory_metrics", "read_poses", "associate", "aligned_position_errors", "ALIGNMENTS",
+    "read_kitti_poses", "write_kitti_poses", "read_tum_poses",
     "write_tum_poses",
 ]
 
@@ -90,9 +93,12 @@ def kitti_errors(gt: np.ndarray, est: np.ndarray, lengths: tuple[float, ...] | N
         lengths = KITTI_LENGTHS
         if dist[-1] <= lengths[0]:
             standard = False
-            lengths = tuple(float(np.round(dist[-1] * k / 10.0, 1)) for k in range(1, 9))
+            lengths = tuple(v for v in (float(np.round(dist[-1] * k / 10.0, 1)) for k in range(1, 9)) if v > 0)
     if dist[-1] <= 0:
         raise ValueError("the ground truth does not move: no segment can be evaluated")
+    if not lengths or min(lengths) <= 0:
+        raise ValueError(f"the ground-truth path is {dist[-1]:.2f} m: too short for any segment (lengths must be > 0 "
+                         "and, for short paths, 10 % of the path rounded to 0.1 m is)")
     starts = np.arange(0, gt.shape[0], step)
     per_length, t_all, r_all = {}, [], []
     for length in lengths:
@@ -132,15 +138,26 @@ def umeyama(source: np.ndarray, target: np.ndarray, with_scale: bool = False) ->
     return t, scale
 
 
-def absolute_trajectory_error(gt: np.ndarray, est: np.ndarray, with_scale: bool = False) -> dict[str, float]:
-    """ATE: RMSE (and mean, median, max) of position errors after aligning ``est`` to ``gt`` (SE(3),
-    or Sim(3) with ``with_scale``) by Umeyama on the positions. Metres."""
+def aligned_position_errors(gt: np.ndarray, est: np.ndarray,
+                            align: str = "se3") -> tuple[np.ndarray, np.ndarray, float]:
+    """``(aligned estimated positions [M, 3], position errors [M] (m), scale)`` after aligning ``est`` onto ``gt`` by
+    Umeyama on the positions: ``"se3"`` (rotation + translation), ``"sim3"`` (and scale) or ``"none"``."""
     gt, est = _check_pair(gt, est)
-    t, scale = umeyama(est[:, :3, 3], gt[:, :3, 3], with_scale)
+    if align not in ALIGNMENTS:
+        raise ValueError(f"align must be one of {ALIGNMENTS}, got {align!r}")
+    t, scale = np.eye(4), 1.0
+    if align != "none":
+        t, scale = umeyama(est[:, :3, 3], gt[:, :3, 3], align == "sim3")
     aligned = scale * est[:, :3, 3] @ t[:3, :3].T + t[:3, 3]
-    err = np.linalg.norm(aligned - gt[:, :3, 3], axis=1)
+    return aligned, np.linalg.norm(aligned - gt[:, :3, 3], axis=1), scale
+
+
+def absolute_trajectory_error(gt: np.ndarray, est: np.ndarray, align: str = "se3") -> dict:
+    """ATE: RMSE (and mean, median, max) of position errors after aligning ``est`` to ``gt`` (``align``: ``"se3"``,
+    ``"sim3"`` with scale, or ``"none"``; see :func:`aligned_position_errors`). Metres."""
+    _, err, scale = aligned_position_errors(gt, est, align)
     return {"rmse": float(np.sqrt((err**2).mean())), "mean": float(err.mean()), "median": float(np.median(err)),
-            "max": float(err.max()), "scale": scale}
+            "max": float(err.max()), "scale": scale, "align": align}
 
 
 def relative_pose_error(gt: np.ndarray, est: np.ndarray, delta: int = 1) -> dict[str, float]:
@@ -157,21 +174,50 @@ def relative_pose_error(gt: np.ndarray, est: np.ndarray, delta: int = 1) -> dict
             "delta": delta}
 
 
-def trajectory_metrics(gt: np.ndarray, est: np.ndarray) -> dict:
-    """KITTI errors, ATE and RPE of ``est`` against ``gt`` as one JSON-ready dict."""
-    kitti = kitti_errors(gt, est)
-    return {
-        "kitti": {
-            "translation_pct": kitti.translation_pct,
-            "rotation_deg_per_100m": kitti.rotation_deg_per_100m,
-            "segments": kitti.label(),
-            "standard_lengths": kitti.standard,
-            "per_length": {f"{k:g}": {"translation_pct": v[0], "rotation_deg_per_100m": v[1], "count": v[2]}
-                           for k, v in kitti.per_length.items()},
-        },
-        "ate": absolute_trajectory_error(gt, est),
-        "rpe": relative_pose_error(gt, est),
-    }
+def trajectory_metrics(gt: np.ndarray, est: np.ndarray, align: str = "se3") -> dict:
+    """KITTI errors, ATE (aligned by ``align``) and RPE of ``est`` against ``gt`` as one JSON-ready dict. A path too
+    short for any KITTI segment gives ``kitti`` values of None and the ``reason``."""
+    try:
+        k = kitti_errors(gt, est)
+        kitti = {
+            "translation_pct": k.translation_pct,
+            "rotation_deg_per_100m": k.rotation_deg_per_100m,
+            "segments": k.label(),
+            "standard_lengths": k.standard,
+            "per_length": {f"{length:g}": {"translation_pct": v[0], "rotation_deg_per_100m": v[1], "count": v[2]}
+                           for length, v in k.per_length.items()},
+        }
+    except ValueError as e:
+        _check_pair(gt, est)
+        kitti = {"translation_pct": None, "rotation_deg_per_100m": None, "segments": None, "standard_lengths": False,
+                 "per_length": {}, "reason": str(e)}
+    return {"kitti": kitti, "ate": absolute_trajectory_error(gt, est, align), "rpe": relative_pose_error(gt, est)}
+
+
+def associate(est_times: np.ndarray, gt_times: np.ndarray, max_diff: float = 0.01,
+              offset: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Pair poses by timestamp, as evo does: each estimate time (plus ``offset``) with the nearest ground-truth time
+    within ``max_diff`` seconds, one to one (a ground-truth pose goes to the nearest estimate). Returns index arrays
+    ``(est_index, gt_index)``, in estimate order."""
+    est_times = np.asarray(est_times, dtype=np.float64).reshape(-1) + float(offset)
+    gt_times = np.asarray(gt_times, dtype=np.float64).reshape(-1)
+    if not (np.isfinite(est_times).all() and np.isfinite(gt_times).all()):
+        raise ValueError("timestamps contain NaN or inf")
+    if not (np.isfinite(max_diff) and max_diff >= 0):
+        raise ValueError(f"max_diff must be finite and >= 0, got {max_diff}")
+    if est_times.size == 0 or gt_times.size == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    order = np.argsort(gt_times, kind="stable")
+    sorted_gt = gt_times[order]
+    right = np.clip(np.searchsorted(sorted_gt, est_times), 0, sorted_gt.size - 1)
+    left = np.clip(right - 1, 0, sorted_gt.size - 1)
+    nearest = np.where(np.abs(sorted_gt[right] - est_times) < np.abs(sorted_gt[left] - est_times), right, left)
+    diff = np.abs(sorted_gt[nearest] - est_times)
+    candidates = np.flatnonzero(diff <= max_diff)
+    by_diff = candidates[np.argsort(diff[candidates], kind="stable")]
+    _, first = np.unique(nearest[by_diff], return_index=True)
+    est_index = np.sort(by_diff[first])
+    return est_index, order[nearest[est_index]]
 
 
 def read_poses(path: Path | str) -> tuple[np.ndarray | None, np.ndarray]:

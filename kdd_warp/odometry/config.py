@@ -8,6 +8,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 MODES = ("auto", "icp", "fpfh", "tckdd")
+UNBOUNDED = ("point_max_uncertainty", "voxel_max_uncertainty")  # the float settings where inf (off) is allowed
 
 
 @dataclass
@@ -72,9 +73,10 @@ class OdometryConfig:
 
     def __post_init__(self):
         for f in dataclasses.fields(self):
+            _check_type(f.name, f.type, getattr(self, f.name))
             value = getattr(self, f.name)
-            if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isnan(value):
-                raise ValueError(f"{f.name} must not be NaN")
+            if isinstance(value, float) and (math.isnan(value) or (math.isinf(value) and f.name not in UNBOUNDED)):
+                raise ValueError(f"{f.name} must be finite, got {value}")
         for name in ("voxel_size", "alpha", "beta", "max_range", "plane_tolerance", "initial_threshold",
                      "tolerance", "fpfh_voxel_size", "fpfh_normal_radius", "fpfh_radius", "ransac_inlier_threshold",
                      "guess_support_radius"):
@@ -96,6 +98,13 @@ class OdometryConfig:
         for name in ("min_motion", "guess_support_margin"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("surfel_range", "min_point_distance"):
+            value = getattr(self, name)
+            if value is not None and not value >= 0:
+                raise ValueError(f"{name} must be None or >= 0, got {value}")
+        for name in UNBOUNDED:
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0 (inf: off), got {getattr(self, name)}")
         if self.mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
         if self.mode == "auto":
@@ -127,12 +136,43 @@ class OdometryConfig:
 
     @classmethod
     def load_yaml(cls, path: str | Path) -> OdometryConfig:
+        """The config of a YAML mapping (keys as the fields; missing keys keep their defaults). A YAML syntax error
+        is a ``ValueError`` naming the file and line; unknown keys a ``ValueError``, wrong types a ``TypeError``."""
         import yaml
 
-        values = yaml.safe_load(Path(path).read_text()) or {}
+        try:
+            values = yaml.safe_load(Path(path).read_text()) or {}
+        except yaml.YAMLError as e:
+            mark = getattr(e, "problem_mark", None)
+            where = f"{path}:{mark.line + 1}" if mark is not None else str(path)
+            raise ValueError(f"{where}: YAML syntax error: {getattr(e, 'problem', None) or e}") from e
         if not isinstance(values, dict):
             raise ValueError(f"{path} must hold a mapping of config keys")
-        return cls.from_dict(values)
+        try:
+            return cls.from_dict(values)
+        except (TypeError, ValueError) as e:
+            raise type(e)(f"{path}: {e}") from e
+
+
+def _check_type(name: str, annotation: str, value) -> None:
+    """A ``TypeError`` unless ``value`` fits the field's annotation (``"float"``, ``"int | None"``, ...): a bool for
+    ``bool`` (``deskew="no"`` is not), an int (not a bool) for ``int``, an int or float for ``float``, a str for
+    ``str``."""
+    kinds = [k.strip() for k in annotation.split("|")]
+    if value is None:
+        if "None" in kinds:
+            return
+        ok = False
+    elif "bool" in kinds:
+        ok = isinstance(value, bool)
+    elif "int" in kinds:
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    elif "float" in kinds:
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+    else:
+        ok = isinstance(value, str)
+    if not ok:
+        raise TypeError(f"{name} must be {annotation}, got {type(value).__name__} {value!r}")
 
 
 def _default_weights() -> Path:
