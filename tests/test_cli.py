@@ -2,18 +2,29 @@
 
 from __future__ import annotations
 
+import dataclasses
+import datetime
 import importlib.util
 import json
+import os
 import subprocess
 import sys
+import time
 import types
+from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
+import yaml
 
+from kdd_warp import __version__
 from kdd_warp.cli import main
-from kdd_warp.datasets.io import write_kitti_poses
+from kdd_warp.datasets import open_sequence
+from kdd_warp.datasets.io import write_kitti_poses, write_tum_poses
 from kdd_warp.evaluation.metrics import absolute_trajectory_error, kitti_errors, read_poses
+from kdd_warp.odometry.config import OdometryConfig
+from kdd_warp.runner import RunStopped, results_dir, run_sequence
 
 
 def _has(module: str) -> bool:
@@ -38,7 +49,7 @@ def test_import_is_light():
 
 def test_help_lists_commands():
     out = subprocess.run([sys.executable, "-m", "kdd_warp.cli", "--help"], capture_output=True, text=True, check=True)
-    for command in ("odometry", "eval", "train", "demo"):
+    for command in ("odometry", "eval", "train", "config", "demo"):
         assert command in out.stdout
 
 
@@ -58,12 +69,44 @@ def test_eval(tmp_path, capsys):
     assert "translation 1.0" in capsys.readouterr().out
 
 
-def test_eval_errors_are_reported(tmp_path, capsys):
-    write_kitti_poses(tmp_path / "gt.txt", _straight(10))
-    write_kitti_poses(tmp_path / "est.txt", _straight(9))
-    assert main(["eval", str(tmp_path / "est.txt"), str(tmp_path / "gt.txt")]) == 2
-    assert "gt has 10 poses but est has 9" in capsys.readouterr().err
-    assert main(["eval", str(tmp_path / "missing.txt"), str(tmp_path / "gt.txt")]) == 2
+def _yaw_path(n: int, rng) -> np.ndarray:
+    """A curving drive: 1 m per step, yaw random-walking, so that every alignment is well defined."""
+    yaw = np.cumsum(rng.normal(0, 0.05, n))
+    poses = np.tile(np.eye(4), (n, 1, 1))
+    poses[:, 0, 0], poses[:, 0, 1], poses[:, 1, 0], poses[:, 1, 1] = np.cos(yaw), -np.sin(yaw), np.sin(yaw), np.cos(yaw)
+    poses[:, :2, 3] = np.cumsum(np.stack([np.cos(yaw), np.sin(yaw)], 1), 0)
+    poses[:, 2, 3] = rng.normal(0, 0.5, n)
+    return poses
+
+
+def test_eval_matches_tum_by_timestamp_and_aligns(tmp_path, capsys):
+    """TUM files are paired by timestamp (nearest within --t-max-diff, as evo), not by index; --align and
+    --correct-scale pick the ATE alignment."""
+    rng = np.random.default_rng(0)
+    gt = _yaw_path(200, rng)
+    gt_times = 100.0 + 0.1 * np.arange(200)
+    keep = np.sort(rng.choice(200, 150, replace=False))  # the estimate skips 50 frames and has 3 ms jitter
+    est = gt[keep].copy()
+    est[:, :3, 3] = 1.5 * est[:, :3, 3] + rng.normal(0, 0.05, (150, 3))  # scale drift 1.5 + noise
+    est_times = gt_times[keep] + rng.uniform(-0.003, 0.003, 150)
+    est_times = np.concatenate([est_times, [50.0, 500.0]])  # two poses with no ground truth near them
+    est = np.concatenate([est, est[:2]])
+    write_tum_poses(tmp_path / "gt.txt", gt_times, gt)
+    write_tum_poses(tmp_path / "est.txt", est_times, est)
+    args = ["eval", str(tmp_path / "est.txt"), str(tmp_path / "gt.txt"), "--json", str(tmp_path / "m.json")]
+    results = {}
+    for flags in ([], ["--align", "none"], ["--align", "sim3"], ["--correct-scale"]):
+        assert main(args + flags) == 0
+        results[" ".join(flags)] = json.loads((tmp_path / "m.json").read_text())
+    assert "matched 150 of 152" in capsys.readouterr().out
+    for flags, align in (("", "se3"), ("--align none", "none"), ("--align sim3", "sim3")):
+        ref = absolute_trajectory_error(gt[keep], est[:150], align=align)
+        assert results[flags]["ate"]["rmse"] == pytest.approx(ref["rmse"], rel=1e-9)
+    assert results["--correct-scale"] == results["--align sim3"]
+    assert results["--align sim3"]["ate"]["scale"] == pytest.approx(1 / 1.5, rel=1e-2)
+    assert results["--align sim3"]["ate"]["rmse"] < 0.1 < results[""]["ate"]["rmse"]
+    assert main(args + ["--t-offset", "0.05"]) == 2  # shifted half a frame: nothing within 10 ms, said so
+    assert "only 0 of the 152 poses" in capsys.readouterr().err
 
 
 def test_demo(device, capsys):
@@ -75,68 +118,212 @@ def test_demo(device, capsys):
 
 
 class _FakeOdometry:
-    """Stands in for KDDOdometry to test the CLI's composition: 1 m forward per frame."""
+    """Stands in for KDDOdometry to test the CLI's composition: 1 m forward per frame; like the real one it refuses
+    NaN points (ValueError) and flags an empty sweep lost; ``fail_at`` raises a RuntimeError at that frame."""
 
     configs: list = []
+    fail_at: int | None = None
+    first_frame_sleep = 0.0
 
     def __init__(self, config=None, device="cpu"):
-        self.configs.append(config)
+        from kdd_warp.odometry.config import OdometryConfig
+
+        self.config = config or OdometryConfig(mode="icp")
+        self.configs.append(self.config)
         self.poses, self.frames = [], []
-        self.map = types.SimpleNamespace(memory_bytes=lambda: 1024, export=self._export)
+        self.map = types.SimpleNamespace(memory_bytes=lambda: 1024, export=self._export,
+                                         points=lambda: torch.zeros(10, 3))
 
     def _export(self, path):
         open(path, "w").write("ply\n")
 
     def register_frame(self, points, timestamps=None):
         assert points.dtype == np.float32 and points.shape[1] == 3
+        if not np.isfinite(points).all():
+            raise ValueError("points contains NaN or inf")
+        if len(self.poses) == self.fail_at:
+            raise RuntimeError("CUDA out of memory")
+        if not self.poses:
+            time.sleep(self.first_frame_sleep)
         pose = np.eye(4)
         pose[0, 3] = float(len(self.poses))
         self.poses.append(pose)
-        self.frames.append(types.SimpleNamespace(timings={"icp": 0.01, "deskew": 0.002}))
+        self.frames.append(types.SimpleNamespace(timings={"icp": 0.01, "deskew": 0.002}, lost=points.shape[0] == 0))
         return pose
 
 
-def test_odometry_outputs_with_a_stand_in(tmp_path, monkeypatch):
+@pytest.fixture
+def fake_odometry(monkeypatch):
     monkeypatch.setitem(sys.modules, "kdd_warp.odometry.pipeline", types.SimpleNamespace(KDDOdometry=_FakeOdometry))
-    seq = tmp_path / "seq"
-    seq.mkdir()
-    for i in range(4):
-        np.save(seq / f"{i}.npy", np.random.default_rng(i).normal(size=(100, 3)))
-    write_kitti_poses(seq / "poses.txt", _straight(4, 1.1))
+    monkeypatch.setattr(_FakeOdometry, "fail_at", None)
+    return _FakeOdometry
+
+
+def _npy_folder(folder, n, poses=None):
+    folder.mkdir()
+    for i in range(n):
+        np.save(folder / f"{i}.npy", np.random.default_rng(i).normal(size=(100, 3)))
+    if poses is not None:
+        write_kitti_poses(folder / "poses.txt", poses)
+    return folder
+
+
+def test_odometry_outputs_with_a_stand_in(tmp_path, fake_odometry):
+    seq = _npy_folder(tmp_path / "seq", 4, _straight(4, 1.1))
     out = tmp_path / "out"
     (tmp_path / "odo.yaml").write_text("voxel_size: 0.5\nmode: icp\n")
     rc = main(["odometry", str(seq), "--out", str(out), "--no-progress", "--save-map", str(tmp_path / "map.ply"),
                "--config", str(tmp_path / "odo.yaml")])
     assert rc == 0
-    config = _FakeOdometry.configs[-1]
+    config = fake_odometry.configs[-1]
     assert (config.voxel_size, config.mode) == (0.5, "icp")
-    _, poses = read_poses(out / "poses_kitti.txt")
+    run = out / "latest"
+    assert run.is_symlink() and len(list(out.iterdir())) == 2
+    _, poses = read_poses(run / "poses_kitti.txt")
     np.testing.assert_allclose(poses, _straight(4))
-    times, tum = read_poses(out / "poses_tum.txt")
+    times, tum = read_poses(run / "poses_tum.txt")
     np.testing.assert_allclose(times, np.arange(4) * 0.1)
     np.testing.assert_allclose(tum, _straight(4), atol=1e-9)
-    rows = (out / "timings.csv").read_text().splitlines()
-    assert rows[0] == "frame,points,total_s,icp_s,deskew_s" and len(rows) == 5
-    assert len(json.loads((out / "timings.json").read_text())) == 4
-    summary = json.loads((out / "summary.json").read_text())
-    assert summary["frames"] == 4 and summary["map_memory_bytes"] == 1024
+    rows = (run / "timings.csv").read_text().splitlines()
+    assert rows[0] == "frame,points,lost,total_s,icp_s,deskew_s" and len(rows) == 5
+    assert len(json.loads((run / "timings.json").read_text())) == 4
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["frames"] == 4 and summary["map_memory_bytes"] == 1024 and summary["complete"]
+    assert summary["lost_frames"] == [] and summary["bad_frames"] == []
     assert not summary["metrics"]["kitti"]["standard_lengths"]  # 3.3 m: short segments, labelled
     ref = kitti_errors(_straight(4, 1.1), _straight(4)).translation_pct
     assert summary["metrics"]["kitti"]["translation_pct"] == pytest.approx(ref) and ref > 9.0
-    assert (out / "trajectory.png").is_file() and (tmp_path / "map.ply").is_file()
+    assert OdometryConfig.load_yaml(run / "config.yaml") == config  # the config that ran, beside the poses
+    for png in ("trajectory.png", "map.png"):
+        assert (run / png).read_bytes()[:4] == b"\x89PNG"
+    assert (tmp_path / "map.ply").is_file()
     assert main(["odometry", str(tmp_path / "nothing"), "--out", str(out)]) == 2
+
+
+def test_results_folders_never_overwrite(tmp_path, fake_odometry):
+    """Each run writes a new timestamped folder and moves ``latest`` (KISS-ICP's layout); earlier results stay."""
+    seq = _npy_folder(tmp_path / "seq", 3)
+    out = tmp_path / "out"
+    for frames in ("3", "2"):
+        assert main(["odometry", str(seq), "--out", str(out), "--no-progress", "--frames", frames]) == 0
+    runs = sorted(p for p in out.iterdir() if not p.is_symlink())
+    assert len(runs) == 2 and (out / "latest").resolve() == runs[1].resolve()
+    assert [json.loads((r / "summary.json").read_text())["frames"] for r in runs] == [3, 2]
+    now = datetime.datetime(2026, 1, 2, 3, 4, 5)
+    first, second = results_dir(tmp_path / "r", now), results_dir(tmp_path / "r", now)
+    assert (first.name, second.name) == ("2026-01-02_03-04-05", "2026-01-02_03-04-05_2")
+    assert os.readlink(tmp_path / "r" / "latest") == second.name
+
+
+def test_synthetic_runs_into_a_fresh_folder(tmp_path, fake_odometry, monkeypatch):
+    """--synthetic writes its scans inside the new run folder, so a shorter run never mixes with an old one."""
+    from kdd_warp.datasets import synthetic
+
+    def fake_generate(out_dir, n_frames, **_):
+        _npy_folder(out_dir, n_frames, _straight(n_frames))
+        return out_dir
+
+    monkeypatch.setattr(synthetic, "generate_sequence", fake_generate)
+    out = tmp_path / "out"
+    for frames in ("4", "2"):
+        assert main(["odometry", "--synthetic", "--frames", frames, "--out", str(out), "--no-progress"]) == 0
+        assert json.loads((out / "latest" / "summary.json").read_text())["frames"] == int(frames)
+    assert sorted(len(list((r / "synthetic").glob("*.npy"))) for r in out.iterdir() if not r.is_symlink()) == [2, 4]
+
+
+def test_a_bad_frame_mid_run_is_flagged_and_the_run_finishes(tmp_path, fake_odometry, capsys):
+    seq = _npy_folder(tmp_path / "seq", 5, _straight(5))
+    bad = np.random.default_rng(2).normal(size=(100, 3))
+    bad[7] = np.nan
+    np.save(seq / "2.npy", bad)
+    (seq / "3.npy").write_bytes(b"\x93NUMPY garbage")
+    assert main(["odometry", str(seq), "--out", str(tmp_path / "out"), "--no-progress"]) == 0
+    run = tmp_path / "out" / "latest"
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["complete"] and summary["frames"] == 5 and summary["lost_frames"] == [2, 3]
+    assert [(b["frame"], Path(b["file"]).name) for b in summary["bad_frames"]] == [(2, "2.npy"), (3, "3.npy")]
+    assert "NaN" in summary["bad_frames"][0]["error"] and "not a .npy" in summary["bad_frames"][1]["error"]
+    assert len(read_poses(run / "poses_kitti.txt")[1]) == 5
+    assert "2 frames lost" in capsys.readouterr().out
+
+
+def test_a_run_that_stops_writes_the_frames_done(tmp_path, fake_odometry, monkeypatch, capsys):
+    seq = _npy_folder(tmp_path / "seq", 5, _straight(5))
+    monkeypatch.setattr(_FakeOdometry, "fail_at", 3)
+    assert main(["odometry", str(seq), "--out", str(tmp_path / "out"), "--no-progress"]) == 2
+    run = (tmp_path / "out" / "latest").resolve()
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"kdd-warp odometry: error: stopped at frame 3 of 5: CUDA out of memory; results of the 3 frames "
+                   f"done written to {run}"]
+    summary = json.loads((run / "summary.json").read_text())
+    assert not summary["complete"] and summary["frames"] == 3 and "CUDA out of memory" in summary["stopped"]
+    np.testing.assert_allclose(read_poses(run / "poses_kitti.txt")[1], _straight(3))
+    assert summary["metrics"]["ate"]["rmse"] < 1e-9
+    with pytest.raises(RunStopped):
+        run_sequence(open_sequence(seq), tmp_path / "direct")
+    monkeypatch.setattr(_FakeOdometry, "register_frame", lambda self, p, t=None: (_ for _ in ()).throw(
+        KeyboardInterrupt()))
+    assert main(["odometry", str(seq), "--out", str(tmp_path / "out2"), "--no-progress"]) == 130
+    assert "interrupted; results of the frames done written to" in capsys.readouterr().err
+
+
+def test_short_path_summary_is_strict_json(tmp_path, fake_odometry):
+    """A 3 cm path has no segment (10 % of it rounds to 0 m): null and the reason, never Infinity (not JSON)."""
+    seq = _npy_folder(tmp_path / "seq", 4, _straight(4, 0.01))
+    assert main(["odometry", str(seq), "--out", str(tmp_path / "out"), "--no-progress"]) == 0
+    text = (tmp_path / "out" / "latest" / "summary.json").read_text()
+
+    def refuse(constant):
+        raise AssertionError(f"{constant} in summary.json")
+
+    kitti = json.loads(text, parse_constant=refuse)["metrics"]["kitti"]
+    assert kitti["translation_pct"] is None and "too short" in kitti["reason"]
+
+
+def test_fps_excludes_the_first_frame(tmp_path, fake_odometry, monkeypatch):
+    seq = _npy_folder(tmp_path / "seq", 4)
+    monkeypatch.setattr(_FakeOdometry, "first_frame_sleep", 0.3)
+    assert main(["odometry", str(seq), "--out", str(tmp_path / "out"), "--no-progress"]) == 0
+    s = json.loads((tmp_path / "out" / "latest" / "summary.json").read_text())
+    assert s["first_frame_s"] >= 0.3 and s["fps"] == pytest.approx(3 / (s["wall_s"] - s["first_frame_s"]))
+    assert "frame 0" in s["fps_note"]
+
+
+def test_mode_flag_overrides_the_config(tmp_path, fake_odometry):
+    seq = _npy_folder(tmp_path / "seq", 2)
+    (tmp_path / "odo.yaml").write_text("mode: icp\nvoxel_size: 0.7\n")
+    for flags, mode in ((["--mode", "fpfh"], "fpfh"), (["--mode", "fpfh", "--config", str(tmp_path / "odo.yaml")],
+                                                         "fpfh"), (["--config", str(tmp_path / "odo.yaml")], "icp")):
+        assert main(["odometry", str(seq), "--out", str(tmp_path / "out"), "--no-progress", *flags]) == 0
+        assert fake_odometry.configs[-1].mode == mode
+        assert OdometryConfig.load_yaml(tmp_path / "out" / "latest" / "config.yaml").mode == mode
+    assert fake_odometry.configs[-2].voxel_size == 0.7
+
+
+def test_version_and_config_dump(tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["--version"])
+    assert e.value.code == 0 and capsys.readouterr().out.strip() == f"kdd-warp {__version__}"
+    assert main(["config", "--dump"]) == 0
+    dumped = yaml.safe_load(capsys.readouterr().out)
+    assert dumped == {f.name: f.default for f in dataclasses.fields(OdometryConfig)} and dumped["mode"] == "auto"
+    (tmp_path / "c.yaml").write_text(yaml.safe_dump(dumped))
+    assert main(["config", str(tmp_path / "c.yaml")]) == 0  # the dump is a valid config; checking prints it resolved
+    assert yaml.safe_load(capsys.readouterr().out)["mode"] in ("icp", "tckdd")
 
 
 @pytest.mark.skipif(not _has("kdd_warp.odometry.pipeline"), reason="kdd_warp.odometry.pipeline not there yet")
 def test_odometry_synthetic_real_pipeline(tmp_path):
     out = tmp_path / "out"
     assert main(["odometry", "--synthetic", "--frames", "5", "--out", str(out), "--no-progress"]) == 0
-    summary = json.loads((out / "summary.json").read_text())
+    run = out / "latest"
+    summary = json.loads((run / "summary.json").read_text())
     assert summary["frames"] == 5 and summary["map_memory_bytes"] > 0
-    _, est = read_poses(out / "poses_kitti.txt")
-    _, gt = read_poses(out / "synthetic" / "poses.txt")
+    _, est = read_poses(run / "poses_kitti.txt")
+    _, gt = read_poses(run / "synthetic" / "poses.txt")
     assert absolute_trajectory_error(gt, est)["rmse"] < 0.5
-    assert (out / "trajectory.png").is_file() and (out / "timings.csv").is_file()
+    for name in ("trajectory.png", "map.png", "timings.csv", "config.yaml"):
+        assert (run / name).is_file()
 
 
 @pytest.mark.skipif(not _has("kdd_warp.models.train"), reason="kdd_warp.models.train not there yet")

@@ -35,8 +35,9 @@ def read_bin(path: Path | str, columns: int = 4) -> tuple[np.ndarray, np.ndarray
         raise ValueError(f"columns must be an int >= 3, got {columns!r}")
     size = Path(path).stat().st_size
     if size % (4 * columns):
+        hint = "".join(f"; columns={c} would fit" for c in (3, 4) if c != columns and size % (4 * c) == 0)
         raise ValueError(f"{path}: {size} bytes are not a multiple of {4 * columns} (float32 x {columns} values per "
-                         f"point, columns={columns})")
+                         f"point, columns={columns}){hint}")
     raw = np.fromfile(path, dtype=np.float32).reshape(-1, columns)
     other = 3 if columns == 4 else 4 if columns == 3 else None
     if other is not None and size % (4 * other) == 0 and _reads_better_as(raw, other):
