@@ -7,12 +7,14 @@ import pytest
 
 from kdd_warp.datasets import FolderSequence, Frame, KittiSequence, open_sequence
 from kdd_warp.datasets.io import (
+    MAX_POINTS,
     matrix_to_quat,
     natural_key,
     quat_to_matrix,
     read_bin,
     read_calib,
     read_kitti_poses,
+    read_npy,
     read_tum_poses,
     write_bin,
     write_kitti_poses,
@@ -210,3 +212,125 @@ def test_real_kitti_pair(data_dir):
     gt = np.loadtxt(folder / "T_0_1_velodyne_gicp_reference.txt")
     # The converted ground truth moves forward (LiDAR x) ~0.7 m between the frames.
     assert 0.5 < gt[0, 3] < 1.0
+
+
+def _sweep(n: int = 600, seed: int = 0) -> np.ndarray:
+    """A scan in firing order: points a few cm apart around a ring; x, y, z, reflectance in [0, 1]."""
+    rng = np.random.default_rng(seed)
+    angle = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    r = 10 + np.sin(5 * angle) + rng.normal(0, 0.01, n)
+    return np.stack([r * np.cos(angle), r * np.sin(angle), -1.7 + 0.01 * rng.normal(size=n),
+                     rng.uniform(0, 1, n)], 1).astype(np.float32)
+
+
+def test_bin_sizes_and_widths_are_checked(tmp_path):
+    """A size that is not whole float32 points is refused (np.fromfile drops the tail); a scan read with the other
+    width (xyzi as 3 columns, xyz as 4) is detected from the sweep order and named."""
+    scan = _sweep()
+    (tmp_path / "odd.bin").write_bytes(scan.tobytes() + b"\0\0")
+    with pytest.raises(ValueError, match="odd.bin: 9602 bytes are not a multiple of 16"):
+        read_bin(tmp_path / "odd.bin")
+    scan.tofile(tmp_path / "xyzi.bin")
+    with pytest.raises(ValueError, match="xyzi.bin looks like x, y, z, reflectance.*columns=4"):
+        read_bin(tmp_path / "xyzi.bin", columns=3)
+    np.testing.assert_array_equal(read_bin(tmp_path / "xyzi.bin")[0], scan[:, :3])
+    np.ascontiguousarray(scan[:, :3]).tofile(tmp_path / "xyz.bin")  # 600 points: 7200 bytes divide by 16 too
+    with pytest.raises(ValueError, match="xyz.bin looks like x, y, z only.*columns=3"):
+        read_bin(tmp_path / "xyz.bin")
+    np.testing.assert_array_equal(read_bin(tmp_path / "xyz.bin", columns=3)[0], scan[:, :3])
+    noise = np.random.default_rng(0).normal(size=(600, 4)).astype(np.float32)  # no sweep order: read as asked
+    noise.tofile(tmp_path / "noise.bin")
+    for columns in (3, 4):
+        assert read_bin(tmp_path / "noise.bin", columns)[0].shape == (600 * 4 // columns, 3)
+    with pytest.raises(TypeError, match="columns"):
+        read_bin(tmp_path / "xyz.bin", columns=3.0)
+
+
+def test_pose_and_time_files_name_the_bad_line(tmp_path):
+    rng = np.random.default_rng(8)
+    poses = _random_poses(rng, 3)
+    write_kitti_poses(tmp_path / "k.txt", poses)
+    lines = (tmp_path / "k.txt").read_text().splitlines()
+    for bad, message in ((" ".join(["nan", *lines[1].split()[1:]]), "k.txt:2: NaN or inf"),
+                         (lines[1].replace(lines[1].split()[0], "1,5", 1), "k.txt:2: not a number"),
+                         (" ".join(lines[1].split()[:11]), "k.txt:2: KITTI poses have 12 numbers per line, got 11")):
+        (tmp_path / "k.txt").write_text("\n".join([lines[0], bad, lines[2]]) + "\n")
+        with pytest.raises(ValueError, match=message):
+            read_kitti_poses(tmp_path / "k.txt")
+    write_tum_poses(tmp_path / "t.txt", np.arange(3.0), poses)
+    tum = (tmp_path / "t.txt").read_text().splitlines()  # a header comment, then 3 poses
+    tum[2] = " ".join([*tum[2].split()[:4], "0", "0", "0", "0"])
+    (tmp_path / "t.txt").write_text("\n".join(tum) + "\n")
+    with pytest.raises(ValueError, match="t.txt:3: the quaternion is zero"):
+        read_tum_poses(tmp_path / "t.txt")
+    clouds = _write_scans(tmp_path / "seq", rng, 2)
+    (tmp_path / "seq" / "times.txt").write_text("0.0\ninf\n")
+    with pytest.raises(ValueError, match="times.txt:2: NaN or inf"):
+        KittiSequence(tmp_path / "seq")
+    assert len(clouds) == 2
+
+
+def test_calib_must_hold_a_rigid_tr(tmp_path):
+    (tmp_path / "calib.txt").write_text("Tr: " + " ".join(["0"] * 12) + "\n")
+    with pytest.raises(ValueError, match="calib.txt:1: Tr is not a rigid transform"):
+        read_calib(tmp_path / "calib.txt")
+    mirror = TR.copy()
+    mirror[:3, 0] *= -1
+    (tmp_path / "calib.txt").write_text("P0: " + " ".join(["1"] * 12) + "\nTr: " + _kitti_line(mirror) + "\n")
+    with pytest.raises(ValueError, match="calib.txt:2"):
+        read_calib(tmp_path / "calib.txt")
+    (tmp_path / "calib.txt").write_text("Tr: 1 0 0\n")
+    with pytest.raises(ValueError, match="calib.txt:1: Tr has 12 numbers"):
+        read_calib(tmp_path / "calib.txt")
+
+
+def test_sequence_names_stay_inside_the_root(tmp_path):
+    (tmp_path / "root" / "sequences" / "00").mkdir(parents=True)
+    for name in ("../..", "..", "00/../..", "/etc", ""):
+        with pytest.raises(ValueError, match="sequence must name a folder"):
+            KittiSequence(tmp_path / "root", name)
+    assert len(KittiSequence(tmp_path / "root", "00")) == 0
+
+
+@pytest.mark.parametrize("suffix", [".ply", ".pcd", ".npy"])
+def test_headers_declaring_more_points_than_allowed_or_present(tmp_path, suffix):
+    """A 200-byte file whose header declares 2^31 points is refused before anything is allocated, with the limit; a
+    count the file's bytes cannot hold is refused as truncated."""
+    headers = {
+        ".ply": "ply\nformat binary_little_endian 1.0\nelement vertex {n}\nproperty float x\nproperty float y\n"
+                "property float z\nend_header\n",
+        ".pcd": "VERSION .7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH {n}\nHEIGHT 1\nPOINTS {n}\n"
+                "DATA binary\n",
+        ".npy": "\x93NUMPY\x01\x00v\x00{header}\n",  # a version 1.0 header of 118 bytes
+    }
+    for n, message in ((2**31, f"declares {2**31} points, more than the limit of {MAX_POINTS}"),
+                       (1000, "declares 1000 points \\(12000 bytes\\) but only")):
+        path = tmp_path / f"scan{suffix}"
+        header = f"{{'descr': '<f4', 'fortran_order': False, 'shape': ({n}, 3), }}".ljust(117)
+        path.write_bytes(headers[suffix].format(n=n, header=header).encode("latin1").ljust(200, b"\0"))
+        with pytest.raises(ValueError, match=message):
+            FolderSequence(tmp_path)[0]
+
+
+def test_empty_and_odd_npy_files(tmp_path):
+    (tmp_path / "a.npy").write_bytes(b"")
+    with pytest.raises(ValueError, match="a.npy: not a .npy array file"):
+        read_npy(tmp_path / "a.npy")
+    np.save(tmp_path / "b.npy", np.array(["x", "y", "z"] * 3).reshape(3, 3))
+    with pytest.raises(ValueError, match="b.npy: expected a numeric array"):
+        read_npy(tmp_path / "b.npy")
+    np.save(tmp_path / "c.npy", np.zeros((0, 3)))
+    assert read_npy(tmp_path / "c.npy").shape == (0, 3)
+
+
+@pytest.mark.data
+def test_real_files_pass_the_header_checks(data_dir):
+    pytest.importorskip("open3d")
+    from kdd_warp.datasets.io import read_open3d
+
+    for path, n in (("small_gicp_pair/source.ply", 69792), ("pcl_room_scans/room_scan1.pcd", 112586),
+                    ("match3d_pair/src.npy", 15953)):
+        reader = read_npy if path.endswith(".npy") else read_open3d
+        assert reader(data_dir / path).shape == (n, 3)
+    with pytest.raises(ValueError, match="000000_xyzi.bin looks like x, y, z, reflectance"):
+        read_bin(data_dir / "kitti00_pair" / "000000_xyzi.bin", columns=3)

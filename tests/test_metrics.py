@@ -8,14 +8,17 @@ import pytest
 from kdd_warp.evaluation.metrics import (
     KITTI_LENGTHS,
     absolute_trajectory_error,
+    aligned_position_errors,
+    associate,
     kitti_errors,
     read_poses,
     relative_pose_error,
+    trajectory_metrics,
     umeyama,
     write_kitti_poses,
     write_tum_poses,
 )
-from kdd_warp.evaluation.plots import plot_trajectories
+from kdd_warp.evaluation.plots import plot_map, plot_trajectories
 
 Rotation = pytest.importorskip("scipy.spatial.transform", reason="scipy is a test-only dependency").Rotation
 
@@ -158,3 +161,77 @@ def test_plot_writes_png(tmp_path):
     gt = _yawing(50, 0.02)
     out = plot_trajectories(tmp_path / "traj.png", gt + 0.1, gt)
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_short_paths_give_no_infinite_errors():
+    """10 % of a 3 cm path rounds to a 0 m segment: an error, not inf; the metrics dict says why, with null values."""
+    tiny = _straight(4, 0.01)
+    with pytest.raises(ValueError, match="too short"):
+        kitti_errors(tiny, tiny)
+    m = trajectory_metrics(tiny, tiny)
+    assert m["kitti"]["translation_pct"] is None and "0.03 m" in m["kitti"]["reason"]
+    assert m["ate"]["rmse"] < 1e-12
+    short = kitti_errors(_straight(4, 0.1), _straight(4, 0.11))  # 0.3 m: only the lengths above 0 m
+    assert min(short.lengths) > 0 and np.isfinite(short.translation_pct)
+
+
+def _associate_brute_force(est_times, gt_times, max_diff):
+    pairs = {}
+    for i, t in enumerate(est_times):
+        j = int(np.argmin(np.abs(gt_times - t)))
+        d = abs(gt_times[j] - t)
+        if d <= max_diff and (j not in pairs or d < pairs[j][1]):
+            pairs[j] = (i, d)
+    return sorted((i, j) for j, (i, _) in pairs.items())
+
+
+def test_associate_against_brute_force():
+    rng = np.random.default_rng(3)
+    for trial in range(20):
+        gt_times = rng.permutation(np.cumsum(rng.uniform(0.05, 0.15, 60)))  # unsorted on purpose
+        est_times = np.concatenate([rng.choice(gt_times, 40) + rng.normal(0, 0.01, 40), rng.uniform(-1, 10, 10)])
+        max_diff = [0.0, 0.005, 0.01, 0.05][trial % 4]
+        i_est, i_gt = associate(est_times - 0.5, gt_times, max_diff, offset=0.5)
+        assert list(zip(i_est.tolist(), i_gt.tolist(), strict=True)) == _associate_brute_force(est_times, gt_times,
+                                                                                             max_diff)
+    with pytest.raises(ValueError, match="max_diff"):
+        associate(est_times, gt_times, -1.0)
+    assert associate([], gt_times)[0].size == 0
+
+
+def test_ate_alignment_options():
+    gt = _yawing(60, 0.05)
+    gt[:, 1, 3] = np.sin(np.arange(60) / 5.0)
+    r = Rotation.from_euler("xyz", [0.1, -0.2, 0.7]).as_matrix()
+    est = gt.copy()
+    est[:, :3, 3] = 2.0 * gt[:, :3, 3] @ r.T + [3.0, -1.0, 0.5]
+    sim3 = absolute_trajectory_error(gt, est, align="sim3")
+    assert sim3["rmse"] < 1e-9 and sim3["scale"] == pytest.approx(0.5) and sim3["align"] == "sim3"
+    assert absolute_trajectory_error(gt, est, align="se3")["rmse"] > 1.0
+    shifted = gt.copy()
+    shifted[:, :3, 3] += [0.3, 0.4, 0.0]
+    assert absolute_trajectory_error(gt, shifted, align="none")["rmse"] == pytest.approx(0.5)
+    assert absolute_trajectory_error(gt, shifted)["rmse"] < 1e-9
+    with pytest.raises(ValueError, match="align"):
+        absolute_trajectory_error(gt, est, align="SE3")
+    aligned, err, scale = aligned_position_errors(gt, shifted, "none")
+    np.testing.assert_allclose(err, 0.5)
+    np.testing.assert_array_equal(aligned, shifted[:, :3, 3])
+    assert scale == 1.0
+
+
+def test_trajectory_plot_is_coloured_by_error(tmp_path):
+    """With ground truth the estimate is drawn in the error colour map (blue = small, red = large), as evo's APE
+    plot; without, one red line. Blue pixels exist only in the first."""
+    from matplotlib.image import imread
+
+    gt = _yawing(50, 0.02)
+    est = gt.copy()
+    est[:, 1, 3] += np.linspace(0, 2, 50) ** 2
+    blue = []
+    for name, truth in (("coloured.png", gt), ("plain.png", None)):
+        image = imread(plot_trajectories(tmp_path / name, est, truth))
+        blue.append(int(((image[..., 2] > 0.5) & (image[..., 0] < 0.2) & (image[..., 1] < 0.2)).sum()))
+    assert blue[0] > 50 and blue[1] == 0
+    points = np.random.default_rng(0).normal(size=(1000, 3)) * 20
+    assert plot_map(tmp_path / "map.png", points, gt).read_bytes()[:4] == b"\x89PNG"
