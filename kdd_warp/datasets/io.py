@@ -6,6 +6,7 @@ Open3D (for ``.ply``/``.pcd``) is imported lazily, inside the functions that nee
 from __future__ import annotations
 
 import re
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -48,7 +49,7 @@ def read_bin(path: Path | str, columns: int = 4) -> tuple[np.ndarray, np.ndarray
     return np.ascontiguousarray(raw[:, :3]), intensity
 
 
-def _reads_better_as(raw: np.ndarray, other: int, rows: int = 4096) -> bool:
+def _reads_better_as(raw: np.ndarray, other: int, rows: int = 2048) -> bool:
     """Whether the first ``rows`` points of a scan are a coherent sweep with ``other`` columns and not as read:
     median step between consecutive points under 1/4 of the read one, and (for 4 columns) reflectance >= 0."""
     flat = raw.reshape(-1)[: rows * 12]
@@ -242,7 +243,16 @@ def parse_line(path: Path | str, number: int, text: str, width: int | None = Non
 
 
 def _rows(path: Path | str, width: int, layout: str) -> np.ndarray:
-    """The rows of a pose file (``#`` comments and blank lines skipped), each of ``width`` finite numbers."""
+    """The rows of a pose file (``#`` comments and blank lines skipped), each of ``width`` finite numbers: by
+    ``np.loadtxt`` when the file is good, else line by line to name the first bad line."""
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # loadtxt's "input contained no data": the line scan handles it
+            fast = np.loadtxt(path, dtype=np.float64, ndmin=2, comments="#")
+        if fast.shape[1:] == (width,) and np.isfinite(fast).all():
+            return fast
+    except ValueError:
+        pass
     rows = []
     for number, line in enumerate(Path(path).read_text().splitlines(), 1):
         text = line.split("#", 1)[0]
