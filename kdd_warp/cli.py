@@ -298,6 +298,8 @@ def cmd_odometry(args) -> int:
         args.run_dir = out = results_dir(args.out)
     n = len(sequence) if args.frames is None else min(args.frames, len(sequence))
     print(f"results in {out}")
+    if args.no_progress:
+        print("frame 0 compiles the Warp kernels on a first run (about a minute on a CPU; cached afterwards)")
     with tqdm(total=n, unit="frame", disable=args.no_progress, dynamic_ncols=True,
               desc="frame 0: compiling Warp kernels on a first run (cached afterwards)") as bar:
         def on_frame(i: int, total: int) -> None:

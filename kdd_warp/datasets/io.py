@@ -116,7 +116,7 @@ def _check_ply_header(path: Path, head: bytes) -> None:
     data_start = head.index(b"\n", end) + 1 if b"\n" in head[end:] else len(head)
     lines = head[:end].decode("ascii", "replace").splitlines()
     binary = any(line.startswith("format binary") for line in lines)
-    points, row, fixed, in_vertex = 0, 0, True, False
+    points, row, properties, fixed, in_vertex = 0, 0, 0, True, False
     for line in lines:
         words = line.split()
         if words[:1] == ["element"]:
@@ -126,7 +126,8 @@ def _check_ply_header(path: Path, head: bytes) -> None:
         elif words[:1] == ["property"] and in_vertex:
             fixed = fixed and words[1] != "list"
             row += _PLY_SIZES.get(words[1], 1)
-    needed = points * row if binary and fixed else points * 2 * max(row // 4, 1)
+            properties += 1
+    needed = points * row if binary and fixed else points * 2 * max(properties, 1)  # ASCII: >= "v " a value
     _check_declared(path, points, needed, path.stat().st_size - data_start)
 
 
