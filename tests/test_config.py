@@ -49,3 +49,14 @@ def test_yaml_errors_name_the_file_and_line(tmp_path):
         OdometryConfig.load_yaml(path)
     path.write_text("mode: icp\ndeskew: no\n")  # YAML's own boolean
     assert OdometryConfig.load_yaml(path).deskew is False
+
+
+def test_numpy_scalars_are_numbers(tmp_path):
+    import numpy as np
+
+    c = OdometryConfig(mode="icp", max_points_per_voxel=np.int64(10), voxel_size=np.float32(0.5))
+    c.save_yaml(tmp_path / "c.yaml")
+    loaded = OdometryConfig.load_yaml(tmp_path / "c.yaml")
+    assert (loaded.max_points_per_voxel, loaded.voxel_size) == (10, 0.5)
+    with pytest.raises(ValueError, match="voxel_size must be finite"):
+        OdometryConfig(mode="icp", voxel_size=np.float32("nan"))

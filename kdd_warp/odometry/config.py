@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -75,7 +76,8 @@ class OdometryConfig:
         for f in dataclasses.fields(self):
             _check_type(f.name, f.type, getattr(self, f.name))
             value = getattr(self, f.name)
-            if isinstance(value, float) and (math.isnan(value) or (math.isinf(value) and f.name not in UNBOUNDED)):
+            if isinstance(value, numbers.Real) and not isinstance(value, numbers.Integral) and (
+                    math.isnan(value) or (math.isinf(value) and f.name not in UNBOUNDED)):
                 raise ValueError(f"{f.name} must be finite, got {value}")
         for name in ("voxel_size", "alpha", "beta", "max_range", "plane_tolerance", "initial_threshold",
                      "tolerance", "fpfh_voxel_size", "fpfh_normal_radius", "fpfh_radius", "ransac_inlier_threshold",
@@ -85,15 +87,13 @@ class OdometryConfig:
         for name in ("max_points_per_voxel", "surfel_min_points", "max_iterations", "min_points", "fpfh_max_neighbors",
                      "tckdd_keypoints", "tckdd_rotations", "ransac_hypotheses", "ransac_min_inliers"):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+            if value <= 0:
                 raise ValueError(f"{name} must be a positive int, got {value!r}")
         if not 0 <= self.min_range < self.max_range:
             raise ValueError(f"min_range must be in [0, max_range), got {self.min_range}")
-        if isinstance(self.bootstrap_frames, bool) or not isinstance(self.bootstrap_frames, int) \
-                or self.bootstrap_frames < 1:
+        if self.bootstrap_frames < 1:
             raise ValueError(f"bootstrap_frames must be an int >= 1, got {self.bootstrap_frames!r}")
-        if self.torch_threads is not None and (isinstance(self.torch_threads, bool)
-                                               or not isinstance(self.torch_threads, int) or self.torch_threads < 1):
+        if self.torch_threads is not None and self.torch_threads < 1:
             raise ValueError(f"torch_threads must be None or an int >= 1, got {self.torch_threads!r}")
         for name in ("min_motion", "guess_support_margin"):
             if not getattr(self, name) >= 0:
@@ -132,7 +132,9 @@ class OdometryConfig:
     def save_yaml(self, path: str | Path) -> None:
         import yaml
 
-        Path(path).write_text(yaml.safe_dump(self.to_dict(), sort_keys=False))
+        values = {k: v.item() if isinstance(v, numbers.Number) and hasattr(v, "item") else v  # numpy scalars
+                  for k, v in self.to_dict().items()}
+        Path(path).write_text(yaml.safe_dump(values, sort_keys=False))
 
     @classmethod
     def load_yaml(cls, path: str | Path) -> OdometryConfig:
@@ -156,8 +158,8 @@ class OdometryConfig:
 
 def _check_type(name: str, annotation: str, value) -> None:
     """A ``TypeError`` unless ``value`` fits the field's annotation (``"float"``, ``"int | None"``, ...): a bool for
-    ``bool`` (``deskew="no"`` is not), an int (not a bool) for ``int``, an int or float for ``float``, a str for
-    ``str``."""
+    ``bool`` (``deskew="no"`` is not), an integer (Python or numpy, not a bool) for ``int``, a real number for
+    ``float``, a str for ``str``."""
     kinds = [k.strip() for k in annotation.split("|")]
     if value is None:
         if "None" in kinds:
@@ -166,9 +168,9 @@ def _check_type(name: str, annotation: str, value) -> None:
     elif "bool" in kinds:
         ok = isinstance(value, bool)
     elif "int" in kinds:
-        ok = isinstance(value, int) and not isinstance(value, bool)
+        ok = isinstance(value, numbers.Integral) and not isinstance(value, bool)
     elif "float" in kinds:
-        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+        ok = isinstance(value, numbers.Real) and not isinstance(value, bool)
     else:
         ok = isinstance(value, str)
     if not ok:
