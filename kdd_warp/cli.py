@@ -316,7 +316,8 @@ def cmd_odometry(args) -> int:
           f"map {summary['map_memory_bytes'] / 2**20:.1f} MiB; results in {out}")
     if summary["lost_frames"]:
         unread = f", {len(summary['bad_frames'])} of them unreadable" if summary["bad_frames"] else ""
-        print(f"{len(summary['lost_frames'])} frames lost (constant-velocity poses{unread}): "
+        lost = len(summary["lost_frames"])
+        print(f"{lost} frame{'s' if lost > 1 else ''} lost (constant-velocity poses{unread}): "
               f"see {out / 'summary.json'}")
     return 0
 
