@@ -68,7 +68,7 @@ def test_register_with_named_weights(scan, device):
                    refine=False)
     assert res.info["descriptor"] == "tckdd" and res.converged
     assert np.abs(res.transformation - np.eye(4)).max() < 0.05
-    with pytest.raises(ValueError, match="tckdd"):
+    with pytest.raises(FileNotFoundError, match="no_such_weights.pt"):
         register(points, points, descriptor="tckdd", weights="no_such_weights.pt")
     with pytest.raises(ValueError, match="weights"):
         register(points, points, descriptor="fpfh", weights=SHIPPED[0].name)
