@@ -41,6 +41,33 @@ def drift(poses, gt, first: int = 0):
 ICP = OdometryConfig(mode="icp")  # the tests' default front-end, whatever weights the package ships
 
 
+def every_sweep(mode: str = "fpfh", **kwargs) -> OdometryConfig:
+    """A config whose front-end runs on every sweep (the guess-validation tests)."""
+    return OdometryConfig(mode=mode, front_end_schedule="always", **kwargs)
+
+
+class StubFrontEnd:
+    """A front-end that reports ``motion`` (``T_previous_current`` or None) for every sweep."""
+
+    name = "stub"
+
+    def __init__(self, motion, inliers: int = 100):
+        self.result, self.calls = (motion, inliers), 0
+
+    def observe(self, clouds):
+        pass
+
+    replace = observe
+
+    def motion(self):
+        self.calls += 1
+        return self.result
+
+
+def use_front_end(odo: KDDOdometry, front_end) -> None:
+    odo.front_end = odo.first_front_end = front_end
+
+
 def run(frames, config=ICP, device="cpu", stamps=True, n=N_FRAMES):
     odo = KDDOdometry(config, device=device)
     for f in frames[:n]:
@@ -118,7 +145,7 @@ def test_drift_not_worse_than_kiss_icp(distorted):
 
 def test_fpfh_front_end_tracks_and_estimates_motion():
     frames, gt, _, _ = sequence(False)
-    odo = run(frames, OdometryConfig(mode="fpfh"), stamps=False, n=4)
+    odo = run(frames, every_sweep(), stamps=False, n=4)
     trans, rot = drift(odo.poses, gt[:4])
     assert trans < 0.05 and rot < 0.3, (trans, rot)
     assert all(r.ransac_inliers >= odo.config.ransac_min_inliers for r in odo.frames[1:])
@@ -126,8 +153,9 @@ def test_fpfh_front_end_tracks_and_estimates_motion():
     assert {r.guess for r in odo.frames} <= {"constant_velocity", "ransac"}
     fe = odo.front_end  # its raw scan-to-scan motion is within the ICP basin
     fe.reset()
-    fe(odo.preprocess(torch.tensor(frames[2].points), None, np.eye(4)))
-    motion, inliers = fe(odo.preprocess(torch.tensor(frames[3].points), None, np.eye(4)))
+    fe.observe(odo.preprocess(torch.tensor(frames[2].points), None, np.eye(4)))
+    fe.observe(odo.preprocess(torch.tensor(frames[3].points), None, np.eye(4)))
+    motion, inliers = fe.motion()
     true = np.linalg.inv(gt[2]) @ gt[3]
     assert inliers >= 20 and np.linalg.norm(motion[:3, 3] - true[:3, 3]) < 0.5
 
@@ -135,17 +163,17 @@ def test_fpfh_front_end_tracks_and_estimates_motion():
 def test_wrong_front_end_guess_is_rejected():
     """A front-end that reports a motion 3 m off is outvoted by the map; a correct one is taken."""
     frames, gt, _, _ = sequence(False)
-    odo = KDDOdometry(OdometryConfig(mode="fpfh"))
+    odo = KDDOdometry(every_sweep())
     for f in frames[:3]:
         odo.register_frame(f.points)
     wrong = se3_exp(np.array([0.0, 3.0, 0.0, 0.0, 0.0, 0.2])) @ (np.linalg.inv(gt[2]) @ gt[3])
-    odo.front_end = lambda clouds: (wrong, 100)
+    use_front_end(odo, StubFrontEnd(wrong))
     odo.register_frame(frames[3].points)
     assert odo.frames[-1].guess == "constant_velocity"
     assert drift(odo.poses, gt[:4])[0] < 0.05
     right = np.linalg.inv(gt[3]) @ gt[4]
     odo._delta = np.eye(4)  # a stale motion model: now the front-end must win
-    odo.front_end = lambda clouds: (right, 100)
+    use_front_end(odo, StubFrontEnd(right))
     odo.register_frame(frames[4].points)
     assert odo.frames[-1].guess == "ransac" and drift(odo.poses, gt[:5])[0] < 0.05
 
@@ -154,10 +182,10 @@ def test_taken_guess_deskews_the_sweep_again():
     """A sweep whose front-end guess replaces a stale prediction is deskewed with the guessed motion, not the
     stale one, and registers as well as with a right motion model."""
     frames, gt, _, _ = sequence(True)
-    odo = run(frames, OdometryConfig(mode="fpfh"), n=4)
+    odo = run(frames, every_sweep(), n=4)
     right = np.linalg.inv(gt[3]) @ gt[4]
     odo._delta = np.eye(4)  # stale: the sweep would be deskewed (and predicted) as standing still
-    odo.front_end = lambda clouds: (right, 100)
+    use_front_end(odo, StubFrontEnd(right))
     points, stamps = torch.tensor(frames[4].points), torch.tensor(frames[4].timestamps)
     odo.register_frame(points, stamps)
     assert odo.frames[-1].guess == "ransac"
@@ -170,21 +198,21 @@ def test_lone_correction_is_a_jump_two_are_a_new_speed():
     """After a dropout (sweep 4 lost) the front-end's correction moves the pose and the motion model stays, so the
     next sweep is predicted right without the front-end; two corrections in a row set the model to their motion."""
     frames, gt, _, _ = sequence(False)
-    odo = run(frames, OdometryConfig(mode="fpfh"), stamps=False, n=4)
+    odo = run(frames, every_sweep(), stamps=False, n=4)
     speed = odo._delta.copy()
-    odo.front_end = lambda clouds: (np.linalg.inv(gt[3]) @ gt[5], 100)
+    use_front_end(odo, StubFrontEnd(np.linalg.inv(gt[3]) @ gt[5]))
     odo.register_frame(frames[5].points)
     assert odo.frames[-1].guess == "ransac" and np.array_equal(odo._delta, speed)
-    odo.front_end = lambda clouds: (None, 0)
+    use_front_end(odo, StubFrontEnd(None, 0))
     odo.register_frame(frames[6].points)
     E = np.linalg.inv(gt[6]) @ odo.poses[-1]
     assert odo.frames[-1].guess == "constant_velocity" and np.linalg.norm(E[:3, 3]) < 0.05
 
-    odo = run(frames, OdometryConfig(mode="fpfh"), stamps=False, n=4)
+    odo = run(frames, every_sweep(), stamps=False, n=4)
     speed = odo._delta.copy()
     odo._support = lambda source, pose: 1000 if np.allclose(pose, odo.poses[-1] @ odo._delta) else 2000
     for i, kept in ((4, True), (5, False)):
-        odo.front_end = lambda clouds, i=i: (np.linalg.inv(gt[i - 1]) @ gt[i], 100)
+        use_front_end(odo, StubFrontEnd(np.linalg.inv(gt[i - 1]) @ gt[i]))
         odo.register_frame(frames[i].points)
         assert odo.frames[-1].guess == "ransac"
         assert np.array_equal(odo._delta, speed) == kept
@@ -195,10 +223,10 @@ def test_front_end_guess_needs_the_support_margin():
     """Once there is a motion model, the front-end's guess must beat the prediction's map support by the factor
     1 + guess_support_margin; at frame 1 (no model) any gain will do."""
     frames, gt, _, _ = sequence(False)
-    odo = KDDOdometry(OdometryConfig(mode="fpfh", guess_support_margin=0.05))
+    odo = KDDOdometry(every_sweep(guess_support_margin=0.05))
     odo.register_frame(frames[0].points)
     right = np.linalg.inv(gt[0]) @ gt[1]
-    odo.front_end = lambda clouds: (right, 100)
+    use_front_end(odo, StubFrontEnd(right))
     prediction_support = 1000
     odo._support = lambda source, pose: prediction_support if np.allclose(pose, odo.poses[-1] @ odo._delta) else 1001
     odo.register_frame(frames[1].points)
@@ -219,15 +247,15 @@ def test_tckdd_mode_runs_with_a_checkpoint(tmp_path):
         OdometryConfig(mode="tckdd", model_path=str(tmp_path / "missing.pt"))
     assert OdometryConfig(mode="tckdd").weights_path.endswith(".pt")  # the shipped weights by default
     frames, gt, _, _ = sequence(False, n_azimuth=300)
-    config = OdometryConfig(mode="tckdd", model_path=str(path), tckdd_keypoints=300)
+    config = every_sweep("tckdd", model_path=str(path), tckdd_keypoints=300)
     odo = run(frames, config, stamps=False, n=3)
-    assert odo.front_end.model.rotations == 1 and not odo.front_end.model.training
+    assert odo.front_end.rotations == 1 and not odo.front_end.model.training
     assert len(odo.poses) == 3 and all(np.isfinite(p).all() for p in odo.poses)
     assert not any(r.lost for r in odo.frames)
     assert {r.guess for r in odo.frames} <= {"constant_velocity", "ransac"}
     assert drift(odo.poses, gt[:3])[0] < 0.5  # an untrained model may be rejected, never followed blindly
     # saliency gating: each map point takes the uncertainty of its nearest level-0 point within 2·β·v
-    level0, saliency = (t.double().numpy() for t in odo.front_end._saliency)
+    level0, saliency = (t.double().numpy() for t in odo.front_end.saliency())
     frame = odo.preprocess(torch.tensor(frames[2].points), None, np.eye(4))[1]
     u = odo.front_end.uncertainty(frame).numpy()
     d = np.linalg.norm(frame.double().numpy()[:, None] - level0[None], axis=-1)

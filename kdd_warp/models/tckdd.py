@@ -15,6 +15,7 @@ the same neighbourhoods, and the descriptors (re-normalised) and uncertainties a
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from pathlib import Path
 
@@ -132,6 +133,19 @@ class TCKDD(nn.Module):
         lengths_l0 = torch.tensor(pyramid.lengths[0], dtype=torch.int64, device=points.device)
         return pyramid.points[0], descriptors, saliency, lengths_l0
 
+    @torch.no_grad()
+    def describe(self, points: torch.Tensor, rotations: int | None = None):
+        """Evaluation-mode :meth:`forward` of one cloud averaged over ``rotations`` turns (default: the model's),
+        without gradients and without changing the model (safe on a shared :func:`load_cached` model):
+        ``(points_l0 [N0, 3], descriptors [N0, D], saliency [N0])``."""
+        pyramid = self.pyramid(points)
+        rotations = self.rotations if rotations is None else rotations
+        if rotations == 1:
+            descriptors, saliency = self.forward_pyramid(pyramid)
+        else:
+            descriptors, saliency = self.forward_averaged(pyramid, rotations)
+        return pyramid.points[0], descriptors, saliency
+
     def save(self, path: str | Path, half: bool = False) -> None:
         """``torch.save`` of the config and state (learned float tensors as fp16 with ``half``)."""
         state = {k: v.half() if half and v.is_floating_point() and k.split(".")[-1] != "kernel_points" else v
@@ -148,3 +162,18 @@ class TCKDD(nn.Module):
         reference = model.state_dict()
         model.load_state_dict({k: v.to(reference[k].dtype) for k, v in blob["state_dict"].items()})
         return model.to(map_location)
+
+
+def load_cached(path: str | Path, device: str | torch.device = "cpu") -> TCKDD:
+    """The checkpoint ``path`` as a frozen evaluation-mode model on ``device``, loaded once per process: one model
+    per (file, size, modification time, device), the four most recent kept. Shared between callers: run it with
+    :meth:`TCKDD.forward_pyramid` / :meth:`TCKDD.forward_averaged` rather than setting its ``rotations``."""
+    resolved = Path(path).resolve()
+    stat = resolved.stat()
+    return _load_frozen(str(resolved), stat.st_size, stat.st_mtime_ns, str(torch.device(device)))
+
+
+@functools.lru_cache(maxsize=4)
+def _load_frozen(path: str, size: int, mtime_ns: int, device: str) -> TCKDD:
+    del size, mtime_ns  # cache key only: a rewritten file is loaded again
+    return TCKDD.load(path, map_location=device).eval().requires_grad_(False)

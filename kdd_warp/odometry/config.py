@@ -8,6 +8,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 MODES = ("auto", "icp", "fpfh", "tckdd")
+SCHEDULES = ("doubt", "always")
 
 
 @dataclass
@@ -32,6 +33,13 @@ class OdometryConfig:
     ``1 + guess_support_margin`` once a motion model exists (0.5 m and 0.05, set on training scenes 0-5, with and
     without dropouts: a good prediction and the guess differ by a few points of keypoint noise, and ICP refines
     either, while a prediction that a dropout or a jerk has broken loses far more support).
+    ``front_end_schedule``: ``"doubt"`` (default) runs the ``"fpfh"``/``"tckdd"`` front-end only on a sweep whose
+    constant-velocity registration is in doubt — ICP failed, or its *support* (the share of registration points
+    within ``guess_support_radius`` of the map) is below ``doubt_support_ratio`` × the median support of the last
+    ``support_window`` mapped sweeps — and keeps whichever registration has more support; ``"always"`` runs it on
+    every sweep (session 5's behaviour, 1-2 s a sweep on a CPU). Either way a sweep whose best support stays below
+    ``jump_support_ratio`` × that median (from frame 2) is an unexplained jump: flagged, kept out of the map and
+    the motion model (0.8 and 0.5, set on training scenes 0-13, see docs/odometry.md).
     ``torch_threads``: torch's intra-op threads while a frame is registered on the CPU (Warp's CPU kernels run one
     thread; one torch thread avoids thread-pool stalls on a busy machine); None leaves torch's setting alone.
     """
@@ -69,6 +77,10 @@ class OdometryConfig:
     ransac_min_inliers: int = 20
     guess_support_radius: float = 0.5
     guess_support_margin: float = 0.05
+    front_end_schedule: str = "doubt"
+    doubt_support_ratio: float = 0.8
+    jump_support_ratio: float = 0.5
+    support_window: int = 5
 
     def __post_init__(self):
         for f in dataclasses.fields(self):
@@ -81,7 +93,7 @@ class OdometryConfig:
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         for name in ("max_points_per_voxel", "surfel_min_points", "max_iterations", "min_points", "fpfh_max_neighbors",
-                     "tckdd_keypoints", "tckdd_rotations", "ransac_hypotheses", "ransac_min_inliers"):
+                     "tckdd_keypoints", "tckdd_rotations", "ransac_hypotheses", "ransac_min_inliers", "support_window"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
                 raise ValueError(f"{name} must be a positive int, got {value!r}")
@@ -93,6 +105,11 @@ class OdometryConfig:
         if self.torch_threads is not None and (isinstance(self.torch_threads, bool)
                                                or not isinstance(self.torch_threads, int) or self.torch_threads < 1):
             raise ValueError(f"torch_threads must be None or an int >= 1, got {self.torch_threads!r}")
+        for name in ("doubt_support_ratio", "jump_support_ratio"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
+        if self.front_end_schedule not in SCHEDULES:
+            raise ValueError(f"front_end_schedule must be one of {SCHEDULES}, got {self.front_end_schedule!r}")
         for name in ("min_motion", "guess_support_margin"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")

@@ -3,7 +3,8 @@ descriptors), mutual nearest-neighbour matching and RANSAC.
 
 It estimates the motion ``T_previous_current`` between consecutive sweeps without a motion prior, which is what
 lets the odometry recover large steps (a standing start, a jerk) that the constant-velocity prediction misses.
-Every call keeps the current sweep's features for the next one. Internal hot path: the unchecked op cores.
+Features are computed lazily, at most once per sweep, and kept for the next one. Internal hot path: the unchecked
+op cores.
 """
 
 from __future__ import annotations
@@ -26,28 +27,47 @@ _REFINE_ITERATIONS = 10
 
 
 class _FrontEnd:
-    """Matches each sweep's ``features`` to the previous sweep's and estimates the motion by RANSAC. ``cloud``:
-    which of the sweep's ``(scan, frame, source)`` clouds (:class:`~.preprocess.ScanPreprocessor`) it describes."""
+    """Matches a sweep's ``features`` to the previous sweep's and estimates the motion by RANSAC. ``cloud``: which
+    of the sweep's ``(scan, frame, source)`` clouds (:class:`~.preprocess.ScanPreprocessor`) it describes. Every
+    sweep is :meth:`observe`-d (no work); features are computed only when :meth:`motion` needs them, once per
+    sweep, so a front-end that runs on few frames costs nothing on the others."""
 
     cloud = 2
+    name = ""
 
     def __init__(self, config: OdometryConfig):
         self.config = config
         self.reset()
 
     def reset(self) -> None:
-        self._previous: tuple[torch.Tensor, torch.Tensor] | None = None
+        self._sweeps: list[list] = []  # [cloud, features or None] of the previous and the current sweep
 
-    def features(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def features(self, points: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """``(keypoints [K, 3], descriptors [K, D], ...)`` of a sweep (a front-end may keep more after them)."""
         raise NotImplementedError
 
-    def __call__(self, clouds: tuple[torch.Tensor, torch.Tensor, torch.Tensor]) -> tuple[np.ndarray | None, int]:
-        """``(T_previous_current or None, RANSAC inliers)`` of a sweep's ``(scan, frame, source)``; None for the
-        first sweep or when too few matches or inliers support a motion."""
+    def observe(self, clouds: tuple[torch.Tensor, torch.Tensor, torch.Tensor]) -> None:
+        """Make a sweep's ``(scan, frame, source)`` the current one (the last current becomes the previous)."""
+        self._sweeps = self._sweeps[-1:] + [[clouds[self.cloud], None]]
+
+    def replace(self, clouds: tuple[torch.Tensor, torch.Tensor, torch.Tensor]) -> None:
+        """The current sweep's clouds changed (deskewed again): forget its features."""
+        self._sweeps[-1] = [clouds[self.cloud], None]
+
+    def _described(self, k: int) -> tuple[torch.Tensor, ...]:
+        sweep = self._sweeps[k]
+        if sweep[1] is None:
+            sweep[1] = self.features(sweep[0])
+        return sweep[1]
+
+    def motion(self) -> tuple[np.ndarray | None, int]:
+        """``(T_previous_current or None, RANSAC inliers)`` between the previous and the current sweep; None
+        without a previous sweep or when too few matches or inliers support a motion."""
         c = self.config
-        current = self.features(clouds[self.cloud])
-        previous, self._previous = self._previous, current
-        if previous is None or min(current[0].shape[0], previous[0].shape[0]) < c.ransac_min_inliers:
+        if len(self._sweeps) < 2:
+            return None, 0
+        previous, current = self._described(0), self._described(1)
+        if min(current[0].shape[0], previous[0].shape[0]) < c.ransac_min_inliers:
             return None, 0
         nearest, _, back = nearest_pairs(current[1], previous[1], "l2")
         source = torch.nonzero(back[nearest] == torch.arange(nearest.shape[0], device=nearest.device),
@@ -67,6 +87,8 @@ class _FrontEnd:
 class FPFHFrontEnd(_FrontEnd):
     """FPFH on the ``fpfh_voxel_size`` subsample of the registration points (``fpfh_*`` settings)."""
 
+    name = "fpfh"
+
     def features(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(keypoints [K, 3], FPFH [K, 33])`` of a sweep."""
         c = self.config
@@ -79,35 +101,38 @@ class FPFHFrontEnd(_FrontEnd):
 
 
 class TCKDDFrontEnd(_FrontEnd):
-    """TCKDD (checkpoint ``config.weights_path``, averaged over ``tckdd_rotations`` z-turns) on the cropped, deskewed
-    scan, which the network subsamples to its own level-0 grid (0.3 m for the LiDAR weights: the density it was
-    trained at): the ``tckdd_keypoints`` most salient level-0 points (lowest saliency uncertainty) and their
-    descriptors. The last sweep's level-0 uncertainties also gate the map (:meth:`uncertainty`)."""
+    """TCKDD (checkpoint ``config.weights_path``, loaded once per process and device, averaged over
+    ``tckdd_rotations`` z-turns) on the cropped, deskewed scan, which the network subsamples to its own level-0 grid
+    (0.3 m for the LiDAR weights: the density it was trained at): the ``tckdd_keypoints`` most salient level-0
+    points (lowest saliency uncertainty) and their descriptors. The current sweep's level-0 uncertainties also gate
+    the map (:meth:`uncertainty`, which describes the sweep if nothing has yet)."""
 
     cloud = 0
+    name = "tckdd"
 
     def __init__(self, config: OdometryConfig, device: torch.device):
-        from ..models.tckdd import TCKDD
+        from ..models.tckdd import load_cached
 
-        self.model = TCKDD.load(config.weights_path, map_location=device).eval()
-        self.model.rotations = config.tckdd_rotations
-        self._saliency: tuple[torch.Tensor, torch.Tensor] | None = None
+        self.model = load_cached(config.weights_path, device)
+        self.rotations = config.tckdd_rotations
         super().__init__(config)
 
-    def features(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def features(self, points: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """``(keypoints, descriptors, level-0 points, their saliency uncertainty)``."""
         from ..models.keypoints import select_keypoints
 
-        with torch.no_grad():
-            level0, descriptors, saliency = self.model(points)
-        self._saliency = (level0, saliency)
+        level0, descriptors, saliency = self.model.describe(points, self.rotations)
         rows = select_keypoints(level0, saliency, min(self.config.tckdd_keypoints, level0.shape[0]))
-        return level0[rows], descriptors[rows]
+        return level0[rows], descriptors[rows], level0, saliency
+
+    def saliency(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(level-0 points [N0, 3], saliency uncertainty [N0])`` of the current sweep (described if not yet)."""
+        return self._described(-1)[2:]
 
     def uncertainty(self, points: torch.Tensor) -> torch.Tensor:
-        """``[N]`` float32 saliency uncertainty of each point (sensor frame of the last sweep described): that of
-        its nearest level-0 point within ``2·β·v``, ``inf`` where there is none (an unseen region is not
-        salient)."""
-        level0, saliency = self._saliency
+        """``[N]`` float32 saliency uncertainty of each point (sensor frame of the current sweep): that of its
+        nearest level-0 point within ``2·β·v``, ``inf`` where there is none (an unseen region is not salient)."""
+        level0, saliency = self.saliency()
         c = self.config
         index = SupportIndex(level0, 2.0 * c.beta * c.voxel_size)
         nearest = index.query(points, 1)[0][:, 0]

@@ -22,6 +22,7 @@ again, and the map is rebuilt from the deskewed sweep 0, so no distorted sweep s
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -47,17 +48,26 @@ class FrameRecord:
     """What one ``register_frame`` call did.
 
     ``lost``: the frame could not be registered (empty/tiny scan, degenerate or failed ICP) and the pose is the
-    constant-velocity prediction. ``guess``: ``"constant_velocity"`` or ``"ransac"``. ``inliers``: ICP pairs at
-    the last iteration; ``ransac_inliers``: front-end inliers. ``scan``: the cropped, deskewed scan (sensor
-    frame); ``keypoints``: the β·v points registered (both kept for the latest frame only, None on older
-    records). ``timings``: seconds per stage.
+    constant-velocity prediction. ``unexplained``: neither the prediction nor the front-end explains the sweep's
+    motion (its best support is below ``jump_support_ratio`` × the recent median): the pose is the best-supported
+    registration, kept out of the map and the motion model. ``guess``: ``"constant_velocity"`` or ``"ransac"``
+    (the front-end's motion was taken). ``front_end``: the front-ends that ran on this sweep (``""``, ``"fpfh"``,
+    ``"tckdd"``, ``"fpfh+tckdd"``); ``doubt``: the constant-velocity registration was in doubt. ``support``: share of
+    the registration points within ``guess_support_radius`` of the map at the chosen pose (before the update).
+    ``inliers``: ICP pairs at the last iteration; ``ransac_inliers``: front-end inliers. ``scan``: the cropped,
+    deskewed scan (sensor frame); ``keypoints``: the β·v points registered (both kept for the latest frame only,
+    None on older records). ``timings``: seconds per stage.
     """
 
     index: int
     pose: np.ndarray
     lost: bool = False
+    unexplained: bool = False
     degenerate: bool = False
     guess: str = "constant_velocity"
+    front_end: str = ""
+    doubt: bool = False
+    support: float = 0.0
     iterations: int = 0
     inliers: int = 0
     ransac_inliers: int = 0
@@ -65,6 +75,21 @@ class FrameRecord:
     scan: torch.Tensor | None = None
     keypoints: torch.Tensor | None = None
     timings: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class _Registration:
+    """One candidate registration of a sweep: the pose (None: failed), the clouds it used, its support share, the
+    ICP summary, and at frame 1 with timestamps the deskewed sweep 0 the map is rebuilt from when it is taken."""
+
+    start: np.ndarray
+    pose: np.ndarray | None
+    clouds: tuple[torch.Tensor, torch.Tensor, torch.Tensor]
+    support: float = 0.0
+    iterations: int = 0
+    inliers: int = 0
+    degenerate: bool = False
+    first_sweep: torch.Tensor | None = None
 
 
 class KDDOdometry:
@@ -87,6 +112,9 @@ class KDDOdometry:
         self.preprocess = ScanPreprocessor(c.min_range, c.max_range, c.alpha * c.voxel_size, c.beta * c.voxel_size,
                                            self.device)
         self.front_end = TCKDDFrontEnd(c, self.device) if c.mode == "tckdd" else FPFHFrontEnd(c)
+        # the first motion (no velocity yet) is guessed by FPFH unless the network runs on every sweep anyway
+        cheap_start = c.mode == "tckdd" and c.front_end_schedule == "doubt"
+        self.first_front_end = FPFHFrontEnd(c) if cheap_start else self.front_end
         self._gauss_newton = DeviceGaussNewton(self.device)  # solve and update on the device, buffers reused
         self.reset()
 
@@ -95,6 +123,7 @@ class KDDOdometry:
         self.map.clear()
         self.threshold.reset()
         self.front_end.reset()
+        self.first_front_end.reset()
         self.poses: list[np.ndarray] = []
         self.frames: list[FrameRecord] = []
         self._delta = np.eye(4)
@@ -102,6 +131,7 @@ class KDDOdometry:
         self._previous_frame: torch.Tensor | None = None  # α·v points of the last sweep, while bootstrapping
         self._first_points: torch.Tensor | None = None
         self._first_stamps: torch.Tensor | None = None
+        self._supports: list[float] = []  # support shares of the last support_window mapped sweeps
 
     # -- inputs --------------------------------------------------------------------------------------------
     def _as_tensor(self, name: str, value, ndim: int) -> torch.Tensor:
@@ -121,7 +151,7 @@ class KDDOdometry:
         return check_tensor(name, value, ndim=1)
 
     # -- steps ---------------------------------------------------------------------------------------------
-    def _icp(self, source: torch.Tensor, guess: np.ndarray, record: FrameRecord) -> np.ndarray | None:
+    def _icp(self, source: torch.Tensor, guess: np.ndarray, record: _Registration) -> np.ndarray | None:
         """Step 5: scan-to-map ICP from ``guess`` at the current threshold; None when degenerate."""
         c = self.config
         sigma = self.threshold.sigma
@@ -137,14 +167,28 @@ class KDDOdometry:
         d = self.config.guess_support_radius
         return self.map.icp_system(source, pose, d, d, d)[3]
 
-    def _guess(self, points: torch.Tensor, stamps: torch.Tensor | None, clouds: tuple[torch.Tensor, ...],
-               prediction: np.ndarray, record: FrameRecord) -> tuple[np.ndarray, tuple[torch.Tensor, ...]]:
-        """Step 4: the constant-velocity prediction and the sweep's ``clouds``, or the front-end's estimate and the
+    def _uncertainty(self, frame: torch.Tensor) -> torch.Tensor | None:
+        """The TCKDD saliency of the map points when a saliency gate is set (the network then describes every
+        sweep); None otherwise (no gate: every point is admitted)."""
+        c = self.config
+        gated = c.mode == "tckdd" and min(c.point_max_uncertainty, c.voxel_max_uncertainty) < math.inf
+        return self.front_end.uncertainty(frame) if gated else None
+
+    def _share(self, registration: _Registration) -> float:
+        """Share of the registration points within ``guess_support_radius`` of the map at the pose."""
+        source = registration.clouds[2]
+        if registration.pose is None or source.shape[0] == 0:
+            return 0.0
+        return self._support(source, registration.pose) / source.shape[0]
+
+    def _guess(self, front_end, points: torch.Tensor, stamps: torch.Tensor | None,
+               clouds: tuple[torch.Tensor, ...], prediction: np.ndarray,
+               record: FrameRecord) -> tuple[np.ndarray, tuple[torch.Tensor, ...]]:
+        """Step 4: the constant-velocity prediction and the sweep's ``clouds``, or ``front_end``'s estimate and the
         sweep deskewed with its motion when that is clearly better supported."""
-        if self.config.mode == "icp" and len(self.poses) > 1:
-            return prediction, clouds
-        motion, record.ransac_inliers = self.front_end(clouds)
-        if motion is None or not self.poses:
+        record.front_end = "+".join(filter(None, (record.front_end, front_end.name)))
+        motion, record.ransac_inliers = front_end.motion()
+        if motion is None:
             return prediction, clouds
         candidate = self.poses[-1] @ motion
         if len(self.poses) == 1:  # frame 1: no motion model to beat; the bootstrap deskews sweeps 0 and 1 itself
@@ -157,8 +201,67 @@ class KDDOdometry:
             return candidate, moved
         return prediction, clouds
 
+    def _in_doubt(self, registration: _Registration) -> bool:
+        """The constant-velocity registration failed or has less support than ``doubt_support_ratio`` × the recent
+        median (frame 1: × 1)."""
+        return registration.pose is None or registration.support < self.config.doubt_support_ratio * self._reference()
+
+    def _reference(self) -> float:
+        return float(np.median(self._supports)) if self._supports else 1.0
+
+    def _track(self, points: torch.Tensor, stamps: torch.Tensor | None, clouds: tuple[torch.Tensor, ...],
+               prediction: np.ndarray, record: FrameRecord) -> _Registration:
+        """Steps 4-5: the guess and the registration. The front-end runs first on every sweep with the ``"always"``
+        schedule, and at frame 1 (the first motion); otherwise the constant-velocity registration is judged by its
+        support and, in doubt, the front-end's motion is registered too and the better-supported one kept.
+        Frame 2 on: a best support below ``jump_support_ratio`` × the recent median is an unexplained jump."""
+        c = self.config
+        timings = record.timings
+        first = len(self.poses) == 1
+        early = c.mode != "icp" and c.front_end_schedule == "always"
+        t = time.perf_counter()
+        guess, guessed = prediction, clouds
+        if first or early:
+            guess, guessed = self._guess(self.first_front_end if first else self.front_end, points, stamps, clouds,
+                                         prediction, record)
+        timings["front_end"] = time.perf_counter() - t
+        best = self._register_from(points, stamps, guess, guessed)
+        main_ran = early or (first and self.first_front_end is self.front_end)
+        if c.mode != "icp" and not main_ran and self._in_doubt(best):
+            record.doubt = True
+            t = time.perf_counter()
+            taken = record.guess
+            guess, guessed = self._guess(self.front_end, points, stamps, clouds, prediction, record)
+            timings["front_end"] += time.perf_counter() - t
+            if record.guess == "ransac" and taken != "ransac":
+                other = self._register_from(points, stamps, guess, guessed)
+                if other.pose is not None and (best.pose is None or other.support > best.support):
+                    best = other
+                else:
+                    record.guess = taken
+        record.unexplained = (best.pose is not None and len(self.poses) >= 2
+                              and best.support < c.jump_support_ratio * self._reference())
+        record.iterations, record.inliers, record.degenerate = best.iterations, best.inliers, best.degenerate
+        record.support = best.support
+        return best
+
+    def _register_from(self, points: torch.Tensor, stamps: torch.Tensor | None, guess: np.ndarray,
+                       clouds: tuple[torch.Tensor, ...]) -> _Registration:
+        """Step 5 from ``guess``: the scan-to-scan bootstrap (frames 1 to ``bootstrap_frames``), else scan-to-map
+        ICP; frame 0 (empty map) keeps the guess. Its support share is measured on the map as it is."""
+        c = self.config
+        registration = _Registration(guess, guess, clouds)
+        if len(self.poses) <= c.bootstrap_frames and self._previous_frame is not None:
+            registration.pose, registration.clouds = self._bootstrap(points, stamps, guess, registration, clouds)
+        elif not self.map.empty:
+            registration.pose = self._icp(clouds[2], guess, registration)
+        else:
+            return registration
+        registration.support = self._share(registration)
+        return registration
+
     def _scan_to_scan(self, frame: torch.Tensor, target: torch.Tensor, guess: np.ndarray,
-                      record: FrameRecord) -> np.ndarray | None:
+                      record: _Registration) -> np.ndarray | None:
         """Point-to-plane ICP of a sweep's α·v points onto the previous sweep's (normals within v), from the
         relative ``guess``; the relative motion, None when degenerate."""
         c = self.config
@@ -170,12 +273,13 @@ class KDDOdometry:
         record.inliers = int(result.inliers.shape[0])
         return None if record.degenerate or record.inliers < MIN_PAIRS else result.transformation
 
-    def _bootstrap(self, points: torch.Tensor, stamps: torch.Tensor | None, guess: np.ndarray, record: FrameRecord,
-                   clouds: tuple[torch.Tensor, torch.Tensor, torch.Tensor]):
+    def _bootstrap(self, points: torch.Tensor, stamps: torch.Tensor | None, guess: np.ndarray,
+                   record: _Registration, clouds: tuple[torch.Tensor, torch.Tensor, torch.Tensor]):
         """Frames 1 to ``bootstrap_frames`` (a map of few sweeps): scan-to-scan point-to-plane ICP onto the previous
         sweep from ``guess``, which the sparse map's point pairs would bias toward zero motion. At frame 1 with
-        timestamps, sweeps 0 and 1 are then deskewed with the motion found and registered again, and the map is
-        rebuilt from the deskewed sweep 0. Returns the pose (None: failed) and the sweep's clouds."""
+        timestamps, sweeps 0 and 1 are then deskewed with the motion found and registered again, and the deskewed
+        sweep 0 goes to ``record.first_sweep`` (the map is rebuilt from it if this registration is taken). Returns
+        the pose (None: failed) and the sweep's clouds."""
         last = self.poses[-1]
         motion = self._scan_to_scan(clouds[1], self._previous_frame, np.linalg.inv(last) @ guess, record)
         if motion is not None and len(self.poses) == 1 and stamps is not None and self._first_stamps is not None:
@@ -183,9 +287,7 @@ class KDDOdometry:
             clouds = self.preprocess(points, stamps, motion)
             again = self._scan_to_scan(clouds[1], target, motion, record)
             motion = motion if again is None else again
-            self.map.clear()
-            self.map.update(target, np.eye(4))
-        self._first_points = self._first_stamps = None
+            record.first_sweep = target
         return (None if motion is None else last @ motion), clouds
 
     def register_frame(self, points, timestamps=None) -> np.ndarray:
@@ -225,41 +327,45 @@ class KDDOdometry:
         record = FrameRecord(index=len(self.poses), pose=prediction, sigma=self.threshold.sigma)
         timings = record.timings
 
-        scan, frame, source = self.preprocess(points, stamps, self._delta)  # 1. crop + deskew, 2. subsampling
+        clouds = self.preprocess(points, stamps, self._delta)  # 1. crop + deskew, 2. subsampling
         timings["preprocess"] = time.perf_counter() - t0
-        enough = source.shape[0] >= c.min_points
+        enough = clouds[2].shape[0] >= c.min_points
 
         t = time.perf_counter()
-        guess = prediction  # 3.-4. threshold, guess
-        if enough:
-            guess, (scan, frame, source) = self._guess(points, stamps, (scan, frame, source), prediction, record)
-        timings["front_end"] = time.perf_counter() - t
-
-        t = time.perf_counter()
-        pose = guess
-        if not enough:  # 5. scan-to-map ICP (frame 1: the scan-to-scan bootstrap)
+        pose = prediction  # 3.-5. threshold, guess, registration (frames 1-3: the scan-to-scan bootstrap)
+        best = _Registration(prediction, prediction, clouds)
+        if not enough:
             record.lost = bool(self.poses)
-        elif len(self.poses) <= c.bootstrap_frames and self._previous_frame is not None:
-            registered, (scan, frame, source) = self._bootstrap(points, stamps, guess, record, (scan, frame, source))
-            record.lost = registered is None
-            pose = prediction if registered is None else registered
-        elif not self.map.empty:
-            registered = self._icp(source, guess, record)
-            record.lost = registered is None
-            pose = prediction if registered is None else registered
+        else:
+            self.front_end.observe(clouds)
+            if self.first_front_end is not self.front_end and len(self.poses) <= 1:
+                self.first_front_end.observe(clouds)
+            best = self._track(points, stamps, clouds, prediction, record)
+            record.lost = best.pose is None
+            pose = prediction if best.pose is None else best.pose
+            if best.clouds is not clouds:  # deskewed again: the front-end keeps the sweep as registered
+                self.front_end.replace(best.clouds)
+                clouds = best.clouds
+            if best.first_sweep is not None and not record.lost:  # frame 1: the map from the deskewed sweep 0
+                self.map.clear()
+                self.map.update(best.first_sweep, np.eye(4))
+        scan, frame, source = clouds
         if not self.poses and stamps is not None:  # keep sweep 0 to deskew it again at frame 1
             self._first_points, self._first_stamps = points.clone(), stamps.clone()
-        timings["icp"] = time.perf_counter() - t
+        elif self.poses:
+            self._first_points = self._first_stamps = None
+        timings["icp"] = time.perf_counter() - t - timings.get("front_end", 0.0)
 
         t = time.perf_counter()
-        if not record.lost:  # 6. update the threshold, the map and the motion model
-            self.threshold.update(np.linalg.inv(guess) @ pose)
-            gated = c.mode == "tckdd" and enough  # the model's saliency gates the map (KDD-LOAM)
-            self.map.update(frame, pose, self.front_end.uncertainty(frame) if gated else None)
+        if not record.lost and not record.unexplained:  # 6. update the threshold, the map and the motion model
+            self.threshold.update(np.linalg.inv(best.start) @ pose)
+            self.map.update(frame, pose, self._uncertainty(frame))
             jump = record.guess == "ransac" and len(self.poses) > 1 and not self._jumped
             if not jump:  # a lone front-end correction is a jump (a dropout's lost sweeps), not a new speed
                 self._delta = np.linalg.inv(last) @ pose if self.poses else np.eye(4)
             self._jumped = jump
+            if self.poses:
+                self._supports = (self._supports + [record.support])[-c.support_window:]
         self._previous_frame = frame if not record.lost and len(self.poses) < c.bootstrap_frames else None
         timings["update"] = time.perf_counter() - t
         timings["total"] = time.perf_counter() - t0

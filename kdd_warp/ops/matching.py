@@ -2,7 +2,8 @@
 
 Dense descriptors (33 to a few hundred dimensions) are matched brute force with torch matmuls over row
 tiles of ``desc_src``: each tile yields its rows' nearest targets and, for the mutual test, updates the
-running nearest source of every target. The tile holds at most ``TILE_ELEMENTS`` distances.
+running nearest source of every target. The tile holds at most ``TILE_ELEMENTS`` scores (a few MB: it stays
+in cache through the four passes over it).
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ import torch
 from .._checks import check_positive, check_same_device, check_same_dtype, check_tensor
 
 METRICS = ("l2", "cosine")
-TILE_ELEMENTS = 1 << 24
+TILE_ELEMENTS = 1 << 20  # 4 MB of float32 scores: 3x faster than 2^24 at 5000 x 5000 (bench/RESULTS.md)
 
 
 def _check_inputs(desc_src, desc_tgt, metric, max_distance) -> float | None:
@@ -29,11 +30,13 @@ def _check_inputs(desc_src, desc_tgt, metric, max_distance) -> float | None:
     return None if max_distance is None else check_positive("max_distance", max_distance)
 
 
-def _tile_distances(a: torch.Tensor, b: torch.Tensor, b_sq: torch.Tensor | None) -> torch.Tensor:
-    """L2 distances squared (``b_sq`` given) or cosine distances ``1 − cos`` (unit rows) of a tile."""
+def _row_scores(a: torch.Tensor, b_t: torch.Tensor, b_sq: torch.Tensor | None) -> torch.Tensor:
+    """A tile's scores, ordered as each row's distances to the targets: ``|b|² − 2a·b`` (L2, ``b_sq`` given; a
+    row's squared distances less its ``|a|²``) or ``−a·b`` (cosine on unit rows; the distance less 1). One
+    ``addmm``: no other full-tile pass."""
     if b_sq is None:
-        return 1.0 - a @ b.T
-    return (a.square().sum(1, keepdim=True) - 2.0 * (a @ b.T) + b_sq).clamp_min_(0.0)
+        return torch.mm(a, b_t).neg_()
+    return torch.addmm(b_sq, a, b_t, alpha=-2.0)
 
 
 def nearest_pairs(
@@ -41,29 +44,37 @@ def nearest_pairs(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Unchecked core: ``(nearest target [Ns], its distance [Ns], nearest source of each target [Nt])``.
 
-    Ties go to the lowest index. Distances are Euclidean (``"l2"``) or ``1 − cos`` (``"cosine"``).
+    Ties go to the lowest index. Distances are Euclidean (``"l2"``) or ``1 − cos`` (``"cosine"``). Per tile of
+    source rows: one ``addmm`` of scores, the row minima, then (L2: the rows' ``|a|²`` added in place) the column
+    minima against the running nearest source of every target — four passes over a tile small enough to stay in
+    cache.
     """
     a, b = desc_src, desc_tgt
     if metric == "cosine":
         a = torch.nn.functional.normalize(a, dim=1)
         b = torch.nn.functional.normalize(b, dim=1)
-    b_sq = None if metric == "cosine" else b.square().sum(1)[None, :]
+    l2 = metric == "l2"
+    a_sq = a.square().sum(1) if l2 else None
+    b_sq = b.square().sum(1) if l2 else None
+    b_t = b.T
     n_src, n_tgt = a.shape[0], b.shape[0]
     nearest = torch.empty(n_src, dtype=torch.int64, device=a.device)
     distance = torch.empty(n_src, dtype=a.dtype, device=a.device)
-    back_distance = torch.full((n_tgt,), torch.inf, dtype=a.dtype, device=a.device)
+    back_score = torch.full((n_tgt,), torch.inf, dtype=a.dtype, device=a.device)
     back = torch.zeros(n_tgt, dtype=torch.int64, device=a.device)
     rows = max(1, TILE_ELEMENTS // max(n_tgt, 1))
     for r0 in range(0, n_src, rows):
-        d = _tile_distances(a[r0:r0 + rows], b, b_sq)
-        distance[r0:r0 + rows], nearest[r0:r0 + rows] = d.min(1)
-        col_d, col_i = d.min(0)
-        better = col_d < back_distance  # strict: an earlier tile (lower source index) keeps ties
-        back_distance = torch.where(better, col_d, back_distance)
-        back = torch.where(better, col_i + r0, back)
-    if metric == "l2":
-        distance = distance.sqrt()
-    return nearest, distance, back
+        r1 = min(r0 + rows, n_src)
+        scores = _row_scores(a[r0:r1], b_t, b_sq)
+        torch.min(scores, 1, out=(distance[r0:r1], nearest[r0:r1]))
+        if l2:  # column scores: |a|² − 2a·b + |b|² less the column's constant |b|²
+            distance[r0:r1] += a_sq[r0:r1]
+            scores += a_sq[r0:r1, None]
+        col_score, col_row = scores.min(0)
+        better = col_score < back_score  # strict: an earlier tile (lower source index) keeps ties
+        back_score = torch.where(better, col_score, back_score)
+        back = torch.where(better, col_row + r0, back)
+    return nearest, (distance.clamp_min_(0.0).sqrt_() if l2 else distance.add_(1.0)), back
 
 
 def match_descriptors(
