@@ -25,6 +25,7 @@ NORMAL_RADIUS, FEATURE_RADIUS, INLIER_THRESHOLD = 2.0, 5.0, 1.5  # in voxels (Op
 NORMAL_NEIGHBORS, FEATURE_NEIGHBORS = 30, 100
 ICP_STAGES = ((0.5, 1.5), (0.25, 0.5))  # (ICP subsampling voxel, correspondence distance) in voxels
 LIDAR_EXTENT = 20.0  # metres: wider clouds use TCKDD's "kitti" preset, smaller ones "3dmatch"
+TCKDD_KEYPOINTS = 5000  # most salient level-0 points matched per cloud (recall 1.00 at 5000, bench/RESULTS.md)
 WEIGHTS = Path(__file__).parent / "models" / "weights"
 
 
@@ -84,12 +85,14 @@ def _describe_fpfh(points: torch.Tensor, voxel: float):
 
 
 def _describe_tckdd(points: torch.Tensor, weights: Path):
-    from .models.tckdd import TCKDD
+    """The ``TCKDD_KEYPOINTS`` most salient level-0 points and their descriptors (the checkpoint loaded once per
+    process and device, averaged over its own rotations)."""
+    from .models.keypoints import select_keypoints
+    from .models.tckdd import load_cached
 
-    model = TCKDD.load(weights, map_location=points.device).eval()
-    with torch.no_grad():
-        keypoints, descriptors, _ = model(points)
-    return keypoints, descriptors
+    level0, descriptors, saliency = load_cached(weights, points.device).describe(points)
+    rows = select_keypoints(level0, saliency, min(TCKDD_KEYPOINTS, level0.shape[0]))
+    return level0[rows], descriptors[rows]
 
 
 def _first_rows(points: torch.Tensor, voxel: float) -> torch.Tensor:
@@ -136,7 +139,9 @@ def register(
         source, target: ``[N, 3]`` float32/float64 torch tensors (``cpu`` or ``cuda``), numpy arrays or
             Open3D point clouds.
         descriptor: ``"fpfh"``, ``"tckdd"`` (shipped TCKDD weights for the cloud's scale, see
-            :func:`tckdd_weights`) or ``"auto"`` (TCKDD when such weights are shipped, else FPFH).
+            :func:`tckdd_weights`; its ``TCKDD_KEYPOINTS`` most salient points are matched) or ``"auto"``: TCKDD
+            on CUDA when such weights are shipped (or ``weights`` is given), else FPFH — on a CPU the network's
+            rotation-averaged passes take 10-20 s a LiDAR pair against FPFH's ~1 s at the same recall.
         weights: TCKDD checkpoint for ``"tckdd"``/``"auto"`` instead of the default: a path, or a bare file
             name in ``kdd_warp/models/weights`` (e.g. ``"tckdd_kitti.pt"``).
         voxel_size: subsampling voxel (> 0); default: the size leaving about 5000 source points.
@@ -159,14 +164,15 @@ def register(
         raise ValueError(f"descriptor must be one of {DESCRIPTORS}, got {descriptor!r}")
     if weights is not None and descriptor == "fpfh":
         raise ValueError("weights is a TCKDD checkpoint: it needs descriptor='tckdd' or 'auto'")
-    weights = tckdd_weights(src, weights)
+    chosen_weights, weights = weights, tckdd_weights(src, weights)
     if descriptor == "tckdd" and not weights.is_file():
         raise ValueError(f"descriptor='tckdd' needs shipped weights at {weights}, which do not exist")
     timings: dict[str, float] = {}
     if min(src.shape[0], tgt.shape[0]) < 3:
         return RegistrationResult(timings={"total": time.perf_counter() - t_start})
     voxel = auto_voxel_size(src) if voxel_size is None else check_positive("voxel_size", voxel_size)
-    use_tckdd = descriptor == "tckdd" or (descriptor == "auto" and weights.is_file())
+    use_tckdd = descriptor == "tckdd" or (descriptor == "auto" and weights.is_file()
+                                          and (chosen_weights is not None or src.device.type == "cuda"))
 
     t = time.perf_counter()
     src_down = subsample(src, voxel, [src.shape[0]], "barycenter")[0]

@@ -113,7 +113,8 @@ def test_bad_input_raises(device):
 
 
 def test_tckdd_hook(tmp_path, monkeypatch):
-    """Without shipped weights "auto" is FPFH and "tckdd" is refused; with a weights file both use it."""
+    """Without shipped weights "auto" is FPFH and "tckdd" is refused; with a weights file "tckdd" uses it, and "auto"
+    on CUDA or with the file named (on a CPU "auto" stays FPFH: the network costs 10-20 s a LiDAR pair there)."""
     from kdd_warp.models.tckdd import TCKDD
 
     monkeypatch.setattr(registration_module, "WEIGHTS", tmp_path)
@@ -122,8 +123,15 @@ def test_tckdd_hook(tmp_path, monkeypatch):
         register(src, src, descriptor="tckdd")
     assert register(src, src, voxel_size=0.5, n_hypotheses=500, refine=False).info["descriptor"] == "fpfh"
     TCKDD(preset="kitti", width=0.0625).save(tmp_path / "tckdd_kitti.pt")
-    res = register(src, src, descriptor="auto", n_hypotheses=500, refine=False)
-    assert res.info["descriptor"] == "tckdd" and np.isfinite(res.transformation).all()
+    assert register(src, src, voxel_size=0.5, n_hypotheses=500, refine=False).info["descriptor"] == "fpfh"
+    monkeypatch.setattr(registration_module, "TCKDD_KEYPOINTS", 40)  # the 40 most salient points are matched
+    for kwargs in ({"descriptor": "tckdd"}, {"weights": "tckdd_kitti.pt"}):
+        res = register(src, src, n_hypotheses=500, refine=False, **kwargs)
+        assert res.info["descriptor"] == "tckdd" and np.isfinite(res.transformation).all()
+        assert 0 < res.info["correspondences"] <= 40
+    if torch.cuda.is_available():
+        res = register(src, src, n_hypotheses=500, refine=False, device="cuda")
+        assert res.info["descriptor"] == "tckdd"
 
 
 # --- real pairs (../shared/data) ------------------------------------------------------------------------------

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import pytest
 import torch
 
@@ -145,6 +147,31 @@ def test_save_load(tmp_path):
     torch.save({"state_dict": {}}, tmp_path / "bad.pt")
     with pytest.raises(ValueError, match="TCKDD"):
         TCKDD.load(tmp_path / "bad.pt")
+
+
+def test_load_cached_once_per_file_and_device(tmp_path):
+    """``load_cached`` loads a checkpoint once per process and device (a rewritten file is loaded again);
+    ``describe`` equals the evaluation-mode forward at any rotation count and leaves the shared model unchanged."""
+    from kdd_warp.models.tckdd import load_cached
+
+    torch.manual_seed(0)
+    path = tmp_path / "m.pt"
+    TCKDD("3dmatch", width=0.0625, seed=2, rotations=2).save(path)
+    first = load_cached(path)
+    assert load_cached(str(path), torch.device("cpu")) is first and not first.training
+    assert not any(p.requires_grad for p in first.parameters())
+    pts = scene(400, 7, (1.0, 1.0, 0.5))
+    reference = TCKDD.load(path).eval()
+    for rotations in (1, 2):
+        reference.rotations = rotations
+        with torch.no_grad():
+            expected = reference(pts)
+        got = first.describe(pts, rotations)
+        assert all(torch.equal(a, b) for a, b in zip(expected, got, strict=True))
+    assert first.rotations == 2 and reference.rotations == 2  # describe never sets it
+    TCKDD("3dmatch", width=0.0625, seed=5).save(path)
+    os.utime(path, ns=(1, 1))  # a new modification time even on a coarse clock
+    assert load_cached(path) is not first
 
 
 def test_bad_inputs_and_empty():
