@@ -1,5 +1,9 @@
 """KDDOdometry vs KISS-ICP on the same synthetic sequences: frames/s, drift, local map memory.
 
+kdd_warp systems: ``icp`` and ``fpfh`` modes, ``default`` (``KDDOdometry()``: the shipped TCKDD front-end when the
+constant-velocity registration is in doubt) and ``tckdd_always`` (the front-end on every sweep, the session-5
+default).
+
 Sequences: 20 sweeps of ~123 k points (2000 azimuth columns, 64 beams) at 10 m/s and 10 Hz from a standing start,
 without and with motion distortion (kdd_warp deskews with the timestamps; KISS-ICP runs with and without its
 deskew, its better drift is the reference). Runs alternate system by system, ``ROUNDS`` times, so machine load
@@ -25,7 +29,7 @@ from kdd_warp.odometry.pipeline import KDDOdometry
 from kdd_warp.ops.icp import rotation_angle
 
 N_FRAMES, N_AZIMUTH, SPEED, ROUNDS = 20, 2000, 10.0, 3
-SYSTEMS = ("kiss_icp", "kiss_icp_1thread", "kdd_warp_icp", "kdd_warp_fpfh")
+SYSTEMS = ("kiss_icp", "kiss_icp_1thread", "kdd_warp_icp", "kdd_warp_fpfh", "kdd_warp_default", "kdd_warp_tckdd_always")
 ROWS: dict[tuple[bool, str], list[dict]] = {}
 
 
@@ -44,15 +48,16 @@ def drift(poses, gt, first: int):
     return float(np.linalg.norm(E[:3, 3])), float(np.rad2deg(rotation_angle(E[:3, :3])))
 
 
-def run_kdd(scans, mode: str, distorted: bool):
-    odo = KDDOdometry(OdometryConfig(mode=mode))
+def run_kdd(scans, config: OdometryConfig, distorted: bool):
+    odo = KDDOdometry(config)
     for f in scans[:3]:  # warm-up: Warp module loading / JIT is not timed
         odo.register_frame(f.points, f.timestamps if distorted else None)
     odo.reset()
     start = time.perf_counter()
     for f in scans:
         odo.register_frame(f.points, f.timestamps if distorted else None)
-    return [odo.poses], time.perf_counter() - start, odo.map.memory_bytes()
+    elapsed = time.perf_counter() - start
+    return [odo.poses], elapsed, odo.map.memory_bytes(), sum(bool(r.front_end) for r in odo.frames)
 
 
 def run_kiss(scans, distorted: bool, threads: int):
@@ -73,14 +78,16 @@ def run_kiss(scans, distorted: bool, threads: int):
         if not deskew:  # frames/s and memory of the default (no deskew) run
             elapsed, memory = time.perf_counter() - start, kiss.local_map.point_cloud().shape[0] * 12
         runs.append(poses)
-    return runs, elapsed, memory
+    return runs, elapsed, memory, 0
 
 
 RUNNERS = {
     "kiss_icp": lambda s, d: run_kiss(s, d, 0),
     "kiss_icp_1thread": lambda s, d: run_kiss(s, d, 1),
-    "kdd_warp_icp": lambda s, d: run_kdd(s, "icp", d),
-    "kdd_warp_fpfh": lambda s, d: run_kdd(s, "fpfh", d),
+    "kdd_warp_icp": lambda s, d: run_kdd(s, OdometryConfig(mode="icp"), d),
+    "kdd_warp_fpfh": lambda s, d: run_kdd(s, OdometryConfig(mode="fpfh"), d),
+    "kdd_warp_default": lambda s, d: run_kdd(s, OdometryConfig(), d),  # KDDOdometry(): TCKDD when in doubt
+    "kdd_warp_tckdd_always": lambda s, d: run_kdd(s, OdometryConfig(mode="tckdd", front_end_schedule="always"), d),
 }
 
 
@@ -92,12 +99,12 @@ def report(distorted: bool) -> None:
     print(f"\n{'distorted, deskewed' if distorted else 'undistorted'}: {N_FRAMES} frames, ~{scans[0].points.shape[0]} "
           f"points each, {np.linalg.norm(gt[-1][:3, 3]):.2f} m travelled; median of {ROUNDS} alternating rounds")
     print("| system | frames/s | fps / KISS-ICP | drift from 0 (m, deg) | drift from 1 (m, deg) | map bytes "
-          "| map / KISS |")
+          "| map / KISS | front-end runs |")
     for name, runs in rows.items():
         r = runs[-1]
         print(f"| {name} | {fps[name]:.1f} | {fps[name] / fps['kiss_icp']:.2f} | {r['drift0'][0]:.3f}, "
               f"{r['drift0'][1]:.3f} | {r['drift1'][0]:.3f}, {r['drift1'][1]:.3f} | {r['memory']} | "
-              f"{r['memory'] / base[-1]['memory']:.2f} |")
+              f"{r['memory'] / base[-1]['memory']:.2f} | {r['front_end_runs']} |")
 
 
 @pytest.mark.parametrize("distorted", [False, True], ids=["undistorted", "distorted"])
@@ -107,9 +114,11 @@ def test_odometry(benchmark, distorted, round_system):
     _, system = round_system
     scans, gt = sequence(distorted)
     benchmark.group = f"odometry-{'distorted' if distorted else 'undistorted'}-{system}"
-    runs, elapsed, memory = benchmark.pedantic(RUNNERS[system], args=(scans, distorted), rounds=1, iterations=1)
+    runs, elapsed, memory, front_end_runs = benchmark.pedantic(RUNNERS[system], args=(scans, distorted), rounds=1,
+                                                               iterations=1)
     best = min(runs, key=lambda poses: drift(poses, gt, 1)[0])  # KISS-ICP: its better deskew setting
     ROWS.setdefault((distorted, system), []).append(
-        {"fps": len(scans) / elapsed, "drift0": drift(best, gt, 0), "drift1": drift(best, gt, 1), "memory": memory})
+        {"fps": len(scans) / elapsed, "drift0": drift(best, gt, 0), "drift1": drift(best, gt, 1), "memory": memory,
+         "front_end_runs": front_end_runs})
     if all(len(ROWS.get((distorted, s), [])) == ROUNDS for s in SYSTEMS):
         report(distorted)

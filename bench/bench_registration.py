@@ -5,6 +5,11 @@ sides get the same voxelised clouds, the same normals (Open3D's) and the same mu
 RANSAC runs the same number of hypotheses (Open3D's early exit is off: confidence 1). Open3D at one thread
 runs in a subprocess with ``OMP_NUM_THREADS=1`` (``python bench/bench_registration.py --open3d-one-thread``).
 
+Whole pipelines on the real LiDAR pairs (``test_register``, needs open3d and ../shared/data): kdd_warp's default
+``register()`` (FPFH on a CPU), ``register(descriptor="tckdd")`` and Open3D's global-registration recipe (same
+voxel, FPFH, feature RANSAC 100k / 0.999, two point-to-plane ICP stages) on the three outdoor pairs, each under
+two random z-turns of the source (6 registrations); recall = RTE < 2 m and RRE < 5°, with the errors.
+
 CUDA: ``python bench/bench_registration.py --cuda`` times hypothesis scoring (100k hypotheses × 5k
 correspondences) and a whole ``ransac_register`` with CUDA events (see :func:`cuda_scoring`).
 """
@@ -128,6 +133,75 @@ def test_ransac(benchmark, inputs, one_thread, system):
         return lambda: ransac_register(src, tgt, pairs, HYPOTHESES, 3, THRESHOLD, EDGE_RATIO)
 
     _time(benchmark, "ransac", system, inputs, one_thread, kdd_warp_run)
+
+
+PIPELINE_ROWS: dict[str, list[dict]] = {}
+
+
+def _open3d_register(src: np.ndarray, tgt: np.ndarray, voxel: float) -> np.ndarray:
+    """Open3D's global registration with kdd_warp's radii: FPFH (2v normals, 5v features), mutual feature
+    RANSAC (1.5v, edge 0.9, 100k / 0.999), point-to-plane ICP at v/2 (1.5v) then v/4 (0.5v)."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+
+    def cloud(points, size):
+        c = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64))).voxel_down_sample(size)
+        c.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * size, max_nn=30))
+        return c
+
+    s, t = cloud(src, voxel), cloud(tgt, voxel)
+    fs, ft = (reg.compute_fpfh_feature(c, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=100))
+              for c in (s, t))
+    coarse = reg.registration_ransac_based_on_feature_matching(
+        s, t, fs, ft, True, 1.5 * voxel, reg.TransformationEstimationPointToPoint(False), 3,
+        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * voxel)],
+        reg.RANSACConvergenceCriteria(100_000, 0.999))
+    T = coarse.transformation
+    for size, distance in ((voxel / 2, 1.5 * voxel), (voxel / 4, 0.5 * voxel)):
+        T = reg.registration_icp(cloud(src, size), cloud(tgt, size), distance, T,
+                                 reg.TransformationEstimationPointToPlane()).transformation
+    return np.asarray(T)
+
+
+@pytest.mark.parametrize("system", ["kdd_warp_default", "kdd_warp_tckdd", "open3d"])
+def test_register(benchmark, system):
+    """Time and recall of whole pipelines on the outdoor pairs (see the module docstring)."""
+    pytest.importorskip("open3d")
+    sys.path.insert(0, str(Path(__file__).parent))
+    from eval_descriptors import errors, real_pairs, rotated
+
+    from kdd_warp import register
+    from kdd_warp.registration import auto_voxel_size
+
+    if not DATA.parent.is_dir():
+        pytest.skip(f"no data at {DATA.parent}")
+    torch.set_num_threads(1)
+    pairs = rotated(real_pairs(DATA.parent), seed=1, copies=2)
+    runs = {
+        "kdd_warp_default": lambda s, t: register(s, t).transformation,
+        "kdd_warp_tckdd": lambda s, t: register(s, t, descriptor="tckdd").transformation,
+        "open3d": lambda s, t: _open3d_register(s, t, auto_voxel_size(torch.from_numpy(s))),
+    }
+    runs[system](*pairs[0][1:3])  # warm-up: Warp module load, checkpoint load
+    rows = PIPELINE_ROWS.setdefault(system, [])
+
+    def run_all():
+        for name, src, tgt, T_gt in pairs:
+            t = time.perf_counter()
+            rte, rre = errors(runs[system](src, tgt), T_gt)
+            rows.append({"pair": name, "seconds": time.perf_counter() - t, "rte": rte, "rre": rre,
+                         "registered": rte < 2.0 and rre < 5.0})
+
+    benchmark.group = "register"
+    benchmark.pedantic(run_all, rounds=1, iterations=1)
+    for row in rows:
+        print(f"\n{system:17s} {row['pair']:28s} {row['seconds']:6.2f} s  RTE {row['rte'] * 100:6.1f} cm  "
+              f"RRE {row['rre']:5.2f}°", end="")
+    times = [r["seconds"] for r in rows]
+    recall = sum(r["registered"] for r in rows)
+    print(f"\n{system}: recall {recall}/{len(rows)}, median {statistics.median(times):.2f} s, range "
+          f"{min(times):.2f}-{max(times):.2f} s")
 
 
 def cuda_scoring(n_hypotheses: int = 100_000, n_correspondences: int = 5000, repeats: int = 20,

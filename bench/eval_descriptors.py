@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from kdd_warp import registration
+from kdd_warp.datasets.synthetic import simulate_scan
 from kdd_warp.evaluation.metrics import absolute_trajectory_error, kitti_errors, relative_pose_error
 from kdd_warp.models.keypoints import select_keypoints
 from kdd_warp.models.tckdd import TCKDD
@@ -40,14 +41,17 @@ from kdd_warp.ops.ransac import ransac_register
 from kdd_warp.ops.subsample import subsample
 
 sys.path.insert(0, str(Path(__file__).parent))
-from train_tckdd import EVAL_SEEDS, scene_spec, simulate_sequence  # noqa: E402
+from train_tckdd import EVAL_SEEDS, _scene, scene_spec, simulate_sequence  # noqa: E402
 
 KEYPOINTS = (5000, 2500, 1000)
 VOXEL = 0.3  # TCKDD "kitti" level-0 grid; FPFH is computed on the same grid
 INLIER_DISTANCE, FMR_RATIO = 0.6, 0.05
 MAX_RTE, MAX_RRE = 2.0, 5.0
 HYPOTHESES = 50_000
-MODES = ("icp", "fpfh", "tckdd")  # odometry front-ends
+# odometry variants: name -> OdometryConfig settings ("tckdd" is the default KDDOdometry() with the shipped weights)
+VARIANTS = {"icp": {"mode": "icp"}, "fpfh": {"mode": "fpfh"}, "tckdd": {"mode": "tckdd"},
+            "tckdd_always": {"mode": "tckdd", "front_end_schedule": "always"}}
+MODES = ("icp", "fpfh", "tckdd")  # the variants run by default
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 
 
@@ -174,32 +178,59 @@ def dropout_frames(n_frames: int, seed: int) -> list[int]:
     return sorted(keep)
 
 
-REGIMES = ("smooth", "dropout")  # every sweep; two sensor dropouts (dropout_frames)
+def gap_frames(poses: np.ndarray, min_gap: float = 10.0) -> list[int]:
+    """Frames of a drive kept so that consecutive sweeps are at least ``min_gap`` metres apart (a keyframe stream:
+    the first step is as long as every other, with no motion prior)."""
+    keep = [0]
+    for i in range(1, len(poses)):
+        if np.linalg.norm(poses[i][:3, 3] - poses[keep[-1]][:3, 3]) >= min_gap:
+            keep.append(i)
+    return keep
+
+
+def simulate_frames(spec, indices: list[int]) -> list:
+    """Only the frames ``indices`` of ``simulate_sequence(spec)`` (the same scans, seeds and sensor)."""
+    scene, poses = _scene(spec)
+    return [simulate_scan(scene, poses[i], scene.sweep_poses(i, spec.n_azimuth) if spec.motion_distortion else None,
+                          spec.n_azimuth, spec.range_noise, spec.seed * 100003 + i, sensor=spec.sensor)
+            for i in indices]
+
+
+REGIMES = ("smooth", "dropout", "gaps")  # every sweep; two sensor dropouts (dropout_frames); >= 10 m apart
+GAP_SWEEPS = 250  # the gaps regime draws its sweeps >= 10 m apart from this many frames of the drive
 ODOMETRY_SEEDS = tuple(range(1000, 1008))  # held-out sequences (EVAL_SEEDS and four more; training: seeds 0-23)
 
 
-def odometry_drift(weights: Path, n_frames: int) -> dict:
-    """Drift of each front-end on every held-out synthetic sequence, in each of :data:`REGIMES`, and each
-    front-end's mean over the sequences of a regime: final position error (% of path), KITTI-style segment drift
-    (translation % and °/100 m over segments of 10-80 % of the path, every start frame), ATE, the frame-to-frame
-    RPE, and the poses (for :func:`plot_dropout`). Per-point timestamps (deskewing) only for sequences with motion
-    distortion."""
-    out: dict = {regime: {} for regime in REGIMES}
-    for seed in ODOMETRY_SEEDS:
+def odometry_drift(weights: Path, n_frames: int, seeds=ODOMETRY_SEEDS, modes=MODES, regimes=REGIMES[:2]) -> dict:
+    """Drift of each odometry variant (:data:`VARIANTS`) on every synthetic sequence of ``seeds``, in each of
+    ``regimes`` (:data:`REGIMES`), and each variant's mean over the sequences of a regime: final position error
+    (% of path), KITTI-style segment drift (translation % and °/100 m over segments of 10-80 % of the path, every
+    start frame), ATE, the frame-to-frame RPE, frames/s, front-end runs, doubts, unexplained and lost frames, and the
+    poses (for :func:`plot_dropout`). Per-point timestamps (deskewing) only for sequences with motion distortion."""
+    out: dict = {regime: {} for regime in regimes}
+    for seed in seeds:
         spec = scene_spec(seed, n_frames)
-        frames = simulate_sequence(spec)
-        for regime in REGIMES:
-            kept = [frames[i] for i in (range(n_frames) if regime == "smooth" else dropout_frames(n_frames, seed))]
+        frames = simulate_sequence(spec) if set(regimes) - {"gaps"} else []
+        for regime in regimes:
+            if regime == "gaps":
+                long_spec = scene_spec(seed, GAP_SWEEPS)
+                indices = gap_frames(_scene(long_spec)[1])
+                kept, run_spec = simulate_frames(long_spec, indices), long_spec
+            else:
+                kept = [frames[i] for i in (range(n_frames) if regime == "smooth" else dropout_frames(n_frames, seed))]
+                run_spec = spec
             gt = np.stack([np.linalg.inv(kept[0].pose) @ f.pose for f in kept])
             length = float(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1).sum())
-            scene = out[regime][str(seed)] = {"spec": spec.__dict__, "path_m": length, "frames": len(kept),
+            scene = out[regime][str(seed)] = {"spec": run_spec.__dict__, "path_m": length, "frames": len(kept),
                                               "gt": gt[:, :3, 3].round(3).tolist()}
-            for mode in MODES:
-                config = OdometryConfig(mode=mode, model_path=str(weights) if mode == "tckdd" else None)
+            for mode in modes:
+                settings = VARIANTS[mode]
+                config = OdometryConfig(**settings, model_path=str(weights) if settings["mode"] == "tckdd" else None)
                 odo = KDDOdometry(config)
                 t = time.perf_counter()
                 for f in kept:
-                    odo.register_frame(f.points, f.timestamps if spec.motion_distortion else None)
+                    odo.register_frame(f.points, f.timestamps if run_spec.motion_distortion else None)
+                seconds = time.perf_counter() - t
                 est = np.stack(odo.poses)
                 drift = float(np.linalg.norm(est[-1, :3, 3] - gt[-1, :3, 3]))
                 segments = kitti_errors(gt, est, step=1)
@@ -209,14 +240,21 @@ def odometry_drift(weights: Path, n_frames: int) -> dict:
                                "ate_rmse_m": absolute_trajectory_error(gt, est)["rmse"],
                                "rpe_mm": 1000 * relative_pose_error(gt, est)["translation_rmse"],
                                "lost": sum(r.lost for r in odo.frames),
+                               "unexplained": sum(r.unexplained for r in odo.frames),
+                               "doubts": sum(r.doubt for r in odo.frames),
+                               "front_end_runs": sum(bool(r.front_end) for r in odo.frames),
                                "ransac_guesses": sum(r.guess == "ransac" for r in odo.frames),
-                               "seconds_per_frame": (time.perf_counter() - t) / len(kept),
+                               "seconds_per_frame": seconds / len(kept), "fps": len(kept) / seconds,
                                "positions": est[:, :3, 3].round(3).tolist()}
-    for regime in REGIMES:
+                print(f"{regime} {seed} {mode}: ATE {scene[mode]['ate_rmse_m']:.3f} m, final "
+                      f"{scene[mode]['drift_pct']:.2f} %, {scene[mode]['fps']:.1f} frames/s, front-end on "
+                      f"{scene[mode]['front_end_runs']} of {len(kept)}, unexplained {scene[mode]['unexplained']}, "
+                      f"lost {scene[mode]['lost']}", flush=True)
+    for regime in regimes:
         scenes = list(out[regime].values())
-        keys = [k for k in scenes[0][MODES[0]] if k != "positions"]
+        keys = [k for k in scenes[0][modes[0]] if k != "positions"]
         out[regime]["mean"] = {mode: {k: float(np.mean([sc[mode][k] for sc in scenes])) for k in keys}
-                               for mode in MODES}
+                               for mode in modes}
     return out
 
 
@@ -227,7 +265,11 @@ def plot_dropout(odometry: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    if "dropout" not in odometry:
+        return
     scenes = {k: v for k, v in odometry["dropout"].items() if k != "mean"}
+    modes = list(next(iter(scenes.values())).keys() - {"spec", "path_m", "frames", "gt"}) if scenes else []
+    modes = [m for m in VARIANTS if m in modes]
     columns = min(4, len(scenes))
     rows = -(-len(scenes) // columns)
     fig, axes = plt.subplots(rows, columns, figsize=(3.6 * columns, 3.2 * rows), squeeze=False)
@@ -236,7 +278,7 @@ def plot_dropout(odometry: dict, path: Path) -> None:
     for ax, (seed, sc) in zip(axes.flat, scenes.items(), strict=False):
         gt = np.asarray(sc["gt"])
         ax.plot(gt[:, 0], gt[:, 1], "k-", lw=3, alpha=0.3, label="ground truth")
-        for mode, style in zip(MODES, ("C0.--", "C1s-", "C2o-"), strict=True):
+        for mode, style in zip(modes, ("C0.--", "C1s-", "C2o-", "C3^-"), strict=False):
             p = np.asarray(sc[mode]["positions"])
             ax.plot(p[:, 0], p[:, 1], style, ms=2.5, lw=1, label=f"{mode} ({sc[mode]['drift_pct']:.1f} %)")
         ax.set_title(f"scene {seed} ({sc['frames']} of {sc['spec']['n_frames']} sweeps)", fontsize=9)
@@ -312,29 +354,33 @@ def markdown(rows: list[dict], pipeline: dict, odometry: dict | None) -> str:
         lines.append(f"\nregister() recall {label.upper()}: "
                      f"{np.mean([p[label]['registered'] for p in pipeline.values()]):.2f}")
     if odometry:
+        regimes = list(odometry)
+        modes = list(next(iter(odometry.values()))["mean"])
         lines += ["", "Odometry on the held-out scenes (final error and segment drift, % of path; ATE RMSE, m; "
                   "frame-to-frame RPE, mm):", "",
                   "| regime | scene | sensor | sweeps | path (m) | "
-                  + " | ".join(f"{m} final / segment / ATE / RPE" for m in MODES) + " |",
-                  "|---|---|---|---|---|" + "---|" * len(MODES)]
+                  + " | ".join(f"{m} final / segment / ATE / RPE" for m in modes) + " |",
+                  "|---|---|---|---|---|" + "---|" * len(modes)]
 
         def cells(row):
             return " | ".join(f"{row[m]['drift_pct']:.2f} / {row[m]['segment_drift_pct']:.2f} / "
-                              f"{row[m]['ate_rmse_m']:.3f} / {row[m]['rpe_mm']:.1f}" for m in MODES)
+                              f"{row[m]['ate_rmse_m']:.3f} / {row[m]['rpe_mm']:.1f}" for m in modes)
 
-        for regime in REGIMES:
+        for regime in regimes:
             for seed, sc in odometry[regime].items():
                 if seed != "mean":
                     lines.append(f"| {regime} | {seed} | {sc['spec']['sensor']} | {sc['frames']} | "
                                  f"{sc['path_m']:.1f} | {cells(sc)} |")
             mean = odometry[regime]["mean"]
             lines.append(f"| {regime} | **mean** | | | | {cells(mean)} |")
-        for regime in REGIMES:
+        for regime in regimes:
             mean = odometry[regime]["mean"]
-            lines.append(f"\n{regime}: s/frame " + ", ".join(f"{m} {mean[m]['seconds_per_frame']:.2f}" for m in MODES)
-                         + "; lost frames " + ", ".join(f"{m} {mean[m]['lost']:.1f}" for m in MODES)
+            lines.append(f"\n{regime}: s/frame " + ", ".join(f"{m} {mean[m]['seconds_per_frame']:.2f}" for m in modes)
+                         + "; lost frames " + ", ".join(f"{m} {mean[m]['lost']:.1f}" for m in modes)
+                         + "; unexplained " + ", ".join(f"{m} {mean[m]['unexplained']:.1f}" for m in modes)
+                         + "; front-end runs " + ", ".join(f"{m} {mean[m]['front_end_runs']:.1f}" for m in modes)
                          + "; front-end guesses taken " + ", ".join(f"{m} {mean[m]['ransac_guesses']:.1f}"
-                                                                    for m in MODES))
+                                                                    for m in modes))
     return "\n".join(lines)
 
 
@@ -348,6 +394,10 @@ def main() -> None:
     parser.add_argument("--selection", default="sort", help="select_keypoints method for TCKDD")
     parser.add_argument("--odometry-frames", type=int, default=60,
                         help="frames per held-out sequence; 0 skips the odometry comparison")
+    parser.add_argument("--odometry-seeds", default=",".join(map(str, ODOMETRY_SEEDS)),
+                        help="comma-separated scene seeds (held out: 1000-1007; training: 0-23)")
+    parser.add_argument("--modes", default=",".join(MODES), help=f"odometry variants of {sorted(VARIANTS)}")
+    parser.add_argument("--regimes", default="smooth,dropout", help=f"of {REGIMES}")
     parser.add_argument("--plot", type=Path, default=Path(__file__).parent / "tckdd_inlier_ratio.png")
     parser.add_argument("--dropout-plot", type=Path, default=Path(__file__).parent / "odometry_dropout.png")
     parser.add_argument("--json", type=Path, default=None)
@@ -370,7 +420,8 @@ def main() -> None:
         print(f"{name}: {time.perf_counter() - t:.0f} s", {f"{m}@{k}": f"{v['inlier_ratio']:.3f}/{v['registered']}"
                                                           for (m, k), v in results[name].items()}, flush=True)
     rows = summarise(results)
-    odometry = odometry_drift(args.weights, args.odometry_frames) if args.odometry_frames else None
+    odometry = odometry_drift(args.weights, args.odometry_frames, [int(x) for x in args.odometry_seeds.split(",")],
+                              args.modes.split(","), args.regimes.split(",")) if args.odometry_frames else None
     if rows:  # no pairs (an odometry-only run): no plot
         plot(rows, args.plot)
     if odometry:

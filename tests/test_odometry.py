@@ -5,6 +5,7 @@ their validation, robustness to bad frames, config YAML."""
 from __future__ import annotations
 
 import functools
+import math
 
 import numpy as np
 import pytest
@@ -14,6 +15,7 @@ from kdd_warp.datasets.synthetic import SyntheticScene, simulate_scan
 from kdd_warp.odometry.config import OdometryConfig
 from kdd_warp.odometry.pipeline import KDDOdometry
 from kdd_warp.ops.icp import rotation_angle, se3_exp
+from kdd_warp.registration import shipped_weights
 
 N_FRAMES = 8
 SPEED = 10.0  # m/s at 10 Hz: about 1 m per sweep, the first step without any motion prior
@@ -236,6 +238,72 @@ def test_front_end_guess_needs_the_support_margin():
             prediction_support if np.allclose(pose, odo.poses[-1] @ odo._delta) else c)
         odo.register_frame(frames[len(odo.poses)].points)
         assert (odo.frames[-1].guess == "ransac") == taken, candidate_support
+
+
+def test_front_end_runs_only_when_the_prediction_is_in_doubt():
+    """Default schedule: on a smooth drive the front-end never runs after frame 1; it runs when the registration's
+    support share falls below doubt_support_ratio × the recent median (0.79: yes, 0.81: no), and below
+    jump_support_ratio × it the sweep is an unexplained jump: flagged, and map and motion model are left alone."""
+    frames, _, _, _ = sequence(False)
+    odo = run(frames, OdometryConfig(mode="fpfh"), stamps=False, n=5)
+    assert odo.config.front_end_schedule == "doubt" and odo.frames[1].front_end == "fpfh"
+    assert all(r.front_end == "" and not r.doubt and not r.unexplained for r in odo.frames[2:])
+    assert all(0.5 < r.support <= 1.0 for r in odo.frames[1:])
+    stub = StubFrontEnd(None, 0)
+    use_front_end(odo, stub)
+    for share, doubt in ((0.81, False), (0.79, True), (0.45, True)):
+        calls, reference = stub.calls, odo._reference()
+        size = (odo.map.num_points, odo.map.num_surfels, odo.map.num_voxels)
+        speed = odo._delta.copy()
+        odo._support = lambda source, pose, s=share * reference: math.ceil(s * source.shape[0])
+        odo.register_frame(frames[len(odo.poses)].points)
+        record = odo.frames[-1]
+        assert record.doubt == doubt and (stub.calls > calls) == doubt and record.front_end == ("stub" if doubt else "")
+        assert record.unexplained == (share < 0.5) and not record.lost
+        if record.unexplained:
+            assert (odo.map.num_points, odo.map.num_surfels, odo.map.num_voxels) == size
+            assert np.array_equal(odo._delta, speed) and odo._reference() == reference
+
+
+def test_a_large_icp_correction_puts_the_prediction_in_doubt():
+    """A prediction ICP has to move more than doubt_correction (0.5 m) is in doubt even when the support is fine."""
+    frames, gt, _, _ = sequence(False)
+    odo = run(frames, OdometryConfig(mode="fpfh"), stamps=False, n=5)
+    stub = StubFrontEnd(None, 0)
+    use_front_end(odo, stub)
+    for k, (offset, doubt) in enumerate(((0.3, False), (0.7, True)), start=5):
+        odo._delta = se3_exp(np.array([offset, 0.0, 0.0, 0.0, 0.0, 0.0])) @ odo._delta
+        odo.register_frame(frames[k].points)
+        assert odo.frames[-1].doubt == doubt and (stub.calls > 0) == doubt, offset
+        assert np.linalg.norm(odo.poses[-1][:3, 3] - gt[k][:3, 3]) < 0.05  # ICP recovers either way
+
+
+def _jump_frames():
+    """Frames 0-9 and 60-61 of a 9 m/s drive: 46 m between the 10th and the 11th sweep."""
+    scene = SyntheticScene(seed=1, n_frames=62, speed=9.0, rate_hz=10.0)
+    world = scene.trajectory.poses(scene.frame_time(np.arange(62)))
+    kept = list(range(10)) + [60, 61]
+    frames = [simulate_scan(scene, world[i], None, N_AZIMUTH, 0.01, seed=i) for i in kept]
+    return frames, np.stack([np.linalg.inv(world[0]) @ world[i] for i in kept])
+
+
+def test_a_45_m_jump_is_never_silent():
+    """A 46 m jump the prediction cannot explain: without a front-end (icp mode) the sweep is flagged unexplained
+    and stays out of the map; the default front-end either registers it (the pose within 0.5 m) or flags it."""
+    frames, gt = _jump_frames()
+    assert np.linalg.norm(gt[10][:3, 3] - gt[9][:3, 3]) > 45
+    odo = run(frames, ICP, stamps=False, n=10)
+    size = (odo.map.num_points, odo.map.num_surfels, odo.map.num_voxels)
+    odo.register_frame(frames[10].points)
+    assert odo.frames[-1].unexplained and (odo.map.num_points, odo.map.num_surfels, odo.map.num_voxels) == size
+    if not shipped_weights("kitti").is_file():
+        pytest.skip("no shipped TCKDD weights")
+    odo = run(frames, OdometryConfig(), stamps=False, n=12)
+    assert odo.config.mode == "tckdd"
+    for k in (10, 11):
+        record, error = odo.frames[k], np.linalg.norm(odo.poses[k][:3, 3] - gt[k][:3, 3])
+        assert record.unexplained or error < 0.5, (k, error, record)
+    assert odo.frames[10].doubt and "tckdd" in odo.frames[10].front_end
 
 
 def test_tckdd_mode_runs_with_a_checkpoint(tmp_path):

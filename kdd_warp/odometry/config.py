@@ -34,12 +34,13 @@ class OdometryConfig:
     without dropouts: a good prediction and the guess differ by a few points of keypoint noise, and ICP refines
     either, while a prediction that a dropout or a jerk has broken loses far more support).
     ``front_end_schedule``: ``"doubt"`` (default) runs the ``"fpfh"``/``"tckdd"`` front-end only on a sweep whose
-    constant-velocity registration is in doubt — ICP failed, or its *support* (the share of registration points
-    within ``guess_support_radius`` of the map) is below ``doubt_support_ratio`` × the median support of the last
-    ``support_window`` mapped sweeps — and keeps whichever registration has more support; ``"always"`` runs it on
-    every sweep (session 5's behaviour, 1-2 s a sweep on a CPU). Either way a sweep whose best support stays below
-    ``jump_support_ratio`` × that median (from frame 2) is an unexplained jump: flagged, kept out of the map and
-    the motion model (0.8 and 0.5, set on training scenes 0-13, see docs/odometry.md).
+    constant-velocity registration is in doubt — ICP failed, moved the pose more than ``doubt_correction`` metres
+    from its guess, or its *support* (the share of registration points within ``guess_support_radius`` of the map)
+    is below ``doubt_support_ratio`` × the median support of the last ``support_window`` mapped sweeps — and keeps
+    whichever registration has more support; ``"always"`` runs it on every sweep (session 5's behaviour, 1-2 s a
+    sweep on a CPU). Either way a sweep whose best support stays below ``jump_support_ratio`` × that median (from
+    frame 2) is an unexplained jump: flagged, kept out of the map and the motion model (0.8, 0.5 m and 0.5, set on
+    training scenes 0-13, see docs/odometry.md).
     ``torch_threads``: torch's intra-op threads while a frame is registered on the CPU (Warp's CPU kernels run one
     thread; one torch thread avoids thread-pool stalls on a busy machine); None leaves torch's setting alone.
     """
@@ -79,6 +80,7 @@ class OdometryConfig:
     guess_support_margin: float = 0.05
     front_end_schedule: str = "doubt"
     doubt_support_ratio: float = 0.8
+    doubt_correction: float = 0.5
     jump_support_ratio: float = 0.5
     support_window: int = 5
 
@@ -89,7 +91,7 @@ class OdometryConfig:
                 raise ValueError(f"{f.name} must not be NaN")
         for name in ("voxel_size", "alpha", "beta", "max_range", "plane_tolerance", "initial_threshold",
                      "tolerance", "fpfh_voxel_size", "fpfh_normal_radius", "fpfh_radius", "ransac_inlier_threshold",
-                     "guess_support_radius"):
+                     "guess_support_radius", "doubt_correction"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         for name in ("max_points_per_voxel", "surfel_min_points", "max_iterations", "min_points", "fpfh_max_neighbors",

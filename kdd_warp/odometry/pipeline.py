@@ -202,9 +202,13 @@ class KDDOdometry:
         return prediction, clouds
 
     def _in_doubt(self, registration: _Registration) -> bool:
-        """The constant-velocity registration failed or has less support than ``doubt_support_ratio`` × the recent
-        median (frame 1: × 1)."""
-        return registration.pose is None or registration.support < self.config.doubt_support_ratio * self._reference()
+        """The registration failed, moved more than ``doubt_correction`` from its guess, or has less support than
+        ``doubt_support_ratio`` × the recent median (frame 1: × 1)."""
+        c = self.config
+        if registration.pose is None:
+            return True
+        moved = float(np.linalg.norm((np.linalg.inv(registration.start) @ registration.pose)[:3, 3]))
+        return moved > c.doubt_correction or registration.support < c.doubt_support_ratio * self._reference()
 
     def _reference(self) -> float:
         return float(np.median(self._supports)) if self._supports else 1.0
