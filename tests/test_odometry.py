@@ -283,7 +283,7 @@ def _jump_frames():
     scene = SyntheticScene(seed=1, n_frames=62, speed=9.0, rate_hz=10.0)
     world = scene.trajectory.poses(scene.frame_time(np.arange(62)))
     kept = list(range(10)) + [60, 61]
-    frames = [simulate_scan(scene, world[i], None, N_AZIMUTH, 0.01, seed=i) for i in kept]
+    frames = [simulate_scan(scene, world[i], None, 600, 0.01, seed=i) for i in kept]
     return frames, np.stack([np.linalg.inv(world[0]) @ world[i] for i in kept])
 
 

@@ -201,14 +201,20 @@ class KDDOdometry:
             return candidate, moved
         return prediction, clouds
 
-    def _in_doubt(self, registration: _Registration) -> bool:
+    def _in_doubt(self, registration: _Registration, record: FrameRecord) -> bool:
         """The registration failed, moved more than ``doubt_correction`` from its guess, or has less support than
-        ``doubt_support_ratio`` × the recent median (frame 1: × 1)."""
+        ``doubt_support_ratio`` × the median of the recent sweeps'. Frame 1 has no such median (a sweep's support
+        on the map of one sweep is lower than later on: the rings of a spinning LiDAR move with it): there, only a
+        sweep without a taken first guess is judged by its support, against 1."""
         c = self.config
         if registration.pose is None:
             return True
         moved = float(np.linalg.norm((np.linalg.inv(registration.start) @ registration.pose)[:3, 3]))
-        return moved > c.doubt_correction or registration.support < c.doubt_support_ratio * self._reference()
+        if moved > c.doubt_correction:
+            return True
+        if not self._supports and record.guess == "ransac":
+            return False
+        return registration.support < c.doubt_support_ratio * self._reference()
 
     def _reference(self) -> float:
         return float(np.median(self._supports)) if self._supports else 1.0
@@ -231,7 +237,7 @@ class KDDOdometry:
         timings["front_end"] = time.perf_counter() - t
         best = self._register_from(points, stamps, guess, guessed)
         main_ran = early or (first and self.first_front_end is self.front_end)
-        if c.mode != "icp" and not main_ran and self._in_doubt(best):
+        if c.mode != "icp" and self.poses and not main_ran and self._in_doubt(best, record):
             record.doubt = True
             t = time.perf_counter()
             taken = record.guess
