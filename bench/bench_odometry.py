@@ -17,6 +17,7 @@ Run: ``pytest bench/bench_odometry.py -s --benchmark-disable-gc`` (prints a side
 from __future__ import annotations
 
 import functools
+import os
 import statistics
 import time
 
@@ -28,7 +29,8 @@ from kdd_warp.odometry.config import OdometryConfig
 from kdd_warp.odometry.pipeline import KDDOdometry
 from kdd_warp.ops.icp import rotation_angle
 
-N_FRAMES, N_AZIMUTH, SPEED, ROUNDS = 20, 2000, 10.0, 3
+N_FRAMES, N_AZIMUTH, SPEED = 20, 2000, 10.0
+ROUNDS = int(os.environ.get("BENCH_ROUNDS", "3"))  # alternating rounds per system
 SYSTEMS = ("kiss_icp", "kiss_icp_1thread", "kdd_warp_icp", "kdd_warp_fpfh", "kdd_warp_default", "kdd_warp_tckdd_always")
 ROWS: dict[tuple[bool, str], list[dict]] = {}
 

@@ -135,6 +135,49 @@ def test_ransac(benchmark, inputs, one_thread, system):
     _time(benchmark, "ransac", system, inputs, one_thread, kdd_warp_run)
 
 
+def _nearest_pairs_before(a: torch.Tensor, b: torch.Tensor, tile: int = 1 << 24):
+    """Session 5's L2 matching core (the baseline): full distances per 16 M tile, seven passes."""
+    b_sq = b.square().sum(1)[None, :]
+    nearest = torch.empty(a.shape[0], dtype=torch.int64)
+    back_d = torch.full((b.shape[0],), torch.inf)
+    back = torch.zeros(b.shape[0], dtype=torch.int64)
+    rows = max(1, tile // b.shape[0])
+    for r0 in range(0, a.shape[0], rows):
+        d = (a[r0:r0 + rows].square().sum(1, keepdim=True) - 2.0 * (a[r0:r0 + rows] @ b.T) + b_sq).clamp_min_(0.0)
+        nearest[r0:r0 + rows] = d.min(1)[1]
+        col_d, col_i = d.min(0)
+        better = col_d < back_d
+        back_d, back = torch.where(better, col_d, back_d), torch.where(better, col_i + r0, back)
+    return nearest, back
+
+
+MATCH_TIMES: dict[tuple[int, int], dict[str, float]] = {}
+
+
+@pytest.mark.parametrize("size", [(5000, 32), (5000, 33), (20000, 32)], ids=["5k-tckdd", "5k-fpfh", "20k-tckdd"])
+def test_matching(benchmark, size):
+    """Mutual nearest neighbours of two random descriptor sets, one torch thread: ``nearest_pairs`` vs session 5's
+    core, interleaved in the same process (3 rounds each, medians)."""
+    from kdd_warp.ops.matching import nearest_pairs
+
+    torch.set_num_threads(1)
+    g = torch.Generator().manual_seed(0)
+    a, b = (torch.randn(size, generator=g) for _ in range(2))
+    times: dict[str, list[float]] = {"before": [], "after": []}
+    for _ in range(ROUNDS):
+        for name, fn in (("before", lambda: _nearest_pairs_before(a, b)), ("after", lambda: nearest_pairs(a, b, "l2"))):
+            t = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - t)
+    ours, before = nearest_pairs(a, b, "l2"), _nearest_pairs_before(a, b)
+    assert (ours[0] == before[0]).float().mean() > 0.999 and (ours[2] == before[1]).float().mean() > 0.999
+    benchmark.group = "matching"
+    benchmark.pedantic(lambda: nearest_pairs(a, b, "l2"), rounds=ROUNDS, iterations=1)
+    med = {k: statistics.median(v) for k, v in times.items()}
+    print(f"\nmatching {size[0]} x {size[0]} x {size[1]}: before {med['before'] * 1e3:.0f} ms, after "
+          f"{med['after'] * 1e3:.0f} ms ({med['before'] / med['after']:.1f}x)")
+
+
 PIPELINE_ROWS: dict[str, list[dict]] = {}
 
 

@@ -133,6 +133,19 @@ class KDDOdometry:
         self._first_stamps: torch.Tensor | None = None
         self._supports: list[float] = []  # support shares of the last support_window mapped sweeps
 
+    def front_end_summary(self) -> dict:
+        """What ran so far (``summary.json`` and the CLI): the resolved ``mode`` and ``schedule``, per front-end the
+        sweeps it ran on, the front-end guesses taken, the sweeps in doubt, and the unexplained and lost frames."""
+        runs: dict[str, int] = {}
+        for record in self.frames:
+            for name in filter(None, record.front_end.split("+")):
+                runs[name] = runs.get(name, 0) + 1
+        return {"mode": self.config.mode, "schedule": self.config.front_end_schedule, "runs": runs,
+                "guesses_taken": sum(r.guess == "ransac" for r in self.frames),
+                "doubts": sum(r.doubt for r in self.frames),
+                "unexplained": [r.index for r in self.frames if r.unexplained],
+                "lost": [r.index for r in self.frames if r.lost]}
+
     # -- inputs --------------------------------------------------------------------------------------------
     def _as_tensor(self, name: str, value, ndim: int) -> torch.Tensor:
         if type(value).__module__.startswith("open3d"):
