@@ -207,23 +207,33 @@ def _open3d_register(src: np.ndarray, tgt: np.ndarray, voxel: float) -> np.ndarr
     return np.asarray(T)
 
 
-@pytest.mark.parametrize("system", ["kdd_warp_default", "kdd_warp_tckdd", "open3d"])
-def test_register(benchmark, system):
+@pytest.mark.parametrize("system", ["kdd_warp_default", "kdd_warp_tckdd", "kdd_warp_tckdd_all_points", "open3d"])
+def test_register(benchmark, system, monkeypatch):
     """Time and recall of whole pipelines on the outdoor pairs (see the module docstring)."""
     pytest.importorskip("open3d")
     sys.path.insert(0, str(Path(__file__).parent))
     from eval_descriptors import errors, real_pairs, rotated
 
-    from kdd_warp import register
+    from kdd_warp import register, registration
     from kdd_warp.registration import auto_voxel_size
 
     if not DATA.parent.is_dir():
         pytest.skip(f"no data at {DATA.parent}")
     torch.set_num_threads(1)
     pairs = rotated(real_pairs(DATA.parent), seed=1, copies=2)
+    if system == "kdd_warp_tckdd_all_points":  # session 5's TCKDD matching: every level-0 point
+        monkeypatch.setattr(registration, "TCKDD_KEYPOINTS", 10**9)
+    stages: dict = {}
+
+    def kdd(s, t, **kwargs):
+        result = register(s, t, **kwargs)
+        stages.update(result.timings)
+        return result.transformation
+
     runs = {
-        "kdd_warp_default": lambda s, t: register(s, t).transformation,
-        "kdd_warp_tckdd": lambda s, t: register(s, t, descriptor="tckdd").transformation,
+        "kdd_warp_default": kdd,
+        "kdd_warp_tckdd": lambda s, t: kdd(s, t, descriptor="tckdd"),
+        "kdd_warp_tckdd_all_points": lambda s, t: kdd(s, t, descriptor="tckdd"),
         "open3d": lambda s, t: _open3d_register(s, t, auto_voxel_size(torch.from_numpy(s))),
     }
     runs[system](*pairs[0][1:3])  # warm-up: Warp module load, checkpoint load
@@ -234,13 +244,14 @@ def test_register(benchmark, system):
             t = time.perf_counter()
             rte, rre = errors(runs[system](src, tgt), T_gt)
             rows.append({"pair": name, "seconds": time.perf_counter() - t, "rte": rte, "rre": rre,
-                         "registered": rte < 2.0 and rre < 5.0})
+                         "registered": rte < 2.0 and rre < 5.0, "describe": stages.get("describe", 0.0),
+                         "match": stages.get("match", 0.0)})
 
     benchmark.group = "register"
     benchmark.pedantic(run_all, rounds=1, iterations=1)
     for row in rows:
         print(f"\n{system:17s} {row['pair']:28s} {row['seconds']:6.2f} s  RTE {row['rte'] * 100:6.1f} cm  "
-              f"RRE {row['rre']:5.2f}°", end="")
+              f"RRE {row['rre']:5.2f}°  describe {row['describe']:5.2f} s  match {row['match'] * 1e3:7.1f} ms", end="")
     times = [r["seconds"] for r in rows]
     recall = sum(r["registered"] for r in rows)
     print(f"\n{system}: recall {recall}/{len(rows)}, median {statistics.median(times):.2f} s, range "

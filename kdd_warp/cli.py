@@ -124,6 +124,9 @@ def cmd_odometry(args) -> int:
                                on_frame=lambda i, n: bar.update(), save_map=args.save_map)
     if "metrics" in summary:
         _print_metrics(summary["metrics"])
+    fe = summary["front_end"]
+    print(f"front-end: {fe['mode']} ({fe['schedule']}), ran on {fe['runs'] or 'no'} sweeps; "
+          f"{fe['guesses_taken']} guesses taken, unexplained frames {fe['unexplained']}, lost {fe['lost']}")
     print(f"{summary['frames']} frames in {summary['wall_s']:.1f} s ({summary['fps']:.2f} frames/s), "
           f"map {summary['map_memory_bytes'] / 2**20:.1f} MiB; results in {out}")
     return 0

@@ -3,7 +3,8 @@
 ``run_sequence`` registers the frames of a :class:`~kdd_warp.datasets.frame.Sequence` with
 :class:`~kdd_warp.odometry.pipeline.KDDOdometry` and writes into ``out``: ``poses_kitti.txt``, ``poses_tum.txt``,
 ``timings.csv``/``timings.json`` (seconds per frame and stage), ``summary.json`` (frames, wall time, frames/s,
-device, map memory and, with ground truth, the KITTI/ATE/RPE metrics) and ``trajectory.png``.
+device, map memory, what the front-ends did (``KDDOdometry.front_end_summary``) and, with ground truth, the
+KITTI/ATE/RPE metrics) and ``trajectory.png``.
 """
 
 from __future__ import annotations
@@ -57,7 +58,7 @@ def run_sequence(sequence: Sequence, out: Path, config: OdometryConfig | None = 
     write_tum_poses(out / "poses_tum.txt", times, poses)
     _write_timings(out, timings)
     summary = {"frames": n, "wall_s": wall, "fps": n / wall, "device": str(device),
-               "map_memory_bytes": int(odometry.map.memory_bytes())}
+               "map_memory_bytes": int(odometry.map.memory_bytes()), "front_end": odometry.front_end_summary()}
     gt = sequence.poses[:n] if sequence.poses is not None else None
     if gt is not None and n >= 2:
         summary["metrics"] = trajectory_metrics(gt, poses)

@@ -95,8 +95,12 @@ class _FakeOdometry:
         self.frames.append(types.SimpleNamespace(timings={"icp": 0.01, "deskew": 0.002}))
         return pose
 
+    def front_end_summary(self):
+        return {"mode": "icp", "schedule": "doubt", "runs": {"fpfh": 1}, "guesses_taken": 1, "doubts": 0,
+                "unexplained": [], "lost": []}
 
-def test_odometry_outputs_with_a_stand_in(tmp_path, monkeypatch):
+
+def test_odometry_outputs_with_a_stand_in(tmp_path, monkeypatch, capsys):
     monkeypatch.setitem(sys.modules, "kdd_warp.odometry.pipeline", types.SimpleNamespace(KDDOdometry=_FakeOdometry))
     seq = tmp_path / "seq"
     seq.mkdir()
@@ -120,6 +124,7 @@ def test_odometry_outputs_with_a_stand_in(tmp_path, monkeypatch):
     assert len(json.loads((out / "timings.json").read_text())) == 4
     summary = json.loads((out / "summary.json").read_text())
     assert summary["frames"] == 4 and summary["map_memory_bytes"] == 1024
+    assert summary["front_end"]["mode"] == "icp" and "front-end: icp (doubt)" in capsys.readouterr().out
     assert not summary["metrics"]["kitti"]["standard_lengths"]  # 3.3 m: short segments, labelled
     ref = kitti_errors(_straight(4, 1.1), _straight(4)).translation_pct
     assert summary["metrics"]["kitti"]["translation_pct"] == pytest.approx(ref) and ref > 9.0
@@ -133,6 +138,7 @@ def test_odometry_synthetic_real_pipeline(tmp_path):
     assert main(["odometry", "--synthetic", "--frames", "5", "--out", str(out), "--no-progress"]) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["frames"] == 5 and summary["map_memory_bytes"] > 0
+    assert summary["front_end"]["mode"] in ("icp", "tckdd") and summary["front_end"]["unexplained"] == []
     _, est = read_poses(out / "poses_kitti.txt")
     _, gt = read_poses(out / "synthetic" / "poses.txt")
     assert absolute_trajectory_error(gt, est)["rmse"] < 0.5
