@@ -436,6 +436,10 @@ def test_config_yaml_roundtrip_and_validation(tmp_path):
         OdometryConfig(tckdd_rotations=0)
     with pytest.raises(ValueError, match="guess_support_margin"):
         OdometryConfig(guess_support_margin=-0.1)
+    for name, bad in (("front_end_schedule", "sometimes"), ("doubt_support_ratio", 1.5), ("jump_support_ratio", -0.1),
+                      ("doubt_correction", 0.0), ("support_window", 0), ("doubt_support_ratio", math.nan)):
+        with pytest.raises(ValueError, match=name):
+            OdometryConfig(**{name: bad})
     with pytest.raises(TypeError, match="config"):
         KDDOdometry(config={"voxel_size": 1.0})
     d = OdometryConfig()
