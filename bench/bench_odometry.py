@@ -11,7 +11,8 @@ hits every system alike; frames/s is the median over rounds, after a 3-frame war
 load). KISS-ICP also runs with ``max_num_threads = 1``; kdd_warp's CPU kernels are single-threaded (Warp's CPU
 back-end), torch helpers use torch's thread pool.
 
-Run: ``pytest bench/bench_odometry.py -s --benchmark-disable-gc`` (prints a side-by-side table with ratios).
+Run: ``pytest bench/bench_odometry.py -s --benchmark-disable-gc`` (prints a side-by-side table with ratios);
+``BENCH_ROUNDS`` (default 3) and ``BENCH_SYSTEMS`` (comma-separated subset of ``ALL_SYSTEMS``) narrow it.
 """
 
 from __future__ import annotations
@@ -31,7 +32,9 @@ from kdd_warp.ops.icp import rotation_angle
 
 N_FRAMES, N_AZIMUTH, SPEED = 20, 2000, 10.0
 ROUNDS = int(os.environ.get("BENCH_ROUNDS", "3"))  # alternating rounds per system
-SYSTEMS = ("kiss_icp", "kiss_icp_1thread", "kdd_warp_icp", "kdd_warp_fpfh", "kdd_warp_default", "kdd_warp_tckdd_always")
+ALL_SYSTEMS = ("kiss_icp", "kiss_icp_1thread", "kdd_warp_icp", "kdd_warp_fpfh", "kdd_warp_default",
+               "kdd_warp_tckdd_always")
+SYSTEMS = tuple(os.environ.get("BENCH_SYSTEMS", ",".join(ALL_SYSTEMS)).split(","))  # a subset: comma-separated
 ROWS: dict[tuple[bool, str], list[dict]] = {}
 
 

@@ -48,9 +48,10 @@ VOXEL = 0.3  # TCKDD "kitti" level-0 grid; FPFH is computed on the same grid
 INLIER_DISTANCE, FMR_RATIO = 0.6, 0.05
 MAX_RTE, MAX_RRE = 2.0, 5.0
 HYPOTHESES = 50_000
-# odometry variants: name -> OdometryConfig settings ("tckdd" is the default KDDOdometry() with the shipped weights)
+# odometry variants: name -> OdometryConfig settings ("tckdd" is the default KDDOdometry() with the shipped weights;
+# "kiss_icp": KISS-ICP 1.x at its defaults, deskewing exactly where kdd_warp gets timestamps)
 VARIANTS = {"icp": {"mode": "icp"}, "fpfh": {"mode": "fpfh"}, "tckdd": {"mode": "tckdd"},
-            "tckdd_always": {"mode": "tckdd", "front_end_schedule": "always"}}
+            "tckdd_always": {"mode": "tckdd", "front_end_schedule": "always"}, "kiss_icp": None}
 MODES = ("icp", "fpfh", "tckdd")  # the variants run by default
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 
@@ -224,14 +225,17 @@ def odometry_drift(weights: Path, n_frames: int, seeds=ODOMETRY_SEEDS, modes=MOD
             scene = out[regime][str(seed)] = {"spec": run_spec.__dict__, "path_m": length, "frames": len(kept),
                                               "gt": gt[:, :3, 3].round(3).tolist()}
             for mode in modes:
-                settings = VARIANTS[mode]
-                config = OdometryConfig(**settings, model_path=str(weights) if settings["mode"] == "tckdd" else None)
-                odo = KDDOdometry(config)
                 t = time.perf_counter()
-                for f in kept:
-                    odo.register_frame(f.points, f.timestamps if run_spec.motion_distortion else None)
+                if mode == "kiss_icp":
+                    est, records = run_kiss_icp(kept, run_spec.motion_distortion), []
+                else:
+                    settings = VARIANTS[mode]
+                    odo = KDDOdometry(OdometryConfig(**settings, model_path=str(weights)
+                                                     if settings["mode"] == "tckdd" else None))
+                    for f in kept:
+                        odo.register_frame(f.points, f.timestamps if run_spec.motion_distortion else None)
+                    est, records = np.stack(odo.poses), odo.frames
                 seconds = time.perf_counter() - t
-                est = np.stack(odo.poses)
                 drift = float(np.linalg.norm(est[-1, :3, 3] - gt[-1, :3, 3]))
                 segments = kitti_errors(gt, est, step=1)
                 scene[mode] = {"final_error_m": drift, "drift_pct": 100 * drift / length,
@@ -239,11 +243,11 @@ def odometry_drift(weights: Path, n_frames: int, seeds=ODOMETRY_SEEDS, modes=MOD
                                "segment_rot_deg_per_100m": segments.rotation_deg_per_100m,
                                "ate_rmse_m": absolute_trajectory_error(gt, est)["rmse"],
                                "rpe_mm": 1000 * relative_pose_error(gt, est)["translation_rmse"],
-                               "lost": sum(r.lost for r in odo.frames),
-                               "unexplained": sum(r.unexplained for r in odo.frames),
-                               "doubts": sum(r.doubt for r in odo.frames),
-                               "front_end_runs": sum(bool(r.front_end) for r in odo.frames),
-                               "ransac_guesses": sum(r.guess == "ransac" for r in odo.frames),
+                               "lost": sum(r.lost for r in records),
+                               "unexplained": sum(r.unexplained for r in records),
+                               "doubts": sum(r.doubt for r in records),
+                               "front_end_runs": sum(bool(r.front_end) for r in records),
+                               "ransac_guesses": sum(r.guess == "ransac" for r in records),
                                "seconds_per_frame": seconds / len(kept), "fps": len(kept) / seconds,
                                "positions": est[:, :3, 3].round(3).tolist()}
                 print(f"{regime} {seed} {mode}: ATE {scene[mode]['ate_rmse_m']:.3f} m, final "
@@ -256,6 +260,21 @@ def odometry_drift(weights: Path, n_frames: int, seeds=ODOMETRY_SEEDS, modes=MOD
         out[regime]["mean"] = {mode: {k: float(np.mean([sc[mode][k] for sc in scenes])) for k in keys}
                                for mode in modes}
     return out
+
+
+def run_kiss_icp(frames, deskew: bool) -> np.ndarray:
+    """KISS-ICP's poses (default config; its deskew with the timestamps where the scans are distorted)."""
+    from kiss_icp.config import load_config
+    from kiss_icp.kiss_icp import KissICP
+
+    config = load_config(None)
+    config.data.deskew = deskew
+    kiss = KissICP(config)
+    poses = []
+    for f in frames:
+        kiss.register_frame(f.points.astype(np.float64), f.timestamps.astype(np.float64) if deskew else np.zeros(0))
+        poses.append(kiss.last_pose.copy())
+    return np.stack(poses)
 
 
 def plot_dropout(odometry: dict, path: Path) -> None:
