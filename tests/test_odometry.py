@@ -243,7 +243,8 @@ def test_front_end_guess_needs_the_support_margin():
 def test_front_end_runs_only_when_the_prediction_is_in_doubt():
     """Default schedule: on a smooth drive the front-end never runs after frame 1; it runs when the registration's
     support share falls below doubt_support_ratio × the recent median (0.79: yes, 0.81: no), and below
-    jump_support_ratio × it the sweep is an unexplained jump: flagged, and map and motion model are left alone."""
+    jump_support_ratio × it the sweep is an unexplained jump: flagged, and map and motion model are left alone; the
+    sweeps after it are flagged until one reaches doubt_support_ratio × the median."""
     frames, _, _, _ = sequence(False)
     odo = run(frames, OdometryConfig(mode="fpfh"), stamps=False, n=5)
     assert odo.config.front_end_schedule == "doubt" and odo.frames[1].front_end == "fpfh"
@@ -266,6 +267,12 @@ def test_front_end_runs_only_when_the_prediction_is_in_doubt():
     assert odo.front_end_summary() == {"mode": "fpfh", "schedule": "doubt", "runs": {"fpfh": 1, "stub": 2},
                                        "guesses_taken": odo.frames[1].guess == "ransac", "doubts": 2,
                                        "unexplained": [7], "lost": []}
+    # after an unexplained sweep, mapping resumes only at doubt_support_ratio × the median: 0.6 stays flagged, 0.85 not
+    for share, unexplained in ((0.6, True), (0.85, False)):
+        reference = odo._reference()
+        odo._support = lambda source, pose, s=share * reference: math.ceil(s * source.shape[0])
+        odo.register_frame(frames[7].points)  # the last sweep again: its support share is what the stub says
+        assert odo.frames[-1].unexplained == unexplained, share
 
 
 def test_a_large_icp_correction_puts_the_prediction_in_doubt():
@@ -297,8 +304,9 @@ def test_a_45_m_jump_is_never_silent():
     assert np.linalg.norm(gt[10][:3, 3] - gt[9][:3, 3]) > 45
     odo = run(frames, ICP, stamps=False, n=10)
     size = (odo.map.num_points, odo.map.num_surfels, odo.map.num_voxels)
-    odo.register_frame(frames[10].points)
-    assert odo.frames[-1].unexplained and (odo.map.num_points, odo.map.num_surfels, odo.map.num_voxels) == size
+    for k in (10, 11):  # the sweep after the jump too: mapping resumes only with a sweep the map clearly supports
+        odo.register_frame(frames[k].points)
+        assert odo.frames[-1].unexplained and (odo.map.num_points, odo.map.num_surfels, odo.map.num_voxels) == size
     if not shipped_weights("kitti").is_file():
         pytest.skip("no shipped TCKDD weights")
     odo = run(frames, OdometryConfig(), stamps=False, n=12)

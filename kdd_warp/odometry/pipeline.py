@@ -132,6 +132,7 @@ class KDDOdometry:
         self._first_points: torch.Tensor | None = None
         self._first_stamps: torch.Tensor | None = None
         self._supports: list[float] = []  # support shares of the last support_window mapped sweeps
+        self._off_map = False  # the last registered sweep was unexplained: the map no longer matches the sensor
 
     def front_end_summary(self) -> dict:
         """What ran so far (``summary.json`` and the CLI): the resolved ``mode`` and ``schedule``, per front-end the
@@ -237,7 +238,8 @@ class KDDOdometry:
         """Steps 4-5: the guess and the registration. The front-end runs first on every sweep with the ``"always"``
         schedule, and at frame 1 (the first motion); otherwise the constant-velocity registration is judged by its
         support and, in doubt, the front-end's motion is registered too and the better-supported one kept.
-        Frame 2 on: a best support below ``jump_support_ratio`` × the recent median is an unexplained jump."""
+        Frame 2 on: a best support below ``jump_support_ratio`` × the recent median is an unexplained jump, and after
+        one, below ``doubt_support_ratio`` × it (mapping resumes only with a sweep the map clearly supports)."""
         c = self.config
         timings = record.timings
         first = len(self.poses) == 1
@@ -262,8 +264,11 @@ class KDDOdometry:
                     best = other
                 else:
                     record.guess = taken
+        # after an unexplained sweep, mapping resumes only with a sweep that is not in doubt by its support
+        floor = c.doubt_support_ratio if self._off_map else c.jump_support_ratio
         record.unexplained = (best.pose is not None and len(self.poses) >= 2
-                              and best.support < c.jump_support_ratio * self._reference())
+                              and best.support < floor * self._reference())
+        self._off_map = record.unexplained
         record.iterations, record.inliers, record.degenerate = best.iterations, best.inliers, best.degenerate
         record.support = best.support
         return best
