@@ -41,8 +41,9 @@ class OdometryConfig:
     is below ``doubt_support_ratio`` × the median support of the last ``support_window`` mapped sweeps — and keeps
     whichever registration has more support; ``"always"`` runs it on every sweep (session 5's behaviour, 1-2 s a
     sweep on a CPU). Either way a sweep whose best support stays below ``jump_support_ratio`` × that median (from
-    frame 2) is an unexplained jump: flagged, kept out of the map and the motion model (0.8, 0.5 m and 0.5, set on
-    training scenes 0-13, see docs/odometry.md).
+    frame 2) is an unexplained jump: flagged, kept out of the map and the motion model, and so is every later sweep
+    below ``doubt_support_ratio`` × it until one clears that (0.8, 0.5 m and 0.5, set on training scenes 0-13, see
+    docs/odometry.md).
     ``torch_threads``: torch's intra-op threads while a frame is registered on the CPU (Warp's CPU kernels run one
     thread; one torch thread avoids thread-pool stalls on a busy machine); None leaves torch's setting alone.
     """
