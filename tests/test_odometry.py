@@ -263,7 +263,7 @@ def test_front_end_runs_only_when_the_prediction_is_in_doubt():
         assert record.unexplained == (share < 0.5) and not record.lost
         if record.unexplained:
             assert (odo.map.num_points, odo.map.num_surfels, odo.map.num_voxels) == size
-            assert np.array_equal(odo._delta, speed) and odo._reference() == reference
+            assert np.array_equal(odo._delta, speed)
     assert odo.front_end_summary() == {"mode": "fpfh", "schedule": "doubt", "runs": {"fpfh": 1, "stub": 2},
                                        "guesses_taken": odo.frames[1].guess == "ransac", "doubts": 2,
                                        "unexplained": [7], "lost": []}

@@ -42,8 +42,8 @@ class OdometryConfig:
     whichever registration has more support; ``"always"`` runs it on every sweep (session 5's behaviour, 1-2 s a
     sweep on a CPU). Either way a sweep whose best support stays below ``jump_support_ratio`` × that median (from
     frame 2) is an unexplained jump: flagged, kept out of the map and the motion model, and so is every later sweep
-    below ``doubt_support_ratio`` × it until one clears that (0.8, 0.5 m and 0.5, set on training scenes 0-13, see
-    docs/odometry.md).
+    below ``doubt_support_ratio`` × it (the median is over every registered sweep, flagged ones too, so it follows a
+    support that stays low) (0.8, 0.5 m and 0.5, set on training scenes 0-13, see docs/odometry.md).
     ``torch_threads``: torch's intra-op threads while a frame is registered on the CPU (Warp's CPU kernels run one
     thread; one torch thread avoids thread-pool stalls on a busy machine); None leaves torch's setting alone.
     """

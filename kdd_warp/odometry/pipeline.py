@@ -49,8 +49,9 @@ class FrameRecord:
 
     ``lost``: the frame could not be registered (empty/tiny scan, degenerate or failed ICP) and the pose is the
     constant-velocity prediction. ``unexplained``: neither the prediction nor the front-end explains the sweep's
-    motion (its best support is below ``jump_support_ratio`` × the recent median): the pose is the best-supported
-    registration, kept out of the map and the motion model. ``guess``: ``"constant_velocity"`` or ``"ransac"``
+    motion (its best support is below ``jump_support_ratio`` × the recent median; after such a sweep, below
+    ``doubt_support_ratio`` × it): the pose is the best-supported registration, kept out of the map and the motion
+    model. ``guess``: ``"constant_velocity"`` or ``"ransac"``
     (the front-end's motion was taken). ``front_end``: the front-ends that ran on this sweep (``""``, ``"fpfh"``,
     ``"tckdd"``, ``"fpfh+tckdd"``); ``doubt``: the constant-velocity registration was in doubt. ``support``: share of
     the registration points within ``guess_support_radius`` of the map at the chosen pose (before the update).
@@ -131,7 +132,7 @@ class KDDOdometry:
         self._previous_frame: torch.Tensor | None = None  # α·v points of the last sweep, while bootstrapping
         self._first_points: torch.Tensor | None = None
         self._first_stamps: torch.Tensor | None = None
-        self._supports: list[float] = []  # support shares of the last support_window mapped sweeps
+        self._supports: list[float] = []  # support shares of the last support_window registered sweeps
         self._off_map = False  # the last registered sweep was unexplained: the map no longer matches the sensor
 
     def front_end_summary(self) -> dict:
@@ -239,7 +240,9 @@ class KDDOdometry:
         schedule, and at frame 1 (the first motion); otherwise the constant-velocity registration is judged by its
         support and, in doubt, the front-end's motion is registered too and the better-supported one kept.
         Frame 2 on: a best support below ``jump_support_ratio`` × the recent median is an unexplained jump, and after
-        one, below ``doubt_support_ratio`` × it (mapping resumes only with a sweep the map clearly supports)."""
+        one, below ``doubt_support_ratio`` × it (mapping resumes with a sweep the map clearly supports, or once the
+        median — of every registered sweep, flagged ones too — has followed the support down, within about half of
+        ``support_window`` sweeps)."""
         c = self.config
         timings = record.timings
         first = len(self.poses) == 1
@@ -392,8 +395,8 @@ class KDDOdometry:
             if not jump:  # a lone front-end correction is a jump (a dropout's lost sweeps), not a new speed
                 self._delta = np.linalg.inv(last) @ pose if self.poses else np.eye(4)
             self._jumped = jump
-            if self.poses:
-                self._supports = (self._supports + [record.support])[-c.support_window:]
+        if self.poses and not record.lost:  # mapped or not: after a true jump the median follows the new level
+            self._supports = (self._supports + [record.support])[-c.support_window:]
         self._previous_frame = frame if not record.lost and len(self.poses) < c.bootstrap_frames else None
         timings["update"] = time.perf_counter() - t
         timings["total"] = time.perf_counter() - t0
