@@ -7,7 +7,11 @@ prediction, or the scan-to-scan front-end's estimate (FPFH or TCKDD + RANSAC) wh
 deskewed again by its motion, it must put more source points within ``guess_support_radius`` of the map than the
 prediction does, by the factor ``1 + guess_support_margin`` once there is a motion model (a sensor dropout or a jerk
 breaks the prediction; a good one is kept, as ICP refines it anyway), (5) scan-to-map ICP
-(plane pairs on surfels, point pairs elsewhere), (6) the threshold, map and motion-model update. A lone
+(plane pairs on surfels, point pairs elsewhere), (6) the threshold, map and motion-model update. With the default
+``front_end_schedule = "doubt"`` steps 4-5 run in the other order: the prediction is registered first and the
+front-end runs only when that registration is in doubt (failed, corrected by more than ``doubt_correction``, or
+with less map support than ``doubt_support_ratio`` × the recent median); a sweep neither explains is flagged
+``unexplained`` and kept out of the map (:meth:`KDDOdometry._track`). A lone
 front-end correction moves the pose but not the motion model (a dropout's lost sweeps are a jump, not a new speed:
 the next sweep is deskewed and predicted with the old motion); a second correction in a row is a change of speed,
 and the model takes the motion between the two.
