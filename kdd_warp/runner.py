@@ -2,8 +2,8 @@
 
 ``run_sequence`` registers the frames of a :class:`~kdd_warp.datasets.frame.Sequence` with
 :class:`~kdd_warp.odometry.pipeline.KDDOdometry` and writes into ``out``: ``poses_kitti.txt``, ``poses_tum.txt``,
-``timings.csv``/``timings.json`` (seconds per frame and stage), ``summary.json`` (frames, wall time, frames/s,
-device, map memory and, with ground truth, the KITTI/ATE/RPE metrics) and ``trajectory.png``.
+``timings.csv``/``timings.json`` (seconds per frame and stage), ``summary.json`` (frames, wall time, frames/s, lost
+frames, device, map memory and, with ground truth, the KITTI/ATE/RPE metrics) and ``trajectory.png``.
 """
 
 from __future__ import annotations
@@ -58,6 +58,7 @@ def run_sequence(sequence: Sequence, out: Path, config: OdometryConfig | None = 
     _write_timings(out, timings)
     summary = {"frames": n, "wall_s": wall, "fps": n / wall, "device": str(device),
                "map_memory_bytes": int(odometry.map.memory_bytes())}
+    summary["lost_frames"] = sum(record.lost for record in odometry.frames)
     gt = sequence.poses[:n] if sequence.poses is not None else None
     if gt is not None and n >= 2:
         summary["metrics"] = trajectory_metrics(gt, poses)

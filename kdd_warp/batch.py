@@ -1,0 +1,370 @@
+"""Batch odometry: many sequences, one :func:`~kdd_warp.runner.run_sequence` each, as Ray tasks (or in this process).
+
+:func:`run_batch` runs every :class:`SequenceSource` with the same :class:`OdometryConfig`: one Ray task per sequence
+(``num_gpus=1`` on CUDA, ``num_cpus=1`` otherwise; a task whose worker dies is retried once), on a local Ray
+started with ``workers`` CPUs, on the cluster at ``address``, on the Ray this process is already connected to, or,
+with none of these, one after the other here (Ray not needed). Sequence ``s`` writes exactly what a single run
+writes into ``out/<s.name>/``; the batch adds ``batch.csv``/``batch.json`` (one row per sequence, rewritten as each
+one ends) and ``batch.png``. A failing sequence becomes a ``"failed"`` row with its error and the others go on;
+Ctrl-C cancels what is still running, writes the table of what finished and re-raises ``KeyboardInterrupt``.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import time
+import traceback
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+from .datasets.frame import Sequence
+from .odometry.config import OdometryConfig
+
+RAY_EXTRA = "batch runs on Ray need Ray: pip install 'kdd-warp[ray]'"
+TABLE_FILES = ("batch.csv", "batch.json", "batch.png")
+
+Report = Callable[[str, int, "int | None"], None]  # (sequence name, frames done, frames to run; None: a run starts)
+
+
+@dataclass
+class SequenceSource:
+    """One sequence of a batch: a folder that :func:`~kdd_warp.datasets.open_sequence` reads (``kitti_id``: a
+    sequence under a KITTI dataset root), written to ``out/<name>/`` (default: ``kitti_id`` or the folder's name).
+    Subclass it and override :meth:`open` to batch another reader (it must pickle, for Ray)."""
+
+    path: Path
+    kitti_id: str | None = None
+    name: str | None = None
+    columns: int = 4
+
+    def __post_init__(self):
+        if not isinstance(self.path, (str, os.PathLike)):
+            raise TypeError(f"a sequence path must be a str or Path, got {type(self.path).__name__}")
+        self.path = Path(self.path).expanduser().resolve()  # Ray workers do not share this process's cwd
+        if self.name is None:
+            self.name = self.kitti_id or self.path.name
+        if not self.name or self.name in (".", "..") or "/" in self.name or os.sep in self.name \
+                or self.name in TABLE_FILES:
+            raise ValueError(f"{self.name!r} is not a usable output folder name for {self.path}")
+
+    def open(self) -> Sequence:
+        from .datasets import open_sequence
+
+        return open_sequence(self.path, self.kitti_id, self.columns)
+
+
+@dataclass
+class SequenceResult:
+    """One row of the batch table. ``status``: ``"ok"``, ``"failed"`` (``error`` says why; ``traceback`` for
+    exceptions in the run) or ``"cancelled"`` (stopped by Ctrl-C). ``attempts``: the runs started (2 after a retry).
+    The figures come from the run's ``summary`` (None when it has none, e.g. no ground truth for drift/ATE)."""
+
+    name: str
+    path: str
+    out: str
+    status: str = "ok"
+    error: str | None = None
+    frames: int | None = None
+    wall_s: float | None = None
+    fps: float | None = None
+    kitti_translation_pct: float | None = None
+    kitti_rotation_deg_per_100m: float | None = None
+    kitti_segments: str | None = None
+    ate_rmse_m: float | None = None
+    lost_frames: int | None = None
+    front_end: str | None = None
+    device: str | None = None
+    attempts: int = 0
+    traceback: str | None = None
+    summary: dict | None = None
+
+    def take_summary(self, summary: dict, config: OdometryConfig) -> None:
+        """Fill the figures from ``run_sequence``'s summary (``front_end``: the summary's, else ``config.mode``)."""
+        self.summary = summary
+        self.frames, self.wall_s, self.fps = summary["frames"], summary["wall_s"], summary["fps"]
+        self.device, self.lost_frames = summary.get("device"), summary.get("lost_frames")
+        self.front_end = summary.get("front_end", config.mode)
+        metrics = summary.get("metrics")
+        if metrics:
+            kitti = metrics["kitti"]
+            self.kitti_translation_pct = _finite(kitti["translation_pct"])
+            self.kitti_rotation_deg_per_100m = _finite(kitti["rotation_deg_per_100m"])
+            self.kitti_segments = kitti["segments"]
+            self.ate_rmse_m = _finite(metrics["ate"]["rmse"])
+
+    @classmethod
+    def columns(cls) -> list[str]:
+        """The table's columns: every field but ``traceback`` and ``summary``."""
+        return [f.name for f in dataclasses.fields(cls) if f.name not in ("traceback", "summary")]
+
+    def row(self) -> dict:
+        return {name: getattr(self, name) for name in self.columns()}
+
+
+def _finite(value: float) -> float | None:
+    return float(value) if math.isfinite(value) else None
+
+
+def sources_from(paths: Iterable[Path | str], kitti_ids: Iterable[str | int] | None = None,
+                 columns: int = 4) -> list[SequenceSource]:
+    """The batch of the CLI: each path a sequence, or with ``kitti_ids`` those sequences of one KITTI dataset root."""
+    paths = list(paths)
+    if kitti_ids is None:
+        return [SequenceSource(p, columns=columns) for p in paths]
+    if len(paths) != 1:
+        raise ValueError(f"KITTI sequence ids need exactly one dataset root, got {len(paths)} paths")
+    return [SequenceSource(paths[0], f"{k:02d}" if isinstance(k, int) else str(k), columns=columns) for k in kitti_ids]
+
+
+def run_batch(sources: Iterable[SequenceSource | Path | str], out: Path | str, config: OdometryConfig | None = None,
+              device: str = "cpu", workers: int | None = None, address: str | None = None,
+              max_frames: int | None = None, save_map: str | None = None, progress: bool = True,
+              on_result: Callable[[SequenceResult], None] | None = None) -> list[SequenceResult]:
+    """Run odometry on every source with one config; returns one :class:`SequenceResult` per source, in order.
+
+    ``workers``: start a local Ray with that many CPUs; ``address``: join that Ray cluster (``"auto"``, a GCS
+    ``host:port`` or ``ray://host:10001`` with ``ray[client]``); neither: use this process's Ray if it is
+    initialised, else run the sequences one after the other in this process. On a cluster every node needs
+    kdd_warp and must see the inputs and ``out`` at the same paths. ``max_frames`` caps each sequence;
+    ``save_map`` (a file name such as ``map.ply``) exports each final map into its sequence's folder.
+    ``on_result`` is called in this process as each sequence ends. A single tqdm bar counts the frames of all
+    sequences (``progress=False``: none).
+    """
+    sources = [s if isinstance(s, SequenceSource) else SequenceSource(s) for s in sources]
+    _check_batch(sources, out, config, device, workers, address, max_frames, save_map)
+    out = Path(out).expanduser().resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    config = config if config is not None else OdometryConfig()  # "auto" resolved once, the same for every task
+    task = dict(out_root=out, config=config, device=device, max_frames=max_frames, save_map=save_map)
+    ray = _ray() if workers is not None or address is not None or _ray_initialised() else None
+    if ray is None:
+        return _Batch(sources, out, progress, on_result, {"device": device}).serial(task)
+    started = _connect(ray, workers, address)
+    try:
+        if device.startswith("cuda") and ray.cluster_resources().get("GPU", 0) < 1:
+            raise ValueError("--device cuda: the Ray cluster has no GPU")
+        info = {"device": device, "workers": workers, "address": address,
+                "cluster_cpus": ray.cluster_resources().get("CPU", 0)}
+        return _Batch(sources, out, progress, on_result, info).on_ray(ray, task)
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def _check_batch(sources, out, config, device, workers, address, max_frames, save_map) -> None:
+    if not sources:
+        raise ValueError("the batch has no sequences")
+    names = [s.name for s in sources]
+    duplicates = sorted({n for n in names if names.count(n) > 1})
+    if duplicates:
+        raise ValueError(f"several sequences would write to the same folder: {duplicates} (give them names)")
+    if not isinstance(out, (str, os.PathLike)):
+        raise TypeError(f"out must be a str or Path, got {type(out).__name__}")
+    if Path(out).exists() and not Path(out).is_dir():
+        raise ValueError(f"out is an existing file, not a folder: {out}")
+    if config is not None and not isinstance(config, OdometryConfig):
+        raise TypeError(f"config must be an OdometryConfig, got {type(config).__name__}")
+    if not isinstance(device, str) or device.split(":")[0] not in ("cpu", "cuda"):
+        raise ValueError(f"device must be 'cpu' or 'cuda', got {device!r}")
+    if (workers is not None or address is not None) and device.startswith("cuda:"):
+        raise ValueError("on Ray each task gets one GPU as 'cuda': pass device='cuda', not an index")
+    if workers is not None and address is not None:
+        raise ValueError("give workers (a local Ray) or address (a Ray cluster), not both")
+    for name, value in (("workers", workers), ("max_frames", max_frames)):
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int)):
+            raise TypeError(f"{name} must be an int, got {type(value).__name__}")
+        if value is not None and value < 1:
+            raise ValueError(f"{name} must be >= 1, got {value}")
+    if address is not None and (not isinstance(address, str) or not address):
+        raise ValueError(f"address must be a Ray address such as 'auto' or 'host:6379', got {address!r}")
+    if save_map is not None and (not isinstance(save_map, str) or Path(save_map).name != save_map):
+        raise ValueError(f"save_map must be a file name (written into each sequence's folder), got {save_map!r}")
+
+
+def _ray():
+    try:
+        import ray
+    except ImportError as e:
+        raise ImportError(f"{RAY_EXTRA} ({e})") from e
+    return ray
+
+
+def _ray_initialised() -> bool:
+    import sys
+
+    return "ray" in sys.modules and sys.modules["ray"].is_initialized()
+
+
+def _connect(ray, workers: int | None, address: str | None) -> bool:
+    """Start or join Ray as asked; True when this call started the session (and so must shut it down)."""
+    if ray.is_initialized():
+        if workers is not None or address is not None:
+            raise ValueError("Ray is already initialised in this process: leave workers and address unset to use it")
+        return False
+    if address is not None:
+        ray.init(address=address)
+    else:
+        ray.init(num_cpus=workers, include_dashboard=False)
+    return True
+
+
+def run_source(source: SequenceSource, out_root: Path, config: OdometryConfig, device: str, max_frames: int | None,
+               save_map: str | None, report: Report) -> SequenceResult:
+    """One sequence of a batch (a Ray task's body): ``run_sequence`` into ``out_root/<name>``; any exception of the
+    run becomes a ``"failed"`` result instead of propagating."""
+    from .runner import run_sequence
+
+    out = out_root / source.name
+    result = SequenceResult(source.name, str(source.path), str(out), attempts=1)
+    report(source.name, 0, None)
+    try:
+        sequence = source.open()
+        n = len(sequence) if max_frames is None else min(max_frames, len(sequence))
+        report(source.name, 0, n)
+        summary = run_sequence(sequence, out, config, device, max_frames=n,
+                               on_frame=lambda i, n: report(source.name, i + 1, n),
+                               save_map=None if save_map is None else out / save_map)
+    except Exception as e:  # the batch reports any failure of one sequence and goes on
+        result.status, result.error, result.traceback = "failed", f"{type(e).__name__}: {e}", traceback.format_exc()
+        return result
+    result.take_summary(summary, config)
+    return result
+
+
+def _ray_task(source: SequenceSource, progress, **task) -> SequenceResult:
+    return run_source(source, report=lambda name, done, total: progress.update.remote(name, done, total), **task)
+
+
+class _Progress:
+    """Ray actor the tasks report frames to: per sequence (done, total) and how many runs started."""
+
+    def __init__(self):
+        self.frames: dict[str, tuple[int, int]] = {}
+        self.starts: dict[str, int] = {}
+
+    def update(self, name: str, done: int, total: int | None) -> None:
+        if total is None:
+            self.starts[name] = self.starts.get(name, 0) + 1
+        self.frames[name] = (done, total or 0)
+
+    def snapshot(self) -> tuple[dict[str, tuple[int, int]], dict[str, int]]:
+        return self.frames, self.starts
+
+
+class _Batch:
+    """The driver's side: results in source order, the table rewritten as each sequence ends, the progress bar."""
+
+    def __init__(self, sources: list[SequenceSource], out: Path, progress: bool,
+                 on_result: Callable[[SequenceResult], None] | None, info: dict):
+        from tqdm import tqdm
+
+        self.sources, self.out, self.on_result, self.info = sources, out, on_result, info
+        self.results: dict[str, SequenceResult] = {}
+        self.frames: dict[str, tuple[int, int]] = {}
+        self.bar = tqdm(total=0, unit="frame", disable=not progress, dynamic_ncols=True)
+        self.start = time.perf_counter()
+
+    def serial(self, task: dict) -> list[SequenceResult]:
+        def report(name: str, done: int, total: int | None) -> None:
+            self.frames[name] = (done, total or 0)
+            self._refresh()
+
+        try:
+            for source in self.sources:
+                self._finish(run_source(source, report=report, **task))
+        except KeyboardInterrupt:
+            self._stop()
+            raise
+        return self._close()
+
+    def on_ray(self, ray, task: dict) -> list[SequenceResult]:
+        resources = {"num_cpus": 1, "num_gpus": 1} if task["device"].startswith("cuda") else {"num_cpus": 1}
+        remote = ray.remote(max_retries=1, **resources)(_ray_task)
+        progress = ray.remote(num_cpus=0)(_Progress).remote()
+        pending = {remote.remote(s, progress, **task): s for s in self.sources}
+        starts: dict[str, int] = {}
+        try:
+            while pending:
+                ready, _ = ray.wait(list(pending), num_returns=1, timeout=0.25)
+                frames, starts = ray.get(progress.snapshot.remote())
+                self.frames.update({k: v for k, v in frames.items() if k not in self.results})
+                self._refresh()
+                for ref in ready:
+                    source = pending.pop(ref)
+                    try:
+                        result = ray.get(ref)
+                    except ray.exceptions.RayError as e:  # the worker died twice, ran out of memory, ...
+                        result = SequenceResult(source.name, str(source.path), str(self.out / source.name), "failed",
+                                                f"{type(e).__name__}: {e}".splitlines()[0])
+                    result.attempts = max(starts.get(source.name, 0), 1)
+                    self._finish(result)
+        except KeyboardInterrupt:
+            for ref in pending:
+                ray.cancel(ref)
+            self._stop(starts)
+            raise
+        return self._close()
+
+    def _refresh(self) -> None:
+        total, done = sum(t for _, t in self.frames.values()), sum(d for d, _ in self.frames.values())
+        if (total, done) != (self.bar.total, self.bar.n):
+            self.bar.total, self.bar.n = total, done
+            self.bar.refresh()
+
+    def _finish(self, result: SequenceResult) -> None:
+        self.results[result.name] = result
+        if result.frames is not None:
+            self.frames[result.name] = (result.frames, result.frames)
+        self._refresh()
+        self._write_table()
+        if self.on_result is not None:
+            self.on_result(result)
+
+    def _stop(self, starts: dict[str, int] | None = None) -> None:
+        """Ctrl-C: what did not finish is ``"cancelled"``; the table and plot of what did are written."""
+        for s in self.sources:
+            if s.name not in self.results:
+                self.results[s.name] = SequenceResult(s.name, str(s.path), str(self.out / s.name), "cancelled",
+                                                      "interrupted (Ctrl-C)", attempts=(starts or {}).get(s.name, 0))
+        self._close()
+
+    def _close(self) -> list[SequenceResult]:
+        self.bar.close()
+        self._write_table()
+        from .evaluation.comparison import plot_sequence_comparison
+
+        rows = self._ordered()
+        plot_sequence_comparison(self.out / "batch.png", [r.row() for r in rows])
+        return rows
+
+    def _ordered(self) -> list[SequenceResult]:
+        return [self.results[s.name] for s in self.sources if s.name in self.results]
+
+    def _write_table(self) -> None:
+        rows = self._ordered()
+        done = [r for r in rows if r.status == "ok"]
+        wall = time.perf_counter() - self.start
+        frames = sum(r.frames for r in done)
+        table = {**self.info, "sequences": len(self.sources), "ok": len(done), "frames": frames, "wall_s": wall,
+                 "fps": frames / wall, "rows": [{**r.row(), "traceback": r.traceback} for r in rows]}
+        _replace(self.out / "batch.json", lambda f: json.dump(table, f, indent=2))
+
+        def write_csv(f):
+            writer = csv.DictWriter(f, fieldnames=SequenceResult.columns())
+            writer.writeheader()
+            writer.writerows(r.row() for r in rows)
+
+        _replace(self.out / "batch.csv", write_csv)
+
+
+def _replace(path: Path, write: Callable) -> None:
+    """Write ``path`` through a temporary file and a rename, so a reader never sees half a table."""
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w", newline="") as f:
+        write(f)
+    os.replace(tmp, path)
