@@ -17,11 +17,12 @@ def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="kdd-warp", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
 
-    odo = sub.add_parser("odometry", help="run KDD odometry on a sequence (or a generated synthetic one)")
-    src = odo.add_mutually_exclusive_group(required=True)
-    src.add_argument("path", nargs="?", type=Path, help="KITTI sequence or folder of scans")
-    src.add_argument("--synthetic", action="store_true", help="generate a synthetic sequence and run on it")
-    odo.add_argument("--sequence", help="KITTI sequence id when PATH is a dataset root with sequences/")
+    odo = sub.add_parser("odometry", help="run KDD odometry on sequences (or a generated synthetic one)")
+    odo.add_argument("path", nargs="*", type=Path, help="KITTI sequences or folders of scans (several: a batch)")
+    odo.add_argument("--synthetic", action="store_true", help="generate a synthetic sequence and run on it")
+    odo.add_argument("--sequence", nargs="+", help="KITTI sequence ids when PATH is a dataset root with sequences/")
+    odo.add_argument("--workers", type=int, help="batch on a local Ray with N CPUs (needs kdd-warp[ray])")
+    odo.add_argument("--ray", metavar="ADDRESS", help="batch on the Ray cluster at ADDRESS (e.g. auto, host:6379)")
     odo.add_argument("--columns", type=int, default=4, help="float32 values per point in .bin scans (default 4)")
     odo.add_argument("--frames", type=int, help="process at most N frames (synthetic: generate N, default 30)")
     odo.add_argument("--seed", type=int, default=0, help="synthetic scene seed")
@@ -60,6 +61,8 @@ def main(argv: list[str] | None = None) -> int:
     elif extra:
         parser.error(f"unrecognized arguments: {' '.join(extra)}")
     command = {"odometry": cmd_odometry, "eval": cmd_eval, "train": cmd_train, "demo": cmd_demo}[args.command]
+    if args.command == "odometry":
+        command = _odometry_command(parser, args)
     try:
         return command(args)
     except (ValueError, TypeError, FileNotFoundError, ImportError) as e:
@@ -89,6 +92,48 @@ def cmd_eval(args) -> int:
 
         plot_trajectories(args.plot, est, gt, title=f"{args.est.name} vs {args.gt.name}")
     return 0
+
+
+def _odometry_command(parser: argparse.ArgumentParser, args):
+    """``cmd_batch`` for several sequences or ``--workers``/``--ray``; else ``cmd_odometry``, with one PATH/id."""
+    if args.synthetic == bool(args.path):
+        parser.error("odometry: give PATH [PATH ...] or --synthetic")
+    ids = args.sequence or []
+    if len(args.path) > 1 or len(ids) > 1 or args.workers is not None or args.ray is not None:
+        if args.synthetic:
+            parser.error("odometry: --workers and --ray batch the sequences given as PATHs, not --synthetic")
+        return cmd_batch
+    args.path = args.path[0] if args.path else None
+    args.sequence = ids[0] if ids else None
+    return cmd_odometry
+
+
+def cmd_batch(args) -> int:
+    """Every sequence with one config (``kdd_warp.batch.run_batch``); exit 1 when a sequence failed, 130 on Ctrl-C."""
+    from .batch import run_batch, sources_from
+
+    config = None
+    if args.config:
+        from .odometry.config import OdometryConfig
+
+        config = OdometryConfig.load_yaml(args.config)
+    sources = sources_from(args.path, args.sequence, args.columns)
+    try:
+        results = run_batch(sources, args.out, config, args.device, workers=args.workers, address=args.ray,
+                            max_frames=args.frames, save_map=None if args.save_map is None else str(args.save_map),
+                            progress=not args.no_progress)
+    except KeyboardInterrupt:
+        print(f"kdd-warp odometry: interrupted; what finished is in {args.out / 'batch.csv'}", file=sys.stderr)
+        return 130
+    print(f"{'sequence':<16}{'status':<10}{'frames':>7}{'frames/s':>10}{'KITTI %':>9}{'ATE m':>9}{'lost':>6}"
+          "  front-end")
+    for r in results:
+        figures = [f"{v:>{w}.{p}f}" if v is not None else f"{'-':>{w}}" for v, w, p in
+                   ((r.fps, 10, 2), (r.kitti_translation_pct, 9, 3), (r.ate_rmse_m, 9, 4))]
+        print(f"{r.name:<16}{r.status:<10}{r.frames or 0:>7}{''.join(figures)}{r.lost_frames or 0:>6}  "
+              f"{r.front_end or '-'}" + (f"  {r.error}" if r.error else ""))
+    print(f"results in {args.out}/<sequence>/, table {args.out / 'batch.csv'}, plot {args.out / 'batch.png'}")
+    return 0 if all(r.status == "ok" for r in results) else 1
 
 
 def cmd_odometry(args) -> int:
