@@ -197,7 +197,8 @@ def _ray():
 def _ray_initialised() -> bool:
     import sys
 
-    return "ray" in sys.modules and sys.modules["ray"].is_initialized()
+    ray = sys.modules.get("ray")
+    return ray is not None and ray.is_initialized()
 
 
 def _connect(ray, workers: int | None, address: str | None) -> bool:
@@ -237,7 +238,14 @@ def run_source(source: SequenceSource, out_root: Path, config: OdometryConfig, d
 
 
 def _ray_task(source: SequenceSource, progress, **task) -> SequenceResult:
-    return run_source(source, report=lambda name, done, total: progress.update.remote(name, done, total), **task)
+    import ray
+
+    def report(name: str, done: int, total: int | None) -> None:
+        update = progress.update.remote(name, done, total)
+        if total is None:  # a run starts: wait until it is counted, so that a worker dying soon after cannot lose it
+            ray.get(update)
+
+    return run_source(source, report=report, **task)
 
 
 class _Progress:
@@ -288,6 +296,17 @@ class _Batch:
         progress = ray.remote(num_cpus=0)(_Progress).remote()
         pending = {remote.remote(s, progress, **task): s for s in self.sources}
         starts: dict[str, int] = {}
+
+        def collect(ref) -> SequenceResult:
+            source = pending.pop(ref)
+            try:
+                result = ray.get(ref)
+            except ray.exceptions.RayError as e:  # the worker died on both attempts, ran out of memory, ...
+                result = SequenceResult(source.name, str(source.path), str(self.out / source.name), "failed",
+                                        f"{type(e).__name__}: {e}".splitlines()[0])
+            result.attempts = max(starts.get(source.name, 0), 1)
+            return result
+
         try:
             while pending:
                 ready, _ = ray.wait(list(pending), num_returns=1, timeout=0.25)
@@ -295,17 +314,13 @@ class _Batch:
                 self.frames.update({k: v for k, v in frames.items() if k not in self.results})
                 self._refresh()
                 for ref in ready:
-                    source = pending.pop(ref)
-                    try:
-                        result = ray.get(ref)
-                    except ray.exceptions.RayError as e:  # the worker died twice, ran out of memory, ...
-                        result = SequenceResult(source.name, str(source.path), str(self.out / source.name), "failed",
-                                                f"{type(e).__name__}: {e}".splitlines()[0])
-                    result.attempts = max(starts.get(source.name, 0), 1)
-                    self._finish(result)
+                    self._finish(collect(ref))
         except KeyboardInterrupt:
-            for ref in pending:
+            finished, running = ray.wait(list(pending), num_returns=len(pending), timeout=0) if pending else ([], [])
+            for ref in running:
                 ray.cancel(ref)
+            for ref in finished:  # ended before the interrupt: kept (on_result is not called any more)
+                self._finish(collect(ref), notify=False)
             self._stop(starts)
             raise
         return self._close()
@@ -316,13 +331,13 @@ class _Batch:
             self.bar.total, self.bar.n = total, done
             self.bar.refresh()
 
-    def _finish(self, result: SequenceResult) -> None:
+    def _finish(self, result: SequenceResult, notify: bool = True) -> None:
         self.results[result.name] = result
         if result.frames is not None:
             self.frames[result.name] = (result.frames, result.frames)
         self._refresh()
         self._write_table()
-        if self.on_result is not None:
+        if notify and self.on_result is not None:
             self.on_result(result)
 
     def _stop(self, starts: dict[str, int] | None = None) -> None:

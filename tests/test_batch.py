@@ -1,0 +1,225 @@
+"""Batch odometry (``kdd_warp.batch``): outputs identical to single runs, failures reported per sequence, a killed
+worker's task retried once, Ctrl-C, the CLI's batch dispatch.
+
+The serial tests come first: once the module's Ray session is up, ``run_batch`` without workers/address uses it.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from kdd_warp.batch import SequenceSource, run_batch, sources_from
+from kdd_warp.cli import main
+from kdd_warp.datasets import open_sequence
+from kdd_warp.datasets.io import read_bin, read_kitti_poses, write_bin
+from kdd_warp.datasets.synthetic import generate_sequence
+from kdd_warp.odometry.config import OdometryConfig
+from kdd_warp.runner import run_sequence
+
+ICP = OdometryConfig(mode="icp")
+N_FRAMES, N_AZIMUTH = 5, 300
+FILES = {"poses_kitti.txt", "poses_tum.txt", "timings.csv", "timings.json", "summary.json", "trajectory.png"}
+
+
+@pytest.fixture(scope="module")
+def sequences(tmp_path_factory) -> list:
+    """Three short generated sequences (a few metres each, ~20 k points a scan)."""
+    root = tmp_path_factory.mktemp("sequences")
+    return [generate_sequence(root / f"drive{i}", n_frames=N_FRAMES, seed=i, n_azimuth=N_AZIMUTH) for i in range(3)]
+
+
+@pytest.fixture(scope="module")
+def singles(sequences, tmp_path_factory) -> dict:
+    """The reference: one ``run_sequence`` per sequence in this process, as a single ``kdd-warp odometry`` run."""
+    root = tmp_path_factory.mktemp("singles")
+    for p in sequences:
+        run_sequence(open_sequence(p), root / p.name, ICP)
+    return {p.name: root / p.name for p in sequences}
+
+
+@pytest.fixture(scope="module")
+def ray_session():
+    """One local Ray cluster (2 CPUs) for the module's Ray tests."""
+    ray = pytest.importorskip("ray")
+    ray.init(num_cpus=2, include_dashboard=False, object_store_memory=100 * 2**20, log_to_driver=False)
+    yield ray
+    ray.shutdown()
+
+
+def _nan_frame(src, dst, frame: int = 2):
+    """A copy of ``src`` whose scan ``frame`` has a NaN coordinate."""
+    shutil.copytree(src, dst)
+    path = dst / "velodyne" / f"{frame:06d}.bin"
+    points, intensity = read_bin(path)
+    points[7, 1] = np.nan
+    write_bin(path, points, intensity)
+    return dst
+
+
+def _same_as_single(result, singles) -> None:
+    assert result.status == "ok", result.error
+    out, ref = Path(result.out), singles[result.name]
+    assert {p.name for p in ref.iterdir()} == FILES <= {p.name for p in out.iterdir()}
+    np.testing.assert_array_equal(read_kitti_poses(out / "poses_kitti.txt"), read_kitti_poses(ref / "poses_kitti.txt"))
+    assert (out / "poses_kitti.txt").read_bytes() == (ref / "poses_kitti.txt").read_bytes()
+    assert (out / "poses_tum.txt").read_bytes() == (ref / "poses_tum.txt").read_bytes()
+    summary = json.loads((ref / "summary.json").read_text())
+    assert result.frames == summary["frames"] == N_FRAMES
+    assert result.ate_rmse_m == summary["metrics"]["ate"]["rmse"]
+    assert result.kitti_translation_pct == summary["metrics"]["kitti"]["translation_pct"]
+    assert result.lost_frames == summary["lost_frames"] and result.front_end == "icp"
+
+
+def _table(out) -> list[dict]:
+    with open(out / "batch.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    table = json.loads((out / "batch.json").read_text())
+    assert [r["name"] for r in table["rows"]] == [r["name"] for r in rows]
+    assert (out / "batch.png").read_bytes()[:4] == b"\x89PNG"
+    return rows
+
+
+# -- in this process (no Ray) ---------------------------------------------------------------------------------------
+def test_serial_batch_matches_single_runs_and_reports_failures(sequences, singles, tmp_path):
+    bad = [_nan_frame(sequences[1], tmp_path / "nan_frame"), tmp_path / "missing", tmp_path / "empty"]
+    bad[2].mkdir()
+    seen = []
+    results = run_batch([sequences[0], *bad, sequences[2]], tmp_path / "out", ICP, progress=False,
+                        on_result=seen.append)
+    assert [r.name for r in results] == ["drive0", "nan_frame", "missing", "empty", "drive2"] == [r.name for r in seen]
+    _same_as_single(results[0], singles)
+    _same_as_single(results[4], singles)
+    assert [r.status for r in results[1:4]] == ["failed"] * 3
+    assert results[1].error.startswith("ValueError") and "NaN" in results[1].error
+    assert results[2].error.startswith("FileNotFoundError") and "missing" in results[2].error
+    assert results[3].error.startswith("ValueError")
+    rows = _table(tmp_path / "out")
+    assert [r["status"] for r in rows] == [r.status for r in results]
+    assert rows[1]["error"] == results[1].error and rows[0]["frames"] == str(N_FRAMES)
+    table = json.loads((tmp_path / "out" / "batch.json").read_text())
+    assert table["frames"] == 2 * N_FRAMES and table["ok"] == 2 and "Traceback" in table["rows"][1]["traceback"]
+
+
+def test_serial_ctrl_c_writes_what_finished(sequences, tmp_path):
+    def interrupt(result):
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_batch(sequences, tmp_path, ICP, progress=False, on_result=interrupt)
+    assert [r["status"] for r in _table(tmp_path)] == ["ok", "cancelled", "cancelled"]
+    assert (tmp_path / "drive0" / "poses_kitti.txt").is_file() and not (tmp_path / "drive1").exists()
+
+
+def test_bad_arguments(sequences, tmp_path):
+    with pytest.raises(ValueError, match="no sequences"):
+        run_batch([], tmp_path)
+    with pytest.raises(ValueError, match="same folder"):
+        run_batch([sequences[0], sequences[0]], tmp_path)
+    with pytest.raises(TypeError, match="config"):
+        run_batch(sequences, tmp_path, {"mode": "icp"})
+    with pytest.raises(TypeError, match="workers"):
+        run_batch(sequences, tmp_path, ICP, workers=1.5)
+    with pytest.raises(ValueError, match="workers"):
+        run_batch(sequences, tmp_path, ICP, workers=0)
+    with pytest.raises(ValueError, match="not both"):
+        run_batch(sequences, tmp_path, ICP, workers=1, address="auto")
+    with pytest.raises(ValueError, match="device"):
+        run_batch(sequences, tmp_path, ICP, device="tpu")
+    with pytest.raises(ValueError, match="file name"):
+        run_batch(sequences, tmp_path, ICP, save_map="maps/map.ply")
+    with pytest.raises(ValueError, match="existing file"):
+        run_batch(sequences, sequences[0] / "poses.txt", ICP)
+    with pytest.raises(ValueError, match="one dataset root"):
+        sources_from(sequences, ["00"])
+    with pytest.raises(ValueError, match="folder name"):
+        SequenceSource(tmp_path, name="a/b")
+
+
+def test_without_ray_the_error_names_the_extra(sequences, tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` raises ImportError
+    with pytest.raises(ImportError, match=r"kdd-warp\[ray\]"):
+        run_batch(sequences, tmp_path, ICP, workers=1)
+    assert main(["odometry", *map(str, sequences), "--workers", "1", "--out", str(tmp_path)]) == 2
+
+
+def test_cli_batch_of_a_kitti_root(sequences, tmp_path, capsys):
+    for p in sequences[:2]:
+        shutil.copytree(p, tmp_path / "kitti" / "sequences" / p.name.replace("drive", "0"))
+    config = tmp_path / "icp.yaml"
+    ICP.save_yaml(config)
+    rc = main(["odometry", str(tmp_path / "kitti"), "--sequence", "00", "01", "--frames", "3", "--config", str(config),
+               "--out", str(tmp_path / "out"), "--no-progress"])
+    assert rc == 0
+    assert [r["name"] for r in _table(tmp_path / "out")] == ["00", "01"]
+    assert len(read_kitti_poses(tmp_path / "out" / "01" / "poses_kitti.txt")) == 3
+    printed = capsys.readouterr().out
+    assert "00 " in printed and "batch.csv" in printed
+    assert main(["odometry", str(sequences[0]), str(tmp_path / "nope"), "--config", str(config),
+                 "--out", str(tmp_path / "out2"), "--no-progress"]) == 1  # a failed sequence: exit 1
+    for argv in (["odometry"], ["odometry", "--synthetic", "--workers", "2"], ["odometry", "x", "--synthetic"]):
+        with pytest.raises(SystemExit):
+            main(argv)
+
+
+# -- on a local Ray cluster -----------------------------------------------------------------------------------------
+def test_ray_batch_matches_single_runs(ray_session, sequences, singles, tmp_path):
+    results = run_batch(sequences, tmp_path, ICP, progress=False)
+    assert [r.name for r in results] == [p.name for p in sequences]
+    for r in results:
+        _same_as_single(r, singles)
+        assert r.attempts == 1
+    assert [r["status"] for r in _table(tmp_path)] == ["ok"] * 3
+
+
+def test_ray_failing_sequences_do_not_stop_the_others(ray_session, sequences, singles, tmp_path):
+    nan = _nan_frame(sequences[1], tmp_path / "nan_frame")
+    results = run_batch([nan, sequences[0], tmp_path / "missing"], tmp_path / "out", ICP, progress=False)
+    assert [r.status for r in results] == ["failed", "ok", "failed"]
+    assert "NaN" in results[0].error and results[2].error.startswith("FileNotFoundError")
+    _same_as_single(results[1], singles)
+    assert [r["status"] for r in _table(tmp_path / "out")] == ["failed", "ok", "failed"]
+
+
+def test_ray_killed_worker_is_retried_once(ray_session, sequences, singles, tmp_path):
+    class Crashing(SequenceSource):
+        """Kills its worker process while reading frame 2: drive1 on its first attempt only (a marker file remembers
+        it), drive2 on every attempt."""
+
+        def open(self):
+            sequence = super().open()
+            marker = tmp_path / f"{self.name}.crashed"
+            if self.name == "drive2" or not marker.exists():
+                marker.touch()
+                read = sequence._read
+                sequence._read = lambda i: os._exit(1) if i == 2 else read(i)
+            return sequence
+
+    results = run_batch([Crashing(sequences[1]), Crashing(sequences[2])], tmp_path / "out", ICP, progress=False)
+    assert (tmp_path / "drive1.crashed").exists()
+    _same_as_single(results[0], singles)  # killed once, retried, complete
+    assert results[0].attempts == 2
+    assert results[1].status == "failed" and results[1].attempts == 2  # killed on both attempts
+    assert "WorkerCrashedError" in results[1].error or "died" in results[1].error
+    assert [r["status"] for r in _table(tmp_path / "out")] == ["ok", "failed"]
+
+
+def test_ray_ctrl_c_cancels_and_keeps_what_finished(ray_session, sequences, tmp_path):
+    def interrupt(result):
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_batch(sequences, tmp_path, ICP, progress=False, on_result=interrupt)
+    rows = _table(tmp_path)
+    statuses = [r["status"] for r in rows]
+    assert len(rows) == 3 and "ok" in statuses and "cancelled" in statuses and set(statuses) <= {"ok", "cancelled"}
+    for r in rows:
+        if r["status"] == "ok":
+            assert (tmp_path / r["name"] / "poses_kitti.txt").is_file()
