@@ -28,6 +28,7 @@ def plot_sequence_comparison(path: Path | str, rows: list[dict]) -> Path:
                 ax.text(r[key], i, f" {r[key]:.3g}", va="center", fontsize=8)
         ax.set_yticks(range(len(rows)), names if k == 0 else [""] * len(rows))
         ax.set_ylim(len(rows) - 0.5, -0.5)
+        ax.set_xlim(left=0)
         ax.set_xlabel(label)
         ax.grid(True, axis="x", alpha=0.3)
     fig.suptitle(f"{len(rows)} sequences, {sum(r.get('status') == 'ok' for r in rows)} ok")
