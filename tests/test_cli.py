@@ -92,7 +92,7 @@ class _FakeOdometry:
         pose = np.eye(4)
         pose[0, 3] = float(len(self.poses))
         self.poses.append(pose)
-        self.frames.append(types.SimpleNamespace(timings={"icp": 0.01, "deskew": 0.002}))
+        self.frames.append(types.SimpleNamespace(timings={"icp": 0.01, "deskew": 0.002}, lost=len(self.poses) == 3))
         return pose
 
 
@@ -119,7 +119,7 @@ def test_odometry_outputs_with_a_stand_in(tmp_path, monkeypatch):
     assert rows[0] == "frame,points,total_s,icp_s,deskew_s" and len(rows) == 5
     assert len(json.loads((out / "timings.json").read_text())) == 4
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["frames"] == 4 and summary["map_memory_bytes"] == 1024
+    assert summary["frames"] == 4 and summary["map_memory_bytes"] == 1024 and summary["lost_frames"] == 1
     assert not summary["metrics"]["kitti"]["standard_lengths"]  # 3.3 m: short segments, labelled
     ref = kitti_errors(_straight(4, 1.1), _straight(4)).translation_pct
     assert summary["metrics"]["kitti"]["translation_pct"] == pytest.approx(ref) and ref > 9.0
