@@ -28,7 +28,7 @@ from .odometry.config import OdometryConfig
 RAY_EXTRA = "batch runs on Ray need Ray: pip install 'kdd-warp[ray]'"
 TABLE_FILES = ("batch.csv", "batch.json", "batch.png")
 
-Report = Callable[[str, int, "int | None"], None]  # (sequence name, frames done, frames to run; None: a run starts)
+Report = Callable[[str, int, int], None]  # (sequence name, frames done, frames to run)
 
 
 @dataclass
@@ -61,8 +61,8 @@ class SequenceSource:
 @dataclass
 class SequenceResult:
     """One row of the batch table. ``status``: ``"ok"``, ``"failed"`` (``error`` says why; ``traceback`` for
-    exceptions in the run) or ``"cancelled"`` (stopped by Ctrl-C). ``attempts``: the runs started (2 after a retry).
-    The figures come from the run's ``summary`` (None when it has none, e.g. no ground truth for drift/ATE)."""
+    exceptions in the run) or ``"cancelled"`` (stopped by Ctrl-C). ``attempts``: the runs started (2 after a retry;
+    0: unknown). The figures come from the run's ``summary`` (None when it has none, e.g. no ground truth)."""
 
     name: str
     path: str
@@ -215,14 +215,13 @@ def _connect(ray, workers: int | None, address: str | None) -> bool:
 
 
 def run_source(source: SequenceSource, out_root: Path, config: OdometryConfig, device: str, max_frames: int | None,
-               save_map: str | None, report: Report) -> SequenceResult:
+               save_map: str | None, report: Report, attempt: int = 1) -> SequenceResult:
     """One sequence of a batch (a Ray task's body): ``run_sequence`` into ``out_root/<name>``; any exception of the
-    run becomes a ``"failed"`` result instead of propagating."""
+    run becomes a ``"failed"`` result instead of propagating. ``attempt``: which run of this sequence this is."""
     from .runner import run_sequence
 
     out = out_root / source.name
-    result = SequenceResult(source.name, str(source.path), str(out), attempts=1)
-    report(source.name, 0, None)
+    result = SequenceResult(source.name, str(source.path), str(out), attempts=attempt)
     try:
         sequence = source.open()
         n = len(sequence) if max_frames is None else min(max_frames, len(sequence))
@@ -240,25 +239,27 @@ def run_source(source: SequenceSource, out_root: Path, config: OdometryConfig, d
 def _ray_task(source: SequenceSource, progress, **task) -> SequenceResult:
     import ray
 
-    def report(name: str, done: int, total: int | None) -> None:
-        update = progress.update.remote(name, done, total)
-        if total is None:  # a run starts: wait until it is counted, so that a worker dying soon after cannot lose it
-            ray.get(update)
-
-    return run_source(source, report=report, **task)
+    try:  # counted before the run goes on, so that a worker dying soon after cannot lose the attempt
+        attempt = ray.get(progress.start.remote(source.name), timeout=60)
+    except ray.exceptions.RayError:  # no progress actor: the run matters more than its bar (attempts unknown)
+        attempt = 0
+    return run_source(source, report=lambda *update: progress.update.remote(*update), attempt=attempt, **task)
 
 
 class _Progress:
-    """Ray actor the tasks report frames to: per sequence (done, total) and how many runs started."""
+    """Ray actor the tasks report to: per sequence (frames done, frames to run) and how many runs started."""
 
     def __init__(self):
         self.frames: dict[str, tuple[int, int]] = {}
         self.starts: dict[str, int] = {}
 
-    def update(self, name: str, done: int, total: int | None) -> None:
-        if total is None:
-            self.starts[name] = self.starts.get(name, 0) + 1
-        self.frames[name] = (done, total or 0)
+    def start(self, name: str) -> int:
+        self.starts[name] = self.starts.get(name, 0) + 1
+        self.frames[name] = (0, 0)
+        return self.starts[name]
+
+    def update(self, name: str, done: int, total: int) -> None:
+        self.frames[name] = (done, total)
 
     def snapshot(self) -> tuple[dict[str, tuple[int, int]], dict[str, int]]:
         return self.frames, self.starts
@@ -278,8 +279,8 @@ class _Batch:
         self.start = time.perf_counter()
 
     def serial(self, task: dict) -> list[SequenceResult]:
-        def report(name: str, done: int, total: int | None) -> None:
-            self.frames[name] = (done, total or 0)
+        def report(name: str, done: int, total: int) -> None:
+            self.frames[name] = (done, total)
             self._refresh()
 
         try:
@@ -296,23 +297,35 @@ class _Batch:
         progress = ray.remote(num_cpus=0)(_Progress).remote()
         pending = {remote.remote(s, progress, **task): s for s in self.sources}
         starts: dict[str, int] = {}
+        poll = progress.snapshot.remote()
+
+        def read_progress(timeout: float) -> None:
+            """Take the progress actor's latest snapshot if it is there within ``timeout``; never blocks longer."""
+            nonlocal poll, starts
+            if poll is None or not ray.wait([poll], timeout=timeout)[0]:
+                return
+            try:
+                frames, starts = ray.get(poll)
+                poll = progress.snapshot.remote()
+            except ray.exceptions.RayError:  # the progress actor died: the bar moves with the results only
+                poll = None
+                return
+            self.frames.update({k: v for k, v in frames.items() if k not in self.results})
+            self._refresh()
 
         def collect(ref) -> SequenceResult:
             source = pending.pop(ref)
             try:
-                result = ray.get(ref)
+                return ray.get(ref)
             except ray.exceptions.RayError as e:  # the worker died on both attempts, ran out of memory, ...
-                result = SequenceResult(source.name, str(source.path), str(self.out / source.name), "failed",
-                                        f"{type(e).__name__}: {e}".splitlines()[0])
-            result.attempts = max(starts.get(source.name, 0), 1)
-            return result
+                read_progress(timeout=2.0)
+                return SequenceResult(source.name, str(source.path), str(self.out / source.name), "failed",
+                                      f"{type(e).__name__}: {e}".splitlines()[0], attempts=starts.get(source.name, 0))
 
         try:
             while pending:
                 ready, _ = ray.wait(list(pending), num_returns=1, timeout=0.25)
-                frames, starts = ray.get(progress.snapshot.remote())
-                self.frames.update({k: v for k, v in frames.items() if k not in self.results})
-                self._refresh()
+                read_progress(timeout=0)
                 for ref in ready:
                     self._finish(collect(ref))
         except KeyboardInterrupt:
