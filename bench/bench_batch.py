@@ -1,6 +1,6 @@
 """Batch odometry throughput: frames/s over a batch of sequences, serial vs a local Ray with 1 and 2 workers.
 
-Four generated sequences of 20 sweeps (1000 azimuth columns × 64 beams, ~60 k points, 10 m/s), ``mode: icp``. Each
+Four generated sequences of 40 sweeps (1000 azimuth columns × 64 beams, ~60 k points, 10 m/s), ``mode: icp``. Each
 system is the real CLI in a fresh process, as a user runs it: ``singles`` = one ``kdd-warp odometry PATH`` per
 sequence, one after the other; ``serial`` = ``kdd-warp odometry P1 .. P4`` (one process, no Ray); ``ray_1``/``ray_2``
 = the same with ``--workers 1``/``--workers 2``. Systems alternate, ``ROUNDS`` rounds, so machine load hits all alike.
@@ -13,6 +13,7 @@ Run: ``pytest bench/bench_batch.py -s`` (prints the table with ratios to ``seria
 from __future__ import annotations
 
 import json
+import os
 import statistics
 import subprocess
 import sys
@@ -23,7 +24,7 @@ import pytest
 from kdd_warp.datasets.synthetic import generate_sequence
 from kdd_warp.odometry.config import OdometryConfig
 
-N_SEQUENCES, N_FRAMES, N_AZIMUTH, ROUNDS = 4, 20, 1000, 2
+N_SEQUENCES, N_FRAMES, N_AZIMUTH, ROUNDS = 4, 40, 1000, 3
 SYSTEMS = {"singles": None, "serial": [], "ray_1": ["--workers", "1"], "ray_2": ["--workers", "2"]}
 ROWS: dict[str, list[dict]] = {}
 
@@ -51,12 +52,12 @@ def run(system: str, root, paths: list[str], config: str) -> dict:
         for p in paths:
             _cli(p, "--config", config, "--out", str(out / p.rsplit("/", 1)[-1]))
         wall = time.perf_counter() - start
-        return {"end_to_end": N_SEQUENCES * N_FRAMES / wall, "batch": None}
+        return {"end_to_end": N_SEQUENCES * N_FRAMES / wall, "batch": None, "load": os.getloadavg()[0]}
     _cli(*paths, "--config", config, "--out", str(out), *SYSTEMS[system])
     wall = time.perf_counter() - start
     table = json.loads((out / "batch.json").read_text())
     assert table["ok"] == N_SEQUENCES and table["frames"] == N_SEQUENCES * N_FRAMES
-    return {"end_to_end": table["frames"] / wall, "batch": table["fps"]}
+    return {"end_to_end": table["frames"] / wall, "batch": table["fps"], "load": os.getloadavg()[0]}
 
 
 def report() -> None:
@@ -68,8 +69,9 @@ def report() -> None:
     for s, f in fps.items():
         batch = f"{f['batch']:.2f} | {f['batch'] / fps['serial']['batch']:.2f}" if f["batch"] else "- | -"
         print(f"| {s} | {f['end_to_end']:.2f} | {f['end_to_end'] / fps['serial']['end_to_end']:.2f} | {batch} |")
-    print("rounds:", {s: [(round(r["end_to_end"], 2), r["batch"] and round(r["batch"], 2)) for r in rows]
-                      for s, rows in ROWS.items()})
+    print("rounds (end to end, batch, 1-min load average):",
+          {s: [(round(r["end_to_end"], 2), r["batch"] and round(r["batch"], 2), r["load"]) for r in rows]
+           for s, rows in ROWS.items()})
 
 
 @pytest.mark.parametrize("round_system", [(k, s) for k in range(ROUNDS) for s in SYSTEMS],
