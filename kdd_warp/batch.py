@@ -135,6 +135,8 @@ def run_batch(sources: Iterable[SequenceSource | Path | str], out: Path | str, c
     ``on_result`` is called in this process as each sequence ends. A single tqdm bar counts the frames of all
     sequences (``progress=False``: none).
     """
+    if isinstance(sources, (str, os.PathLike, SequenceSource)):
+        raise TypeError("sources must be a list of paths or SequenceSources, not one of them")
     sources = [s if isinstance(s, SequenceSource) else SequenceSource(s) for s in sources]
     _check_batch(sources, out, config, device, workers, address, max_frames, save_map)
     out = Path(out).expanduser().resolve()

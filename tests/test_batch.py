@@ -121,6 +121,8 @@ def test_serial_ctrl_c_writes_what_finished(sequences, tmp_path):
 def test_bad_arguments(sequences, tmp_path):
     with pytest.raises(ValueError, match="no sequences"):
         run_batch([], tmp_path)
+    with pytest.raises(TypeError, match="list"):
+        run_batch(sequences[0], tmp_path)
     with pytest.raises(ValueError, match="same folder"):
         run_batch([sequences[0], sequences[0]], tmp_path)
     with pytest.raises(TypeError, match="config"):
