@@ -188,6 +188,8 @@ def test_ray_failing_sequences_do_not_stop_the_others(ray_session, sequences, si
     assert "NaN" in results[0].error and results[2].error.startswith("FileNotFoundError")
     _same_as_single(results[1], singles)
     assert [r["status"] for r in _table(tmp_path / "out")] == ["failed", "ok", "failed"]
+    with pytest.raises(ValueError, match="no GPU"):  # num_gpus=1 tasks would never be scheduled: refused at once
+        run_batch(sequences, tmp_path / "cuda", ICP, device="cuda")
 
 
 def test_ray_killed_worker_is_retried_once(ray_session, sequences, singles, tmp_path):
