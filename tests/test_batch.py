@@ -10,6 +10,7 @@ import csv
 import json
 import os
 import shutil
+import subprocess
 import sys
 from pathlib import Path
 
@@ -181,13 +182,23 @@ def test_ray_batch_matches_single_runs(ray_session, sequences, singles, tmp_path
     assert [r["status"] for r in _table(tmp_path)] == ["ok"] * 3
 
 
-def test_ray_failing_sequences_do_not_stop_the_others(ray_session, sequences, singles, tmp_path):
+def test_ray_cli_joins_a_cluster_and_failures_do_not_stop_the_others(ray_session, sequences, singles, tmp_path):
+    """``kdd-warp odometry ... --ray ADDRESS`` in another process, joining this module's cluster."""
     nan = _nan_frame(sequences[1], tmp_path / "nan_frame")
-    results = run_batch([nan, sequences[0], tmp_path / "missing"], tmp_path / "out", ICP, progress=False)
-    assert [r.status for r in results] == ["failed", "ok", "failed"]
-    assert "NaN" in results[0].error and results[2].error.startswith("FileNotFoundError")
-    _same_as_single(results[1], singles)
-    assert [r["status"] for r in _table(tmp_path / "out")] == ["failed", "ok", "failed"]
+    config = tmp_path / "icp.yaml"
+    ICP.save_yaml(config)
+    address = ray_session.get_runtime_context().gcs_address
+    cli = subprocess.run([sys.executable, "-m", "kdd_warp.cli", "odometry", str(nan), str(sequences[0]),
+                          str(tmp_path / "missing"), "--ray", address, "--config", str(config),
+                          "--out", str(tmp_path / "out"), "--no-progress"], capture_output=True, text=True)
+    assert cli.returncode == 1, cli.stderr[-2000:]  # a sequence failed
+    rows = _table(tmp_path / "out")
+    assert [r["status"] for r in rows] == ["failed", "ok", "failed"]
+    assert "NaN" in rows[0]["error"] and rows[2]["error"].startswith("FileNotFoundError")
+    assert json.loads((tmp_path / "out" / "batch.json").read_text())["address"] == address
+    ref = singles["drive0"]
+    for name in ("poses_kitti.txt", "poses_tum.txt"):
+        assert (tmp_path / "out" / "drive0" / name).read_bytes() == (ref / name).read_bytes()
     with pytest.raises(ValueError, match="no GPU"):  # num_gpus=1 tasks would never be scheduled: refused at once
         run_batch(sequences, tmp_path / "cuda", ICP, device="cuda")
 
