@@ -24,6 +24,7 @@ from pathlib import Path
 
 from .datasets.frame import Sequence
 from .odometry.config import OdometryConfig
+from .runner import MAP_SUFFIXES
 
 RAY_EXTRA = "batch runs on Ray need Ray: pip install 'kdd-warp[ray]'"
 TABLE_FILES = ("batch.csv", "batch.json", "batch.png")
@@ -77,6 +78,7 @@ class SequenceResult:
     kitti_segments: str | None = None
     ate_rmse_m: float | None = None
     lost_frames: int | None = None
+    bad_frames: int | None = None
     front_end: str | None = None
     device: str | None = None
     attempts: int = 0
@@ -84,17 +86,19 @@ class SequenceResult:
     summary: dict | None = None
 
     def take_summary(self, summary: dict, config: OdometryConfig) -> None:
-        """Fill the figures from ``run_sequence``'s summary (``front_end``: the summary's, else ``config.mode``)."""
+        """Fill the figures from ``run_sequence``'s summary: ``lost_frames``/``bad_frames`` count its lists (lost:
+        constant-velocity poses; bad: unreadable scans, lost too). ``front_end``: the summary's, else the config's."""
         self.summary = summary
         self.frames, self.wall_s, self.fps = summary["frames"], summary["wall_s"], summary["fps"]
-        self.device, self.lost_frames = summary.get("device"), summary.get("lost_frames")
+        self.device = summary.get("device")
+        self.lost_frames, self.bad_frames = len(summary["lost_frames"]), len(summary["bad_frames"])
         self.front_end = summary.get("front_end", config.mode)
         metrics = summary.get("metrics")
         if metrics:
             kitti = metrics["kitti"]
             self.kitti_translation_pct = _finite(kitti["translation_pct"])
             self.kitti_rotation_deg_per_100m = _finite(kitti["rotation_deg_per_100m"])
-            self.kitti_segments = kitti["segments"]
+            self.kitti_segments = kitti.get("segments")
             self.ate_rmse_m = _finite(metrics["ate"]["rmse"])
 
     @classmethod
@@ -106,8 +110,8 @@ class SequenceResult:
         return {name: getattr(self, name) for name in self.columns()}
 
 
-def _finite(value: float) -> float | None:
-    return float(value) if math.isfinite(value) else None
+def _finite(value: float | None) -> float | None:
+    return float(value) if value is not None and math.isfinite(value) else None
 
 
 def sources_from(paths: Iterable[Path | str], kitti_ids: Iterable[str | int] | None = None,
@@ -184,8 +188,10 @@ def _check_batch(sources, out, config, device, workers, address, max_frames, sav
             raise ValueError(f"{name} must be >= 1, got {value}")
     if address is not None and (not isinstance(address, str) or not address):
         raise ValueError(f"address must be a Ray address such as 'auto' or 'host:6379', got {address!r}")
-    if save_map is not None and (not isinstance(save_map, str) or Path(save_map).name != save_map):
-        raise ValueError(f"save_map must be a file name (written into each sequence's folder), got {save_map!r}")
+    if save_map is not None and (not isinstance(save_map, str) or Path(save_map).name != save_map
+                                 or Path(save_map).suffix.lower() not in MAP_SUFFIXES):
+        raise ValueError(f"save_map must be a {'/'.join(MAP_SUFFIXES)} file name (written into each sequence's "
+                         f"folder), got {save_map!r}")
 
 
 def _ray():
@@ -219,12 +225,14 @@ def _connect(ray, workers: int | None, address: str | None) -> bool:
 def run_source(source: SequenceSource, out_root: Path, config: OdometryConfig, device: str, max_frames: int | None,
                save_map: str | None, report: Report, attempt: int = 1) -> SequenceResult:
     """One sequence of a batch (a Ray task's body): ``run_sequence`` into ``out_root/<name>``; any exception of the
-    run becomes a ``"failed"`` result instead of propagating. ``attempt``: which run of this sequence this is."""
-    from .runner import run_sequence
+    run becomes a ``"failed"`` result instead of propagating (with the figures of the frames done when the run
+    stopped part-way, :class:`~kdd_warp.runner.RunStopped`). ``attempt``: which run of this sequence this is."""
+    from .runner import RunStopped, run_sequence
 
     out = out_root / source.name
     result = SequenceResult(source.name, str(source.path), str(out), attempts=attempt)
     try:
+        out.mkdir(parents=True, exist_ok=True)  # where save_map goes, checked before the run
         sequence = source.open()
         n = len(sequence) if max_frames is None else min(max_frames, len(sequence))
         report(source.name, 0, n)
@@ -232,6 +240,8 @@ def run_source(source: SequenceSource, out_root: Path, config: OdometryConfig, d
                                on_frame=lambda i, n: report(source.name, i + 1, n),
                                save_map=None if save_map is None else out / save_map)
     except Exception as e:  # the batch reports any failure of one sequence and goes on
+        if isinstance(e, RunStopped):
+            result.take_summary(e.summary, config)
         result.status, result.error, result.traceback = "failed", f"{type(e).__name__}: {e}", traceback.format_exc()
         return result
     result.take_summary(summary, config)

@@ -27,7 +27,8 @@ from kdd_warp.runner import run_sequence
 
 ICP = OdometryConfig(mode="icp")
 N_FRAMES, N_AZIMUTH = 5, 300
-FILES = {"poses_kitti.txt", "poses_tum.txt", "timings.csv", "timings.json", "summary.json", "trajectory.png"}
+FILES = {"config.yaml", "poses_kitti.txt", "poses_tum.txt", "timings.csv", "timings.json", "summary.json",
+         "trajectory.png", "map.png"}
 
 
 @pytest.fixture(scope="module")
@@ -56,12 +57,20 @@ def ray_session():
 
 
 def _nan_frame(src, dst, frame: int = 2):
-    """A copy of ``src`` whose scan ``frame`` has a NaN coordinate."""
+    """A copy of ``src`` whose scan ``frame`` has a NaN coordinate (the run flags it lost and goes on)."""
     shutil.copytree(src, dst)
     path = dst / "velodyne" / f"{frame:06d}.bin"
     points, intensity = read_bin(path)
     points[7, 1] = np.nan
     write_bin(path, points, intensity)
+    return dst
+
+
+def _corrupt_first_scan(src, dst):
+    """A copy of ``src`` whose first scan file is truncated mid-point (the sequence cannot start: it fails)."""
+    shutil.copytree(src, dst)
+    path = dst / "velodyne" / "000000.bin"
+    path.write_bytes(path.read_bytes()[:-6])
     return dst
 
 
@@ -76,7 +85,7 @@ def _same_as_single(result, singles) -> None:
     assert result.frames == summary["frames"] == N_FRAMES
     assert result.ate_rmse_m == summary["metrics"]["ate"]["rmse"]
     assert result.kitti_translation_pct == summary["metrics"]["kitti"]["translation_pct"]
-    assert result.lost_frames == summary["lost_frames"] and result.front_end == "icp"
+    assert result.lost_frames == len(summary["lost_frames"]) and result.bad_frames == 0 and result.front_end == "icp"
 
 
 def _table(out) -> list[dict]:
@@ -90,23 +99,27 @@ def _table(out) -> list[dict]:
 
 # -- in this process (no Ray) ---------------------------------------------------------------------------------------
 def test_serial_batch_matches_single_runs_and_reports_failures(sequences, singles, tmp_path):
-    bad = [_nan_frame(sequences[1], tmp_path / "nan_frame"), tmp_path / "missing", tmp_path / "empty"]
+    bad = [_corrupt_first_scan(sequences[1], tmp_path / "corrupt"), tmp_path / "missing", tmp_path / "empty"]
     bad[2].mkdir()
+    nan = _nan_frame(sequences[1], tmp_path / "nan_frame")
     seen = []
-    results = run_batch([sequences[0], *bad, sequences[2]], tmp_path / "out", ICP, progress=False,
+    results = run_batch([sequences[0], *bad, nan, sequences[2]], tmp_path / "out", ICP, progress=False,
                         on_result=seen.append)
-    assert [r.name for r in results] == ["drive0", "nan_frame", "missing", "empty", "drive2"] == [r.name for r in seen]
+    names = ["drive0", "corrupt", "missing", "empty", "nan_frame", "drive2"]
+    assert [r.name for r in results] == names == [r.name for r in seen]
     _same_as_single(results[0], singles)
-    _same_as_single(results[4], singles)
+    _same_as_single(results[5], singles)
     assert [r.status for r in results[1:4]] == ["failed"] * 3
-    assert results[1].error.startswith("ValueError") and "NaN" in results[1].error
+    assert results[1].error.startswith("ValueError") and "000000.bin" in results[1].error
     assert results[2].error.startswith("FileNotFoundError") and "missing" in results[2].error
     assert results[3].error.startswith("ValueError")
+    assert results[4].status == "ok" and results[4].frames == N_FRAMES  # the NaN frame: lost, the run went on
+    assert results[4].bad_frames == 1 and results[4].lost_frames >= 1
     rows = _table(tmp_path / "out")
     assert [r["status"] for r in rows] == [r.status for r in results]
-    assert rows[1]["error"] == results[1].error and rows[0]["frames"] == str(N_FRAMES)
+    assert rows[1]["error"] == results[1].error and rows[0]["frames"] == str(N_FRAMES) and rows[4]["bad_frames"] == "1"
     table = json.loads((tmp_path / "out" / "batch.json").read_text())
-    assert table["frames"] == 2 * N_FRAMES and table["ok"] == 2 and "Traceback" in table["rows"][1]["traceback"]
+    assert table["frames"] == 3 * N_FRAMES and table["ok"] == 3 and "Traceback" in table["rows"][1]["traceback"]
 
 
 def test_serial_ctrl_c_writes_what_finished(sequences, tmp_path):
@@ -136,8 +149,9 @@ def test_bad_arguments(sequences, tmp_path):
         run_batch(sequences, tmp_path, ICP, workers=1, address="auto")
     with pytest.raises(ValueError, match="device"):
         run_batch(sequences, tmp_path, ICP, device="tpu")
-    with pytest.raises(ValueError, match="file name"):
-        run_batch(sequences, tmp_path, ICP, save_map="maps/map.ply")
+    for save_map in ("maps/map.ply", "map.pcd"):
+        with pytest.raises(ValueError, match="file name"):
+            run_batch(sequences, tmp_path, ICP, save_map=save_map)
     with pytest.raises(ValueError, match="existing file"):
         run_batch(sequences, sequences[0] / "poses.txt", ICP)
     with pytest.raises(ValueError, match="one dataset root"):
@@ -159,10 +173,11 @@ def test_cli_batch_of_a_kitti_root(sequences, tmp_path, capsys):
     config = tmp_path / "icp.yaml"
     ICP.save_yaml(config)
     rc = main(["odometry", str(tmp_path / "kitti"), "--sequence", "00", "01", "--frames", "3", "--config", str(config),
-               "--out", str(tmp_path / "out"), "--no-progress"])
+               "--out", str(tmp_path / "out"), "--no-progress", "--save-map", "map.ply"])
     assert rc == 0
-    assert [r["name"] for r in _table(tmp_path / "out")] == ["00", "01"]
-    assert len(read_kitti_poses(tmp_path / "out" / "01" / "poses_kitti.txt")) == 3
+    run = tmp_path / "out" / "latest"  # a new results folder per batch, as per single run
+    assert [r["name"] for r in _table(run)] == ["00", "01"]
+    assert len(read_kitti_poses(run / "01" / "poses_kitti.txt")) == 3 and (run / "00" / "map.ply").is_file()
     printed = capsys.readouterr().out
     assert "00 " in printed and "batch.csv" in printed
     assert main(["odometry", str(sequences[0]), str(tmp_path / "nope"), "--config", str(config),
@@ -184,21 +199,22 @@ def test_ray_batch_matches_single_runs(ray_session, sequences, singles, tmp_path
 
 def test_ray_cli_joins_a_cluster_and_failures_do_not_stop_the_others(ray_session, sequences, singles, tmp_path):
     """``kdd-warp odometry ... --ray ADDRESS`` in another process, joining this module's cluster."""
-    nan = _nan_frame(sequences[1], tmp_path / "nan_frame")
+    corrupt = _corrupt_first_scan(sequences[1], tmp_path / "corrupt")
     config = tmp_path / "icp.yaml"
     ICP.save_yaml(config)
     address = ray_session.get_runtime_context().gcs_address
-    cli = subprocess.run([sys.executable, "-m", "kdd_warp.cli", "odometry", str(nan), str(sequences[0]),
+    cli = subprocess.run([sys.executable, "-m", "kdd_warp.cli", "odometry", str(corrupt), str(sequences[0]),
                           str(tmp_path / "missing"), "--ray", address, "--config", str(config),
                           "--out", str(tmp_path / "out"), "--no-progress"], capture_output=True, text=True)
     assert cli.returncode == 1, cli.stderr[-2000:]  # a sequence failed
-    rows = _table(tmp_path / "out")
+    run = tmp_path / "out" / "latest"
+    rows = _table(run)
     assert [r["status"] for r in rows] == ["failed", "ok", "failed"]
-    assert "NaN" in rows[0]["error"] and rows[2]["error"].startswith("FileNotFoundError")
-    assert json.loads((tmp_path / "out" / "batch.json").read_text())["address"] == address
+    assert "000000.bin" in rows[0]["error"] and rows[2]["error"].startswith("FileNotFoundError")
+    assert json.loads((run / "batch.json").read_text())["address"] == address
     ref = singles["drive0"]
     for name in ("poses_kitti.txt", "poses_tum.txt"):
-        assert (tmp_path / "out" / "drive0" / name).read_bytes() == (ref / name).read_bytes()
+        assert (run / "drive0" / name).read_bytes() == (ref / name).read_bytes()
     with pytest.raises(ValueError, match="no GPU"):  # num_gpus=1 tasks would never be scheduled: refused at once
         run_batch(sequences, tmp_path / "cuda", ICP, device="cuda")
 
