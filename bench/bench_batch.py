@@ -55,7 +55,7 @@ def run(system: str, root, paths: list[str], config: str) -> dict:
         return {"end_to_end": N_SEQUENCES * N_FRAMES / wall, "batch": None, "load": os.getloadavg()[0]}
     _cli(*paths, "--config", config, "--out", str(out), *SYSTEMS[system])
     wall = time.perf_counter() - start
-    table = json.loads((out / "batch.json").read_text())
+    table = json.loads((out / "latest" / "batch.json").read_text())
     assert table["ok"] == N_SEQUENCES and table["frames"] == N_SEQUENCES * N_FRAMES
     return {"end_to_end": table["frames"] / wall, "batch": table["fps"], "load": os.getloadavg()[0]}
 
