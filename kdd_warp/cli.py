@@ -358,6 +358,9 @@ def cmd_odometry(args) -> int:
     fps = f"{summary['fps']:.2f} frames/s after frame 0" if summary["fps"] else "1 frame"
     print(f"{summary['frames']} frames in {summary['wall_s']:.1f} s ({fps}; frame 0 {summary['first_frame_s']:.1f} s), "
           f"map {summary['map_memory_bytes'] / 2**20:.1f} MiB; results in {out}")
+    if fe := summary["front_end"]:
+        print(f"front-end: {fe['mode']} ({fe['schedule']}), ran on {fe['runs'] or 'no'} sweeps; "
+              f"{fe['guesses_taken']} guesses taken, unexplained frames {fe['unexplained']}")
     if summary["lost_frames"]:
         unread = f", {len(summary['bad_frames'])} of them unreadable" if summary["bad_frames"] else ""
         lost = len(summary["lost_frames"])

@@ -4,9 +4,9 @@
 :class:`~kdd_warp.odometry.pipeline.KDDOdometry` and writes into ``out``: ``config.yaml`` (the configuration that ran,
 front-end resolved), ``poses_kitti.txt``, ``poses_tum.txt``, ``timings.csv``/``timings.json`` (seconds per frame and
 stage, and whether the frame was lost), ``summary.json`` (frames, wall time, frames/s without the first frame,
-device, map memory, lost and unreadable frames, and with ground truth the KITTI/ATE/RPE metrics; strict JSON: a value
-that cannot be computed is null with a reason), ``trajectory.png`` (coloured by error with ground truth) and
-``map.png`` (top view of the final local map).
+device, map memory, lost and unreadable frames, what the front-ends did (``KDDOdometry.front_end_summary``), and
+with ground truth the KITTI/ATE/RPE metrics; strict JSON: a value that cannot be computed is null with a reason),
+``trajectory.png`` (coloured by error with ground truth) and ``map.png`` (top view of the final local map).
 
 Work is never lost: a frame that cannot be read or registered (a corrupt file, NaN points) is registered as an empty
 sweep, so it keeps the constant-velocity pose and is flagged lost, and the run goes on; any other error, or Ctrl-C,
@@ -162,6 +162,7 @@ def _write_results(sequence: Sequence, out: Path, odometry, poses: list[np.ndarr
         "device": str(device), "map_memory_bytes": int(odometry.map.memory_bytes()),
         "lost_frames": [i for i, f in enumerate(odometry.frames[:n]) if getattr(f, "lost", False)],
         "bad_frames": bad,
+        "front_end": odometry.front_end_summary() if hasattr(odometry, "front_end_summary") else None,
     }
     if stopped is not None:
         summary["stopped"] = stopped

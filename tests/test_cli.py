@@ -313,12 +313,15 @@ def test_version_and_config_dump(tmp_path, capsys):
 
 
 @pytest.mark.skipif(not _has("kdd_warp.odometry.pipeline"), reason="kdd_warp.odometry.pipeline not there yet")
-def test_odometry_synthetic_real_pipeline(tmp_path):
+def test_odometry_synthetic_real_pipeline(tmp_path, capsys):
     out = tmp_path / "out"
     assert main(["odometry", "--synthetic", "--frames", "5", "--out", str(out), "--no-progress"]) == 0
     run = out / "latest"
     summary = json.loads((run / "summary.json").read_text())
     assert summary["frames"] == 5 and summary["map_memory_bytes"] > 0
+    fe = summary["front_end"]  # the front-end that ran is visible: summary.json and the printed line
+    assert fe["mode"] in ("tckdd", "icp") and fe["schedule"] == "doubt" and fe["unexplained"] == []
+    assert f"front-end: {fe['mode']} (doubt)" in capsys.readouterr().out
     _, est = read_poses(run / "poses_kitti.txt")
     _, gt = read_poses(run / "synthetic" / "poses.txt")
     assert absolute_trajectory_error(gt, est)["rmse"] < 0.5

@@ -5,6 +5,7 @@ their validation, robustness to bad frames, config YAML."""
 from __future__ import annotations
 
 import functools
+import math
 
 import numpy as np
 import pytest
@@ -14,6 +15,7 @@ from kdd_warp.datasets.synthetic import SyntheticScene, simulate_scan
 from kdd_warp.odometry.config import OdometryConfig
 from kdd_warp.odometry.pipeline import KDDOdometry
 from kdd_warp.ops.icp import rotation_angle, se3_exp
+from kdd_warp.registration import shipped_weights
 
 N_FRAMES = 8
 SPEED = 10.0  # m/s at 10 Hz: about 1 m per sweep, the first step without any motion prior
@@ -39,6 +41,33 @@ def drift(poses, gt, first: int = 0):
 
 
 ICP = OdometryConfig(mode="icp")  # the tests' default front-end, whatever weights the package ships
+
+
+def every_sweep(mode: str = "fpfh", **kwargs) -> OdometryConfig:
+    """A config whose front-end runs on every sweep (the guess-validation tests)."""
+    return OdometryConfig(mode=mode, front_end_schedule="always", **kwargs)
+
+
+class StubFrontEnd:
+    """A front-end that reports ``motion`` (``T_previous_current`` or None) for every sweep."""
+
+    name = "stub"
+
+    def __init__(self, motion, inliers: int = 100):
+        self.result, self.calls = (motion, inliers), 0
+
+    def observe(self, clouds):
+        pass
+
+    replace = observe
+
+    def motion(self):
+        self.calls += 1
+        return self.result
+
+
+def use_front_end(odo: KDDOdometry, front_end) -> None:
+    odo.front_end = odo.first_front_end = front_end
 
 
 def run(frames, config=ICP, device="cpu", stamps=True, n=N_FRAMES):
@@ -118,7 +147,7 @@ def test_drift_not_worse_than_kiss_icp(distorted):
 
 def test_fpfh_front_end_tracks_and_estimates_motion():
     frames, gt, _, _ = sequence(False)
-    odo = run(frames, OdometryConfig(mode="fpfh"), stamps=False, n=4)
+    odo = run(frames, every_sweep(), stamps=False, n=4)
     trans, rot = drift(odo.poses, gt[:4])
     assert trans < 0.05 and rot < 0.3, (trans, rot)
     assert all(r.ransac_inliers >= odo.config.ransac_min_inliers for r in odo.frames[1:])
@@ -126,8 +155,9 @@ def test_fpfh_front_end_tracks_and_estimates_motion():
     assert {r.guess for r in odo.frames} <= {"constant_velocity", "ransac"}
     fe = odo.front_end  # its raw scan-to-scan motion is within the ICP basin
     fe.reset()
-    fe(odo.preprocess(torch.tensor(frames[2].points), None, np.eye(4)))
-    motion, inliers = fe(odo.preprocess(torch.tensor(frames[3].points), None, np.eye(4)))
+    fe.observe(odo.preprocess(torch.tensor(frames[2].points), None, np.eye(4)))
+    fe.observe(odo.preprocess(torch.tensor(frames[3].points), None, np.eye(4)))
+    motion, inliers = fe.motion()
     true = np.linalg.inv(gt[2]) @ gt[3]
     assert inliers >= 20 and np.linalg.norm(motion[:3, 3] - true[:3, 3]) < 0.5
 
@@ -135,17 +165,17 @@ def test_fpfh_front_end_tracks_and_estimates_motion():
 def test_wrong_front_end_guess_is_rejected():
     """A front-end that reports a motion 3 m off is outvoted by the map; a correct one is taken."""
     frames, gt, _, _ = sequence(False)
-    odo = KDDOdometry(OdometryConfig(mode="fpfh"))
+    odo = KDDOdometry(every_sweep())
     for f in frames[:3]:
         odo.register_frame(f.points)
     wrong = se3_exp(np.array([0.0, 3.0, 0.0, 0.0, 0.0, 0.2])) @ (np.linalg.inv(gt[2]) @ gt[3])
-    odo.front_end = lambda clouds: (wrong, 100)
+    use_front_end(odo, StubFrontEnd(wrong))
     odo.register_frame(frames[3].points)
     assert odo.frames[-1].guess == "constant_velocity"
     assert drift(odo.poses, gt[:4])[0] < 0.05
     right = np.linalg.inv(gt[3]) @ gt[4]
     odo._delta = np.eye(4)  # a stale motion model: now the front-end must win
-    odo.front_end = lambda clouds: (right, 100)
+    use_front_end(odo, StubFrontEnd(right))
     odo.register_frame(frames[4].points)
     assert odo.frames[-1].guess == "ransac" and drift(odo.poses, gt[:5])[0] < 0.05
 
@@ -154,10 +184,10 @@ def test_taken_guess_deskews_the_sweep_again():
     """A sweep whose front-end guess replaces a stale prediction is deskewed with the guessed motion, not the
     stale one, and registers as well as with a right motion model."""
     frames, gt, _, _ = sequence(True)
-    odo = run(frames, OdometryConfig(mode="fpfh"), n=4)
+    odo = run(frames, every_sweep(), n=4)
     right = np.linalg.inv(gt[3]) @ gt[4]
     odo._delta = np.eye(4)  # stale: the sweep would be deskewed (and predicted) as standing still
-    odo.front_end = lambda clouds: (right, 100)
+    use_front_end(odo, StubFrontEnd(right))
     points, stamps = torch.tensor(frames[4].points), torch.tensor(frames[4].timestamps)
     odo.register_frame(points, stamps)
     assert odo.frames[-1].guess == "ransac"
@@ -170,21 +200,21 @@ def test_lone_correction_is_a_jump_two_are_a_new_speed():
     """After a dropout (sweep 4 lost) the front-end's correction moves the pose and the motion model stays, so the
     next sweep is predicted right without the front-end; two corrections in a row set the model to their motion."""
     frames, gt, _, _ = sequence(False)
-    odo = run(frames, OdometryConfig(mode="fpfh"), stamps=False, n=4)
+    odo = run(frames, every_sweep(), stamps=False, n=4)
     speed = odo._delta.copy()
-    odo.front_end = lambda clouds: (np.linalg.inv(gt[3]) @ gt[5], 100)
+    use_front_end(odo, StubFrontEnd(np.linalg.inv(gt[3]) @ gt[5]))
     odo.register_frame(frames[5].points)
     assert odo.frames[-1].guess == "ransac" and np.array_equal(odo._delta, speed)
-    odo.front_end = lambda clouds: (None, 0)
+    use_front_end(odo, StubFrontEnd(None, 0))
     odo.register_frame(frames[6].points)
     E = np.linalg.inv(gt[6]) @ odo.poses[-1]
     assert odo.frames[-1].guess == "constant_velocity" and np.linalg.norm(E[:3, 3]) < 0.05
 
-    odo = run(frames, OdometryConfig(mode="fpfh"), stamps=False, n=4)
+    odo = run(frames, every_sweep(), stamps=False, n=4)
     speed = odo._delta.copy()
     odo._support = lambda source, pose: 1000 if np.allclose(pose, odo.poses[-1] @ odo._delta) else 2000
     for i, kept in ((4, True), (5, False)):
-        odo.front_end = lambda clouds, i=i: (np.linalg.inv(gt[i - 1]) @ gt[i], 100)
+        use_front_end(odo, StubFrontEnd(np.linalg.inv(gt[i - 1]) @ gt[i]))
         odo.register_frame(frames[i].points)
         assert odo.frames[-1].guess == "ransac"
         assert np.array_equal(odo._delta, speed) == kept
@@ -195,10 +225,10 @@ def test_front_end_guess_needs_the_support_margin():
     """Once there is a motion model, the front-end's guess must beat the prediction's map support by the factor
     1 + guess_support_margin; at frame 1 (no model) any gain will do."""
     frames, gt, _, _ = sequence(False)
-    odo = KDDOdometry(OdometryConfig(mode="fpfh", guess_support_margin=0.05))
+    odo = KDDOdometry(every_sweep(guess_support_margin=0.05))
     odo.register_frame(frames[0].points)
     right = np.linalg.inv(gt[0]) @ gt[1]
-    odo.front_end = lambda clouds: (right, 100)
+    use_front_end(odo, StubFrontEnd(right))
     prediction_support = 1000
     odo._support = lambda source, pose: prediction_support if np.allclose(pose, odo.poses[-1] @ odo._delta) else 1001
     odo.register_frame(frames[1].points)
@@ -210,6 +240,83 @@ def test_front_end_guess_needs_the_support_margin():
         assert (odo.frames[-1].guess == "ransac") == taken, candidate_support
 
 
+def test_front_end_runs_only_when_the_prediction_is_in_doubt():
+    """Default schedule: on a smooth drive the front-end never runs after frame 1; it runs when the registration's
+    support share falls below doubt_support_ratio × the recent median (0.79: yes, 0.81: no), and below
+    jump_support_ratio × it the sweep is an unexplained jump: flagged, and map and motion model are left alone; the
+    sweeps after it are flagged until one reaches doubt_support_ratio × the median."""
+    frames, _, _, _ = sequence(False)
+    odo = run(frames, OdometryConfig(mode="fpfh"), stamps=False, n=5)
+    assert odo.config.front_end_schedule == "doubt" and odo.frames[1].front_end == "fpfh"
+    assert all(r.front_end == "" and not r.doubt and not r.unexplained for r in odo.frames[2:])
+    assert all(0.5 < r.support <= 1.0 for r in odo.frames[1:])
+    stub = StubFrontEnd(None, 0)
+    use_front_end(odo, stub)
+    for share, doubt in ((0.81, False), (0.79, True), (0.45, True)):
+        calls, reference = stub.calls, odo._reference()
+        size = (odo.map.num_points, odo.map.num_surfels, odo.map.num_voxels)
+        speed = odo._delta.copy()
+        odo._support = lambda source, pose, s=share * reference: math.ceil(s * source.shape[0])
+        odo.register_frame(frames[len(odo.poses)].points)
+        record = odo.frames[-1]
+        assert record.doubt == doubt and (stub.calls > calls) == doubt and record.front_end == ("stub" if doubt else "")
+        assert record.unexplained == (share < 0.5) and not record.lost
+        if record.unexplained:
+            assert (odo.map.num_points, odo.map.num_surfels, odo.map.num_voxels) == size
+            assert np.array_equal(odo._delta, speed)
+    assert odo.front_end_summary() == {"mode": "fpfh", "schedule": "doubt", "runs": {"fpfh": 1, "stub": 2},
+                                       "guesses_taken": odo.frames[1].guess == "ransac", "doubts": 2,
+                                       "unexplained": [7], "lost": []}
+    # after an unexplained sweep, mapping resumes only at doubt_support_ratio × the median: 0.6 stays flagged, 0.85 not
+    for share, unexplained in ((0.6, True), (0.85, False)):
+        reference = odo._reference()
+        odo._support = lambda source, pose, s=share * reference: math.ceil(s * source.shape[0])
+        odo.register_frame(frames[7].points)  # the last sweep again: its support share is what the stub says
+        assert odo.frames[-1].unexplained == unexplained, share
+
+
+def test_a_large_icp_correction_puts_the_prediction_in_doubt():
+    """A prediction ICP has to move more than doubt_correction (0.5 m) is in doubt even when the support is fine."""
+    frames, gt, _, _ = sequence(False)
+    odo = run(frames, OdometryConfig(mode="fpfh"), stamps=False, n=5)
+    stub = StubFrontEnd(None, 0)
+    use_front_end(odo, stub)
+    for k, (offset, doubt) in enumerate(((0.3, False), (0.7, True)), start=5):
+        odo._delta = se3_exp(np.array([offset, 0.0, 0.0, 0.0, 0.0, 0.0])) @ odo._delta
+        odo.register_frame(frames[k].points)
+        assert odo.frames[-1].doubt == doubt and (stub.calls > 0) == doubt, offset
+        assert np.linalg.norm(odo.poses[-1][:3, 3] - gt[k][:3, 3]) < 0.05  # ICP recovers either way
+
+
+def _jump_frames():
+    """Frames 0-9 and 60-61 of a 9 m/s drive: 46 m between the 10th and the 11th sweep."""
+    scene = SyntheticScene(seed=1, n_frames=62, speed=9.0, rate_hz=10.0)
+    world = scene.trajectory.poses(scene.frame_time(np.arange(62)))
+    kept = list(range(10)) + [60, 61]
+    frames = [simulate_scan(scene, world[i], None, 600, 0.01, seed=i) for i in kept]
+    return frames, np.stack([np.linalg.inv(world[0]) @ world[i] for i in kept])
+
+
+def test_a_45_m_jump_is_never_silent():
+    """A 46 m jump the prediction cannot explain: without a front-end (icp mode) the sweep is flagged unexplained
+    and stays out of the map; the default front-end either registers it (the pose within 0.5 m) or flags it."""
+    frames, gt = _jump_frames()
+    assert np.linalg.norm(gt[10][:3, 3] - gt[9][:3, 3]) > 45
+    odo = run(frames, ICP, stamps=False, n=10)
+    size = (odo.map.num_points, odo.map.num_surfels, odo.map.num_voxels)
+    for k in (10, 11):  # the sweep after the jump too: mapping resumes only with a sweep the map clearly supports
+        odo.register_frame(frames[k].points)
+        assert odo.frames[-1].unexplained and (odo.map.num_points, odo.map.num_surfels, odo.map.num_voxels) == size
+    if not shipped_weights("kitti").is_file():
+        pytest.skip("no shipped TCKDD weights")
+    odo = run(frames, OdometryConfig(), stamps=False, n=12)
+    assert odo.config.mode == "tckdd"
+    for k in (10, 11):
+        record, error = odo.frames[k], np.linalg.norm(odo.poses[k][:3, 3] - gt[k][:3, 3])
+        assert record.unexplained or error < 0.5, (k, error, record)
+    assert odo.frames[10].doubt and "tckdd" in odo.frames[10].front_end
+
+
 def test_tckdd_mode_runs_with_a_checkpoint(tmp_path):
     from kdd_warp.models.tckdd import TCKDD
 
@@ -219,15 +326,15 @@ def test_tckdd_mode_runs_with_a_checkpoint(tmp_path):
         OdometryConfig(mode="tckdd", model_path=str(tmp_path / "missing.pt"))
     assert OdometryConfig(mode="tckdd").weights_path.endswith(".pt")  # the shipped weights by default
     frames, gt, _, _ = sequence(False, n_azimuth=300)
-    config = OdometryConfig(mode="tckdd", model_path=str(path), tckdd_keypoints=300)
+    config = every_sweep("tckdd", model_path=str(path), tckdd_keypoints=300)
     odo = run(frames, config, stamps=False, n=3)
-    assert odo.front_end.model.rotations == 1 and not odo.front_end.model.training
+    assert odo.front_end.rotations == 1 and not odo.front_end.model.training
     assert len(odo.poses) == 3 and all(np.isfinite(p).all() for p in odo.poses)
     assert not any(r.lost for r in odo.frames)
     assert {r.guess for r in odo.frames} <= {"constant_velocity", "ransac"}
     assert drift(odo.poses, gt[:3])[0] < 0.5  # an untrained model may be rejected, never followed blindly
     # saliency gating: each map point takes the uncertainty of its nearest level-0 point within 2·β·v
-    level0, saliency = (t.double().numpy() for t in odo.front_end._saliency)
+    level0, saliency = (t.double().numpy() for t in odo.front_end.saliency())
     frame = odo.preprocess(torch.tensor(frames[2].points), None, np.eye(4))[1]
     u = odo.front_end.uncertainty(frame).numpy()
     d = np.linalg.norm(frame.double().numpy()[:, None] - level0[None], axis=-1)
@@ -337,6 +444,10 @@ def test_config_yaml_roundtrip_and_validation(tmp_path):
         OdometryConfig(tckdd_rotations=0)
     with pytest.raises(ValueError, match="guess_support_margin"):
         OdometryConfig(guess_support_margin=-0.1)
+    for name, bad in (("front_end_schedule", "sometimes"), ("doubt_support_ratio", 1.5), ("jump_support_ratio", -0.1),
+                      ("doubt_correction", 0.0), ("support_window", 0), ("doubt_support_ratio", math.nan)):
+        with pytest.raises(ValueError, match=name):
+            OdometryConfig(**{name: bad})
     with pytest.raises(TypeError, match="config"):
         KDDOdometry(config={"voxel_size": 1.0})
     d = OdometryConfig()
