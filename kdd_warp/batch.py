@@ -80,6 +80,10 @@ class SequenceResult:
     lost_frames: int | None = None
     bad_frames: int | None = None
     front_end: str | None = None
+    front_end_runs: str | None = None
+    guesses_taken: int | None = None
+    doubts: int | None = None
+    unexplained_frames: int | None = None
     device: str | None = None
     attempts: int = 0
     traceback: str | None = None
@@ -87,12 +91,18 @@ class SequenceResult:
 
     def take_summary(self, summary: dict, config: OdometryConfig) -> None:
         """Fill the figures from ``run_sequence``'s summary: ``lost_frames``/``bad_frames`` count its lists (lost:
-        constant-velocity poses; bad: unreadable scans, lost too). ``front_end``: the summary's, else the config's."""
+        constant-velocity poses; bad: unreadable scans, lost too). ``front_end``: the mode that ran, from the
+        summary's ``front_end`` (else the config's), with its ``runs`` per front-end (``"fpfh:3"``), guesses taken,
+        sweeps in doubt and unexplained frames."""
         self.summary = summary
         self.frames, self.wall_s, self.fps = summary["frames"], summary["wall_s"], summary["fps"]
         self.device = summary.get("device")
         self.lost_frames, self.bad_frames = len(summary["lost_frames"]), len(summary["bad_frames"])
-        self.front_end = summary.get("front_end", config.mode)
+        front = summary.get("front_end") or {"mode": config.mode}
+        self.front_end = front["mode"]
+        self.front_end_runs = " ".join(f"{k}:{v}" for k, v in front.get("runs", {}).items()) or None
+        self.guesses_taken, self.doubts = front.get("guesses_taken"), front.get("doubts")
+        self.unexplained_frames = len(front["unexplained"]) if "unexplained" in front else None
         metrics = summary.get("metrics")
         if metrics:
             kitti = metrics["kitti"]

@@ -85,7 +85,10 @@ def _same_as_single(result, singles) -> None:
     assert result.frames == summary["frames"] == N_FRAMES
     assert result.ate_rmse_m == summary["metrics"]["ate"]["rmse"]
     assert result.kitti_translation_pct == summary["metrics"]["kitti"]["translation_pct"]
-    assert result.lost_frames == len(summary["lost_frames"]) and result.bad_frames == 0 and result.front_end == "icp"
+    assert result.lost_frames == len(summary["lost_frames"]) and result.bad_frames == 0
+    front = summary["front_end"]  # what the front-ends did (issue 17)
+    assert result.front_end == front["mode"] == "icp" and result.guesses_taken == front["guesses_taken"]
+    assert result.doubts == front["doubts"] and result.unexplained_frames == len(front["unexplained"])
 
 
 def _table(out) -> list[dict]:
