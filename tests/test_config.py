@@ -32,7 +32,8 @@ def test_ranges():
                                  ("voxel_size", math.nan, "voxel_size must be finite"),
                                  ("surfel_range", -1.0, "surfel_range must be None or >= 0"),
                                  ("min_point_distance", -0.1, "min_point_distance must be None or >= 0"),
-                                 ("point_max_uncertainty", 0.0, "point_max_uncertainty must be > 0")):
+                                 ("point_max_uncertainty", 0.0, "point_max_uncertainty must be > 0"),
+                                 ("max_points_per_voxel", 1025, "max_points_per_voxel must be <= 1024")):
         with pytest.raises(ValueError, match=message):
             OdometryConfig(mode="icp", **{name: value})
     c = OdometryConfig(mode="icp", point_max_uncertainty=math.inf, surfel_range=0.5, voxel_size=1, deskew=False)

@@ -11,7 +11,7 @@ from pathlib import Path
 MODES = ("auto", "icp", "fpfh", "tckdd")
 SCHEDULES = ("doubt", "always")
 UNBOUNDED = ("point_max_uncertainty", "voxel_max_uncertainty")  # the float settings where inf (off) is allowed
-
+MAX_POINTS_PER_VOXEL = 1024  # KISS-ICP keeps 20; every insert into a voxel scans its points
 
 @dataclass
 class OdometryConfig:
@@ -104,6 +104,9 @@ class OdometryConfig:
             value = getattr(self, name)
             if value <= 0:
                 raise ValueError(f"{name} must be a positive int, got {value!r}")
+        if self.max_points_per_voxel > MAX_POINTS_PER_VOXEL:
+            raise ValueError(f"max_points_per_voxel must be <= {MAX_POINTS_PER_VOXEL} (every insert into a voxel scans "
+                             f"its points), got {self.max_points_per_voxel}")
         if not 0 <= self.min_range < self.max_range:
             raise ValueError(f"min_range must be in [0, max_range), got {self.min_range}")
         if self.bootstrap_frames < 1:

@@ -36,11 +36,11 @@ from ..datasets.io import write_ply
 from ..kernels import voxel_map as K
 from ..ops.gauss_newton import DeviceGaussNewton
 from ..ops.icp import check_transform
+from .config import MAX_POINTS_PER_VOXEL
 
 LOAD_LIMIT = 0.5  # claimed slots (live + tombstones) per capacity before a rehash
 HARD_LIMIT = 0.75  # claims are refused beyond this (the insert then grows the table and retries)
 _CUDA_THREADS = 8192
-MAX_POINTS_PER_VOXEL = 1024  # KISS-ICP keeps 20; every insert into a voxel scans its points
 VOXEL_BYTES = 40  # per table slot besides its points: key, count, flags, surfel point and normal
 
 
