@@ -38,7 +38,7 @@ def o3d_index(scan):
 def test_build_kdd_warp(benchmark, scan):
     t = torch.from_numpy(scan)
     wscan = neighbors._warp.to_warp(t, neighbors.wp.vec3)
-    grid = neighbors._grid("cpu", neighbors._extent(t), len(scan), RADIUS)
+    grid = neighbors._grid("cpu", (t.max(0).values - t.min(0).values).tolist(), len(scan), RADIUS)
     benchmark.pedantic(grid.build, args=(wscan, RADIUS), **ROUNDS)
 
 
@@ -79,7 +79,7 @@ def test_radius_query_kdd_warp(benchmark, scan):
     """The query kernel alone on a prebuilt grid (what the op does after its build)."""
     t = torch.from_numpy(scan)
     wscan = neighbors._warp.to_warp(t, neighbors.wp.vec3)
-    grid = neighbors._grid("cpu", neighbors._extent(t), len(scan), RADIUS)
+    grid = neighbors._grid("cpu", (t.max(0).values - t.min(0).values).tolist(), len(scan), RADIUS)
     grid.build(wscan, RADIUS)
     idx, d2, counts = neighbors._outputs(len(scan), MAX_NEIGHBORS, len(scan), t.device)
     args = [grid.id, wscan, 0, RADIUS] + [neighbors._warp.to_warp(a) for a in (idx, d2, counts)] + [len(scan), 0]

@@ -5,8 +5,9 @@ the point's sweep fraction), interpolated linearly in a table of ``TABLE`` evenl
 of a sweep apart: error ~``(|ξ|/1024)²``, far below float32 rounding for a sweep of metres), so each point costs a
 lookup instead of an exponential. Stage A keeps, per voxel of edge ``v_a``, the lowest-index kept point; stage B
 does the same with ``v_b`` over the stage-A points only (KISS-ICP's two-stage subsampling of the deskewed scan).
-Voxels are hashed by open addressing on int64 keys packed around a fixed origin (``voxel_map.ORIGIN``); the tables
-are reused across frames.
+Voxels are hashed by open addressing on int64 keys packed around a fixed origin (``voxel_map.ORIGIN``: ±2²⁰
+voxels around the sensor, which the crop keeps every point within, see ``odometry/preprocess.py``); the tables are
+reused across frames.
 """
 
 import warp as wp
@@ -93,7 +94,7 @@ def crop_deskew_voxelize(
         p = deskew_interpolated(p, sweep_fraction(stamps[i], stamp_bounds[0], stamp_bounds[1]), rotations,
                                 translations)
     out[i] = p
-    k = claim_slot(keys, pack_key(voxel_coord(p, voxel), ORIGIN))
+    k = claim_slot(keys, pack_key(voxel_coord(wp.vec3d(p), voxel), ORIGIN))
     slot[i] = k
     wp.atomic_min(first, k, i)
 
@@ -118,7 +119,7 @@ def voxelize_firsts(
     if s < 0 or first_a[s] != i:
         return
     flags[1, i] = 1
-    k = claim_slot(keys, pack_key(voxel_coord(points[i], voxel), ORIGIN))
+    k = claim_slot(keys, pack_key(voxel_coord(wp.vec3d(points[i]), voxel), ORIGIN))
     slot_b[i] = k
     wp.atomic_min(first_b, k, i)
 

@@ -1,7 +1,9 @@
 """Voxel-grid subsampling: an open-addressing hash table from voxel key to its first (lowest) point.
 
-Voxel coordinates are ``floor(p / v)`` in float64, taken relative to the cloud's lowest voxel and
-packed 21 bits per axis into an int64 key. Output voxels are ordered by their first point, which makes
+The op (``ops/subsample.py``) computes each point's voxel ``floor(p / v)`` in float64 on the world coordinates and
+passes it relative to the cloud's lowest voxel, with the point relative to that voxel's corner (float64), so
+nothing depends on the distance to the world origin; voxels are packed 21 bits per axis into an int64 key (the op
+refuses extents that would alias). Output voxels are ordered by their first point, which makes
 the result deterministic whatever the thread schedule.
 """
 
@@ -15,11 +17,9 @@ MASK = wp.constant(wp.int64((1 << BITS) - 1))
 
 
 @wp.func
-def voxel_coord(p: wp.vec3, voxel: wp.float64) -> wp.vec3l:
+def voxel_coord(p: wp.vec3d, voxel: wp.float64) -> wp.vec3l:
     return wp.vec3l(
-        wp.int64(wp.floor(wp.float64(p[0]) / voxel)),
-        wp.int64(wp.floor(wp.float64(p[1]) / voxel)),
-        wp.int64(wp.floor(wp.float64(p[2]) / voxel)),
+        wp.int64(wp.floor(p[0] / voxel)), wp.int64(wp.floor(p[1] / voxel)), wp.int64(wp.floor(p[2] / voxel))
     )
 
 
@@ -50,17 +50,16 @@ def claim_slot(keys: wp.array(dtype=wp.int64), key: wp.int64) -> int:
 
 @wp.kernel
 def insert_voxels(
-    points: wp.array(dtype=wp.vec3),
+    cells: wp.array(dtype=wp.vec3l),
     offset: int,
-    voxel: wp.float64,
-    origin: wp.vec3l,
     table_keys: wp.array(dtype=wp.int64),
     table_first: wp.array(dtype=wp.int32),
     point_slot: wp.array(dtype=wp.int32),
 ):
-    """Find or claim each point's voxel slot (linear probing) and keep the lowest point index there."""
+    """Find or claim each point's voxel slot (linear probing; ``cells`` relative to the cloud's lowest voxel) and
+    keep the lowest point index there."""
     i = wp.tid()
-    slot = claim_slot(table_keys, pack_key(voxel_coord(points[offset + i], voxel), origin))
+    slot = claim_slot(table_keys, pack_key(cells[offset + i], wp.vec3l()))
     point_slot[i] = slot
     wp.atomic_min(table_first, slot, i)
 
@@ -91,63 +90,62 @@ def assign_rows(
 
 @wp.kernel
 def accumulate_offsets(
-    points: wp.array(dtype=wp.vec3),
+    points: wp.array(dtype=wp.vec3d),
     inverse: wp.array(dtype=wp.int64),
-    anchor: wp.array(dtype=wp.vec3),
+    anchor: wp.array(dtype=wp.vec3d),
     sums: wp.array(dtype=wp.vec3),
     counts: wp.array(dtype=wp.float32),
 ):
-    """Sum ``p - anchor`` per voxel (the anchor is the voxel's first point, which keeps float32 sums
-    small and precise at kilometre coordinates)."""
+    """Sum ``p - anchor`` per voxel in float32 (the anchor is the voxel's first point: the offsets are within a
+    voxel, so the float32 sums stay small and precise)."""
     i = wp.tid()
     row = int(inverse[i])
-    wp.atomic_add(sums, row, points[i] - anchor[row])
+    wp.atomic_add(sums, row, wp.vec3(points[i] - anchor[row]))
     wp.atomic_add(counts, row, 1.0)
 
 
 @wp.kernel
 def finish_barycenter(
-    anchor: wp.array(dtype=wp.vec3),
+    anchor: wp.array(dtype=wp.vec3d),
     sums: wp.array(dtype=wp.vec3),
     counts: wp.array(dtype=wp.float32),
-    out: wp.array(dtype=wp.vec3),
+    out: wp.array(dtype=wp.vec3d),
 ):
     r = wp.tid()
-    out[r] = anchor[r] + sums[r] / counts[r]
+    out[r] = anchor[r] + wp.vec3d(sums[r] / counts[r])
 
 
 @wp.func
-def center_d2(p: wp.vec3, voxel: wp.float64) -> float:
-    c = voxel_coord(p, voxel)
-    d = wp.vec3d(
-        wp.float64(p[0]) - (wp.float64(c[0]) + wp.float64(0.5)) * voxel,
-        wp.float64(p[1]) - (wp.float64(c[1]) + wp.float64(0.5)) * voxel,
-        wp.float64(p[2]) - (wp.float64(c[2]) + wp.float64(0.5)) * voxel,
-    )
+def center_d2(p: wp.vec3d, c: wp.vec3l, voxel: wp.float64) -> float:
+    """Squared distance of ``p`` to the centre of voxel ``c`` (same frame)."""
+    half = wp.float64(0.5)
+    d = p - wp.vec3d(wp.float64(c[0]) + half, wp.float64(c[1]) + half, wp.float64(c[2]) + half) * voxel
     return float(wp.dot(d, d))
 
 
 @wp.kernel
 def nearest_center_distance(
-    points: wp.array(dtype=wp.vec3),
+    points: wp.array(dtype=wp.vec3d),
+    cells: wp.array(dtype=wp.vec3l),
     inverse: wp.array(dtype=wp.int64),
     voxel: wp.float64,
-        best_d2: wp.array(dtype=float),
+    best_d2: wp.array(dtype=float),
 ):
     i = wp.tid()
-    wp.atomic_min(best_d2, int(inverse[i]), center_d2(points[i], voxel))
+    wp.atomic_min(best_d2, int(inverse[i]), center_d2(points[i], cells[i], voxel))
 
 
 @wp.kernel
 def nearest_center_index(
-    points: wp.array(dtype=wp.vec3),
+    points: wp.array(dtype=wp.vec3d),
+    cells: wp.array(dtype=wp.vec3l),
     inverse: wp.array(dtype=wp.int64),
     voxel: wp.float64,
-        best_d2: wp.array(dtype=float),
+    best_d2: wp.array(dtype=float),
     best_idx: wp.array(dtype=wp.int32),
 ):
     """Among the points at the minimal centre distance, keep the lowest index."""
     i = wp.tid()
     row = int(inverse[i])
-    if center_d2(points[i], voxel) == best_d2[row]:
+    if center_d2(points[i], cells[i], voxel) == best_d2[row]:
         wp.atomic_min(best_idx, row, i)

@@ -1,11 +1,13 @@
 """A voxel hash map for LiDAR odometry: open addressing on int64 voxel keys, fixed point slots per voxel.
 
-Voxel ``floor(p / v)`` is packed 21 bits per axis (relative to ``ORIGIN``, so ±2^20 voxels around the world
-origin) into an int64 key, hashed and probed linearly. Keys are claimed with ``atomic_cas``; a removed voxel
-leaves a tombstone that lookups probe past and that inserts never reuse (so a key is never stored twice);
-the host rehashes into a fresh table when claimed slots pass its load limit. A voxel holds up to ``N_max``
-points, or, once it holds enough points and they are planar, one surfel (a point and its unit normal) and no
-points.
+Points are float32 coordinates in the map's local frame (``odometry/voxel_map.py`` keeps its origin near the
+sensor). Voxel ``floor(p / v)`` is packed 21 bits per axis (relative to ``ORIGIN``, so ±2^20 voxels around the
+local origin) into an int64 key, hashed and probed linearly; a voxel outside that range has no key
+(:func:`in_key_range`): such points are never stored nor matched, so keys never alias. Keys are claimed with
+``atomic_cas``; a removed voxel leaves a tombstone that lookups probe past and that inserts never reuse (so a key
+is never stored twice); the host rehashes into a fresh table when claimed slots pass its load limit (and, moved
+by a whole number of voxels, when the map's origin moves). A voxel holds up to ``N_max`` points, or, once it holds
+enough points and they are planar, one surfel (a point and its unit normal) and no points.
 """
 
 import warp as wp
@@ -17,6 +19,7 @@ from .subsample import BITS, EMPTY, MASK, pack_key, slot_of, voxel_coord
 
 wp.set_module_options({"enable_backward": False})
 
+KEY_RANGE = 1 << BITS  # voxels per axis that have a key, centred on the local origin
 TOMBSTONE = wp.constant(wp.int64(-2))
 ORIGIN = wp.constant(wp.vec3l(-(1 << (BITS - 1)), -(1 << (BITS - 1)), -(1 << (BITS - 1))))
 SURFEL = wp.constant(1)  # flag: the voxel holds a surfel
@@ -36,6 +39,25 @@ class VoxelTable:
     surfel_points: wp.array(dtype=wp.vec3)
     surfel_normals: wp.array(dtype=wp.vec3)
     used: wp.array(dtype=wp.int32)
+
+
+@wp.func
+def in_key_range(c: wp.vec3l) -> bool:
+    """Whether voxel ``c`` has a key (``pack_key(c, ORIGIN)`` is one-to-one on this range)."""
+    d = c - ORIGIN
+    zero = wp.int64(0)
+    return (d[0] >= zero and d[1] >= zero and d[2] >= zero and d[0] <= MASK and d[1] <= MASK
+            and d[2] <= MASK)
+
+
+@wp.func
+def local_key(p: wp.vec3, voxel: wp.float64) -> wp.int64:
+    """The key of ``p``'s voxel, ``EMPTY`` where it has none."""
+    c = voxel_coord(wp.vec3d(p), voxel)
+    key = EMPTY
+    if in_key_range(c):
+        key = pack_key(c, ORIGIN)
+    return key
 
 
 @wp.func
@@ -112,7 +134,9 @@ def insert_points(
         if u > point_max_uncertainty:
             return
         may_open = u <= voxel_max_uncertainty
-    key = pack_key(voxel_coord(p, voxel), ORIGIN)
+    key = local_key(p, voxel)
+    if key == EMPTY:  # beyond the keys' range (the map's checks keep inserts within it)
+        return
     slot = int(-1)
     if may_open:
         slot = find_or_claim(table.keys, key, table.used, max_used)
@@ -199,19 +223,25 @@ def remove_far(table: VoxelTable, voxel: wp.float64, position: wp.vec3d, max_ran
 
 
 @wp.kernel
-def rehash(table: VoxelTable, target: VoxelTable):
-    """Move every live voxel of ``table`` into the empty table ``target`` (tombstones are dropped)."""
+def rehash(table: VoxelTable, target: VoxelTable, shift: wp.vec3l, voxel: wp.float64):
+    """Move every live voxel of ``table`` into the empty table ``target`` (tombstones are dropped), its voxel
+    moved by ``−shift`` voxels and its points by ``−shift·voxel`` (a new local origin; zero: a plain rehash).
+    Voxels that leave the keys' range are dropped."""
     s = wp.tid()
     key = table.keys[s]
     if key < wp.int64(0):
         return
-    t = find_or_claim(target.keys, key, target.used, target.keys.shape[0])
+    c = unpack_key(key) - shift
+    if not in_key_range(c):
+        return
+    t = find_or_claim(target.keys, pack_key(c, ORIGIN), target.used, target.keys.shape[0])
+    d = wp.vec3(wp.vec3d(wp.float64(shift[0]), wp.float64(shift[1]), wp.float64(shift[2])) * voxel)
     target.counts[t] = table.counts[s]
     target.flags[t] = table.flags[s]
-    target.surfel_points[t] = table.surfel_points[s]
+    target.surfel_points[t] = table.surfel_points[s] - d
     target.surfel_normals[t] = table.surfel_normals[s]
     for j in range(wp.min(table.counts[s], table.slots.shape[1])):
-        target.slots[t, j] = table.slots[s, j]
+        target.slots[t, j] = table.slots[s, j] - d
 
 
 @wp.func
@@ -219,7 +249,7 @@ def search(q: wp.vec3, voxel: wp.float64, table: VoxelTable):
     """Among the 27 voxels around ``q``: the nearest point and its squared distance, the squared distance of the
     next nearest point, the slot of the surfel whose point is nearest, that squared distance and the next
     surfel's (``inf`` / -1 when there is none). On equal distances the first met wins."""
-    c = voxel_coord(q, voxel)
+    c = voxel_coord(wp.vec3d(q), voxel)
     best_p = q
     best_d2 = float(wp.inf)
     second_d2 = float(wp.inf)
@@ -229,8 +259,10 @@ def search(q: wp.vec3, voxel: wp.float64, table: VoxelTable):
     for dz in range(-1, 2):
         for dy in range(-1, 2):
             for dx in range(-1, 2):
-                key = pack_key(c + wp.vec3l(wp.int64(dx), wp.int64(dy), wp.int64(dz)), ORIGIN)
-                s = find(table.keys, key)
+                cell = c + wp.vec3l(wp.int64(dx), wp.int64(dy), wp.int64(dz))
+                s = int(-1)
+                if in_key_range(cell):
+                    s = find(table.keys, pack_key(cell, ORIGIN))
                 if s >= 0:
                     if (table.flags[s] & SURFEL) != 0:
                         d2 = wp.length_sq(table.surfel_points[s] - q)
@@ -274,8 +306,8 @@ def cached_search(q: wp.vec3, voxel: wp.float64, table: VoxelTable, cache: Searc
     distance), skipped when ``cache`` proves the answer unchanged: ``q`` is in the voxel last searched around (so
     the 27 voxels are the same) and the cached nearest point and surfel are each nearer than their bound minus
     ``‖q − anchor‖``, which no other candidate can undercut (triangle inequality). The answer is the same."""
-    key = pack_key(voxel_coord(q, voxel), ORIGIN)
-    if cache.key[i] == key:
+    key = local_key(q, voxel)
+    if key != EMPTY and cache.key[i] == key:
         drift = wp.length(q - cache.anchor[i])
         bound = cache.point_bound[i]  # < 0: the neighbourhood has no point, and still has none
         p = q

@@ -80,7 +80,8 @@ def assert_neighbors_match(idx, ref_idx, ref_dist, queries, supports, radius=Non
         assert np.allclose(got[both], want[both], atol=tol, rtol=0), f"row {row}: {got} vs {want}"
         only = np.isfinite(got) ^ np.isfinite(want)
         edge = np.where(np.isfinite(got), got, want)[only]
-        assert radius is not None and (np.abs(edge - radius) <= tol).all(), f"row {row}: {got} vs {want}"
+        assert not edge.size or (radius is not None and (np.abs(edge - radius) <= tol).all()), (
+            f"row {row}: {got} vs {want}")
 
 
 def subsample_reference(points, voxel, lengths=None):

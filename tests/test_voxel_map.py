@@ -111,7 +111,7 @@ def test_full_voxels_respect_capacity_and_spacing(device):
     keys = np.floor(stored.astype(np.float64)).astype(int)
     _, counts = np.unique(keys, axis=0, return_counts=True)
     assert m.num_voxels == 8 and (counts == 20).all() and m.num_surfels == 0  # volumes are not planar
-    assert np.isin(stored.view("f4,f4,f4"), pts.astype(np.float32).view("f4,f4,f4")).all()
+    assert np.isin(stored.astype(np.float32).view("f4,f4,f4"), pts.astype(np.float32).view("f4,f4,f4")).all()
 
 
 def test_surfels_match_numpy_fit(device):

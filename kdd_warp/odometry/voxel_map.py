@@ -8,6 +8,14 @@ points; later points falling into it are dropped. Flat ground and walls, most of
 Saliency gating (optional): a point enters only if its uncertainty is at most
 ``point_max_uncertainty``, and opens a new voxel only at most ``voxel_max_uncertainty`` (the stricter one);
 without uncertainties (ICP-only / FPFH modes) every point passes.
+
+Local frame: the map stores float32 coordinates relative to ``origin`` (float64 world coordinates, a whole number
+of voxels, so voxel boundaries stay where they are in the world), and its kernels compute there. ``update`` moves
+the origin to the sensor (:meth:`recenter`) whenever the sensor is more than ``recenter_distance`` (default
+``max_range``) from it, so stored coordinates stay within about twice ``max_range`` of the origin however far the
+drive goes. Methods take and return world coordinates and ``T_world_sensor`` poses, except :meth:`icp_launcher`,
+whose Gauss-Newton transform is the local pose (:meth:`local_pose`). Keys cover ±2²⁰ voxels around the origin:
+inserting points beyond raises ``ValueError``; queries beyond find nothing.
 """
 
 from __future__ import annotations
@@ -20,7 +28,7 @@ import numpy as np
 import torch
 import warp as wp
 
-from .. import _warp
+from .. import _frame, _warp
 from .._checks import check_points, check_positive, check_same_device, check_tensor
 from ..datasets.io import write_ply
 from ..kernels import voxel_map as K
@@ -32,7 +40,8 @@ _CUDA_THREADS = 8192
 
 
 class VoxelHashMap:
-    """Voxel hash map on one device (``"cpu"`` or ``"cuda[:N]"``); points are float32 world coordinates."""
+    """Voxel hash map on one device (``"cpu"`` or ``"cuda[:N]"``); points are stored as float32 coordinates
+    relative to ``origin`` (see the module docstring)."""
 
     def __init__(
         self,
@@ -46,10 +55,17 @@ class VoxelHashMap:
         device: str | torch.device = "cpu",
         initial_capacity: int = 1 << 12,
         surfel_min_points: int = 6,
+        recenter_distance: float | None = None,
     ):
         self.voxel_size = check_positive("voxel_size", voxel_size)
         self.max_points_per_voxel = check_positive("max_points_per_voxel", max_points_per_voxel, integer=True)
         self.max_range = check_positive("max_range", max_range)
+        self.recenter_distance = (self.max_range if recenter_distance is None
+                                  else check_positive("recenter_distance", recenter_distance))
+        if 2 * (self.max_range + self.recenter_distance) >= K.KEY_RANGE * self.voxel_size:
+            raise ValueError(f"max_range + recenter_distance must stay below 2^20 voxels (the keys' range around "
+                             f"the origin), got {self.max_range} + {self.recenter_distance} m at voxel_size "
+                             f"{self.voxel_size}")
         self.plane_tolerance = check_positive("plane_tolerance", plane_tolerance)
         self.surfel_min_points = check_positive("surfel_min_points", surfel_min_points, integer=True)
         if self.surfel_min_points < 3:
@@ -100,18 +116,40 @@ class VoxelHashMap:
         self._t, self._table = t, self._warp_table(t)
 
     def clear(self) -> None:
-        """Drop every voxel."""
+        """Drop every voxel; the origin returns to the world origin."""
+        self.origin = np.zeros(3)
         self._set_table(self._allocate(self._initial_capacity))
+
+    def local_pose(self, pose: np.ndarray) -> np.ndarray:
+        """``T_world_sensor`` as the pose in the map's local frame (``origin`` subtracted)."""
+        return _frame.translation(-self.origin) @ pose
+
+    def world_pose(self, pose: np.ndarray) -> np.ndarray:
+        """The inverse of :meth:`local_pose`."""
+        return _frame.translation(self.origin) @ pose
 
     @property
     def capacity(self) -> int:
         return self._t["keys"].shape[0]
 
-    def _rehash(self, capacity: int) -> None:
+    def _rehash(self, capacity: int, shift: tuple[int, int, int] = (0, 0, 0)) -> None:
+        """Move the voxels into a fresh table of ``capacity`` slots, moved by ``−shift`` voxels."""
         new = self._allocate(capacity)
         with _warp.scoped(new["keys"]) as device:
-            wp.launch(K.rehash, self.capacity, device=device, inputs=[self._table, self._warp_table(new)])
+            wp.launch(K.rehash, self.capacity, device=device,
+                      inputs=[self._table, self._warp_table(new), wp.vec3l(*shift), wp.float64(self.voxel_size)])
         self._set_table(new)
+
+    def recenter(self, position) -> None:
+        """Move the local origin to the voxel corner nearest ``position`` (3 world floats): every voxel's key and
+        points are re-expressed there (a rehash). The map's contents in world coordinates do not change."""
+        pos = np.asarray(position, dtype=np.float64).reshape(3)
+        if not (np.abs(pos) <= _frame.COORDINATE_LIMIT).all():
+            raise ValueError(f"position must be finite and within ±{_frame.COORDINATE_LIMIT:g} m, got {pos.tolist()}")
+        shift = np.round((pos - self.origin) / self.voxel_size)
+        if shift.any():
+            self._rehash(self.capacity, tuple(int(v) for v in shift))
+            self.origin = self.origin + shift * self.voxel_size
 
     def _grow_for(self, live: int) -> None:
         """Rehash into the smallest power-of-two table that holds ``live`` voxels under the load limit."""
@@ -128,21 +166,32 @@ class VoxelHashMap:
 
     def insert(self, points: torch.Tensor, uncertainty: torch.Tensor | None = None) -> None:
         """Add world points ``[N, 3]`` (float32/float64, on the map's device), optionally gated by per-point
-        uncertainties ``[N]`` (see the module docstring); then fit surfels in voxels that became full."""
+        uncertainties ``[N]`` (see the module docstring); then fit surfels in voxels that became full. Points
+        beyond the keys' range (±2²⁰ voxels around ``origin``) raise ``ValueError``."""
         self._check("points", points)
         if uncertainty is not None:
             check_tensor("uncertainty", uncertainty, ndim=1)
             check_same_device(points=points, uncertainty=uncertainty)
             if uncertainty.shape[0] != points.shape[0]:
                 raise ValueError(f"uncertainty has {uncertainty.shape[0]} rows but points has {points.shape[0]}")
-        self.insert_unchecked(points, uncertainty)
+        if points.shape[0]:
+            lo, hi = _frame.bounds(points, "points")
+            reach = max(np.abs(np.array(lo) - self.origin).max(), np.abs(np.array(hi) - self.origin).max())
+            if reach / self.voxel_size >= K.KEY_RANGE // 2 - 1:
+                raise ValueError(f"points lie {reach:g} m from the map's origin {self.origin.tolist()}: beyond the "
+                                 "keys' range of ±2^20 voxels (recenter the map first)")
+        self._insert(_frame.local(points, self.origin), uncertainty, np.eye(4))
 
     def insert_unchecked(self, points: torch.Tensor, uncertainty: torch.Tensor | None = None,
                          transform: np.ndarray | None = None) -> None:
-        """:meth:`insert` without the checks (the pipeline's hot path); ``transform`` (4×4, default identity)
-        moves the points first."""
-        T = wp.mat44d(*(np.eye(4) if transform is None else np.asarray(transform, dtype=np.float64)).ravel().tolist())
-        p32 = points.float().contiguous()
+        """:meth:`insert` without the checks (the pipeline's hot path) of float32-safe ``points`` (e.g. sensor
+        frame) moved by ``transform`` (4×4 ``T_world_sensor``, default identity)."""
+        T = np.eye(4) if transform is None else np.asarray(transform, dtype=np.float64)
+        self._insert(points.float().contiguous(), uncertainty, self.local_pose(T))
+
+    def _insert(self, p32: torch.Tensor, uncertainty: torch.Tensor | None, transform: np.ndarray) -> None:
+        """Insert float32 ``p32`` moved by ``transform`` into the local frame."""
+        T = wp.mat44d(*transform.ravel().tolist())
         u32 = None if uncertainty is None else uncertainty.float().contiguous()
         while p32.shape[0]:
             n, t = p32.shape[0], self._t
@@ -168,18 +217,22 @@ class VoxelHashMap:
                               wp.float64((0.1 * self.voxel_size) ** 2)])
 
     def remove_far(self, position) -> None:
-        """Drop every voxel whose centre is farther than ``max_range`` from ``position`` (3 floats)."""
+        """Drop every voxel whose centre is farther than ``max_range`` from ``position`` (3 world floats)."""
         pos = np.asarray(position, dtype=np.float64).reshape(3)
         if not np.isfinite(pos).all():
             raise ValueError("position contains NaN or inf")
+        pos = pos - self.origin
         with _warp.scoped(self._t["keys"]) as device:
             wp.launch(K.remove_far, self.capacity, device=device,
                       inputs=[self._table, wp.float64(self.voxel_size), wp.vec3d(*pos.tolist()),
                               wp.float64(self.max_range)])
 
     def update(self, points: torch.Tensor, pose: np.ndarray, uncertainty: torch.Tensor | None = None) -> None:
-        """KISS-ICP's map update: insert sensor-frame ``points`` moved by ``pose`` (4×4 ``T_world_sensor``), then
-        drop voxels beyond ``max_range`` of the sensor position. Inputs are trusted (the pipeline checks them)."""
+        """KISS-ICP's map update: :meth:`recenter` on the sensor when it is more than ``recenter_distance`` from the
+        origin, insert sensor-frame ``points`` moved by ``pose`` (4×4 ``T_world_sensor``), then drop voxels beyond
+        ``max_range`` of the sensor position. Inputs are trusted (the pipeline checks them)."""
+        if np.linalg.norm(pose[:3, 3] - self.origin) > self.recenter_distance:
+            self.recenter(pose[:3, 3])
         if points.shape[0]:
             self.insert_unchecked(points, uncertainty, pose)
         self.remove_far(pose[:3, 3])
@@ -192,13 +245,16 @@ class VoxelHashMap:
             queries: ``[M, 3]`` float32/float64 world points on the map's device.
 
         Returns:
-            dict of tensors on the map's device: ``point`` ``[M, 3]`` float32 and ``distance`` ``[M]`` (``inf``
-            and a zero point where no point is near), ``surfel_point``, ``surfel_normal`` ``[M, 3]`` and
-            ``surfel_distance`` ``[M]`` (distance to the surfel's point; ``inf`` and zeros where none).
+            dict of tensors on the map's device: ``point`` ``[M, 3]`` float64 world and ``distance`` ``[M]``
+            float32 (``inf`` and the origin where no point is near), ``surfel_point`` (float64 world),
+            ``surfel_normal`` (float32) ``[M, 3]`` and ``surfel_distance`` ``[M]`` (distance to the surfel's point;
+            ``inf`` where none, with the origin and a zero normal).
         """
         self._check("queries", queries)
         m = queries.shape[0]
-        q32 = queries.float().contiguous()
+        if m:
+            _frame.bounds(queries, "queries")
+        q32 = _frame.local(queries, self.origin)
         out = {k: torch.zeros((m, 3), dtype=torch.float32, device=self.device)
                for k in ("point", "surfel_point", "surfel_normal")}
         d2 = torch.full((m,), math.inf, device=self.device)
@@ -210,7 +266,12 @@ class VoxelHashMap:
                                   _warp.to_warp(out["point"], wp.vec3),
                                   _warp.to_warp(d2), _warp.to_warp(out["surfel_point"], wp.vec3),
                                   _warp.to_warp(out["surfel_normal"], wp.vec3), _warp.to_warp(sd2)])
-        return {**out, "distance": d2.sqrt(), "surfel_distance": sd2.sqrt()}
+        return {"point": self._world(out["point"]), "surfel_point": self._world(out["surfel_point"]),
+                "surfel_normal": out["surfel_normal"], "distance": d2.sqrt(), "surfel_distance": sd2.sqrt()}
+
+    def _world(self, local: torch.Tensor) -> torch.Tensor:
+        """Local float32 coordinates as float64 world coordinates."""
+        return local.double() + torch.as_tensor(self.origin, device=local.device)
 
     def search_cache(self, m: int) -> K.SearchCache:
         """A fresh search cache for ``m`` source points, for :meth:`icp_system` calls while the map is unchanged
@@ -235,7 +296,8 @@ class VoxelHashMap:
     def icp_launcher(self, source: torch.Tensor, gn: DeviceGaussNewton, max_distance: float, kernel_scale: float,
                      surfel_range: float, cache: K.SearchCache | None = None) -> Callable[[], None]:
         """A recorded scan-to-map system launch (see :func:`kdd_warp.kernels.voxel_map.icp_system`) for
-        sensor-frame float32 ``source`` ``[M, 3]`` on ``gn``'s buffers, for :meth:`DeviceGaussNewton.run`;
+        sensor-frame float32 ``source`` ``[M, 3]`` on ``gn``'s buffers, for :meth:`DeviceGaussNewton.run` from a
+        :meth:`local_pose` (its transform is the local ``T``: bring it back with :meth:`world_pose`);
         ``cache`` (from :meth:`search_cache`, for this ``source``) skips the searches it proves unchanged.
         Unchecked (hot path)."""
         m = source.shape[0]
@@ -251,13 +313,13 @@ class VoxelHashMap:
 
     def icp_system(self, source: torch.Tensor, transform: np.ndarray, max_distance: float, kernel_scale: float,
                    surfel_range: float, cache: K.SearchCache | None = None):
-        """The scan-to-map Gauss-Newton system at ``transform``, once: ``(H, g, χ², pairs)`` (see
-        :meth:`icp_launcher`). Unchecked."""
+        """The scan-to-map Gauss-Newton system at ``transform`` (``T_world_sensor``), once: ``(H, g, χ², pairs)``
+        (see :meth:`icp_launcher`; twists about the local origin). Unchecked."""
         if self._evaluation is None:
             self._evaluation = DeviceGaussNewton(self.device)
         launch = (self.icp_launcher(source, self._evaluation, max_distance, kernel_scale, surfel_range, cache)
                   if source.shape[0] else lambda: None)  # an empty source: the zero system
-        return self._evaluation.evaluate(launch, transform)
+        return self._evaluation.evaluate(launch, self.local_pose(transform))
 
     # -- contents ------------------------------------------------------------------------------------------
     def _live(self) -> torch.Tensor:
@@ -280,15 +342,15 @@ class VoxelHashMap:
         return self.num_voxels == 0
 
     def points(self) -> torch.Tensor:
-        """All stored points ``[P, 3]`` float32 (surfel voxels excluded), on the map's device."""
+        """All stored points ``[P, 3]`` float64 world coordinates (surfel voxels excluded), on the map's device."""
         t = self._t
         j = torch.arange(self.max_points_per_voxel, device=self.device)
-        return t["slots"][j[None, :] < t["counts"][:, None]]
+        return self._world(t["slots"][j[None, :] < t["counts"][:, None]])
 
     def surfels(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """Surfel points and unit normals, ``[S, 3]`` float32 each."""
+        """Surfel points (float64 world coordinates) and unit normals (float32), ``[S, 3]`` each."""
         rows = (self._t["flags"] & int(K.SURFEL)) != 0
-        return self._t["surfel_points"][rows], self._t["surfel_normals"][rows]
+        return self._world(self._t["surfel_points"][rows]), self._t["surfel_normals"][rows]
 
     def memory_bytes(self) -> int:
         """float32-equivalent storage: points × 12 + surfels × 24 + index (live voxels × 12: int64 key, int32

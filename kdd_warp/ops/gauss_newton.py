@@ -16,7 +16,7 @@ import numpy as np
 import torch
 import warp as wp
 
-from .. import _warp
+from .. import _frame, _warp
 from ..kernels import gauss_newton as K
 
 MIN_PAIRS = 6  # fewer correspondences than unknowns: degenerate
@@ -71,7 +71,8 @@ class DeviceGaussNewton:
     def run(self, launch_system: Callable[[], None], init: np.ndarray, max_iterations: int,
             tolerance: float) -> GaussNewtonResult:
         """Iterate ``launch_system()`` (one system launch on these buffers) and the step kernel from ``init``
-        until convergence, degeneracy or ``max_iterations``."""
+        until convergence, degeneracy or ``max_iterations`` (< 2³¹: the step kernel takes an int32)."""
+        _frame.check_iterations("max_iterations", max_iterations)
         self._reset(init)
         with _warp.scoped(self._state) as device:
             step = wp.launch(K.gauss_newton_step, 1, device=device, record_cmd=True,

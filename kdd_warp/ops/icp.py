@@ -14,7 +14,7 @@ import numpy as np
 import torch
 import warp as wp
 
-from .. import _warp
+from .. import _frame, _warp
 from .._checks import check_points, check_positive, check_same_device
 from ..kernels import icp as K
 from ..result import RegistrationResult
@@ -206,6 +206,11 @@ def icp(
         max_iterations: Gauss-Newton iterations at most (> 0); tolerance: stop when ``‖ξ‖`` falls below it.
         target_normals: optional ``[N, 3]``: point-to-plane where a target normal is non-zero.
 
+    The iterations run in a local frame at the target's bounding-box centre (float64 subtraction before any
+    float32 search), so the estimate, the rank test and the convergence test do not depend on where the origin
+    is; coordinates beyond ±1e9 m, a larger ``max_correspondence_distance`` or init translation, and
+    ``max_iterations ≥ 2³¹`` raise ``ValueError``.
+
     Returns:
         :class:`~kdd_warp.result.RegistrationResult` with the 4×4 float64 transformation, the final inlier pairs
         (within ``max_correspondence_distance``), fitness = inliers / M, inlier RMSE, and ``converged``; a
@@ -221,22 +226,27 @@ def icp(
         if target_normals.shape[0] != target.shape[0]:
             raise ValueError(f"target_normals has {target_normals.shape[0]} rows but target has {target.shape[0]}")
     T0 = np.eye(4) if init is None else check_transform("init", init)
+    _frame.check_scalar_limit("init's translation", float(np.abs(T0[:3, 3]).max()), _frame.COORDINATE_LIMIT)
     radius = check_positive("max_correspondence_distance", max_correspondence_distance)
+    _frame.check_scalar_limit("max_correspondence_distance", radius, _frame.COORDINATE_LIMIT)
     kernel = radius / 9.0 if kernel_scale is None else check_positive("kernel_scale", kernel_scale)
-    max_iterations = check_positive("max_iterations", max_iterations, integer=True)
+    max_iterations = _frame.check_iterations(
+        "max_iterations", check_positive("max_iterations", max_iterations, integer=True))
     tolerance = check_positive("tolerance", tolerance)
     if source.shape[0] == 0 or target.shape[0] == 0:
         return RegistrationResult(transformation=T0, info={"iterations": 0, "degenerate": True})
     start = time.perf_counter()
-    src, tgt = source.double().contiguous(), target.double().contiguous()
+    _frame.bounds(source, "source")
+    origin = _frame.centre(*_frame.bounds(target, "target"))  # the local frame: the target's box centre
+    src, tgt = _frame.local(source, origin, torch.float64), _frame.local(target, origin, torch.float64)
     nrm = None if target_normals is None else target_normals.double().contiguous()
     solver = DeviceGaussNewton(src.device)
     index, cache, system = nearest_system(src, tgt, nrm, radius, kernel, solver)
-    gn = solver.run(system, T0, max_iterations, tolerance)
+    gn = solver.run(system, _frame.to_local(T0, origin), max_iterations, tolerance)
     rows, cols, d2 = _nearest(src, index, gn.transform, cache)
     n_in = rows.numel()
     return RegistrationResult(
-        transformation=gn.transform,
+        transformation=_frame.to_world(gn.transform, origin),
         inliers=torch.stack([rows, cols], 1).cpu().numpy(),
         fitness=n_in / source.shape[0],
         inlier_rmse=float(d2.double().mean().sqrt()) if n_in else 0.0,

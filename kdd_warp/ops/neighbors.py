@@ -12,7 +12,7 @@ import math
 import torch
 import warp as wp
 
-from .. import _warp
+from .. import _frame, _warp
 from .._checks import (
     check_lengths,
     check_points,
@@ -35,12 +35,25 @@ def _pow2(v: float) -> int:
     return 1 << max(0, math.ceil(math.log2(max(v, 1.0))))
 
 
-def _extent(cloud: torch.Tensor) -> list[float]:
-    """The cloud's bounding-box size per axis (one host read)."""
-    if cloud.shape[0] == 0:
-        return [0.0, 0.0, 0.0]
-    lo_hi = torch.stack([cloud.min(0).values, cloud.max(0).values])
-    return (lo_hi[1] - lo_hi[0]).tolist()
+def _local_clouds(queries: torch.Tensor, supports: torch.Tensor, query_lengths: list[int],
+                  support_lengths: list[int], same: bool) -> tuple[torch.Tensor, torch.Tensor, list[list[float]]]:
+    """float32 ``(queries, supports)``, each cloud minus its support cloud's box centre (in float64), and each
+    support cloud's box size (one host read per cloud)."""
+    q32 = torch.zeros(queries.shape, dtype=torch.float32, device=queries.device)
+    s32 = q32 if same else torch.empty(supports.shape, dtype=torch.float32, device=supports.device)
+    extents = []
+    for q0, q1, s0, s1 in zip(offsets(query_lengths), offsets(query_lengths)[1:],
+                              offsets(support_lengths), offsets(support_lengths)[1:], strict=False):
+        if s1 == s0:
+            extents.append([0.0, 0.0, 0.0])
+            continue
+        lo, hi = _frame.bounds(supports[s0:s1], "supports")
+        origin = _frame.centre(lo, hi)
+        s32[s0:s1] = _frame.local(supports[s0:s1], origin)
+        if not same:
+            q32[q0:q1] = _frame.local(queries[q0:q1], origin)
+        extents.append([b - a for a, b in zip(lo, hi, strict=True)])
+    return q32, s32, extents
 
 
 def _grid_dims(extent: list[float], n_points: int, cell: float, budget: int | None = None) -> list[int]:
@@ -80,6 +93,8 @@ def _outputs(m: int, h: int, pad: int, device: torch.device):
 
 def _check_inputs(queries, supports, query_lengths, support_lengths):
     check_points("queries", queries)
+    if queries.shape[0]:
+        _frame.bounds(queries, "queries")
     if supports is not queries:
         check_points("supports", supports)
     device = check_same_device(queries=queries, supports=supports)
@@ -110,18 +125,17 @@ def radius_search(
     if n == 0 or queries.shape[0] == 0:
         return idx, d2, counts
     same = supports is queries and query_lengths == support_lengths
-    q32 = queries.float().contiguous()
-    s32 = q32 if same else supports.float().contiguous()
+    q32, s32, extents = _local_clouds(queries, supports, query_lengths, support_lengths, same)
     with _warp.scoped(q32) as device:
         wq, ws = _warp.to_warp(q32, wp.vec3), _warp.to_warp(s32, wp.vec3)
         w_idx, w_d2, w_counts = _warp.to_warp(idx), _warp.to_warp(d2), _warp.to_warp(counts)
-        for q0, q1, s0, s1 in zip(
+        for q0, q1, s0, s1, box in zip(
             offsets(query_lengths), offsets(query_lengths)[1:],
-            offsets(support_lengths), offsets(support_lengths)[1:], strict=False,
+            offsets(support_lengths), offsets(support_lengths)[1:], extents, strict=False,
         ):
             if q1 == q0 or s1 == s0:
                 continue
-            grid = _grid(device, _extent(s32[s0:s1]), s1 - s0, radius)
+            grid = _grid(device, box, s1 - s0, radius)
             grid.build(ws[s0:s1], radius)
             if same:
                 wp.launch(K.radius_query_self, q1 - q0, device=device,
@@ -156,7 +170,7 @@ def radius_neighbors(
         with ``return_counts`` also ``[M]`` int64 counts. Tensors are on the input device.
     """
     q_len, s_len = _check_inputs(queries, supports, query_lengths, support_lengths)
-    radius = check_positive("radius", radius)
+    radius = _frame.check_scalar_limit("radius", check_positive("radius", radius), _frame.COORDINATE_LIMIT)
     max_neighbors = check_positive("max_neighbors", max_neighbors, integer=True)
     idx, _, counts = radius_search(queries, supports, radius, max_neighbors, q_len, s_len, return_counts)
     return (idx, counts) if return_counts else idx
@@ -187,24 +201,24 @@ def knn_search(
     """Unchecked core of :func:`knn`: ``(indices, squared distances)``.
 
     Radius search with a growing radius: a query that finds ``k`` supports within ``r`` holds its exact
-    ``k`` nearest; the others add the shell ``r < d <= 2r`` and repeat until they hold ``k`` or the radius
-    exceeds the cloud's extent (then they hold the whole cloud).
+    ``k`` nearest; the others add the shell ``r < d <= 2r`` and repeat. Every support of a cloud lies within
+    ``reach = max ‖q‖ + diagonal / 2`` of each remaining query (local frame: the support box's centre is the
+    origin), so the radius stops growing only once it passes ``reach``, where each row holds ``min(k, cloud size)``
+    supports: rows are complete for any query position.
     """
     n = supports.shape[0]
     idx, d2, counts = _outputs(queries.shape[0], k, n, queries.device)
     same = supports is queries and query_lengths == support_lengths
-    q32 = queries.float().contiguous()
-    s32 = q32 if same else supports.float().contiguous()
+    q32, s32, extents = _local_clouds(queries, supports, query_lengths, support_lengths, same)
     with _warp.scoped(q32) as device:
         wq, ws = _warp.to_warp(q32, wp.vec3), _warp.to_warp(s32, wp.vec3)
         w_idx, w_d2, w_counts = _warp.to_warp(idx), _warp.to_warp(d2), _warp.to_warp(counts)
         bounds = zip(offsets(query_lengths), offsets(query_lengths)[1:],
-                     offsets(support_lengths), offsets(support_lengths)[1:], strict=False)
-        for q0, q1, s0, s1 in bounds:
+                     offsets(support_lengths), offsets(support_lengths)[1:], extents, strict=False)
+        for q0, q1, s0, s1, box in bounds:
             if q1 == q0 or s1 == s0:
                 continue
             cloud = s32[s0:s1]
-            box = _extent(cloud)
             diagonal = math.sqrt(sum(e * e for e in box))
             radius = _pilot_radius(q32[q0:q1], cloud, k, floor=1e-6 * (1.0 + diagonal))
             need = min(k, s1 - s0)
@@ -217,7 +231,9 @@ def knn_search(
                 wp.launch(K.radius_query, q1 - q0, device=device,
                           inputs=[grid.id, wq, q0, radius, ws, s0, w_idx, w_d2, w_counts, n, 1])
             rows = q0 + torch.nonzero(counts[q0:q1] < need).flatten()
-            while rows.numel() and radius <= diagonal:
+            if rows.numel():  # a margin over float32 rounding of the local coordinates and distances
+                reach = (float(q32[rows].norm(dim=1).max()) + 0.5 * diagonal) * (1.0 + 1e-4) + 1e-6
+            while rows.numel() and radius <= reach:
                 inner, radius = radius, 2.0 * radius
                 grid = _grid(device, box, s1 - s0, radius)
                 grid.build(ws[s0:s1], radius)
@@ -244,7 +260,8 @@ def knn(
 
     Returns:
         ``(indices [M, k] int64, distances [M, k])`` sorted by distance (ties by lower index), distances
-        in the queries' dtype; a cloud with fewer than ``k`` supports pads with ``N`` and ``inf``.
+        in the queries' dtype. Rows are complete whatever the query's position; only a cloud with fewer than
+        ``k`` supports pads, each of its rows after its own supports, with ``N`` and ``inf``.
     """
     q_len, s_len = _check_inputs(queries, supports, query_lengths, support_lengths)
     k = check_positive("k", k, integer=True)
@@ -254,33 +271,37 @@ def knn(
 
 class SupportIndex:
     """A hash grid over fixed supports for repeated radius queries at one radius (e.g. ICP's target): built once,
-    owned by the index (never shared with the grid cache); ``grid`` (cells of ``cell``, default ``radius``; any cell
-    size gives the same answers, only the cost changes) and ``warp_supports`` (float32 ``vec3`` view) serve kernels
-    that query it directly. Unchecked: internal callers validate."""
+    owned by the index (never shared with the grid cache); cells of ``cell`` (default ``radius``; any cell size
+    gives the same answers, only the cost changes). Supports and queries are taken relative to the supports' box
+    centre ``origin`` (float64) before the float32 cast. Unchecked: internal callers validate."""
 
     def __init__(self, supports: torch.Tensor, radius: float, cell: float | None = None):
-        self.supports = supports.float().contiguous()
+        self.n = supports.shape[0]
         self.radius = float(radius)
         self.cell = self.radius if cell is None else float(cell)
-        with _warp.scoped(self.supports) as device:
+        extent = [0.0, 0.0, 0.0]
+        self.origin = [0.0, 0.0, 0.0]
+        if self.n:
+            lo, hi = _frame.bounds(supports, "supports")
+            self.origin, extent = _frame.centre(lo, hi), [b - a for a, b in zip(lo, hi, strict=True)]
+        self._supports = _frame.local(supports, self.origin)
+        with _warp.scoped(self._supports) as device:
             self._device = device
-            self.warp_supports = _warp.to_warp(self.supports, wp.vec3)
+            self._warp_supports = _warp.to_warp(self._supports, wp.vec3)
             # an index is queried many times: a bucket per cell up to 2^22 (16 MiB), so distant cells rarely share
-            dims = _grid_dims(_extent(self.supports), self.supports.shape[0], self.cell, _INDEX_BUCKETS)
-            self.grid = wp.HashGrid(*dims, device=device)
-            if self.supports.shape[0]:
-                self.grid.build(self.warp_supports, self.cell)
+            self.grid = wp.HashGrid(*_grid_dims(extent, self.n, self.cell, _INDEX_BUCKETS), device=device)
+            if self.n:
+                self.grid.build(self._warp_supports, self.cell)
 
     def query(self, queries: torch.Tensor, max_neighbors: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """:func:`radius_search` of ``queries`` (one cloud) against the indexed supports: ``(indices, squared
         distances, counts)``, counts a lower bound once ``>= max_neighbors``."""
-        n = self.supports.shape[0]
-        idx, d2, counts = _outputs(queries.shape[0], max_neighbors, n, queries.device)
-        if n == 0 or queries.shape[0] == 0:
+        idx, d2, counts = _outputs(queries.shape[0], max_neighbors, self.n, queries.device)
+        if self.n == 0 or queries.shape[0] == 0:
             return idx, d2, counts
-        q32 = queries.float().contiguous()
+        q32 = _frame.local(queries, self.origin)
         with _warp.scoped(q32):
             wp.launch(K.radius_query, q32.shape[0], device=self._device,
-                      inputs=[self.grid.id, _warp.to_warp(q32, wp.vec3), 0, self.radius, self.warp_supports, 0,
-                              _warp.to_warp(idx), _warp.to_warp(d2), _warp.to_warp(counts), n, 0])
+                      inputs=[self.grid.id, _warp.to_warp(q32, wp.vec3), 0, self.radius, self._warp_supports, 0,
+                              _warp.to_warp(idx), _warp.to_warp(d2), _warp.to_warp(counts), self.n, 0])
         return idx, d2, counts

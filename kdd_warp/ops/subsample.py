@@ -7,7 +7,7 @@ import math
 import torch
 import warp as wp
 
-from .. import _warp
+from .. import _frame, _warp
 from .._checks import check_lengths, check_points, check_positive, offsets
 from ..kernels import subsample as K
 
@@ -15,15 +15,37 @@ MODES = ("barycenter", "first", "center_nearest")
 _INT32_MAX = 2**31 - 1
 
 
-def _voxel_rows(points: torch.Tensor, voxel_size: float, lengths: list[int]):
+def _local_cells(points: torch.Tensor, voxel_size: float, lengths: list[int]):
+    """Per point: its voxel ``floor(p / v)`` (float64, world coordinates) relative to its cloud's lowest voxel
+    (int64 ``[N, 3]``), its coordinates relative to that voxel's corner (float64 ``[N, 3]``) and the corner."""
+    p64 = points.double()
+    cells = torch.floor(p64 / voxel_size)
+    lowest = torch.zeros_like(cells)
+    for s0, s1 in zip(offsets(lengths), offsets(lengths)[1:], strict=False):
+        if s1 == s0:
+            continue
+        lo, hi = torch.stack([cells[s0:s1].min(0).values, cells[s0:s1].max(0).values]).tolist()
+        if max(map(abs, lo + hi)) * voxel_size > _frame.COORDINATE_LIMIT + voxel_size:
+            raise ValueError(f"points has coordinates beyond ±{_frame.COORDINATE_LIMIT:g} m")
+        if max(b - a for a, b in zip(lo, hi, strict=True)) >= 2**K.BITS:
+            raise ValueError(
+                f"voxel_size {voxel_size} is too small for the cloud's extent: more than 2^{K.BITS} "
+                "voxels along one axis"
+            )
+        lowest[s0:s1] = torch.tensor(lo, dtype=torch.float64, device=points.device)
+    corner = lowest * voxel_size
+    return (cells - lowest).long().contiguous(), (p64 - corner).contiguous(), corner
+
+
+def _voxel_rows(cells: torch.Tensor, lengths: list[int]):
     """Per point, its output row; per output row, its first point. Voxels ordered by first point."""
-    n = points.shape[0]
-    device = points.device
+    n = cells.shape[0]
+    device = cells.device
     inverse = torch.empty(n, dtype=torch.int64, device=device)
     is_first = torch.zeros(n, dtype=torch.int32, device=device)
     sub_lengths = []
-    with _warp.scoped(points) as wdevice:
-        wpts = _warp.to_warp(points, wp.vec3)
+    with _warp.scoped(cells) as wdevice:
+        w_cells = _warp.to_warp(cells, wp.vec3l)
         w_inverse = _warp.to_warp(inverse)
         out_offset = 0
         for s0, s1 in zip(offsets(lengths), offsets(lengths)[1:], strict=False):
@@ -31,23 +53,13 @@ def _voxel_rows(points: torch.Tensor, voxel_size: float, lengths: list[int]):
             if m == 0:
                 sub_lengths.append(0)
                 continue
-            cloud = points[s0:s1].double()
-            lo = torch.floor(cloud.min(0).values / voxel_size)
-            hi = torch.floor(cloud.max(0).values / voxel_size)
-            if float((hi - lo).max()) >= 2**K.BITS:
-                raise ValueError(
-                    f"voxel_size {voxel_size} is too small for the cloud's extent: more than 2^{K.BITS} "
-                    "voxels along one axis"
-                )
             capacity = 1 << max(4, math.ceil(math.log2(2 * m)))
             keys = torch.full((capacity,), -1, dtype=torch.int64, device=device)
             first = torch.full((capacity,), _INT32_MAX, dtype=torch.int32, device=device)
             slot = torch.empty(m, dtype=torch.int32, device=device)
             rank = torch.empty(m, dtype=torch.int32, device=device)
             w_first, w_slot, w_flags = _warp.to_warp(first), _warp.to_warp(slot), _warp.to_warp(is_first[s0:s1])
-            origin = wp.vec3l(*(int(v) for v in lo.tolist()))
-            wp.launch(K.insert_voxels, m, device=wdevice,
-                      inputs=[wpts, s0, wp.float64(voxel_size), origin, _warp.to_warp(keys), w_first, w_slot])
+            wp.launch(K.insert_voxels, m, device=wdevice, inputs=[w_cells, s0, _warp.to_warp(keys), w_first, w_slot])
             wp.launch(K.mark_first, m, device=wdevice, inputs=[w_first, w_slot, w_flags])
             wp.utils.array_scan(w_flags, _warp.to_warp(rank), inclusive=False)
             wp.launch(K.assign_rows, m, device=wdevice,
@@ -78,7 +90,10 @@ def grid_subsample(
     Returns:
         ``(sub_points [S, 3] in the input dtype, sub_lengths [B] int64, inverse [N] int64)``: voxels in
         the order of their first point, cloud by cloud; ``inverse[i]`` is the output row of point ``i``.
-        Barycentres are accumulated in float32 relative to each voxel's first point.
+        Voxels are ``floor(p / v)`` in float64 and the points are then taken relative to each cloud's lowest voxel
+        corner (float64); barycentres are accumulated in float32 relative to each voxel's first point. So the
+        answers do not depend on where the origin is; an extent over 2²¹ voxels along an axis raises
+        ``ValueError`` (voxel keys would alias), as do coordinates beyond ±1e9 m.
     """
     check_points("points", points)
     voxel_size = check_positive("voxel_size", voxel_size)
@@ -92,30 +107,30 @@ def subsample(
     points: torch.Tensor, voxel_size: float, lengths: list[int], mode: str
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Unchecked core of :func:`grid_subsample`."""
-    p32 = points.float().contiguous()
-    inverse, first_points, sub_lengths = _voxel_rows(p32, voxel_size, lengths)
+    cells, p64, corner = _local_cells(points, voxel_size, lengths)
+    inverse, first_points, sub_lengths = _voxel_rows(cells, lengths)
     if mode == "first" or first_points.numel() == 0:
         return points[first_points], sub_lengths, inverse
     s = first_points.numel()
-    with _warp.scoped(p32) as device:
-        wpts, w_inverse = _warp.to_warp(p32, wp.vec3), _warp.to_warp(inverse)
+    with _warp.scoped(p64) as device:
+        wpts, w_cells, w_inverse = _warp.to_warp(p64, wp.vec3d), _warp.to_warp(cells, wp.vec3l), _warp.to_warp(inverse)
         if mode == "barycenter":
-            anchor = p32[first_points].contiguous()
-            sums = torch.zeros_like(anchor)
+            anchor = p64[first_points].contiguous()
+            sums = torch.zeros(anchor.shape, dtype=torch.float32, device=points.device)
             counts = torch.zeros(s, dtype=torch.float32, device=points.device)
-            w_anchor, w_sums = _warp.to_warp(anchor, wp.vec3), _warp.to_warp(sums, wp.vec3)
+            w_anchor, w_sums = _warp.to_warp(anchor, wp.vec3d), _warp.to_warp(sums, wp.vec3)
             w_counts = _warp.to_warp(counts)
-            wp.launch(K.accumulate_offsets, p32.shape[0], device=device,
+            wp.launch(K.accumulate_offsets, p64.shape[0], device=device,
                       inputs=[wpts, w_inverse, w_anchor, w_sums, w_counts])
             out = torch.empty_like(anchor)
             wp.launch(K.finish_barycenter, s, device=device,
-                      inputs=[w_anchor, w_sums, w_counts, _warp.to_warp(out, wp.vec3)])
-            return out.to(points.dtype), sub_lengths, inverse
+                      inputs=[w_anchor, w_sums, w_counts, _warp.to_warp(out, wp.vec3d)])
+            return (out + corner[first_points]).to(points.dtype), sub_lengths, inverse
         best_d2 = torch.full((s,), math.inf, dtype=torch.float32, device=points.device)
         best_idx = torch.full((s,), _INT32_MAX, dtype=torch.int32, device=points.device)
         voxel = wp.float64(voxel_size)
-        wp.launch(K.nearest_center_distance, p32.shape[0], device=device,
-                  inputs=[wpts, w_inverse, voxel, _warp.to_warp(best_d2)])
-        wp.launch(K.nearest_center_index, p32.shape[0], device=device,
-                  inputs=[wpts, w_inverse, voxel, _warp.to_warp(best_d2), _warp.to_warp(best_idx)])
+        wp.launch(K.nearest_center_distance, p64.shape[0], device=device,
+                  inputs=[wpts, w_cells, w_inverse, voxel, _warp.to_warp(best_d2)])
+        wp.launch(K.nearest_center_index, p64.shape[0], device=device,
+                  inputs=[wpts, w_cells, w_inverse, voxel, _warp.to_warp(best_d2), _warp.to_warp(best_idx)])
     return points[best_idx.long()], sub_lengths, inverse

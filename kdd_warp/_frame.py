@@ -1,0 +1,69 @@
+"""Local frames: the kernels compute in coordinates relative to a float64 origin near the data.
+
+float32 keeps 24 bits: at 5e6 m (UTM northings) its spacing is 0.5 m. Every op that casts to float32 or solves a
+system whose conditioning depends on the distance to the origin first subtracts, in float64, an origin taken from
+the data (the bounding-box centre, or a voxel corner where voxel boundaries must stay put) and adds it back to
+what it returns. ``COORDINATE_LIMIT`` bounds the coordinates the ops accept (float64 keeps 0.1 µm there).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+COORDINATE_LIMIT = 1e9  # metres: beyond any georeferenced frame (the Earth's radius is 6.4e6 m)
+INT32_MAX = 2**31 - 1
+
+
+def bounds(points: torch.Tensor, name: str) -> tuple[list[float], list[float]]:
+    """Per-axis ``(lower, upper)`` of a non-empty ``[N, 3]`` cloud (one host read), checked against
+    ``COORDINATE_LIMIT``."""
+    lo_hi = torch.stack([points.min(0).values, points.max(0).values]).double().cpu()
+    if float(lo_hi.abs().max()) > COORDINATE_LIMIT:
+        raise ValueError(f"{name} has coordinates beyond ±{COORDINATE_LIMIT:g} m")
+    lo, hi = lo_hi.tolist()
+    return lo, hi
+
+
+def centre(lo: list[float], hi: list[float]) -> list[float]:
+    """The bounding-box centre."""
+    return [0.5 * (a + b) for a, b in zip(lo, hi, strict=True)]
+
+
+def local(points: torch.Tensor, origin: list[float] | torch.Tensor, dtype: torch.dtype = torch.float32):
+    """``points − origin`` computed in float64, returned contiguous in ``dtype``."""
+    o = torch.as_tensor(origin, dtype=torch.float64, device=points.device)
+    return (points.double() - o).to(dtype).contiguous()
+
+
+def translation(origin) -> np.ndarray:
+    """The 4×4 translation by ``origin``."""
+    T = np.eye(4)
+    T[:3, 3] = np.asarray(origin, dtype=np.float64)
+    return T
+
+
+def to_local(T: np.ndarray, origin) -> np.ndarray:
+    """A transform between world frames as one between the frames moved to ``origin``: ``S⁻¹ T S``."""
+    S = translation(origin)
+    return np.linalg.inv(S) @ T @ S
+
+
+def to_world(T: np.ndarray, origin) -> np.ndarray:
+    """The inverse of :func:`to_local`: ``S T S⁻¹``."""
+    S = translation(origin)
+    return S @ T @ np.linalg.inv(S)
+
+
+def check_scalar_limit(name: str, value: float, limit: float) -> float:
+    """A scalar that a kernel takes as float32 or int32 must stay below ``limit``."""
+    if value > limit:
+        raise ValueError(f"{name} must be <= {limit:g}, got {value:g}")
+    return value
+
+
+def check_iterations(name: str, value: int) -> int:
+    """An iteration count passed to a kernel as int32."""
+    if value > INT32_MAX:
+        raise ValueError(f"{name} must be < 2^31 (a kernel's int32), got {value}")
+    return value
