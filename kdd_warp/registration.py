@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from . import _frame
 from ._checks import check_points, check_positive, check_same_device
 from .ops.fpfh import fpfh_from_neighbors
 from .ops.icp import icp
@@ -149,7 +150,8 @@ def register(
         (without ICP, RANSAC's on the descriptor points). ``converged`` is RANSAC's: False (identity) when
         too few correspondences support a transform. ``timings`` per stage; ``info`` holds ``voxel_size``,
         ``descriptor``, ``correspondences`` and the RANSAC and per-stage ICP summaries. A degenerate ICP
-        stage keeps the previous estimate.
+        stage keeps the previous estimate. Every stage runs on the clouds minus the target's bounding-box centre
+        (float64), so the result does not depend on where the origin is.
     """
     t_start = time.perf_counter()
     src = as_points(source, "source", device)
@@ -166,6 +168,9 @@ def register(
     if min(src.shape[0], tgt.shape[0]) < 3:
         return RegistrationResult(timings={"total": time.perf_counter() - t_start})
     voxel = auto_voxel_size(src) if voxel_size is None else check_positive("voxel_size", voxel_size)
+    _frame.bounds(src, "source")  # every stage runs in a local frame at the target's box centre (issue 15)
+    origin = _frame.centre(*_frame.bounds(tgt, "target"))
+    src, tgt = _frame.local(src, origin, src.dtype), _frame.local(tgt, origin, tgt.dtype)
     use_tckdd = descriptor == "tckdd" or (descriptor == "auto" and weights.is_file())
 
     t = time.perf_counter()
@@ -198,5 +203,6 @@ def register(
             result = RegistrationResult(fine.transformation, fine.inliers, fine.fitness, fine.inlier_rmse, True)
         timings["icp"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t_start
+    result.transformation = _frame.to_world(result.transformation, origin)
     result.timings, result.info = timings, info
     return result

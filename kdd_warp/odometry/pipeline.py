@@ -71,7 +71,8 @@ class KDDOdometry:
     """LiDAR odometry on ``device`` (``"cpu"`` or ``"cuda[:N]"``); see the module docstring.
 
     ``poses`` are the 4×4 float64 ``T_world_lidar`` at the end of each sweep (first frame = identity),
-    ``frames`` the per-frame :class:`FrameRecord`, ``map`` the :class:`VoxelHashMap` (world frame).
+    ``frames`` the per-frame :class:`FrameRecord`, ``map`` the :class:`VoxelHashMap` (world coordinates at its
+    interface; it stores and registers in a local frame that follows the sensor).
     """
 
     def __init__(self, config: OdometryConfig | None = None, device: str | torch.device = "cpu"):
@@ -128,9 +129,9 @@ class KDDOdometry:
         surfel_range = c.voxel_size if c.surfel_range is None else c.surfel_range
         cache = self.map.search_cache(source.shape[0])  # the map is fixed during the iterations
         system = self.map.icp_launcher(source, self._gauss_newton, 3.0 * sigma, sigma, surfel_range, cache)
-        gn = self._gauss_newton.run(system, guess, c.max_iterations, c.tolerance)
+        gn = self._gauss_newton.run(system, self.map.local_pose(guess), c.max_iterations, c.tolerance)
         record.iterations, record.inliers, record.degenerate = gn.iterations, gn.pairs, gn.degenerate
-        return None if gn.degenerate or gn.pairs < MIN_PAIRS else gn.transform
+        return None if gn.degenerate or gn.pairs < MIN_PAIRS else self.map.world_pose(gn.transform)
 
     def _support(self, source: torch.Tensor, pose: np.ndarray) -> int:
         """Source points within ``guess_support_radius`` of the map at ``pose`` (the guess validation)."""

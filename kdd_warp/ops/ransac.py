@@ -8,7 +8,7 @@ import numpy as np
 import torch
 import warp as wp
 
-from .. import _warp
+from .. import _frame, _warp
 from .._checks import INDEX_LIMIT, check_points, check_positive, check_same_device, check_tensor
 from ..kernels import ransac as K
 from ..result import RegistrationResult
@@ -184,6 +184,8 @@ def ransac_register(
         seed: RNG seed in ``[0, 2^31)``.
         refine_iterations: refit rounds on the inliers (>= 0).
 
+    Both point sets are taken relative to their float64 box centres before the float32 scoring.
+
     Returns:
         :class:`~kdd_warp.RegistrationResult`: 4×4 float64 ``T_target_source``; ``inliers`` the ``[I, 2]``
         int64 correspondences within the threshold; ``fitness = I / C``; ``inlier_rmse``; ``converged`` is
@@ -198,8 +200,11 @@ def ransac_register(
     seed = _check_int("seed", seed, 0, _SEED_LIMIT - 1)
     refine_iterations = _check_int("refine_iterations", refine_iterations, 0, INDEX_LIMIT)
     pairs = correspondences.long()
-    src = src_points[pairs[:, 0]].double().contiguous()
-    tgt = tgt_points[pairs[:, 1]].double().contiguous()
+    src, tgt = src_points[pairs[:, 0]], tgt_points[pairs[:, 1]]
+    # local frames (float64 box centres), so the float32 scoring does not depend on where the origins are
+    o_src, o_tgt = ([0.0] * 3, [0.0] * 3) if not pairs.shape[0] else (
+        _frame.centre(*_frame.bounds(src, "src_points")), _frame.centre(*_frame.bounds(tgt, "tgt_points")))
+    src, tgt = _frame.local(src, o_src, torch.float64), _frame.local(tgt, o_tgt, torch.float64)
     transform, mask, info = ransac(src, tgt, n_hypotheses, sample_size, inlier_threshold, edge_length_ratio, seed,
                                    refine_iterations)
     timings = info.pop("timings")
@@ -207,8 +212,9 @@ def ransac_register(
     if transform is None or n_inliers < 3:
         return RegistrationResult(timings=timings, info=info)
     residuals2 = _residuals2(transform, src[mask], tgt[mask])
+    T = _frame.translation(o_tgt) @ transform.cpu().numpy() @ _frame.translation(-np.asarray(o_src))
     return RegistrationResult(
-        transformation=transform.cpu().numpy(),
+        transformation=T,
         inliers=pairs[mask].cpu().numpy(),
         fitness=n_inliers / pairs.shape[0],
         inlier_rmse=float(residuals2.mean().sqrt()),

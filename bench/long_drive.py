@@ -1,0 +1,82 @@
+"""The long ICP-mode drive of issue 15 (tests/test_far_origin.py runs the same drive): kdd_warp's KDDOdometry and
+KISS-ICP (Python API) on one generated sequence, final position error and frames/s.
+
+Run: ``python bench/long_drive.py [--frames N] [--no-kiss]`` (one torch thread; Warp's CPU back-end runs one).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+
+from kdd_warp.datasets.synthetic import SyntheticScene, simulate_scan
+from kdd_warp.odometry.config import OdometryConfig
+from kdd_warp.odometry.pipeline import KDDOdometry
+
+# Same as tests/test_far_origin.py: 30 m/s at 10 Hz (3 m a sweep), 180 azimuth columns (~9 k points a sweep).
+SEED, SPEED, RATE, N_AZIMUTH, N_FRAMES = 5, 30.0, 10.0, 180, 1050
+
+
+def drive(n_frames: int = N_FRAMES):
+    """``(frames, ground-truth T_lidar0_lidar)`` of the generated drive (no motion distortion, 1 cm range noise)."""
+    scene = SyntheticScene(seed=SEED, n_frames=n_frames, speed=SPEED, rate_hz=RATE)
+    world = scene.trajectory.poses(scene.frame_time(np.arange(n_frames)))
+    frames = [simulate_scan(scene, world[i], None, N_AZIMUTH, 0.01, seed=i).points for i in range(n_frames)]
+    return frames, np.linalg.inv(world[0]) @ world
+
+
+def path_length(gt: np.ndarray) -> float:
+    return float(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1).sum())
+
+
+def run_kdd(frames) -> tuple[np.ndarray, int, float]:
+    odo = KDDOdometry(OdometryConfig(mode="icp"))
+    start = time.perf_counter()
+    for f in frames:
+        odo.register_frame(torch.from_numpy(f))
+    elapsed = time.perf_counter() - start
+    return np.stack(odo.poses), sum(r.lost for r in odo.frames), len(frames) / elapsed
+
+
+def run_kiss(frames) -> tuple[np.ndarray, float]:
+    from kiss_icp.config import KISSConfig
+    from kiss_icp.kiss_icp import KissICP
+
+    config = KISSConfig()  # KISS-ICP's defaults: max_range 100 m, voxel max_range / 100 (as its load_config)
+    config.mapping.voxel_size = config.data.max_range / 100.0
+    config.data.deskew = False
+    kiss = KissICP(config)
+    poses = []
+    start = time.perf_counter()
+    for f in frames:
+        kiss.register_frame(f.astype(np.float64), np.zeros(0))
+        poses.append(kiss.last_pose.copy())
+    elapsed = time.perf_counter() - start
+    return np.stack(poses), len(frames) / elapsed
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--frames", type=int, default=N_FRAMES)
+    parser.add_argument("--no-kiss", action="store_true")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    t = time.perf_counter()
+    frames, gt = drive(args.frames)
+    length = path_length(gt)
+    print(f"drive: {args.frames} frames, {length:.0f} m, {np.mean([len(f) for f in frames]):.0f} points/sweep, "
+          f"generated in {time.perf_counter() - t:.1f} s")
+    poses, lost, fps = run_kdd(frames)
+    err = float(np.linalg.norm(poses[-1][:3, 3] - gt[-1][:3, 3]))
+    print(f"kdd_warp icp: lost {lost}, final error {err:.2f} m ({100 * err / length:.3f} %), {fps:.1f} frames/s")
+    if not args.no_kiss:
+        kposes, kfps = run_kiss(frames)
+        kerr = float(np.linalg.norm(kposes[-1][:3, 3] - gt[-1][:3, 3]))
+        print(f"KISS-ICP 1.3: final error {kerr:.2f} m ({100 * kerr / length:.3f} %), {kfps:.1f} frames/s")
+
+
+if __name__ == "__main__":
+    main()
