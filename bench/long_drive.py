@@ -7,29 +7,18 @@ Run: ``python bench/long_drive.py [--frames N] [--no-kiss]`` (one torch thread; 
 from __future__ import annotations
 
 import argparse
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
 
-from kdd_warp.datasets.synthetic import SyntheticScene, simulate_scan
 from kdd_warp.odometry.config import OdometryConfig
 from kdd_warp.odometry.pipeline import KDDOdometry
 
-# Same as tests/test_far_origin.py: 30 m/s at 10 Hz (3 m a sweep), 180 azimuth columns (~9 k points a sweep).
-SEED, SPEED, RATE, N_AZIMUTH, N_FRAMES = 5, 30.0, 10.0, 180, 1050
-
-
-def drive(n_frames: int = N_FRAMES):
-    """``(frames, ground-truth T_lidar0_lidar)`` of the generated drive (no motion distortion, 1 cm range noise)."""
-    scene = SyntheticScene(seed=SEED, n_frames=n_frames, speed=SPEED, rate_hz=RATE)
-    world = scene.trajectory.poses(scene.frame_time(np.arange(n_frames)))
-    frames = [simulate_scan(scene, world[i], None, N_AZIMUTH, 0.01, seed=i).points for i in range(n_frames)]
-    return frames, np.linalg.inv(world[0]) @ world
-
-
-def path_length(gt: np.ndarray) -> float:
-    return float(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1).sum())
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from test_far_origin import DRIVE_FRAMES, drive, path_length  # noqa: E402  (the test's drive, one definition)
 
 
 def run_kdd(frames) -> tuple[np.ndarray, int, float]:
@@ -60,7 +49,7 @@ def run_kiss(frames) -> tuple[np.ndarray, float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("--frames", type=int, default=N_FRAMES)
+    parser.add_argument("--frames", type=int, default=DRIVE_FRAMES)
     parser.add_argument("--no-kiss", action="store_true")
     args = parser.parse_args()
     torch.set_num_threads(1)
