@@ -30,13 +30,16 @@ def run_kdd(frames) -> tuple[np.ndarray, int, float]:
     return np.stack(odo.poses), sum(r.lost for r in odo.frames), len(frames) / elapsed
 
 
-def run_kiss(frames) -> tuple[np.ndarray, float]:
+def run_kiss(frames, initial_threshold: float | None = None) -> tuple[np.ndarray, float]:
     from kiss_icp.config import KISSConfig
     from kiss_icp.kiss_icp import KissICP
 
     config = KISSConfig()  # KISS-ICP's defaults: max_range 100 m, voxel max_range / 100 (as its load_config)
     config.mapping.voxel_size = config.data.max_range / 100.0
     config.data.deskew = False
+    config.registration.max_num_threads = 1
+    if initial_threshold is not None:
+        config.adaptive_threshold.initial_threshold = initial_threshold
     kiss = KissICP(config)
     poses = []
     start = time.perf_counter()
@@ -61,10 +64,12 @@ def main() -> None:
     poses, lost, fps = run_kdd(frames)
     err = float(np.linalg.norm(poses[-1][:3, 3] - gt[-1][:3, 3]))
     print(f"kdd_warp icp: lost {lost}, final error {err:.2f} m ({100 * err / length:.3f} %), {fps:.1f} frames/s")
-    if not args.no_kiss:
-        kposes, kfps = run_kiss(frames)
-        kerr = float(np.linalg.norm(kposes[-1][:3, 3] - gt[-1][:3, 3]))
-        print(f"KISS-ICP 1.3: final error {kerr:.2f} m ({100 * kerr / length:.3f} %), {kfps:.1f} frames/s")
+    if not args.no_kiss:  # defaults, and an initial threshold above the unprimed first step (3 m)
+        for threshold in (None, 4.0):
+            kposes, kfps = run_kiss(frames, threshold)
+            kerr = float(np.linalg.norm(kposes[-1][:3, 3] - gt[-1][:3, 3]))
+            print(f"KISS-ICP 1.3 (initial_threshold {threshold or 'default 2.0'}, 1 thread): final error "
+                  f"{kerr:.2f} m ({100 * kerr / length:.3f} %), {kfps:.1f} frames/s")
 
 
 if __name__ == "__main__":

@@ -18,11 +18,10 @@ INT32_MAX = 2**31 - 1
 def bounds(points: torch.Tensor, name: str) -> tuple[list[float], list[float]]:
     """Per-axis ``(lower, upper)`` of a non-empty ``[N, 3]`` cloud (one host read), checked against
     ``COORDINATE_LIMIT``."""
-    lo_hi = torch.stack([points.min(0).values, points.max(0).values]).double().cpu()
-    if float(lo_hi.abs().max()) > COORDINATE_LIMIT:
+    values = torch.cat(torch.aminmax(points, dim=0)).tolist()
+    if max(map(abs, values)) > COORDINATE_LIMIT:
         raise ValueError(f"{name} has coordinates beyond ±{COORDINATE_LIMIT:g} m")
-    lo, hi = lo_hi.tolist()
-    return lo, hi
+    return values[:3], values[3:]
 
 
 def centre(lo: list[float], hi: list[float]) -> list[float]:

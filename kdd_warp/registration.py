@@ -77,9 +77,9 @@ def tckdd_weights(points: torch.Tensor, weights: str | Path | None = None) -> Pa
     return shipped_weights("kitti" if extent > LIDAR_EXTENT else "3dmatch")
 
 
-def _describe_fpfh(points: torch.Tensor, voxel: float):
+def _describe_fpfh(points: torch.Tensor, voxel: float, viewpoint: tuple[float, float, float]):
     normals = normals_from_neighbors(points, neighborhoods(points, NORMAL_RADIUS * voxel, NORMAL_NEIGHBORS),
-                                     (0.0, 0.0, 0.0)).normals
+                                     viewpoint).normals
     return points, fpfh_from_neighbors(points, normals, neighborhoods(points, FEATURE_RADIUS * voxel,
                                                                       FEATURE_NEIGHBORS))
 
@@ -171,6 +171,7 @@ def register(
     _frame.bounds(src, "source")  # every stage runs in a local frame at the target's box centre (issue 15)
     origin = _frame.centre(*_frame.bounds(tgt, "target"))
     src, tgt = _frame.local(src, origin, src.dtype), _frame.local(tgt, origin, tgt.dtype)
+    sensor = tuple(-v for v in origin)  # normals still face the input frame's origin (the sensor)
     use_tckdd = descriptor == "tckdd" or (descriptor == "auto" and weights.is_file())
 
     t = time.perf_counter()
@@ -181,7 +182,7 @@ def register(
     if use_tckdd:
         (src_key, src_desc), (tgt_key, tgt_desc) = _describe_tckdd(src, weights), _describe_tckdd(tgt, weights)
     else:
-        (src_key, src_desc), (tgt_key, tgt_desc) = _describe_fpfh(src_down, voxel), _describe_fpfh(tgt_down, voxel)
+        (src_key, src_desc), (tgt_key, tgt_desc) = (_describe_fpfh(c, voxel, sensor) for c in (src_down, tgt_down))
     timings["describe"] = time.perf_counter() - t
     t = time.perf_counter()
     pairs = match_descriptors(src_desc.float(), tgt_desc.float(), mutual=mutual)

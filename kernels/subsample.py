@@ -23,6 +23,24 @@ def voxel_coord(p: wp.vec3d, voxel: wp.float64) -> wp.vec3l:
     )
 
 
+@wp.kernel
+def local_cells(
+    points: wp.array(dtype=wp.vec3d),
+    offset: int,
+    lowest: wp.vec3l,
+    voxel: wp.float64,
+    cells: wp.array(dtype=wp.vec3l),
+    local: wp.array(dtype=wp.vec3d),
+):
+    """Point ``offset + i``'s voxel ``floor(p / v)`` (world coordinates, float64) minus the cloud's ``lowest`` voxel,
+    and, where ``local`` is non-empty, the point relative to that voxel's corner."""
+    i = offset + wp.tid()
+    p = points[i]
+    cells[i] = voxel_coord(p, voxel) - lowest
+    if local.shape[0] > 0:
+        local[i] = p - wp.vec3d(wp.float64(lowest[0]), wp.float64(lowest[1]), wp.float64(lowest[2])) * voxel
+
+
 @wp.func
 def pack_key(c: wp.vec3l, origin: wp.vec3l) -> wp.int64:
     d = c - origin

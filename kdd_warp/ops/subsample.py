@@ -15,26 +15,33 @@ MODES = ("barycenter", "first", "center_nearest")
 _INT32_MAX = 2**31 - 1
 
 
-def _local_cells(points: torch.Tensor, voxel_size: float, lengths: list[int]):
+def _local_cells(points: torch.Tensor, voxel_size: float, lengths: list[int], with_local: bool):
     """Per point: its voxel ``floor(p / v)`` (float64, world coordinates) relative to its cloud's lowest voxel
-    (int64 ``[N, 3]``), its coordinates relative to that voxel's corner (float64 ``[N, 3]``) and the corner."""
-    p64 = points.double()
-    cells = torch.floor(p64 / voxel_size)
-    lowest = torch.zeros_like(cells)
-    for s0, s1 in zip(offsets(lengths), offsets(lengths)[1:], strict=False):
-        if s1 == s0:
-            continue
-        lo, hi = torch.stack([cells[s0:s1].min(0).values, cells[s0:s1].max(0).values]).tolist()
-        if max(map(abs, lo + hi)) * voxel_size > _frame.COORDINATE_LIMIT + voxel_size:
-            raise ValueError(f"points has coordinates beyond ±{_frame.COORDINATE_LIMIT:g} m")
-        if max(b - a for a, b in zip(lo, hi, strict=True)) >= 2**K.BITS:
-            raise ValueError(
-                f"voxel_size {voxel_size} is too small for the cloud's extent: more than 2^{K.BITS} "
-                "voxels along one axis"
-            )
-        lowest[s0:s1] = torch.tensor(lo, dtype=torch.float64, device=points.device)
-    corner = lowest * voxel_size
-    return (cells - lowest).long().contiguous(), (p64 - corner).contiguous(), corner
+    (int64 ``[N, 3]``), and with ``with_local`` its coordinates relative to that voxel's corner (float64 ``[N, 3]``)
+    and the corner (else two empty tensors)."""
+    p64 = points.double().contiguous()
+    n, device = points.shape[0], points.device
+    cells = torch.empty((n, 3), dtype=torch.int64, device=device)
+    local = torch.empty((n if with_local else 0, 3), dtype=torch.float64, device=device)
+    corner = torch.empty((n if with_local else 0, 3), dtype=torch.float64, device=device)
+    with _warp.scoped(p64) as wdevice:
+        w_points, w_cells, w_local = _warp.to_warp(p64, wp.vec3d), _warp.to_warp(cells, wp.vec3l), _warp.to_warp(
+            local, wp.vec3d)
+        for s0, s1 in zip(offsets(lengths), offsets(lengths)[1:], strict=False):
+            if s1 == s0:
+                continue
+            lo, hi = _frame.bounds(p64[s0:s1], "points")  # floor(p / v) is monotonic: these are the extreme voxels
+            lowest = [math.floor(v / voxel_size) for v in lo]
+            if max(math.floor(v / voxel_size) - w for v, w in zip(hi, lowest, strict=True)) >= 2**K.BITS:
+                raise ValueError(
+                    f"voxel_size {voxel_size} is too small for the cloud's extent: more than 2^{K.BITS} "
+                    "voxels along one axis"
+                )
+            wp.launch(K.local_cells, s1 - s0, device=wdevice,
+                      inputs=[w_points, s0, wp.vec3l(*lowest), wp.float64(voxel_size), w_cells, w_local])
+            if with_local:
+                corner[s0:s1] = torch.tensor(lowest, dtype=torch.float64, device=device) * voxel_size
+    return cells, local, corner
 
 
 def _voxel_rows(cells: torch.Tensor, lengths: list[int]):
@@ -107,7 +114,7 @@ def subsample(
     points: torch.Tensor, voxel_size: float, lengths: list[int], mode: str
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Unchecked core of :func:`grid_subsample`."""
-    cells, p64, corner = _local_cells(points, voxel_size, lengths)
+    cells, p64, corner = _local_cells(points, voxel_size, lengths, mode != "first")
     inverse, first_points, sub_lengths = _voxel_rows(cells, lengths)
     if mode == "first" or first_points.numel() == 0:
         return points[first_points], sub_lengths, inverse
