@@ -230,3 +230,14 @@ def test_long_icp_drive():
     assert not any(r.lost for r in odo.frames)
     assert error < 0.01 * length, error
     assert np.linalg.norm(odo.map.origin - odo.poses[-1][:3, 3]) <= odo.map.recenter_distance + 1.0
+
+
+def test_key_ranges_checked_at_construction():
+    """A map or a scan crop whose range spans more voxels than the keys hold is refused (keys would alias)."""
+    from kdd_warp.odometry.preprocess import ScanPreprocessor
+
+    with pytest.raises(ValueError, match="2\\^20"):
+        VoxelHashMap(voxel_size=0.05, max_range=6e4)
+    with pytest.raises(ValueError, match="alias"):
+        ScanPreprocessor(0.0, 1e6, 0.5, 1.5, torch.device("cpu"))
+    VoxelHashMap(voxel_size=0.05, max_range=1e4)  # within range

@@ -22,11 +22,16 @@ _INT32_MAX = 2**31 - 1
 
 class ScanPreprocessor:
     """Crop to ``[min_range, max_range]``, deskew under a constant sweep motion, subsample at ``voxel_a`` (the map
-    points) and, of those, at ``voxel_b`` (the registration points); first point per voxel, in input order."""
+    points) and, of those, at ``voxel_b`` (the registration points); first point per voxel, in input order. The
+    crop keeps every voxel within the keys' ±2²⁰ voxels around the sensor (a larger ``max_range / voxel`` raises
+    ``ValueError``: keys would alias)."""
 
     def __init__(self, min_range: float, max_range: float, voxel_a: float, voxel_b: float, device: torch.device):
         self.min_range, self.max_range = float(min_range), float(max_range)
         self.voxel_a, self.voxel_b = float(voxel_a), float(voxel_b)
+        if not self.max_range < (2**20 - 1) * min(self.voxel_a, self.voxel_b):
+            raise ValueError(f"max_range {self.max_range} spans more than 2^20 voxels of "
+                             f"{min(self.voxel_a, self.voxel_b)} m: the voxel keys would alias")
         self.device = device
         self._n = -1
 
