@@ -142,7 +142,8 @@ class VoxelHashMap:
 
     def recenter(self, position) -> None:
         """Move the local origin to the voxel corner nearest ``position`` (3 world floats): every voxel's key and
-        points are re-expressed there (a rehash). The map's contents in world coordinates do not change."""
+        points are re-expressed there (a rehash). The map's contents in world coordinates do not change (up to float32
+        rounding of the moved coordinates), except voxels that leave the keys' range, which are dropped."""
         pos = np.asarray(position, dtype=np.float64).reshape(3)
         if not (np.abs(pos) <= _frame.COORDINATE_LIMIT).all():
             raise ValueError(f"position must be finite and within ±{_frame.COORDINATE_LIMIT:g} m, got {pos.tolist()}")
