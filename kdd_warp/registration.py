@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from . import _frame
 from ._checks import check_bool, check_device, check_int, check_points, check_positive, check_same_device
 from .ops.fpfh import fpfh_from_neighbors
 from .ops.icp import icp
@@ -82,9 +83,9 @@ def tckdd_weights(points: torch.Tensor, weights: str | Path | None = None) -> Pa
     return shipped_weights("kitti" if extent > LIDAR_EXTENT else "3dmatch")
 
 
-def _describe_fpfh(points: torch.Tensor, voxel: float):
+def _describe_fpfh(points: torch.Tensor, voxel: float, viewpoint: tuple[float, float, float]):
     normals = normals_from_neighbors(points, neighborhoods(points, NORMAL_RADIUS * voxel, NORMAL_NEIGHBORS),
-                                     (0.0, 0.0, 0.0)).normals
+                                     viewpoint).normals
     return points, fpfh_from_neighbors(points, normals, neighborhoods(points, FEATURE_RADIUS * voxel,
                                                                       FEATURE_NEIGHBORS))
 
@@ -163,7 +164,8 @@ def register(
         (without ICP, RANSAC's on the descriptor points). ``converged`` is RANSAC's: False (identity) when
         too few correspondences support a transform. ``timings`` per stage; ``info`` holds ``voxel_size``,
         ``descriptor``, ``correspondences`` and the RANSAC and per-stage ICP summaries. A degenerate ICP
-        stage keeps the previous estimate.
+        stage keeps the previous estimate. Every stage runs on the clouds minus the target's bounding-box centre
+        (float64), so the result does not depend on where the origin is.
     """
     t_start = time.perf_counter()
     device = None if device is None else check_device("device", device)
@@ -184,6 +186,10 @@ def register(
     if min(src.shape[0], tgt.shape[0]) < 3:
         return RegistrationResult(timings={"total": time.perf_counter() - t_start})
     voxel = auto_voxel_size(src) if voxel_size is None else check_positive("voxel_size", voxel_size)
+    _frame.bounds(src, "source")  # every stage runs in a local frame at the target's box centre (issue 15)
+    origin = _frame.centre(*_frame.bounds(tgt, "target"))
+    src, tgt = _frame.local(src, origin, src.dtype), _frame.local(tgt, origin, tgt.dtype)
+    sensor = tuple(-v for v in origin)  # normals still face the input frame's origin (the sensor)
     use_tckdd = descriptor == "tckdd" or (descriptor == "auto" and weights.is_file()
                                           and (chosen_weights is not None or src.device.type == "cuda"))
 
@@ -195,7 +201,7 @@ def register(
     if use_tckdd:
         (src_key, src_desc), (tgt_key, tgt_desc) = _describe_tckdd(src, weights), _describe_tckdd(tgt, weights)
     else:
-        (src_key, src_desc), (tgt_key, tgt_desc) = _describe_fpfh(src_down, voxel), _describe_fpfh(tgt_down, voxel)
+        (src_key, src_desc), (tgt_key, tgt_desc) = (_describe_fpfh(c, voxel, sensor) for c in (src_down, tgt_down))
     timings["describe"] = time.perf_counter() - t
     t = time.perf_counter()
     pairs = match_descriptors(src_desc.float(), tgt_desc.float(), mutual=mutual)
@@ -217,5 +223,6 @@ def register(
             result = RegistrationResult(fine.transformation, fine.inliers, fine.fitness, fine.inlier_rmse, True)
         timings["icp"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t_start
+    result.transformation = _frame.to_world(result.transformation, origin)
     result.timings, result.info = timings, info
     return result
