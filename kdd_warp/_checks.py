@@ -116,21 +116,24 @@ def check_memory(what: str, nbytes: int, cause: str) -> None:
 
 
 def check_device(name: str, device) -> torch.device:
-    """A ``cpu`` or available ``cuda[:N]`` device, from a string or a ``torch.device``."""
+    """A ``cpu`` or available ``cuda[:N]`` device, from a string or a ``torch.device``; the ``ValueError`` says why
+    another cannot run."""
     if not isinstance(device, (str, torch.device)):
         raise TypeError(f"{name} must be a str or torch.device, got {type(device).__name__}")
     try:
-        device = torch.device(device)
+        parsed = torch.device(device)
     except RuntimeError:
-        raise ValueError(f"{name} must be 'cpu' or 'cuda[:N]', got {device!r}") from None
-    if device.type == "cuda":
+        raise ValueError(f"{name} {device}: not a device (cpu, cuda or cuda:N)") from None
+    if parsed.type == "cuda":
         if not torch.cuda.is_available():
-            raise ValueError(f"{name} is {device} but CUDA is not available to torch here")
-        if device.index is not None and device.index >= torch.cuda.device_count():
-            raise ValueError(f"{name} is {device} but there are {torch.cuda.device_count()} CUDA devices")
-    elif device.type != "cpu":
-        raise ValueError(f"{name} must be 'cpu' or 'cuda[:N]', got {device}")
-    return device
+            build = "has no CUDA support" if torch.version.cuda is None else "sees no CUDA GPU"
+            raise ValueError(f"{name} {device}: this torch ({torch.__version__}) {build} (CUDA is not available); "
+                             "use cpu")
+        if parsed.index is not None and parsed.index >= torch.cuda.device_count():
+            raise ValueError(f"{name} {device}: there are {torch.cuda.device_count()} CUDA devices")
+    elif parsed.type != "cpu":
+        raise ValueError(f"{name} {device}: only cpu and cuda devices are supported")
+    return parsed
 
 
 def check_lengths(name: str, lengths, total: int, device: torch.device) -> list[int]:

@@ -42,34 +42,23 @@ def _count(minimum: int):
     return parse
 
 
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a number > 0, got {text!r}") from None
-    if not 0 < value < float("inf"):
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
-    return value
+def _float_in(low: float | None, inclusive: bool = False):
+    """An argparse type: a finite float above ``low`` (at or above it when ``inclusive``; any when ``low`` is None)."""
+    bound = "" if low is None else f" {'>=' if inclusive else '>'} {low:g}"
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be a number{bound}, got {text!r}") from None
+        if not abs(value) < float("inf") or (low is not None and (value < low or (value == low and not inclusive))):
+            raise argparse.ArgumentTypeError(f"must be a finite number{bound}, got {text}")
+        return value
+
+    return parse
 
 
-def _non_negative_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a number >= 0, got {text!r}") from None
-    if not 0 <= value < float("inf"):
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
-    return value
-
-
-def _finite_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
-    if not abs(value) < float("inf"):
-        raise argparse.ArgumentTypeError(f"must be finite, got {text}")
-    return value
+_positive_float, _non_negative_float, _finite_float = _float_in(0.0), _float_in(0.0, inclusive=True), _float_in(None)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -166,21 +155,10 @@ def _partial(args) -> str:
 
 
 def check_device(device: str, argument: str = "--device") -> str:
-    """``device`` as torch reads it (``cpu``, ``cuda``, ``cuda:N``), or a ``ValueError`` saying why it cannot run."""
-    import torch
+    """``device`` as given, or a ``ValueError`` saying why it cannot run here."""
+    from ._checks import check_device as check
 
-    try:
-        parsed = torch.device(device)
-    except RuntimeError:
-        raise ValueError(f"{argument} {device}: not a device (cpu, cuda or cuda:N)") from None
-    if parsed.type == "cuda":
-        if not torch.cuda.is_available():
-            build = "has no CUDA support" if torch.version.cuda is None else "sees no CUDA GPU"
-            raise ValueError(f"{argument} {device}: this torch ({torch.__version__}) {build}; use --device cpu")
-        if parsed.index is not None and parsed.index >= torch.cuda.device_count():
-            raise ValueError(f"{argument} {device}: there are {torch.cuda.device_count()} CUDA devices")
-    elif parsed.type != "cpu":
-        raise ValueError(f"{argument} {device}: only cpu and cuda devices are supported")
+    check(argument, device)
     return device
 
 
