@@ -50,3 +50,12 @@ def lidar_scan(
     z = rng_m * np.sin(elev)
     pts = np.stack([x[keep], y[keep], z[keep]], axis=1) + np.asarray(origin)
     return pts.astype(np.float32)
+
+
+def ring_sweep(n: int = 600, seed: int = 0) -> np.ndarray:
+    """A scan in firing order: points a few cm apart around a ring; ``[n, 4]`` float32 x, y, z, reflectance."""
+    rng = np.random.default_rng(seed)
+    angle = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    r = 10 + np.sin(5 * angle) + rng.normal(0, 0.01, n)
+    return np.stack([r * np.cos(angle), r * np.sin(angle), -1.7 + 0.01 * rng.normal(size=n),
+                     rng.uniform(0, 1, n)], 1).astype(np.float32)

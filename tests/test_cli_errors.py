@@ -9,6 +9,7 @@ import sys
 
 import numpy as np
 import pytest
+from clouds import ring_sweep
 
 from kdd_warp.cli import main
 from kdd_warp.datasets.io import write_kitti_poses
@@ -18,15 +19,6 @@ def _straight(n: int) -> np.ndarray:
     poses = np.tile(np.eye(4), (n, 1, 1))
     poses[:, 0, 3] = np.arange(n)
     return poses
-
-
-def sweep(n: int = 600, seed: int = 0) -> np.ndarray:
-    """A scan in firing order (points a few cm apart around a ring), x, y, z, reflectance in [0, 1]."""
-    rng = np.random.default_rng(seed)
-    angle = np.linspace(0, 2 * np.pi, n, endpoint=False)
-    r = 10 + np.sin(5 * angle) + rng.normal(0, 0.01, n)
-    return np.stack([r * np.cos(angle), r * np.sin(angle), -1.7 + 0.01 * rng.normal(size=n),
-                     rng.uniform(0, 1, n)], 1).astype(np.float32)
 
 
 def _scans(folder, n=3):
@@ -77,13 +69,13 @@ def _save_map_exists(t):
 
 def _columns3_on_xyzi(t):
     (t / "s").mkdir()
-    sweep().tofile(t / "s" / "000000.bin")
+    ring_sweep().tofile(t / "s" / "000000.bin")
     return ["odometry", str(t / "s"), "--columns", "3"], "000000.bin looks like x, y, z, reflectance"
 
 
 def _bad_calib(t):
     (t / "s").mkdir()
-    sweep().tofile(t / "s" / "000000.bin")
+    ring_sweep().tofile(t / "s" / "000000.bin")
     (t / "s" / "calib.txt").write_text("P0: " + " ".join(["1"] * 12) + "\nTr: " + " ".join(["0"] * 12) + "\n")
     return ["odometry", str(t / "s")], "calib.txt:2: Tr is not a rigid transform"
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from clouds import ring_sweep
 
 from kdd_warp.datasets import FolderSequence, Frame, KittiSequence, open_sequence
 from kdd_warp.datasets.io import (
@@ -214,19 +215,10 @@ def test_real_kitti_pair(data_dir):
     assert 0.5 < gt[0, 3] < 1.0
 
 
-def _sweep(n: int = 600, seed: int = 0) -> np.ndarray:
-    """A scan in firing order: points a few cm apart around a ring; x, y, z, reflectance in [0, 1]."""
-    rng = np.random.default_rng(seed)
-    angle = np.linspace(0, 2 * np.pi, n, endpoint=False)
-    r = 10 + np.sin(5 * angle) + rng.normal(0, 0.01, n)
-    return np.stack([r * np.cos(angle), r * np.sin(angle), -1.7 + 0.01 * rng.normal(size=n),
-                     rng.uniform(0, 1, n)], 1).astype(np.float32)
-
-
 def test_bin_sizes_and_widths_are_checked(tmp_path):
     """A size that is not whole float32 points is refused (np.fromfile drops the tail); a scan read with the other
     width (xyzi as 3 columns, xyz as 4) is detected from the sweep order and named."""
-    scan = _sweep()
+    scan = ring_sweep()
     (tmp_path / "odd.bin").write_bytes(scan.tobytes() + b"\0\0")
     with pytest.raises(ValueError, match="odd.bin: 9602 bytes are not a multiple of 16"):
         read_bin(tmp_path / "odd.bin")
