@@ -241,3 +241,61 @@ def test_key_ranges_checked_at_construction():
     with pytest.raises(ValueError, match="alias"):
         ScanPreprocessor(0.0, 1e6, 0.5, 1.5, torch.device("cpu"))
     VoxelHashMap(voxel_size=0.05, max_range=1e4)  # within range
+
+
+@pytest.mark.parametrize("off", OFFSETS[1:])
+def test_normals_and_fpfh_same_far_from_origin(off):
+    """Normals (float64 covariances on local-frame neighbourhoods) agree to 1e-9 and FPFH histograms to 1e-6 with
+    the unshifted cloud's. A Darboux feature within the float64 rounding of ``p + o`` (1e-9 m at 5e6 m) of a bin edge
+    moves a count of one SPFH, and that SPFH enters the FPFH of its ~50 neighbours: at 5e6 m, 72 of 20 000 rows
+    (one or two flips) differed when this was written; at most 1 % may."""
+    from kdd_warp import estimate_normals, fpfh
+
+    p = torch.from_numpy(lidar_scan(seed=4)[:20_000].astype(np.float64))
+    o = torch.from_numpy(offset_vector(off))
+    ref, far = estimate_normals(p, k=16), estimate_normals(p + o, k=16, viewpoint=o)
+    torch.testing.assert_close(far.normals, ref.normals, atol=1e-9, rtol=0)
+    h_ref, h_far = fpfh(p, ref.normals, 1.0, 50), fpfh(p + o, far.normals, 1.0, 50)
+    differ = (h_far - h_ref).abs().amax(dim=1) > 1e-6
+    assert int(differ.sum()) <= p.shape[0] // 100, int(differ.sum())
+
+
+@pytest.mark.parametrize("off", OFFSETS[1:])
+def test_kpconv_same_features_far_from_origin(off):
+    """KPConv sees only offsets ``s − q`` of float64 points. Each carries the float64 rounding of ``p + o``
+    (≈ 1.1e-16·|o|), and the features are Lipschitz in the offsets with constant ``Σ|w||f| / σ`` (~1e2–1e3 here):
+    the features at the origin within 1e-13·|o| (5e-7 at 5e6 m; 1e-7 seen)."""
+    from kdd_warp import kpconv
+
+    rng = np.random.default_rng(1)
+    s = torch.from_numpy(rng.uniform(0, 3, (2000, 3)))
+    q = s[:500]
+    nb = radius_neighbors(s, s, 0.6, 16)[:500]
+    feats = torch.from_numpy(rng.normal(size=(2000, 8)))
+    kp = torch.from_numpy(rng.normal(0, 0.3, (15, 3)))
+    w = torch.from_numpy(rng.normal(size=(15, 8, 4)))
+    o = torch.from_numpy(offset_vector(off))
+    ref = kpconv(q, s, nb, feats, kp, w, 0.4)
+    torch.testing.assert_close(kpconv(q + o, s + o, nb, feats, kp, w, 0.4), ref, atol=1e-13 * off, rtol=0)
+
+
+@pytest.mark.parametrize("off", OFFSETS[1:])
+def test_ransac_same_transform_far_from_origin(off):
+    """RANSAC scores hypotheses in float32 relative to each point set's box centre: the same inlier set as at the
+    origin, and the estimate, moved back to the unshifted frames, within 1e-6 of it (half the correspondences are
+    outliers)."""
+    from kdd_warp import ransac_register
+
+    rng = np.random.default_rng(2)
+    src = rng.uniform(0, 20, (2000, 3))
+    T = se3_exp(np.array([0.5, -0.2, 0.1, 0.02, -0.01, 0.3]))
+    tgt = src @ T[:3, :3].T + T[:3, 3] + rng.normal(0, 0.01, src.shape)
+    tgt[1000:] = rng.uniform(0, 20, (1000, 3))
+    pairs = torch.arange(2000).repeat(2, 1).T
+    ref = ransac_register(torch.from_numpy(src), torch.from_numpy(tgt), pairs, 20_000, inlier_threshold=0.05)
+    o = offset_vector(off)
+    S = np.eye(4)
+    S[:3, 3] = o
+    far = ransac_register(torch.from_numpy(src + o), torch.from_numpy(tgt + o), pairs, 20_000, inlier_threshold=0.05)
+    assert far.converged and np.array_equal(np.asarray(far.inliers), np.asarray(ref.inliers))
+    np.testing.assert_allclose(np.linalg.inv(S) @ far.transformation @ S, ref.transformation, atol=1e-6)
