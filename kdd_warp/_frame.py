@@ -11,8 +11,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from ._checks import INDEX_LIMIT
+
 COORDINATE_LIMIT = 1e9  # metres: beyond any georeferenced frame (the Earth's radius is 6.4e6 m)
-INT32_MAX = 2**31 - 1
 
 
 def bounds(points: torch.Tensor, name: str) -> tuple[list[float], list[float]]:
@@ -63,6 +64,6 @@ def check_scalar_limit(name: str, value: float, limit: float) -> float:
 
 def check_iterations(name: str, value: int) -> int:
     """An iteration count passed to a kernel as int32."""
-    if value > INT32_MAX:
+    if value > INDEX_LIMIT:
         raise ValueError(f"{name} must be < 2^31 (a kernel's int32), got {value}")
     return value

@@ -14,7 +14,6 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
-import math
 import os
 import time
 import traceback
@@ -24,7 +23,7 @@ from pathlib import Path
 
 from .datasets.frame import Sequence
 from .odometry.config import OdometryConfig
-from .runner import MAP_SUFFIXES
+from .runner import MAP_SUFFIXES, finite
 
 RAY_EXTRA = "batch runs on Ray need Ray: pip install 'kdd-warp[ray]'"
 TABLE_FILES = ("batch.csv", "batch.json", "batch.png")
@@ -106,10 +105,10 @@ class SequenceResult:
         metrics = summary.get("metrics")
         if metrics:
             kitti = metrics["kitti"]
-            self.kitti_translation_pct = _finite(kitti["translation_pct"])
-            self.kitti_rotation_deg_per_100m = _finite(kitti["rotation_deg_per_100m"])
+            self.kitti_translation_pct = finite(kitti["translation_pct"])
+            self.kitti_rotation_deg_per_100m = finite(kitti["rotation_deg_per_100m"])
             self.kitti_segments = kitti.get("segments")
-            self.ate_rmse_m = _finite(metrics["ate"]["rmse"])
+            self.ate_rmse_m = finite(metrics["ate"]["rmse"])
 
     @classmethod
     def columns(cls) -> list[str]:
@@ -118,10 +117,6 @@ class SequenceResult:
 
     def row(self) -> dict:
         return {name: getattr(self, name) for name in self.columns()}
-
-
-def _finite(value: float | None) -> float | None:
-    return float(value) if value is not None and math.isfinite(value) else None
 
 
 def sources_from(paths: Iterable[Path | str], kitti_ids: Iterable[str | int] | None = None,
@@ -402,7 +397,7 @@ class _Batch:
         frames = sum(r.frames for r in done)
         table = {**self.info, "sequences": len(self.sources), "ok": len(done), "frames": frames, "wall_s": wall,
                  "fps": frames / wall, "rows": [{**r.row(), "traceback": r.traceback} for r in rows]}
-        _replace(self.out / "batch.json", lambda f: json.dump(table, f, indent=2))
+        _replace(self.out / "batch.json", lambda f: json.dump(finite(table), f, indent=2, allow_nan=False))
 
         def write_csv(f):
             writer = csv.DictWriter(f, fieldnames=SequenceResult.columns())

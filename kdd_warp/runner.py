@@ -182,14 +182,15 @@ def _write_results(sequence: Sequence, out: Path, odometry, poses: list[np.ndarr
 
 def write_json(path: Path | str, value) -> None:
     """``value`` as strict JSON (no ``NaN``/``Infinity``: a non-finite float becomes null)."""
-    Path(path).write_text(json.dumps(_finite(value), indent=2, allow_nan=False))
+    Path(path).write_text(json.dumps(finite(value), indent=2, allow_nan=False))
 
 
-def _finite(value):
+def finite(value):
+    """``value`` (nested dicts/lists of numbers) with every non-finite float as None and numpy scalars as Python's."""
     if isinstance(value, dict):
-        return {k: _finite(v) for k, v in value.items()}
+        return {k: finite(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_finite(v) for v in value]
+        return [finite(v) for v in value]
     if isinstance(value, (float, np.floating)):
         return float(value) if math.isfinite(value) else None
     if isinstance(value, np.integer):
