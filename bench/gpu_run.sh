@@ -1,30 +1,24 @@
 #!/usr/bin/env bash
-# On the GPU machine, from the repo root. Here first: `bash ../shared/device/stage.sh` (the CUDA-only Warp bundle;
-# where it has none, `python bench/gpu/bundle.py` packs this machine's Warp in two parts, see docs/gpu.md) and
-# `python bench/gpu/cache.py build .device/kernel_cache.tar.xz` (sm_90 cubins of this tree); then `run` with
-# carry [".device/warp-1.20.1-sm90", ".device/kernel_cache.tar.xz"]:
-#   bash bench/gpu_run.sh [pytest args...]   the CUDA test subset, then the GPU benchmark suite
-#   GPU_TRAIN_MINUTES=8 bash bench/gpu_run.sh train
-#                                            TCKDD training on CUDA (bench/train_tckdd.py), weights to $OUT
-# Every log and result file is written to $OUT as it goes, so a run cut short keeps what it did.
+# The one command of a GPU call, from the repo root there. Here first (docs/gpu.md):
+#   bash ../shared/device/stage.sh                          # Warp bundle, test-plugin wheels, on-gpu.sh -> .device/
+#   python bench/gpu/cache.py build .device/kernel_cache.tar.xz   # sm_90 cubins of exactly this tree
+#   python tests/real_pairs.py pack                         # the real pairs the register tests need (< 1 MB)
+# then `run` with carry [".device"] and:
+#   bash bench/gpu_run.sh [pytest args...]   every test taking the `device` fixture (slow ones too) on CUDA, each
+#                                            under a timeout that survives a hang, then the GPU benchmark suite
+#   GPU_TRAIN_MINUTES=8 bash bench/gpu_run.sh train         TCKDD training on CUDA, weights to $OUT
+# Everything is written to $OUT as it goes: install.txt, gpu.txt, failures.txt (each failing test and its first error
+# line, as it fails; counts last), tests.log, junit.xml, cache.txt, gpu_suite.json/.log.
 set -uo pipefail
-WARP_VERSION=1.20.1
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
-bash ".device/warp-$WARP_VERSION-sm90/install.sh" | tee "$OUT/install.txt" || exit 1
-export PYTHONPATH=/tmp/site:${PYTHONPATH:-} PYTHONUNBUFFERED=1 KDD_WARP_TEST_DEVICES=cuda NCCL_NVLS_ENABLE=0
-export WARP_CACHE_PATH=/tmp/warp-cache
-python3 -m pip install -q --upgrade --no-deps --no-build-isolation --target /tmp/site . || exit 1
-if [ -f .device/kernel_cache.tar.xz ]; then
-  python3 bench/gpu/cache.py unpack .device/kernel_cache.tar.xz "$WARP_CACHE_PATH" | tee "$OUT/cache.txt"
-else
-  echo "no .device/kernel_cache.tar.xz: every module compiles here" | tee "$OUT/cache.txt"
-fi
-nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee "$OUT/gpu.txt"
-python3 -c "import warp, torch; print('warp', warp.__version__, 'torch', torch.__version__, 'cuda', torch.version.cuda)" \
-  | tee -a "$OUT/gpu.txt"
+CACHE=.device/kernel_cache.tar.xz
+[ -f "$CACHE" ] || { echo "no $CACHE: every module compiles here" | tee "$OUT/cache.txt"; CACHE=; }
+bash .device/on-gpu.sh $CACHE 2>&1 | tee "$OUT/install.txt" | tail -3 | tee "$OUT/gpu.txt"
+[ "${PIPESTATUS[0]}" = 0 ] || exit 1
+export PYTHONPATH=/tmp/site:$PWD/bench/gpu:${PYTHONPATH:-} PYTHONUNBUFFERED=1 KDD_WARP_TEST_DEVICES=cuda
+export WARP_CACHE_PATH=/tmp/warp-cache NCCL_NVLS_ENABLE=0 FAILURE_LOG="$OUT/failures.txt"
 compiled() {  # which modules Warp had to build on this machine (none, when the archive matches the tree)
-  [ -f .device/kernel_cache.tar.xz ] && python3 bench/gpu/cache.py compiled .device/kernel_cache.tar.xz \
-    "$WARP_CACHE_PATH" | tee -a "$OUT/cache.txt"
+  [ -n "$CACHE" ] && python3 bench/gpu/cache.py compiled "$CACHE" "$WARP_CACHE_PATH" | tee -a "$OUT/cache.txt"
 }
 if [ "${1:-}" = train ]; then
   name=tckdd_kitti_gpu.pt
@@ -35,9 +29,12 @@ if [ "${1:-}" = train ]; then
   cp "kdd_warp/models/weights/$name" "kdd_warp/models/weights/${name%.pt}.json" /tmp/run/loss.png "$OUT/"
   exit
 fi
-(cd /tmp && timeout "${TEST_TIMEOUT:-240}" python3 -m pytest "$OLDPWD/tests" -q -p no:cacheprovider --timeout=200 \
-  -n "${TEST_WORKERS:-8}" -m "kernel and not slow" "$@" 2>&1 | tee "$OUT/tests.log" | tail -40)
+# -m kernel: the tests that take the device fixture. A test past its timeout ends its xdist worker (thread
+# method: a hung kernel cannot be interrupted, only its process ended); xdist reports it failed and goes on.
+(cd /tmp && timeout "${TEST_TIMEOUT:-420}" python3 -m pytest "$OLDPWD/tests" -q -p no:cacheprovider -p failure_log \
+  -n "${TEST_WORKERS:-8}" --timeout="${PER_TEST_TIMEOUT:-180}" --timeout-method=thread -m kernel \
+  --junitxml="$OUT/junit.xml" "$@" 2>&1 | tee "$OUT/tests.log" | tail -25)
 compiled
-timeout "${SUITE_TIMEOUT:-240}" python3 bench/gpu_suite.py --json "$OUT/gpu_suite.json" ${SUITE_ARGS:-} 2>&1 \
-  | tee "$OUT/gpu_suite.log"
+timeout "${SUITE_TIMEOUT:-150}" python3 bench/gpu_suite.py --json "$OUT/gpu_suite.json" ${SUITE_ARGS:-} 2>&1 \
+  | tee "$OUT/gpu_suite.log" | tail -40
 compiled

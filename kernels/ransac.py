@@ -13,7 +13,17 @@ from .linalg import kabsch_rotation, kabsch_singular_values
 
 wp.set_module_options({"enable_backward": False})
 
+MAX_REDRAWS = 64  # random redraws of a duplicate sample index before taking the next free one (keeps the loop bounded)
 DEGENERATE_RATIO = 1.0e-9  # second singular value / first below this: collinear or coincident sample
+
+
+@wp.func
+def drawn(samples: wp.array2d(dtype=wp.int32), h: int, k: int, j: int) -> bool:
+    """Whether index ``j`` is among the first ``k`` of hypothesis ``h``'s sample."""
+    for m in range(k):
+        if samples[h, m] == j:
+            return True
+    return False
 
 
 @wp.func
@@ -49,16 +59,15 @@ def hypothesize(
     state = wp.rand_init(seed, h)
     n = src.shape[0]
     for k in range(sample_size):
-        # distinct indices: redraw until new (the caller guarantees n >= sample_size)
+        # distinct indices (the caller guarantees n >= sample_size): a few redraws, then the next free index
         j = wp.randi(state, 0, n)
-        duplicates = int(1)
-        while duplicates > 0:
-            duplicates = int(0)
-            for m in range(k):
-                if samples[h, m] == j:
-                    duplicates += 1
-            if duplicates > 0:
+        for attempt in range(MAX_REDRAWS + n):
+            if not drawn(samples, h, k, j):
+                break
+            if attempt < MAX_REDRAWS:
                 j = wp.randi(state, 0, n)
+            else:
+                j = (j + 1) % n
         samples[h, k] = j
     valid[h] = 0
     if not edges_consistent(h, sample_size, samples, src, tgt, edge_ratio):

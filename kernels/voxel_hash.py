@@ -75,12 +75,12 @@ def home_slot(key: wp.int64, capacity_mask: wp.int64) -> wp.int64:
 def probe(keys: wp.array(dtype=wp.int64), key: wp.int64, may_claim: bool):
     """``(slot, claimed)``: the slot holding ``key`` (probing past other keys and tombstones) or, when absent and
     ``may_claim``, the first ``EMPTY`` slot claimed for it (``claimed``: by this call); ``(-1, False)`` when absent
-    and not claimed. A claiming caller sizes the table so that it never fills."""
+    and not claimed. At most one pass over the table: a full table ends the probe with -1 instead of spinning."""
     mask = wp.int64(keys.shape[0] - 1)
     slot = home_slot(key, mask)
     found = int(NO_SLOT)
     claimed = bool(False)
-    while True:
+    for _ in range(keys.shape[0]):
         k = keys[int(slot)]
         if k == key:
             found = int(slot)
@@ -106,18 +106,30 @@ def find(keys: wp.array(dtype=wp.int64), key: wp.int64) -> int:
 
 @wp.func
 def claim(keys: wp.array(dtype=wp.int64), key: wp.int64) -> int:
-    """The slot of ``key``, claimed when absent (the caller sizes the table so it never fills)."""
+    """The slot of ``key``, claimed when absent; -1 only if the table is full (callers size it over twice the
+    keys, so it never is)."""
     slot, claimed = probe(keys, key, True)
     return slot
 
 
 @wp.func
 def find_or_claim(keys: wp.array(dtype=wp.int64), key: wp.int64, used: wp.array(dtype=wp.int32), max_used: int) -> int:
-    """The slot of ``key``, claiming an empty one when absent while fewer than ``max_used`` slots are claimed
-    (``used[0]`` counts the claims); -1 when absent and not claimed."""
-    slot, claimed = probe(keys, key, used[0] < max_used)
-    if claimed:
-        wp.atomic_add(used, 0, 1)
+    """The slot of ``key``, claiming an empty one when absent, or -1 when absent and the budget is spent.
+
+    ``used[0]`` counts the claimed slots. A claim first reserves one unit of the budget with an atomic add and
+    gives it back if another thread took the slot (or the key) first, so however many threads race, at most
+    ``max_used`` slots are ever claimed: with ``max_used`` below the capacity an ``EMPTY`` slot always remains and
+    every probe ends. (Testing ``used[0]`` before probing instead would let racing threads all pass, fill the table
+    and spin.)"""
+    slot, claimed = probe(keys, key, False)
+    if slot >= 0:
+        return slot
+    if wp.atomic_add(used, 0, 1) >= max_used:
+        wp.atomic_sub(used, 0, 1)
+        return int(NO_SLOT)
+    slot, claimed = probe(keys, key, True)
+    if not claimed:  # another thread claimed this key meanwhile (or, never here, the table was full)
+        wp.atomic_sub(used, 0, 1)
     return slot
 
 
@@ -137,7 +149,8 @@ def keep_first(table: FirstPoints, i: int, key: wp.int64):
     """Hash point ``i`` into voxel ``key`` and keep the lowest index there."""
     s = claim(table.keys, key)
     table.slot[i] = s
-    wp.atomic_min(table.first, s, i)
+    if s >= 0:
+        wp.atomic_min(table.first, s, i)
 
 
 @wp.func

@@ -172,10 +172,11 @@ def remove_far(table: VoxelTable, voxel: wp.float64, position: wp.vec3d, max_ran
 
 
 @wp.kernel
-def rehash(table: VoxelTable, target: VoxelTable, shift: wp.vec3l, voxel: wp.float64):
+def rehash(table: VoxelTable, target: VoxelTable, shift: wp.vec3l, voxel: wp.float64, lost: wp.array(dtype=wp.int32)):
     """Move every live voxel of ``table`` into the empty table ``target`` (tombstones are dropped), its voxel
     moved by ``−shift`` voxels and its points by ``−shift·voxel`` (a new local origin; zero: a plain rehash).
-    Voxels that leave the keys' range are dropped."""
+    Voxels that leave the keys' range are dropped; ``lost[0]`` counts those that found no slot (the host sizes
+    ``target`` so that none do, and raises if any did)."""
     s = wp.tid()
     key = table.keys[s]
     if key < wp.int64(0):
@@ -183,7 +184,10 @@ def rehash(table: VoxelTable, target: VoxelTable, shift: wp.vec3l, voxel: wp.flo
     c = unpack_key(key) - shift
     if not in_key_range(c):
         return
-    t = find_or_claim(target.keys, pack_key(c, ORIGIN), target.used, target.keys.shape[0])
+    t = find_or_claim(target.keys, pack_key(c, ORIGIN), target.used, target.keys.shape[0] - 1)
+    if t < 0:
+        wp.atomic_add(lost, 0, 1)
+        return
     d = wp.vec3(wp.vec3d(wp.float64(shift[0]), wp.float64(shift[1]), wp.float64(shift[2])) * voxel)
     target.counts[t] = table.counts[s]
     target.flags[t] = table.flags[s]

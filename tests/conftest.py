@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from real_pairs import DATA
 
 
 def _devices() -> list[str]:
@@ -18,7 +19,6 @@ def _devices() -> list[str]:
 
 
 DEVICES = _devices()
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 
 def pytest_collection_modifyitems(config, items):
@@ -49,8 +49,14 @@ def warp_cpu() -> None:
 
 
 @pytest.fixture
-def data_dir() -> Path:
-    """``../shared/data``; the test is skipped when it is absent."""
-    if not DATA.is_dir():
-        pytest.skip(f"real data not found at {DATA}")
-    return DATA
+def data_file():
+    """``need(relative_path) -> Path`` into ``../shared/data`` that skips the test, naming the file, where it is
+    missing (the folder may exist and be empty, as on the GPU machine)."""
+
+    def need(relative_path: str) -> Path:
+        path = DATA / relative_path
+        if not path.is_file():
+            pytest.skip(f"real data not found: {path}")
+        return path
+
+    return need

@@ -188,8 +188,9 @@ def test_quaternions_against_scipy():
 
 
 @pytest.mark.data
-def test_real_kitti_pair(data_dir):
-    folder = data_dir / "kitti00_pair"
+def test_real_kitti_pair(data_file):
+    folder = data_file("kitti00_pair/000000_xyzi.bin").parent
+    data_file("kitti00_pair/000001_xyz.bin")
     frame = FolderSequence(folder, pattern="*_xyzi.bin")[0]
     assert frame.points.shape == (124668, 3) and frame.intensity.shape == (124668,)
     assert 0.0 <= frame.intensity.min() and frame.intensity.max() <= 1.0
@@ -316,13 +317,13 @@ def test_empty_and_odd_npy_files(tmp_path):
 
 
 @pytest.mark.data
-def test_real_files_pass_the_header_checks(data_dir):
+def test_real_files_pass_the_header_checks(data_file):
     pytest.importorskip("open3d")
     from kdd_warp.datasets.io import read_open3d
 
     for path, n in (("small_gicp_pair/source.ply", 69792), ("pcl_room_scans/room_scan1.pcd", 112586),
                     ("match3d_pair/src.npy", 15953)):
         reader = read_npy if path.endswith(".npy") else read_open3d
-        assert reader(data_dir / path).shape == (n, 3)
+        assert reader(data_file(path)).shape == (n, 3)
     with pytest.raises(ValueError, match="000000_xyzi.bin looks like x, y, z, reflectance"):
-        read_bin(data_dir / "kitti00_pair" / "000000_xyzi.bin", columns=3)
+        read_bin(data_file("kitti00_pair/000000_xyzi.bin"), columns=3)

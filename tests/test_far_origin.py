@@ -1,5 +1,5 @@
-"""Issue 15: every op gives at 1e3, 1e5 and 5e6 m from the origin the answers it gives at the origin, checked
-against float64 references; scalar arguments that a kernel could not hold raise; the long ICP-mode drive.
+"""Every op gives at 1e3, 1e5 and 5e6 m from the origin the answers it gives at the origin, checked against float64
+references, on every device under test; scalar arguments that a kernel could not hold raise; the long ICP-mode drive.
 
 Tolerances. The ops subtract a float64 origin near the data before any float32 cast, so an offset ``o`` perturbs
 the local coordinates only by the float64 rounding of ``p + o`` and ``(p + o) − origin``: at most
@@ -16,6 +16,7 @@ import math
 
 import numpy as np
 import pytest
+import real_pairs
 import torch
 from clouds import lidar_scan, uniform
 from neighbor_reference import assert_neighbors_match, knn_reference, radius_reference, subsample_reference
@@ -33,13 +34,18 @@ OFFSETS = (0.0, 1e3, 1e5, 5e6)
 DRIVE_SEED, DRIVE_SPEED, DRIVE_AZIMUTH, DRIVE_FRAMES = 5, 30.0, 360, 1050
 
 
+def on(a: np.ndarray, device: str) -> torch.Tensor:
+    """``a`` as a tensor on ``device``."""
+    return torch.from_numpy(np.ascontiguousarray(a)).to(device)
+
+
 def offset_vector(off: float) -> np.ndarray:
     """A UTM-like offset: every axis far out, with different magnitudes."""
     return np.array([off, -0.9 * off, 0.01 * off])
 
 
 @pytest.mark.parametrize("off", OFFSETS)
-def test_icp_same_estimate_far_from_origin(off):
+def test_icp_same_estimate_far_from_origin(off, device):
     """The issue's 4 m cloud, moved by 2 cm and turned by 1°: the exact answer at every offset (before: identity,
     "degenerate", from 300 m)."""
     rng = np.random.default_rng(0)
@@ -49,7 +55,7 @@ def test_icp_same_estimate_far_from_origin(off):
     o = offset_vector(off)
     S = np.eye(4)
     S[:3, 3] = o
-    r = icp(torch.from_numpy(src + o), torch.from_numpy(tgt + o), max_correspondence_distance=0.3)
+    r = icp(on(src + o, device), on(tgt + o, device), max_correspondence_distance=0.3)
     assert r.converged and not r.info["degenerate"]
     local = np.linalg.inv(S) @ r.transformation @ S  # the estimate between the unshifted clouds
     np.testing.assert_allclose(local, T, atol=1e-6)
@@ -78,24 +84,24 @@ def test_icp_scalar_ranges():
 
 
 @pytest.mark.parametrize("off", OFFSETS)
-def test_search_same_rows_far_from_origin(off):
+def test_search_same_rows_far_from_origin(off, device):
     """Radius and kNN rows at an offset match the float64 search of the unshifted clouds (before, at 1e5 m: 74 of
     5000 radius rows and 119 of 4000 kNN rows differed in bench/far_origin.py's cloud)."""
     supports = uniform(4000, 1, extent=10.0)
     queries = supports[:600] + np.random.default_rng(2).normal(0, 0.05, (600, 3))
     o = offset_vector(off)
-    q, s = torch.from_numpy(queries + o), torch.from_numpy(supports + o)
-    idx = radius_neighbors(q, s, 0.5, 48)
+    q, s = on(queries + o, device), on(supports + o, device)
+    idx = radius_neighbors(q, s, 0.5, 48).cpu()
     ref_idx, ref_dist, _ = radius_reference(queries, supports, 0.5, 48)
     assert_neighbors_match(idx.numpy(), ref_idx, ref_dist, queries, supports, radius=0.5)
-    kidx, kdist = knn(q, s, 8)
+    kidx, kdist = (t.cpu() for t in knn(q, s, 8))
     ref_idx, ref_dist = knn_reference(queries, supports, 8)
     assert_neighbors_match(kidx.numpy(), ref_idx, ref_dist, queries, supports)
     np.testing.assert_allclose(kdist.numpy(), ref_dist, atol=1e-5)
 
 
 @pytest.mark.parametrize("off", OFFSETS)
-def test_subsample_same_voxels_far_from_origin(off):
+def test_subsample_same_voxels_far_from_origin(off, device):
     """Voxels are ``floor(p / v)`` of the float64 world coordinates at any offset, barycentres within float32
     rounding of offsets inside a voxel (before, at 1e5 m: barycentres 6 mm off; at 5e6 m 1461 of 20000 points
     in another voxel)."""
@@ -103,7 +109,7 @@ def test_subsample_same_voxels_far_from_origin(off):
     v = 0.3
     o = np.round(offset_vector(off) / v) * v  # a whole number of voxels: the same voxels as at the origin
     shifted = pts.astype(np.float64) + o
-    sub, lengths, inverse = grid_subsample(torch.from_numpy(shifted), v)
+    sub, lengths, inverse = (t.cpu() for t in grid_subsample(on(shifted, device), v))
     ref_inverse, _, ref_lengths = subsample_reference(shifted, v)
     np.testing.assert_array_equal(inverse.numpy(), ref_inverse)
     np.testing.assert_array_equal(lengths.numpy(), ref_lengths)
@@ -112,20 +118,21 @@ def test_subsample_same_voxels_far_from_origin(off):
     # float32 sums of offsets within a voxel (|d| < √3 v), plus the float64 rounding of the offset
     np.testing.assert_allclose(sub.numpy(), mean, atol=1e-5 * v + 1e-9 * (1 + abs(off)), rtol=0)
     for mode in ("first", "center_nearest"):
-        _, _, inv = grid_subsample(torch.from_numpy(shifted), v, mode=mode)
-        np.testing.assert_array_equal(inv.numpy(), ref_inverse)
+        _, _, inv = grid_subsample(on(shifted, device), v, mode=mode)
+        np.testing.assert_array_equal(inv.cpu().numpy(), ref_inverse)
 
 
-def test_knn_rows_complete_for_any_query():
+def test_knn_rows_complete_for_any_query(device):
     """The issue's example, and queries far outside the support box: full rows whenever the cloud has ≥ k points
     (before: padding ``N`` / ``inf`` once the growing radius passed the support cloud's diagonal)."""
-    idx, d = knn(torch.tensor([[1.0, 0, 0], [0.0, 5, 0]]), torch.tensor([[0.0, 0, 0], [0.1, 0, 0]]), 2)
+    idx, d = (t.cpu() for t in knn(on(np.array([[1.0, 0, 0], [0.0, 5, 0]]), device),
+                                   on(np.array([[0.0, 0, 0], [0.1, 0, 0]]), device), 2))
     assert idx.tolist() == [[1, 0], [0, 1]]
     np.testing.assert_allclose(d[1].numpy(), [5.0, math.hypot(5.0, 0.1)], rtol=1e-6)
     rng = np.random.default_rng(3)
     supports = rng.uniform(0, 1, (500, 3))
     queries = rng.normal(0, 1, (200, 3)) * np.array([[1.0], [30.0], [3e4], [3e6]]).repeat(50, 0)
-    kidx, _ = knn(torch.from_numpy(queries), torch.from_numpy(supports), 7)
+    kidx = knn(on(queries, device), on(supports, device), 7)[0].cpu()
     ref_idx, ref_dist = knn_reference(queries, supports, 7)
     assert (kidx.numpy() < len(supports)).all()
     near = np.abs(queries).max(1) < 100  # far queries: many supports tie within float32 at 3e6 m
@@ -133,7 +140,7 @@ def test_knn_rows_complete_for_any_query():
 
 
 @pytest.mark.parametrize("off", OFFSETS)
-def test_voxel_map_same_answers_far_from_origin(off):
+def test_voxel_map_same_answers_far_from_origin(off, device):
     """A map built and queried at an offset (after re-centring on it) answers as at the origin."""
     rng = np.random.default_rng(4)
     pts = rng.uniform(-20, 20, (3000, 3))
@@ -141,57 +148,56 @@ def test_voxel_map_same_answers_far_from_origin(off):
     o = np.round(offset_vector(off))  # whole voxels (v = 1 m): the same voxels as at the origin
     answers = []
     for shift in (np.zeros(3), o):
-        m = VoxelHashMap(voxel_size=1.0, max_points_per_voxel=5, max_range=100.0)
+        m = VoxelHashMap(voxel_size=1.0, max_points_per_voxel=5, max_range=100.0, device=device)
         m.recenter(shift)
-        m.insert(torch.from_numpy(pts + shift))
-        out = m.nearest(torch.from_numpy(queries + shift))
-        answers.append((out["distance"].numpy(), out["point"].numpy() - shift, m.num_voxels, m.num_points))
+        m.insert(on(pts + shift, device))
+        out = m.nearest(on(queries + shift, device))
+        answers.append((out["distance"].cpu().numpy(), out["point"].cpu().numpy() - shift, m.num_voxels,
+                        m.num_points))
     (d0, p0, v0, n0), (d1, p1, v1, n1) = answers
     assert (v0, n0) == (v1, n1)
     np.testing.assert_allclose(d1, d0, atol=1e-5)  # float32 local coordinates within 40 m of the origin
     np.testing.assert_allclose(p1, p0, atol=1e-5)
 
 
-def test_voxel_map_keys_never_alias():
+def test_voxel_map_keys_never_alias(device):
     """Keys cover ±2²⁰ voxels around the local origin; beyond, inserts raise and queries find nothing (before: a
     point 104.9 km away at v = 5 cm was a neighbour)."""
-    m = VoxelHashMap(voxel_size=0.05, max_range=50.0)
-    m.insert(torch.zeros(1, 3, dtype=torch.float64))
-    far = torch.tensor([[2**21 * 0.05, 0.0, 0.0]], dtype=torch.float64)
+    m = VoxelHashMap(voxel_size=0.05, max_range=50.0, device=device)
+    m.insert(torch.zeros(1, 3, dtype=torch.float64, device=device))
+    far = torch.tensor([[2**21 * 0.05, 0.0, 0.0]], dtype=torch.float64, device=device)
     assert math.isinf(float(m.nearest(far)["distance"][0]))
     with pytest.raises(ValueError, match="keys' range"):
         m.insert(far)
-    m.recenter(far[0].numpy())  # the map follows: the old point is out of range and dropped, the far one fits
+    m.recenter(far[0].cpu().numpy())  # the map follows: the old point is out of range and dropped, the far one fits
     m.insert(far)
     assert m.num_points == 1 and float(m.nearest(far)["distance"][0]) == 0.0
 
 
-def test_voxel_map_recenter_keeps_contents():
+def test_voxel_map_recenter_keeps_contents(device):
     """Re-centring moves keys and local coordinates by whole voxels: world points, surfels and answers stay."""
     rng = np.random.default_rng(5)
     ground = np.column_stack([rng.uniform(-30, 30, (4000, 2)), rng.normal(0, 0.005, 4000)])
     pts = np.concatenate([ground, rng.uniform(-30, 30, (1000, 3))])
-    m = VoxelHashMap(voxel_size=1.0, max_range=100.0)
-    m.insert(torch.from_numpy(pts))
-    before = (np.sort(m.points().numpy(), 0), np.sort(m.surfels()[0].numpy(), 0), m.num_surfels)
-    q = torch.from_numpy(rng.uniform(-30, 30, (300, 3)))
-    d_before = m.nearest(q)["distance"].numpy()
+    m = VoxelHashMap(voxel_size=1.0, max_range=100.0, device=device)
+    m.insert(on(pts, device))
+    before = (np.sort(m.points().cpu().numpy(), 0), np.sort(m.surfels()[0].cpu().numpy(), 0), m.num_surfels)
+    q = on(rng.uniform(-30, 30, (300, 3)), device)
+    d_before = m.nearest(q)["distance"].cpu().numpy()
     m.recenter([37.3, -12.6, 4.4])
     np.testing.assert_array_equal(m.origin, [37.0, -13.0, 4.0])
-    after = (np.sort(m.points().numpy(), 0), np.sort(m.surfels()[0].numpy(), 0), m.num_surfels)
+    after = (np.sort(m.points().cpu().numpy(), 0), np.sort(m.surfels()[0].cpu().numpy(), 0), m.num_surfels)
     np.testing.assert_allclose(after[0], before[0], atol=1e-5)
     np.testing.assert_allclose(after[1], before[1], atol=1e-5)
     assert after[2] == before[2]
-    np.testing.assert_allclose(m.nearest(q)["distance"].numpy(), d_before, atol=1e-5)
+    np.testing.assert_allclose(m.nearest(q)["distance"].cpu().numpy(), d_before, atol=1e-5)
 
 
 @pytest.mark.data
-def test_register_real_pair_shifted(data_dir):
+def test_register_real_pair_shifted():
     """The car pair of ../shared/data shifted by 1e5 m lands where it lands unshifted (before: 0.29 m, 0.6° apart
     with the fine ICP stage degenerate)."""
-    d = data_dir / "libpointmatcher_car_pair"
-    target = np.loadtxt(d / "car_cloud400.csv", delimiter=",", skiprows=1)[:, :3]
-    source = np.loadtxt(d / "car_cloud401.csv")[:, :3]
+    source, target, _ = real_pairs.load("libpointmatcher_car_pair")
     base = register(torch.from_numpy(source), torch.from_numpy(target), descriptor="fpfh")
     o = offset_vector(1e5)
     S = np.eye(4)
@@ -217,13 +223,13 @@ def path_length(gt: np.ndarray) -> float:
 
 
 @pytest.mark.slow
-def test_long_icp_drive():
+def test_long_icp_drive(device):
     """A 3.1 km generated drive in ICP mode: no lost frame, final error below 1 % of the distance (before: from
     ~1.3 km every frame lost on a 900-frame drive), and the map's local frame followed the sensor."""
     sweeps, gt = drive()
-    odo = KDDOdometry(OdometryConfig(mode="icp"))
+    odo = KDDOdometry(OdometryConfig(mode="icp"), device=device)
     for s in sweeps:
-        odo.register_frame(torch.from_numpy(s))
+        odo.register_frame(on(s, device))
     length = path_length(gt)
     error = float(np.linalg.norm(odo.poses[-1][:3, 3] - gt[-1][:3, 3]))
     assert length > 3000.0
@@ -244,16 +250,16 @@ def test_key_ranges_checked_at_construction():
 
 
 @pytest.mark.parametrize("off", OFFSETS[1:])
-def test_normals_and_fpfh_same_far_from_origin(off):
+def test_normals_and_fpfh_same_far_from_origin(off, device):
     """Normals (float64 covariances on local-frame neighbourhoods) agree to 1e-9 and FPFH histograms to 1e-6 with
     the unshifted cloud's. A Darboux feature within the float64 rounding of ``p + o`` (1e-9 m at 5e6 m) of a bin edge
     moves a count of one SPFH, and that SPFH enters the FPFH of its ~50 neighbours: at 5e6 m, 72 of 20 000 rows
     (one or two flips) differed when this was written; at most 1 % may."""
     from kdd_warp import estimate_normals, fpfh
 
-    p = torch.from_numpy(lidar_scan(seed=4)[:20_000].astype(np.float64))
-    o = torch.from_numpy(offset_vector(off))
-    ref, far = estimate_normals(p, k=16), estimate_normals(p + o, k=16, viewpoint=o)
+    p = on(lidar_scan(seed=4)[:20_000].astype(np.float64), device)
+    o = on(offset_vector(off), device)
+    ref, far = estimate_normals(p, k=16), estimate_normals(p + o, k=16, viewpoint=o.cpu())
     torch.testing.assert_close(far.normals, ref.normals, atol=1e-9, rtol=0)
     h_ref, h_far = fpfh(p, ref.normals, 1.0, 50), fpfh(p + o, far.normals, 1.0, 50)
     differ = (h_far - h_ref).abs().amax(dim=1) > 1e-6
@@ -261,26 +267,26 @@ def test_normals_and_fpfh_same_far_from_origin(off):
 
 
 @pytest.mark.parametrize("off", OFFSETS[1:])
-def test_kpconv_same_features_far_from_origin(off):
+def test_kpconv_same_features_far_from_origin(off, device):
     """KPConv sees only offsets ``s − q`` of float64 points. Each carries the float64 rounding of ``p + o``
     (≈ 1.1e-16·|o|), and the features are Lipschitz in the offsets with constant ``Σ|w||f| / σ`` (~1e2–1e3 here):
     the features at the origin within 1e-13·|o| (5e-7 at 5e6 m; 1e-7 seen)."""
     from kdd_warp import kpconv
 
     rng = np.random.default_rng(1)
-    s = torch.from_numpy(rng.uniform(0, 3, (2000, 3)))
+    s = on(rng.uniform(0, 3, (2000, 3)), device)
     q = s[:500]
     nb = radius_neighbors(s, s, 0.6, 16)[:500]
-    feats = torch.from_numpy(rng.normal(size=(2000, 8)))
-    kp = torch.from_numpy(rng.normal(0, 0.3, (15, 3)))
-    w = torch.from_numpy(rng.normal(size=(15, 8, 4)))
-    o = torch.from_numpy(offset_vector(off))
+    feats = on(rng.normal(size=(2000, 8)), device)
+    kp = on(rng.normal(0, 0.3, (15, 3)), device)
+    w = on(rng.normal(size=(15, 8, 4)), device)
+    o = on(offset_vector(off), device)
     ref = kpconv(q, s, nb, feats, kp, w, 0.4)
     torch.testing.assert_close(kpconv(q + o, s + o, nb, feats, kp, w, 0.4), ref, atol=1e-13 * off, rtol=0)
 
 
 @pytest.mark.parametrize("off", OFFSETS[1:])
-def test_ransac_same_transform_far_from_origin(off):
+def test_ransac_same_transform_far_from_origin(off, device):
     """RANSAC scores hypotheses in float32 relative to each point set's box centre: the same inlier set as at the
     origin, and the estimate, moved back to the unshifted frames, within 1e-6 of it (half the correspondences are
     outliers)."""
@@ -291,11 +297,11 @@ def test_ransac_same_transform_far_from_origin(off):
     T = se3_exp(np.array([0.5, -0.2, 0.1, 0.02, -0.01, 0.3]))
     tgt = src @ T[:3, :3].T + T[:3, 3] + rng.normal(0, 0.01, src.shape)
     tgt[1000:] = rng.uniform(0, 20, (1000, 3))
-    pairs = torch.arange(2000).repeat(2, 1).T
-    ref = ransac_register(torch.from_numpy(src), torch.from_numpy(tgt), pairs, 20_000, inlier_threshold=0.05)
+    pairs = torch.arange(2000, device=device).repeat(2, 1).T
+    ref = ransac_register(on(src, device), on(tgt, device), pairs, 20_000, inlier_threshold=0.05)
     o = offset_vector(off)
     S = np.eye(4)
     S[:3, 3] = o
-    far = ransac_register(torch.from_numpy(src + o), torch.from_numpy(tgt + o), pairs, 20_000, inlier_threshold=0.05)
+    far = ransac_register(on(src + o, device), on(tgt + o, device), pairs, 20_000, inlier_threshold=0.05)
     assert far.converged and np.array_equal(np.asarray(far.inliers), np.asarray(ref.inliers))
     np.testing.assert_allclose(np.linalg.inv(S) @ far.transformation @ S, ref.transformation, atol=1e-6)

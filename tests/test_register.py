@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
+import real_pairs
 import torch
 from scipy.spatial.transform import Rotation
 
@@ -155,54 +154,23 @@ def test_tckdd_hook(tmp_path, monkeypatch):
 # --- real pairs (../shared/data) ------------------------------------------------------------------------------
 
 
-def _read_cloud(path: Path) -> np.ndarray:
-    o3d = pytest.importorskip("open3d")
-    return np.asarray(o3d.io.read_point_cloud(str(path)).points)
-
-
-def _small_gicp(d: Path):
-    return _read_cloud(d / "source.ply"), _read_cloud(d / "target.ply"), np.loadtxt(d / "T_target_source.txt")
-
-
-def _car(d: Path):
-    target = np.loadtxt(d / "car_cloud400.csv", delimiter=",", skiprows=1)[:, :3]
-    source = np.loadtxt(d / "car_cloud401.csv")[:, :3]
-    row = next(line for line in (d / "carCloudList.csv").read_text().splitlines() if line.startswith("car_cloud401"))
-    return source, target, np.array([float(v) for v in row.split(",")[1:]]).reshape(4, 4)
-
-
-def _kitti(d: Path):
-    target = np.fromfile(d / "000000_xyzi.bin", dtype=np.float32).reshape(-1, 4)[:, :3]
-    source = np.fromfile(d / "000001_xyz.bin", dtype=np.float32).reshape(-1, 3)
-    return source, target, np.loadtxt(d / "T_0_1_velodyne_gicp_reference.txt")
-
-
-def _match3d(d: Path):
-    return np.load(d / "src.npy"), np.load(d / "ref.npy"), np.load(d / "gt.npy")
-
-
-def _room(d: Path):
-    scan1, scan2 = _read_cloud(d / "room_scan1.pcd"), _read_cloud(d / "room_scan2.pcd")
-    return scan2, scan1, np.loadtxt(d / "T_scan1_scan2_gicp_reference.txt")
-
-
-# (loader, translation tolerance m, rotation tolerance deg). match3d_pair: its reference is not at the
-# point-to-plane optimum (Open3D's ICP started at the reference drifts 8.7 cm / 0.8° to a better-aligned
-# pose), so there it is checked at the RANSAC level of agreement.
-PAIRS = {
-    "small_gicp_pair": (_small_gicp, 0.05, 0.5),
-    "libpointmatcher_car_pair": (_car, 0.05, 0.5),
-    "kitti00_pair": (_kitti, 0.05, 0.5),
-    "pcl_room_scans": (_room, 0.05, 0.5),
-    "match3d_pair": (_match3d, 0.15, 2.0),
+# (translation tolerance m, rotation tolerance deg). match3d_pair: its reference is not at the point-to-plane
+# optimum (Open3D's ICP started at the reference drifts 8.7 cm / 0.8° to a better-aligned pose), so there it is
+# checked at the RANSAC level of agreement.
+TOLERANCES = {
+    "small_gicp_pair": (0.05, 0.5),
+    "libpointmatcher_car_pair": (0.05, 0.5),
+    "kitti00_pair": (0.05, 0.5),
+    "pcl_room_scans": (0.05, 0.5),
+    "match3d_pair": (0.15, 2.0),
 }
 
 
 @pytest.mark.data
-@pytest.mark.parametrize("name", PAIRS)
-def test_real_pairs_from_identity(data_dir, device, name):
-    loader, max_t, max_r = PAIRS[name]
-    source, target, reference = loader(data_dir / name)
+@pytest.mark.parametrize("name", TOLERANCES)
+def test_real_pairs_from_identity(device, name):
+    max_t, max_r = TOLERANCES[name]
+    source, target, reference = real_pairs.load(name)
     res = register(torch.from_numpy(source).to(device), torch.from_numpy(target).to(device))
     assert res.converged
     dt, dr = _errors(res.transformation, reference)

@@ -47,6 +47,7 @@ from .gauss_newton import DeviceGaussNewton, System, system_threads
 
 LOAD_LIMIT = 0.5  # claimed slots (live + tombstones) per capacity before a rehash
 HARD_LIMIT = 0.75  # claims are refused beyond this (the insert then grows the table and retries)
+KEY_REACH = K.KEY_RANGE // 2 - 1  # voxels from the origin that inserted points may reach along an axis
 VOXEL_BYTES = 40  # per table slot besides its points: key, count, flags, surfel point and normal
 
 
@@ -55,6 +56,19 @@ class Surfels(NamedTuple):
 
     points: torch.Tensor
     normals: torch.Tensor
+
+
+def _position(position) -> np.ndarray:
+    """``position`` as 3 finite float64 world coordinates within ``±COORDINATE_LIMIT``, or a ``ValueError``."""
+    try:
+        pos = np.asarray(position, dtype=np.float64)
+    except (TypeError, ValueError):
+        pos = None
+    if pos is None or pos.shape != (3,):
+        raise ValueError(f"position must be 3 numbers (x, y, z in metres), got {position!r}")
+    if not (np.abs(pos) <= _frame.COORDINATE_LIMIT).all():
+        raise ValueError(f"position must be finite and within ±{_frame.COORDINATE_LIMIT:g} m, got {pos.tolist()}")
+    return pos
 
 
 class VoxelHashMap:
@@ -152,27 +166,32 @@ class VoxelHashMap:
 
     def _rehash(self, capacity: int, shift: tuple[int, int, int] = (0, 0, 0)) -> None:
         """Move the voxels into a fresh table of ``capacity`` slots, moved by ``−shift`` voxels."""
+        check_memory(f"a table of {capacity} voxels of {self.max_points_per_voxel} points",
+                     capacity * (VOXEL_BYTES + 12 * self.max_points_per_voxel), "the map's contents")
         new = self._allocate(capacity)
+        lost = torch.zeros(1, dtype=torch.int32, device=self.device)
         with _warp.scoped(new["keys"]) as device:
             wp.launch(K.rehash, self.capacity, device=device,
-                      inputs=[self._table, self._warp_table(new), wp.vec3l(*shift), wp.float64(self.voxel_size)])
+                      inputs=[self._table, self._warp_table(new), wp.vec3l(*shift), wp.float64(self.voxel_size),
+                              _warp.to_warp(lost)])
+        if int(lost.item()):  # unreachable while capacity holds the live voxels: a broken invariant, not bad input
+            raise RuntimeError(f"rehash into {capacity} slots lost {int(lost.item())} voxels")
         self._set_table(new)
 
     def recenter(self, position) -> None:
         """Move the local origin to the voxel corner nearest ``position`` (3 world floats): every voxel's key and
         points are re-expressed there (a rehash). The map's contents in world coordinates do not change (up to float32
         rounding of the moved coordinates), except voxels that leave the keys' range, which are dropped."""
-        pos = np.asarray(position, dtype=np.float64).reshape(3)
-        if not (np.abs(pos) <= _frame.COORDINATE_LIMIT).all():
-            raise ValueError(f"position must be finite and within ±{_frame.COORDINATE_LIMIT:g} m, got {pos.tolist()}")
+        pos = _position(position)
         shift = np.round((pos - self.origin) / self.voxel_size)
         if shift.any():
             self._rehash(self.capacity, tuple(int(v) for v in shift))
             self.origin = self.origin + shift * self.voxel_size
 
-    def _grow_for(self, live: int) -> None:
-        """Rehash into the smallest power-of-two table that holds ``live`` voxels under the load limit."""
-        self._rehash(max(self.capacity, 1 << max(4, math.ceil(math.log2(live / LOAD_LIMIT + 1)))))
+    def _grow_for(self, live: int, at_least: int = 0) -> None:
+        """Rehash into the smallest power-of-two table, of at least ``at_least`` slots, that holds ``live`` voxels
+        under the load limit (the memory limit is checked first)."""
+        self._rehash(max(self.capacity, at_least, 1 << max(4, math.ceil(math.log2(live / LOAD_LIMIT + 1)))))
 
     # -- updates -------------------------------------------------------------------------------------------
     def _check(self, name: str, points: torch.Tensor) -> torch.Tensor:
@@ -194,15 +213,22 @@ class VoxelHashMap:
     def insert(self, points: torch.Tensor, uncertainty: torch.Tensor | None = None) -> None:
         """Add world points ``[N, 3]`` (float32/float64, on the map's device), optionally gated by per-point
         uncertainties ``[N]`` (see the module docstring); then fit surfels in voxels that became full. Points
-        beyond the keys' range (±2²⁰ voxels around ``origin``) raise ``ValueError``."""
+        beyond the keys' range (±2²⁰ voxels around ``origin``) raise ``ValueError``, except into an empty map, which
+        first moves its origin to the middle of the points (:meth:`recenter`), e.g. for georeferenced clouds."""
         self._check_insert(points, uncertainty)
         if points.shape[0]:
-            lo, hi = _frame.bounds(points, "points")
-            reach = max(np.abs(np.array(lo) - self.origin).max(), np.abs(np.array(hi) - self.origin).max())
-            if reach / self.voxel_size >= K.KEY_RANGE // 2 - 1:
-                raise ValueError(f"points lie {reach:g} m from the map's origin {self.origin.tolist()}: beyond the "
-                                 "keys' range of ±2^20 voxels (recenter the map first)")
+            lo, hi = (np.array(b) for b in _frame.bounds(points, "points"))
+            if self._reach(lo, hi) >= KEY_REACH and self.empty:
+                self.recenter((lo + hi) / 2)
+            if self._reach(lo, hi) >= KEY_REACH:
+                raise ValueError(f"points lie {self._reach(lo, hi) * self.voxel_size:g} m from the map's origin "
+                                 f"{self.origin.tolist()}: beyond the keys' range of ±2^20 voxels (recenter the map "
+                                 "first)")
         self._insert(_frame.local(points, self.origin), uncertainty, np.eye(4))
+
+    def _reach(self, lo: np.ndarray, hi: np.ndarray) -> float:
+        """How many voxels the box ``[lo, hi]`` (world) reaches from the origin along any axis."""
+        return max(np.abs(lo - self.origin).max(), np.abs(hi - self.origin).max()) / self.voxel_size
 
     def insert_unchecked(self, points: torch.Tensor, uncertainty: torch.Tensor | None = None,
                          transform: np.ndarray | None = None) -> None:
@@ -218,7 +244,7 @@ class VoxelHashMap:
         rule = K.InsertRule()
         rule.point_max_uncertainty, rule.voxel_max_uncertainty = self.point_max_uncertainty, self.voxel_max_uncertainty
         rule.min_distance2 = self.min_point_distance**2
-        while p32.shape[0]:
+        while p32.shape[0]:  # a pass that refuses points at least doubles the table: bounded by the memory limit
             n, t = p32.shape[0], self._t
             refused = torch.zeros(n, dtype=torch.int32, device=self.device)
             rule.max_used = int(HARD_LIMIT * self.capacity)
@@ -228,9 +254,11 @@ class VoxelHashMap:
                                   _warp.to_warp(torch.empty(0, device=self.device) if u32 is None else u32), T,
                                   wp.float64(self.voxel_size), self._table, rule, _warp.to_warp(refused)])
             retry = torch.nonzero(refused, as_tuple=True)[0]
-            if int(t["used"].item()) > LOAD_LIMIT * self.capacity or retry.numel():
-                self._grow_for(self.num_voxels + retry.numel())
-            p32 = p32[retry]  # points refused for lack of space retry in the grown table
+            if retry.numel():  # refused for lack of space: they retry in a table at least twice as large
+                self._grow_for(self.num_voxels + retry.numel(), 2 * self.capacity)
+            elif int(t["used"].item()) > LOAD_LIMIT * self.capacity:
+                self._grow_for(self.num_voxels)
+            p32 = p32[retry]
             u32 = None if u32 is None else u32[retry]
         self._fit_surfels()
 
@@ -242,10 +270,7 @@ class VoxelHashMap:
 
     def remove_far(self, position) -> None:
         """Drop every voxel whose centre is farther than ``max_range`` from ``position`` (3 world floats)."""
-        pos = np.asarray(position, dtype=np.float64).reshape(3)
-        if not np.isfinite(pos).all():
-            raise ValueError("position contains NaN or inf")
-        pos = pos - self.origin
+        pos = _position(position) - self.origin
         with _warp.scoped(self._t["keys"]) as device:
             wp.launch(K.remove_far, self.capacity, device=device,
                       inputs=[self._table, wp.float64(self.voxel_size), wp.vec3d(*pos.tolist()),
