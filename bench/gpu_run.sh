@@ -7,13 +7,14 @@
 #   bash bench/gpu_run.sh [pytest args...]   every test taking the `device` fixture (slow ones too) on CUDA, each
 #                                            under a timeout that survives a hang, then the GPU benchmark suite
 #   GPU_TRAIN_MINUTES=8 bash bench/gpu_run.sh train         TCKDD training on CUDA, weights to $OUT
-# Everything is written to $OUT as it goes: install.txt, gpu.txt, failures.txt (each failing test and its first error
-# line, as it fails; counts last), tests.log, junit.xml, cache.txt, gpu_suite.json/.log.
+# Everything is written to $OUT as it goes (6 of the 8 files a call brings back): install.txt (card and versions last),
+# failures.txt (each failing test and its first error line, as it fails; counts last), tests.log, cache.txt,
+# gpu_suite.json and gpu_suite.log.
 set -uo pipefail
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 CACHE=.device/kernel_cache.tar.xz
 [ -f "$CACHE" ] || { echo "no $CACHE: every module compiles here" | tee "$OUT/cache.txt"; CACHE=; }
-bash .device/on-gpu.sh $CACHE 2>&1 | tee "$OUT/install.txt" | tail -3 | tee "$OUT/gpu.txt"
+bash .device/on-gpu.sh $CACHE 2>&1 | tee "$OUT/install.txt" | tail -3
 [ "${PIPESTATUS[0]}" = 0 ] || exit 1
 export PYTHONPATH=/tmp/site:$PWD/bench/gpu:${PYTHONPATH:-} PYTHONUNBUFFERED=1 KDD_WARP_TEST_DEVICES=cuda
 export WARP_CACHE_PATH=/tmp/warp-cache NCCL_NVLS_ENABLE=0 FAILURE_LOG="$OUT/failures.txt"
@@ -24,17 +25,17 @@ if [ "${1:-}" = train ]; then
   name=tckdd_kitti_gpu.pt
   python3 bench/train_tckdd.py --out /tmp/run --width "${GPU_TRAIN_WIDTH:-0.39}" --scenes 24 --device cuda \
     --steps 100000 --min-distance 10 3 --max-tilt 8 --minutes "${GPU_TRAIN_MINUTES:-8}" --checkpoint-every 100 \
-    --ship "$name" --rotations 8 --note "$(head -1 "$OUT/gpu.txt"), ${GPU_TRAIN_MINUTES:-8} min" 2>&1 | tr '\r' '\n' \
+    --ship "$name" --rotations 8 --note "$(tail -2 "$OUT/install.txt" | head -1), ${GPU_TRAIN_MINUTES:-8} min" 2>&1 | tr '\r' '\n' \
     | awk '!/^train:/ || NR % 500 == 1' | tee "$OUT/train.log"
   cp "kdd_warp/models/weights/$name" "kdd_warp/models/weights/${name%.pt}.json" /tmp/run/loss.png "$OUT/"
   exit
 fi
 # -m kernel: the tests that take the device fixture. A test past its timeout ends its xdist worker (thread
 # method: a hung kernel cannot be interrupted, only its process ended); xdist reports it failed and goes on.
-(cd /tmp && timeout "${TEST_TIMEOUT:-420}" python3 -m pytest "$OLDPWD/tests" -q -p no:cacheprovider -p failure_log \
+(cd /tmp && timeout "${TEST_TIMEOUT:-330}" python3 -m pytest "$OLDPWD/tests" -q -p no:cacheprovider -p failure_log \
   -n "${TEST_WORKERS:-8}" --timeout="${PER_TEST_TIMEOUT:-180}" --timeout-method=thread -m kernel \
-  --junitxml="$OUT/junit.xml" "$@" 2>&1 | tee "$OUT/tests.log" | tail -25)
+  "$@" 2>&1 | tee "$OUT/tests.log" | tail -25)
 compiled
-timeout "${SUITE_TIMEOUT:-150}" python3 bench/gpu_suite.py --json "$OUT/gpu_suite.json" ${SUITE_ARGS:-} 2>&1 \
+timeout "${SUITE_TIMEOUT:-120}" python3 bench/gpu_suite.py --json "$OUT/gpu_suite.json" ${SUITE_ARGS:-} 2>&1 \
   | tee "$OUT/gpu_suite.log" | tail -40
 compiled

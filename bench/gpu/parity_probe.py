@@ -1,0 +1,77 @@
+"""Where the odometry parity case (tests/parity.py) leaves the CPU's poses on another device.
+
+    python bench/gpu/parity_probe.py DEVICE OUT.npz [CPU.npz]
+
+Runs the case on DEVICE, saving each frame's pose, record flags and map size, the raw scans of frames 0 and 1 and, for every bootstrap scan-to-scan
+registration, its inputs (source, target, target normals, guess) and its motion. Given the CPU's capture, it also
+re-runs each of those registrations on DEVICE from the CPU's exact inputs (``replay/*``): a motion that then agrees
+puts the difference upstream (preprocessing, normals, the map), one that does not puts it inside ICP.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "tests"))
+from parity import odometry_case  # noqa: E402
+
+from kdd_warp.odometry import bootstrap  # noqa: E402
+from kdd_warp.odometry.pipeline import KDDOdometry  # noqa: E402
+
+
+def main(device: str, out: str, cpu: str | None = None) -> None:
+    saved: dict[str, np.ndarray] = {}
+    calls = [0]
+    scan_to_scan = bootstrap.Bootstrap._scan_to_scan
+
+    def spy(self, frame, target, guess):
+        k = calls[0]
+        calls[0] += 1
+        motion, stats = scan_to_scan(self, frame, target, guess)
+        saved.update({f"s2s{k}/source": frame.cpu().numpy(), f"s2s{k}/target": target.cpu().numpy(),
+                      f"s2s{k}/normals": bootstrap.normals_within(target, self.voxel_size,
+                                                                  bootstrap.NORMAL_NEIGHBORS).cpu().numpy(),
+                      f"s2s{k}/guess": guess, f"s2s{k}/stats": np.array(stats, dtype=np.int64),
+                      f"s2s{k}/motion": np.full((4, 4), np.nan) if motion is None else motion})
+        return motion, stats
+
+    register_frame = KDDOdometry.register_frame
+
+    def record(self, points, *args, **kwargs):
+        pose = register_frame(self, points, *args, **kwargs)
+        i = len(self.poses) - 1
+        r = self.frames[-1]
+        saved[f"frame{i}/pose"] = pose
+        if i < 2:
+            saved[f"frame{i}/points"] = points.cpu().numpy()
+        saved[f"frame{i}/flags"] = np.array([r.lost, r.unexplained, r.degenerate, r.iterations, r.inliers])
+        saved[f"frame{i}/map_points"] = np.array(self.map.num_points)
+        return pose
+
+    bootstrap.Bootstrap._scan_to_scan, KDDOdometry.register_frame = spy, record
+    odometry_case(device)
+    bootstrap.Bootstrap._scan_to_scan, KDDOdometry.register_frame = scan_to_scan, register_frame
+    if cpu:
+        from kdd_warp.odometry.config import OdometryConfig
+        from kdd_warp.ops.icp import icp
+
+        c = OdometryConfig(mode="icp")
+        v = c.voxel_size
+        with np.load(cpu) as ref:
+            for k in range(calls[0]):
+                t = {c: torch.from_numpy(ref[f"s2s{k}/{c}"]).to(device) for c in ("source", "target", "normals")}
+                result = icp(t["source"], t["target"], ref[f"s2s{k}/guess"], v, v / 3.0, c.max_iterations, c.tolerance,
+                             t["normals"])
+                saved[f"replay{k}/motion"] = result.transformation
+                gap = np.abs(result.transformation - ref[f"s2s{k}/motion"]).max()
+                print(f"s2s{k}: replayed motion vs CPU {gap:.2e}")
+    np.savez_compressed(out, **saved)
+    print(f"{out}: {calls[0]} scan-to-scan registrations, {len(saved)} arrays")
+
+
+if __name__ == "__main__":
+    main(*sys.argv[1:])
