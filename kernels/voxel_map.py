@@ -63,53 +63,81 @@ class InsertRule:
 
 
 @wp.kernel
-def insert_points(
+def insert_keys(
     points: wp.array(dtype=wp.vec3),
     uncertainty: wp.array(dtype=wp.float32),
     transform: wp.mat44d,
     voxel: wp.float64,
+    rule: InsertRule,
+    moved: wp.array(dtype=wp.vec3),
+    keys: wp.array(dtype=wp.int64),
+):
+    """Each point moved by ``transform`` (``moved``) and its voxel key, ``EMPTY`` for a point that ``rule`` refuses
+    outright (``u > point_max_uncertainty``; ``uncertainty`` per point, or an empty array: every point passes) or that
+    lies beyond the keys' range (the map's checks keep inserts within it)."""
+    i = wp.tid()
+    p = wp.vec3(wp.transform_point(transform, wp.vec3d(points[i])))
+    moved[i] = p
+    key = local_key(p, voxel)
+    if uncertainty.shape[0] > 0:
+        if uncertainty[i] > rule.point_max_uncertainty:
+            key = EMPTY
+    keys[i] = key
+
+
+@wp.func
+def add_point(table: VoxelTable, slot: int, p: wp.vec3, min_distance2: float):
+    """Store ``p`` in voxel ``slot`` unless the voxel is a surfel or full, or holds a point within the minimum
+    distance. Only one thread touches a voxel during an insert (:func:`insert_runs`)."""
+    if (table.flags[slot] & SURFEL) != 0:
+        return
+    n = table.counts[slot]
+    if n >= table.slots.shape[1]:
+        return
+    for j in range(n):
+        if wp.length_sq(table.slots[slot, j] - p) < min_distance2:
+            return
+    table.slots[slot, n] = p
+    table.counts[slot] = n + 1
+
+
+@wp.kernel
+def insert_runs(
+    keys: wp.array(dtype=wp.int64),
+    order: wp.array(dtype=wp.int64),
+    moved: wp.array(dtype=wp.vec3),
+    uncertainty: wp.array(dtype=wp.float32),
     table: VoxelTable,
     rule: InsertRule,
     refused: wp.array(dtype=wp.int32),
 ):
-    """Add each point, moved by ``transform``, to its voxel unless the voxel is full or a surfel, or ``rule``
-    refuses it (:class:`InsertRule`; ``uncertainty`` per point, or an empty array: every point passes). A point
-    refused for lack of table space sets ``refused[i]``."""
-    i = wp.tid()
-    p = wp.vec3(wp.transform_point(transform, wp.vec3d(points[i])))
-    may_open = True
-    if uncertainty.shape[0] > 0:
-        u = uncertainty[i]
-        if u > rule.point_max_uncertainty:
-            return
-        may_open = u <= rule.voxel_max_uncertainty
-    key = local_key(p, voxel)
-    if key == EMPTY:  # beyond the keys' range (the map's checks keep inserts within it)
+    """Insert the points of each run of equal ``keys`` (sorted, stably: ``order[r]`` is the point at sorted row
+    ``r``) into its voxel, one thread per run, in point order: the map's contents do not depend on the thread
+    schedule and equal those of a sequential insert. A point may open the voxel when it has no uncertainty or
+    ``u ≤ voxel_max_uncertainty``; when the table refuses the claim (``rule.max_used``), that point and every later
+    one of the run that may open it set ``refused[i]`` (they retry in a grown table)."""
+    r = wp.tid()
+    key = keys[r]
+    if key == EMPTY or (r > 0 and keys[r - 1] == key):
         return
-    slot = int(-1)
-    if may_open:
-        slot = find_or_claim(table.keys, key, table.used, rule.max_used)
+    slot = find(table.keys, key)
+    refusing = bool(False)
+    end = keys.shape[0]
+    j = r
+    while j < end and keys[j] == key:
+        i = int(order[j])
+        j += 1
         if slot < 0:
-            refused[i] = 1
-            return
-    else:
-        slot = find(table.keys, key)
-        if slot < 0:
-            return
-    if (table.flags[slot] & SURFEL) != 0:
-        return
-    n_max = table.slots.shape[1]
-    n = wp.min(table.counts[slot], n_max)
-    for j in range(n):
-        if wp.length_sq(table.slots[slot, j] - p) < rule.min_distance2:
-            return
-    if n >= n_max:
-        return
-    k = wp.atomic_add(table.counts, slot, 1)
-    if k < n_max:
-        table.slots[slot, k] = p
-    else:
-        wp.atomic_sub(table.counts, slot, 1)
+            if uncertainty.shape[0] > 0:
+                if uncertainty[i] > rule.voxel_max_uncertainty:
+                    continue
+            if not refusing:
+                slot = find_or_claim(table.keys, key, table.used, rule.max_used)
+            if slot < 0:
+                refusing = True
+                refused[i] = 1
+                continue
+        add_point(table, slot, moved[i], rule.min_distance2)
 
 
 @wp.kernel

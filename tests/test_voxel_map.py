@@ -13,7 +13,8 @@ from kdd_warp.se3 import se3_exp
 
 
 class ReferenceMap:
-    """The map's rules, one point at a time in Python (the CPU kernel's thread order)."""
+    """The map's rules, one point at a time in Python: what the map stores on every device (each voxel takes its
+    points in point order, whatever the thread schedule)."""
 
     def __init__(self, v, n_max, min_d, tol, point_thr=np.inf, voxel_thr=np.inf, min_points=6):
         self.v, self.n_max, self.min_d2, self.tol = v, n_max, np.float32(min_d) ** 2, tol
@@ -80,15 +81,15 @@ def planar_voxels(rng, n_voxels=6, n=20, noise=0.0):
     return np.concatenate(out)
 
 
-def test_insert_matches_reference_on_cpu():
+def test_insert_matches_sequential_reference(device):
     rng = np.random.default_rng(0)
-    m = VoxelHashMap(voxel_size=0.7, max_points_per_voxel=5, plane_tolerance=0.01, initial_capacity=16)
+    m = VoxelHashMap(voxel_size=0.7, max_points_per_voxel=5, plane_tolerance=0.01, initial_capacity=16, device=device)
     ref = ReferenceMap(0.7, 5, m.min_point_distance, 0.01)
     for _ in range(3):  # several inserts: growth by rehash, full voxels, duplicates rejected
         pts = rng.uniform(-6, 6, (3000, 3))
-        m.insert(torch.tensor(pts))
+        m.insert(torch.tensor(pts, device=device))
         ref.insert(pts)
-    np.testing.assert_array_equal(sorted_rows(m.points().numpy()), sorted_rows(ref.all_points()))
+    np.testing.assert_array_equal(sorted_rows(m.points().cpu().numpy()), sorted_rows(ref.all_points()))
     assert m.num_voxels == len(ref.points) + len(ref.surfels)
     assert m.capacity >= 2 * m.num_voxels
 
@@ -147,8 +148,7 @@ def test_gating_by_uncertainty(device):
     ref = ReferenceMap(1.0, 20, 0.0, m.plane_tolerance, 0.8, 0.3)
     m.insert(torch.tensor(pts, device=device), torch.tensor(unc, device=device))
     ref.insert(pts, unc)
-    if device == "cpu":
-        np.testing.assert_array_equal(sorted_rows(m.points().numpy()), sorted_rows(ref.all_points()))
+    np.testing.assert_array_equal(sorted_rows(m.points().cpu().numpy()), sorted_rows(ref.all_points()))
     stored = m.points().cpu().numpy()
     keep = np.isin(pts.astype(np.float32).view("f4,f4,f4"), stored.view("f4,f4,f4")).ravel()
     assert (unc[keep] <= 0.8).all()

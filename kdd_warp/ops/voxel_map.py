@@ -238,28 +238,35 @@ class VoxelHashMap:
         self._insert(points.float().contiguous(), uncertainty, self.local_pose(T))
 
     def _insert(self, p32: torch.Tensor, uncertainty: torch.Tensor | None, transform: np.ndarray) -> None:
-        """Insert float32 ``p32`` moved by ``transform`` into the local frame."""
+        """Insert float32 ``p32`` moved by ``transform`` into the local frame: keys per point, a stable sort by key,
+        then one thread per voxel adds its points in point order (the contents do not depend on the schedule)."""
         T = wp.mat44d(*transform.ravel().tolist())
-        u32 = None if uncertainty is None else uncertainty.float().contiguous()
+        u32 = torch.empty(0, device=self.device) if uncertainty is None else uncertainty.float().contiguous()
         rule = K.InsertRule()
         rule.point_max_uncertainty, rule.voxel_max_uncertainty = self.point_max_uncertainty, self.voxel_max_uncertainty
         rule.min_distance2 = self.min_point_distance**2
-        while p32.shape[0]:  # a pass that refuses points at least doubles the table: bounded by the memory limit
-            n, t = p32.shape[0], self._t
-            refused = torch.zeros(n, dtype=torch.int32, device=self.device)
-            rule.max_used = int(HARD_LIMIT * self.capacity)
-            with _warp.scoped(p32) as device:
-                wp.launch(K.insert_points, n, device=device,
-                          inputs=[_warp.to_warp(p32, wp.vec3),
-                                  _warp.to_warp(torch.empty(0, device=self.device) if u32 is None else u32), T,
-                                  wp.float64(self.voxel_size), self._table, rule, _warp.to_warp(refused)])
-            retry = torch.nonzero(refused, as_tuple=True)[0]
-            if retry.numel():  # refused for lack of space: they retry in a table at least twice as large
-                self._grow_for(self.num_voxels + retry.numel(), 2 * self.capacity)
-            elif int(t["used"].item()) > LOAD_LIMIT * self.capacity:
-                self._grow_for(self.num_voxels)
-            p32 = p32[retry]
-            u32 = None if u32 is None else u32[retry]
+        n = p32.shape[0]
+        moved = torch.empty((n, 3), dtype=torch.float32, device=self.device)
+        keys = torch.empty(n, dtype=torch.int64, device=self.device)
+        with _warp.scoped(p32) as device:
+            if n:
+                wp.launch(K.insert_keys, n, device=device,
+                          inputs=[_warp.to_warp(p32, wp.vec3), _warp.to_warp(u32), T, wp.float64(self.voxel_size),
+                                  rule, _warp.to_warp(moved, wp.vec3), _warp.to_warp(keys)])
+            order = torch.arange(n, device=self.device)
+            while order.numel():  # a pass that refuses points at least doubles the table: bounded by the memory limit
+                sorted_keys, rows = torch.sort(keys[order], stable=True)
+                order = order[rows]
+                refused = torch.zeros(n, dtype=torch.int32, device=self.device)
+                rule.max_used = int(HARD_LIMIT * self.capacity)
+                wp.launch(K.insert_runs, order.numel(), device=device,
+                          inputs=[_warp.to_warp(sorted_keys), _warp.to_warp(order), _warp.to_warp(moved, wp.vec3),
+                                  _warp.to_warp(u32), self._table, rule, _warp.to_warp(refused)])
+                order = torch.nonzero(refused, as_tuple=True)[0]  # in point order
+                if order.numel():  # refused for lack of space: they retry in a table at least twice as large
+                    self._grow_for(self.num_voxels + order.numel(), 2 * self.capacity)
+                elif int(self._t["used"].item()) > LOAD_LIMIT * self.capacity:
+                    self._grow_for(self.num_voxels)
         self._fit_surfels()
 
     def _fit_surfels(self) -> None:
