@@ -2,10 +2,11 @@
 
     python bench/gpu/parity_probe.py DEVICE OUT.npz [CPU.npz]
 
-Runs the case on DEVICE, saving each frame's pose, record flags and map size, the raw scans of frames 0 and 1 and, for every bootstrap scan-to-scan
-registration, its inputs (source, target, target normals, guess) and its motion. Given the CPU's capture, it also
-re-runs each of those registrations on DEVICE from the CPU's exact inputs (``replay/*``): a motion that then agrees
-puts the difference upstream (preprocessing, normals, the map), one that does not puts it inside ICP.
+Runs the case on DEVICE, saving each frame's pose, record flags and map size, the raw scan of frame 0 and, for
+the first bootstrap scan-to-scan registration (frame 1), its inputs (source, target, target normals, guess) and
+its motion. Given the CPU's capture, it also re-runs that registration on DEVICE from the CPU's exact inputs
+(``replay0/motion``): a motion that then agrees puts the difference upstream (the ray-cast scans, preprocessing,
+normals), one that does not puts it inside ICP.
 """
 
 from __future__ import annotations
@@ -32,6 +33,8 @@ def main(device: str, out: str, cpu: str | None = None) -> None:
         k = calls[0]
         calls[0] += 1
         motion, stats = scan_to_scan(self, frame, target, guess)
+        if k > 0:  # the first registration (frame 1) is where the poses part
+            return motion, stats
         saved.update({f"s2s{k}/source": frame.cpu().numpy(), f"s2s{k}/target": target.cpu().numpy(),
                       f"s2s{k}/normals": bootstrap.normals_within(target, self.voxel_size,
                                                                   bootstrap.NORMAL_NEIGHBORS).cpu().numpy(),
@@ -46,7 +49,7 @@ def main(device: str, out: str, cpu: str | None = None) -> None:
         i = len(self.poses) - 1
         r = self.frames[-1]
         saved[f"frame{i}/pose"] = pose
-        if i < 2:
+        if i == 0:
             saved[f"frame{i}/points"] = points.cpu().numpy()
         saved[f"frame{i}/flags"] = np.array([r.lost, r.unexplained, r.degenerate, r.iterations, r.inliers])
         saved[f"frame{i}/map_points"] = np.array(self.map.num_points)
@@ -62,7 +65,7 @@ def main(device: str, out: str, cpu: str | None = None) -> None:
         c = OdometryConfig(mode="icp")
         v = c.voxel_size
         with np.load(cpu) as ref:
-            for k in range(calls[0]):
+            for k in range(1):
                 t = {c: torch.from_numpy(ref[f"s2s{k}/{c}"]).to(device) for c in ("source", "target", "normals")}
                 result = icp(t["source"], t["target"], ref[f"s2s{k}/guess"], v, v / 3.0, c.max_iterations, c.tolerance,
                              t["normals"])
