@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from clouds import lidar_scan, uniform
+from packing import quantise, unquantise
 
 import kdd_warp
 
@@ -106,18 +107,53 @@ def icp_run_case(device: str) -> dict[str, np.ndarray]:
     return {"transformation": res.transformation, "iterations": np.array(res.info["iterations"])}
 
 
-def odometry_case(device: str) -> dict[str, np.ndarray]:
+ODOMETRY_FRAMES, ODOMETRY_AZIMUTH = 6, 400
+ULP_DRAWS = 5  # perturbed runs that measure the odometry case's sensitivity
+
+
+def simulate_odometry_scans() -> list[np.ndarray]:
+    """The odometry case's sweeps, ray-cast on the CPU (the fixture stores them: see :func:`odometry_scans`)."""
     from kdd_warp.datasets.synthetic import SyntheticScene, simulate_scan
+
+    scene = SyntheticScene(seed=4, n_frames=ODOMETRY_FRAMES, speed=8.0)
+    world = scene.trajectory.poses(scene.frame_time(np.arange(ODOMETRY_FRAMES)))
+    return [quantise(simulate_scan(scene, world[i], None, ODOMETRY_AZIMUTH, 0.0, seed=i, device="cpu").points,
+                     f"inputs/odometry_scan{i}") for i in range(ODOMETRY_FRAMES)]
+
+
+def odometry_scans(arrays=None) -> list[np.ndarray]:
+    """The stored sweeps as float32: every device registers the same points (a ray cast on CUDA rounds otherwise)."""
+    if arrays is None:
+        with np.load(FIXTURE) as data:
+            return odometry_scans(data)
+    return [unquantise(arrays, f"inputs/odometry_scan{i}").astype(np.float32) for i in range(ODOMETRY_FRAMES)]
+
+
+def run_odometry(scans: list[np.ndarray], device: str) -> np.ndarray:
     from kdd_warp.odometry.config import OdometryConfig
     from kdd_warp.odometry.pipeline import KDDOdometry
 
-    scene = SyntheticScene(seed=4, n_frames=6, speed=8.0)
-    world = scene.trajectory.poses(scene.frame_time(np.arange(6)))
     odometry = KDDOdometry(OdometryConfig(mode="icp"), device=device)
-    for i in range(6):
-        frame = simulate_scan(scene, world[i], None, 600, 0.0, seed=i, device=device)
-        odometry.register_frame(_t(frame.points, device))
-    return {"poses": np.stack(odometry.poses)}
+    for scan in scans:
+        odometry.register_frame(_t(scan, device))
+    return np.stack(odometry.poses)
+
+
+def odometry_case(device: str) -> dict[str, np.ndarray]:
+    return {"poses": run_odometry(odometry_scans(), device)}
+
+
+def odometry_sensitivity(scans: list[np.ndarray], poses: np.ndarray) -> float:
+    """The most any pose entry moves on the CPU when every input coordinate moves by one float32 ulp (a random
+    sign per coordinate; the largest of ``ULP_DRAWS`` draws): the pipeline's own amplification of a rounding
+    difference."""
+    rng = np.random.default_rng(0)
+    moved = 0.0
+    for _ in range(ULP_DRAWS):
+        nudged = [np.nextafter(s, np.where(rng.random(s.shape) < 0.5, -np.inf, np.inf).astype(np.float32))
+                  for s in scans]
+        moved = max(moved, float(np.abs(run_odometry(nudged, "cpu") - poses).max()))
+    return moved
 
 
 CASES: dict[str, Callable[[str], dict[str, np.ndarray]]] = {
@@ -135,10 +171,15 @@ CASES: dict[str, Callable[[str], dict[str, np.ndarray]]] = {
 
 
 def write() -> None:
-    arrays = {f"{name}/{key}": value for name, case in CASES.items() for key, value in case("cpu").items()}
+    arrays = {k: v for scan in simulate_odometry_scans() for k, v in scan.items()}
     FIXTURE.parent.mkdir(exist_ok=True)
+    np.savez_compressed(FIXTURE, **arrays)  # the inputs first: the odometry case reads them back
+    arrays.update({f"{name}/{key}": value for name, case in CASES.items() for key, value in case("cpu").items()})
+    arrays["inputs/odometry_sensitivity"] = np.array(odometry_sensitivity(odometry_scans(arrays),
+                                                                          arrays["odometry/poses"]))
     np.savez_compressed(FIXTURE, **arrays)
-    print(f"wrote {FIXTURE} ({FIXTURE.stat().st_size / 1024:.0f} KiB, {len(arrays)} arrays)")
+    print(f"wrote {FIXTURE} ({FIXTURE.stat().st_size / 1024:.0f} KiB, {len(arrays)} arrays; odometry sensitivity "
+          f"{float(arrays['inputs/odometry_sensitivity']):.2e})")
 
 
 if __name__ == "__main__":

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from packing import quantise, unquantise
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 PACK = Path(__file__).resolve().parents[1] / ".device" / "real_pairs.npz"
@@ -76,20 +77,9 @@ def load(name: str) -> Pair:
     if PACK.is_file():
         with np.load(PACK) as pack:
             if f"{name}/reference" in pack.files:
-                return tuple(_unquantise(pack, f"{name}/{c}") for c in ("source", "target")) + (
+                return tuple(unquantise(pack, f"{name}/{c}") for c in ("source", "target")) + (
                     pack[f"{name}/reference"],)
     pytest.skip(f"real data not found: {absent} (and no pack of it at {PACK})")
-
-
-def _unquantise(pack, key: str) -> np.ndarray:
-    return pack[f"{key}/lo"] + pack[f"{key}/q"].astype(np.float64) * pack[f"{key}/step"]
-
-
-def _quantise(points: np.ndarray, key: str) -> dict[str, np.ndarray]:
-    lo, hi = points.min(0), points.max(0)
-    step = np.maximum(hi - lo, 1e-9) / 65535
-    return {f"{key}/lo": lo, f"{key}/step": step,
-            f"{key}/q": np.round((points - lo) / step).astype(np.uint16)}
 
 
 def pack(path: Path = PACK) -> None:
@@ -110,7 +100,7 @@ def pack(path: Path = PACK) -> None:
             t = torch.from_numpy(np.ascontiguousarray(cloud))
             _, _, inverse = grid_subsample(t, auto_voxel_size(t) / 3, mode="first")
             first = np.unique(inverse.numpy(), return_index=True)[1]
-            arrays.update(_quantise(cloud[np.sort(first)], f"{name}/{key}"))
+            arrays.update(quantise(cloud[np.sort(first)], f"{name}/{key}"))
             print(f"{name}/{key}: {len(cloud)} -> {len(first)} points")
     path.parent.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(path, **arrays)

@@ -7,7 +7,11 @@ import pytest
 from neighbor_reference import assert_neighbors_match
 from parity import CASES, FIXTURE, _scan
 
-# float32 kernels may round differently on another device (FMA contraction, atomics order)
+# Float tolerances, relative to max(1, |largest stored value|). A float32 kernel may round each operation by an
+# ulp (1.2e-7) differently on another device (CUDA contracts a·b + c into one FMA; atomics add in another order):
+# an output that is a short chain of such operations agrees to ~1e-6, sums of H·K terms (KPConv) to ~1e-5; the
+# tolerances below keep a factor of ~10 over that. float64 reductions (the ICP systems) differ only by their
+# order (~1e-15); 1e-6 allows a pair within float32 rounding of the distance bound to flip.
 TOLERANCES = {
     "knn/dist": 1e-5,
     "subsample/barycenter_points": 1e-5,
@@ -22,7 +26,6 @@ TOLERANCES = {
     "icp/g": 1e-6,
     "icp/chi2": 1e-6,
     "icp_run/transformation": 1e-6,
-    "odometry/poses": 1e-4,
 }
 
 
@@ -49,6 +52,14 @@ def test_device_matches_stored_cpu_outputs(name, device, stored):
             assert abs(int(value) - int(ref)) <= 1
         elif full == "ransac/n_inliers":
             assert abs(int(value) - int(ref)) <= max(2, int(ref) // 100)
+        elif full == "odometry/poses":
+            # The odometry amplifies rounding: moving every input coordinate by one float32 ulp moves its poses by
+            # up to the sensitivity that tests/parity.py measured on the CPU and stored (2.6 cm when written: a
+            # pair, voxel or RANSAC inlier decision flips and ICP settles elsewhere along the weakly constrained
+            # street). Another device's rounding is such a perturbation, no larger: the poses agree within it. The
+            # CPU, deterministic, reproduces them exactly (rewrite the fixture when a change moves them).
+            sensitivity = 0.0 if device == "cpu" else float(stored["inputs/odometry_sensitivity"])
+            np.testing.assert_allclose(value, ref, rtol=0, atol=sensitivity)
         elif full in TOLERANCES:
             scale = max(1.0, float(np.abs(ref).max(initial=0)))
             np.testing.assert_allclose(value, ref, rtol=TOLERANCES[full], atol=TOLERANCES[full] * scale)
