@@ -2,10 +2,10 @@
 
     python bench/gpu/parity_probe.py DEVICE OUT.npz [CPU.npz]
 
-Runs the case on DEVICE, saving each frame's pose, record flags and map size, the raw scan of frame 0 and, for
+Runs the case on DEVICE, saving each frame's pose, record flags and map size, frame 0 ray-cast on DEVICE and, for
 the first bootstrap scan-to-scan registration (frame 1), its inputs (source, target, target normals, guess) and
 its motion. Given the CPU's capture, it also re-runs that registration on DEVICE from the CPU's exact inputs
-(``replay0/motion``): a motion that then agrees puts the difference upstream (the ray-cast scans, preprocessing,
+(``replay0/motion``): a motion that then agrees puts the difference upstream (preprocessing,
 normals), one that does not puts it inside ICP.
 """
 
@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "tests"))
-from parity import odometry_case  # noqa: E402
+from parity import ODOMETRY_AZIMUTH, odometry_case  # noqa: E402
 
 from kdd_warp.odometry import bootstrap  # noqa: E402
 from kdd_warp.odometry.pipeline import KDDOdometry  # noqa: E402
@@ -49,12 +49,15 @@ def main(device: str, out: str, cpu: str | None = None) -> None:
         i = len(self.poses) - 1
         r = self.frames[-1]
         saved[f"frame{i}/pose"] = pose
-        if i == 0:
-            saved[f"frame{i}/points"] = points.cpu().numpy()
         saved[f"frame{i}/flags"] = np.array([r.lost, r.unexplained, r.degenerate, r.iterations, r.inliers])
         saved[f"frame{i}/map_points"] = np.array(self.map.num_points)
         return pose
 
+    from kdd_warp.datasets.synthetic import SyntheticScene, simulate_scan
+
+    scene = SyntheticScene(seed=4, n_frames=1, speed=8.0)  # frame 0 of the case, ray-cast on DEVICE, unpacked
+    saved["raycast0"] = simulate_scan(scene, scene.trajectory.poses(scene.frame_time(np.arange(1)))[0], None,
+                                      ODOMETRY_AZIMUTH, 0.0, seed=0, device=device).points
     bootstrap.Bootstrap._scan_to_scan, KDDOdometry.register_frame = spy, record
     odometry_case(device)
     bootstrap.Bootstrap._scan_to_scan, KDDOdometry.register_frame = scan_to_scan, register_frame
@@ -65,6 +68,14 @@ def main(device: str, out: str, cpu: str | None = None) -> None:
         c = OdometryConfig(mode="icp")
         v = c.voxel_size
         with np.load(cpu) as ref:
+            a, b = saved["raycast0"], ref["raycast0"]
+            print(f"ray cast of frame 0: {len(a)} points vs the CPU's {len(b)}; largest coordinate difference "
+                  f"{np.abs(a - b).max() if a.shape == b.shape else float('nan'):.3g} m")
+            frames = sorted(k for k in ref.files if k.endswith("/pose"))
+            print("pose difference per frame (m):", [f"{np.abs(saved[k] - ref[k]).max():.2g}" for k in frames])
+            print("flags (lost, unexplained, degenerate, iterations, inliers) here / CPU:",
+                  [(saved[k.replace("pose", "flags")].tolist(), ref[k.replace("pose", "flags")].tolist())
+                   for k in frames])
             for k in range(1):
                 t = {c: torch.from_numpy(ref[f"s2s{k}/{c}"]).to(device) for c in ("source", "target", "normals")}
                 result = icp(t["source"], t["target"], ref[f"s2s{k}/guess"], v, v / 3.0, c.max_iterations, c.tolerance,
