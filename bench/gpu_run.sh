@@ -30,10 +30,10 @@ if [ "${1:-}" = train ]; then
   cp "kdd_warp/models/weights/$name" "kdd_warp/models/weights/${name%.pt}.json" /tmp/run/loss.png "$OUT/"
   exit
 fi
-# -m kernel: the tests that take the device fixture. A test past its timeout ends its xdist worker (thread
+# -m "kernel or cuda": the tests that take the device fixture or need CUDA. A test past its timeout ends its xdist worker (thread
 # method: a hung kernel cannot be interrupted, only its process ended); xdist reports it failed and goes on.
 (cd /tmp && timeout "${TEST_TIMEOUT:-330}" python3 -m pytest "$OLDPWD/tests" -q -p no:cacheprovider -p failure_log \
-  -n "${TEST_WORKERS:-8}" --timeout="${PER_TEST_TIMEOUT:-180}" --timeout-method=thread -m kernel \
+  -n "${TEST_WORKERS:-8}" --timeout="${PER_TEST_TIMEOUT:-180}" --timeout-method=thread -m "kernel or cuda" \
   "$@" 2>&1 | tee "$OUT/tests.log" | tail -25)
 compiled
 timeout "${SUITE_TIMEOUT:-120}" python3 bench/gpu_suite.py --json "$OUT/gpu_suite.json" ${SUITE_ARGS:-} 2>&1 \
