@@ -14,6 +14,7 @@ _EXPORTS = {
     "knn": "ops.neighbors",
     "grid_subsample": "ops.subsample",
     "kpconv": "ops.kpconv",
+    "kernel_points": "models.kernel_points",
     "estimate_normals": "ops.normals",
     "fpfh": "ops.fpfh",
     "match_descriptors": "ops.matching",

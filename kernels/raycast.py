@@ -42,11 +42,13 @@ class Sensor:
 
 @wp.struct
 class Returns:
-    """Per ray: the return in its column's sensor frame, its intensity and whether it hit (0 / 1; zeros if not)."""
+    """Per ray: the return in its column's sensor frame, its intensity, whether it hit (0 / 1; zeros if not) and the
+    mesh face it hit (-1 if none)."""
 
     points: wp.array(dtype=wp.vec3)
     intensity: wp.array(dtype=float)
     hit: wp.array(dtype=wp.int32)
+    face: wp.array(dtype=wp.int32)
 
 
 @wp.kernel
@@ -60,6 +62,7 @@ def cast_sweep(scene: Scene, columns: Columns, sensor: Sensor, out: Returns):
     local = wp.vec3(wp.cos(el) * wp.cos(az), wp.cos(el) * wp.sin(az), wp.sin(el))
     direction = columns.rotations[column] * local
     out.hit[tid] = 0
+    out.face[tid] = -1
     out.points[tid] = wp.vec3(0.0, 0.0, 0.0)
     out.intensity[tid] = 0.0
     hit = wp.mesh_query_ray(scene.mesh, columns.origins[column], direction, sensor.max_range)
@@ -72,6 +75,7 @@ def cast_sweep(scene: Scene, columns: Columns, sensor: Sensor, out: Returns):
     if r < sensor.min_range or r > sensor.max_range:
         return
     out.hit[tid] = 1
+    out.face[tid] = hit.face
     out.points[tid] = local * r
     incidence = wp.abs(wp.dot(hit.normal, direction))
     out.intensity[tid] = scene.face_albedo[hit.face] * (0.3 + 0.7 * incidence)

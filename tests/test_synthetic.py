@@ -8,7 +8,7 @@ import warp as wp
 
 from kdd_warp import _warp
 from kdd_warp.datasets import KittiSequence, SyntheticScene, generate_sequence, simulate_scan
-from kdd_warp.datasets.synthetic import ALBEDO, MIN_PARKING_HALF_WIDTH, SENSORS
+from kdd_warp.datasets.synthetic import ALBEDO, GROUND, MATERIALS, MIN_PARKING_HALF_WIDTH, SENSORS, cached_sequence
 from kdd_warp.ops.raycast import build_mesh, cast_sweep
 
 N_AZ = 600  # coarse sweeps keep the tests fast
@@ -99,7 +99,8 @@ def test_cast_sweep_matches_brute_force(device):
     normals /= np.linalg.norm(normals, axis=1, keepdims=True).clip(1e-30)
     cos = np.abs(np.einsum("rk,rk->r", normals[face[both]], dirs[both]))
     np.testing.assert_allclose(out.intensity[both], albedo[face[both]] * (0.3 + 0.7 * cos), atol=1e-4)
-    assert not hit[~expect_hit & clear].any()
+    np.testing.assert_array_equal(out.face[both], face[both])
+    assert not hit[~expect_hit & clear].any() and (out.face[~hit] == -1).all()
 
 
 def test_cast_sweep_range_noise(device):
@@ -204,6 +205,39 @@ def test_motion_distortion(scene):
     still = simulate_scan(scene, end, n_azimuth=N_AZ)
     d_still = surface_distance(scene, still.points.astype(np.float64) @ end[:3, :3].T + end[:3, 3])
     assert d_still.max() < 1e-3
+
+
+def test_material_labels(scene):
+    """Each return's material is its surface's: ground points lie near the ground ribbon's heights, building points
+    are the farthest from the road; every material of the street shows up; albedo follows the material."""
+    np.testing.assert_array_equal(scene.albedo, np.array([ALBEDO[m] for m in MATERIALS], np.float32)[scene.materials])
+    pose = scene.trajectory.poses(scene.frame_time(1))[0]
+    frame = simulate_scan(scene, pose, n_azimuth=N_AZ)
+    assert frame.material.shape == (frame.points.shape[0],) and frame.material.dtype == np.int64
+    world = frame.points.astype(np.float64) @ pose[:3, :3].T + pose[:3, 3]
+    ground = np.isin(frame.material, GROUND)
+    assert 0.3 < ground.mean() < 0.9
+    assert world[ground, 2].max() < 1.3 and np.percentile(world[~ground, 2], 90) > 1.5  # terrain reaches 1.15 m
+    named = {MATERIALS[m] for m in np.unique(frame.material)}
+    assert {"road", "sidewalk", "terrain", "building"} <= named
+    road = frame.material == MATERIALS.index("road")
+    assert np.abs(world[road, 2]).max() < 0.05  # the road is the z = 0 strip
+
+
+def test_cached_sequence_written_once(tmp_path, monkeypatch):
+    """One folder per parameter set, written once (complete or not at all), reused by later calls."""
+    monkeypatch.setenv("KDD_WARP_CACHE", str(tmp_path / "cache"))
+    first, generated = cached_sequence(n_frames=2, seed=1, n_azimuth=N_AZ)
+    assert generated and first.parent == tmp_path / "cache" / "synthetic"
+    assert len(KittiSequence(first)) == 2 and (first / "parameters.json").is_file()
+    stamp = (first / "poses.txt").stat().st_mtime_ns
+    again, generated = cached_sequence(n_frames=2, seed=1, n_azimuth=N_AZ)
+    assert again == first and not generated and (first / "poses.txt").stat().st_mtime_ns == stamp
+    other, generated = cached_sequence(n_frames=2, seed=2, n_azimuth=N_AZ)
+    assert generated and other != first
+    assert sorted(p.name for p in first.parent.iterdir()) == sorted([first.name, other.name])  # no partial folder
+    elsewhere, _ = cached_sequence(n_frames=2, seed=1, n_azimuth=N_AZ, root=tmp_path / "root")
+    assert elsewhere.parent == tmp_path / "root" / "synthetic"
 
 
 def test_generate_sequence_round_trip(tmp_path):

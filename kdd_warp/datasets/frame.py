@@ -22,6 +22,8 @@ class Frame:
         path: the file it was read from (None for in-memory scans).
         time: acquisition time in seconds (e.g. KITTI ``times.txt``), or None.
         intensity: ``[N]`` float32 reflectance, or None.
+        material: ``[N]`` int64 per-point class labels where the source knows them (synthetic scans: the
+            :data:`~kdd_warp.datasets.synthetic.MATERIALS` index of the surface hit), or None.
     """
 
     points: np.ndarray
@@ -31,6 +33,7 @@ class Frame:
     path: Path | None = None
     time: float | None = None
     intensity: np.ndarray | None = None
+    material: np.ndarray | None = None
 
 
 class Sequence:

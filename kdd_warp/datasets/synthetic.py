@@ -13,7 +13,12 @@ deterministic for a seed, and different seeds give different scenes and trajecto
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
+import os
+import shutil
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -22,6 +27,8 @@ import numpy as np
 
 from .. import _warp
 from .._checks import check_positive
+from ..kernels import raycast as raycast_kernels
+from ..ops import raycast
 from ..ops.raycast import build_mesh, cast_sweep
 from .frame import Frame
 from .io import write_bin, write_calib, write_kitti_poses
@@ -42,6 +49,8 @@ BUILDING_SETBACK = (4.0, 12.0)
 MIN_PARKING_HALF_WIDTH = 3.5  # narrower roads (alleys) have no parked cars
 ALBEDO = {"road": 0.15, "sidewalk": 0.3, "terrain": 0.25, "building": 0.45, "pole": 0.6, "car": 0.8,
           "tree": 0.35, "bush": 0.3}
+MATERIALS = tuple(ALBEDO)  # a scan's ``material`` labels index this tuple
+GROUND = tuple(MATERIALS.index(m) for m in ("road", "sidewalk", "terrain"))  # the ground's material labels
 
 
 class Trajectory:
@@ -91,14 +100,15 @@ class Trajectory:
 class _MeshBuilder:
     vertices: list = field(default_factory=list)
     faces: list = field(default_factory=list)
-    albedo: list = field(default_factory=list)
+    materials: list = field(default_factory=list)
     count: int = 0
 
     def add(self, vertices: np.ndarray, faces: np.ndarray, material: str | np.ndarray) -> None:
-        """Append a part; ``material`` names an :data:`ALBEDO` entry or gives per-face albedos."""
+        """Append a part; ``material`` names a :data:`MATERIALS` entry or gives per-face indices into it."""
         self.vertices.append(np.asarray(vertices, dtype=np.float64))
         self.faces.append(np.asarray(faces, dtype=np.int64) + self.count)
-        self.albedo.append(np.full(len(faces), ALBEDO[material]) if isinstance(material, str) else material)
+        self.materials.append(np.full(len(faces), MATERIALS.index(material)) if isinstance(material, str)
+                              else np.asarray(material))
         self.count += len(vertices)
 
 
@@ -114,7 +124,8 @@ class SyntheticScene:
             from the road's edge (m), small for narrow streets.
 
     Attributes: ``trajectory`` (:class:`Trajectory`), ``vertices`` ``[V, 3]`` float32, ``faces``
-    ``[F, 3]`` int32, ``albedo`` ``[F]`` float32 per-face reflectance.
+    ``[F, 3]`` int32, ``materials`` ``[F]`` int8 per-face :data:`MATERIALS` index and ``albedo`` ``[F]`` float32
+    per-face reflectance.
     """
 
     def __init__(self, seed: int = 0, n_frames: int = 30, speed: float = 10.0, rate_hz: float = 10.0,
@@ -132,7 +143,8 @@ class SyntheticScene:
         self._objects(builder, rng, path, tangent)
         self.vertices = np.concatenate(builder.vertices).astype(np.float32)
         self.faces = np.concatenate(builder.faces).astype(np.int32)
-        self.albedo = np.concatenate(builder.albedo).astype(np.float32)
+        self.materials = np.concatenate(builder.materials).astype(np.int8)
+        self.albedo = np.array([ALBEDO[m] for m in MATERIALS], dtype=np.float32)[self.materials]
         self._meshes: dict[str, Mesh] = {}
 
     def frame_time(self, i: int | np.ndarray) -> np.ndarray:
@@ -179,9 +191,9 @@ class SyntheticScene:
         v01, v10, v11 = v00 + 1, v00 + n_lat, v00 + n_lat + 1
         quads = np.concatenate([np.stack([v00, v10, v11], 1), np.stack([v00, v11, v01], 1)])
         cell_lat = np.abs(np.tile(0.5 * (lateral[:-1] + lateral[1:]), 2 * (path.shape[0] - 1)))
-        albedo = np.where(cell_lat < rh, ALBEDO["road"],
-                          np.where(cell_lat < rh + 3.0, ALBEDO["sidewalk"], ALBEDO["terrain"]))
-        b.add(vertices, quads, albedo)
+        material = np.where(cell_lat < rh, MATERIALS.index("road"),
+                            np.where(cell_lat < rh + 3.0, MATERIALS.index("sidewalk"), MATERIALS.index("terrain")))
+        b.add(vertices, quads, material)
         lo, hi = path.min(0) - 200.0, path.max(0) + 200.0
         plane = np.array([[lo[0], lo[1], -0.3], [hi[0], lo[1], -0.3], [hi[0], hi[1], -0.3], [lo[0], hi[1], -0.3]])
         b.add(plane, np.array([[0, 1, 2], [0, 2, 3]]), "terrain")
@@ -337,7 +349,8 @@ def simulate_scan(
 
     Returns:
         A :class:`Frame`: points ``[N, 3]`` float32 in each column's sensor frame, column-major (in firing
-        order), per-point ``timestamps`` in ``(0, 1]``, ``intensity``, and ``pose``.
+        order), per-point ``timestamps`` in ``(0, 1]``, ``intensity``, ``material`` (the :data:`MATERIALS` index of
+        the face each ray hit; :data:`GROUND` lists the ground's) and ``pose``.
     """
     n_azimuth = check_positive("n_azimuth", n_azimuth, integer=True)
     pose = np.asarray(pose, dtype=np.float64)
@@ -361,7 +374,8 @@ def simulate_scan(
                          max_range=scene.max_range, range_noise=range_noise, seed=seed)
     keep = returns.hit
     stamps = np.repeat(s, elevation.shape[0])[keep]
-    return Frame(returns.points[keep], stamps, pose.copy(), 0, None, None, returns.intensity[keep])
+    return Frame(returns.points[keep], stamps, pose.copy(), 0, None, None, returns.intensity[keep],
+                 scene.materials[returns.face[keep]].astype(np.int64))
 
 
 def generate_sequence(
@@ -398,3 +412,48 @@ def generate_sequence(
     write_calib(out / "calib.txt", np.eye(4))
     np.savetxt(out / "times.txt", np.arange(n_frames) / rate_hz, fmt="%.6f")
     return out
+
+
+CACHE_ENV = "KDD_WARP_CACHE"  # overrides the cache root (default: $XDG_CACHE_HOME/kdd_warp or ~/.cache/kdd_warp)
+_GENERATOR_SOURCES = (Path(__file__), Path(raycast.__file__), Path(raycast_kernels.__file__))  # hashed into the key
+
+
+def cache_root() -> Path:
+    """Where kdd_warp keeps generated data: ``$KDD_WARP_CACHE``, else ``$XDG_CACHE_HOME/kdd_warp``, else
+    ``~/.cache/kdd_warp``."""
+    if os.environ.get(CACHE_ENV):
+        return Path(os.environ[CACHE_ENV])
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "kdd_warp"
+
+
+def cached_sequence(n_frames: int = 30, seed: int = 0, motion_distortion: bool = False, range_noise: float = 0.0,
+                    n_azimuth: int = 2000, speed: float = 10.0, rate_hz: float = 10.0, device: str | None = None,
+                    root: Path | str | None = None) -> tuple[Path, bool]:
+    """``(folder, generated)``: the :func:`generate_sequence` of these parameters, written once under
+    ``root / "synthetic"`` (default :func:`cache_root`) in a folder named by a hash of the parameters, the ray-cast
+    device type and the generator's source; ``generated`` says whether this call wrote it. The folder appears
+    complete or not at all (written beside it, then renamed), so concurrent runs share one copy."""
+    check_positive("n_frames", n_frames, integer=True)
+    kind = _warp.device_name(device or _warp.default_host_device()).split(":")[0]
+    params = {"n_frames": int(n_frames), "seed": int(seed), "motion_distortion": bool(motion_distortion),
+              "range_noise": float(range_noise), "n_azimuth": int(n_azimuth), "speed": float(speed),
+              "rate_hz": float(rate_hz), "device": kind}
+    digest = hashlib.sha256(json.dumps(params, sort_keys=True).encode())
+    for source in _GENERATOR_SOURCES:
+        digest.update(source.read_bytes())
+    base = Path(root) if root is not None else cache_root()
+    folder = base / "synthetic" / f"{n_frames}f_seed{seed}_{digest.hexdigest()[:12]}"
+    if folder.is_dir():
+        return folder, False
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    partial = Path(tempfile.mkdtemp(prefix=f".{folder.name}-", dir=folder.parent))
+    try:
+        generate_sequence(partial, n_frames, seed, motion_distortion, range_noise, n_azimuth, speed, rate_hz, device)
+        (partial / "parameters.json").write_text(json.dumps(params, indent=2))
+        os.replace(partial, folder)
+    except OSError:
+        if not folder.is_dir():
+            raise
+    finally:
+        shutil.rmtree(partial, ignore_errors=True)
+    return folder, True

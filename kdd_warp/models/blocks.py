@@ -1,7 +1,11 @@
-"""KPConv network blocks (KPFCNN / GeoTransformer style) on stacked point clouds.
+"""KPConv network blocks (KPFCNN / GeoTransformer style) on stacked point clouds, unchecked (the model's layers;
+:mod:`kdd_warp.nn` wraps them with checks and neighbour search).
 
 Every block maps ``(features [N_s, C_in], q_points [M, 3], s_points [N_s, 3], neighbors [M, H])`` to
 ``[M, C_out]``; non-strided blocks have ``q_points is s_points``. Neighbour rows are padded with ``N_s``.
+``norm`` selects the feature normalisation of a block (:data:`NORMS`): ``"group"`` (GroupNorm over all rows of the
+stacked batch as one sample, the GeoTransformer convention), ``"batch"`` (BatchNorm1d over the rows), ``"layer"``
+(LayerNorm of each row) or ``None``.
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ from torch import nn
 from ..ops.kpconv import kpconv_unchecked
 
 NEGATIVE_SLOPE = 0.1
+NORMS = ("group", "batch", "layer", None)
 
 
 def group_count(channels: int, max_groups: int = 32) -> int:
@@ -25,52 +30,68 @@ def group_norm(channels: int) -> nn.GroupNorm:
     return nn.GroupNorm(group_count(channels), channels)
 
 
-def _norm(norm: nn.GroupNorm, x: torch.Tensor) -> torch.Tensor:
-    """GroupNorm of ``[N, C]`` rows (as one ``[1, C, N]`` sample, the GeoTransformer convention)."""
-    return norm(x.t().unsqueeze(0)).squeeze(0).t()
+def make_norm(kind: str | None, channels: int) -> nn.Module:
+    """The :data:`NORMS` ``kind`` of module for ``[N, channels]`` rows (applied by :func:`apply_norm`)."""
+    if kind == "group":
+        return group_norm(channels)
+    if kind == "batch":
+        return nn.BatchNorm1d(channels)
+    if kind == "layer":
+        return nn.LayerNorm(channels)
+    return nn.Identity()
+
+
+def apply_norm(norm: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """``norm`` applied to ``[N, C]`` rows; a GroupNorm sees them as one ``[1, C, N]`` sample."""
+    if isinstance(norm, nn.GroupNorm):
+        return norm(x.t().unsqueeze(0)).squeeze(0).t()
+    return norm(x)
 
 
 class UnaryBlock(nn.Module):
-    """Linear + GroupNorm (+ LeakyReLU 0.1)."""
+    """Linear + norm (+ LeakyReLU 0.1)."""
 
-    def __init__(self, in_channels: int, out_channels: int, activation: bool = True):
+    def __init__(self, in_channels: int, out_channels: int, activation: bool = True, norm: str | None = "group"):
         super().__init__()
         self.linear = nn.Linear(in_channels, out_channels, bias=False)
-        self.norm = group_norm(out_channels)
+        self.norm = make_norm(norm, out_channels)
         self.activation = activation
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = _norm(self.norm, self.linear(x))
+        x = apply_norm(self.norm, self.linear(x))
         return nn.functional.leaky_relu(x, NEGATIVE_SLOPE) if self.activation else x
 
 
 class KPConv(nn.Module):
     """Rigid KPConv layer: kernel points (a buffer, ``unit_kernel * radius``) and ``[K, C_in, C_out]`` weights;
-    outputs are divided by the number of neighbours with a positive feature sum."""
+    ``normalize`` as :func:`kdd_warp.ops.kpconv.kpconv`'s (the model's ``"positive"``: divided by the number of
+    neighbours with a positive feature sum)."""
 
-    def __init__(self, in_channels: int, out_channels: int, unit_kernel: torch.Tensor, radius: float, sigma: float):
+    def __init__(self, in_channels: int, out_channels: int, unit_kernel: torch.Tensor, radius: float, sigma: float,
+                 normalize: str | None = "positive"):
         super().__init__()
         k = unit_kernel.shape[0]
-        self.sigma = sigma
+        self.sigma, self.normalize = sigma, normalize
         self.register_buffer("kernel_points", unit_kernel.float() * radius)
         self.weights = nn.Parameter(torch.empty(k, in_channels, out_channels))
         nn.init.kaiming_uniform_(self.weights, a=math.sqrt(5))
 
     def forward(self, x, q_points, s_points, neighbors):
         return kpconv_unchecked(q_points, s_points, neighbors, x, self.kernel_points, self.weights, self.sigma,
-                                "positive")
+                                self.normalize)
 
 
 class KPConvBlock(nn.Module):
-    """KPConv + GroupNorm + LeakyReLU 0.1."""
+    """KPConv + norm + LeakyReLU 0.1."""
 
-    def __init__(self, in_channels: int, out_channels: int, unit_kernel: torch.Tensor, radius: float, sigma: float):
+    def __init__(self, in_channels: int, out_channels: int, unit_kernel: torch.Tensor, radius: float, sigma: float,
+                 norm: str | None = "group", normalize: str | None = "positive"):
         super().__init__()
-        self.conv = KPConv(in_channels, out_channels, unit_kernel, radius, sigma)
-        self.norm = group_norm(out_channels)
+        self.conv = KPConv(in_channels, out_channels, unit_kernel, radius, sigma, normalize)
+        self.norm = make_norm(norm, out_channels)
 
     def forward(self, x, q_points, s_points, neighbors):
-        x = _norm(self.norm, self.conv(x, q_points, s_points, neighbors))
+        x = apply_norm(self.norm, self.conv(x, q_points, s_points, neighbors))
         return nn.functional.leaky_relu(x, NEGATIVE_SLOPE)
 
 
@@ -91,14 +112,14 @@ class ResidualBlock(nn.Module):
     plus a shortcut (max-pooled over the pooling neighbours when strided, unary when C_in != C_out)."""
 
     def __init__(self, in_channels: int, out_channels: int, unit_kernel: torch.Tensor, radius: float, sigma: float,
-                 strided: bool = False):
+                 strided: bool = False, norm: str | None = "group", normalize: str | None = "positive"):
         super().__init__()
         mid = max(1, out_channels // 4)
         self.strided = strided
-        self.unary1 = UnaryBlock(in_channels, mid) if in_channels != mid else nn.Identity()
-        self.conv = KPConvBlock(mid, mid, unit_kernel, radius, sigma)
-        self.unary2 = UnaryBlock(mid, out_channels, activation=False)
-        self.shortcut = UnaryBlock(in_channels, out_channels, activation=False) \
+        self.unary1 = UnaryBlock(in_channels, mid, norm=norm) if in_channels != mid else nn.Identity()
+        self.conv = KPConvBlock(mid, mid, unit_kernel, radius, sigma, norm, normalize)
+        self.unary2 = UnaryBlock(mid, out_channels, activation=False, norm=norm)
+        self.shortcut = UnaryBlock(in_channels, out_channels, activation=False, norm=norm) \
             if in_channels != out_channels else nn.Identity()
 
     def forward(self, x, q_points, s_points, neighbors):

@@ -13,11 +13,13 @@ from ..kernels import raycast as K
 
 class SweepReturns(NamedTuple):
     """Per ray (column-major: ``column · n_rings + ring``): ``points [R, 3]`` float32 in its column's sensor frame,
-    ``intensity [R]`` float32, ``hit [R]`` bool (points and intensity are 0 where it is False)."""
+    ``intensity [R]`` float32, ``hit [R]`` bool (points and intensity are 0 where it is False), ``face [R]`` int32 the
+    mesh face hit (-1 where none)."""
 
     points: np.ndarray
     intensity: np.ndarray
     hit: np.ndarray
+    face: np.ndarray
 
 
 def build_mesh(vertices: np.ndarray, faces: np.ndarray, device: str) -> wp.Mesh:
@@ -60,5 +62,6 @@ def cast_sweep(
     out.points = wp.empty(n_rays, dtype=wp.vec3, device=device)
     out.intensity = wp.empty(n_rays, dtype=float, device=device)
     out.hit = wp.empty(n_rays, dtype=wp.int32, device=device)
+    out.face = wp.empty(n_rays, dtype=wp.int32, device=device)
     wp.launch(K.cast_sweep, n_rays, device=device, inputs=[scene, columns, sensor, out])
-    return SweepReturns(out.points.numpy(), out.intensity.numpy(), out.hit.numpy().astype(bool))
+    return SweepReturns(out.points.numpy(), out.intensity.numpy(), out.hit.numpy().astype(bool), out.face.numpy())
