@@ -98,3 +98,21 @@ def scoped(t: torch.Tensor) -> Iterator[str]:
 def vec3_type(dtype: torch.dtype):
     """The Warp 3-vector type matching a float tensor dtype."""
     return wp.vec3d if dtype == torch.float64 else wp.vec3f
+
+
+def kernel_loads() -> int:
+    """How many Warp module executables this process has loaded: it grows when a launch first needs a module
+    (compiled on a first run, read from the kernel cache after)."""
+    from warp._src.context import user_modules
+
+    return sum(len(module.execs) for module in list(user_modules.values()))
+
+
+def kernel_cache_stamp() -> int:
+    """The modification time (ns) of Warp's kernel cache folder: it changes when a compilation starts writing there
+    (a cached module is only read)."""
+    init()
+    try:
+        return os.stat(wp.config.kernel_cache_dir).st_mtime_ns
+    except (OSError, TypeError):
+        return 0

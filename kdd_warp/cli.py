@@ -97,6 +97,7 @@ def _parser() -> argparse.ArgumentParser:
                     help="TUM files: seconds added to the estimate's timestamps before matching")
     ev.add_argument("--json", type=Path, help="also write the metrics as JSON")
     ev.add_argument("--plot", type=Path, help="also write a top-view PNG of the trajectory coloured by its error")
+    ev.add_argument("--force", action="store_true", help="overwrite an existing --json or --plot file")
 
     sub.add_parser("train", help="train TCKDD (options: kdd-warp train --help)", add_help=False)
 
@@ -125,9 +126,9 @@ def main(argv: list[str] | None = None) -> int:
     commands = {"odometry": cmd_odometry, "eval": cmd_eval, "train": cmd_train, "config": cmd_config,
                 "demo": cmd_demo}
     prefix = f"kdd-warp {args.command}"
-    if args.command == "odometry":
-        commands["odometry"] = _odometry_command(parser, args)
     try:
+        if args.command == "odometry":
+            commands["odometry"] = _odometry_command(args)
         return commands[args.command](args)
     except KeyboardInterrupt:
         print(f"{prefix}: interrupted{_partial(args)}", file=sys.stderr)
@@ -181,7 +182,7 @@ def _input_file(path: Path, argument: str) -> Path:
     return path
 
 
-def _output_file(path: Path | None, argument: str, suffix: str) -> Path | None:
+def _output_file(path: Path | None, argument: str, suffix: str, force: bool) -> Path | None:
     if path is None:
         return None
     if path.is_dir():
@@ -190,6 +191,8 @@ def _output_file(path: Path | None, argument: str, suffix: str) -> Path | None:
         raise ValueError(f"{argument} {path}: expected a {suffix} file name")
     if not path.parent.is_dir():
         raise ValueError(f"{argument} {path}: the folder {path.parent} does not exist")
+    if path.exists() and not force:
+        raise ValueError(f"{argument} {path}: exists already; pass --force to overwrite it, or choose another name")
     return path
 
 
@@ -209,8 +212,8 @@ def cmd_eval(args) -> int:
     from .runner import write_json
 
     align = "sim3" if args.correct_scale else args.align
-    json_path = _output_file(args.json, "--json", ".json")
-    plot_path = _output_file(args.plot, "--plot", ".png")
+    json_path = _output_file(args.json, "--json", ".json", args.force)
+    plot_path = _output_file(args.plot, "--plot", ".png", args.force)
     est_times, est = read_poses(_input_file(args.est, "EST"))
     gt_times, gt = read_poses(_input_file(args.gt, "GT"))
     if est_times is not None and gt_times is not None:
@@ -227,10 +230,12 @@ def cmd_eval(args) -> int:
     _print_metrics(m)
     if json_path:
         write_json(json_path, m)
+        print(f"metrics written to {json_path}")
     if plot_path:
         from .evaluation.plots import plot_trajectories
 
         plot_trajectories(plot_path, est, gt, title=f"{args.est.name} vs {args.gt.name}", align=align)
+        print(f"plot written to {plot_path}")
     return 0
 
 
@@ -249,14 +254,18 @@ def _odometry_config(args):
         what = f"model_path in {args.config}" if config.model_path and args.config else "the TCKDD weights"
         check_checkpoint(config.weights_path, what)
     return config
-def _odometry_command(parser: argparse.ArgumentParser, args):
+
+
+def _odometry_command(args):
     """``cmd_batch`` for several sequences or ``--workers``/``--ray``; else ``cmd_odometry``, with one PATH/id."""
-    if args.synthetic == bool(args.path):
-        parser.error("odometry: give PATH [PATH ...] or --synthetic")
+    if args.synthetic and args.path:
+        raise ValueError(f"give PATH or --synthetic, not both (got --synthetic and {' '.join(map(str, args.path))})")
+    if not args.synthetic and not args.path:
+        raise ValueError("give a sequence folder PATH, or --synthetic for a generated sequence")
     ids = args.sequence or []
     if len(args.path) > 1 or len(ids) > 1 or args.workers is not None or args.ray is not None:
         if args.synthetic:
-            parser.error("odometry: --workers and --ray batch the sequences given as PATHs, not --synthetic")
+            raise ValueError("--workers and --ray batch the sequences given as PATHs, not --synthetic")
         return cmd_batch
     args.path = args.path[0] if args.path else None
     args.sequence = ids[0] if ids else None
@@ -293,6 +302,8 @@ def cmd_batch(args) -> int:
 
 
 def cmd_odometry(args) -> int:
+    """One sequence (or ``--synthetic``: the generated sequence of these parameters, written once to the cache and
+    linked from the run folder); exit 1 when no frame was tracked."""
     from tqdm import tqdm
 
     from .datasets import open_sequence
@@ -303,15 +314,17 @@ def cmd_odometry(args) -> int:
     if args.save_map is not None:
         check_map_path(args.save_map)
     if args.synthetic:
-        from .datasets.synthetic import generate_sequence
+        from .datasets.synthetic import cached_sequence
 
-        args.run_dir = out = results_dir(args.out)
         n = args.frames or 30
         t0 = time.perf_counter()
-        path = generate_sequence(out / "synthetic", n_frames=n, seed=args.seed,
-                                 motion_distortion=not args.no_distortion, range_noise=args.range_noise, device=device)
-        print(f"generated {n} synthetic frames in {path} ({time.perf_counter() - t0:.1f} s)")
+        path, generated = cached_sequence(n_frames=n, seed=args.seed, motion_distortion=not args.no_distortion,
+                                          range_noise=args.range_noise, device=device)
+        print(f"generated {n} synthetic frames in {path} ({time.perf_counter() - t0:.1f} s)" if generated
+              else f"synthetic frames: {path} (generated by an earlier run)")
         sequence = open_sequence(path)
+        args.run_dir = out = results_dir(args.out)
+        _link(out / "synthetic", path)
     else:
         sequence = open_sequence(args.path, args.sequence, args.columns)
         if len(sequence) == 0:
@@ -320,31 +333,113 @@ def cmd_odometry(args) -> int:
         args.run_dir = out = results_dir(args.out)
     n = len(sequence) if args.frames is None else min(args.frames, len(sequence))
     print(f"results in {out}")
-    if args.no_progress:
-        print("frame 0 compiles the Warp kernels on a first run (about a minute on a CPU; cached afterwards)")
-    with tqdm(total=n, unit="frame", disable=args.no_progress, dynamic_ncols=True,
-              desc="frame 0: compiling Warp kernels on a first run (cached afterwards)") as bar:
+    with tqdm(total=n, unit="frame", disable=args.no_progress, dynamic_ncols=True, desc="odometry") as bar, \
+            _CompileNotice(bar if not args.no_progress else None):
         def on_frame(i: int, total: int) -> None:
-            if i == 0:
-                bar.set_description("odometry")
+            bar.set_description("odometry", refresh=False)
             bar.update()
 
         summary = run_sequence(sequence, out, config, device, max_frames=n, on_frame=on_frame,
                                save_map=args.save_map)
     if summary.get("metrics"):
         _print_metrics(summary["metrics"])
-    fps = f"{summary['fps']:.2f} frames/s after frame 0" if summary["fps"] else "1 frame"
-    print(f"{summary['frames']} frames in {summary['wall_s']:.1f} s ({fps}; frame 0 {summary['first_frame_s']:.1f} s), "
+    print(f"{summary['frames']} frames in {summary['wall_s']:.1f} s: {_speed(summary)}; "
           f"map {summary['map_memory_bytes'] / 2**20:.1f} MiB; results in {out}")
     if fe := summary["front_end"]:
-        print(f"front-end: {fe['mode']} ({fe['schedule']}), ran on {fe['runs'] or 'no'} sweeps; "
-              f"{fe['guesses_taken']} guesses taken, unexplained frames {fe['unexplained']}")
+        print(_front_end_line(fe))
     if summary["lost_frames"]:
         unread = f", {len(summary['bad_frames'])} of them unreadable" if summary["bad_frames"] else ""
         lost = len(summary["lost_frames"])
-        print(f"{lost} frame{'s' if lost > 1 else ''} lost (constant-velocity poses{unread}): "
-              f"see {out / 'summary.json'}")
+        print(f"{_plural(lost, 'frame')} lost (constant-velocity poses{unread}): see {out / 'summary.json'}")
+    if summary["tracked_frames"] == 0:
+        print(f"kdd-warp odometry: error: no frame was tracked (all {summary['frames']} lost); "
+              f"see {out / 'summary.json'}", file=sys.stderr)
+        return 1
     return 0
+
+
+def _link(link: Path, target: Path) -> None:
+    """``link`` -> ``target`` (a symlink; a text file holding the path where symlinks are not possible)."""
+    try:
+        link.symlink_to(target.resolve(), target_is_directory=True)
+    except OSError:
+        link.with_suffix(".txt").write_text(f"{target.resolve()}\n")
+
+
+def _plural(count: int, noun: str, plural: str | None = None) -> str:
+    return f"{count} {noun if count == 1 else plural or noun + 's'}"
+
+
+def _frames(indices: list[int]) -> str:
+    shown = ", ".join(map(str, indices[:6])) + (", ..." if len(indices) > 6 else "")
+    return f"frame{'s' if len(indices) > 1 else ''} {shown}"
+
+
+def _speed(summary: dict) -> str:
+    """The frames/s of a run's summary and the frames it leaves out, in words."""
+    warm, fps = summary["warmup_frames"], summary["fps"]
+    how = "compiling them on this first run" if summary["compiled_kernels"] else "from the kernel cache"
+    if fps is None:
+        return f"every frame loaded Warp kernels ({how}), so no steady frames/s"
+    if not warm:
+        return f"{fps:.2f} frames/s"
+    steady = summary["frames"] - len(warm)
+    return (f"{fps:.2f} frames/s over the {_plural(steady, 'frame')} that loaded no Warp kernels ({_frames(warm)} "
+            f"loaded them in {summary['warmup_s']:.1f} s, {how})")
+
+
+FRONT_ENDS = {"fpfh": "FPFH", "tckdd": "TCKDD"}
+
+
+def _front_end_line(fe: dict) -> str:
+    """What the front-ends did (``KDDOdometry.front_end_summary``), in words."""
+    runs = fe.get("runs") or {}
+    ran = ", ".join(f"{FRONT_ENDS.get(name, name)} on {_plural(count, 'sweep')}" for name, count in runs.items())
+    when = "every sweep" if fe["schedule"] == "always" else \
+        f"the first motion and the sweeps in doubt ({fe['doubts']} here)"
+    unexplained = ", ".join(map(str, fe["unexplained"])) or "none"
+    return (f"front-end: {fe['mode']} mode, guesses on {when}: {ran or 'no front-end ran'}; "
+            f"{_plural(fe['guesses_taken'], 'guess', 'guesses')} taken; unexplained frames: {unexplained}")
+
+
+class _CompileNotice:
+    """While a run goes, says that Warp is compiling kernels whenever its kernel cache changes (a compilation
+    started: a first run with this code), on the progress bar or, without one, once as a line."""
+
+    def __init__(self, bar, interval: float = 0.25):
+        self.bar, self.interval = bar, interval
+
+    def __enter__(self):
+        import threading
+
+        import warp as wp
+
+        from . import _warp
+
+        _warp.init()
+        self._cache, self._read = wp.config.kernel_cache_dir, _warp.kernel_cache_stamp
+        self._stamp = self._read()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._watch, daemon=True)
+        self._thread.start()
+        return self
+
+    def _watch(self) -> None:
+        said = False
+        while not self._stop.wait(self.interval):
+            stamp = self._read()
+            if stamp == self._stamp:
+                continue
+            self._stamp = stamp
+            if self.bar is not None:
+                self.bar.set_description("compiling Warp kernels (first run; cached afterwards)")
+            elif not said:
+                print(f"compiling Warp kernels (a first run with this code; cached in {self._cache})", flush=True)
+                said = True
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
 
 
 def cmd_config(args) -> int:

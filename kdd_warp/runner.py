@@ -3,9 +3,10 @@
 ``run_sequence`` registers the frames of a :class:`~kdd_warp.datasets.frame.Sequence` with
 :class:`~kdd_warp.odometry.pipeline.KDDOdometry` and writes into ``out``: ``config.yaml`` (the configuration that ran,
 front-end resolved), ``poses_kitti.txt``, ``poses_tum.txt``, ``timings.csv``/``timings.json`` (seconds per frame and
-stage, and whether the frame was lost), ``summary.json`` (frames, wall time, frames/s without the first frame,
-device, map memory, lost and unreadable frames, what the front-ends did (``KDDOdometry.front_end_summary``), and
-with ground truth the KITTI/ATE/RPE metrics; strict JSON: a value that cannot be computed is null with a reason),
+stage, and whether the frame was lost), ``summary.json`` (frames, frames tracked, wall time, frames/s over the frames
+that loaded no Warp kernels, the frames that did and whether any compiled, device, map memory, lost and unreadable
+frames, what the front-ends did (``KDDOdometry.front_end_summary``), and with ground truth the KITTI/ATE/RPE
+metrics; strict JSON: a value that cannot be computed is null with a reason),
 ``trajectory.png`` (coloured by error with ground truth) and ``map.png`` (top view of the final local map).
 
 Work is never lost: a frame that cannot be read or registered (a corrupt file, NaN points) is registered as an empty
@@ -95,6 +96,7 @@ def run_sequence(sequence: Sequence, out: Path, config: OdometryConfig | None = 
     sequence that cannot be read fails at once; later unreadable frames are flagged lost (see the module docstring).
     Raises :class:`RunStopped` (results of the frames done written) when the run cannot go on.
     """
+    from ._warp import kernel_cache_stamp, kernel_loads
     from .odometry.pipeline import KDDOdometry
 
     n = len(sequence) if max_frames is None else min(max_frames, len(sequence))
@@ -108,10 +110,12 @@ def run_sequence(sequence: Sequence, out: Path, config: OdometryConfig | None = 
     odometry = KDDOdometry(config, device=device)
     odometry.config.save_yaml(out / "config.yaml")
     poses, timings, bad = [], [], []
+    warmup = {"frames": [], "compiled": False}
     start = time.perf_counter()
     first_s = 0.0
     try:
         for i in range(n):
+            loads, stamp = kernel_loads(), kernel_cache_stamp()
             t0 = time.perf_counter()
             try:
                 frame = first if i == 0 else sequence[i]
@@ -125,18 +129,21 @@ def run_sequence(sequence: Sequence, out: Path, config: OdometryConfig | None = 
             timings.append({"frame": i, "points": points, "lost": int(bool(getattr(record, "lost", False))),
                             "total_s": time.perf_counter() - t0,
                             **{f"{k}_s": float(v) for k, v in record.timings.items()}})
+            if kernel_loads() != loads:
+                warmup["frames"].append(i)
+            warmup["compiled"] = warmup["compiled"] or kernel_cache_stamp() != stamp
             if i == 0:
                 first_s = time.perf_counter() - start
             if on_frame is not None:
                 on_frame(i, n)
     except BaseException as e:
         summary = _write_results(sequence, out, odometry, poses, timings, bad, time.perf_counter() - start, first_s,
-                                 device, stopped=f"{type(e).__name__}: {e}" if str(e) else type(e).__name__)
+                                 device, warmup, stopped=f"{type(e).__name__}: {e}" if str(e) else type(e).__name__)
         if isinstance(e, Exception):
             raise RunStopped(f"stopped at frame {len(poses)} of {n}: {e}", out, summary) from e
         raise
     summary = _write_results(sequence, out, odometry, poses, timings, bad, time.perf_counter() - start, first_s,
-                             device)
+                             device, warmup)
     if save_map is not None:
         surfels = odometry.map.surfels()
         write_map_ply(save_map, *(t.cpu().numpy() for t in (odometry.map.points(), *surfels)))
@@ -144,8 +151,10 @@ def run_sequence(sequence: Sequence, out: Path, config: OdometryConfig | None = 
 
 
 def _write_results(sequence: Sequence, out: Path, odometry, poses: list[np.ndarray], timings: list[dict],
-                   bad: list[dict], wall: float, first_s: float, device: str, stopped: str | None = None) -> dict:
-    """Every result file of the frames done; returns the summary."""
+                   bad: list[dict], wall: float, first_s: float, device: str, warmup: dict,
+                   stopped: str | None = None) -> dict:
+    """Every result file of the frames done; returns the summary. ``warmup``: the frames that loaded Warp kernels
+    and whether any compiled."""
     from .datasets.io import write_kitti_poses, write_tum_poses
     from .evaluation.metrics import trajectory_metrics
     from .evaluation.plots import plot_map, plot_trajectories
@@ -156,13 +165,18 @@ def _write_results(sequence: Sequence, out: Path, odometry, poses: list[np.ndarr
     write_kitti_poses(out / "poses_kitti.txt", poses)
     write_tum_poses(out / "poses_tum.txt", times, poses)
     _write_timings(out, timings)
-    steady = wall - first_s
+    loading = set(warmup["frames"])
+    steady = [row["total_s"] for row in timings if row["frame"] not in loading]
+    lost = [i for i, f in enumerate(odometry.frames[:n]) if getattr(f, "lost", False)]
     summary = {
-        "complete": stopped is None, "frames": n, "wall_s": wall, "first_frame_s": first_s,
-        "fps": (n - 1) / steady if n >= 2 and steady > 0 else None,
-        "fps_note": "frames/s over frames 1..N-1: frame 0 (Warp kernel compilation on a first run) is excluded",
+        "complete": stopped is None, "frames": n, "tracked_frames": n - len(lost), "wall_s": wall,
+        "first_frame_s": first_s, "fps": len(steady) / sum(steady) if steady and sum(steady) > 0 else None,
+        "fps_note": "frames/s over the frames that loaded no Warp kernels (warmup_frames loaded them: compiled on a "
+                    "first run, read from the kernel cache after)",
+        "warmup_frames": sorted(loading), "warmup_s": sum(row["total_s"] for row in timings if row["frame"] in loading),
+        "compiled_kernels": warmup["compiled"],
         "device": str(device), "map_memory_bytes": int(odometry.map.memory_bytes()),
-        "lost_frames": [i for i, f in enumerate(odometry.frames[:n]) if getattr(f, "lost", False)],
+        "lost_frames": lost,
         "bad_frames": bad,
         "front_end": odometry.front_end_summary() if hasattr(odometry, "front_end_summary") else None,
     }

@@ -187,8 +187,7 @@ def test_cli_batch_of_a_kitti_root(sequences, tmp_path, capsys):
     assert main(["odometry", str(sequences[0]), str(tmp_path / "nope"), "--config", str(config),
                  "--out", str(tmp_path / "out2"), "--no-progress"]) == 1  # a failed sequence: exit 1
     for argv in (["odometry"], ["odometry", "--synthetic", "--workers", "2"], ["odometry", "x", "--synthetic"]):
-        with pytest.raises(SystemExit):
-            main(argv)
+        assert main(argv) == 2  # one error line (tests/test_cli_errors.py)
 
 
 # -- on a local Ray cluster -----------------------------------------------------------------------------------------

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+import warp as wp
 import yaml
 
 from kdd_warp import __version__
@@ -25,6 +26,11 @@ from kdd_warp.datasets.io import write_kitti_poses, write_tum_poses
 from kdd_warp.evaluation.metrics import absolute_trajectory_error, kitti_errors, read_poses
 from kdd_warp.odometry.config import OdometryConfig
 from kdd_warp.runner import RunStopped, results_dir, run_sequence
+
+
+@wp.kernel
+def _fill_ones(values: wp.array(dtype=float)):
+    values[wp.tid()] = 1.0
 
 
 def _has(module: str) -> bool:
@@ -66,7 +72,24 @@ def test_eval(tmp_path, capsys):
     assert m["kitti"]["standard_lengths"] and set(m["kitti"]["per_length"]) == {"100", "200"}
     assert m["ate"]["rmse"] == pytest.approx(absolute_trajectory_error(gt, est)["rmse"])
     assert (tmp_path / "t.png").read_bytes()[:4] == b"\x89PNG"
-    assert "translation 1.0" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "translation 1.0" in out
+    assert f"metrics written to {tmp_path / 'm.json'}" in out and f"plot written to {tmp_path / 't.png'}" in out
+
+
+def test_eval_never_overwrites_without_force(tmp_path, capsys):
+    write_kitti_poses(tmp_path / "gt.txt", _straight(20))
+    (tmp_path / "m.json").write_text("earlier work")
+    (tmp_path / "t.png").write_text("earlier plot")
+    args = ["eval", str(tmp_path / "gt.txt"), str(tmp_path / "gt.txt")]
+    for option, name in (("--json", "m.json"), ("--plot", "t.png")):
+        assert main([*args, option, str(tmp_path / name)]) == 2
+        err = capsys.readouterr().err
+        assert f"--{option[2:]} {tmp_path / name}: exists already; pass --force" in err
+    assert (tmp_path / "m.json").read_text() == "earlier work" and (tmp_path / "t.png").read_text() == "earlier plot"
+    assert main([*args, "--json", str(tmp_path / "m.json"), "--plot", str(tmp_path / "t.png"), "--force"]) == 0
+    assert json.loads((tmp_path / "m.json").read_text())["ate"]["rmse"] == pytest.approx(0.0, abs=1e-9)
+    assert (tmp_path / "t.png").read_bytes()[:4] == b"\x89PNG"
 
 
 def _yaw_path(n: int, rng) -> np.ndarray:
@@ -93,7 +116,7 @@ def test_eval_matches_tum_by_timestamp_and_aligns(tmp_path, capsys):
     est = np.concatenate([est, est[:2]])
     write_tum_poses(tmp_path / "gt.txt", gt_times, gt)
     write_tum_poses(tmp_path / "est.txt", est_times, est)
-    args = ["eval", str(tmp_path / "est.txt"), str(tmp_path / "gt.txt"), "--json", str(tmp_path / "m.json")]
+    args = ["eval", str(tmp_path / "est.txt"), str(tmp_path / "gt.txt"), "--json", str(tmp_path / "m.json"), "--force"]
     results = {}
     for flags in ([], ["--align", "none"], ["--align", "sim3"], ["--correct-scale"]):
         assert main(args + flags) == 0
@@ -124,6 +147,9 @@ class _FakeOdometry:
     configs: list = []
     fail_at: int | None = None
     first_frame_sleep = 0.0
+    loading_frames: tuple = ()  # frames that load Warp kernels (kdd_warp._warp.kernel_loads grows) ...
+    compiling_frames: tuple = ()  # ... and compile them (the kernel cache changes, then the frame takes 0.6 s)
+    loads = stamp = 0
 
     def __init__(self, config=None, device="cpu"):
         from kdd_warp.odometry.config import OdometryConfig
@@ -142,6 +168,12 @@ class _FakeOdometry:
             raise RuntimeError("CUDA out of memory")
         if not self.poses:
             time.sleep(self.first_frame_sleep)
+        if len(self.poses) in self.loading_frames:
+            _FakeOdometry.loads += 1
+            time.sleep(0.1)
+        if len(self.poses) in self.compiling_frames:
+            _FakeOdometry.stamp += 1
+            time.sleep(0.6)
         pose = np.eye(4)
         pose[0, 3] = float(len(self.poses))
         self.poses.append(pose)
@@ -150,9 +182,14 @@ class _FakeOdometry:
 
 
 @pytest.fixture
-def fake_odometry(monkeypatch):
+def fake_odometry(monkeypatch, tmp_path):
+    from kdd_warp import _warp
+
     monkeypatch.setitem(sys.modules, "kdd_warp.odometry.pipeline", types.SimpleNamespace(KDDOdometry=_FakeOdometry))
     monkeypatch.setattr(_FakeOdometry, "fail_at", None)
+    monkeypatch.setattr(_warp, "kernel_loads", lambda: _FakeOdometry.loads)
+    monkeypatch.setattr(_warp, "kernel_cache_stamp", lambda: _FakeOdometry.stamp)
+    monkeypatch.setenv("KDD_WARP_CACHE", str(tmp_path / "cache"))
     return _FakeOdometry
 
 
@@ -212,20 +249,33 @@ def test_results_folders_never_overwrite(tmp_path, fake_odometry):
     assert os.readlink(tmp_path / "r" / "latest") == second.name
 
 
-def test_synthetic_runs_into_a_fresh_folder(tmp_path, fake_odometry, monkeypatch):
-    """--synthetic writes its scans inside the new run folder, so a shorter run never mixes with an old one."""
+def test_synthetic_scans_are_written_once_and_linked(tmp_path, fake_odometry, monkeypatch, capsys):
+    """--synthetic generates a parameter set's scans once, into the cache ($KDD_WARP_CACHE here), and each run folder
+    links them (``RUN/synthetic``) instead of copying them; other parameters get their own scans."""
     from kdd_warp.datasets import synthetic
 
-    def fake_generate(out_dir, n_frames, **_):
-        _npy_folder(out_dir, n_frames, _straight(n_frames))
+    generated = []
+
+    def fake_generate(out_dir, n_frames, *_):
+        generated.append(n_frames)
+        for i in range(n_frames):
+            np.save(Path(out_dir) / f"{i}.npy", np.random.default_rng(i).normal(size=(100, 3)))
+        write_kitti_poses(Path(out_dir) / "poses.txt", _straight(n_frames))
         return out_dir
 
     monkeypatch.setattr(synthetic, "generate_sequence", fake_generate)
     out = tmp_path / "out"
-    for frames in ("4", "2"):
+    for frames in ("4", "2", "4"):
         assert main(["odometry", "--synthetic", "--frames", frames, "--out", str(out), "--no-progress"]) == 0
         assert json.loads((out / "latest" / "summary.json").read_text())["frames"] == int(frames)
-    assert sorted(len(list((r / "synthetic").glob("*.npy"))) for r in out.iterdir() if not r.is_symlink()) == [2, 4]
+    assert generated == [4, 2]
+    assert "generated by an earlier run" in capsys.readouterr().out
+    runs = sorted(r for r in out.iterdir() if not r.is_symlink())
+    links = [(r / "synthetic") for r in runs]
+    assert all(link.is_symlink() for link in links) and not list(out.rglob("*.npy"))
+    assert links[0].resolve() == links[2].resolve() != links[1].resolve()
+    assert links[0].resolve().parent == tmp_path / "cache" / "synthetic"
+    assert sorted(len(list(link.glob("*.npy"))) for link in links) == [2, 4, 4]
 
 
 def test_a_bad_frame_mid_run_is_flagged_and_the_run_finishes(tmp_path, fake_odometry, capsys):
@@ -264,7 +314,7 @@ def test_a_run_that_stops_writes_the_frames_done(tmp_path, fake_odometry, monkey
     assert "interrupted; results of the frames done written to" in capsys.readouterr().err
 
 
-def test_short_path_summary_is_strict_json(tmp_path, fake_odometry):
+def test_short_path_summary_is_strict_json(tmp_path, fake_odometry, capsys):
     """A 3 cm path has no segment (10 % of it rounds to 0 m): null and the reason, never Infinity (not JSON)."""
     seq = _npy_folder(tmp_path / "seq", 4, _straight(4, 0.01))
     assert main(["odometry", str(seq), "--out", str(tmp_path / "out"), "--no-progress"]) == 0
@@ -275,15 +325,80 @@ def test_short_path_summary_is_strict_json(tmp_path, fake_odometry):
 
     kitti = json.loads(text, parse_constant=refuse)["metrics"]["kitti"]
     assert kitti["translation_pct"] is None and "too short" in kitti["reason"]
+    line = next(x for x in capsys.readouterr().out.splitlines() if x.startswith("KITTI"))
+    assert line == ("KITTI: not computed (the ground-truth path is 0.03 m: too short for any KITTI segment (on a path "
+                    "under 100 m the segments are 10 %, 20 %, ... of it, rounded to 0.1 m: here 0 m))")
 
 
-def test_fps_excludes_the_first_frame(tmp_path, fake_odometry, monkeypatch):
-    seq = _npy_folder(tmp_path / "seq", 4)
-    monkeypatch.setattr(_FakeOdometry, "first_frame_sleep", 0.3)
+def test_fps_leaves_out_every_frame_that_loaded_kernels(tmp_path, fake_odometry, monkeypatch, capsys):
+    """frames/s is over the frames that loaded no Warp kernels (here frames 0 and 1 load them and frame 0 compiles);
+    the compile notice shows only while a compilation runs, and a warm run has neither."""
+    seq = _npy_folder(tmp_path / "seq", 5)
+    monkeypatch.setattr(_FakeOdometry, "loading_frames", (0, 1))
+    monkeypatch.setattr(_FakeOdometry, "compiling_frames", (0,))
     assert main(["odometry", str(seq), "--out", str(tmp_path / "out"), "--no-progress"]) == 0
     s = json.loads((tmp_path / "out" / "latest" / "summary.json").read_text())
-    assert s["first_frame_s"] >= 0.3 and s["fps"] == pytest.approx(3 / (s["wall_s"] - s["first_frame_s"]))
-    assert "frame 0" in s["fps_note"]
+    rows = json.loads((tmp_path / "out" / "latest" / "timings.json").read_text())
+    assert s["warmup_frames"] == [0, 1] and s["compiled_kernels"] and s["tracked_frames"] == 5
+    assert s["fps"] == pytest.approx(3 / sum(r["total_s"] for r in rows[2:]))
+    assert s["warmup_s"] == pytest.approx(rows[0]["total_s"] + rows[1]["total_s"]) and s["warmup_s"] > 0.7
+    out = capsys.readouterr().out
+    assert out.count("compiling Warp kernels") == 1
+    assert (f"{s['fps']:.2f} frames/s over the 3 frames that loaded no Warp kernels (frames 0, 1 loaded them in "
+            f"{s['warmup_s']:.1f} s, compiling them on this first run)") in out
+    monkeypatch.setattr(_FakeOdometry, "compiling_frames", ())
+    monkeypatch.setattr(_FakeOdometry, "loading_frames", (0,))  # a warm run reads them from the cache
+    assert main(["odometry", str(seq), "--out", str(tmp_path / "out"), "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert "compiling" not in out and "(frame 0 loaded them in" in out and "from the kernel cache" in out
+    monkeypatch.setattr(_FakeOdometry, "loading_frames", ())
+    assert main(["odometry", str(seq), "--out", str(tmp_path / "out"), "--no-progress"]) == 0
+    s = json.loads((tmp_path / "out" / "latest" / "summary.json").read_text())
+    assert s["warmup_frames"] == [] and f"5 frames in {s['wall_s']:.1f} s: {s['fps']:.2f} frames/s; map" in \
+        capsys.readouterr().out
+
+
+def test_kernel_loads_counts_a_module_once():
+    """kdd_warp._warp.kernel_loads grows when a launch first loads a module, not after."""
+    import warp as wp
+
+    from kdd_warp import _warp
+
+    values = wp.zeros(4, dtype=float, device="cpu")
+    before = _warp.kernel_loads()
+    wp.launch(_fill_ones, 4, inputs=[values], device="cpu")
+    after = _warp.kernel_loads()
+    wp.launch(_fill_ones, 4, inputs=[values], device="cpu")
+    assert after == before + 1 and _warp.kernel_loads() == after and values.numpy().sum() == 4
+
+
+def test_no_tracked_frame_exits_1(tmp_path, fake_odometry, capsys):
+    """Scans that read but hold nothing to track: every frame lost, exit 1 and an error line, summary says so."""
+    seq = tmp_path / "seq"
+    seq.mkdir()
+    for i in range(3):
+        np.save(seq / f"{i}.npy", np.zeros((0, 3), dtype=np.float32))
+    assert main(["odometry", str(seq), "--out", str(tmp_path / "out"), "--no-progress"]) == 1
+    run = (tmp_path / "out" / "latest").resolve()
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["tracked_frames"] == 0 and summary["lost_frames"] == [0, 1, 2]
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"kdd-warp odometry: error: no frame was tracked (all 3 lost); see {run / 'summary.json'}"]
+
+
+def test_front_end_line_is_words():
+    from kdd_warp.cli import _front_end_line
+
+    fe = {"mode": "icp", "schedule": "doubt", "runs": {"fpfh": 1}, "guesses_taken": 0, "doubts": 0,
+          "unexplained": [], "lost": []}
+    line = _front_end_line(fe)
+    assert line == ("front-end: icp mode, guesses on the first motion and the sweeps in doubt (0 here): FPFH on 1 "
+                    "sweep; 0 guesses taken; unexplained frames: none")
+    fe.update(schedule="always", mode="tckdd", runs={"tckdd": 3, "fpfh": 1}, guesses_taken=1, unexplained=[4, 7])
+    assert _front_end_line(fe) == ("front-end: tckdd mode, guesses on every sweep: TCKDD on 3 sweeps, FPFH on 1 sweep; "
+                                   "1 guess taken; unexplained frames: 4, 7")
+    fe["runs"] = {}
+    assert "no front-end ran" in _front_end_line(fe)
 
 
 def test_mode_flag_overrides_the_config(tmp_path, fake_odometry):
@@ -310,7 +425,8 @@ def test_version_and_config_dump(tmp_path, capsys):
 
 
 @pytest.mark.skipif(not _has("kdd_warp.odometry.pipeline"), reason="kdd_warp.odometry.pipeline not there yet")
-def test_odometry_synthetic_real_pipeline(tmp_path, capsys):
+def test_odometry_synthetic_real_pipeline(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("KDD_WARP_CACHE", str(tmp_path / "cache"))
     out = tmp_path / "out"
     assert main(["odometry", "--synthetic", "--frames", "5", "--out", str(out), "--no-progress"]) == 0
     run = out / "latest"
@@ -318,7 +434,9 @@ def test_odometry_synthetic_real_pipeline(tmp_path, capsys):
     assert summary["frames"] == 5 and summary["map_memory_bytes"] > 0
     fe = summary["front_end"]  # the front-end that ran is visible: summary.json and the printed line
     assert fe["mode"] in ("tckdd", "icp") and fe["schedule"] == "doubt" and fe["unexplained"] == []
-    assert f"front-end: {fe['mode']} (doubt)" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert f"front-end: {fe['mode']} mode, guesses on the first motion and the sweeps in doubt" in printed
+    assert "{" not in printed and summary["tracked_frames"] == 5 and summary["fps"] > 0
     _, est = read_poses(run / "poses_kitti.txt")
     _, gt = read_poses(run / "synthetic" / "poses.txt")
     assert absolute_trajectory_error(gt, est)["rmse"] < 0.5

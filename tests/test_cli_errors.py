@@ -118,6 +118,31 @@ def _eval_output_dir(option):
     return case
 
 
+def _path_is_a_file(t):
+    (t / "README.md").write_text("# a file\n")
+    return ["odometry", str(t / "README.md")], "README.md: is a file; give a sequence folder"
+
+
+def _binary_poses(t):
+    folder = _scans(t / "s")
+    ring_sweep().tofile(folder / "poses.txt")
+    return ["odometry", str(folder)], "poses.txt: binary data, not a text KITTI pose file"
+
+
+def _eval_exists(option, name):
+    def case(t):
+        write_kitti_poses(t / "gt.txt", _straight(10))
+        (t / name).write_text("earlier work")
+        return ["eval", str(t / "gt.txt"), str(t / "gt.txt"), option, str(t / name)], \
+            f"{option} {t / name}: exists already; pass --force"
+    return case
+
+
+def _eval_binary(t):
+    ring_sweep().tofile(t / "gt.bin")
+    return ["eval", str(t / "gt.bin"), str(t / "gt.bin")], "gt.bin: binary data, not a text pose file"
+
+
 def _eval_count(t):
     write_kitti_poses(t / "gt.txt", _straight(10))
     write_kitti_poses(t / "est.txt", _straight(9))
@@ -171,6 +196,14 @@ CASES = {
     "odometry-npy-header": _header_bomb(".npy"),
     "odometry-frames-negative": lambda t: (["odometry", str(_scans(t / "s")), "--frames", "-1"], "--frames"),
     "odometry-no-scans": lambda t: (["odometry", str(t)], "no scans found"),
+    "odometry-path-is-a-file": _path_is_a_file,
+    "odometry-synthetic-and-path": lambda t: (["odometry", "--synthetic", str(t)], "PATH or --synthetic, not both"),
+    "odometry-nothing": lambda t: (["odometry"], "give a sequence folder PATH, or --synthetic"),
+    "odometry-synthetic-workers": lambda t: (["odometry", "--synthetic", "--workers", "2"], "not --synthetic"),
+    "odometry-binary-poses": _binary_poses,
+    "eval-json-exists": _eval_exists("--json", "m.json"),
+    "eval-plot-exists": _eval_exists("--plot", "t.png"),
+    "eval-binary-pose-file": _eval_binary,
     "eval-directory": _eval_dir,
     "eval-json-dir": _eval_output_dir("--json"),
     "eval-plot-dir": _eval_output_dir("--plot"),

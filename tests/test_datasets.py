@@ -238,6 +238,28 @@ def test_bin_sizes_and_widths_are_checked(tmp_path):
         read_bin(tmp_path / "xyz.bin", columns=3.0)
 
 
+def test_pose_readers_refuse_folders_and_binary_files(tmp_path):
+    """A folder or a binary file given as a pose or calibration file is a ValueError naming it."""
+    from kdd_warp.evaluation.metrics import read_poses
+
+    binary = tmp_path / "scan.bin"
+    ring_sweep().tofile(binary)
+    folder = tmp_path / "poses"
+    folder.mkdir()
+    for reader in (read_kitti_poses, read_tum_poses, read_poses, read_calib):
+        with pytest.raises(ValueError, match="poses: is a folder"):
+            reader(folder)
+        with pytest.raises(ValueError, match="scan.bin: binary data, not a text"):
+            reader(binary)
+    (tmp_path / "seq").mkdir()
+    ring_sweep().tofile(tmp_path / "seq" / "000000.bin")
+    ring_sweep().tofile(tmp_path / "seq" / "poses.txt")
+    with pytest.raises(ValueError, match="poses.txt: binary data"):
+        open_sequence(tmp_path / "seq")
+    with pytest.raises(ValueError, match="is a file; give a sequence folder"):
+        open_sequence(binary)
+
+
 def test_pose_and_time_files_name_the_bad_line(tmp_path):
     rng = np.random.default_rng(8)
     poses = _random_poses(rng, 3)

@@ -18,7 +18,7 @@ from kdd_warp.evaluation.metrics import (
     write_kitti_poses,
     write_tum_poses,
 )
-from kdd_warp.evaluation.plots import plot_map, plot_trajectories
+from kdd_warp.evaluation.plots import plot_map, plot_trajectories, trajectory_figure
 
 Rotation = pytest.importorskip("scipy.spatial.transform", reason="scipy is a test-only dependency").Rotation
 
@@ -94,6 +94,23 @@ def test_umeyama_against_scipy():
     assert s == pytest.approx(2.5, rel=1e-3)
 
 
+def test_a_mirrored_estimate_does_not_align():
+    """A reflection is not a rigid motion: an estimate mirrored through a plane keeps a large ATE, the alignment is a
+    proper rotation (det +1), and ATE stays what the best rotation gives (scipy's, with its reflection guard)."""
+    t = np.linspace(0, 4 * np.pi, 200)
+    gt = np.tile(np.eye(4), (200, 1, 1))
+    gt[:, :3, 3] = np.stack([10 * np.cos(t), 10 * np.sin(t), 2.0 * t], axis=1)  # a helix: not planar
+    mirrored = gt.copy()
+    mirrored[:, 0, 3] *= -1.0
+    transform, _ = umeyama(mirrored[:, :3, 3], gt[:, :3, 3])
+    assert np.linalg.det(transform[:3, :3]) == pytest.approx(1.0)
+    ate = absolute_trajectory_error(gt, mirrored)["rmse"]
+    src, dst = mirrored[:, :3, 3], gt[:, :3, 3]
+    rot, _ = Rotation.align_vectors(dst - dst.mean(0), src - src.mean(0))
+    best = np.sqrt(np.mean(np.sum((rot.apply(src - src.mean(0)) + dst.mean(0) - dst) ** 2, axis=1)))
+    assert ate == pytest.approx(best, rel=1e-6) and ate > 3.0
+
+
 def test_ate_rigid_offset_and_noise():
     rng = np.random.default_rng(2)
     gt = _yawing(300, 0.01)
@@ -161,6 +178,25 @@ def test_plot_writes_png(tmp_path):
     gt = _yawing(50, 0.02)
     out = plot_trajectories(tmp_path / "traj.png", gt + 0.1, gt)
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_trajectory_plot_shows_both_lines_and_the_ate(tmp_path):
+    """The ground truth is drawn over the estimate (visible where they coincide) and the title carries the ATE."""
+    from matplotlib.image import imread
+
+    gt = _yawing(80, 0.02)
+    est = gt.copy()
+    est[:, 1, 3] += np.linspace(0, 1, 80) ** 2
+    fig = trajectory_figure(est, gt, title="run", align="se3")
+    ax = fig.axes[0]
+    rmse = absolute_trajectory_error(gt, est)["rmse"]
+    assert ax.get_title() == f"run: ATE {rmse:.3f} m (se3-aligned)"
+    truth = next(line for line in ax.get_lines() if line.get_label() == "ground truth")
+    assert truth.get_zorder() > ax.collections[0].get_zorder()
+    image = imread(plot_trajectories(tmp_path / "same.png", gt, gt))  # coincident: only the drawn-over line shows
+    dark = (image[..., :3].max(axis=-1) < 0.15).sum()
+    assert dark > 300
+    assert trajectory_figure(est).axes[0].get_title() == "trajectory"  # no ground truth: no ATE
 
 
 def test_short_paths_give_no_infinite_errors():

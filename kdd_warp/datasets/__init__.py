@@ -31,6 +31,8 @@ def open_sequence(path: Path | str, sequence: str | int | None = None, columns: 
     from .kitti import KittiSequence
 
     path = Path(path)
+    if path.is_file():
+        raise ValueError(f"{path}: is a file; give a sequence folder (a KITTI sequence or a folder of scans)")
     if not path.is_dir():
         raise FileNotFoundError(f"no such sequence folder: {path}")
     kitti_markers = ("sequences", "velodyne", "calib.txt", "times.txt", "timestamps")

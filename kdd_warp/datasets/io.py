@@ -228,7 +228,7 @@ def read_calib(path: Path | str) -> dict[str, np.ndarray]:
     A value that is not a number, NaN/inf, or a ``Tr`` that is not a rigid transform is a ``ValueError`` naming the
     file and line."""
     calib = {}
-    for number, line in enumerate(Path(path).read_text().splitlines(), 1):
+    for number, line in enumerate(check_text_file(path, "calibration file").read_text().splitlines(), 1):
         if ":" not in line:
             continue
         key, values = (part.strip() for part in line.split(":", 1))
@@ -260,9 +260,28 @@ def parse_line(path: Path | str, number: int, text: str, width: int | None = Non
     return values
 
 
+def check_text_file(path: Path | str, what: str) -> Path:
+    """``path`` if it is a text file; a ``ValueError`` naming it when it is a folder or holds binary data (a NUL
+    byte or invalid UTF-8 in its first 64 KiB), ``FileNotFoundError`` when it does not exist."""
+    path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"{path}: is a folder, not a {what}")
+    with open(path, "rb") as f:
+        head = f.read(1 << 16)
+    try:
+        head.decode("utf-8")
+    except UnicodeDecodeError as e:
+        if e.start < len(head) - 3:  # not just a character cut at the 64 KiB boundary
+            raise ValueError(f"{path}: binary data, not a text {what}") from None
+    if b"\0" in head:
+        raise ValueError(f"{path}: binary data, not a text {what}")
+    return path
+
+
 def _rows(path: Path | str, width: int, layout: str) -> np.ndarray:
     """The rows of a pose file (``#`` comments and blank lines skipped), each of ``width`` finite numbers: by
     ``np.loadtxt`` when the file is good, else line by line to name the first bad line."""
+    check_text_file(path, f"{layout} pose file")
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # loadtxt's "input contained no data": the line scan handles it

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..datasets.io import read_kitti_poses, read_tum_poses, write_kitti_poses, write_tum_poses
+from ..datasets.io import check_text_file, read_kitti_poses, read_tum_poses, write_kitti_poses, write_tum_poses
 from ..se3 import rotation_angles
 
 KITTI_LENGTHS = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0)
@@ -83,6 +83,8 @@ def kitti_errors(gt: np.ndarray, est: np.ndarray, lengths: tuple[float, ...] | N
     gt, est = _check_pair(gt, est)
     if step <= 0:
         raise ValueError(f"step must be > 0, got {step}")
+    if lengths is not None and (not lengths or min(lengths) <= 0):
+        raise ValueError(f"lengths must be > 0, got {lengths}")
     dist = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1))])
     standard = lengths is None
     if lengths is None:
@@ -92,9 +94,9 @@ def kitti_errors(gt: np.ndarray, est: np.ndarray, lengths: tuple[float, ...] | N
             lengths = tuple(v for v in (float(np.round(dist[-1] * k / 10.0, 1)) for k in range(1, 9)) if v > 0)
     if dist[-1] <= 0:
         raise ValueError("the ground truth does not move: no segment can be evaluated")
-    if not lengths or min(lengths) <= 0:
-        raise ValueError(f"the ground-truth path is {dist[-1]:.2f} m: too short for any segment (lengths must be > 0 "
-                         "and, for short paths, 10 % of the path rounded to 0.1 m is)")
+    if not lengths:
+        raise ValueError(f"the ground-truth path is {dist[-1]:.2f} m: too short for any KITTI segment (on a path "
+                         "under 100 m the segments are 10 %, 20 %, ... of it, rounded to 0.1 m: here 0 m)")
     starts = np.arange(0, gt.shape[0], step)
     per_length, t_all, r_all = {}, [], []
     for length in lengths:
@@ -218,7 +220,7 @@ def associate(est_times: np.ndarray, gt_times: np.ndarray, max_diff: float = 0.0
 
 def read_poses(path: Path | str) -> tuple[np.ndarray | None, np.ndarray]:
     """A pose file in KITTI (12 numbers per line) or TUM (8) format: ``(times or None, poses [M, 4, 4])``."""
-    with open(path) as f:
+    with open(check_text_file(path, "pose file")) as f:
         first = next((line for line in f if line.strip() and not line.startswith("#")), "")
     n = len(first.split())
     if n == 12:
