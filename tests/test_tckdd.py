@@ -188,3 +188,8 @@ def test_bad_inputs_and_empty():
         TCKDD("nuscenes")
     p0, desc, sal = model(torch.zeros(0, 3))
     assert p0.shape == (0, 3) and desc.shape == (0, 32) and sal.shape == (0,)
+    for tiny in (torch.zeros(1, 3), torch.rand(5, 3)):  # one point at the coarsest level: named, not torch's error
+        for call in (model, model.eval().describe):
+            with pytest.raises(ValueError, match=r"points: \d+ points give 1 at level \d of TCKDD's pyramid"):
+                call(tiny)
+        model.train()

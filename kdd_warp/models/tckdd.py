@@ -167,12 +167,22 @@ class TCKDD(nn.Module):
         return nn.functional.normalize(descriptors, dim=1), saliency / rotations
 
     def pyramid(self, points: torch.Tensor, lengths: torch.Tensor | None = None) -> Pyramid:
-        """Checked pyramid construction for ``points [N, 3]`` (a stacked batch with ``lengths``)."""
+        """Checked pyramid construction for ``points [N, 3]`` (a stacked batch with ``lengths``). A non-empty input
+        whose pyramid has a level of fewer than 2 points (a cloud smaller than the coarsest voxel) is a
+        ``ValueError``: the network's GroupNorm cannot normalise one point."""
         check_points("points", points)
         device = self.descriptor_head.weight.device
         if points.device != device:
             raise ValueError(f"points is on {points.device} but the model is on {device}: move one of them")
-        return build_pyramid(points, check_lengths("lengths", lengths, points.shape[0], points.device), self.preset)
+        pyramid = build_pyramid(points, check_lengths("lengths", lengths, points.shape[0], points.device),
+                                self.preset)
+        sizes = [p.shape[0] for p in pyramid.points]
+        if sizes[0] and min(sizes) < 2:
+            level = sizes.index(min(sizes))
+            raise ValueError(f"points: {points.shape[0]} points give {sizes[level]} at level {level} of TCKDD's "
+                             f"pyramid (voxel {self.preset.voxel_size * 2**level:g} m); every level needs at least "
+                             f"2 (its GroupNorm cannot normalise one): give a larger cloud")
+        return pyramid
 
     def forward(self, points: torch.Tensor, lengths: torch.Tensor | None = None):
         """Describe a cloud or a stacked batch.
