@@ -102,9 +102,11 @@ def vec3_type(dtype: torch.dtype):
 
 def kernel_loads() -> int:
     """How many Warp module executables this process has loaded: it grows when a launch first needs a module
-    (compiled on a first run, read from the kernel cache after)."""
-    from warp._src.context import user_modules
-
+    (compiled on a first run, read from the kernel cache after); 0 where Warp's internals differ (pinned: 1.20.1)."""
+    try:
+        from warp._src.context import user_modules
+    except ImportError:
+        return 0
     return sum(len(module.execs) for module in list(user_modules.values()))
 
 
