@@ -27,8 +27,7 @@ import torch
 from ._checks import check_bool, check_int, check_lengths, check_points, check_positive, check_tensor, offsets
 from .models import blocks
 from .models.blocks import NORMS
-from .models.kernel_points import kernel_points
-from .models.tckdd import MAX_KERNEL_SIZE
+from .models.kernel_points import MAX_KERNEL_SIZE, kernel_points
 from .ops.kpconv import NORMALIZE
 from .ops.neighbors import radius_neighbors
 

@@ -118,6 +118,10 @@ CASES = [
     ("kpconv-features-nan", lambda: _kpconv(features=FEATURES / 0.0), ValueError, "features"),
     ("kpconv-weights-shape", lambda: _kpconv(weights=WEIGHTS[:4]), ValueError, "weights"),
     ("kpconv-sigma0", lambda: _kpconv(sigma=0.0), ValueError, "sigma"),
+    ("kernel_points-k0", lambda: kdd_warp.kernel_points(0), ValueError, "k must be in"),
+    ("kernel_points-k-huge", lambda: kdd_warp.kernel_points(10**6), ValueError, "k must be in"),
+    ("kernel_points-k-str", lambda: kdd_warp.kernel_points("15"), TypeError, "k must be an int"),
+    ("kernel_points-radius", lambda: kdd_warp.kernel_points(15, radius=-1.0), ValueError, "radius"),
     ("kpconv-normalize", lambda: _kpconv(normalize="all"), ValueError, "normalize"),
     # estimate_normals
     ("estimate_normals-viewpoint-str", lambda: estimate_normals(PTS, viewpoint="origin"), TypeError, "viewpoint"),

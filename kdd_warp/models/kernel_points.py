@@ -11,7 +11,10 @@ import functools
 
 import torch
 
+from .._checks import check_int, check_positive
+
 MEAN_RATIO = 0.66
+MAX_KERNEL_SIZE = 256  # kernel points (KPConv uses 15; the repulsion layout is O(K²))
 
 
 @functools.lru_cache(maxsize=8)
@@ -35,9 +38,11 @@ def _unit_disposition(k: int, seed: int, steps: int) -> torch.Tensor:
 
 def kernel_points(k: int = 15, radius: float = 1.0, seed: int = 0, ratio: float = MEAN_RATIO,
                   steps: int = 400) -> torch.Tensor:
-    """``[k, 3]`` float32 kernel points: row 0 the centre, the others at ``ratio * radius`` on average."""
-    if k < 1:
-        raise ValueError(f"k must be >= 1, got {k}")
+    """``[k, 3]`` float32 kernel points: row 0 the centre, the others at ``ratio * radius`` on average
+    (``k`` in ``[1, MAX_KERNEL_SIZE]``, ``radius`` and ``ratio`` > 0, ``seed`` and ``steps`` ints >= 0)."""
+    k = check_int("k", k, 1, MAX_KERNEL_SIZE)
+    radius, ratio = check_positive("radius", radius), check_positive("ratio", ratio)
+    seed, steps = check_int("seed", seed, 0, 2**63 - 1), check_int("steps", steps, 0)
     if k == 1:
         return torch.zeros(1, 3)
     return (_unit_disposition(k, seed, steps) * (ratio * radius)).float()

@@ -28,13 +28,12 @@ from torch import nn
 
 from .._checks import check_device, check_int, check_lengths, check_memory, check_points, check_positive
 from .blocks import KPConvBlock, ResidualBlock, UnaryBlock, nearest_upsample
-from .kernel_points import kernel_points
+from .kernel_points import MAX_KERNEL_SIZE, kernel_points
 from .pyramid import LEVELS, PRESETS, Pyramid, build_pyramid, get_preset
 
 WEIGHTS = Path(__file__).parent / "weights"  # the checkpoints the package ships
 SIGMA_FLOOR = 1e-3
 FORMAT = "kdd_warp.tckdd/1"
-MAX_KERNEL_SIZE = 256  # kernel points (KPConv uses 15; their repulsion layout is O(K²))
 
 
 def shipped_weights(preset: str) -> Path:
