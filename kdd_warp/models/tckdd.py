@@ -28,13 +28,12 @@ from torch import nn
 
 from .._checks import check_device, check_int, check_lengths, check_memory, check_points, check_positive
 from .blocks import KPConvBlock, ResidualBlock, UnaryBlock, nearest_upsample
-from .kernel_points import kernel_points
+from .kernel_points import MAX_KERNEL_SIZE, kernel_points
 from .pyramid import LEVELS, PRESETS, Pyramid, build_pyramid, get_preset
 
 WEIGHTS = Path(__file__).parent / "weights"  # the checkpoints the package ships
 SIGMA_FLOOR = 1e-3
 FORMAT = "kdd_warp.tckdd/1"
-MAX_KERNEL_SIZE = 256  # kernel points (KPConv uses 15; their repulsion layout is O(K²))
 
 
 def shipped_weights(preset: str) -> Path:
@@ -167,12 +166,22 @@ class TCKDD(nn.Module):
         return nn.functional.normalize(descriptors, dim=1), saliency / rotations
 
     def pyramid(self, points: torch.Tensor, lengths: torch.Tensor | None = None) -> Pyramid:
-        """Checked pyramid construction for ``points [N, 3]`` (a stacked batch with ``lengths``)."""
+        """Checked pyramid construction for ``points [N, 3]`` (a stacked batch with ``lengths``). A non-empty input
+        whose pyramid has a level of fewer than 2 points (a cloud smaller than the coarsest voxel) is a
+        ``ValueError``: the network's GroupNorm cannot normalise one point."""
         check_points("points", points)
         device = self.descriptor_head.weight.device
         if points.device != device:
             raise ValueError(f"points is on {points.device} but the model is on {device}: move one of them")
-        return build_pyramid(points, check_lengths("lengths", lengths, points.shape[0], points.device), self.preset)
+        pyramid = build_pyramid(points, check_lengths("lengths", lengths, points.shape[0], points.device),
+                                self.preset)
+        sizes = [p.shape[0] for p in pyramid.points]
+        if sizes[0] and min(sizes) < 2:
+            level = sizes.index(min(sizes))
+            raise ValueError(f"points: {points.shape[0]} points give {sizes[level]} at level {level} of TCKDD's "
+                             f"pyramid (voxel {self.preset.voxel_size * 2**level:g} m); every level needs at least "
+                             f"2 (its GroupNorm cannot normalise one): give a larger cloud")
+        return pyramid
 
     def forward(self, points: torch.Tensor, lengths: torch.Tensor | None = None):
         """Describe a cloud or a stacked batch.
