@@ -25,7 +25,9 @@ def is_number(value) -> bool:
     return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
 
 
-def check_tensor(name: str, t, dtypes=FLOAT_DTYPES, ndim: int | None = None) -> torch.Tensor:
+def check_tensor(name: str, t, dtypes=FLOAT_DTYPES, ndim: int | None = None, finite: bool = True) -> torch.Tensor:
+    """A tensor of one of ``dtypes`` (and ``ndim``), on cpu or cuda; with ``finite``, free of NaN and inf (a host
+    read: an op that reads the bounds anyway passes ``False`` and checks them instead)."""
     if not isinstance(t, torch.Tensor):
         raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
     if t.dtype not in dtypes:
@@ -35,16 +37,16 @@ def check_tensor(name: str, t, dtypes=FLOAT_DTYPES, ndim: int | None = None) -> 
         raise ValueError(f"{name} must be {ndim}-D, got shape {tuple(t.shape)}")
     if t.device.type not in ("cpu", "cuda"):
         raise ValueError(f"{name} is on {t.device}: kdd_warp runs on cpu or cuda")
-    if t.numel() and t.dtype.is_floating_point and not bool(torch.isfinite(t).all()):
+    if finite and t.numel() and t.dtype.is_floating_point and not bool(torch.isfinite(t).all()):
         raise ValueError(f"{name} contains NaN or inf")
     if t.shape and t.shape[0] > INDEX_LIMIT:
         raise ValueError(f"{name} has {t.shape[0]} rows, more than the int32 index limit {INDEX_LIMIT}")
     return t
 
 
-def check_points(name: str, t) -> torch.Tensor:
-    """A finite float32/float64 ``[N, 3]`` tensor."""
-    check_tensor(name, t, FLOAT_DTYPES, ndim=2)
+def check_points(name: str, t, finite: bool = True) -> torch.Tensor:
+    """A float32/float64 ``[N, 3]`` tensor, finite unless ``finite`` is off (see :func:`check_tensor`)."""
+    check_tensor(name, t, FLOAT_DTYPES, ndim=2, finite=finite)
     if t.shape[1] != 3:
         raise ValueError(f"{name} must have shape [N, 3], got {tuple(t.shape)}")
     return t

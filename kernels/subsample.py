@@ -1,15 +1,17 @@
 """Voxel-grid subsampling: a first-point hash table (``voxel_hash.FirstPoints``) from voxel key to its lowest point.
 
-The op (``ops/subsample.py``) computes each point's voxel ``floor(p / v)`` in float64 on the world coordinates and
-passes it relative to the cloud's lowest voxel, with the point relative to that voxel's corner (float64), so
-nothing depends on the distance to the world origin; the key packs that offset (the op refuses extents that would
-alias). Output voxels are ordered by their first point, which makes the result deterministic whatever the thread
-schedule.
+Each point's voxel ``floor(p / v)`` is computed in float64 on the world coordinates, relative to its cloud's lowest
+voxel (from the cloud's lower bound, on the device), and the point is taken relative to that voxel's corner
+(float64), so nothing depends on the distance to the world origin; the key packs that offset (the op refuses
+extents that would alias). Output voxels are ordered by their first point, which makes the result deterministic
+whatever the thread schedule. Point indices are global rows of the stacked batch; each cloud has its own table.
 """
+
+from typing import Any
 
 import warp as wp
 
-from .voxel_hash import FirstPoints, is_first, keep_first, pack_key, voxel_coord
+from .voxel_hash import FirstPoints, keep_first, pack_key, voxel_coord
 
 wp.set_module_options({"enable_backward": False})
 
@@ -25,73 +27,94 @@ class Members:
     voxel: wp.float64
 
 
+@wp.func
+def corner_of(lowest: wp.vec3l, voxel: wp.float64) -> wp.vec3d:
+    """The world corner of voxel ``lowest``."""
+    return wp.vec3d(wp.float64(lowest[0]), wp.float64(lowest[1]), wp.float64(lowest[2])) * voxel
+
+
 @wp.kernel
-def local_cells(
-    points: wp.array(dtype=wp.vec3d),
+def insert_points(
+    points: wp.array(dtype=Any),
     offset: int,
-    lowest: wp.vec3l,
+    lower: wp.array(dtype=Any),
+    cloud: int,
     voxel: wp.float64,
+    table: FirstPoints,
     cells: wp.array(dtype=wp.vec3l),
     local: wp.array(dtype=wp.vec3d),
 ):
-    """Point ``offset + i``'s voxel ``floor(p / v)`` (world coordinates, float64) minus the cloud's ``lowest`` voxel,
-    and, where ``local`` is non-empty, the point relative to that voxel's corner."""
+    """Point ``offset + i`` of cloud ``cloud`` (lower bound ``lower[cloud]``): its voxel relative to the cloud's
+    lowest voxel, where ``local`` is non-empty its coordinates relative to that voxel's corner, and its insertion
+    into the cloud's first-point table (global point index)."""
     i = offset + wp.tid()
-    p = points[i]
-    cells[i] = voxel_coord(p, voxel) - lowest
+    p = wp.vec3d(points[i])
+    lowest = voxel_coord(wp.vec3d(lower[cloud]), voxel)
+    c = voxel_coord(p, voxel) - lowest
+    cells[i] = c
     if local.shape[0] > 0:
-        local[i] = p - wp.vec3d(wp.float64(lowest[0]), wp.float64(lowest[1]), wp.float64(lowest[2])) * voxel
+        local[i] = p - corner_of(lowest, voxel)
+    keep_first(table, i, pack_key(c, wp.vec3l()))
 
 
 @wp.kernel
-def insert_voxels(cells: wp.array(dtype=wp.vec3l), offset: int, table: FirstPoints):
-    """Hash point ``offset + i`` into its voxel (``cells`` relative to the cloud's lowest voxel) as point ``i``."""
-    i = wp.tid()
-    keep_first(table, i, pack_key(cells[offset + i], wp.vec3l()))
-
-
-@wp.kernel
-def mark_first(table: FirstPoints, flags: wp.array(dtype=wp.int32)):
-    i = wp.tid()
-    flags[i] = wp.where(is_first(table, i), 1, 0)
+def mark_first(table: FirstPoints, offset: int, flags: wp.array(dtype=wp.int32), first_of: wp.array(dtype=wp.int32)):
+    """For point ``offset + i`` of the table's cloud: the first point of its voxel, and whether it is that point."""
+    i = offset + wp.tid()
+    f = table.first[table.slot[i]]
+    first_of[i] = f
+    flags[i] = wp.where(f == i, 1, 0)
 
 
 @wp.kernel
 def assign_rows(
-    table: FirstPoints,
-    first_rank: wp.array(dtype=wp.int32),
-    out_offset: int,
+    first_of: wp.array(dtype=wp.int32),
+    rank: wp.array(dtype=wp.int64),
     inverse: wp.array(dtype=wp.int64),
-    in_offset: int,
+    first_points: wp.array(dtype=wp.int64),
 ):
-    """``inverse[in_offset + i]``: the output row of point i's voxel, the rank of the voxel's first point."""
+    """``inverse[i]``: the output row of point i's voxel, ``rank[f] - 1`` (``rank`` the inclusive count of first
+    points) for its first point ``f``; each voxel's first point lands at its row of ``first_points``."""
     i = wp.tid()
-    inverse[in_offset + i] = wp.int64(out_offset + first_rank[table.first[table.slot[i]]])
-
-
-@wp.struct
-class Barycenters:
-    """Per output voxel: its first point (the anchor, float64) and the float32 sum and count of ``p - anchor``."""
-
-    anchor: wp.array(dtype=wp.vec3d)
-    sums: wp.array(dtype=wp.vec3)
-    counts: wp.array(dtype=wp.float32)
+    f = first_of[i]
+    row = rank[f] - wp.int64(1)
+    inverse[i] = row
+    if f == i:
+        first_points[row] = wp.int64(i)
 
 
 @wp.kernel
-def accumulate_offsets(members: Members, sums: Barycenters):
+def accumulate_offsets(
+    members: Members, first_of: wp.array(dtype=wp.int32), sums: wp.array(dtype=wp.vec3),
+    counts: wp.array(dtype=wp.float32)
+):
     """Sum ``p - anchor`` per voxel in float32 (the anchor is the voxel's first point: the offsets are within a
     voxel, so the float32 sums stay small and precise)."""
     i = wp.tid()
     row = int(members.inverse[i])
-    wp.atomic_add(sums.sums, row, wp.vec3(members.points[i] - sums.anchor[row]))
-    wp.atomic_add(sums.counts, row, 1.0)
+    wp.atomic_add(sums, row, wp.vec3(members.points[i] - members.points[first_of[i]]))
+    wp.atomic_add(counts, row, 1.0)
 
 
 @wp.kernel
-def finish_barycenter(sums: Barycenters, out: wp.array(dtype=wp.vec3d)):
-    r = wp.tid()
-    out[r] = sums.anchor[r] + wp.vec3d(sums.sums[r] / sums.counts[r])
+def finish_barycenter(
+    members: Members,
+    offset: int,
+    lower: wp.array(dtype=Any),
+    cloud: int,
+    first_of: wp.array(dtype=wp.int32),
+    sums: wp.array(dtype=wp.vec3),
+    counts: wp.array(dtype=wp.float32),
+    out: wp.array(dtype=Any),
+):
+    """For each first point ``offset + i`` of cloud ``cloud``: its voxel's barycentre, in world coordinates and
+    the output dtype."""
+    i = offset + wp.tid()
+    if first_of[i] == i:
+        row = int(members.inverse[i])
+        local = members.points[i] + wp.vec3d(sums[row] / counts[row])
+        world = local + corner_of(voxel_coord(wp.vec3d(lower[cloud]), members.voxel), members.voxel)
+        out[row] = type(out[row])(world)
 
 
 @wp.func
@@ -115,3 +138,17 @@ def nearest_center_index(members: Members, best_d2: wp.array(dtype=float), best_
     row = int(members.inverse[i])
     if center_d2(members.points[i], members.cells[i], members.voxel) == best_d2[row]:
         wp.atomic_min(best_idx, row, i)
+
+
+def _declare_overloads():
+    for vec in (wp.vec3f, wp.vec3d):
+        points = wp.array(dtype=vec)
+        wp.overload(insert_points, {"points": points, "offset": int, "lower": points, "cloud": int,
+                                    "voxel": wp.float64, "table": FirstPoints, "cells": wp.array(dtype=wp.vec3l),
+                                    "local": wp.array(dtype=wp.vec3d)})
+        wp.overload(finish_barycenter, {"members": Members, "offset": int, "lower": points, "cloud": int,
+                                        "first_of": wp.array(dtype=wp.int32), "sums": wp.array(dtype=wp.vec3),
+                                        "counts": wp.array(dtype=wp.float32), "out": points})
+
+
+_declare_overloads()

@@ -141,3 +141,22 @@ def test_pyramid_levels_are_barycentres():
     level0, level1 = (p.numpy() for p in pyramid.points)
     assert_subsample_points(level0, pts, v, "barycenter")
     assert_subsample_points(level1, level0, 2 * v, "barycenter")
+
+
+@pytest.mark.parametrize("mode", ["first", "barycenter", "center_nearest"])
+def test_batch_clouds_have_their_own_bounds(device, mode):
+    """Each cloud of a batch has its own lowest voxel: a cloud 5e6 m away subsamples as it does alone, and a NaN or
+    a cloud too wide for the voxel keys in any one cloud of the batch raises."""
+    near, far = uniform(400, 11, extent=3.0), uniform(300, 12, extent=3.0) + 5e6
+    pts = torch.from_numpy(np.concatenate([near, far])).to(device)
+    got = grid_subsample(pts, 0.5, torch.tensor([400, 0, 300], device=device), mode=mode)
+    alone = [grid_subsample(torch.from_numpy(c).to(device), 0.5, mode=mode) for c in (near, far)]
+    np.testing.assert_array_equal(got.points.cpu().numpy(), torch.cat([a.points for a in alone]).cpu().numpy())
+    assert got.lengths.tolist() == [len(alone[0].points), 0, len(alone[1].points)]
+    wide = torch.tensor([[0.0, 0, 0], [0.5, 0, 0], [-1000.0, 0, 0], [1000.0, 0, 0]], device=device)
+    with pytest.raises(ValueError, match="voxel_size"):
+        grid_subsample(wide, 1e-4, torch.tensor([2, 2], device=device), mode=mode)
+    bad = pts.clone()
+    bad[-1, 2] = float("nan")
+    with pytest.raises(ValueError, match="NaN"):
+        grid_subsample(bad, 0.5, torch.tensor([400, 0, 300], device=device), mode=mode)

@@ -39,73 +39,39 @@ def first_point_table(keys: torch.Tensor, first: torch.Tensor, slot: torch.Tenso
     return table
 
 
-def _members(points: torch.Tensor, cells: torch.Tensor, inverse: torch.Tensor, voxel_size: float) -> K.Members:
+def _members(local: torch.Tensor, cells: torch.Tensor, inverse: torch.Tensor, voxel_size: float) -> K.Members:
     members = K.Members()
-    members.points, members.cells = _warp.to_warp(points, wp.vec3d), _warp.to_warp(cells, wp.vec3l)
+    members.points, members.cells = _warp.to_warp(local, wp.vec3d), _warp.to_warp(cells, wp.vec3l)
     members.inverse, members.voxel = _warp.to_warp(inverse), wp.float64(voxel_size)
     return members
 
 
-def _local_cells(points: torch.Tensor, voxel_size: float, lengths: list[int], with_local: bool):
-    """Per point: its voxel ``floor(p / v)`` (float64, world coordinates) relative to its cloud's lowest voxel
-    (int64 ``[N, 3]``), and with ``with_local`` its coordinates relative to that voxel's corner (float64 ``[N, 3]``)
-    and the corner (else two empty tensors)."""
-    p64 = points.double().contiguous()
-    n, device = points.shape[0], points.device
-    cells = torch.empty((n, 3), dtype=torch.int64, device=device)
-    local = torch.empty((n if with_local else 0, 3), dtype=torch.float64, device=device)
-    corner = torch.empty((n if with_local else 0, 3), dtype=torch.float64, device=device)
-    with _warp.scoped(p64) as wdevice:
-        w_points, w_cells, w_local = _warp.to_warp(p64, wp.vec3d), _warp.to_warp(cells, wp.vec3l), _warp.to_warp(
-            local, wp.vec3d)
-        for s0, s1 in zip(offsets(lengths), offsets(lengths)[1:], strict=False):
-            if s1 == s0:
-                continue
-            lo, hi = _frame.bounds(p64[s0:s1], "points")  # floor(p / v) is monotonic: these are the extreme voxels
-            lowest = [math.floor(v / voxel_size) for v in lo]
-            if max(math.floor(v / voxel_size) - w for v, w in zip(hi, lowest, strict=True)) >= 2**voxel_hash.BITS:
-                raise ValueError(
-                    f"voxel_size {voxel_size} is too small for the cloud's extent: more than 2^{voxel_hash.BITS} "
-                    "voxels along one axis"
-                )
-            wp.launch(K.local_cells, s1 - s0, device=wdevice,
-                      inputs=[w_points, s0, wp.vec3l(*lowest), wp.float64(voxel_size), w_cells, w_local])
-            if with_local:
-                corner[s0:s1] = torch.tensor(lowest, dtype=torch.float64, device=device) * voxel_size
-    return cells, local, corner
+def _cloud_bounds(points: torch.Tensor, lengths: list[int]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per cloud, the lower and upper bound of its points (``[B, 3]`` each, on the device; zero for empty clouds)."""
+    if len(lengths) == 1:
+        lo, hi = torch.aminmax(points, dim=0)
+        return lo[None], hi[None]
+    lo = torch.zeros((len(lengths), 3), dtype=points.dtype, device=points.device)
+    hi = torch.zeros_like(lo)
+    for b, (s0, s1) in enumerate(zip(offsets(lengths), offsets(lengths)[1:], strict=False)):
+        if s1 > s0:
+            torch.aminmax(points[s0:s1], dim=0, out=(lo[b], hi[b]))
+    return lo, hi
 
 
-def _voxel_rows(cells: torch.Tensor, lengths: list[int]):
-    """Per point, its output row; per output row, its first point. Voxels ordered by first point."""
-    n = cells.shape[0]
-    device = cells.device
-    inverse = torch.empty(n, dtype=torch.int64, device=device)
-    is_first = torch.zeros(n, dtype=torch.int32, device=device)
-    sub_lengths = []
-    with _warp.scoped(cells) as wdevice:
-        w_cells = _warp.to_warp(cells, wp.vec3l)
-        w_inverse = _warp.to_warp(inverse)
-        out_offset = 0
-        for s0, s1 in zip(offsets(lengths), offsets(lengths)[1:], strict=False):
-            m = s1 - s0
-            if m == 0:
-                sub_lengths.append(0)
-                continue
-            capacity = table_capacity(m)
-            keys = torch.full((capacity,), -1, dtype=torch.int64, device=device)
-            first = torch.full((capacity,), INT32_MAX, dtype=torch.int32, device=device)
-            table = first_point_table(keys, first, torch.empty(m, dtype=torch.int32, device=device))
-            rank = torch.empty(m, dtype=torch.int32, device=device)
-            w_flags = _warp.to_warp(is_first[s0:s1])
-            wp.launch(K.insert_voxels, m, device=wdevice, inputs=[w_cells, s0, table])
-            wp.launch(K.mark_first, m, device=wdevice, inputs=[table, w_flags])
-            wp.utils.array_scan(w_flags, _warp.to_warp(rank), inclusive=False)
-            wp.launch(K.assign_rows, m, device=wdevice, inputs=[table, _warp.to_warp(rank), out_offset, w_inverse, s0])
-            count = int(is_first[s0:s1].sum())
-            sub_lengths.append(count)
-            out_offset += count
-    first_points = torch.nonzero(is_first, as_tuple=True)[0]
-    return inverse, first_points, torch.tensor(sub_lengths, dtype=torch.int64, device=device)
+def _check_extent(values: list[float], voxel_size: float, clouds: int) -> None:
+    """The host read of the cloud bounds (``[lo (B×3), hi (B×3)]``): finite, within the coordinate limit, and each
+    cloud under ``2^BITS`` voxels along every axis."""
+    if not all(map(math.isfinite, values)):
+        raise ValueError("points contains NaN or inf")
+    if max(map(abs, values), default=0.0) > _frame.COORDINATE_LIMIT:
+        raise ValueError(f"points has coordinates beyond ±{_frame.COORDINATE_LIMIT:g} m")
+    lo, hi = values[: 3 * clouds], values[3 * clouds:]
+    if any(math.floor(h / voxel_size) - math.floor(v / voxel_size) >= 2**voxel_hash.BITS for v, h in zip(lo, hi)):
+        raise ValueError(
+            f"voxel_size {voxel_size} is too small for the cloud's extent: more than 2^{voxel_hash.BITS} "
+            "voxels along one axis"
+        )
 
 
 def grid_subsample(
@@ -132,7 +98,7 @@ def grid_subsample(
         answers do not depend on where the origin is; an extent over 2²¹ voxels along an axis raises
         ``ValueError`` (voxel keys would alias), as do coordinates beyond ±1e9 m.
     """
-    check_points("points", points)
+    check_points("points", points, finite=False)  # the core reads the bounds: it checks them there
     voxel_size = check_positive("voxel_size", voxel_size)
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
@@ -141,28 +107,70 @@ def grid_subsample(
 
 
 def subsample(points: torch.Tensor, voxel_size: float, lengths: list[int], mode: str) -> Subsampled:
-    """Unchecked core of :func:`grid_subsample`."""
-    cells, p64, corner = _local_cells(points, voxel_size, lengths, mode != "first")
-    inverse, first_points, sub_lengths = _voxel_rows(cells, lengths)
-    if mode == "first" or first_points.numel() == 0:
-        return Subsampled(points[first_points], sub_lengths, inverse)
-    s = first_points.numel()
-    with _warp.scoped(p64) as device:
-        members = _members(p64, cells, inverse, voxel_size)
+    """Unchecked core of :func:`grid_subsample` (it checks that the points are finite: one host read in all, of
+    the voxel count and the bounds, after every launch that does not need the output size)."""
+    n, device = points.shape[0], points.device
+    if n == 0:
+        return Subsampled(points[:0], torch.zeros(len(lengths), dtype=torch.int64, device=device),
+                          torch.empty(0, dtype=torch.int64, device=device))
+    points = points.contiguous()
+    starts = offsets(lengths)
+    clouds = [(b, s0, s1) for b, (s0, s1) in enumerate(zip(starts, starts[1:], strict=False)) if s1 > s0]
+    capacities = [table_capacity(s1 - s0) for _, s0, s1 in clouds]
+    lo, hi = _cloud_bounds(points, lengths)
+    with_local = mode != "first"
+    cells = torch.empty((n, 3), dtype=torch.int64, device=device)
+    local = torch.empty((n if with_local else 0, 3), dtype=torch.float64, device=device)
+    keys = torch.full((sum(capacities),), -1, dtype=torch.int64, device=device)
+    first = torch.full((sum(capacities),), INT32_MAX, dtype=torch.int32, device=device)
+    slot, first_of, flags = (torch.empty(n, dtype=torch.int32, device=device) for _ in range(3))
+    rank = torch.zeros(n + 1, dtype=torch.int64, device=device)  # rank[i + 1]: first points among 0..i
+    inverse = torch.empty(n, dtype=torch.int64, device=device)
+    first_points = torch.empty(n, dtype=torch.int64, device=device)
+    vec = _warp.vec3_type(points.dtype)
+    with _warp.scoped(points) as wdevice:
+        w_points, w_lo, w_slot = _warp.to_warp(points, vec), _warp.to_warp(lo, vec), _warp.to_warp(slot)
+        w_cells, w_local = _warp.to_warp(cells, wp.vec3l), _warp.to_warp(local, wp.vec3d)
+        w_keys, w_first, w_first_of, w_flags = (_warp.to_warp(t) for t in (keys, first, first_of, flags))
+        tables, base = [], 0
+        for (b, s0, s1), capacity in zip(clouds, capacities, strict=True):
+            table = voxel_hash.FirstPoints()
+            table.keys, table.first, table.slot = w_keys[base:base + capacity], w_first[base:base + capacity], w_slot
+            tables.append(table)
+            base += capacity
+            wp.launch(K.insert_points, s1 - s0, device=wdevice,
+                      inputs=[w_points, s0, w_lo, b, wp.float64(voxel_size), table, w_cells, w_local])
+        for (_, s0, s1), table in zip(clouds, tables, strict=True):
+            wp.launch(K.mark_first, s1 - s0, device=wdevice, inputs=[table, s0, w_flags, w_first_of])
+        torch.cumsum(flags, 0, out=rank[1:])
+        wp.launch(K.assign_rows, n, device=wdevice, inputs=[w_first_of, _warp.to_warp(rank[1:]),
+                                                           _warp.to_warp(inverse), _warp.to_warp(first_points)])
+        if with_local:
+            members = _members(local, cells, inverse, voxel_size)
         if mode == "barycenter":
-            anchor = p64[first_points].contiguous()
-            sums = K.Barycenters()
-            sums.anchor = _warp.to_warp(anchor, wp.vec3d)
-            sums.sums = _warp.to_warp(torch.zeros(anchor.shape, dtype=torch.float32, device=points.device), wp.vec3)
-            sums.counts = _warp.to_warp(torch.zeros(s, dtype=torch.float32, device=points.device))
-            wp.launch(K.accumulate_offsets, p64.shape[0], device=device, inputs=[members, sums])
-            out = torch.empty_like(anchor)
-            wp.launch(K.finish_barycenter, s, device=device, inputs=[sums, _warp.to_warp(out, wp.vec3d)])
-            return Subsampled((out + corner[first_points]).to(points.dtype), sub_lengths, inverse)
-        best_d2 = torch.full((s,), math.inf, dtype=torch.float32, device=points.device)
-        best_idx = torch.full((s,), INT32_MAX, dtype=torch.int32, device=points.device)
-        w_best_d2 = _warp.to_warp(best_d2)
-        wp.launch(K.nearest_center_distance, p64.shape[0], device=device, inputs=[members, w_best_d2])
-        wp.launch(K.nearest_center_index, p64.shape[0], device=device,
-                  inputs=[members, w_best_d2, _warp.to_warp(best_idx)])
-    return Subsampled(points[best_idx.long()], sub_lengths, inverse)
+            sums = torch.zeros((n, 3), dtype=torch.float32, device=device)
+            counts = torch.zeros(n, dtype=torch.float32, device=device)
+            w_sums, w_counts = _warp.to_warp(sums, wp.vec3), _warp.to_warp(counts)
+            wp.launch(K.accumulate_offsets, n, device=wdevice, inputs=[members, w_first_of, w_sums, w_counts])
+        elif mode == "center_nearest":
+            best_d2 = torch.full((n,), math.inf, dtype=torch.float32, device=device)
+            best_idx = torch.full((n,), INT32_MAX, dtype=torch.int32, device=device)
+            w_best_d2 = _warp.to_warp(best_d2)
+            wp.launch(K.nearest_center_distance, n, device=wdevice, inputs=[members, w_best_d2])
+            wp.launch(K.nearest_center_index, n, device=wdevice, inputs=[members, w_best_d2, _warp.to_warp(best_idx)])
+        ends = torch.tensor(starts[1:], dtype=torch.int64).to(device, non_blocking=True)
+        summary = torch.cat([rank[ends].double(), lo.flatten().double(), hi.flatten().double()]).tolist()
+        _check_extent(summary[len(lengths):], voxel_size, len(lengths))
+        totals = [0] + [int(v) for v in summary[: len(lengths)]]
+        sub_lengths = torch.tensor([b - a for a, b in zip(totals, totals[1:])], dtype=torch.int64, device=device)
+        s = totals[-1]
+        if mode == "first":
+            return Subsampled(points[first_points[:s]], sub_lengths, inverse)
+        if mode == "center_nearest":
+            return Subsampled(points[best_idx[:s].long()], sub_lengths, inverse)
+        out = torch.empty((s, 3), dtype=points.dtype, device=device)
+        w_out = _warp.to_warp(out, vec)
+        for b, s0, s1 in clouds:
+            wp.launch(K.finish_barycenter, s1 - s0, device=wdevice,
+                      inputs=[members, s0, w_lo, b, w_first_of, w_sums, w_counts, w_out])
+    return Subsampled(out, sub_lengths, inverse)
