@@ -67,7 +67,8 @@ def _check_extent(values: list[float], voxel_size: float, clouds: int) -> None:
     if max(map(abs, values), default=0.0) > _frame.COORDINATE_LIMIT:
         raise ValueError(f"points has coordinates beyond ±{_frame.COORDINATE_LIMIT:g} m")
     lo, hi = values[: 3 * clouds], values[3 * clouds:]
-    if any(math.floor(h / voxel_size) - math.floor(v / voxel_size) >= 2**voxel_hash.BITS for v, h in zip(lo, hi)):
+    span = (math.floor(h / voxel_size) - math.floor(v / voxel_size) for v, h in zip(lo, hi, strict=True))
+    if max(span) >= 2**voxel_hash.BITS:
         raise ValueError(
             f"voxel_size {voxel_size} is too small for the cloud's extent: more than 2^{voxel_hash.BITS} "
             "voxels along one axis"
@@ -161,8 +162,8 @@ def subsample(points: torch.Tensor, voxel_size: float, lengths: list[int], mode:
         ends = torch.tensor(starts[1:], dtype=torch.int64).to(device, non_blocking=True)
         summary = torch.cat([rank[ends].double(), lo.flatten().double(), hi.flatten().double()]).tolist()
         _check_extent(summary[len(lengths):], voxel_size, len(lengths))
-        totals = [0] + [int(v) for v in summary[: len(lengths)]]
-        sub_lengths = torch.tensor([b - a for a, b in zip(totals, totals[1:])], dtype=torch.int64, device=device)
+        totals = [int(v) for v in summary[: len(lengths)]]
+        sub_lengths = torch.tensor(totals, dtype=torch.int64).diff(prepend=torch.zeros(1, dtype=torch.int64)).to(device)
         s = totals[-1]
         if mode == "first":
             return Subsampled(points[first_points[:s]], sub_lengths, inverse)
