@@ -135,3 +135,47 @@ def test_bad_input_raises(device):
     if device != "cpu":
         with pytest.raises(ValueError, match="desc_tgt"):
             match_descriptors(a, a.cpu())
+
+
+def _assert_nearest_within(chosen: np.ndarray, scores: np.ndarray, tolerance: np.ndarray, agreement: float) -> None:
+    """Each row's chosen column scores within ``tolerance`` (per row) of the row's exact minimum; at least the
+    ``agreement`` fraction is the minimum itself."""
+    rows = np.arange(len(chosen))
+    excess = scores[rows, chosen] - scores.min(1)
+    assert (excess <= tolerance).all(), f"worst excess {np.max(excess - tolerance)} over the tolerance"
+    assert (chosen == scores.argmin(1)).mean() >= agreement
+
+
+@pytest.mark.parametrize("metric", ["l2", "cosine"])
+@pytest.mark.parametrize("offset", [0.0, 50.0])
+def test_split_product_is_within_its_tolerance(device, metric, offset):
+    """The float32 path of CUDA (plain float32 on the CPU, TF32 tensor cores on a GPU) against float64 brute force:
+    both nearest maps within twice :func:`split_tolerance` of the exact minimum (FPFH-like offset descriptors too),
+    over ragged tiles."""
+    src, tgt = _descriptors(500, 700, 32, seed=6)
+    src, tgt = src / 100.0 + offset, tgt / 100.0 + offset
+    if metric == "cosine":
+        src, tgt = (x / np.linalg.norm(x, axis=1, keepdims=True) for x in (src, tgt))
+    a32, b32 = src.astype(np.float32), tgt.astype(np.float32)
+    got = matching.nearest_pairs_split(torch.from_numpy(a32).to(device), torch.from_numpy(b32).to(device),
+                                       metric == "l2", 9 * 700)
+    a, b = a32.astype(np.float64), b32.astype(np.float64)
+    scores = cdist(a, b) ** 2 if metric == "l2" else -(a @ b.T)
+    a_norm2, b_norm2 = (a**2).sum(1), (b**2).sum(1)
+    tol = matching.split_tolerance(32)
+    agreement = 0.99 if offset == 0.0 else 0.0  # offset unit rows are near-ties everywhere: only the bound holds
+    _assert_nearest_within(got.target.cpu().numpy(), scores, 2 * tol * (a_norm2 + b_norm2.max()), agreement)
+    _assert_nearest_within(got.source.cpu().numpy(), scores.T, 2 * tol * (b_norm2 + a_norm2.max()), agreement)
+
+
+def test_split_product_breaks_exact_ties_by_lowest_index(device):
+    """Small integers are exact in the split product: duplicated rows tie, across tiles, as in float64."""
+    rng = np.random.default_rng(7)
+    tgt = rng.integers(0, 4, (200, 8)).astype(np.float32)
+    src = np.concatenate([tgt[::3], rng.integers(0, 4, (60, 8))]).astype(np.float32)
+    got = matching.nearest_pairs_split(torch.from_numpy(src).to(device), torch.from_numpy(tgt).to(device), True,
+                                       13 * 200)
+    d = cdist(src.astype(np.float64), tgt.astype(np.float64))
+    np.testing.assert_array_equal(got.target.cpu().numpy(), d.argmin(1))
+    np.testing.assert_array_equal(got.source.cpu().numpy(), d.argmin(0))
+    np.testing.assert_allclose(got.distance.cpu().numpy(), d.min(1), rtol=1e-6)

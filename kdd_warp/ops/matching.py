@@ -4,10 +4,19 @@ Dense descriptors (33 to a few hundred dimensions) are matched brute force with 
 tiles of ``desc_src``: each tile yields its rows' nearest targets and, for the mutual test, updates the
 running nearest source of every target. The tile holds at most ``TILE_ELEMENTS`` scores (a few MB: it stays
 in cache through the four passes over it).
+
+On CUDA, float32 descriptors take a tensor-core path (:func:`nearest_pairs_split`): each operand is split into a
+TF32 part and its float32 remainder, and one TF32 ``addmm`` of the augmented operands
+``[a_hi, a_lo, a_hi, |a|²_hi, |a|²_lo] · [−2b_hi, −2b_hi, −2b_lo, 1, 1]ᵀ + |b|²`` gives the tile's full squared
+distances (only the ``lo·lo`` products are dropped: the error stays within :func:`split_tolerance`, float32's own
+rounding of the expansion), so the row and column minima read the tile once each. Tiles of
+``CUDA_TILE_ELEMENTS`` scores keep the launches per call few.
 """
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from typing import NamedTuple
 
 import torch
@@ -16,6 +25,8 @@ from .._checks import check_bool, check_positive, check_same_device, check_same_
 
 METRICS = ("l2", "cosine")
 TILE_ELEMENTS = 1 << 20  # 4 MB of float32 scores: 3x faster than 2^24 at 5000 x 5000 (bench/RESULTS.md)
+CUDA_TILE_ELEMENTS = 1 << 24  # 64 MiB of float32 scores per CUDA tile: 7 launches per tile, ~150 tiles at 50k x 50k
+_TF32_MASK = -(1 << 13)  # clears the 13 low mantissa bits of a float32: what is left is exact in TF32
 
 
 class NearestPairs(NamedTuple):
@@ -50,10 +61,80 @@ def _row_scores(a: torch.Tensor, b_t: torch.Tensor, b_sq: torch.Tensor | None) -
     return torch.addmm(b_sq, a, b_t, alpha=-2.0)
 
 
+@contextlib.contextmanager
+def _tf32_matmuls() -> Iterator[None]:
+    """TF32 tensor cores for the float32 matmuls inside (restored after)."""
+    saved = torch.backends.cuda.matmul.allow_tf32
+    torch.backends.cuda.matmul.allow_tf32 = True
+    try:
+        yield
+    finally:
+        torch.backends.cuda.matmul.allow_tf32 = saved
+
+
+def split_tolerance(dim: int) -> float:
+    """The bound on ``|computed − exact|`` of a squared distance (L2) or ``−a·b`` (cosine) from
+    :func:`nearest_pairs_split`, relative to ``|a|² + |b|²``: float32 accumulation over the ``3·dim + 2`` terms
+    (``γ_K``) and the TF32 rounding of the low parts and the dropped ``lo·lo`` products (``2^-19``)."""
+    return (3 * dim + 2) * 2.0**-24 + 2.0**-19
+
+
+def _split(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(hi, lo)`` with ``hi + lo == x`` exactly: ``hi`` is ``x`` (float32) rounded toward zero to TF32."""
+    hi = (x.view(torch.int32) & _TF32_MASK).view(torch.float32)
+    return hi, x - hi
+
+
+def _split_operands(a: torch.Tensor, b: torch.Tensor, l2: bool):
+    """``(lhs [Ns, K], rhs_t [K, Nt], bias [Nt] or None)`` whose ``addmm`` is each pair's score: the squared
+    distance (L2) or ``−a·b`` (cosine)."""
+    (a_hi, a_lo), (b_hi, b_lo) = _split(a), _split(b)
+    scale = -2.0 if l2 else -1.0  # a power of two: the scaled parts stay exact in TF32
+    lhs, rhs = [a_hi, a_lo, a_hi], [b_hi * scale, b_hi * scale, b_lo * scale]
+    bias = None
+    if l2:
+        ones = torch.ones((b.shape[0], 2), dtype=b.dtype, device=b.device)
+        lhs.extend(_split(a.square().sum(1, keepdim=True)))
+        rhs.append(ones)
+        bias = b.square().sum(1)
+    return torch.cat(lhs, 1), torch.cat(rhs, 1).T, bias
+
+
+def nearest_pairs_split(a: torch.Tensor, b: torch.Tensor, l2: bool, tile_elements: int) -> NearestPairs:
+    """:func:`nearest_pairs` of float32 rows (unit rows for cosine) by the split product on TF32 tensor cores
+    (plain float32 where there are none): one ``addmm`` per tile of full scores, its row minima, its column minima
+    against the running nearest source of every target. Ties go to the lowest index; a nearest row may differ
+    from the exact one only where the two candidates' scores are within twice :func:`split_tolerance` (relative to
+    ``|a|² + |b|²``)."""
+    n_src, n_tgt = a.shape[0], b.shape[0]
+    lhs, rhs_t, bias = _split_operands(a, b, l2)
+    rows = max(1, min(n_src, tile_elements // max(n_tgt, 1)))
+    buffer = torch.empty((rows, n_tgt), dtype=a.dtype, device=a.device)
+    nearest = torch.empty(n_src, dtype=torch.int64, device=a.device)
+    distance = torch.empty(n_src, dtype=a.dtype, device=a.device)
+    back_score = torch.full((n_tgt,), torch.inf, dtype=a.dtype, device=a.device)
+    back = torch.zeros(n_tgt, dtype=torch.int64, device=a.device)
+    with _tf32_matmuls():
+        for r0 in range(0, n_src, rows):
+            r1 = min(r0 + rows, n_src)
+            scores = buffer[: r1 - r0]
+            if bias is None:
+                torch.mm(lhs[r0:r1], rhs_t, out=scores)
+            else:
+                torch.addmm(bias, lhs[r0:r1], rhs_t, out=scores)
+            torch.min(scores, 1, out=(distance[r0:r1], nearest[r0:r1]))
+            col_score, col_row = scores.min(0)
+            better = col_score < back_score  # strict: an earlier tile (lower source index) keeps ties
+            torch.where(better, col_score, back_score, out=back_score)
+            torch.where(better, col_row + r0, back, out=back)
+    return NearestPairs(nearest, distance.clamp_min_(0.0).sqrt_() if l2 else distance.add_(1.0), back)
+
+
 def nearest_pairs(desc_src: torch.Tensor, desc_tgt: torch.Tensor, metric: str) -> NearestPairs:
     """Unchecked core: :class:`NearestPairs` ``(target [Ns], distance [Ns], source [Nt])``.
 
-    Ties go to the lowest index. Distances are Euclidean (``"l2"``) or ``1 − cos`` (``"cosine"``). Per tile of
+    Ties go to the lowest index. Distances are Euclidean (``"l2"``) or ``1 − cos`` (``"cosine"``). float32 on CUDA
+    goes through :func:`nearest_pairs_split`; otherwise, per tile of
     source rows: one ``addmm`` of scores, the row minima, then (L2: the rows' ``|a|²`` added in place) the column
     minima against the running nearest source of every target — four passes over a tile small enough to stay in
     cache.
@@ -63,6 +144,8 @@ def nearest_pairs(desc_src: torch.Tensor, desc_tgt: torch.Tensor, metric: str) -
         a = torch.nn.functional.normalize(a, dim=1)
         b = torch.nn.functional.normalize(b, dim=1)
     l2 = metric == "l2"
+    if a.is_cuda and a.dtype == torch.float32:
+        return nearest_pairs_split(a.contiguous(), b.contiguous(), l2, CUDA_TILE_ELEMENTS)
     a_sq = a.square().sum(1) if l2 else None
     b_sq = b.square().sum(1) if l2 else None
     b_t = b.T
@@ -123,7 +206,8 @@ def match_descriptors(
     Returns:
         ``[C, 2]`` int64 (source index, target index) on the input device, ordered by source index; ties
         go to the lowest index. Distances are computed in the descriptors' dtype (L2 by the expansion
-        ``|a|² − 2a·b + |b|²``, so float32 near-ties may resolve either way).
+        ``|a|² − 2a·b + |b|²``, so float32 near-ties may resolve either way); float32 on CUDA by a split product on
+        TF32 tensor cores, within :func:`split_tolerance` of float32 (:func:`nearest_pairs_split`).
     """
     max_distance = _check_inputs(desc_src, desc_tgt, metric, max_distance)
     mutual = check_bool("mutual", mutual)
