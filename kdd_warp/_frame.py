@@ -8,6 +8,8 @@ what it returns. ``COORDINATE_LIMIT`` bounds the coordinates the ops accept (flo
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 
@@ -17,9 +19,11 @@ COORDINATE_LIMIT = 1e9  # metres: beyond any georeferenced frame (the Earth's ra
 
 
 def bounds(points: torch.Tensor, name: str) -> tuple[list[float], list[float]]:
-    """Per-axis ``(lower, upper)`` of a non-empty ``[N, 3]`` cloud (one host read), checked against
-    ``COORDINATE_LIMIT``."""
+    """Per-axis ``(lower, upper)`` of a non-empty ``[N, 3]`` cloud (one host read), checked finite (NaN and inf
+    propagate to the bounds, so this is also the finiteness check) and against ``COORDINATE_LIMIT``."""
     values = torch.cat(torch.aminmax(points, dim=0)).tolist()
+    if not all(map(math.isfinite, values)):
+        raise ValueError(f"{name} contains NaN or inf")
     if max(map(abs, values)) > COORDINATE_LIMIT:
         raise ValueError(f"{name} has coordinates beyond ±{COORDINATE_LIMIT:g} m")
     return values[:3], values[3:]

@@ -203,3 +203,23 @@ def test_properties_shapes_padding_sorting_isolation(sizes, h, radius, seed):
         assert (d[valid] <= radius * (1 + 1e-6)).all()
         assert (d[:, 1:] >= d[:, :-1] - 1e-6).all()
         start += ln
+
+
+def test_rows_of_a_cloud_without_supports_are_padded_and_bounds_are_checked(device):
+    """A batch where one cloud has queries but no supports: its rows are padding, the other cloud's rows are its
+    brute-force neighbours; NaN supports are refused even when there is no query, as are NaN self-queries."""
+    pts = torch.from_numpy(uniform(30, 4)).to(device)
+    q_len, s_len = torch.tensor([20, 10], device=device), torch.tensor([30, 0], device=device)
+    idx, counts = radius_neighbors(pts, pts, 0.8, 5, q_len, s_len, return_counts=True)
+    kidx, kdist = knn(pts, pts, 3, q_len, s_len)
+    assert (idx[20:] == 30).all() and (counts[20:] == 0).all()
+    assert (kidx[20:] == 30).all() and torch.isinf(kdist[20:]).all()
+    d = torch.cdist(pts[:20].double(), pts.double())
+    np.testing.assert_array_equal(kidx[:20].cpu().numpy(), d.argsort(dim=1, stable=True)[:, :3].cpu().numpy())
+    assert torch.equal(counts[:20].cpu(), (d <= 0.8).sum(1).cpu())
+    bad = pts.clone()
+    bad[3, 1] = float("nan")
+    with pytest.raises(ValueError, match="supports contains NaN"):
+        radius_neighbors(pts[:0], bad, 0.8, 5)
+    with pytest.raises(ValueError, match="queries contains NaN"):
+        knn(bad, bad, 3)

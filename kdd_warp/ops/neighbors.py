@@ -72,16 +72,17 @@ def _pow2(v: float) -> int:
 def _local_clouds(queries: torch.Tensor, supports: torch.Tensor, query_lengths: list[int],
                   support_lengths: list[int], same: bool) -> tuple[torch.Tensor, torch.Tensor, list[list[float]]]:
     """float32 ``(queries, supports)``, each cloud minus its support cloud's box centre (in float64), and each
-    support cloud's box size (one host read per cloud)."""
-    q32 = torch.zeros(queries.shape, dtype=torch.float32, device=queries.device)
-    s32 = q32 if same else torch.empty(supports.shape, dtype=torch.float32, device=supports.device)
+    support cloud's box size (one host read per cloud, which also checks the supports finite). Query rows of a cloud
+    without supports are left unset (never queried)."""
+    s32 = torch.empty(supports.shape, dtype=torch.float32, device=supports.device)
+    q32 = s32 if same else torch.empty(queries.shape, dtype=torch.float32, device=queries.device)
     extents = []
     for q0, q1, s0, s1 in zip(offsets(query_lengths), offsets(query_lengths)[1:],
                               offsets(support_lengths), offsets(support_lengths)[1:], strict=False):
         if s1 == s0:
             extents.append([0.0, 0.0, 0.0])
             continue
-        lo, hi = _frame.bounds(supports[s0:s1], "supports")
+        lo, hi = _frame.bounds(supports[s0:s1], "queries" if same else "supports")
         origin = _frame.centre(lo, hi)
         s32[s0:s1] = _frame.local(supports[s0:s1], origin)
         if not same:
@@ -118,11 +119,22 @@ def _grid(device: str, extent: list[float], n_points: int, cell: float) -> wp.Ha
     return grid
 
 
-def _outputs(m: int, h: int, pad: int, device: torch.device) -> RadiusRows:
+def _outputs(m: int, h: int, pad: int, device: torch.device, filled: bool = True) -> RadiusRows:
+    """An empty neighbour table (padded rows, zero counts); unset with ``filled=False`` when the query kernel
+    writes every row."""
+    if not filled:
+        return RadiusRows(torch.empty((m, h), dtype=torch.int64, device=device),
+                          torch.empty((m, h), dtype=torch.float32, device=device),
+                          torch.empty(m, dtype=torch.int64, device=device))
     idx = torch.full((m, h), pad, dtype=torch.int64, device=device)
     d2 = torch.full((m, h), math.inf, dtype=torch.float32, device=device)
     counts = torch.zeros(m, dtype=torch.int64, device=device)
     return RadiusRows(idx, d2, counts)
+
+
+def _every_row_queried(query_lengths: list[int], support_lengths: list[int]) -> bool:
+    """Whether each cloud with queries has supports (then the query kernels write every row of the table)."""
+    return all(s > 0 for q, s in zip(query_lengths, support_lengths, strict=True) if q > 0)
 
 
 def _warp_rows(table: RadiusRows, pad: int) -> K.Rows:
@@ -139,11 +151,11 @@ def _support_cloud(grid: wp.HashGrid, points: wp.array, offset: int) -> K.Suppor
 
 
 def _check_inputs(queries, supports, query_lengths, support_lengths):
-    check_points("queries", queries)
-    if queries.shape[0]:
-        _frame.bounds(queries, "queries")
+    """Checked arguments; the supports' finiteness and coordinate range are checked by the search itself, from the
+    bounds it reads (the queries' too when they are the supports, cloud by cloud)."""
+    check_points("queries", queries, finite=False)
     if supports is not queries:
-        check_points("supports", supports)
+        check_points("supports", supports, finite=False)
     device = check_same_device(queries=queries, supports=supports)
     q_len = check_lengths("query_lengths", query_lengths, queries.shape[0], device)
     s_len = check_lengths("support_lengths", support_lengths, supports.shape[0], device)
@@ -151,6 +163,10 @@ def _check_inputs(queries, supports, query_lengths, support_lengths):
         raise ValueError(
             f"query_lengths has {len(q_len)} clouds but support_lengths has {len(s_len)}"
         )
+    if queries.shape[0] and not (supports is queries and q_len == s_len):
+        _frame.bounds(queries, "queries")
+    if supports.shape[0] and queries.shape[0] == 0:  # no search runs: its bounds check would not either
+        _frame.bounds(supports, "supports")
     return q_len, s_len
 
 
@@ -174,9 +190,10 @@ def radius_search(
     Counts are exact with ``exact_counts``; otherwise a count ``>= max_neighbors`` may be a lower bound
     (dense neighbourhoods stop at half the radius once they hold ``max_neighbors`` points)."""
     n = supports.shape[0]
-    table = _outputs(queries.shape[0], max_neighbors, n, queries.device)
     if n == 0 or queries.shape[0] == 0:
-        return table
+        return _outputs(queries.shape[0], max_neighbors, n, queries.device)
+    table = _outputs(queries.shape[0], max_neighbors, n, queries.device,
+                     filled=not _every_row_queried(query_lengths, support_lengths))
     same = supports is queries and query_lengths == support_lengths
     q32, s32, extents = _local_clouds(queries, supports, query_lengths, support_lengths, same)
     with _warp.scoped(q32) as device:
@@ -263,7 +280,8 @@ def knn_search(
     supports: rows are complete for any query position.
     """
     n = supports.shape[0]
-    table = _outputs(queries.shape[0], k, n, queries.device)
+    table = _outputs(queries.shape[0], k, n, queries.device,
+                     filled=n == 0 or not _every_row_queried(query_lengths, support_lengths))
     counts = table.counts
     same = supports is queries and query_lengths == support_lengths
     q32, s32, extents = _local_clouds(queries, supports, query_lengths, support_lengths, same)
@@ -286,7 +304,8 @@ def knn_search(
                 wp.launch(K.radius_query, q1 - q0, device=device, inputs=[wq, q0, cloud, radius, 1, rows])
             short = q0 + torch.nonzero(counts[q0:q1] < need).flatten()
             if short.numel():  # a margin over float32 rounding of the local coordinates and distances
-                reach = (float(q32[short].norm(dim=1).max()) + 0.5 * diagonal) * (1.0 + 1e-4) + 1e-6
+                farthest = 0.5 * diagonal if same else float(q32[short].norm(dim=1).max())  # self-queries: in the box
+                reach = (farthest + 0.5 * diagonal) * (1.0 + 1e-4) + 1e-6
             while short.numel() and radius <= reach:
                 inner, radius = radius, 2.0 * radius
                 grid = _grid(device, box, s1 - s0, radius)
