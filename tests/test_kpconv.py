@@ -51,7 +51,8 @@ def test_forward_matches_reference(device, normalize, shape):
 def test_forward_float64_and_large_c_chunks(device, monkeypatch):
     import kdd_warp.ops.kpconv as op
 
-    monkeypatch.setattr(op, "CHUNK_ELEMENTS", 15 * 6 * 7)  # 7 rows per chunk: several chunks
+    for budget in ("CHUNK_ELEMENTS", "CUDA_CHUNK_ELEMENTS"):
+        monkeypatch.setattr(op, budget, 15 * 6 * 7)  # 7 rows per chunk: several chunks
     case = make_case(device, c_in=6, dtype=torch.float64)
     torch.testing.assert_close(kpconv(*case, 0.25, "valid"), reference64(case, 0.25, "valid"), rtol=1e-12, atol=1e-12)
 
@@ -60,7 +61,8 @@ def test_forward_float64_and_large_c_chunks(device, monkeypatch):
 def test_gradients_match_reference(device, normalize, monkeypatch):
     import kdd_warp.ops.kpconv as op
 
-    monkeypatch.setattr(op, "CHUNK_ELEMENTS", 15 * 5 * 9)
+    for budget in ("CHUNK_ELEMENTS", "CUDA_CHUNK_ELEMENTS"):
+        monkeypatch.setattr(op, budget, 15 * 5 * 9)
     case = [t.requires_grad_() if t.is_floating_point() else t for t in make_case(device, dtype=torch.float64)]
     ref_case = [t.detach().clone().requires_grad_() if t.is_floating_point() else t for t in case]
     grad = torch.randn(case[0].shape[0], case[5].shape[2], dtype=torch.float64, device=device)

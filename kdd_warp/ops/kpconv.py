@@ -26,12 +26,14 @@ from .._checks import (
 from ..kernels import kpconv as K
 
 NORMALIZE = (None, "valid", "positive")
-CHUNK_ELEMENTS = 1 << 21  # aggregate entries per chunk: 8 MiB in float32
+CHUNK_ELEMENTS = 1 << 21  # aggregate entries per chunk on the CPU: 8 MiB in float32
+CUDA_CHUNK_ELEMENTS = 1 << 24  # on CUDA: 64 MiB in float32, so a layer takes one or a few chunks (launches)
 
 
-def _chunks(m: int, k: int, c: int, h: int) -> list[tuple[int, int]]:
-    """Row ranges whose aggregates ``[rows, K, C]`` and influences ``[rows, H, K]`` fit the chunk budget."""
-    rows = max(1, CHUNK_ELEMENTS // max(1, k * c, k * h))
+def _chunks(m: int, k: int, c: int, h: int, device: torch.device) -> list[tuple[int, int]]:
+    """Row ranges whose aggregates ``[rows, K, C]`` and influences ``[rows, H, K]`` fit the device's chunk budget."""
+    budget = CUDA_CHUNK_ELEMENTS if device.type == "cuda" else CHUNK_ELEMENTS
+    rows = max(1, budget // max(1, k * c, k * h))
     return [(r0, min(m, r0 + rows)) for r0 in range(0, m, rows)]
 
 
@@ -75,7 +77,7 @@ class _KPConv(torch.autograd.Function):
             views = _Views(q, s, neighbors, kernel_points, sigma, c_in, device)
             if not views.empty:
                 w_features = _warp.to_warp(features)
-                for r0, r1 in _chunks(m, k, c_in, views.h):
+                for r0, r1 in _chunks(m, k, c_in, views.h, features.device):
                     agg = views.aggregate(w_features, views.influence(r0, r1, features), r0, r1, features)
                     torch.mm(agg.view(r1 - r0, k * c_in), flat_w, out=out[r0:r1])
         if scale is not None:
@@ -102,7 +104,7 @@ class _KPConv(torch.autograd.Function):
             if not views.empty:
                 vec = _warp.vec3_type(q.dtype)
                 w_features = _warp.to_warp(features)
-                for r0, r1 in _chunks(q.shape[0], k, c_in, views.h):
+                for r0, r1 in _chunks(q.shape[0], k, c_in, views.h, features.device):
                     g = grad[r0:r1]
                     influence = views.influence(r0, r1, features)
                     if need_w:
@@ -155,13 +157,26 @@ def kpconv_unchecked(
                          features.contiguous(), kernel_points.contiguous(), weights.contiguous(), sigma, scale)
 
 
+def _check_values(named: dict[str, torch.Tensor], neighbors: torch.Tensor, n: int) -> None:
+    """The value checks in one host read: the float tensors finite, the neighbour rows in ``[0, n]``."""
+    flags = [torch.isfinite(t).all() for t in named.values()]
+    if neighbors.numel():
+        flags += [neighbors.min() >= 0, neighbors.max() <= n]
+    ok = torch.stack(flags).tolist()
+    for name, finite in zip(named, ok, strict=False):
+        if not finite:
+            raise ValueError(f"{name} contains NaN or inf")
+    if not all(ok[len(named):]):
+        raise ValueError(f"neighbors must index s_points in [0, {n}] ({n} = padding)")
+
+
 def _check_inputs(q_points, s_points, neighbors, features, kernel_points, weights, normalize) -> None:
-    check_points("q_points", q_points)
-    check_points("s_points", s_points)
-    check_points("kernel_points", kernel_points)
+    check_points("q_points", q_points, finite=False)
+    check_points("s_points", s_points, finite=False)
+    check_points("kernel_points", kernel_points, finite=False)
     check_tensor("neighbors", neighbors, (torch.int64,), ndim=2)
-    check_tensor("features", features, ndim=2)
-    check_tensor("weights", weights, ndim=3)
+    check_tensor("features", features, ndim=2, finite=False)
+    check_tensor("weights", weights, ndim=3, finite=False)
     check_same_device(q_points=q_points, s_points=s_points, neighbors=neighbors, features=features,
                       kernel_points=kernel_points, weights=weights)
     check_same_dtype(features=features, q_points=q_points, s_points=s_points, kernel_points=kernel_points,
@@ -169,8 +184,6 @@ def _check_inputs(q_points, s_points, neighbors, features, kernel_points, weight
     m, n = q_points.shape[0], s_points.shape[0]
     if neighbors.shape[0] != m:
         raise ValueError(f"neighbors must have one row per query ({m}), got shape {tuple(neighbors.shape)}")
-    if neighbors.numel() and (int(neighbors.min()) < 0 or int(neighbors.max()) > n):
-        raise ValueError(f"neighbors must index s_points in [0, {n}] ({n} = padding)")
     if features.shape[0] != n:
         raise ValueError(f"features must have one row per support point ({n}), got shape {tuple(features.shape)}")
     if features.numel() > INDEX_LIMIT:
@@ -184,6 +197,8 @@ def _check_inputs(q_points, s_points, neighbors, features, kernel_points, weight
         )
     if normalize not in NORMALIZE:
         raise ValueError(f"normalize must be one of {NORMALIZE}, got {normalize!r}")
+    _check_values({"q_points": q_points, "s_points": s_points, "kernel_points": kernel_points, "features": features,
+                   "weights": weights}, neighbors, n)
 
 
 def kpconv(
