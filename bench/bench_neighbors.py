@@ -1,6 +1,7 @@
 """Neighbour search on a 120k-point 64-beam scan: kdd_warp vs scipy cKDTree vs Open3D (CPU).
 
-Run: ``pytest bench/bench_neighbors.py --benchmark-only``. Radius 0.6 m / 32 neighbours, and kNN k=16.
+Run: ``pytest bench/bench_neighbors.py --benchmark-only``. Radius 0.6 m / 32 neighbours, and kNN k=16; the
+kdd_warp entries run on CUDA too where available (``bench/conftest.py``), normals on the same scan.
 """
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ import torch
 from clouds import lidar_scan
 from scipy.spatial import cKDTree
 
-from kdd_warp import knn, radius_neighbors
+from kdd_warp import estimate_normals, knn, radius_neighbors
 from kdd_warp.ops import neighbors
 
 RADIUS, MAX_NEIGHBORS, K = 0.6, 32, 16
@@ -35,11 +36,12 @@ def o3d_index(scan):
 
 
 @pytest.mark.benchmark(group="build 120k")
-def test_build_kdd_warp(benchmark, scan):
-    t = torch.from_numpy(scan)
+def test_build_kdd_warp(timed, device, scan):
+    t = torch.from_numpy(scan).to(device)
     wscan = neighbors._warp.to_warp(t, neighbors.wp.vec3)
-    grid = neighbors._grid("cpu", (t.max(0).values - t.min(0).values).tolist(), len(scan), RADIUS)
-    benchmark.pedantic(grid.build, args=(wscan, RADIUS), **ROUNDS)
+    grid = neighbors._grid(neighbors._warp.device_of(t), (t.max(0).values - t.min(0).values).tolist(), len(scan),
+                           RADIUS)
+    timed(grid.build, wscan, RADIUS)
 
 
 @pytest.mark.benchmark(group="build 120k")
@@ -48,9 +50,9 @@ def test_build_ckdtree(benchmark, scan):
 
 
 @pytest.mark.benchmark(group="radius 0.6 m / 32, 120k (build + query)")
-def test_radius_kdd_warp(benchmark, scan):
-    t = torch.from_numpy(scan)
-    benchmark.pedantic(radius_neighbors, args=(t, t, RADIUS, MAX_NEIGHBORS), **ROUNDS)
+def test_radius_kdd_warp(timed, device, scan):
+    t = torch.from_numpy(scan).to(device)
+    timed(radius_neighbors, t, t, RADIUS, MAX_NEIGHBORS)
 
 
 @pytest.mark.benchmark(group="radius 0.6 m / 32, 120k (build + query)")
@@ -75,19 +77,20 @@ def test_radius_open3d(benchmark, o3d_index):
 
 
 @pytest.mark.benchmark(group="radius 0.6 m / 32, 120k (query only)")
-def test_radius_query_kdd_warp(benchmark, scan):
+def test_radius_query_kdd_warp(timed, device, scan):
     """The query kernel alone on a prebuilt grid (what the op does after its build)."""
-    t = torch.from_numpy(scan)
+    t = torch.from_numpy(scan).to(device)
+    wdevice = neighbors._warp.device_of(t)
     wscan = neighbors._warp.to_warp(t, neighbors.wp.vec3)
-    grid = neighbors._grid("cpu", (t.max(0).values - t.min(0).values).tolist(), len(scan), RADIUS)
+    grid = neighbors._grid(wdevice, (t.max(0).values - t.min(0).values).tolist(), len(scan), RADIUS)
     grid.build(wscan, RADIUS)
     rows = neighbors._warp_rows(neighbors._outputs(len(scan), MAX_NEIGHBORS, len(scan), t.device), len(scan))
     args = [neighbors._support_cloud(grid, wscan, 0), RADIUS, 0, rows]
 
     def run():
-        neighbors.wp.launch(neighbors.K.radius_query_self, len(scan), inputs=args, device="cpu")
+        neighbors.wp.launch(neighbors.K.radius_query_self, len(scan), inputs=args, device=wdevice)
 
-    benchmark.pedantic(run, **ROUNDS)
+    timed(run)
 
 
 @pytest.mark.benchmark(group="radius 0.6 m / 32, 120k (query only)")
@@ -100,9 +103,15 @@ def test_radius_query_ckdtree(benchmark, scan, tree, workers):
 
 
 @pytest.mark.benchmark(group="knn k=16, 120k (build + query)")
-def test_knn_kdd_warp(benchmark, scan):
-    t = torch.from_numpy(scan)
-    benchmark.pedantic(knn, args=(t, t, K), **ROUNDS)
+def test_knn_kdd_warp(timed, device, scan):
+    t = torch.from_numpy(scan).to(device)
+    timed(knn, t, t, K)
+
+
+@pytest.mark.benchmark(group="normals k=16, 120k")
+def test_normals_kdd_warp(timed, device, scan):
+    """``estimate_normals`` (kNN + float64 PCA) on the scan: kdd_warp alone (the GPU suite's normals case)."""
+    timed(estimate_normals, torch.from_numpy(scan).to(device), k=K)
 
 
 @pytest.mark.benchmark(group="knn k=16, 120k (build + query)")

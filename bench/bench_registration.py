@@ -179,6 +179,23 @@ def test_matching(benchmark, size):
           f"{med['after'] * 1e3:.0f} ms ({med['before'] / med['after']:.1f}x)")
 
 
+@pytest.mark.parametrize("tile_log2", [22, 24, 26])
+def test_mutual_matching_kdd_warp(benchmark, timed, device, tile_log2, monkeypatch):
+    """``match_descriptors`` (mutual, L2) of unit 32-d descriptors: 5k x 5k on the CPU, 50k x 50k on CUDA (the GPU
+    suite's case) under CUDA tile budgets of 2^tile_log2 scores (the CPU path does not use it: one entry)."""
+    from kdd_warp import match_descriptors
+    from kdd_warp.ops import matching
+
+    if device == "cpu" and tile_log2 != 24:
+        pytest.skip("the CUDA tile budget does not apply on the CPU")
+    monkeypatch.setattr(matching, "CUDA_TILE_ELEMENTS", 1 << tile_log2)
+    n = 5000 if device == "cpu" else 50_000
+    g = torch.Generator().manual_seed(0)
+    a, b = (torch.nn.functional.normalize(torch.randn(n, 32, generator=g), dim=1).to(device) for _ in range(2))
+    benchmark.group = f"mutual matching {n} x {n} x 32"
+    timed(match_descriptors, a, b)
+
+
 PIPELINE_ROWS: dict[str, list[dict]] = {}
 
 
