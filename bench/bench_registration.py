@@ -179,7 +179,7 @@ def test_matching(benchmark, size):
           f"{med['after'] * 1e3:.0f} ms ({med['before'] / med['after']:.1f}x)")
 
 
-@pytest.mark.parametrize("tile_log2", [22, 24, 26])
+@pytest.mark.parametrize("tile_log2", [22, 23, 24, 25, 26])
 def test_mutual_matching_kdd_warp(benchmark, timed, device, tile_log2, monkeypatch):
     """``match_descriptors`` (mutual, L2) of unit 32-d descriptors: 5k x 5k on the CPU, 50k x 50k on CUDA (the GPU
     suite's case) under CUDA tile budgets of 2^tile_log2 scores (the CPU path does not use it: one entry)."""
