@@ -107,71 +107,90 @@ def grid_subsample(
     return subsample(points, voxel_size, cloud_lengths, mode)
 
 
+def _first_points(points: torch.Tensor, lo: torch.Tensor, voxel_size: float, lengths: list[int], with_local: bool):
+    """Per point (global rows): its voxel relative to its cloud's lowest voxel (int64 ``[N, 3]``), with
+    ``with_local`` its coordinates relative to that voxel's corner (float64 ``[N, 3]``, else empty), the first point
+    of its voxel (int32 ``[N]``) and whether it is that point (int32 flags ``[N]``). One table per cloud."""
+    n, device = points.shape[0], points.device
+    starts = offsets(lengths)
+    clouds = [(b, s0, s1) for b, (s0, s1) in enumerate(zip(starts, starts[1:], strict=False)) if s1 > s0]
+    bases = offsets([table_capacity(s1 - s0) for _, s0, s1 in clouds])
+    keys = torch.full((bases[-1],), -1, dtype=torch.int64, device=device)
+    first = torch.full((bases[-1],), INT32_MAX, dtype=torch.int32, device=device)
+    slot, first_of, flags = (torch.empty(n, dtype=torch.int32, device=device) for _ in range(3))
+    cells = torch.empty((n, 3), dtype=torch.int64, device=device)
+    local = torch.empty((n if with_local else 0, 3), dtype=torch.float64, device=device)
+    vec = _warp.vec3_type(points.dtype)
+    with _warp.scoped(points) as wdevice:
+        w_points, w_lo = _warp.to_warp(points, vec), _warp.to_warp(lo, vec)
+        w_cells, w_local = _warp.to_warp(cells, wp.vec3l), _warp.to_warp(local, wp.vec3d)
+        tables = [first_point_table(keys[b0:b1], first[b0:b1], slot) for b0, b1 in zip(bases, bases[1:], strict=False)]
+        for (b, s0, s1), table in zip(clouds, tables, strict=True):
+            wp.launch(K.insert_points, s1 - s0, device=wdevice,
+                      inputs=[w_points, s0, w_lo, b, wp.float64(voxel_size), table, w_cells, w_local])
+        w_first_of, w_flags = _warp.to_warp(first_of), _warp.to_warp(flags)
+        for (_, s0, s1), table in zip(clouds, tables, strict=True):
+            wp.launch(K.mark_first, s1 - s0, device=wdevice, inputs=[table, s0, w_flags, w_first_of])
+    return cells, local, first_of, flags
+
+
+def _output_rows(first_of: torch.Tensor, flags: torch.Tensor):
+    """``(rank [N + 1], inverse [N], first_points [N])``: ``rank[i]`` the first points among rows ``< i``, each
+    point's output row and, at each output row, its voxel's first point (the first ``S`` entries are set)."""
+    n = first_of.shape[0]
+    rank = torch.zeros(n + 1, dtype=torch.int64, device=first_of.device)
+    torch.cumsum(flags, 0, out=rank[1:])
+    inverse, first_points = torch.empty(n, dtype=torch.int64, device=first_of.device), torch.empty_like(rank[1:])
+    with _warp.scoped(first_of) as wdevice:
+        wp.launch(K.assign_rows, n, device=wdevice, inputs=[_warp.to_warp(first_of), _warp.to_warp(rank[1:]),
+                                                           _warp.to_warp(inverse), _warp.to_warp(first_points)])
+    return rank, inverse, first_points
+
+
+def _read_sizes(rank: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, voxel_size: float, lengths: list[int]):
+    """The call's one host read: the voxels per cloud (int64 ``[B]`` on the device, and their total), with the
+    bounds checked (:func:`_check_extent`)."""
+    ends = torch.tensor(offsets(lengths)[1:], dtype=torch.int64).to(rank.device, non_blocking=True)
+    summary = torch.cat([rank[ends].double(), lo.flatten().double(), hi.flatten().double()]).tolist()
+    _check_extent(summary[len(lengths):], voxel_size, len(lengths))
+    totals = torch.tensor([int(v) for v in summary[: len(lengths)]], dtype=torch.int64)
+    return totals.diff(prepend=totals.new_zeros(1)).to(rank.device), int(totals[-1])
+
+
 def subsample(points: torch.Tensor, voxel_size: float, lengths: list[int], mode: str) -> Subsampled:
-    """Unchecked core of :func:`grid_subsample` (it checks that the points are finite: one host read in all, of
-    the voxel count and the bounds, after every launch that does not need the output size)."""
+    """Unchecked core of :func:`grid_subsample`; it checks the points finite and in range from the bounds it reads
+    anyway (one host read in all, after every launch that does not need the output size)."""
     n, device = points.shape[0], points.device
     if n == 0:
         return Subsampled(points[:0], torch.zeros(len(lengths), dtype=torch.int64, device=device),
                           torch.empty(0, dtype=torch.int64, device=device))
     points = points.contiguous()
-    starts = offsets(lengths)
-    clouds = [(b, s0, s1) for b, (s0, s1) in enumerate(zip(starts, starts[1:], strict=False)) if s1 > s0]
-    capacities = [table_capacity(s1 - s0) for _, s0, s1 in clouds]
     lo, hi = _cloud_bounds(points, lengths)
-    with_local = mode != "first"
-    cells = torch.empty((n, 3), dtype=torch.int64, device=device)
-    local = torch.empty((n if with_local else 0, 3), dtype=torch.float64, device=device)
-    keys = torch.full((sum(capacities),), -1, dtype=torch.int64, device=device)
-    first = torch.full((sum(capacities),), INT32_MAX, dtype=torch.int32, device=device)
-    slot, first_of, flags = (torch.empty(n, dtype=torch.int32, device=device) for _ in range(3))
-    rank = torch.zeros(n + 1, dtype=torch.int64, device=device)  # rank[i + 1]: first points among 0..i
-    inverse = torch.empty(n, dtype=torch.int64, device=device)
-    first_points = torch.empty(n, dtype=torch.int64, device=device)
-    vec = _warp.vec3_type(points.dtype)
+    cells, local, first_of, flags = _first_points(points, lo, voxel_size, lengths, mode != "first")
+    rank, inverse, first_points = _output_rows(first_of, flags)
+    if mode == "first":
+        sub_lengths, s = _read_sizes(rank, lo, hi, voxel_size, lengths)
+        return Subsampled(points[first_points[:s]], sub_lengths, inverse)
     with _warp.scoped(points) as wdevice:
-        w_points, w_lo, w_slot = _warp.to_warp(points, vec), _warp.to_warp(lo, vec), _warp.to_warp(slot)
-        w_cells, w_local = _warp.to_warp(cells, wp.vec3l), _warp.to_warp(local, wp.vec3d)
-        w_keys, w_first, w_first_of, w_flags = (_warp.to_warp(t) for t in (keys, first, first_of, flags))
-        tables, base = [], 0
-        for (b, s0, s1), capacity in zip(clouds, capacities, strict=True):
-            table = voxel_hash.FirstPoints()
-            table.keys, table.first, table.slot = w_keys[base:base + capacity], w_first[base:base + capacity], w_slot
-            tables.append(table)
-            base += capacity
-            wp.launch(K.insert_points, s1 - s0, device=wdevice,
-                      inputs=[w_points, s0, w_lo, b, wp.float64(voxel_size), table, w_cells, w_local])
-        for (_, s0, s1), table in zip(clouds, tables, strict=True):
-            wp.launch(K.mark_first, s1 - s0, device=wdevice, inputs=[table, s0, w_flags, w_first_of])
-        torch.cumsum(flags, 0, out=rank[1:])
-        wp.launch(K.assign_rows, n, device=wdevice, inputs=[w_first_of, _warp.to_warp(rank[1:]),
-                                                           _warp.to_warp(inverse), _warp.to_warp(first_points)])
-        if with_local:
-            members = _members(local, cells, inverse, voxel_size)
-        if mode == "barycenter":
-            sums = torch.zeros((n, 3), dtype=torch.float32, device=device)
-            counts = torch.zeros(n, dtype=torch.float32, device=device)
-            w_sums, w_counts = _warp.to_warp(sums, wp.vec3), _warp.to_warp(counts)
-            wp.launch(K.accumulate_offsets, n, device=wdevice, inputs=[members, w_first_of, w_sums, w_counts])
-        elif mode == "center_nearest":
+        members = _members(local, cells, inverse, voxel_size)
+        if mode == "center_nearest":
             best_d2 = torch.full((n,), math.inf, dtype=torch.float32, device=device)
             best_idx = torch.full((n,), INT32_MAX, dtype=torch.int32, device=device)
             w_best_d2 = _warp.to_warp(best_d2)
             wp.launch(K.nearest_center_distance, n, device=wdevice, inputs=[members, w_best_d2])
             wp.launch(K.nearest_center_index, n, device=wdevice, inputs=[members, w_best_d2, _warp.to_warp(best_idx)])
-        ends = torch.tensor(starts[1:], dtype=torch.int64).to(device, non_blocking=True)
-        summary = torch.cat([rank[ends].double(), lo.flatten().double(), hi.flatten().double()]).tolist()
-        _check_extent(summary[len(lengths):], voxel_size, len(lengths))
-        totals = [int(v) for v in summary[: len(lengths)]]
-        sub_lengths = torch.tensor(totals, dtype=torch.int64).diff(prepend=torch.zeros(1, dtype=torch.int64)).to(device)
-        s = totals[-1]
-        if mode == "first":
-            return Subsampled(points[first_points[:s]], sub_lengths, inverse)
-        if mode == "center_nearest":
+            sub_lengths, s = _read_sizes(rank, lo, hi, voxel_size, lengths)
             return Subsampled(points[best_idx[:s].long()], sub_lengths, inverse)
+        w_first_of = _warp.to_warp(first_of)
+        sums, counts = torch.zeros((n, 3), dtype=torch.float32, device=device), torch.zeros(n, device=device)
+        w_sums, w_counts = _warp.to_warp(sums, wp.vec3), _warp.to_warp(counts)
+        wp.launch(K.accumulate_offsets, n, device=wdevice, inputs=[members, w_first_of, w_sums, w_counts])
+        sub_lengths, s = _read_sizes(rank, lo, hi, voxel_size, lengths)
+        vec = _warp.vec3_type(points.dtype)
         out = torch.empty((s, 3), dtype=points.dtype, device=device)
-        w_out = _warp.to_warp(out, vec)
-        for b, s0, s1 in clouds:
-            wp.launch(K.finish_barycenter, s1 - s0, device=wdevice,
-                      inputs=[members, s0, w_lo, b, w_first_of, w_sums, w_counts, w_out])
+        w_out, w_lo = _warp.to_warp(out, vec), _warp.to_warp(lo, vec)
+        for b, (s0, s1) in enumerate(zip(offsets(lengths), offsets(lengths)[1:], strict=False)):
+            if s1 > s0:
+                wp.launch(K.finish_barycenter, s1 - s0, device=wdevice,
+                          inputs=[members, s0, w_lo, b, w_first_of, w_sums, w_counts, w_out])
     return Subsampled(out, sub_lengths, inverse)
