@@ -84,7 +84,8 @@ def test_radius_query_kdd_warp(timed, device, scan):
     wscan = neighbors._warp.to_warp(t, neighbors.wp.vec3)
     grid = neighbors._grid(wdevice, (t.max(0).values - t.min(0).values).tolist(), len(scan), RADIUS)
     grid.build(wscan, RADIUS)
-    rows = neighbors._warp_rows(neighbors._outputs(len(scan), MAX_NEIGHBORS, len(scan), t.device), len(scan))
+    table = neighbors._outputs(len(scan), MAX_NEIGHBORS, len(scan), t.device)
+    rows = neighbors._warp_rows(table, len(scan), neighbors._sorts_in_kernel(t.device))  # the op sorts after, on CUDA
     args = [neighbors._support_cloud(grid, wscan, 0), RADIUS, 0, rows]
 
     def run():

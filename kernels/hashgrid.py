@@ -2,7 +2,8 @@
 
 ``wp.HashGrid`` yields every point of the cells overlapping the query ball, in no order; these kernels
 apply the radius test and keep the nearest ``H`` (ties broken by the lower index) in a max-heap held in
-the output row itself, sorted ascending once at the end; unused slots hold ``inf`` and the pad index. Grids are built
+the output row itself, sorted ascending once at the end (by the kernel where ``Rows.sort`` is set, else by the op
+afterwards); unused slots hold ``inf`` and the pad index. Grids are built
 with cells of the query radius (see ``query_row``).
 """
 
@@ -24,12 +25,14 @@ class Supports:
 @wp.struct
 class Rows:
     """The neighbour table: ``idx [M, H]`` global support rows (``pad`` where unused), ``d2 [M, H]`` squared
-    distances (``inf`` where unused), ``counts [M]`` supports found within the radius."""
+    distances (``inf`` where unused), ``counts [M]`` supports found within the radius; ``sort`` (0/1) whether the
+    kernels leave rows sorted ascending (else they stay max-heaps, sorted by the caller)."""
 
     idx: wp.array2d(dtype=wp.int64)
     d2: wp.array2d(dtype=float)
     counts: wp.array(dtype=wp.int64)
     pad: wp.int64
+    sort: int
 
 
 @wp.func
@@ -142,7 +145,8 @@ def query_row(q: wp.vec3, row: int, supports: Supports, radius: float, exact_cou
         n = gather_shell(q, row, supports, -1.0, half, rows, 0)
         if n < H:
             n = gather_shell(q, row, supports, half * half, radius, rows, n)
-    heap_sort(row, wp.min(n, H), rows.idx, rows.d2)
+    if rows.sort != 0:
+        heap_sort(row, wp.min(n, H), rows.idx, rows.d2)
     rows.counts[row] = wp.int64(n)
 
 
@@ -173,7 +177,9 @@ def extend_rows(
     row = int(listed[wp.tid()])
     H = rows.idx.shape[1]
     n = int(rows.counts[row])
-    reverse(row, wp.min(n, H), rows.idx, rows.d2)
+    if rows.sort != 0:
+        reverse(row, wp.min(n, H), rows.idx, rows.d2)
     n = gather_shell(queries[row], row, supports, inner * inner, radius, rows, n)
-    heap_sort(row, wp.min(n, H), rows.idx, rows.d2)
+    if rows.sort != 0:
+        heap_sort(row, wp.min(n, H), rows.idx, rows.d2)
     rows.counts[row] = wp.int64(n)

@@ -223,3 +223,28 @@ def test_rows_of_a_cloud_without_supports_are_padded_and_bounds_are_checked(devi
         radius_neighbors(pts[:0], bad, 0.8, 5)
     with pytest.raises(ValueError, match="queries contains NaN"):
         knn(bad, bad, 3)
+
+
+@pytest.mark.parametrize("op", ["radius", "radius_exact", "knn"])
+def test_rows_sorted_after_the_kernel_match_rows_sorted_in_it(device, monkeypatch, op):
+    """Where the kernels leave max-heaps (CUDA) the op sorts them by packed (distance, index) keys: the same rows
+    as the kernel's own heap sort, on ties (a dyadic grid), sparse outliers (kNN retries), batches, chunked sorts."""
+    from kdd_warp.ops import neighbors as nb
+
+    grid = np.stack(np.meshgrid(*[np.arange(6) * 0.25] * 3, indexing="ij"), -1).reshape(-1, 3)
+    pts = torch.from_numpy(np.concatenate([grid, uniform(300, 8) * 3.0, [[40.0, 40, 40], [-40.0, 0, 0]]])).float()
+    pts = pts.to(device)
+    lengths = torch.tensor([216, 302], device=device)
+
+    def run():
+        if op == "knn":
+            return knn(pts, pts, 12, lengths, lengths)
+        return radius_neighbors(pts, pts, 0.6, 16, lengths, lengths, return_counts=op == "radius_exact")
+
+    monkeypatch.setattr(nb, "KERNEL_SORT_DEVICES", ("cpu", "cuda"))
+    in_kernel = run()
+    monkeypatch.setattr(nb, "KERNEL_SORT_DEVICES", ())
+    monkeypatch.setattr(nb, "SORT_CHUNK_ENTRIES", 16 * 37)  # several sort chunks, a ragged last one
+    after = run()
+    for a, b in zip(in_kernel if op != "radius" else [in_kernel], after if op != "radius" else [after], strict=True):
+        assert torch.equal(a, b)

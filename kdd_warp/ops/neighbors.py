@@ -33,6 +33,8 @@ _PILOT_SUPPORTS = 8192
 _PILOT_SUPPORTS_MAX = 2**20
 _PILOT_FACTOR = 1.25
 TABLE_ENTRY_BYTES = 12  # an int64 index and a float32 squared distance per neighbour slot
+KERNEL_SORT_DEVICES = ("cpu",)  # where the query kernels sort their rows; elsewhere one torch sort of packed keys
+SORT_CHUNK_ENTRIES = 1 << 23  # table entries per packed-key sort (its keys, values and indices: 192 MiB)
 
 
 class RadiusRows(NamedTuple):
@@ -137,11 +139,28 @@ def _every_row_queried(query_lengths: list[int], support_lengths: list[int]) -> 
     return all(s > 0 for q, s in zip(query_lengths, support_lengths, strict=True) if q > 0)
 
 
-def _warp_rows(table: RadiusRows, pad: int) -> K.Rows:
+def _warp_rows(table: RadiusRows, pad: int, sort: bool = True) -> K.Rows:
     rows = K.Rows()
     rows.idx, rows.d2, rows.counts = (_warp.to_warp(t) for t in table)
-    rows.pad = pad
+    rows.pad, rows.sort = pad, int(sort)
     return rows
+
+
+def _sorts_in_kernel(device: torch.device) -> bool:
+    return device.type in KERNEL_SORT_DEVICES
+
+
+def sort_rows(table: RadiusRows) -> None:
+    """Sort each row of a table of max-heaps ascending by (squared distance, index), in place: a row sort of
+    int64 keys ``bits(d²) << 32 | index`` (non-negative float32 bits order as integers; indices are < 2³¹), by
+    chunks of ``SORT_CHUNK_ENTRIES``."""
+    m, h = table.indices.shape
+    rows = max(1, SORT_CHUNK_ENTRIES // max(h, 1))
+    for r0 in range(0, m, rows):
+        idx, d2 = table.indices[r0:r0 + rows], table.sq_distances[r0:r0 + rows]
+        keys = ((d2.view(torch.int32).to(torch.int64) << 32) | idx).sort(dim=1).values
+        idx.copy_(keys & 0xFFFFFFFF)
+        d2.copy_((keys >> 32).to(torch.int32).view(torch.float32))
 
 
 def _support_cloud(grid: wp.HashGrid, points: wp.array, offset: int) -> K.Supports:
@@ -195,9 +214,10 @@ def radius_search(
     table = _outputs(queries.shape[0], max_neighbors, n, queries.device,
                      filled=not _every_row_queried(query_lengths, support_lengths))
     same = supports is queries and query_lengths == support_lengths
+    in_kernel = _sorts_in_kernel(queries.device)
     q32, s32, extents = _local_clouds(queries, supports, query_lengths, support_lengths, same)
     with _warp.scoped(q32) as device:
-        wq, ws, rows = _warp.to_warp(q32, wp.vec3), _warp.to_warp(s32, wp.vec3), _warp_rows(table, n)
+        wq, ws, rows = _warp.to_warp(q32, wp.vec3), _warp.to_warp(s32, wp.vec3), _warp_rows(table, n, in_kernel)
         for q0, q1, s0, s1, box in zip(
             offsets(query_lengths), offsets(query_lengths)[1:],
             offsets(support_lengths), offsets(support_lengths)[1:], extents, strict=False,
@@ -212,6 +232,8 @@ def radius_search(
             else:
                 wp.launch(K.radius_query, q1 - q0, device=device,
                           inputs=[wq, q0, cloud, radius, int(exact_counts), rows])
+    if not in_kernel:
+        sort_rows(table)
     return table
 
 
@@ -284,9 +306,10 @@ def knn_search(
                      filled=n == 0 or not _every_row_queried(query_lengths, support_lengths))
     counts = table.counts
     same = supports is queries and query_lengths == support_lengths
+    in_kernel = _sorts_in_kernel(queries.device)
     q32, s32, extents = _local_clouds(queries, supports, query_lengths, support_lengths, same)
     with _warp.scoped(q32) as device:
-        wq, ws, rows = _warp.to_warp(q32, wp.vec3), _warp.to_warp(s32, wp.vec3), _warp_rows(table, n)
+        wq, ws, rows = _warp.to_warp(q32, wp.vec3), _warp.to_warp(s32, wp.vec3), _warp_rows(table, n, in_kernel)
         bounds = zip(offsets(query_lengths), offsets(query_lengths)[1:],
                      offsets(support_lengths), offsets(support_lengths)[1:], extents, strict=False)
         for q0, q1, s0, s1, box in bounds:
@@ -313,6 +336,8 @@ def knn_search(
                 wp.launch(K.extend_rows, short.numel(), device=device,
                           inputs=[wq, _warp.to_warp(short), _support_cloud(grid, ws, s0), inner, radius, rows])
                 short = short[counts[short] < need]
+    if not in_kernel and n:
+        sort_rows(table)
     return KNNRows(table.indices, table.sq_distances)
 
 
