@@ -203,3 +203,48 @@ def test_properties_shapes_padding_sorting_isolation(sizes, h, radius, seed):
         assert (d[valid] <= radius * (1 + 1e-6)).all()
         assert (d[:, 1:] >= d[:, :-1] - 1e-6).all()
         start += ln
+
+
+def test_rows_of_a_cloud_without_supports_are_padded_and_bounds_are_checked(device):
+    """A batch where one cloud has queries but no supports: its rows are padding, the other cloud's rows are its
+    brute-force neighbours; NaN supports are refused even when there is no query, as are NaN self-queries."""
+    pts = torch.from_numpy(uniform(30, 4)).to(device)
+    q_len, s_len = torch.tensor([20, 10], device=device), torch.tensor([30, 0], device=device)
+    idx, counts = radius_neighbors(pts, pts, 0.8, 5, q_len, s_len, return_counts=True)
+    kidx, kdist = knn(pts, pts, 3, q_len, s_len)
+    assert (idx[20:] == 30).all() and (counts[20:] == 0).all()
+    assert (kidx[20:] == 30).all() and torch.isinf(kdist[20:]).all()
+    d = torch.cdist(pts[:20].double(), pts.double())
+    np.testing.assert_array_equal(kidx[:20].cpu().numpy(), d.argsort(dim=1, stable=True)[:, :3].cpu().numpy())
+    assert torch.equal(counts[:20].cpu(), (d <= 0.8).sum(1).cpu())
+    bad = pts.clone()
+    bad[3, 1] = float("nan")
+    with pytest.raises(ValueError, match="supports contains NaN"):
+        radius_neighbors(pts[:0], bad, 0.8, 5)
+    with pytest.raises(ValueError, match="queries contains NaN"):
+        knn(bad, bad, 3)
+
+
+@pytest.mark.parametrize("op", ["radius", "radius_exact", "knn"])
+def test_rows_sorted_after_the_kernel_match_rows_sorted_in_it(device, monkeypatch, op):
+    """Where the kernels leave max-heaps (CUDA) the op sorts them by packed (distance, index) keys: the same rows
+    as the kernel's own heap sort, on ties (a dyadic grid), sparse outliers (kNN retries), batches, chunked sorts."""
+    from kdd_warp.ops import neighbors as nb
+
+    grid = np.stack(np.meshgrid(*[np.arange(6) * 0.25] * 3, indexing="ij"), -1).reshape(-1, 3)
+    pts = torch.from_numpy(np.concatenate([grid, uniform(300, 8) * 3.0, [[40.0, 40, 40], [-40.0, 0, 0]]])).float()
+    pts = pts.to(device)
+    lengths = torch.tensor([216, 302], device=device)
+
+    def run():
+        if op == "knn":
+            return knn(pts, pts, 12, lengths, lengths)
+        return radius_neighbors(pts, pts, 0.6, 16, lengths, lengths, return_counts=op == "radius_exact")
+
+    monkeypatch.setattr(nb, "KERNEL_SORT_DEVICES", ("cpu", "cuda"))
+    in_kernel = run()
+    monkeypatch.setattr(nb, "KERNEL_SORT_DEVICES", ())
+    monkeypatch.setattr(nb, "SORT_CHUNK_ENTRIES", 16 * 37)  # several sort chunks, a ragged last one
+    after = run()
+    for a, b in zip(in_kernel if op != "radius" else [in_kernel], after if op != "radius" else [after], strict=True):
+        assert torch.equal(a, b)
