@@ -179,3 +179,11 @@ def test_split_product_breaks_exact_ties_by_lowest_index(device):
     np.testing.assert_array_equal(got.target.cpu().numpy(), d.argmin(1))
     np.testing.assert_array_equal(got.source.cpu().numpy(), d.argmin(0))
     np.testing.assert_allclose(got.distance.cpu().numpy(), d.min(1), rtol=1e-6)
+
+
+def test_descriptors_that_require_grad(device):
+    """Matching returns indices, with no gradient: descriptors from a network (requiring grad) match as detached."""
+    g = torch.Generator().manual_seed(5)
+    a, b = torch.randn(300, 16, generator=g), torch.randn(400, 16, generator=g)
+    got = match_descriptors(a.to(device).requires_grad_(), b.to(device))
+    assert torch.equal(got, match_descriptors(a.to(device), b.to(device)))

@@ -130,8 +130,10 @@ def nearest_pairs_split(a: torch.Tensor, b: torch.Tensor, l2: bool, tile_element
     return NearestPairs(nearest, distance.clamp_min_(0.0).sqrt_() if l2 else distance.add_(1.0), back)
 
 
+@torch.no_grad()
 def nearest_pairs(desc_src: torch.Tensor, desc_tgt: torch.Tensor, metric: str) -> NearestPairs:
-    """Unchecked core: :class:`NearestPairs` ``(target [Ns], distance [Ns], source [Nt])``.
+    """Unchecked core: :class:`NearestPairs` ``(target [Ns], distance [Ns], source [Nt])``, with no gradient
+    (descriptors that require one are read as they are).
 
     Ties go to the lowest index. Distances are Euclidean (``"l2"``) or ``1 − cos`` (``"cosine"``). float32 on CUDA
     goes through :func:`nearest_pairs_split`; otherwise, per tile of
