@@ -317,7 +317,7 @@ def ab_times() -> dict[str, float]:
     from kdd_warp.odometry.config import OdometryConfig
     from kdd_warp.odometry.frontend import FPFHFrontEnd
     from kdd_warp.ops.kpconv import kpconv
-    from kdd_warp.ops.sweep import SweepClouds
+    from kdd_warp.structures.sweep import SweepClouds
 
     torch.set_num_threads(1)
     out = {}

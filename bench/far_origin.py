@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 import kdd_warp
-from kdd_warp.ops.voxel_map import VoxelHashMap
+from kdd_warp.structures.voxel_map import VoxelHashMap
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "libpointmatcher_car_pair"
 OFFSETS = (0.0, 3e2, 1e3, 1e5, 5e6)

@@ -24,7 +24,7 @@ _EXPORTS = {
     "register": "registration",
     "select_keypoints": "models.keypoints",
     "TCKDD": "models.tckdd",
-    "VoxelHashMap": "ops.voxel_map",
+    "VoxelHashMap": "structures.voxel_map",
     "OdometryConfig": "odometry.config",
     "KDDOdometry": "odometry.pipeline",
 }

@@ -6,7 +6,7 @@ of a sweep apart: error ~``(|ξ|/1024)²``, far below float32 rounding for a swe
 lookup instead of an exponential. Stage A keeps, per voxel of edge ``v_a``, the lowest-index kept point; stage B
 does the same with ``v_b`` over the stage-A points only (KISS-ICP's two-stage subsampling of the deskewed scan).
 Voxels are hashed into first-point tables (``voxel_hash.FirstPoints``) by their keys around the sensor
-(``voxel_hash.local_key``: ±2²⁰ voxels, which the crop keeps every point within, see ``ops/sweep.py``; a point
+(``voxel_hash.local_key``: ±2²⁰ voxels, which the crop keeps every point within, see ``structures/sweep.py``; a point
 without a key is dropped as cropped); the tables are reused across frames.
 """
 

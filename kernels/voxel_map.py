@@ -1,6 +1,6 @@
 """A voxel hash map for LiDAR odometry: open addressing on int64 voxel keys, fixed point slots per voxel.
 
-Points are float32 coordinates in the map's local frame (``ops/voxel_map.py`` keeps its origin near the
+Points are float32 coordinates in the map's local frame (``structures/voxel_map.py`` keeps its origin near the
 sensor). Voxel ``floor(p / v)`` is packed 21 bits per axis (relative to ``ORIGIN``, so ±2^20 voxels around the
 local origin) into an int64 key, hashed and probed linearly; a voxel outside that range has no key
 (:func:`in_key_range`): such points are never stored nor matched, so keys never alias. Keys are claimed with

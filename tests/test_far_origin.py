@@ -24,7 +24,7 @@ from kdd_warp import grid_subsample, icp, knn, radius_neighbors, register
 from kdd_warp.datasets.synthetic import SyntheticScene, simulate_scan
 from kdd_warp.odometry.config import OdometryConfig
 from kdd_warp.odometry.pipeline import KDDOdometry
-from kdd_warp.ops.voxel_map import VoxelHashMap
+from kdd_warp.structures.voxel_map import VoxelHashMap
 from kdd_warp.se3 import se3_exp
 
 OFFSETS = (0.0, 1e3, 1e5, 5e6)
@@ -234,7 +234,7 @@ def test_long_icp_drive():
 
 def test_key_ranges_checked_at_construction():
     """A map or a scan crop whose range spans more voxels than the keys hold is refused (keys would alias)."""
-    from kdd_warp.ops.sweep import ScanPreprocessor
+    from kdd_warp.structures.sweep import ScanPreprocessor
 
     with pytest.raises(ValueError, match="2\\^20"):
         VoxelHashMap(voxel_size=0.05, max_range=6e4)

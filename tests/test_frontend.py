@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 
 from kdd_warp.odometry.config import OdometryConfig
 from kdd_warp.odometry.frontend import FrontEnd
-from kdd_warp.ops.sweep import SweepClouds
+from kdd_warp.structures.sweep import SweepClouds
 from kdd_warp.result import Features
 
 

@@ -244,7 +244,7 @@ def test_icp_builds_one_grid_per_call(device, monkeypatch):
 @pytest.mark.parametrize("plane", [False, True])
 def test_fused_nearest_system_equals_brute_force_pairs(device, plane):
     """icp()'s fused launch = the normal equations of float32 brute-force nearest pairs within the radius."""
-    from kdd_warp.ops.gauss_newton import DeviceGaussNewton
+    from kdd_warp.structures.gauss_newton import DeviceGaussNewton
     from kdd_warp.ops.icp import nearest_system
 
     rng = np.random.default_rng(13)
@@ -325,9 +325,9 @@ def test_noisy_near_degenerate_plane_is_flagged(device):
 
 def test_results_are_named_tuples():
     """The normal equations and the nearest query name their fields; unpacking keeps working."""
-    from kdd_warp.ops.gauss_newton import DeviceGaussNewton
+    from kdd_warp.structures.gauss_newton import DeviceGaussNewton
     from kdd_warp.ops.icp import nearest_system
-    from kdd_warp.ops.nearest import NearestIndex
+    from kdd_warp.structures.nearest import NearestIndex
 
     rng = np.random.default_rng(23)
     p = torch.tensor(rng.uniform(-1, 1, (50, 3)))

@@ -7,7 +7,7 @@ import pytest
 import torch
 from clouds import clustered, lidar_scan, uniform, with_duplicates
 
-from kdd_warp.ops.nearest import NearestIndex
+from kdd_warp.structures.nearest import NearestIndex
 from kdd_warp.se3 import se3_exp
 
 

@@ -8,7 +8,7 @@ import pytest
 import torch
 from scipy.linalg import expm
 
-from kdd_warp.ops.sweep import ScanPreprocessor
+from kdd_warp.structures.sweep import ScanPreprocessor
 from kdd_warp.se3 import hat
 
 

@@ -8,7 +8,7 @@ import torch
 
 from kdd_warp.datasets.io import write_map_ply
 from kdd_warp.ops.icp import icp_normal_equations
-from kdd_warp.ops.voxel_map import VoxelHashMap
+from kdd_warp.structures.voxel_map import VoxelHashMap
 from kdd_warp.se3 import se3_exp
 
 
@@ -254,7 +254,7 @@ def test_cached_icp_system_equals_uncached(device, motion):
 def host_gauss_newton(system, T, max_iterations: int, tolerance: float):
     """The reference loop: ``T ← exp(−H⁻¹g)·T`` from ``system(T) = (H, g, χ², pairs)`` in numpy, stopping at
     ``‖ξ‖ < tolerance``; fewer than 6 pairs or ``λ_min ≤ 1e-10·λ_max`` stops it as degenerate (T unchanged)."""
-    from kdd_warp.ops.gauss_newton import GaussNewtonResult
+    from kdd_warp.structures.gauss_newton import GaussNewtonResult
 
     pairs = 0
     for it in range(1, max_iterations + 1):
@@ -274,7 +274,7 @@ def host_gauss_newton(system, T, max_iterations: int, tolerance: float):
 def test_device_gauss_newton_equals_host_loop(device, case):
     """Solve and update on the device (DeviceGaussNewton) = the host loop (gauss_newton) on the same system:
     transform, iterations, flags and pairs."""
-    from kdd_warp.ops.gauss_newton import DeviceGaussNewton
+    from kdd_warp.structures.gauss_newton import DeviceGaussNewton
 
     rng = np.random.default_rng(19)
     if case == "degenerate":  # one plane: point-to-plane pairs only constrain three of six directions

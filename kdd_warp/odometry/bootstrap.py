@@ -7,11 +7,11 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from ..ops.gauss_newton import MIN_PAIRS
+from ..structures.gauss_newton import MIN_PAIRS
 from ..ops.icp import icp
 from ..ops.normals import normals_within
-from ..ops.sweep import ScanPreprocessor, SweepClouds
-from ..ops.voxel_map import VoxelHashMap
+from ..structures.sweep import ScanPreprocessor, SweepClouds
+from ..structures.voxel_map import VoxelHashMap
 from .config import OdometryConfig
 
 NORMAL_NEIGHBORS = 20  # normals of the previous sweep: from this many neighbours within v

@@ -19,7 +19,7 @@ from ..ops.matching import mutual_pairs
 from ..ops.neighbors import SupportIndex
 from ..ops.ransac import ransac_matches
 from ..ops.subsample import subsample
-from ..ops.sweep import SweepClouds
+from ..structures.sweep import SweepClouds
 from ..result import Features
 from .config import OdometryConfig
 

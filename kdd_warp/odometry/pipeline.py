@@ -31,9 +31,9 @@ import numpy as np
 import torch
 
 from .._checks import as_points, as_tensor, check_device, check_tensor
-from ..ops.gauss_newton import MIN_PAIRS, DeviceGaussNewton
-from ..ops.sweep import ScanPreprocessor, SweepClouds
-from ..ops.voxel_map import VoxelHashMap
+from ..structures.gauss_newton import MIN_PAIRS, DeviceGaussNewton
+from ..structures.sweep import ScanPreprocessor, SweepClouds
+from ..structures.voxel_map import VoxelHashMap
 from .bootstrap import Bootstrap
 from .config import OdometryConfig
 from .frontend import FPFHFrontEnd, TCKDDFrontEnd

@@ -20,8 +20,8 @@ from .. import _frame, _warp
 from .._checks import check_points, check_positive, check_same_device, check_transform
 from ..kernels import icp as K
 from ..result import RegistrationResult
-from .gauss_newton import DeviceGaussNewton, NormalEquations, SystemSums, system_threads
-from .nearest import NearestCache, NearestIndex
+from ..structures.gauss_newton import DeviceGaussNewton, NormalEquations, SystemSums, system_threads
+from ..structures.nearest import NearestCache, NearestIndex
 
 
 class NearestSystem(NamedTuple):
@@ -74,7 +74,7 @@ def icp_normal_equations(
             ``n̂ᵀr`` with ``n̂`` the normalised normal), one with a zero normal point-to-point.
 
     Returns:
-        :class:`~kdd_warp.ops.gauss_newton.NormalEquations` ``(H = JᵀWJ [6, 6], g = JᵀWr [6], chi2 = Σ w·e²)``,
+        :class:`~kdd_warp.structures.gauss_newton.NormalEquations` ``(H = JᵀWJ [6, 6], g = JᵀWr [6], chi2 = Σ w·e²)``,
         float64 tensors on the input device, accumulated in float64; twists are ``(ρ, φ)`` of a left
         perturbation, so the step is ``ξ = −H⁻¹g``.
     """

@@ -19,7 +19,7 @@ from .._limits import INT32_MAX
 from ..kernels import preprocess as K
 from ..kernels import voxel_hash
 from ..se3 import se3_log
-from .subsample import first_point_table, table_capacity
+from ..ops.subsample import first_point_table, table_capacity
 
 
 class SweepClouds(NamedTuple):
