@@ -27,8 +27,8 @@ import numpy as np
 import pytest
 import torch
 
-from kdd_warp.structures.gauss_newton import DeviceGaussNewton
 from kdd_warp.ops.icp import icp
+from kdd_warp.structures.gauss_newton import DeviceGaussNewton
 from kdd_warp.structures.voxel_map import VoxelHashMap
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "small_gicp_pair"

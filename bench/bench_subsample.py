@@ -12,8 +12,8 @@ import torch
 from clouds import lidar_scan
 
 from kdd_warp import grid_subsample
-from kdd_warp.structures.sweep import ScanPreprocessor
 from kdd_warp.se3 import se3_exp
+from kdd_warp.structures.sweep import ScanPreprocessor
 
 VOXEL = 0.3
 ROUNDS = {"rounds": 5, "warmup_rounds": 1, "iterations": 1}
@@ -32,7 +32,7 @@ def test_subsample_kdd_warp(benchmark, scan, mode):
 
 @pytest.mark.parametrize("deskew", [True, False])
 def test_sweep_preprocess_kdd_warp(benchmark, scan, deskew):
-    """The odometry's fused crop + deskew + two-stage first-point pass (``structures.sweep.ScanPreprocessor``) on the same
+    """The odometry's fused crop + deskew + two-stage first-point pass (``ScanPreprocessor``) on the same
     scan: range 1–80 m, voxels 0.5 / 1.5 m, a 1 m sweep motion."""
     benchmark.group = f"sweep preprocess 120k, 0.5 / 1.5 m, deskew={deskew}"
     preprocess = ScanPreprocessor(1.0, 80.0, 0.5, 1.5, torch.device("cpu"))

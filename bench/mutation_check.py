@@ -44,7 +44,7 @@ MUTANTS: tuple[Mutant, ...] = (
            "RANK_TOL = 1e-10", "RANK_TOL = 0.0",
            ("tests/test_icp.py::test_noisy_near_degenerate_plane_is_flagged",)),
     Mutant("no map rebuild after the frame-1 re-deskew", "kdd_warp/odometry/pipeline.py",
-           "self.bootstrap.restart_map(self.map, best.first_sweep)", "pass",
+           "self.bootstrap.restart_map(self.map, best.first_sweep, sweep.last)", "pass",
            ("tests/test_bootstrap.py::test_map_after_frame_1_holds_the_deskewed_sweep_0",)),
     Mutant("Kabsch without the reflection correction", "kernels/linalg.py",
            "return type(H)(V * wp.transpose(U))",
@@ -83,8 +83,8 @@ MUTANTS: tuple[Mutant, ...] = (
            "margin = 0.0 if first_motion else self.margin", "margin = 0.0",
            ("tests/test_guess.py",)),
     Mutant("no deskew", "kdd_warp/odometry/pipeline.py",
-           "clouds = self.preprocess(points, stamps, self.motion.delta)",
-           "clouds = self.preprocess(points, None, self.motion.delta)",
+           "sweep.clouds = self.preprocess(sweep.points, sweep.stamps, self.motion.delta)",
+           "sweep.clouds = self.preprocess(sweep.points, None, self.motion.delta)",
            ("tests/test_odometry.py::test_drift_at_10_m_s_from_standing_start",)),
 )
 

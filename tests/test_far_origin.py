@@ -24,8 +24,8 @@ from kdd_warp import grid_subsample, icp, knn, radius_neighbors, register
 from kdd_warp.datasets.synthetic import SyntheticScene, simulate_scan
 from kdd_warp.odometry.config import OdometryConfig
 from kdd_warp.odometry.pipeline import KDDOdometry
-from kdd_warp.structures.voxel_map import VoxelHashMap
 from kdd_warp.se3 import se3_exp
+from kdd_warp.structures.voxel_map import VoxelHashMap
 
 OFFSETS = (0.0, 1e3, 1e5, 5e6)
 # The long drive (bench/long_drive.py runs it beside KISS-ICP): 30 m/s at 10 Hz, 3 m a sweep from a standing start,

@@ -10,8 +10,8 @@ from scipy.spatial.transform import Rotation
 
 from kdd_warp.odometry.config import OdometryConfig
 from kdd_warp.odometry.frontend import FrontEnd
-from kdd_warp.structures.sweep import SweepClouds
 from kdd_warp.result import Features
+from kdd_warp.structures.sweep import SweepClouds
 
 
 class GivenFeatures(FrontEnd):

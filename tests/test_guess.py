@@ -39,7 +39,7 @@ def test_doubt_rule():
     assert not v.in_doubt(guess, guess, 0.79, first_guess_taken=True)
     assert not v.in_doubt(guess, guess, 0.81, first_guess_taken=False)
     for support in (0.9, 0.5, 0.7, 0.6, 0.8):  # median 0.7
-        v.settle(support, frame=3)
+        v.settle(support, jumps=True)
     assert v.median == pytest.approx(0.7)
     assert v.in_doubt(guess, guess, 0.8 * 0.7 - 1e-9, first_guess_taken=True)
     assert not v.in_doubt(guess, guess, 0.8 * 0.7 + 1e-9, first_guess_taken=False)
@@ -50,18 +50,18 @@ def test_unexplained_sweeps_and_the_median_that_follows_them():
     doubt_support_ratio × it until a sweep reaches it. The median is over the last support_window registered
     sweeps, unexplained ones too; failed registrations and frame 0 do not count."""
     v = _validation(jump_support_ratio=0.5, doubt_support_ratio=0.8, support_window=3)
-    assert not v.settle(0.1, frame=1)  # frame 1 is never unexplained, but its support counts
+    assert not v.settle(0.1, jumps=False)  # frame 1 is never unexplained, but its support counts
     assert v.median == pytest.approx(0.1)
     v.reset()
     assert v.median == 1.0
-    assert not v.settle(0.3, frame=0) and v.median == 1.0  # frame 0: no registration to judge
-    assert not v.settle(1.0, frame=1)
-    assert not v.settle(0.51, frame=2)  # 0.51 ≥ 0.5 × 1
-    assert v.settle(0.3, frame=3)  # median of (1, 0.51) = 0.755: 0.3 < 0.3775
+    assert not v.settle(None, jumps=False) and v.median == 1.0  # frame 0: no registration to judge
+    assert not v.settle(1.0, jumps=False)
+    assert not v.settle(0.51, jumps=True)  # 0.51 ≥ 0.5 × 1
+    assert v.settle(0.3, jumps=True)  # median of (1, 0.51) = 0.755: 0.3 < 0.3775
     assert v.median == pytest.approx(0.51)  # (1, 0.51, 0.3)
-    assert v.settle(0.40, frame=4)  # off the map: the bar is 0.8 × 0.51 = 0.408
-    assert not v.settle(None, frame=5)  # failed: not judged, not recorded, ends the off-map state
+    assert v.settle(0.40, jumps=True)  # off the map: the bar is 0.8 × 0.51 = 0.408
+    assert not v.settle(None, jumps=True)  # failed: not judged, not recorded, ends the off-map state
     assert v.median == pytest.approx(0.40)  # (0.51, 0.3, 0.40)
-    assert not v.settle(0.25, frame=6)  # back to the jump bar: 0.25 ≥ 0.5 × 0.40 (0.8 × 0.40 would flag it)
-    assert v.settle(0.1, frame=7)  # median (0.3, 0.4, 0.25) = 0.3: 0.1 < 0.15
-    assert not v.settle(0.25, frame=8)  # median (0.4, 0.25, 0.1) = 0.25: 0.25 ≥ 0.8 × 0.25: mapping resumes
+    assert not v.settle(0.25, jumps=True)  # back to the jump bar: 0.25 ≥ 0.5 × 0.40 (0.8 × 0.40 would flag it)
+    assert v.settle(0.1, jumps=True)  # median (0.3, 0.4, 0.25) = 0.3: 0.1 < 0.15
+    assert not v.settle(0.25, jumps=True)  # median (0.4, 0.25, 0.1) = 0.25: 0.25 ≥ 0.8 × 0.25: mapping resumes

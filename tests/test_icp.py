@@ -244,8 +244,8 @@ def test_icp_builds_one_grid_per_call(device, monkeypatch):
 @pytest.mark.parametrize("plane", [False, True])
 def test_fused_nearest_system_equals_brute_force_pairs(device, plane):
     """icp()'s fused launch = the normal equations of float32 brute-force nearest pairs within the radius."""
-    from kdd_warp.structures.gauss_newton import DeviceGaussNewton
     from kdd_warp.ops.icp import nearest_system
+    from kdd_warp.structures.gauss_newton import DeviceGaussNewton
 
     rng = np.random.default_rng(13)
     tgt = rng.uniform(-4, 4, (1500, 3))
@@ -325,8 +325,8 @@ def test_noisy_near_degenerate_plane_is_flagged(device):
 
 def test_results_are_named_tuples():
     """The normal equations and the nearest query name their fields; unpacking keeps working."""
-    from kdd_warp.structures.gauss_newton import DeviceGaussNewton
     from kdd_warp.ops.icp import nearest_system
+    from kdd_warp.structures.gauss_newton import DeviceGaussNewton
     from kdd_warp.structures.nearest import NearestIndex
 
     rng = np.random.default_rng(23)

@@ -7,8 +7,8 @@ import pytest
 import torch
 from clouds import clustered, lidar_scan, uniform, with_duplicates
 
-from kdd_warp.structures.nearest import NearestIndex
 from kdd_warp.se3 import se3_exp
+from kdd_warp.structures.nearest import NearestIndex
 
 
 def brute_nearest(queries: np.ndarray, points: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:

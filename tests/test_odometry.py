@@ -67,7 +67,7 @@ class StubFrontEnd:
 
 
 def use_front_end(odo: KDDOdometry, front_end) -> None:
-    odo.front_end = odo.first_front_end = front_end
+    odo.policy.front_end = odo.policy.first_front_end = front_end
 
 
 def run(frames, config=ICP, device="cpu", stamps=True, n=N_FRAMES):
@@ -160,7 +160,7 @@ def test_fpfh_front_end_tracks_and_estimates_motion():
     assert all(r.ransac_inliers >= odo.config.ransac_min_inliers for r in odo.frames[1:])
     assert odo.frames[1].guess == "ransac"  # no motion prior yet: the front-end's guess wins
     assert {r.guess for r in odo.frames} <= {"constant_velocity", "ransac"}
-    fe = odo.front_end  # its raw scan-to-scan motion is within the ICP basin
+    fe = odo.policy.front_end  # its raw scan-to-scan motion is within the ICP basin
     fe.reset()
     fe.observe(odo.preprocess(torch.tensor(frames[2].points), None, np.eye(4)))
     fe.observe(odo.preprocess(torch.tensor(frames[3].points), None, np.eye(4)))
@@ -303,7 +303,7 @@ def test_tckdd_mode_runs_with_a_checkpoint(tmp_path):
     frames, gt, _, _ = sequence(False, n_azimuth=300)
     config = every_sweep("tckdd", model_path=str(path), tckdd_keypoints=300)
     odo = run(frames, config, stamps=False, n=3)
-    assert odo.front_end.rotations == 1 and not odo.front_end.model.training
+    assert odo.policy.front_end.rotations == 1 and not odo.policy.front_end.model.training
     assert len(odo.poses) == 3 and all(np.isfinite(p).all() for p in odo.poses)
     assert not any(r.lost for r in odo.frames)
     assert {r.guess for r in odo.frames} <= {"constant_velocity", "ransac"}
@@ -311,9 +311,9 @@ def test_tckdd_mode_runs_with_a_checkpoint(tmp_path):
     # scan-to-scan bootstrap 2.2 m)
     assert drift(odo.poses, gt[:3])[0] < 0.09
     # saliency gating: each map point takes the uncertainty of its nearest level-0 point within 2·β·v
-    level0, saliency = (t.double().numpy() for t in odo.front_end.saliency())
+    level0, saliency = (t.double().numpy() for t in odo.policy.front_end.saliency())
     frame = odo.preprocess(torch.tensor(frames[2].points), None, np.eye(4)).frame
-    u = odo.front_end.uncertainty(frame).numpy()
+    u = odo.policy.front_end.uncertainty(frame).numpy()
     d = np.linalg.norm(frame.double().numpy()[:, None] - level0[None], axis=-1)
     expected = np.where(d.min(1) <= 2 * config.beta * config.voxel_size, saliency[d.argmin(1)], np.inf)
     np.testing.assert_allclose(u, expected, rtol=1e-6)
@@ -428,3 +428,25 @@ def test_config_yaml_roundtrip_and_validation(tmp_path):
         KDDOdometry(config={"voxel_size": 1.0})
     d = OdometryConfig()
     assert (d.voxel_size, d.max_points_per_voxel, d.alpha, d.beta, d.max_range) == (1.0, 20, 0.5, 1.5, 100.0)
+
+
+def test_initial_pose_moves_the_world_frame():
+    """The world frame is the first sweep's end-of-sweep frame; ``initial_pose`` (far from the origin, turned)
+    puts it elsewhere: the first pose is ``initial_pose``, and every later one ``initial_pose @`` the truth within
+    the drift bounds (the map's voxels are aligned with the world frame, so the two runs differ by a few mm)."""
+    frames, gt, _, _ = sequence(True)
+    T0 = se3_exp(np.array([0.0, 0.0, 0.0, 0.2, -0.1, 0.9]))
+    T0[:3, 3] = (4.0e5, -2.0e3, 30.0)
+    default = run(frames, n=5)
+    moved = KDDOdometry(ICP, initial_pose=T0)
+    for f in frames[:5]:
+        moved.register_frame(f.points, f.timestamps)
+    np.testing.assert_array_equal(default.poses[0], np.eye(4))
+    np.testing.assert_allclose(moved.poses[0], T0, rtol=0, atol=1e-12)
+    for a, b in zip(default.poses, moved.poses, strict=True):  # measured: up to 7 mm, 0.02 deg (frame 4)
+        E = np.linalg.inv(T0 @ a) @ b
+        assert np.linalg.norm(E[:3, 3]) < 0.02 and np.rad2deg(rotation_angle(E[:3, :3])) < 0.05
+    trans, rot = drift(moved.poses, gt[:5])
+    assert trans < DRIFT_BOUNDS[True][0] and rot < 0.25, (trans, rot)
+    with pytest.raises(ValueError, match="initial_pose"):
+        KDDOdometry(ICP, initial_pose=np.eye(3))

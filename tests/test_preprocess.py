@@ -8,8 +8,8 @@ import pytest
 import torch
 from scipy.linalg import expm
 
-from kdd_warp.structures.sweep import ScanPreprocessor
 from kdd_warp.se3 import hat
+from kdd_warp.structures.sweep import ScanPreprocessor
 
 
 def first_per_voxel(points: np.ndarray, voxel: float) -> np.ndarray:

@@ -8,8 +8,8 @@ import torch
 
 from kdd_warp.datasets.io import write_map_ply
 from kdd_warp.ops.icp import icp_normal_equations
-from kdd_warp.structures.voxel_map import VoxelHashMap
 from kdd_warp.se3 import se3_exp
+from kdd_warp.structures.voxel_map import VoxelHashMap
 
 
 class ReferenceMap:

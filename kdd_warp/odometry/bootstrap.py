@@ -7,9 +7,9 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from ..structures.gauss_newton import MIN_PAIRS
 from ..ops.icp import icp
 from ..ops.normals import normals_within
+from ..structures.gauss_newton import MIN_PAIRS
 from ..structures.sweep import ScanPreprocessor, SweepClouds
 from ..structures.voxel_map import VoxelHashMap
 from .config import OdometryConfig
@@ -51,38 +51,37 @@ class Bootstrap:
         self._target: torch.Tensor | None = None  # the last sweep's α·v points, while bootstrapping
         self._sweep0: tuple[torch.Tensor, torch.Tensor] | None = None  # raw points and timestamps of sweep 0
 
-    def applies(self, frame: int) -> bool:
-        """Whether the odometry's ``frame`` is registered by the bootstrap (a previous sweep is there)."""
-        return frame <= self.frames and self._target is not None
+    @property
+    def ready(self) -> bool:
+        """Whether a previous sweep is there to register onto."""
+        return self._target is not None
 
-    def register(self, frame: int, points: torch.Tensor, stamps: torch.Tensor | None, guess: np.ndarray,
-                 clouds: SweepClouds) -> BootstrapRegistration:
+    def register(self, points: torch.Tensor, stamps: torch.Tensor | None, guess: np.ndarray, clouds: SweepClouds,
+                 first_motion: bool) -> BootstrapRegistration:
         """Register ``clouds`` (of the raw ``points``/``stamps``) onto the previous sweep from the relative
-        ``guess``; at frame 1 with timestamps, deskew sweeps 0 and 1 with the motion found and register again."""
+        ``guess``; for the ``first_motion`` with timestamps, deskew sweeps 0 and 1 with the motion found and register
+        again."""
         motion, stats = self._scan_to_scan(clouds.frame, self._target, guess)
         first_sweep = None
-        if motion is not None and frame == 1 and stamps is not None and self._sweep0 is not None:
+        if motion is not None and first_motion and stamps is not None and self._sweep0 is not None:
             first_sweep = self.preprocess(*self._sweep0, motion).frame
             clouds = self.preprocess(points, stamps, motion)
             again, stats = self._scan_to_scan(clouds.frame, first_sweep, motion)
             motion = motion if again is None else again
         return BootstrapRegistration(motion, clouds, first_sweep, *stats)
 
-    def remember(self, frame: int, points: torch.Tensor, stamps: torch.Tensor | None, clouds: SweepClouds,
-                 registered: bool) -> None:
-        """After the odometry's ``frame``: keep sweep 0's raw points and timestamps (to deskew it again at frame 1),
-        and a registered sweep's α·v points as the next target while bootstrapping."""
-        if frame == 0:
-            self._sweep0 = None if stamps is None else (points.clone(), stamps.clone())
-        else:
-            self._sweep0 = None
-        self._target = clouds.frame if registered and frame < self.frames else None
+    def remember(self, points: torch.Tensor, stamps: torch.Tensor | None, clouds: SweepClouds, start: bool,
+                 target: bool) -> None:
+        """After a sweep: keep the ``start`` sweep's (frame 0's) raw points and timestamps, to deskew it again at
+        frame 1, and the sweep's α·v points as the next ``target`` while bootstrapping."""
+        self._sweep0 = (points.clone(), stamps.clone()) if start and stamps is not None else None
+        self._target = clouds.frame if target else None
 
     @staticmethod
-    def restart_map(voxel_map: VoxelHashMap, first_sweep: torch.Tensor) -> None:
-        """The map of frame 1: sweep 0 deskewed with the first motion, at the identity pose."""
+    def restart_map(voxel_map: VoxelHashMap, first_sweep: torch.Tensor, pose: np.ndarray) -> None:
+        """The map of frame 1: sweep 0 deskewed with the first motion, at sweep 0's ``pose``."""
         voxel_map.clear()
-        voxel_map.update_unchecked(first_sweep, np.eye(4))
+        voxel_map.update_unchecked(first_sweep, pose)
 
     def _scan_to_scan(self, frame: torch.Tensor, target: torch.Tensor,
                       guess: np.ndarray) -> tuple[np.ndarray | None, tuple[int, int, bool]]:

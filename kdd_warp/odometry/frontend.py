@@ -19,8 +19,8 @@ from ..ops.matching import mutual_pairs
 from ..ops.neighbors import SupportIndex
 from ..ops.ransac import ransac_matches
 from ..ops.subsample import subsample
-from ..structures.sweep import SweepClouds
 from ..result import Features
+from ..structures.sweep import SweepClouds
 from .config import OdometryConfig
 
 SAMPLE_SIZE = 3

@@ -15,9 +15,9 @@ class GuessValidation:
       ``guess_support_radius`` of the map, by the factor ``1 + guess_support_margin`` once there is a motion model;
     - :meth:`in_doubt`: a registration failed, moved more than ``doubt_correction`` from its guess, or has less
       support than ``doubt_support_ratio`` × the median;
-    - :meth:`settle`: from frame 2, a sweep whose best support is below ``jump_support_ratio`` × the median (after
-      an unexplained sweep: ``doubt_support_ratio`` × it) is unexplained; every registered sweep's support joins
-      the median, unexplained ones too, so the median follows a support that stays low.
+    - :meth:`settle`: once a motion model exists, a sweep whose best support is below ``jump_support_ratio`` × the
+      median (after an unexplained sweep: ``doubt_support_ratio`` × it) is unexplained; every registered sweep's
+      support joins the median, unexplained ones too, so the median follows a support that stays low.
     """
 
     def __init__(self, config: OdometryConfig):
@@ -55,12 +55,13 @@ class GuessValidation:
             return False
         return support < self.doubt_ratio * self.median
 
-    def settle(self, support: float | None, frame: int) -> bool:
-        """The verdict on the best registration of the odometry's ``frame`` (``support`` None: it failed): whether
-        it is unexplained (frame 2 on). Records the support for the median (frame 1 on)."""
+    def settle(self, support: float | None, jumps: bool) -> bool:
+        """The verdict on a sweep's best registration (``support`` None: it failed, or there was no map to register
+        onto): whether it is unexplained, which only a sweep that ``jumps`` can be (from frame 2, once a motion model
+        exists). Records the support for the median."""
         floor = self.doubt_ratio if self._off_map else self.jump_ratio
-        unexplained = support is not None and frame >= 2 and support < floor * self.median
+        unexplained = support is not None and jumps and support < floor * self.median
         self._off_map = unexplained
-        if support is not None and frame >= 1:
+        if support is not None:
             self._supports = (self._supports + [support])[-self.window:]
         return unexplained

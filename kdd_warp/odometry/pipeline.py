@@ -1,44 +1,51 @@
 """KDDOdometry: KISS-ICP-style scan-to-map LiDAR odometry with a keypoint RANSAC front-end for the sweeps that the
 constant-velocity prediction does not explain.
 
-``register_frame`` runs the steps of KISS-ICP's ``register_frame`` over small parts, each its own module:
+``register_frame`` reads as the algorithm, one call a step:
 
-1. crop and deskew the sweep with the motion model (:class:`~.motion.ConstantVelocity`) and
-2. subsample it at α·v (map points) and β·v (registration points), one fused Warp pass (:mod:`.preprocess`);
-3. the adaptive threshold: correspondence distance ``3σ``, Geman-McClure kernel scale ``σ`` (:mod:`.threshold`);
-4. the initial guess: the constant-velocity prediction, or the front-end's scan-to-scan motion (FPFH or TCKDD +
-   RANSAC, :mod:`.frontend`) where :class:`~.guess.GuessValidation` prefers it by its map support;
-5. the registration: frames 1 to ``bootstrap_frames`` scan-to-scan onto the previous sweep
-   (:class:`~.bootstrap.Bootstrap`), later scan-to-map ICP on the voxel map (plane pairs on surfels, point pairs
-   elsewhere); its verdict: a registration in doubt makes the front-end guess too (``front_end_schedule="doubt"``,
-   the default; ``"always"`` runs the front-end first on every sweep), and a sweep that neither explains is
-   flagged ``unexplained``;
-6. the update of the threshold, the map (:class:`~.voxel_map.VoxelHashMap`) and the motion model, for registered,
-   explained sweeps.
+1. preprocess: crop the sweep, deskew it with the motion model's last motion, subsample it at α·v (map points) and
+   β·v (registration points), one fused Warp pass (:class:`~kdd_warp.structures.sweep.ScanPreprocessor`);
+2. predict: the constant-velocity pose (:class:`~.motion.ConstantVelocity`);
+3. guess: the front-end policy (:class:`~.policy.FrontEndPolicy`) starts from the prediction, or from a
+   front-end's scan-to-scan motion (FPFH or TCKDD + RANSAC, :mod:`.frontend`) for the first motion and with the
+   ``"always"`` schedule, where its map support is higher;
+4. register: frames 1 to ``bootstrap_frames`` scan-to-scan onto the previous sweep (:class:`~.bootstrap.Bootstrap`),
+   later scan-to-map ICP on the voxel map (plane pairs on surfels, point pairs elsewhere) at the adaptive
+   threshold's correspondence distance ``3σ`` and kernel scale ``σ`` (:mod:`.threshold`); a registration in doubt
+   gets the front-end's second opinion, registered too, and the better-supported one is kept;
+5. judge: lost (no registration: the prediction stands) or an unexplained jump (too little support);
+6. update the map (:class:`~kdd_warp.structures.voxel_map.VoxelHashMap`), the threshold and the motion model, for
+   registered, explained sweeps;
+7. record the sweep's pose and :class:`FrameRecord`.
 
-Poses are KITTI-style ``T_world_lidar`` at the end of each sweep; deskew moves every point to the end-of-sweep frame
-with the previous sweep's motion. The first motion has no prior: in every mode a front-end guesses it (FPFH unless
-the mode's front-end runs on every sweep; ``"icp"`` mode runs FPFH for frames 0 and 1 only).
+Poses are KITTI-style ``T_world_lidar`` at the end of each sweep. The world frame is the first usable sweep's
+end-of-sweep frame moved by ``initial_pose`` (the identity by default: the world frame is the first sweep's).
+The first motion has no prior: in every mode a front-end guesses it (FPFH unless the mode's front-end runs on every
+sweep; ``"icp"`` mode runs FPFH for frames 0 and 1 only).
 """
 
 from __future__ import annotations
 
 import math
-import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 
-from .._checks import as_points, as_tensor, check_device, check_tensor
+from .._checks import as_points, as_tensor, check_device, check_tensor, check_transform
+from .._timing import stage
 from ..structures.gauss_newton import MIN_PAIRS, DeviceGaussNewton
-from ..structures.sweep import ScanPreprocessor, SweepClouds
+from ..structures.sweep import ScanPreprocessor
 from ..structures.voxel_map import VoxelHashMap
 from .bootstrap import Bootstrap
 from .config import OdometryConfig
 from .frontend import FPFHFrontEnd, TCKDDFrontEnd
 from .guess import GuessValidation
 from .motion import ConstantVelocity
+from .policy import FrontEndPolicy
+from .sweep import Candidate, Guess, Phase, Sweep
 from .threshold import AdaptiveThreshold
 
 
@@ -48,7 +55,7 @@ class FrameRecord:
 
     ``lost``: the frame could not be registered (empty/tiny scan, degenerate or failed ICP) and the pose is the
     constant-velocity prediction; sweeps with fewer than ``min_points`` points before the first one with enough are
-    lost with the identity pose, and the odometry starts at that first usable sweep. ``unexplained``: neither the
+    lost with the ``initial_pose``, and the odometry starts at that first usable sweep. ``unexplained``: neither the
     prediction nor the front-end explains the sweep's motion (its best support is below ``jump_support_ratio`` × the
     recent median; after such a sweep, below ``doubt_support_ratio`` × it): the pose is the best-supported
     registration, kept out of the map and the motion model. ``guess``: ``"constant_velocity"`` or ``"ransac"`` (the
@@ -57,7 +64,8 @@ class FrameRecord:
     of the registration points within ``guess_support_radius`` of the map at the chosen pose (before the update).
     ``inliers``: ICP pairs at the last iteration; ``ransac_inliers``: front-end inliers. ``scan``: the cropped,
     deskewed scan (sensor frame); ``keypoints``: the β·v points registered (both kept for the latest frame only,
-    None on older records). ``timings``: seconds per stage.
+    None on older records). ``timings``: seconds per stage (``preprocess``, ``front_end``, ``icp``, ``update``,
+    ``total``).
     """
 
     index: int
@@ -65,7 +73,7 @@ class FrameRecord:
     lost: bool = False
     unexplained: bool = False
     degenerate: bool = False
-    guess: str = "constant_velocity"
+    guess: Guess = "constant_velocity"
     front_end: str = ""
     doubt: bool = False
     support: float = 0.0
@@ -78,37 +86,23 @@ class FrameRecord:
     timings: dict[str, float] = field(default_factory=dict)
 
 
-@dataclass
-class _Registration:
-    """One candidate registration of a sweep: from ``start`` to ``pose`` (None: failed), the clouds it used, its
-    support share, the ICP summary, and at frame 1 with timestamps the deskewed sweep 0 the map is rebuilt from
-    when it is taken."""
-
-    start: np.ndarray
-    pose: np.ndarray | None
-    clouds: SweepClouds
-    support: float = 0.0
-    iterations: int = 0
-    inliers: int = 0
-    degenerate: bool = False
-    first_sweep: torch.Tensor | None = None
-
-
 class KDDOdometry:
     """LiDAR odometry on ``device`` (``"cpu"`` or ``"cuda[:N]"``); see the module docstring.
 
-    ``poses`` are the 4×4 float64 ``T_world_lidar`` at the end of each sweep (first frame = identity),
-    ``frames`` the per-frame :class:`FrameRecord`, ``map`` the :class:`VoxelHashMap` (world coordinates at its
-    interface; it stores and registers in a local frame that follows the sensor). Its parts: ``preprocess``,
-    ``threshold``, ``motion``, ``front_end`` (and ``first_front_end``, the first motion's), ``validation``,
-    ``bootstrap``, ``map``.
+    ``poses`` are the 4×4 float64 ``T_world_lidar`` at the end of each sweep; the first usable sweep's pose is
+    ``initial_pose`` (4×4, a rigid transform; default the identity, so the world frame is the first sweep's frame).
+    ``frames`` holds the per-frame :class:`FrameRecord`, ``map`` the :class:`VoxelHashMap` (world coordinates at
+    its interface; it stores and registers in a local frame that follows the sensor). Its parts: ``preprocess``,
+    ``threshold``, ``motion``, ``policy`` (the front-ends and the guess validation), ``bootstrap``, ``map``.
     """
 
-    def __init__(self, config: OdometryConfig | None = None, device: str | torch.device = "cpu"):
+    def __init__(self, config: OdometryConfig | None = None, device: str | torch.device = "cpu",
+                 initial_pose: np.ndarray | None = None):
         self.config = OdometryConfig() if config is None else config
         if not isinstance(self.config, OdometryConfig):
             raise TypeError(f"config must be an OdometryConfig, got {type(self.config).__name__}")
         self.device = check_device("device", device)
+        self.initial_pose = np.eye(4) if initial_pose is None else check_transform("initial_pose", initial_pose)
         c = self.config
         self.map = VoxelHashMap(voxel_size=c.voxel_size, max_points_per_voxel=c.max_points_per_voxel,
                                 max_range=c.max_range, plane_tolerance=c.plane_tolerance,
@@ -121,29 +115,24 @@ class KDDOdometry:
                                            voxel_a=c.alpha * c.voxel_size, voxel_b=c.beta * c.voxel_size,
                                            device=self.device)
         self.motion = ConstantVelocity()
-        self.validation = GuessValidation(c)
         self.bootstrap = Bootstrap(c, self.preprocess)
-        self.front_end = TCKDDFrontEnd(c, self.device) if c.mode == "tckdd" else FPFHFrontEnd(c)
-        # the first motion (no velocity yet) is guessed by FPFH unless the network runs on every sweep anyway
-        cheap_start = c.mode == "tckdd" and c.front_end_schedule == "doubt"
-        self.first_front_end = FPFHFrontEnd(c) if cheap_start else self.front_end
+        front_end = {"tckdd": lambda: TCKDDFrontEnd(c, self.device), "fpfh": lambda: FPFHFrontEnd(c)}.get(c.mode)
+        front_end = None if front_end is None else front_end()
+        # the first motion (no velocity yet) is guessed by FPFH unless the mode's front-end runs on every sweep
+        cheap_start = front_end is None or (c.mode == "tckdd" and c.front_end_schedule == "doubt")
+        self.policy = FrontEndPolicy(c.front_end_schedule, front_end, FPFHFrontEnd(c) if cheap_start else front_end,
+                                     GuessValidation(c), self.preprocess, self.map, c.guess_support_radius)
         self._gauss_newton = DeviceGaussNewton(self.device)  # solve and update on the device, buffers reused
         self.reset()
 
     def reset(self) -> None:
         """Forget every frame: empty map, identity motion model."""
         self.map.clear()
-        for part in (self.threshold, self.motion, self.validation, self.bootstrap, self.front_end,
-                     self.first_front_end):
+        for part in (self.threshold, self.motion, self.policy, self.bootstrap):
             part.reset()
         self.poses: list[np.ndarray] = []
         self.frames: list[FrameRecord] = []
-        self._skipped = 0  # sweeps before the first with enough points: lost, identity pose, not the odometry's frames
-
-    @property
-    def _started(self) -> int:
-        """The odometry's own frame count: frames since the first sweep with ``min_points`` points."""
-        return len(self.poses) - self._skipped
+        self._skipped = 0  # sweeps before the first usable one: lost, initial pose, not the odometry's frames
 
     def front_end_summary(self) -> dict:
         """What ran so far (``summary.json`` and the CLI): the resolved ``mode`` and ``schedule``, per front-end the
@@ -169,198 +158,130 @@ class KDDOdometry:
 
         Returns:
             4×4 float64 ``T_world_lidar`` at the end of the sweep. An empty, tiny or degenerate scan keeps the
-            constant-velocity prediction (identity before the first usable sweep, which starts the odometry) and is
-            flagged ``lost`` in ``frames[-1]``.
+            constant-velocity prediction (``initial_pose`` before the first usable sweep, which starts the
+            odometry) and is flagged ``lost`` in ``frames[-1]``.
         """
-        threads = self.config.torch_threads
-        if self.device.type != "cpu" or threads is None or threads == torch.get_num_threads():
-            return self._register(points, timestamps)
-        saved = torch.get_num_threads()
+        with self._torch_threads():
+            sweep = self._begin(points, timestamps)  # the sweep on the device, its phase, the last pose
+            with stage(sweep.timings, "total"):
+                with stage(sweep.timings, "preprocess"):  # crop, deskew with the last motion, subsample at α·v, β·v
+                    sweep.clouds = self.preprocess(sweep.points, sweep.stamps, self.motion.delta)
+                best = None
+                if sweep.clouds.source.shape[0] >= self.config.min_points:
+                    self.policy.observe(sweep)
+                    best = self.policy.guess(sweep)  # the prediction, or a front-end's motion where preferred
+                    best = self._register(sweep, best)  # scan-to-scan while bootstrapping, else scan-to-map
+                    best = self.policy.second_opinion(sweep, best, self._register)  # in doubt: the front-end's too
+                    self.policy.replace(sweep, best)
+                lost = best is None or best.pose is None  # judge: lost (the prediction stands) ...
+                unexplained = best is not None and self.policy.judge(sweep, best)  # ... or an unexplained jump
+                pose = sweep.prediction if lost else best.pose
+                with stage(sweep.timings, "update"):  # the bootstrap's target, the map, threshold and motion model
+                    self._update(sweep, best, pose, keep=not lost and not unexplained)
+            return self._record(sweep, best, pose, lost, unexplained)
+
+    # -- steps ---------------------------------------------------------------------------------------------
+    @contextmanager
+    def _torch_threads(self) -> Iterator[None]:
+        """``config.torch_threads`` torch threads on the CPU for the block (None: torch's setting)."""
+        threads, saved = self.config.torch_threads, torch.get_num_threads()
+        if self.device.type != "cpu" or threads is None or threads == saved:
+            yield
+            return
         torch.set_num_threads(threads)
         try:
-            return self._register(points, timestamps)
+            yield
         finally:
             torch.set_num_threads(saved)
 
-    def _register(self, points, timestamps) -> np.ndarray:
-        t0 = time.perf_counter()
-        points, stamps = self._inputs(points, timestamps)
-        frame = self._started
-        last = self.poses[-1] if self.poses else np.eye(4)
-        prediction = self.motion.predict(last)
-        record = FrameRecord(index=len(self.poses), pose=prediction, sigma=self.threshold.sigma)
-        timings = record.timings
-
-        # 1.-2. crop, deskew with the motion model, subsample (α·v: map points, β·v: registration points)
-        clouds = self.preprocess(points, stamps, self.motion.delta)
-        timings["preprocess"] = time.perf_counter() - t0
-
-        t = time.perf_counter()
-        best = None
-        if clouds.source.shape[0] >= self.config.min_points:
-            self._observe(clouds, frame)
-            # 3.-5. the threshold, the guess, the registration and its verdict (doubt, unexplained)
-            best = self._track(points, stamps, clouds, prediction, record)
-            if best.clouds is not clouds:  # deskewed again: the front-end keeps the sweep as registered
-                self.front_end.replace(best.clouds)
-                clouds = best.clouds
-        record.lost = best is None or best.pose is None
-        pose = prediction if record.lost else best.pose
-        if not record.lost and best.first_sweep is not None:  # frame 1: the map of the deskewed sweep 0
-            self.bootstrap.restart_map(self.map, best.first_sweep)
-        self.bootstrap.remember(frame, points, stamps, clouds, registered=not record.lost)
-        timings["icp"] = time.perf_counter() - t - timings.get("front_end", 0.0)
-
-        t = time.perf_counter()
-        if not record.lost and not record.unexplained:
-            # 6. update the threshold, the map and the motion model
-            self.threshold.update(np.linalg.inv(best.start) @ pose)
-            self.map.update_unchecked(clouds.frame, pose, self._uncertainty(clouds.frame))
-            self.motion.update(last, pose, corrected=record.guess == "ransac" and frame > 1)
-        timings["update"] = time.perf_counter() - t
-        timings["total"] = time.perf_counter() - t0
-        self._append(record, pose, clouds, skipped=best is None and not frame)
-        return pose
-
-    # -- steps ---------------------------------------------------------------------------------------------
-    def _inputs(self, points, timestamps) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """The sweep's points and timestamps as tensors on the device (timestamps None without deskew)."""
+    def _begin(self, points, timestamps) -> Sweep:
+        """The sweep's points and timestamps as tensors on the device (timestamps None without deskew), its
+        :class:`~.sweep.Phase`, the last pose and the constant-velocity prediction."""
         points = as_points("points", points, self.device)
-        if timestamps is None:
-            return points, None
-        stamps = check_tensor("timestamps", as_tensor("timestamps", timestamps, self.device), ndim=1)
-        if stamps.shape[0] != points.shape[0]:
-            raise ValueError(f"timestamps has {stamps.shape[0]} rows but points has {points.shape[0]}")
-        return points, stamps if self.config.deskew else None
+        stamps = None
+        if timestamps is not None:
+            stamps = check_tensor("timestamps", as_tensor("timestamps", timestamps, self.device), ndim=1)
+            if stamps.shape[0] != points.shape[0]:
+                raise ValueError(f"timestamps has {stamps.shape[0]} rows but points has {points.shape[0]}")
+        last = self.poses[-1] if self.poses else self.initial_pose
+        phase = Phase.of(len(self.poses) - self._skipped, self.config.bootstrap_frames)
+        return Sweep(len(self.poses), phase, points, stamps if self.config.deskew else None, last,
+                     self.motion.predict(last), self.threshold.sigma)
 
-    def _observe(self, clouds: SweepClouds, frame: int) -> None:
-        """Front-ends see every usable sweep (they describe one only when asked for a motion)."""
-        self.front_end.observe(clouds)
-        if self.first_front_end is not self.front_end and frame <= 1:
-            self.first_front_end.observe(clouds)
+    def _register(self, sweep: Sweep, candidate: Candidate) -> Candidate:
+        """Register ``candidate`` from its start: the bootstrap (frames 1 to ``bootstrap_frames``), else scan-to-map
+        ICP; frame 0 (empty map) keeps the start. Its support share is measured on the map as it is."""
+        with stage(sweep.timings, "icp"):
+            if sweep.phase.bootstrap and self.bootstrap.ready:
+                found = self.bootstrap.register(sweep.points, sweep.stamps, np.linalg.inv(sweep.last) @ candidate.start,
+                                                candidate.clouds, sweep.phase.first_motion)
+                candidate.pose = None if found.motion is None else sweep.last @ found.motion
+                candidate.clouds, candidate.first_sweep = found.clouds, found.first_sweep
+                candidate.iterations, candidate.inliers = found.iterations, found.inliers
+                candidate.degenerate = found.degenerate
+            elif not self.map.empty:
+                candidate.pose = self._scan_to_map(candidate)
+            else:
+                candidate.pose = candidate.start
+                return candidate
+            candidate.support = self._share(candidate)
+        return candidate
 
-    def _track(self, points: torch.Tensor, stamps: torch.Tensor | None, clouds: SweepClouds, prediction: np.ndarray,
-               record: FrameRecord) -> _Registration:
-        """Steps 4-5: the guess, the registration and its verdict. The front-end guesses first on every sweep with
-        the ``"always"`` schedule and for the first motion (frame 1); otherwise the constant-velocity registration
-        is judged and, in doubt, the front-end's motion is registered too and the better-supported one kept."""
-        frame = self._started
-        early = self._early_front_end(frame)
-        record.timings["front_end"] = 0.0
-        guess, guessed = prediction, clouds
-        if early is not None:  # 4. the front-end's guess, validated against the prediction
-            guess, guessed = self._guess(early, points, stamps, clouds, prediction, record)
-        best = self._register_from(points, stamps, guess, guessed)  # 5. the registration
-        judged = self.config.mode != "icp" and frame and early is not self.front_end
-        if judged and self.validation.in_doubt(best.start, best.pose, best.support,
-                                               first_guess_taken=record.guess == "ransac"):
-            best = self._second_opinion(best, points, stamps, clouds, prediction, record)
-        record.unexplained = self.validation.settle(None if best.pose is None else best.support, frame)
-        record.iterations, record.inliers, record.degenerate = best.iterations, best.inliers, best.degenerate
-        record.support = best.support
-        return best
-
-    def _early_front_end(self, frame: int):
-        """The front-end that guesses before the registration: the first motion's at frame 1, the mode's on every
-        sweep with the ``"always"`` schedule; None otherwise (the constant-velocity prediction goes first)."""
-        if frame == 1:
-            return self.first_front_end
-        if self.config.mode != "icp" and self.config.front_end_schedule == "always":
-            return self.front_end
-        return None
-
-    def _second_opinion(self, best: _Registration, points: torch.Tensor, stamps: torch.Tensor | None,
-                        clouds: SweepClouds, prediction: np.ndarray, record: FrameRecord) -> _Registration:
-        """A registration in doubt: the mode's front-end guesses, and a taken guess is registered too; the
-        better-supported registration is kept (``record.guess`` says which)."""
-        record.doubt = True
-        taken = record.guess
-        guess, guessed = self._guess(self.front_end, points, stamps, clouds, prediction, record)
-        if record.guess != "ransac" or taken == "ransac":
-            return best
-        other = self._register_from(points, stamps, guess, guessed)
-        if other.pose is not None and (best.pose is None or other.support > best.support):
-            return other
-        record.guess = taken
-        return best
-
-    def _guess(self, front_end, points: torch.Tensor, stamps: torch.Tensor | None, clouds: SweepClouds,
-               prediction: np.ndarray, record: FrameRecord) -> tuple[np.ndarray, SweepClouds]:
-        """Step 4: ``front_end``'s motion and the sweep deskewed with it, when :meth:`GuessValidation.prefers` it
-        by the support of the registration points within ``guess_support_radius`` of the map; else the
-        prediction and the sweep's ``clouds``. Its time adds to ``record.timings["front_end"]``."""
-        record.front_end = "+".join(filter(None, (record.front_end, front_end.name)))
-        t = time.perf_counter()
-        guess = self._validated_guess(front_end, points, stamps, clouds, prediction, record)
-        record.timings["front_end"] += time.perf_counter() - t
-        return guess
-
-    def _validated_guess(self, front_end, points: torch.Tensor, stamps: torch.Tensor | None, clouds: SweepClouds,
-                         prediction: np.ndarray, record: FrameRecord) -> tuple[np.ndarray, SweepClouds]:
-        motion, record.ransac_inliers = front_end.motion()
-        if motion is None:
-            return prediction, clouds
-        candidate = self.poses[-1] @ motion
-        first_motion = self._started == 1  # no motion model to beat; the bootstrap deskews sweeps 0 and 1 itself
-        moved = clouds if first_motion or stamps is None else self.preprocess(points, stamps, motion)
-        radius = self.config.guess_support_radius
-        if self.validation.prefers(self.map.support(moved.source, candidate, radius),
-                                   self.map.support(clouds.source, prediction, radius), first_motion):
-            record.guess = "ransac"
-            return candidate, moved
-        return prediction, clouds
-
-    def _register_from(self, points: torch.Tensor, stamps: torch.Tensor | None, guess: np.ndarray,
-                       clouds: SweepClouds) -> _Registration:
-        """Step 5 from ``guess``: the bootstrap (frames 1 to ``bootstrap_frames``), else scan-to-map ICP; frame 0
-        (empty map) keeps the guess. Its support share is measured on the map as it is."""
-        registration = _Registration(guess, guess, clouds)
-        frame = self._started
-        if self.bootstrap.applies(frame):
-            last = self.poses[-1]
-            found = self.bootstrap.register(frame, points, stamps, np.linalg.inv(last) @ guess, clouds)
-            registration.pose = None if found.motion is None else last @ found.motion
-            registration.clouds, registration.first_sweep = found.clouds, found.first_sweep
-            registration.iterations, registration.inliers = found.iterations, found.inliers
-            registration.degenerate = found.degenerate
-        elif not self.map.empty:
-            registration.pose = self._scan_to_map(clouds.source, guess, registration)
-        else:
-            return registration
-        registration.support = self._share(registration)
-        return registration
-
-    def _scan_to_map(self, source: torch.Tensor, guess: np.ndarray, record: _Registration) -> np.ndarray | None:
-        """Scan-to-map ICP from ``guess`` at the adaptive threshold's distance and kernel scale; None when
-        degenerate or with fewer than ``MIN_PAIRS`` pairs."""
+    def _scan_to_map(self, candidate: Candidate) -> np.ndarray | None:
+        """Scan-to-map ICP from the candidate's start at the adaptive threshold's distance and kernel scale; None
+        when degenerate or with fewer than ``MIN_PAIRS`` pairs."""
         c = self.config
+        source = candidate.clouds.source
         surfel_range = c.voxel_size if c.surfel_range is None else c.surfel_range
         cache = self.map.search_cache(source.shape[0])  # the map is fixed during the iterations
         system = self.map.icp_launcher(source, self._gauss_newton, self.threshold.max_distance,
                                        self.threshold.kernel_scale, surfel_range, cache)
-        gn = self._gauss_newton.run(system, self.map.local_pose(guess), c.max_iterations, c.tolerance)
-        record.iterations, record.inliers, record.degenerate = gn.iterations, gn.pairs, gn.degenerate
+        gn = self._gauss_newton.run(system, self.map.local_pose(candidate.start), c.max_iterations, c.tolerance)
+        candidate.iterations, candidate.inliers, candidate.degenerate = gn.iterations, gn.pairs, gn.degenerate
         return None if gn.degenerate or gn.pairs < MIN_PAIRS else self.map.world_pose(gn.transform)
 
-    def _share(self, registration: _Registration) -> float:
+    def _share(self, candidate: Candidate) -> float:
         """Share of the registration points within ``guess_support_radius`` of the map at the pose."""
-        source = registration.clouds.source
-        if registration.pose is None or source.shape[0] == 0:
+        source = candidate.clouds.source
+        if candidate.pose is None or source.shape[0] == 0:
             return 0.0
-        return self.map.support(source, registration.pose, self.config.guess_support_radius) / source.shape[0]
+        return self.map.support(source, candidate.pose, self.config.guess_support_radius) / source.shape[0]
+
+    def _update(self, sweep: Sweep, best: Candidate | None, pose: np.ndarray, keep: bool) -> None:
+        """After a registration: at frame 1 the map of the deskewed sweep 0, the bootstrap's next target; for a
+        registered, explained sweep (``keep``) the threshold, the map and the motion model."""
+        registered = best is not None and best.pose is not None
+        if registered and best.first_sweep is not None:
+            self.bootstrap.restart_map(self.map, best.first_sweep, sweep.last)
+        clouds = sweep.clouds if best is None else best.clouds
+        self.bootstrap.remember(sweep.points, sweep.stamps, clouds, start=sweep.phase.start,
+                                target=registered and sweep.phase.target)
+        if keep:
+            self.threshold.update(np.linalg.inv(best.start) @ pose)
+            self.map.update_unchecked(clouds.frame, pose, self._uncertainty(clouds.frame))
+            self.motion.update(sweep.last, pose, corrected=best.guess == "ransac" and sweep.phase.moving)
 
     def _uncertainty(self, frame: torch.Tensor) -> torch.Tensor | None:
         """The TCKDD saliency of the map points when a saliency gate is set (the network then describes every
         sweep); None otherwise (no gate: every point is admitted)."""
         c = self.config
         gated = c.mode == "tckdd" and min(c.point_max_uncertainty, c.voxel_max_uncertainty) < math.inf
-        return self.front_end.uncertainty(frame) if gated else None
+        return self.policy.front_end.uncertainty(frame) if gated else None
 
-    def _append(self, record: FrameRecord, pose: np.ndarray, clouds: SweepClouds, skipped: bool) -> None:
-        """Keep the frame's pose and record; only the latest record keeps its clouds (memory stays flat)."""
-        record.pose, record.scan, record.keypoints = pose, clouds.scan, clouds.source
+    def _record(self, sweep: Sweep, best: Candidate | None, pose: np.ndarray, lost: bool,
+                unexplained: bool) -> np.ndarray:
+        """Keep the sweep's pose and its :class:`FrameRecord`; only the latest record keeps its clouds (memory stays
+        flat). A sweep before the first usable one is skipped: it does not count as the odometry's frame."""
+        ran = best if best is not None else Candidate("constant_velocity", sweep.prediction, sweep.clouds)
+        clouds = ran.clouds
+        record = FrameRecord(index=sweep.index, pose=pose, lost=lost, unexplained=unexplained,
+                             degenerate=ran.degenerate, guess=ran.guess, front_end=sweep.front_end,
+                             doubt=sweep.doubt, support=ran.support, iterations=ran.iterations, inliers=ran.inliers,
+                             ransac_inliers=sweep.ransac_inliers, sigma=sweep.sigma, scan=clouds.scan,
+                             keypoints=clouds.source, timings=sweep.timings)
         if self.frames:
             self.frames[-1].scan = self.frames[-1].keypoints = None
         self.poses.append(pose)
         self.frames.append(record)
-        self._skipped += skipped
+        self._skipped += best is None and sweep.phase.start
+        return pose

@@ -18,8 +18,8 @@ from .. import _warp
 from .._limits import INT32_MAX
 from ..kernels import preprocess as K
 from ..kernels import voxel_hash
-from ..se3 import se3_log
 from ..ops.subsample import first_point_table, table_capacity
+from ..se3 import se3_log
 
 
 class SweepClouds(NamedTuple):

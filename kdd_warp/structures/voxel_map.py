@@ -345,7 +345,7 @@ class VoxelHashMap:
     def icp_system(self, source: torch.Tensor, transform: np.ndarray, max_distance: float, kernel_scale: float,
                    surfel_range: float, cache: K.SearchCache | None = None) -> System:
         """The scan-to-map Gauss-Newton system at ``transform`` (``T_world_sensor``), once: a
-        :class:`~kdd_warp.structures.gauss_newton.System` ``(H, g, chi2, pairs)`` (see :meth:`icp_launcher`; twists about
+        :class:`~.gauss_newton.System` ``(H, g, chi2, pairs)`` (see :meth:`icp_launcher`; twists about
         the local origin). Unchecked."""
         if self._evaluation is None:
             self._evaluation = DeviceGaussNewton(self.device)
