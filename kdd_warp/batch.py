@@ -97,7 +97,7 @@ class SequenceResult:
         self.frames, self.wall_s, self.fps = summary["frames"], summary["wall_s"], summary["fps"]
         self.device = summary.get("device")
         self.lost_frames, self.bad_frames = len(summary["lost_frames"]), len(summary["bad_frames"])
-        front = summary.get("front_end") or {"mode": config.mode}
+        front = summary.get("front_end") or {"mode": config.front_end.resolved_mode()}
         self.front_end = front["mode"]
         self.front_end_runs = " ".join(f"{k}:{v}" for k, v in front.get("runs", {}).items()) or None
         self.guesses_taken, self.doubts = front.get("guesses_taken"), front.get("doubts")
@@ -150,7 +150,7 @@ def run_batch(sources: Iterable[SequenceSource | Path | str], out: Path | str, c
     _check_batch(sources, out, config, device, workers, address, max_frames, save_map)
     out = Path(out).expanduser().resolve()
     out.mkdir(parents=True, exist_ok=True)
-    config = config if config is not None else OdometryConfig()  # "auto" resolved once, the same for every task
+    config = config if config is not None else OdometryConfig()
     task = dict(out_root=out, config=config, device=device, max_frames=max_frames, save_map=save_map)
     ray = _ray() if workers is not None or address is not None or _ray_initialised() else None
     if ray is None:

@@ -236,18 +236,18 @@ def cmd_eval(args) -> int:
 
 def _odometry_config(args):
     """The config of ``--config`` and ``--mode``, its checkpoint checked."""
-    import dataclasses
 
     from .odometry.config import OdometryConfig
 
     if args.config and not args.config.is_file():
         raise ValueError(f"--config {args.config}: no such file")
     config = OdometryConfig.load_yaml(args.config) if args.config else OdometryConfig(mode=args.mode or "auto")
-    if args.mode and config.mode != args.mode:
-        config = dataclasses.replace(config, mode=args.mode)
-    if config.mode == "tckdd":
-        what = f"model_path in {args.config}" if config.model_path and args.config else "the TCKDD weights"
-        check_checkpoint(config.weights_path, what)
+    if args.mode and config.front_end.mode != args.mode:
+        config = config.replace(mode=args.mode)
+    front_end = config.front_end
+    if front_end.resolved_mode() == "tckdd":
+        what = f"model_path in {args.config}" if front_end.model_path and args.config else "the TCKDD weights"
+        check_checkpoint(front_end.weights_path, what)
     return config
 def _odometry_command(parser: argparse.ArgumentParser, args):
     """``cmd_batch`` for several sequences or ``--workers``/``--ray``; else ``cmd_odometry``, with one PATH/id."""
@@ -348,8 +348,6 @@ def cmd_odometry(args) -> int:
 
 
 def cmd_config(args) -> int:
-    import dataclasses
-
     import yaml
 
     from .odometry.config import OdometryConfig
@@ -357,9 +355,10 @@ def cmd_config(args) -> int:
     if args.file is not None:
         if not args.file.is_file():
             raise ValueError(f"{args.file}: no such file")
-        values = OdometryConfig.load_yaml(args.file).to_dict()
+        config = OdometryConfig.load_yaml(args.file)
+        values = config.replace(mode=config.front_end.resolved_mode()).to_dict()
     elif args.dump:
-        values = {f.name: f.default for f in dataclasses.fields(OdometryConfig)}
+        values = OdometryConfig().to_dict()
     else:
         raise ValueError("pass --dump (the defaults) or a config file to check")
     print(yaml.safe_dump(values, sort_keys=False), end="")

@@ -106,7 +106,7 @@ def run_sequence(sequence: Sequence, out: Path, config: OdometryConfig | None = 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     odometry = KDDOdometry(config, device=device)
-    odometry.config.save_yaml(out / "config.yaml")
+    odometry.config.replace(mode=odometry.mode).save_yaml(out / "config.yaml")
     poses, timings, bad = [], [], []
     start = time.perf_counter()
     first_s = 0.0

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import datetime
 import importlib.util
 import json
@@ -129,6 +128,7 @@ class _FakeOdometry:
         from kdd_warp.odometry.config import OdometryConfig
 
         self.config = config or OdometryConfig(mode="icp")
+        self.mode = self.config.front_end.resolved_mode()
         self.configs.append(self.config)
         self.poses, self.frames = [], []
         self.map = types.SimpleNamespace(memory_bytes=lambda: 1024, points=lambda: torch.zeros(10, 3),
@@ -173,7 +173,7 @@ def test_odometry_outputs_with_a_stand_in(tmp_path, fake_odometry):
                "--config", str(tmp_path / "odo.yaml")])
     assert rc == 0
     config = fake_odometry.configs[-1]
-    assert (config.voxel_size, config.mode) == (0.5, "icp")
+    assert (config.map.voxel_size, config.front_end.mode) == (0.5, "icp")
     run = out / "latest"
     assert run.is_symlink() and len(list(out.iterdir())) == 2
     _, poses = read_poses(run / "poses_kitti.txt")
@@ -292,9 +292,9 @@ def test_mode_flag_overrides_the_config(tmp_path, fake_odometry):
     for flags, mode in ((["--mode", "fpfh"], "fpfh"), (["--mode", "fpfh", "--config", str(tmp_path / "odo.yaml")],
                                                          "fpfh"), (["--config", str(tmp_path / "odo.yaml")], "icp")):
         assert main(["odometry", str(seq), "--out", str(tmp_path / "out"), "--no-progress", *flags]) == 0
-        assert fake_odometry.configs[-1].mode == mode
-        assert OdometryConfig.load_yaml(tmp_path / "out" / "latest" / "config.yaml").mode == mode
-    assert fake_odometry.configs[-2].voxel_size == 0.7
+        assert fake_odometry.configs[-1].front_end.mode == mode
+        assert OdometryConfig.load_yaml(tmp_path / "out" / "latest" / "config.yaml").front_end.mode == mode
+    assert fake_odometry.configs[-2].map.voxel_size == 0.7
 
 
 def test_version_and_config_dump(tmp_path, capsys):
@@ -303,10 +303,11 @@ def test_version_and_config_dump(tmp_path, capsys):
     assert e.value.code == 0 and capsys.readouterr().out.strip() == f"kdd-warp {__version__}"
     assert main(["config", "--dump"]) == 0
     dumped = yaml.safe_load(capsys.readouterr().out)
-    assert dumped == {f.name: f.default for f in dataclasses.fields(OdometryConfig)} and dumped["mode"] == "auto"
+    assert dumped == OdometryConfig().to_dict() and dumped["front_end"]["mode"] == "auto"
+    assert set(dumped) == {"map", "preprocessing", "threshold", "icp", "bootstrap", "front_end", "validation", "run"}
     (tmp_path / "c.yaml").write_text(yaml.safe_dump(dumped))
     assert main(["config", str(tmp_path / "c.yaml")]) == 0  # the dump is a valid config; checking prints it resolved
-    assert yaml.safe_load(capsys.readouterr().out)["mode"] in ("icp", "tckdd")
+    assert yaml.safe_load(capsys.readouterr().out)["front_end"]["mode"] in ("icp", "tckdd")
 
 
 @pytest.mark.skipif(not _has("kdd_warp.odometry.pipeline"), reason="kdd_warp.odometry.pipeline not there yet")

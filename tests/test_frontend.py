@@ -8,7 +8,7 @@ import torch
 from scipy.spatial.distance import cdist
 from scipy.spatial.transform import Rotation
 
-from kdd_warp.odometry.config import OdometryConfig
+from kdd_warp.odometry.config import FrontEndConfig
 from kdd_warp.odometry.frontend import FrontEnd
 from kdd_warp.result import Features
 from kdd_warp.structures.sweep import SweepClouds
@@ -19,7 +19,7 @@ class GivenFeatures(FrontEnd):
 
     name = "given"
 
-    def __init__(self, config: OdometryConfig, features: dict[int, Features]):
+    def __init__(self, config: FrontEndConfig, features: dict[int, Features]):
         self.given = features
         super().__init__(config)
 
@@ -59,7 +59,7 @@ def test_only_mutual_matches_reach_ransac():
     current = Features(np.concatenate([_apply(np.linalg.inv(T), seen), rng.uniform(-20, 20, (60, 3)),
                                        _apply(np.linalg.inv(T2), contested)]),
                        np.concatenate([d_seen, d_contested, d_contested + rng.normal(0, 0.05, (60, 16))]))
-    config = OdometryConfig(mode="fpfh")
+    config = FrontEndConfig(mode="fpfh")
 
     mutual = _mutual_reference(current.descriptors, previous.descriptors)
     nearest = cdist(current.descriptors, previous.descriptors).argmin(1)

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from kdd_warp.odometry.config import OdometryConfig
+from kdd_warp.odometry.config import ValidationConfig
 from kdd_warp.odometry.guess import GuessValidation
 from kdd_warp.se3 import se3_exp
 
@@ -16,7 +16,7 @@ def _step(x: float, yaw: float = 0.0) -> np.ndarray:
 
 
 def _validation(**kwargs) -> GuessValidation:
-    return GuessValidation(OdometryConfig(mode="icp", **kwargs))
+    return GuessValidation(ValidationConfig(**kwargs))
 
 
 def test_guess_needs_the_support_margin_once_there_is_a_motion_model():

@@ -118,7 +118,7 @@ def test_deskew_moves_points_to_end_of_sweep():
         odo = KDDOdometry(ICP)
         for i, f in enumerate(frames):
             odo.register_frame(f.points, f.timestamps if stamps else None)
-            keep = np.linalg.norm(f.points, axis=1) <= odo.config.max_range
+            keep = np.linalg.norm(f.points, axis=1) <= odo.config.preprocessing.max_range
             C = columns[i][np.round(f.timestamps[keep] * N_AZIMUTH).astype(int) - 1]
             truth = np.einsum("nij,nj->ni", C[:, :3, :3], f.points[keep]) + C[:, :3, 3]
             scan = odo.frames[-1].scan.double().numpy()
@@ -157,7 +157,7 @@ def test_fpfh_front_end_tracks_and_estimates_motion():
     odo = run(frames, every_sweep(), stamps=False, n=4)
     trans, rot = drift(odo.poses, gt[:4])
     assert trans < 0.05 and rot < 0.3, (trans, rot)
-    assert all(r.ransac_inliers >= odo.config.ransac_min_inliers for r in odo.frames[1:])
+    assert all(r.ransac_inliers >= odo.config.front_end.ransac_min_inliers for r in odo.frames[1:])
     assert odo.frames[1].guess == "ransac"  # no motion prior yet: the front-end's guess wins
     assert {r.guess for r in odo.frames} <= {"constant_velocity", "ransac"}
     fe = odo.policy.front_end  # its raw scan-to-scan motion is within the ICP basin
@@ -234,7 +234,7 @@ def test_front_end_runs_only_when_the_prediction_is_in_doubt():
     constructed supports: test_guess.py; a sweep in doubt: the 46 m jump below)."""
     frames, _, _, _ = sequence(False)
     odo = run(frames, OdometryConfig(mode="fpfh"), stamps=False, n=5)
-    assert odo.config.front_end_schedule == "doubt" and odo.frames[1].front_end == "fpfh"
+    assert odo.config.front_end.front_end_schedule == "doubt" and odo.frames[1].front_end == "fpfh"
     assert all(r.front_end == "" and not r.doubt and not r.unexplained for r in odo.frames[2:])
     assert all(0.5 < r.support <= 1.0 for r in odo.frames[1:])
 
@@ -279,13 +279,13 @@ def test_a_45_m_jump_is_never_silent():
             assert np.array_equal(odo.motion.delta, speed)
         median = float(np.median([r.support for r in odo.frames[5:10]]))
         assert 0.5 * median < odo.frames[11].support < 0.8 * median  # flagged by the hysteresis alone
-        if config.mode == "fpfh":
+        if config.front_end.mode == "fpfh":
             assert odo.front_end_summary() == {"mode": "fpfh", "schedule": "doubt", "runs": {"fpfh": 3},
                                                "guesses_taken": 1, "doubts": 2, "unexplained": [10, 11], "lost": []}
     if not shipped_weights("kitti").is_file():
         pytest.skip("no shipped TCKDD weights")
     odo = run(frames, OdometryConfig(), stamps=False, n=12)
-    assert odo.config.mode == "tckdd"
+    assert odo.mode == "tckdd"
     for k in (10, 11):
         record, error = odo.frames[k], np.linalg.norm(odo.poses[k][:3, 3] - gt[k][:3, 3])
         assert record.unexplained or error < 0.5, (k, error, record)
@@ -298,8 +298,8 @@ def test_tckdd_mode_runs_with_a_checkpoint(tmp_path):
     path = tmp_path / "tiny.pt"
     TCKDD(width=0.0625, seed=3).save(path)
     with pytest.raises(ValueError, match="checkpoint"):
-        OdometryConfig(mode="tckdd", model_path=str(tmp_path / "missing.pt"))
-    assert OdometryConfig(mode="tckdd").weights_path.endswith(".pt")  # the shipped weights by default
+        KDDOdometry(OdometryConfig(mode="tckdd", model_path=str(tmp_path / "missing.pt")))
+    assert OdometryConfig(mode="tckdd").front_end.weights_path.endswith(".pt")  # the shipped weights by default
     frames, gt, _, _ = sequence(False, n_azimuth=300)
     config = every_sweep("tckdd", model_path=str(path), tckdd_keypoints=300)
     odo = run(frames, config, stamps=False, n=3)
@@ -315,7 +315,8 @@ def test_tckdd_mode_runs_with_a_checkpoint(tmp_path):
     frame = odo.preprocess(torch.tensor(frames[2].points), None, np.eye(4)).frame
     u = odo.policy.front_end.uncertainty(frame).numpy()
     d = np.linalg.norm(frame.double().numpy()[:, None] - level0[None], axis=-1)
-    expected = np.where(d.min(1) <= 2 * config.beta * config.voxel_size, saliency[d.argmin(1)], np.inf)
+    radius = 2 * config.preprocessing.beta * config.map.voxel_size
+    expected = np.where(d.min(1) <= radius, saliency[d.argmin(1)], np.inf)
     np.testing.assert_allclose(u, expected, rtol=1e-6)
     gate = float(np.median(saliency))
     gated = run(frames, OdometryConfig(mode="tckdd", model_path=str(path), tckdd_keypoints=300,
@@ -386,19 +387,20 @@ def test_open3d_input():
 
 def test_auto_mode_follows_the_shipped_weights(tmp_path, monkeypatch):
     """``mode="auto"`` (the default) is TCKDD when ``tckdd_kitti.pt`` is shipped or a ``model_path`` is given,
-    else ICP; it is resolved at construction."""
+    else ICP; the odometry resolves it (the config keeps ``"auto"``)."""
     from kdd_warp.models import tckdd
 
     monkeypatch.setattr(tckdd, "WEIGHTS", tmp_path)
-    assert OdometryConfig().mode == "icp"
+    assert KDDOdometry(OdometryConfig()).mode == "icp"
     tckdd.TCKDD(width=0.0625, seed=3).save(tmp_path / "tckdd_kitti.pt")
     config = OdometryConfig()
-    assert config.mode == "tckdd" and config.weights_path == str(tmp_path / "tckdd_kitti.pt")
-    assert OdometryConfig(mode="icp").mode == "icp"
+    assert config.front_end.mode == "auto" and KDDOdometry(config).mode == "tckdd"
+    assert config.front_end.weights_path == str(tmp_path / "tckdd_kitti.pt")
+    assert KDDOdometry(OdometryConfig(mode="icp")).mode == "icp"
     (tmp_path / "tckdd_kitti.pt").unlink()
-    assert OdometryConfig(model_path=str(tmp_path / "x.pt"), mode="icp").mode == "icp"
+    assert OdometryConfig(model_path=str(tmp_path / "x.pt"), mode="icp").front_end.resolved_mode() == "icp"
     with pytest.raises(ValueError, match="checkpoint"):
-        OdometryConfig(model_path=str(tmp_path / "missing.pt"))  # auto + a model path = tckdd, which needs it
+        KDDOdometry(OdometryConfig(model_path=str(tmp_path / "missing.pt")))  # auto + a model path = tckdd
 
 
 def test_config_yaml_roundtrip_and_validation(tmp_path):
@@ -427,7 +429,8 @@ def test_config_yaml_roundtrip_and_validation(tmp_path):
     with pytest.raises(TypeError, match="config"):
         KDDOdometry(config={"voxel_size": 1.0})
     d = OdometryConfig()
-    assert (d.voxel_size, d.max_points_per_voxel, d.alpha, d.beta, d.max_range) == (1.0, 20, 0.5, 1.5, 100.0)
+    assert (d.map.voxel_size, d.map.max_points_per_voxel, d.preprocessing.alpha, d.preprocessing.beta,
+            d.preprocessing.max_range) == (1.0, 20, 0.5, 1.5, 100.0)
 
 
 def test_initial_pose_moves_the_world_frame():

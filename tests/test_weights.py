@@ -90,7 +90,7 @@ def test_default_odometry_follows_through_a_dropout():
         odo = KDDOdometry(OdometryConfig(mode=mode))
         for i in kept:
             odo.register_frame(simulate_scan(scene, world[i], None, 1000, 0.01, seed=i, sensor="hdl64").points)
-        errors[odo.config.mode] = [float(np.linalg.norm((np.linalg.inv(world[0] @ p) @ world[i])[:3, 3]))
+        errors[odo.mode] = [float(np.linalg.norm((np.linalg.inv(world[0] @ p) @ world[i])[:3, 3]))
                                    for i, p in zip(kept, odo.poses, strict=True)]
     assert "tckdd" in errors and max(errors["tckdd"]) < 0.2, errors
     assert min(errors["icp"][6:]) > 1.0, errors

@@ -12,7 +12,7 @@ from ..ops.normals import normals_within
 from ..structures.gauss_newton import MIN_PAIRS
 from ..structures.sweep import ScanPreprocessor, SweepClouds
 from ..structures.voxel_map import VoxelHashMap
-from .config import OdometryConfig
+from .config import ICPConfig
 
 NORMAL_NEIGHBORS = 20  # normals of the previous sweep: from this many neighbours within v
 
@@ -31,7 +31,7 @@ class BootstrapRegistration(NamedTuple):
 
 
 class Bootstrap:
-    """Frames 1 to ``bootstrap_frames``: point-to-plane ICP of the sweep's α·v points onto the previous sweep's
+    """Frames 1 to ``frames``: point-to-plane ICP of the sweep's α·v points onto the previous sweep's
     (normals within v). A map of one to three sweeps would bias scan-to-map point pairs toward zero motion (the
     rings of a spinning LiDAR move with it), and the first step has no motion prior.
 
@@ -40,10 +40,10 @@ class Bootstrap:
     (:meth:`restart_map`), so no distorted sweep stays in the map.
     """
 
-    def __init__(self, config: OdometryConfig, preprocess: ScanPreprocessor):
-        self.frames = config.bootstrap_frames
-        self.voxel_size = config.voxel_size
-        self.max_iterations, self.tolerance = config.max_iterations, config.tolerance
+    def __init__(self, frames: int, icp: ICPConfig, voxel_size: float, preprocess: ScanPreprocessor):
+        self.frames = frames
+        self.voxel_size = voxel_size
+        self.max_iterations, self.tolerance = icp.max_iterations, icp.tolerance
         self.preprocess = preprocess
         self.reset()
 

@@ -1,140 +1,132 @@
-"""OdometryConfig: every knob of :class:`~kdd_warp.odometry.pipeline.KDDOdometry`, with the paper's defaults."""
+"""OdometryConfig: the settings of :class:`~kdd_warp.odometry.pipeline.KDDOdometry` in groups, one per component,
+with the paper's defaults. Every setting declares its limits beside its default."""
 
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import math
 import numbers
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, Literal, get_args
 
 from .._limits import MAX_POINTS_PER_VOXEL
 
-MODES = ("auto", "icp", "fpfh", "tckdd")
-SCHEDULES = ("doubt", "always")
-UNBOUNDED = ("point_max_uncertainty", "voxel_max_uncertainty")  # the float settings where inf (off) is allowed
+Mode = Literal["auto", "icp", "fpfh", "tckdd"]
+Schedule = Literal["doubt", "always"]
+MODES: tuple[str, ...] = get_args(Mode)
+SCHEDULES: tuple[str, ...] = get_args(Schedule)
+
+
+def setting(default, *, gt: float | None = None, ge: float | None = None, le: float | None = None,
+            inf: bool = False, choices: tuple[str, ...] = (), why: str = "") -> Any:
+    """A config field: its ``default`` and limits (``> gt``, ``>= ge``, ``<= le``; ``inf`` allowed as "off"; one of
+    ``choices``; ``why``: the reason an upper limit gives in its message). None passes where the type allows it."""
+    return field(default=default, metadata={"gt": gt, "ge": ge, "le": le, "inf": inf, "choices": choices, "why": why})
+
+
+def _check_fields(group) -> None:
+    """A config group's ``__post_init__``: every field's type and limits."""
+    for f in dataclasses.fields(group):
+        _check(f, getattr(group, f.name))
+
 
 @dataclass
-class OdometryConfig:
-    """Odometry settings (lengths in metres).
+class MapConfig:
+    """The voxel map (:class:`~kdd_warp.structures.voxel_map.VoxelHashMap`): voxel size v (m), points per voxel,
+    surfel fit (``plane_tolerance``, ``surfel_min_points``), the smallest distance between a voxel's points (None:
+    the map's default) and the TCKDD saliency gates of points and voxels (inf: off)."""
 
-    Map: ``voxel_size`` v, ``max_points_per_voxel`` N_max, ``max_range`` (points beyond are cropped, voxels
-    beyond are dropped), ``min_range``, surfel fit ``plane_tolerance`` and ``surfel_min_points``,
-    ``min_point_distance`` (None: the map's default), uncertainty gates (inf: off). Subsampling: ``alpha``·v for
-    the map update, ``beta``·v for registration. Adaptive threshold: ``initial_threshold``, ``min_motion``. ICP:
-    ``max_iterations``, ``tolerance``, ``surfel_range`` (None: v); ``bootstrap_frames``: frames 1 to this one are
-    registered scan-to-scan (point-to-plane) instead of scan-to-map. Front-end ``mode``: ``"auto"`` (the default:
-    ``"tckdd"`` when the package ships ``tckdd_kitti.pt``, the LiDAR weights that beat FPFH — it does — else ``"icp"``;
-    resolved at construction, so ``mode`` always names what runs), ``"icp"`` (constant
-    velocity; FPFH only to bootstrap the first motion), ``"fpfh"`` (FPFH + RANSAC scan-to-scan guess on the
-    ``fpfh_voxel_size`` subsample) or ``"tckdd"`` (the ``tckdd_keypoints`` most salient TCKDD keypoints and their
-    descriptors, from the checkpoint ``model_path``, by default the shipped LiDAR weights, see ``weights_path``;
-    ``tckdd_rotations`` z-turns averaged over, 1 by default whatever the weights say: consecutive sweeps differ by
-    small turns, so the averaging that global registration needs buys nothing here); ``ransac_*`` configure RANSAC
-    and ``guess_*`` the guess validation: the front-end's guess, the sweep deskewed with its motion, replaces the
-    prediction when it puts more source points within ``guess_support_radius`` of the map, by the factor
-    ``1 + guess_support_margin`` once a motion model exists (0.5 m and 0.05, set on training scenes 0-5, with and
-    without dropouts: a good prediction and the guess differ by a few points of keypoint noise, and ICP refines
-    either, while a prediction that a dropout or a jerk has broken loses far more support).
-    ``front_end_schedule``: ``"doubt"`` (default) runs the ``"fpfh"``/``"tckdd"`` front-end only on a sweep whose
-    constant-velocity registration is in doubt — ICP failed, moved the pose more than ``doubt_correction`` metres
-    from its guess, or its *support* (the share of registration points within ``guess_support_radius`` of the map)
-    is below ``doubt_support_ratio`` × the median support of the last ``support_window`` mapped sweeps — and keeps
-    whichever registration has more support; ``"always"`` runs it on every sweep (session 5's behaviour, 1-2 s a
-    sweep on a CPU). Either way a sweep whose best support stays below ``jump_support_ratio`` × that median (from
-    frame 2) is an unexplained jump: flagged, kept out of the map and the motion model, and so is every later sweep
-    below ``doubt_support_ratio`` × it (the median is over every registered sweep, flagged ones too, so it follows a
-    support that stays low) (0.8, 0.5 m and 0.5, set on training scenes 0-13, see docs/odometry.md).
-    ``torch_threads``: torch's intra-op threads while a frame is registered on the CPU (Warp's CPU kernels run one
-    thread; one torch thread avoids thread-pool stalls on a busy machine); None leaves torch's setting alone.
-    """
+    voxel_size: float = setting(1.0, gt=0)
+    max_points_per_voxel: int = setting(20, ge=1, le=MAX_POINTS_PER_VOXEL,
+                                        why="every insert into a voxel scans its points")
+    plane_tolerance: float = setting(0.05, gt=0)
+    surfel_min_points: int = setting(6, ge=1)
+    min_point_distance: float | None = setting(None, ge=0)
+    point_max_uncertainty: float = setting(math.inf, gt=0, inf=True)
+    voxel_max_uncertainty: float = setting(math.inf, gt=0, inf=True)
 
-    voxel_size: float = 1.0
-    max_points_per_voxel: int = 20
-    alpha: float = 0.5
-    beta: float = 1.5
-    max_range: float = 100.0
-    min_range: float = 0.0
-    plane_tolerance: float = 0.05
-    surfel_min_points: int = 6
-    min_point_distance: float | None = None
-    point_max_uncertainty: float = math.inf
-    voxel_max_uncertainty: float = math.inf
+    __post_init__ = _check_fields
+
+
+@dataclass
+class PreprocessingConfig:
+    """The sweep pass (:class:`~kdd_warp.structures.sweep.ScanPreprocessor`): the range crop (``max_range`` also
+    bounds the map and the threshold), deskew, subsampling at ``alpha``·v (map points) and ``beta``·v (registration
+    points), and the fewest registration points a usable sweep has."""
+
+    max_range: float = setting(100.0, gt=0)
+    min_range: float = setting(0.0, ge=0)
+    alpha: float = setting(0.5, gt=0)
+    beta: float = setting(1.5, gt=0)
     deskew: bool = True
-    initial_threshold: float = 2.0
-    min_motion: float = 0.1
-    max_iterations: int = 500
-    tolerance: float = 1e-4
-    surfel_range: float | None = None
-    min_points: int = 50
-    torch_threads: int | None = 1
-    bootstrap_frames: int = 3
-    mode: str = "auto"
-    model_path: str | None = None
-    tckdd_keypoints: int = 2000
-    tckdd_rotations: int = 1
-    fpfh_voxel_size: float = 2.0
-    fpfh_normal_radius: float = 3.0
-    fpfh_radius: float = 7.5
-    fpfh_max_neighbors: int = 64
-    ransac_hypotheses: int = 4000
-    ransac_inlier_threshold: float = 1.0
-    ransac_min_inliers: int = 20
-    guess_support_radius: float = 0.5
-    guess_support_margin: float = 0.05
-    front_end_schedule: str = "doubt"
-    doubt_support_ratio: float = 0.8
-    doubt_correction: float = 0.5
-    jump_support_ratio: float = 0.5
-    support_window: int = 5
+    min_points: int = setting(50, ge=1)
 
     def __post_init__(self):
-        for f in dataclasses.fields(self):
-            _check_type(f.name, f.type, getattr(self, f.name))
-            value = getattr(self, f.name)
-            if isinstance(value, numbers.Real) and not isinstance(value, numbers.Integral) and (
-                    math.isnan(value) or (math.isinf(value) and f.name not in UNBOUNDED)):
-                raise ValueError(f"{f.name} must be finite, got {value}")
-        for name in ("voxel_size", "alpha", "beta", "max_range", "plane_tolerance", "initial_threshold",
-                     "tolerance", "fpfh_voxel_size", "fpfh_normal_radius", "fpfh_radius", "ransac_inlier_threshold",
-                     "guess_support_radius", "doubt_correction"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        for name in ("max_points_per_voxel", "surfel_min_points", "max_iterations", "min_points", "fpfh_max_neighbors",
-                     "tckdd_keypoints", "tckdd_rotations", "ransac_hypotheses", "ransac_min_inliers", "support_window"):
-            value = getattr(self, name)
-            if value <= 0:
-                raise ValueError(f"{name} must be a positive int, got {value!r}")
-        if self.max_points_per_voxel > MAX_POINTS_PER_VOXEL:
-            raise ValueError(f"max_points_per_voxel must be <= {MAX_POINTS_PER_VOXEL} (every insert into a voxel scans "
-                             f"its points), got {self.max_points_per_voxel}")
-        if not 0 <= self.min_range < self.max_range:
+        _check_fields(self)
+        if not self.min_range < self.max_range:
             raise ValueError(f"min_range must be in [0, max_range), got {self.min_range}")
-        if self.bootstrap_frames < 1:
-            raise ValueError(f"bootstrap_frames must be an int >= 1, got {self.bootstrap_frames!r}")
-        if self.torch_threads is not None and self.torch_threads < 1:
-            raise ValueError(f"torch_threads must be None or an int >= 1, got {self.torch_threads!r}")
-        for name in ("doubt_support_ratio", "jump_support_ratio"):
-            if not 0 <= getattr(self, name) <= 1:
-                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
-        if self.front_end_schedule not in SCHEDULES:
-            raise ValueError(f"front_end_schedule must be one of {SCHEDULES}, got {self.front_end_schedule!r}")
-        for name in ("min_motion", "guess_support_margin"):
-            if not getattr(self, name) >= 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        for name in ("surfel_range", "min_point_distance"):
-            value = getattr(self, name)
-            if value is not None and not value >= 0:
-                raise ValueError(f"{name} must be None or >= 0, got {value}")
-        for name in UNBOUNDED:
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0 (inf: off), got {getattr(self, name)}")
-        if self.mode not in MODES:
-            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
-        if self.mode == "auto":
-            self.mode = "tckdd" if self.model_path or _default_weights().is_file() else "icp"
-        if self.mode == "tckdd" and not Path(self.weights_path).is_file():
-            raise ValueError(f"mode 'tckdd' needs a TCKDD checkpoint: {self.weights_path} does not exist")
+
+
+@dataclass
+class ThresholdConfig:
+    """The adaptive threshold (:class:`~.threshold.AdaptiveThreshold`): σ before any correction, and the smallest
+    correction it collects (m)."""
+
+    initial_threshold: float = setting(2.0, gt=0)
+    min_motion: float = setting(0.1, ge=0)
+
+    __post_init__ = _check_fields
+
+
+@dataclass
+class ICPConfig:
+    """Scan-to-map (and bootstrap) ICP: Gauss-Newton iterations and tolerance, and the surfel pair range (None: v)."""
+
+    max_iterations: int = setting(500, ge=1)
+    tolerance: float = setting(1e-4, gt=0)
+    surfel_range: float | None = setting(None, ge=0)
+
+    __post_init__ = _check_fields
+
+
+@dataclass
+class BootstrapConfig:
+    """The bootstrap (:class:`~.bootstrap.Bootstrap`): frames 1 to ``bootstrap_frames`` are registered scan-to-scan."""
+
+    bootstrap_frames: int = setting(3, ge=1)
+
+    __post_init__ = _check_fields
+
+
+@dataclass
+class FrontEndConfig:
+    """The scan-to-scan front-end (:mod:`.frontend`) and when it runs (:class:`~.policy.FrontEndPolicy`).
+
+    ``mode``: ``"auto"`` (``"tckdd"`` when a checkpoint is given or the package ships ``tckdd_kitti.pt``, else
+    ``"icp"``; the odometry resolves it), ``"icp"`` (constant velocity; FPFH only for the first motion), ``"fpfh"``
+    (FPFH + RANSAC on the ``fpfh_voxel_size`` subsample) or ``"tckdd"`` (the ``tckdd_keypoints`` most salient TCKDD
+    keypoints of the checkpoint ``model_path``, by default the shipped LiDAR weights, averaged over
+    ``tckdd_rotations`` z-turns). ``front_end_schedule``: ``"doubt"`` runs the front-end on a sweep whose
+    constant-velocity registration is in doubt, ``"always"`` on every sweep. ``ransac_*``: RANSAC's hypotheses,
+    inlier distance (m) and fewest inliers.
+    """
+
+    mode: Mode = setting("auto", choices=MODES)
+    front_end_schedule: Schedule = setting("doubt", choices=SCHEDULES)
+    model_path: str | None = None
+    tckdd_keypoints: int = setting(2000, ge=1)
+    tckdd_rotations: int = setting(1, ge=1)
+    fpfh_voxel_size: float = setting(2.0, gt=0)
+    fpfh_normal_radius: float = setting(3.0, gt=0)
+    fpfh_radius: float = setting(7.5, gt=0)
+    fpfh_max_neighbors: int = setting(64, ge=1)
+    ransac_hypotheses: int = setting(4000, ge=1)
+    ransac_inlier_threshold: float = setting(1.0, gt=0)
+    ransac_min_inliers: int = setting(20, ge=1)
+
+    __post_init__ = _check_fields
 
     @property
     def weights_path(self) -> str:
@@ -142,28 +134,119 @@ class OdometryConfig:
         (``models/weights/tckdd_kitti.pt``)."""
         return self.model_path or str(_default_weights())
 
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+    def resolved_mode(self) -> Literal["icp", "fpfh", "tckdd"]:
+        """``mode`` with ``"auto"`` resolved: ``"tckdd"`` when ``model_path`` is set or the shipped weights exist,
+        else ``"icp"``."""
+        if self.mode != "auto":
+            return self.mode
+        return "tckdd" if self.model_path or _default_weights().is_file() else "icp"
+
+
+@dataclass
+class ValidationConfig:
+    """The guess validation (:class:`~.guess.GuessValidation`): support is the share of registration points within
+    ``guess_support_radius`` (m) of the map. A front-end guess wins by the factor ``1 + guess_support_margin``; a
+    registration is in doubt when it moved more than ``doubt_correction`` (m) from its guess or its support is below
+    ``doubt_support_ratio`` × the median of the last ``support_window`` sweeps; below ``jump_support_ratio`` × it a
+    sweep is an unexplained jump (docs/odometry.md gives how the values were chosen)."""
+
+    guess_support_radius: float = setting(0.5, gt=0)
+    guess_support_margin: float = setting(0.05, ge=0)
+    doubt_support_ratio: float = setting(0.8, ge=0, le=1)
+    doubt_correction: float = setting(0.5, gt=0)
+    jump_support_ratio: float = setting(0.5, ge=0, le=1)
+    support_window: int = setting(5, ge=1)
+
+    __post_init__ = _check_fields
+
+
+@dataclass
+class RunConfig:
+    """Run-wide settings: torch's intra-op threads while a frame is registered on the CPU (Warp's CPU kernels run
+    one thread; one torch thread avoids thread-pool stalls on a busy machine); None leaves torch's setting alone."""
+
+    torch_threads: int | None = setting(1, ge=1)
+
+    __post_init__ = _check_fields
+
+
+GROUPS: dict[str, type] = {"map": MapConfig, "preprocessing": PreprocessingConfig, "threshold": ThresholdConfig,
+                           "icp": ICPConfig, "bootstrap": BootstrapConfig, "front_end": FrontEndConfig,
+                           "validation": ValidationConfig, "run": RunConfig}
+GROUP_OF: dict[str, str] = {f.name: group for group, cls in GROUPS.items() for f in dataclasses.fields(cls)}
+
+
+@dataclass(init=False)
+class OdometryConfig:
+    """The odometry's settings in groups (lengths in metres): ``map``, ``preprocessing``, ``threshold``, ``icp``,
+    ``bootstrap``, ``front_end``, ``validation`` and ``run``, each handed to its component.
+
+    A group is given as its config object (``OdometryConfig(map=MapConfig(voxel_size=0.5))``) or its settings flat,
+    by name (``OdometryConfig(voxel_size=0.5, mode="fpfh")``): every setting name belongs to exactly one group.
+    Wrong types raise ``TypeError``, values out of their limits ``ValueError``, both naming the setting.
+    """
+
+    map: MapConfig
+    preprocessing: PreprocessingConfig
+    threshold: ThresholdConfig
+    icp: ICPConfig
+    bootstrap: BootstrapConfig
+    front_end: FrontEndConfig
+    validation: ValidationConfig
+    run: RunConfig
+
+    def __init__(self, **values):
+        flat: dict[str, dict[str, Any]] = {group: {} for group in GROUPS}
+        for key, value in values.items():
+            if key in GROUPS:
+                if not isinstance(value, GROUPS[key]):
+                    raise TypeError(f"{key} must be a {GROUPS[key].__name__}, got {type(value).__name__}")
+            elif key in GROUP_OF:
+                flat[GROUP_OF[key]][key] = value
+            else:
+                raise TypeError(_unknown([key]))
+        for group, cls in GROUPS.items():
+            given = values.get(group)
+            setattr(self, group, cls(**flat[group]) if given is None else dataclasses.replace(given, **flat[group]))
+
+    def replace(self, **values) -> OdometryConfig:
+        """A copy with the given groups or settings (by name, as the constructor takes them) changed."""
+        return OdometryConfig(**{group: getattr(self, group) for group in GROUPS}, **values)
+
+    def to_dict(self) -> dict[str, dict[str, Any]]:
+        """The settings by group: ``{"map": {"voxel_size": 1.0, ...}, ...}``."""
+        return {group: dataclasses.asdict(getattr(self, group)) for group in GROUPS}
 
     @classmethod
     def from_dict(cls, values: dict) -> OdometryConfig:
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise ValueError(f"unknown odometry config keys: {unknown}")
-        return cls(**values)
+        """The config of a mapping by group (``{"map": {...}, ...}``, as :meth:`to_dict` writes) or flat (every
+        setting by name, as older files were written), or both; missing settings keep their defaults. An unknown
+        key is a ``ValueError`` that names it and the nearest known one."""
+        flat: dict[str, Any] = {}
+        for key, value in values.items():
+            if key in GROUPS:
+                if not isinstance(value, dict):
+                    raise ValueError(f"{key} must be a mapping of its settings, got {type(value).__name__}")
+                unknown = [k for k in value if GROUP_OF.get(k) != key]
+                if unknown:
+                    raise ValueError(_unknown(unknown, key))
+                flat.update(value)
+            elif key in GROUP_OF:
+                flat[key] = value
+            else:
+                raise ValueError(_unknown([key]))
+        return cls(**flat)
 
     def save_yaml(self, path: str | Path) -> None:
+        """Write the config as YAML, by group."""
         import yaml
 
-        values = {k: v.item() if isinstance(v, numbers.Number) and hasattr(v, "item") else v  # numpy scalars
-                  for k, v in self.to_dict().items()}
-        Path(path).write_text(yaml.safe_dump(values, sort_keys=False))
+        Path(path).write_text(yaml.safe_dump(_plain(self.to_dict()), sort_keys=False))
 
     @classmethod
     def load_yaml(cls, path: str | Path) -> OdometryConfig:
-        """The config of a YAML mapping (keys as the fields; missing keys keep their defaults). A YAML syntax error
-        is a ``ValueError`` naming the file and line; unknown keys a ``ValueError``, wrong types a ``TypeError``."""
+        """The config of a YAML mapping (by group or flat, see :meth:`from_dict`). A YAML syntax error is a
+        ``ValueError`` naming the file and line; unknown keys a ``ValueError``, wrong types a ``TypeError``."""
         import yaml
 
         try:
@@ -180,14 +263,38 @@ class OdometryConfig:
             raise type(e)(f"{path}: {e}") from e
 
 
-def _check_type(name: str, annotation: str, value) -> None:
-    """A ``TypeError`` unless ``value`` fits the field's annotation (``"float"``, ``"int | None"``, ...): a bool for
-    ``bool`` (``deskew="no"`` is not), an integer (Python or numpy, not a bool) for ``int``, a real number for
-    ``float``, a str for ``str``."""
+def _unknown(keys: list[str], group: str | None = None) -> str:
+    """The message for unknown keys: each with the nearest known setting or group, where one is close."""
+    known = [f.name for f in dataclasses.fields(GROUPS[group])] if group else [*GROUPS, *GROUP_OF]
+    where = f" in group {group!r}" if group else ""
+    hints = []
+    for key in keys:
+        near = difflib.get_close_matches(str(key), known, n=1)
+        owner = f" (a {GROUP_OF[key]} setting)" if group and key in GROUP_OF else ""
+        hints.append(f"{key!r}{owner}" + (f" (did you mean {near[0]!r}?)" if near else ""))
+    return f"unknown odometry config key{'s' if len(keys) > 1 else ''}{where}: {', '.join(hints)}"
+
+
+def _plain(values):
+    """Numpy scalars as Python numbers (for YAML)."""
+    if isinstance(values, dict):
+        return {k: _plain(v) for k, v in values.items()}
+    return values.item() if isinstance(values, numbers.Number) and hasattr(values, "item") else values
+
+
+def _check(f: dataclasses.Field, value) -> None:
+    """A ``TypeError`` unless ``value`` fits the field's annotation, a ``ValueError`` unless it keeps its limits."""
+    name, annotation, limits = f.name, f.type, f.metadata
     kinds = [k.strip() for k in annotation.split("|")]
+    if value is None and "None" in kinds:
+        return
+    if limits.get("choices"):
+        if not isinstance(value, str):
+            raise TypeError(f"{name} must be one of {limits['choices']}, got {type(value).__name__} {value!r}")
+        if value not in limits["choices"]:
+            raise ValueError(f"{name} must be one of {limits['choices']}, got {value!r}")
+        return
     if value is None:
-        if "None" in kinds:
-            return
         ok = False
     elif "bool" in kinds:
         ok = isinstance(value, bool)
@@ -199,6 +306,19 @@ def _check_type(name: str, annotation: str, value) -> None:
         ok = isinstance(value, str)
     if not ok:
         raise TypeError(f"{name} must be {annotation}, got {type(value).__name__} {value!r}")
+    if not isinstance(value, numbers.Real) or isinstance(value, bool):
+        return
+    if math.isnan(value) or (math.isinf(value) and not limits.get("inf")):
+        raise ValueError(f"{name} must be finite, got {value}")
+    none = "None or " if "None" in kinds else ""
+    off = " (inf: off)" if limits.get("inf") else ""
+    if limits.get("gt") is not None and not value > limits["gt"]:
+        raise ValueError(f"{name} must be {none}> {limits['gt']}{off}, got {value!r}")
+    if limits.get("ge") is not None and not value >= limits["ge"]:
+        raise ValueError(f"{name} must be {none}>= {limits['ge']}{off}, got {value!r}")
+    if limits.get("le") is not None and not value <= limits["le"]:
+        why = f" ({limits['why']})" if limits.get("why") else ""
+        raise ValueError(f"{name} must be <= {limits['le']}{why}, got {value!r}")
 
 
 def _default_weights() -> Path:

@@ -21,7 +21,7 @@ from ..ops.ransac import ransac_matches
 from ..ops.subsample import subsample
 from ..result import Features
 from ..structures.sweep import SweepClouds
-from .config import OdometryConfig
+from .config import FrontEndConfig
 
 SAMPLE_SIZE = 3
 EDGE_RATIO = 0.9  # Open3D's global-registration recipe; register() keeps ransac_register's 0.8
@@ -55,7 +55,7 @@ class FrontEnd:
     cloud = "source"
     name = ""
 
-    def __init__(self, config: OdometryConfig):
+    def __init__(self, config: FrontEndConfig):
         self.config = config
         self.reset()
 
@@ -126,11 +126,12 @@ class TCKDDFrontEnd(FrontEnd):
     cloud = "scan"
     name = "tckdd"
 
-    def __init__(self, config: OdometryConfig, device: torch.device):
+    def __init__(self, config: FrontEndConfig, device: torch.device, saliency_radius: float):
         from ..models.tckdd import load_cached
 
         self.model = load_cached(config.weights_path, device)
         self.rotations = config.tckdd_rotations
+        self.saliency_radius = saliency_radius
         super().__init__(config)
 
     def features(self, points: torch.Tensor) -> TCKDDFeatures:
@@ -148,10 +149,10 @@ class TCKDDFrontEnd(FrontEnd):
 
     def uncertainty(self, points: torch.Tensor) -> torch.Tensor:
         """``[N]`` float32 saliency uncertainty of each point (sensor frame of the current sweep): that of its
-        nearest level-0 point within ``2·β·v``, ``inf`` where there is none (an unseen region is not salient)."""
+        nearest level-0 point within ``saliency_radius`` (the odometry's: 2·β·v), ``inf`` where there is none (an
+        unseen region is not salient)."""
         level0, saliency = self.saliency()
-        c = self.config
-        index = SupportIndex(level0, 2.0 * c.beta * c.voxel_size)
+        index = SupportIndex(level0, self.saliency_radius)
         nearest = index.query(points, 1)[0][:, 0]
         padded = torch.cat([saliency.float(), saliency.new_full((1,), torch.inf, dtype=torch.float32)])
         return padded[nearest]

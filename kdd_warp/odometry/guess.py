@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from .config import OdometryConfig
+from .config import ValidationConfig
 
 
 class GuessValidation:
     """Three rules over support shares and the median of the last ``support_window`` registered sweeps' (1 before
-    any), with the thresholds of :class:`OdometryConfig`:
+    any), with the thresholds of :class:`~.config.ValidationConfig`:
 
     - :meth:`prefers`: a front-end guess replaces the constant-velocity prediction when it puts more points within
       ``guess_support_radius`` of the map, by the factor ``1 + guess_support_margin`` once there is a motion model;
@@ -20,7 +20,7 @@ class GuessValidation:
       support joins the median, unexplained ones too, so the median follows a support that stays low.
     """
 
-    def __init__(self, config: OdometryConfig):
+    def __init__(self, config: ValidationConfig):
         self.margin = config.guess_support_margin
         self.doubt_correction = config.doubt_correction
         self.doubt_ratio = config.doubt_support_ratio

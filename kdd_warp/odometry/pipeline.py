@@ -26,10 +26,12 @@ sweep; ``"icp"`` mode runs FPFH for frames 0 and 1 only).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -104,24 +106,27 @@ class KDDOdometry:
         self.device = check_device("device", device)
         self.initial_pose = np.eye(4) if initial_pose is None else check_transform("initial_pose", initial_pose)
         c = self.config
-        self.map = VoxelHashMap(voxel_size=c.voxel_size, max_points_per_voxel=c.max_points_per_voxel,
-                                max_range=c.max_range, plane_tolerance=c.plane_tolerance,
-                                min_point_distance=c.min_point_distance, point_max_uncertainty=c.point_max_uncertainty,
-                                voxel_max_uncertainty=c.voxel_max_uncertainty, device=self.device,
-                                surfel_min_points=c.surfel_min_points)
-        self.threshold = AdaptiveThreshold(initial_threshold=c.initial_threshold, min_motion=c.min_motion,
-                                           max_range=c.max_range)
-        self.preprocess = ScanPreprocessor(min_range=c.min_range, max_range=c.max_range,
-                                           voxel_a=c.alpha * c.voxel_size, voxel_b=c.beta * c.voxel_size,
-                                           device=self.device)
+        self.mode = c.front_end.resolved_mode()
+        if self.mode == "tckdd" and not Path(c.front_end.weights_path).is_file():
+            raise ValueError(f"mode 'tckdd' needs a TCKDD checkpoint: {c.front_end.weights_path} does not exist")
+        data, v = c.preprocessing, c.map.voxel_size
+        self.map = VoxelHashMap(**dataclasses.asdict(c.map), max_range=data.max_range, device=self.device)
+        self.threshold = AdaptiveThreshold(**dataclasses.asdict(c.threshold), max_range=data.max_range)
+        self.preprocess = ScanPreprocessor(min_range=data.min_range, max_range=data.max_range, voxel_a=data.alpha * v,
+                                           voxel_b=data.beta * v, device=self.device)
         self.motion = ConstantVelocity()
-        self.bootstrap = Bootstrap(c, self.preprocess)
-        front_end = {"tckdd": lambda: TCKDDFrontEnd(c, self.device), "fpfh": lambda: FPFHFrontEnd(c)}.get(c.mode)
-        front_end = None if front_end is None else front_end()
+        self.bootstrap = Bootstrap(c.bootstrap.bootstrap_frames, c.icp, v, self.preprocess)
+        front_end = None
+        if self.mode == "tckdd":
+            front_end = TCKDDFrontEnd(c.front_end, self.device, saliency_radius=2.0 * data.beta * v)
+        elif self.mode == "fpfh":
+            front_end = FPFHFrontEnd(c.front_end)
         # the first motion (no velocity yet) is guessed by FPFH unless the mode's front-end runs on every sweep
-        cheap_start = front_end is None or (c.mode == "tckdd" and c.front_end_schedule == "doubt")
-        self.policy = FrontEndPolicy(c.front_end_schedule, front_end, FPFHFrontEnd(c) if cheap_start else front_end,
-                                     GuessValidation(c), self.preprocess, self.map, c.guess_support_radius)
+        cheap_start = front_end is None or (self.mode == "tckdd" and c.front_end.front_end_schedule == "doubt")
+        first_front_end = FPFHFrontEnd(c.front_end) if cheap_start else front_end
+        self.policy = FrontEndPolicy(c.front_end.front_end_schedule, front_end, first_front_end,
+                                     GuessValidation(c.validation), self.preprocess, self.map,
+                                     c.validation.guess_support_radius)
         self._gauss_newton = DeviceGaussNewton(self.device)  # solve and update on the device, buffers reused
         self.reset()
 
@@ -141,7 +146,7 @@ class KDDOdometry:
         for record in self.frames:
             for name in filter(None, record.front_end.split("+")):
                 runs[name] = runs.get(name, 0) + 1
-        return {"mode": self.config.mode, "schedule": self.config.front_end_schedule, "runs": runs,
+        return {"mode": self.mode, "schedule": self.config.front_end.front_end_schedule, "runs": runs,
                 "guesses_taken": sum(r.guess == "ransac" for r in self.frames),
                 "doubts": sum(r.doubt for r in self.frames),
                 "unexplained": [r.index for r in self.frames if r.unexplained],
@@ -167,7 +172,7 @@ class KDDOdometry:
                 with stage(sweep.timings, "preprocess"):  # crop, deskew with the last motion, subsample at α·v, β·v
                     sweep.clouds = self.preprocess(sweep.points, sweep.stamps, self.motion.delta)
                 best = None
-                if sweep.clouds.source.shape[0] >= self.config.min_points:
+                if sweep.clouds.source.shape[0] >= self.config.preprocessing.min_points:
                     self.policy.observe(sweep)
                     best = self.policy.guess(sweep)  # the prediction, or a front-end's motion where preferred
                     best = self._register(sweep, best)  # scan-to-scan while bootstrapping, else scan-to-map
@@ -184,7 +189,7 @@ class KDDOdometry:
     @contextmanager
     def _torch_threads(self) -> Iterator[None]:
         """``config.torch_threads`` torch threads on the CPU for the block (None: torch's setting)."""
-        threads, saved = self.config.torch_threads, torch.get_num_threads()
+        threads, saved = self.config.run.torch_threads, torch.get_num_threads()
         if self.device.type != "cpu" or threads is None or threads == saved:
             yield
             return
@@ -204,8 +209,8 @@ class KDDOdometry:
             if stamps.shape[0] != points.shape[0]:
                 raise ValueError(f"timestamps has {stamps.shape[0]} rows but points has {points.shape[0]}")
         last = self.poses[-1] if self.poses else self.initial_pose
-        phase = Phase.of(len(self.poses) - self._skipped, self.config.bootstrap_frames)
-        return Sweep(len(self.poses), phase, points, stamps if self.config.deskew else None, last,
+        phase = Phase.of(len(self.poses) - self._skipped, self.config.bootstrap.bootstrap_frames)
+        return Sweep(len(self.poses), phase, points, stamps if self.config.preprocessing.deskew else None, last,
                      self.motion.predict(last), self.threshold.sigma)
 
     def _register(self, sweep: Sweep, candidate: Candidate) -> Candidate:
@@ -230,9 +235,9 @@ class KDDOdometry:
     def _scan_to_map(self, candidate: Candidate) -> np.ndarray | None:
         """Scan-to-map ICP from the candidate's start at the adaptive threshold's distance and kernel scale; None
         when degenerate or with fewer than ``MIN_PAIRS`` pairs."""
-        c = self.config
+        c = self.config.icp
         source = candidate.clouds.source
-        surfel_range = c.voxel_size if c.surfel_range is None else c.surfel_range
+        surfel_range = self.config.map.voxel_size if c.surfel_range is None else c.surfel_range
         cache = self.map.search_cache(source.shape[0])  # the map is fixed during the iterations
         system = self.map.icp_launcher(source, self._gauss_newton, self.threshold.max_distance,
                                        self.threshold.kernel_scale, surfel_range, cache)
@@ -245,7 +250,7 @@ class KDDOdometry:
         source = candidate.clouds.source
         if candidate.pose is None or source.shape[0] == 0:
             return 0.0
-        return self.map.support(source, candidate.pose, self.config.guess_support_radius) / source.shape[0]
+        return self.map.support(source, candidate.pose, self.config.validation.guess_support_radius) / source.shape[0]
 
     def _update(self, sweep: Sweep, best: Candidate | None, pose: np.ndarray, keep: bool) -> None:
         """After a registration: at frame 1 the map of the deskewed sweep 0, the bootstrap's next target; for a
@@ -264,8 +269,8 @@ class KDDOdometry:
     def _uncertainty(self, frame: torch.Tensor) -> torch.Tensor | None:
         """The TCKDD saliency of the map points when a saliency gate is set (the network then describes every
         sweep); None otherwise (no gate: every point is admitted)."""
-        c = self.config
-        gated = c.mode == "tckdd" and min(c.point_max_uncertainty, c.voxel_max_uncertainty) < math.inf
+        c = self.config.map
+        gated = self.mode == "tckdd" and min(c.point_max_uncertainty, c.voxel_max_uncertainty) < math.inf
         return self.policy.front_end.uncertainty(frame) if gated else None
 
     def _record(self, sweep: Sweep, best: Candidate | None, pose: np.ndarray, lost: bool,
