@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -31,6 +30,7 @@ from kdd_warp import registration
 from kdd_warp.datasets.synthetic import simulate_scan
 from kdd_warp.evaluation.metrics import absolute_trajectory_error, kitti_errors, relative_pose_error
 from kdd_warp.models.keypoints import select_keypoints
+from kdd_warp.models.recipe import EVAL_SEEDS, scene_poses, scene_spec, simulate_sequence
 from kdd_warp.models.tckdd import TCKDD
 from kdd_warp.models.train import SequencePairs
 from kdd_warp.odometry.config import OdometryConfig
@@ -39,9 +39,6 @@ from kdd_warp.ops.matching import match_descriptors
 from kdd_warp.ops.ransac import ransac_register
 from kdd_warp.ops.subsample import subsample
 from kdd_warp.se3 import rotation_angle
-
-sys.path.insert(0, str(Path(__file__).parent))
-from train_tckdd import EVAL_SEEDS, _scene, scene_spec, simulate_sequence  # noqa: E402
 
 KEYPOINTS = (5000, 2500, 1000)
 VOXEL = 0.3  # TCKDD "kitti" level-0 grid; FPFH is computed on the same grid
@@ -191,7 +188,7 @@ def gap_frames(poses: np.ndarray, min_gap: float = 10.0) -> list[int]:
 
 def simulate_frames(spec, indices: list[int]) -> list:
     """Only the frames ``indices`` of ``simulate_sequence(spec)`` (the same scans, seeds and sensor)."""
-    scene, poses = _scene(spec)
+    scene, poses = scene_poses(spec)
     return [simulate_scan(scene, poses[i], scene.sweep_poses(i, spec.n_azimuth) if spec.motion_distortion else None,
                           spec.n_azimuth, spec.range_noise, spec.seed * 100003 + i, sensor=spec.sensor)
             for i in indices]
@@ -215,7 +212,7 @@ def odometry_drift(weights: Path, n_frames: int, seeds=ODOMETRY_SEEDS, modes=MOD
         for regime in regimes:
             if regime == "gaps":
                 long_spec = scene_spec(seed, GAP_SWEEPS)
-                indices = gap_frames(_scene(long_spec)[1])
+                indices = gap_frames(scene_poses(long_spec)[1])
                 kept, run_spec = simulate_frames(long_spec, indices), long_spec
             else:
                 kept = [frames[i] for i in (range(n_frames) if regime == "smooth" else dropout_frames(n_frames, seed))]

@@ -84,7 +84,7 @@ def voxel_key_alias() -> None:
     m.insert(torch.zeros(1, 3, dtype=torch.float64))
     far = torch.tensor([[2**21 * 0.05, 0.0, 0.0]], dtype=torch.float64)
     try:
-        d = float(m.nearest(far)["distance"][0])
+        d = float(m.nearest(far).distance[0])
         row("voxel map v=0.05: nearest of a query 104.9 km away (m)", 0.0, f"{d:.4g}")
     except ValueError as err:
         row("voxel map v=0.05: nearest of a query 104.9 km away (m)", 0.0, f"ValueError: {err}")

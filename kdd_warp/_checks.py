@@ -141,15 +141,24 @@ def check_memory(what: str, nbytes: int, cause: str) -> None:
                          f"{MEMORY_LIMIT / 2**30:.3g} GiB (kdd_warp._limits.MEMORY_LIMIT)")
 
 
-def check_device(name: str, device) -> torch.device:
-    """A ``cpu`` or available ``cuda[:N]`` device, from a string or a ``torch.device``; the ``ValueError`` says why
-    another cannot run."""
+def parse_device(name: str, device) -> torch.device:
+    """The ``cpu`` or ``cuda[:N]`` device a string or ``torch.device`` names (not checked to be present here: a
+    batch's Ray workers may hold the GPUs); ``TypeError``/``ValueError`` otherwise. The one device parser."""
     if not isinstance(device, (str, torch.device)):
         raise TypeError(f"{name} must be a str or torch.device, got {type(device).__name__}")
     try:
         parsed = torch.device(device)
     except RuntimeError:
         raise ValueError(f"{name} {device}: not a device (cpu, cuda or cuda:N)") from None
+    if parsed.type not in ("cpu", "cuda"):
+        raise ValueError(f"{name} {device}: only cpu and cuda devices are supported")
+    return parsed
+
+
+def check_device(name: str, device) -> torch.device:
+    """A ``cpu`` or available ``cuda[:N]`` device (:func:`parse_device`); the ``ValueError`` says why another cannot
+    run here."""
+    parsed = parse_device(name, device)
     if parsed.type == "cuda":
         if not torch.cuda.is_available():
             build = "has no CUDA support" if torch.version.cuda is None else "sees no CUDA GPU"
@@ -157,8 +166,6 @@ def check_device(name: str, device) -> torch.device:
                              "use cpu")
         if parsed.index is not None and parsed.index >= torch.cuda.device_count():
             raise ValueError(f"{name} {device}: there are {torch.cuda.device_count()} CUDA devices")
-    elif parsed.type != "cpu":
-        raise ValueError(f"{name} {device}: only cpu and cuda devices are supported")
     return parsed
 
 

@@ -21,9 +21,10 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
+from ._checks import parse_device
 from .datasets.frame import Sequence
 from .odometry.config import OdometryConfig
-from .runner import MAP_SUFFIXES, finite
+from .summary import MAP_SUFFIXES, RunSummary, finite
 
 RAY_EXTRA = "batch runs on Ray need Ray: pip install 'kdd-warp[ray]'"
 TABLE_FILES = ("batch.csv", "batch.json", "batch.png")
@@ -86,23 +87,24 @@ class SequenceResult:
     device: str | None = None
     attempts: int = 0
     traceback: str | None = None
-    summary: dict | None = None
+    summary: RunSummary | None = None
 
-    def take_summary(self, summary: dict, config: OdometryConfig) -> None:
+    def take_summary(self, summary: RunSummary, config: OdometryConfig) -> None:
         """Fill the figures from ``run_sequence``'s summary: ``lost_frames``/``bad_frames`` count its lists (lost:
         constant-velocity poses; bad: unreadable scans, lost too). ``front_end``: the mode that ran, from the
         summary's ``front_end`` (else the config's), with its ``runs`` per front-end (``"fpfh:3"``), guesses taken,
         sweeps in doubt and unexplained frames."""
         self.summary = summary
-        self.frames, self.wall_s, self.fps = summary["frames"], summary["wall_s"], summary["fps"]
-        self.device = summary.get("device")
-        self.lost_frames, self.bad_frames = len(summary["lost_frames"]), len(summary["bad_frames"])
-        front = summary.get("front_end") or {"mode": config.front_end.resolved_mode()}
-        self.front_end = front["mode"]
-        self.front_end_runs = " ".join(f"{k}:{v}" for k, v in front.get("runs", {}).items()) or None
-        self.guesses_taken, self.doubts = front.get("guesses_taken"), front.get("doubts")
-        self.unexplained_frames = len(front["unexplained"]) if "unexplained" in front else None
-        metrics = summary.get("metrics")
+        self.frames, self.wall_s, self.fps = summary.frames, summary.wall_s, summary.fps
+        self.device = summary.device
+        self.lost_frames, self.bad_frames = len(summary.lost_frames), len(summary.bad_frames)
+        front = summary.front_end
+        self.front_end = config.front_end.resolved_mode() if front is None else front.mode
+        if front is not None:
+            self.front_end_runs = " ".join(f"{k}:{v}" for k, v in front.runs.items()) or None
+            self.guesses_taken, self.doubts = front.guesses_taken, front.doubts
+            self.unexplained_frames = len(front.unexplained)
+        metrics = summary.metrics
         if metrics:
             kitti = metrics["kitti"]
             self.kitti_translation_pct = finite(kitti["translation_pct"])
@@ -180,8 +182,9 @@ def _check_batch(sources, out, config, device, workers, address, max_frames, sav
         raise ValueError(f"out is an existing file, not a folder: {out}")
     if config is not None and not isinstance(config, OdometryConfig):
         raise TypeError(f"config must be an OdometryConfig, got {type(config).__name__}")
-    if not isinstance(device, str) or device.split(":")[0] not in ("cpu", "cuda"):
-        raise ValueError(f"device must be 'cpu' or 'cuda', got {device!r}")
+    if not isinstance(device, str):
+        raise TypeError(f"device must be a str such as 'cpu' or 'cuda', got {type(device).__name__}")
+    parse_device("device", device)
     if (workers is not None or address is not None) and device.startswith("cuda:"):
         raise ValueError("on Ray each task gets one GPU as 'cuda': pass device='cuda', not an index")
     if workers is not None and address is not None:

@@ -137,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
             raise
         from .runner import RunStopped
 
-        partial = f"; results of the {e.summary['frames']} frames done written to {e.out}" \
+        partial = f"; results of the {e.summary.frames} frames done written to {e.out}" \
             if isinstance(e, RunStopped) else ""
         print(f"{prefix}: error: {_one_line(e)}{partial}", file=sys.stderr)
         return 2
@@ -155,7 +155,8 @@ def _partial(args) -> str:
 
 
 def check_device(device: str, argument: str = "--device") -> str:
-    """``device`` as given, or a ``ValueError`` saying why it cannot run here."""
+    """``device`` as given, or a ``ValueError`` saying why it cannot run here (``_checks.check_device``, imported
+    here so that the CLI starts without torch)."""
     from ._checks import check_device as check
 
     check(argument, device)
@@ -206,7 +207,7 @@ def _print_metrics(m: dict) -> None:
 
 def cmd_eval(args) -> int:
     from .evaluation.metrics import associate, read_poses, trajectory_metrics
-    from .runner import write_json
+    from .summary import write_json
 
     align = "sim3" if args.correct_scale else args.align
     json_path = _output_file(args.json, "--json", ".json")
@@ -296,7 +297,8 @@ def cmd_odometry(args) -> int:
     from tqdm import tqdm
 
     from .datasets import open_sequence
-    from .runner import check_map_path, results_dir, run_sequence
+    from .runner import results_dir, run_sequence
+    from .summary import check_map_path
 
     device = check_device(args.device)
     config = _odometry_config(args)
@@ -331,17 +333,17 @@ def cmd_odometry(args) -> int:
 
         summary = run_sequence(sequence, out, config, device, max_frames=n, on_frame=on_frame,
                                save_map=args.save_map)
-    if summary.get("metrics"):
-        _print_metrics(summary["metrics"])
-    fps = f"{summary['fps']:.2f} frames/s after frame 0" if summary["fps"] else "1 frame"
-    print(f"{summary['frames']} frames in {summary['wall_s']:.1f} s ({fps}; frame 0 {summary['first_frame_s']:.1f} s), "
-          f"map {summary['map_memory_bytes'] / 2**20:.1f} MiB; results in {out}")
-    if fe := summary["front_end"]:
-        print(f"front-end: {fe['mode']} ({fe['schedule']}), ran on {fe['runs'] or 'no'} sweeps; "
-              f"{fe['guesses_taken']} guesses taken, unexplained frames {fe['unexplained']}")
-    if summary["lost_frames"]:
-        unread = f", {len(summary['bad_frames'])} of them unreadable" if summary["bad_frames"] else ""
-        lost = len(summary["lost_frames"])
+    if summary.metrics:
+        _print_metrics(summary.metrics)
+    fps = f"{summary.fps:.2f} frames/s after frame 0" if summary.fps else "1 frame"
+    print(f"{summary.frames} frames in {summary.wall_s:.1f} s ({fps}; frame 0 {summary.first_frame_s:.1f} s), "
+          f"map {summary.map_memory_bytes / 2**20:.1f} MiB; results in {out}")
+    if fe := summary.front_end:
+        print(f"front-end: {fe.mode} ({fe.schedule}), ran on {fe.runs or 'no'} sweeps; "
+              f"{fe.guesses_taken} guesses taken, unexplained frames {fe.unexplained}")
+    if summary.lost_frames:
+        unread = f", {len(summary.bad_frames)} of them unreadable" if summary.bad_frames else ""
+        lost = len(summary.lost_frames)
         print(f"{lost} frame{'s' if lost > 1 else ''} lost (constant-velocity poses{unread}): "
               f"see {out / 'summary.json'}")
     return 0

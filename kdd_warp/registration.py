@@ -4,14 +4,15 @@ RANSAC → point-to-plane ICP refinement."""
 from __future__ import annotations
 
 import math
-import time
 from pathlib import Path
+from typing import Literal, get_args
 
 import numpy as np
 import torch
 
 from . import _frame
 from ._checks import as_points, check_bool, check_device, check_int, check_positive, check_same_device
+from ._timing import stage
 from .models.tckdd import checkpoint_path, shipped_weights
 from .ops.fpfh import describe_fpfh
 from .ops.icp import icp
@@ -21,7 +22,8 @@ from .ops.ransac import SEED_LIMIT, check_hypotheses, ransac_register
 from .ops.subsample import subsample
 from .result import Features, RegistrationResult
 
-DESCRIPTORS = ("auto", "fpfh", "tckdd")
+Descriptor = Literal["auto", "fpfh", "tckdd"]
+DESCRIPTORS: tuple[str, ...] = get_args(Descriptor)
 TARGET_POINTS = 5000  # the automatic voxel size leaves about this many source points
 NORMAL_RADIUS, FEATURE_RADIUS, INLIER_THRESHOLD = 2.0, 5.0, 1.5  # in voxels (Open3D's global pipeline)
 FEATURE_NEIGHBORS = 100  # Open3D's recipe; normals take normals.DEFAULT_NEIGHBORS (30)
@@ -97,7 +99,7 @@ def _refine(source, target, init: np.ndarray, voxel: float, distance: float) -> 
 def register(
     source,
     target,
-    descriptor: str = "auto",
+    descriptor: Descriptor = "auto",
     voxel_size: float | None = None,
     *,
     n_hypotheses: int = 100_000,
@@ -144,7 +146,17 @@ def register(
         stage keeps the previous estimate. Every stage runs on the clouds minus the target's bounding-box centre
         (float64), so the result does not depend on where the origin is.
     """
-    t_start = time.perf_counter()
+    timings: dict[str, float] = {}
+    with stage(timings, "total"):
+        result = _register(source, target, descriptor, voxel_size, n_hypotheses, mutual, refine, seed, device,
+                           weights, timings)
+    result.timings = timings
+    return result
+
+
+def _register(source, target, descriptor: Descriptor, voxel_size: float | None, n_hypotheses: int, mutual: bool,
+              refine: bool, seed: int, device, weights, timings: dict[str, float]) -> RegistrationResult:
+    """:func:`register`'s checks and stages; each stage's seconds go into ``timings``."""
     device = None if device is None else check_device("device", device)
     n_hypotheses = check_hypotheses(n_hypotheses, 3)
     mutual, refine = check_bool("mutual", mutual), check_bool("refine", refine)
@@ -159,30 +171,28 @@ def register(
     chosen_weights, weights = weights, tckdd_weights(src, weights)
     if descriptor == "tckdd" and not weights.is_file():
         raise ValueError(f"descriptor='tckdd' needs shipped weights at {weights}, which do not exist")
-    timings: dict[str, float] = {}
     if min(src.shape[0], tgt.shape[0]) < 3:
-        return RegistrationResult(timings={"total": time.perf_counter() - t_start})
+        return RegistrationResult()
     voxel = auto_voxel_size(src) if voxel_size is None else check_positive("voxel_size", voxel_size)
-    _frame.bounds(src, "source")  # every stage runs in a local frame at the target's box centre (issue 15)
+    _frame.bounds(src, "source")  # every stage runs in a local frame at the target's box centre
     origin = _frame.centre(*_frame.bounds(tgt, "target"))
     src, tgt = _frame.local(src, origin, src.dtype), _frame.local(tgt, origin, tgt.dtype)
     sensor = tuple(-v for v in origin)  # normals still face the input frame's origin (the sensor)
     use_tckdd = descriptor == "tckdd" or (descriptor == "auto" and weights.is_file()
                                           and (chosen_weights is not None or src.device.type == "cuda"))
 
-    t = time.perf_counter()
     if use_tckdd:  # the network subsamples the whole (local-frame) cloud to its own level-0 grid
-        src_features, tgt_features = _describe_tckdd(src, weights), _describe_tckdd(tgt, weights)
+        with stage(timings, "describe"):
+            src_features, tgt_features = _describe_tckdd(src, weights), _describe_tckdd(tgt, weights)
     else:
-        src_down = subsample(src, voxel, [src.shape[0]], "barycenter")[0]
-        tgt_down = subsample(tgt, voxel, [tgt.shape[0]], "barycenter")[0]
-        timings["downsample"] = time.perf_counter() - t
-        t = time.perf_counter()
-        src_features, tgt_features = _describe_fpfh(src_down, voxel, sensor), _describe_fpfh(tgt_down, voxel, sensor)
-    timings["describe"] = time.perf_counter() - t
-    t = time.perf_counter()
-    pairs = match_descriptors(src_features.descriptors.float(), tgt_features.descriptors.float(), mutual=mutual)
-    timings["match"] = time.perf_counter() - t
+        with stage(timings, "downsample"):
+            src_down = subsample(src, voxel, [src.shape[0]], "barycenter")[0]
+            tgt_down = subsample(tgt, voxel, [tgt.shape[0]], "barycenter")[0]
+        with stage(timings, "describe"):
+            src_features = _describe_fpfh(src_down, voxel, sensor)
+            tgt_features = _describe_fpfh(tgt_down, voxel, sensor)
+    with stage(timings, "match"):
+        pairs = match_descriptors(src_features.descriptors.float(), tgt_features.descriptors.float(), mutual=mutual)
     coarse = ransac_register(src_features.keypoints, tgt_features.keypoints, pairs, n_hypotheses=n_hypotheses,
                              inlier_threshold=INLIER_THRESHOLD * voxel, seed=seed)
     timings["ransac"] = sum(coarse.timings.values())
@@ -190,16 +200,14 @@ def register(
             "ransac": {"fitness": coarse.fitness, "inliers": len(coarse.inliers), **coarse.info}}
     result = coarse
     if refine and coarse.converged:
-        t = time.perf_counter()
         info["icp"] = []
-        for stage_voxel, stage_distance in ICP_STAGES:
-            fine = _refine(src, tgt, result.transformation, stage_voxel * voxel, stage_distance * voxel)
-            info["icp"].append({"fitness": fine.fitness, "converged": fine.converged, **fine.info})
-            if fine.info.get("degenerate", False):
-                break
-            result = RegistrationResult(fine.transformation, fine.inliers, fine.fitness, fine.inlier_rmse, True)
-        timings["icp"] = time.perf_counter() - t
-    timings["total"] = time.perf_counter() - t_start
+        with stage(timings, "icp"):
+            for stage_voxel, stage_distance in ICP_STAGES:
+                fine = _refine(src, tgt, result.transformation, stage_voxel * voxel, stage_distance * voxel)
+                info["icp"].append({"fitness": fine.fitness, "converged": fine.converged, **fine.info})
+                if fine.info.get("degenerate", False):
+                    break
+                result = RegistrationResult(fine.transformation, fine.inliers, fine.fitness, fine.inlier_rmse, True)
     result.transformation = _frame.to_world(result.transformation, origin)
-    result.timings, result.info = timings, info
+    result.info = info
     return result

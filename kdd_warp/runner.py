@@ -18,8 +18,6 @@ from __future__ import annotations
 
 import csv
 import datetime
-import json
-import math
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -29,15 +27,15 @@ import numpy as np
 from .datasets.frame import Sequence
 from .datasets.io import write_map_ply
 from .odometry.config import OdometryConfig
+from .summary import RunSummary, check_map_path, write_json
 
 FRAME_ERRORS = (ValueError, TypeError, OSError, EOFError)  # a bad frame: flagged lost, the run goes on
-MAP_SUFFIXES = (".ply",)
 
 
 class RunStopped(RuntimeError):
     """A run that stopped before its last frame; the results of the frames done are in ``out``."""
 
-    def __init__(self, message: str, out: Path, summary: dict):
+    def __init__(self, message: str, out: Path, summary: RunSummary):
         super().__init__(message)
         self.out, self.summary = out, summary
 
@@ -70,24 +68,9 @@ def results_dir(root: Path | str, now: datetime.datetime | None = None) -> Path:
     return run
 
 
-def check_map_path(path: Path | str) -> Path:
-    """The ``save_map`` destination, checked before a run: a ``.ply`` file name in an existing folder, not a folder,
-    not an existing file (it is never overwritten)."""
-    path = Path(path)
-    if path.is_dir():
-        raise ValueError(f"--save-map {path}: is a folder; give a file name such as {path / 'map.ply'}")
-    if path.suffix.lower() not in MAP_SUFFIXES:
-        raise ValueError(f"--save-map {path}: the map is written as PLY; use a {'/'.join(MAP_SUFFIXES)} file name")
-    if not path.parent.is_dir():
-        raise ValueError(f"--save-map {path}: the folder {path.parent} does not exist")
-    if path.exists():
-        raise ValueError(f"--save-map {path}: exists already; remove it or choose another name")
-    return path
-
-
 def run_sequence(sequence: Sequence, out: Path, config: OdometryConfig | None = None, device: str = "cpu",
                  max_frames: int | None = None, on_frame: Callable[[int, int], None] | None = None,
-                 save_map: Path | None = None) -> dict:
+                 save_map: Path | None = None) -> RunSummary:
     """Run odometry over ``sequence`` (at most ``max_frames``), write the results into ``out``; returns the summary.
 
     ``on_frame(i, n)`` is called after frame ``i`` of ``n`` (a progress bar's hook). ``save_map`` exports the final
@@ -144,7 +127,8 @@ def run_sequence(sequence: Sequence, out: Path, config: OdometryConfig | None = 
 
 
 def _write_results(sequence: Sequence, out: Path, odometry, poses: list[np.ndarray], timings: list[dict],
-                   bad: list[dict], wall: float, first_s: float, device: str, stopped: str | None = None) -> dict:
+                   bad: list[dict], wall: float, first_s: float, device: str,
+                   stopped: str | None = None) -> RunSummary:
     """Every result file of the frames done; returns the summary."""
     from .datasets.io import write_kitti_poses, write_tum_poses
     from .evaluation.metrics import trajectory_metrics
@@ -157,47 +141,24 @@ def _write_results(sequence: Sequence, out: Path, odometry, poses: list[np.ndarr
     write_tum_poses(out / "poses_tum.txt", times, poses)
     _write_timings(out, timings)
     steady = wall - first_s
-    summary = {
-        "complete": stopped is None, "frames": n, "wall_s": wall, "first_frame_s": first_s,
-        "fps": (n - 1) / steady if n >= 2 and steady > 0 else None,
-        "fps_note": "frames/s over frames 1..N-1: frame 0 (Warp kernel compilation on a first run) is excluded",
-        "device": str(device), "map_memory_bytes": int(odometry.map.memory_bytes()),
-        "lost_frames": [i for i, f in enumerate(odometry.frames[:n]) if getattr(f, "lost", False)],
-        "bad_frames": bad,
-        "front_end": odometry.front_end_summary() if hasattr(odometry, "front_end_summary") else None,
-    }
-    if stopped is not None:
-        summary["stopped"] = stopped
+    summary = RunSummary(
+        complete=stopped is None, frames=n, wall_s=wall, first_frame_s=first_s,
+        fps=(n - 1) / steady if n >= 2 and steady > 0 else None, device=str(device),
+        map_memory_bytes=int(odometry.map.memory_bytes()),
+        lost_frames=[i for i, f in enumerate(odometry.frames[:n]) if getattr(f, "lost", False)], bad_frames=bad,
+        front_end=odometry.front_end_summary() if hasattr(odometry, "front_end_summary") else None, stopped=stopped)
     gt = sequence.poses[:n] if sequence.poses is not None else None
     if gt is not None and n >= 2:
+        summary.has_ground_truth = True
         try:
-            summary["metrics"] = trajectory_metrics(gt, poses)
+            summary.metrics = trajectory_metrics(gt, poses)
         except ValueError as e:
-            summary["metrics"] = None
-            summary["metrics_reason"] = str(e)
-    write_json(out / "summary.json", summary)
+            summary.metrics_reason = str(e)
+    write_json(out / "summary.json", summary.to_dict())
     if n:
-        plot_trajectories(out / "trajectory.png", poses, gt if summary.get("metrics") else None, title=f"{n} frames")
+        plot_trajectories(out / "trajectory.png", poses, gt if summary.metrics else None, title=f"{n} frames")
         plot_map(out / "map.png", odometry.map.points().cpu().numpy(), poses, title="local map")
     return summary
-
-
-def write_json(path: Path | str, value) -> None:
-    """``value`` as strict JSON (no ``NaN``/``Infinity``: a non-finite float becomes null)."""
-    Path(path).write_text(json.dumps(finite(value), indent=2, allow_nan=False))
-
-
-def finite(value):
-    """``value`` (nested dicts/lists of numbers) with every non-finite float as None and numpy scalars as Python's."""
-    if isinstance(value, dict):
-        return {k: finite(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [finite(v) for v in value]
-    if isinstance(value, (float, np.floating)):
-        return float(value) if math.isfinite(value) else None
-    if isinstance(value, np.integer):
-        return int(value)
-    return value
 
 
 def _write_timings(out: Path, timings: list[dict]) -> None:

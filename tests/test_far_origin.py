@@ -145,7 +145,7 @@ def test_voxel_map_same_answers_far_from_origin(off):
         m.recenter(shift)
         m.insert(torch.from_numpy(pts + shift))
         out = m.nearest(torch.from_numpy(queries + shift))
-        answers.append((out["distance"].numpy(), out["point"].numpy() - shift, m.num_voxels, m.num_points))
+        answers.append((out.distance.numpy(), out.point.numpy() - shift, m.num_voxels, m.num_points))
     (d0, p0, v0, n0), (d1, p1, v1, n1) = answers
     assert (v0, n0) == (v1, n1)
     np.testing.assert_allclose(d1, d0, atol=1e-5)  # float32 local coordinates within 40 m of the origin
@@ -158,12 +158,12 @@ def test_voxel_map_keys_never_alias():
     m = VoxelHashMap(voxel_size=0.05, max_range=50.0)
     m.insert(torch.zeros(1, 3, dtype=torch.float64))
     far = torch.tensor([[2**21 * 0.05, 0.0, 0.0]], dtype=torch.float64)
-    assert math.isinf(float(m.nearest(far)["distance"][0]))
+    assert math.isinf(float(m.nearest(far).distance[0]))
     with pytest.raises(ValueError, match="keys' range"):
         m.insert(far)
     m.recenter(far[0].numpy())  # the map follows: the old point is out of range and dropped, the far one fits
     m.insert(far)
-    assert m.num_points == 1 and float(m.nearest(far)["distance"][0]) == 0.0
+    assert m.num_points == 1 and float(m.nearest(far).distance[0]) == 0.0
 
 
 def test_voxel_map_recenter_keeps_contents():
@@ -175,14 +175,14 @@ def test_voxel_map_recenter_keeps_contents():
     m.insert(torch.from_numpy(pts))
     before = (np.sort(m.points().numpy(), 0), np.sort(m.surfels()[0].numpy(), 0), m.num_surfels)
     q = torch.from_numpy(rng.uniform(-30, 30, (300, 3)))
-    d_before = m.nearest(q)["distance"].numpy()
+    d_before = m.nearest(q).distance.numpy()
     m.recenter([37.3, -12.6, 4.4])
     np.testing.assert_array_equal(m.origin, [37.0, -13.0, 4.0])
     after = (np.sort(m.points().numpy(), 0), np.sort(m.surfels()[0].numpy(), 0), m.num_surfels)
     np.testing.assert_allclose(after[0], before[0], atol=1e-5)
     np.testing.assert_allclose(after[1], before[1], atol=1e-5)
     assert after[2] == before[2]
-    np.testing.assert_allclose(m.nearest(q)["distance"].numpy(), d_before, atol=1e-5)
+    np.testing.assert_allclose(m.nearest(q).distance.numpy(), d_before, atol=1e-5)
 
 
 @pytest.mark.data

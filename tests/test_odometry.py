@@ -16,6 +16,7 @@ from kdd_warp.models.tckdd import shipped_weights
 from kdd_warp.odometry.config import OdometryConfig
 from kdd_warp.odometry.pipeline import KDDOdometry
 from kdd_warp.se3 import rotation_angle, se3_exp
+from kdd_warp.summary import FrontEndSummary
 
 N_FRAMES = 8
 SPEED = 10.0  # m/s at 10 Hz: about 1 m per sweep, the first step without any motion prior
@@ -280,8 +281,8 @@ def test_a_45_m_jump_is_never_silent():
         median = float(np.median([r.support for r in odo.frames[5:10]]))
         assert 0.5 * median < odo.frames[11].support < 0.8 * median  # flagged by the hysteresis alone
         if config.front_end.mode == "fpfh":
-            assert odo.front_end_summary() == {"mode": "fpfh", "schedule": "doubt", "runs": {"fpfh": 3},
-                                               "guesses_taken": 1, "doubts": 2, "unexplained": [10, 11], "lost": []}
+            assert odo.front_end_summary() == FrontEndSummary("fpfh", "doubt", {"fpfh": 3}, guesses_taken=1,
+                                                              doubts=2, unexplained=[10, 11], lost=[])
     if not shipped_weights("kitti").is_file():
         pytest.skip("no shipped TCKDD weights")
     odo = run(frames, OdometryConfig(), stamps=False, n=12)

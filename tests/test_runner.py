@@ -18,9 +18,9 @@ def test_nan_frame_is_lost_and_the_run_goes_on(tmp_path):
     scan[100, 0] = np.nan
     scan.tofile(root / "velodyne" / "000002.bin")
     summary = run_sequence(open_sequence(root), tmp_path / "out", OdometryConfig(mode="icp"))
-    assert summary["complete"] and summary["frames"] == 5
-    assert summary["lost_frames"] == [2] and [b["frame"] for b in summary["bad_frames"]] == [2]
-    assert "000002.bin" in summary["bad_frames"][0]["file"]
+    assert summary.complete and summary.frames == 5
+    assert summary.lost_frames == [2] and [b["frame"] for b in summary.bad_frames] == [2]
+    assert "000002.bin" in summary.bad_frames[0]["file"]
     assert json.loads((tmp_path / "out" / "summary.json").read_text())["lost_frames"] == [2]
     _, est = read_poses(tmp_path / "out" / "poses_kitti.txt")
     _, gt = read_poses(root / "poses.txt")

@@ -191,13 +191,13 @@ def test_nearest_matches_brute_force(device):
         return d.min(1) if candidates.shape[0] else np.full(len(queries), np.inf), d
 
     dmin, _ = brute(stored)
-    np.testing.assert_allclose(out["distance"].cpu().numpy(), dmin, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(out.distance.cpu().numpy(), dmin, rtol=1e-5, atol=1e-5)
     smin, sd = brute(sp)
-    np.testing.assert_allclose(out["surfel_distance"].cpu().numpy(), smin, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(out.surfel_distance.cpu().numpy(), smin, rtol=1e-5, atol=1e-5)
     has = np.isfinite(smin)
     assert 0 < has.sum() < len(queries)
-    np.testing.assert_allclose(out["surfel_normal"].cpu().numpy()[has], sn[sd.argmin(1)[has]], atol=1e-6)
-    assert not out["point"][-1].any() and np.isinf(out["distance"][-1].item())
+    np.testing.assert_allclose(out.surfel_normal.cpu().numpy()[has], sn[sd.argmin(1)[has]], atol=1e-6)
+    assert not out.point[-1].any() and np.isinf(out.distance[-1].item())
 
 
 def test_icp_system_equals_normal_equations_of_its_pairs(device):
@@ -211,7 +211,7 @@ def test_icp_system_equals_normal_equations_of_its_pairs(device):
     H, g, chi2, pairs = m.icp_system(source, T, tau, kernel, surfel_range)
     x = source.double().cpu().numpy() @ T[:3, :3].T + T[:3, 3]
     near = m.nearest(torch.tensor(x, dtype=torch.float32, device=device))
-    near = {k: v.double().cpu().numpy() for k, v in near.items()}
+    near = {k: v.double().cpu().numpy() for k, v in near._asdict().items()}
     plane_d = np.abs(np.sum(near["surfel_normal"] * (x - near["surfel_point"]), 1))
     plane = (near["surfel_distance"] <= surfel_range) & (near["surfel_distance"] <= near["distance"]) & (plane_d <= tau)
     point = ~plane & (near["distance"] <= tau)
@@ -342,7 +342,7 @@ def test_bad_input():
         with pytest.raises(ValueError, match="queries"):
             m.nearest(torch.zeros(2, 3, device="cuda"))
     m.insert(torch.zeros(0, 3))
-    assert m.empty and m.nearest(torch.zeros(0, 3))["distance"].shape == (0,)
+    assert m.empty and m.nearest(torch.zeros(0, 3)).distance.shape == (0,)
 
 
 def test_surfels_need_min_points_and_spread(device):

@@ -11,7 +11,7 @@ import math
 import torch
 from torch import nn
 
-from ..ops.kpconv import kpconv_unchecked
+from ..ops.kpconv import convolve
 
 NEGATIVE_SLOPE = 0.1
 
@@ -57,7 +57,7 @@ class KPConv(nn.Module):
         nn.init.kaiming_uniform_(self.weights, a=math.sqrt(5))
 
     def forward(self, x, q_points, s_points, neighbors):
-        return kpconv_unchecked(q_points, s_points, neighbors, x, self.kernel_points, self.weights, self.sigma,
+        return convolve(q_points, s_points, neighbors, x, self.kernel_points, self.weights, self.sigma,
                                 "positive")
 
 

@@ -231,12 +231,17 @@ def train(
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Options of ``kdd-warp train``."""
+    """Options of ``kdd-warp train``. ``--source recipe``: the shipped weights' synthetic scenes
+    (:mod:`~kdd_warp.models.recipe`); with ``--out`` holding a checkpoint it resumes from it."""
     parser.add_argument("data", nargs="?", help="KITTI root / sequence folder, or a folder of .npz pairs")
-    parser.add_argument("--source", choices=("kitti", "synthetic", "pairs"), default="kitti")
+    parser.add_argument("--source", choices=("kitti", "synthetic", "pairs", "recipe"), default="kitti")
     parser.add_argument("--sequence", default=None, help="KITTI sequence (e.g. 00)")
-    parser.add_argument("--min-distance", type=float, default=10.0, help="metres between the scans of a pair")
+    parser.add_argument("--min-distance", type=float, nargs="+", default=[10.0],
+                        help="metres between the scans of a pair; several values pool the pairs of each")
     parser.add_argument("--synthetic-frames", type=int, default=60)
+    parser.add_argument("--scenes", type=int, default=12, help="recipe: training scenes (seeds 0 .. scenes - 1)")
+    parser.add_argument("--frames", type=int, default=30, help="recipe: frames per training scene")
+    parser.add_argument("--azimuth", type=int, default=1000, help="recipe: azimuth steps per sweep")
     parser.add_argument("--preset", choices=sorted(LOSS_PRESETS), default="kitti")
     parser.add_argument("--width", type=float, default=1.0)
     parser.add_argument("--steps", type=int, default=1000)
@@ -250,26 +255,43 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-augment", action="store_true")
     parser.add_argument("--max-tilt", type=float, default=0.0, help="augmentation tilt bound (degrees)")
     parser.add_argument("--nproc", type=int, default=1, help="processes (DistributedDataParallel)")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    parser.add_argument("--minutes", type=float, default=None, help="stop training after this wall time")
+    parser.add_argument("--ship", default=None, help="recipe: after training, save fp16 weights under this name")
+    parser.add_argument("--ship-only", action="store_true", help="recipe: only ship the run's latest checkpoint")
+    parser.add_argument("--rotations", type=int, default=1, help="recipe: z-turns the shipped weights average over")
+    parser.add_argument("--note", default="", help="recipe: free text stored in the weights' JSON")
 
 
 def load_pairs(args: argparse.Namespace):
-    """The training pairs an argument namespace asks for."""
+    """The training pairs an argument namespace asks for (several ``--min-distance`` values pool their pairs)."""
     if args.source == "pairs":
         return load_pair_folder(args.data)
+    if args.source == "recipe":
+        from .recipe import training_pairs, training_specs
+
+        return training_pairs(training_specs(args.scenes, args.frames, args.azimuth), args.min_distance, args.device)
+    from torch.utils.data import ConcatDataset
+
     from ..datasets import generate_sequence, open_sequence
 
     if args.source == "synthetic":
-        root = generate_sequence(Path(args.out) / "synthetic", args.synthetic_frames, args.seed)
-        return SequencePairs(open_sequence(root), args.min_distance)
-    if args.data is None:
+        sequence = open_sequence(generate_sequence(Path(args.out) / "synthetic", args.synthetic_frames, args.seed))
+    elif args.data is None:
         raise ValueError("--source kitti needs the data path")
-    return SequencePairs(open_sequence(args.data, args.sequence), args.min_distance)
+    else:
+        sequence = open_sequence(args.data, args.sequence)
+    pairs = [SequencePairs(sequence, d) for d in args.min_distance]
+    return pairs[0] if len(pairs) == 1 else ConcatDataset(pairs)
 
 
-def _train_kwargs(args: argparse.Namespace) -> dict:
+def _train_kwargs(args: argparse.Namespace, time_limit: float | None) -> dict:
+    resume = args.resume
+    if resume is None and args.source == "recipe" and (Path(args.out) / CHECKPOINT).is_file():
+        resume = Path(args.out) / CHECKPOINT  # the recipe resumes its run
     return dict(preset=args.preset, width=args.width, steps=args.steps, lr=args.lr, batch_pairs=args.batch_pairs,
-                out_dir=args.out, checkpoint_every=args.checkpoint_every, resume=args.resume, seed=args.seed,
-                augment=not args.no_augment, max_tilt=args.max_tilt)
+                out_dir=args.out, checkpoint_every=args.checkpoint_every, resume=resume, seed=args.seed,
+                augment=not args.no_augment, max_tilt=args.max_tilt, time_limit=time_limit)
 
 
 def _worker(rank: int, world: int, port: int, device: str, pairs, kwargs: dict, queue) -> None:
@@ -306,8 +328,25 @@ def train_distributed(pairs, nproc: int, device: str = "cpu", **kwargs) -> list[
 
 
 def run(args: argparse.Namespace) -> list[float]:
-    """``kdd-warp train``: load pairs, train (spawning ``--nproc`` processes when > 1), return the losses."""
-    pairs = load_pairs(args)
-    if args.nproc > 1:
-        return train_distributed(pairs, args.nproc, args.device, **_train_kwargs(args))
-    return train(pairs, device=args.device, **_train_kwargs(args))[1]
+    """``kdd-warp train``: load pairs, train (spawning ``--nproc`` processes when > 1), return the losses; with the
+    recipe's ``--ship NAME`` (or ``--ship-only``) write the run's latest checkpoint into the package."""
+    began = time.perf_counter()
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    history: list[float] = []
+    if not args.ship_only:
+        pairs = load_pairs(args)
+        print(f"{len(pairs)} pairs in {time.perf_counter() - began:.0f} s", flush=True)
+        limit = None if args.minutes is None else 60 * args.minutes - (time.perf_counter() - began)
+        if args.nproc > 1:
+            history = train_distributed(pairs, args.nproc, args.device, **_train_kwargs(args, limit))
+        else:
+            history = train(pairs, device=args.device, **_train_kwargs(args, limit))[1]
+    if args.ship or args.ship_only:
+        if args.source != "recipe" or not args.ship:
+            raise ValueError("--ship NAME (and --ship-only) ship a --source recipe run")
+        from .recipe import recipe_facts, ship, training_specs
+
+        specs = training_specs(args.scenes, args.frames, args.azimuth)
+        print("shipped", ship(Path(args.out), args.ship, recipe_facts(args, specs), args.rotations))
+    return history

@@ -81,7 +81,7 @@ class Bootstrap:
     def restart_map(voxel_map: VoxelHashMap, first_sweep: torch.Tensor, pose: np.ndarray) -> None:
         """The map of frame 1: sweep 0 deskewed with the first motion, at sweep 0's ``pose``."""
         voxel_map.clear()
-        voxel_map.update_unchecked(first_sweep, pose)
+        voxel_map.integrate(first_sweep, pose)
 
     def _scan_to_scan(self, frame: torch.Tensor, target: torch.Tensor,
                       guess: np.ndarray) -> tuple[np.ndarray | None, tuple[int, int, bool]]:

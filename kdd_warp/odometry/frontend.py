@@ -48,7 +48,7 @@ class TCKDDFeatures(NamedTuple):
 
 class FrontEnd:
     """Matches a sweep's :meth:`features` to the previous sweep's (mutual nearest neighbours) and estimates the
-    motion by RANSAC. ``cloud``: which of the sweep's :class:`~.preprocess.SweepClouds` it describes. Every sweep is
+    motion by RANSAC. ``cloud``: which of the sweep's :class:`SweepClouds` it describes. Every sweep is
     :meth:`observe`-d (no work); features are computed only when :meth:`motion` needs them, once per sweep, so a
     front-end that runs on few frames costs nothing on the others."""
 

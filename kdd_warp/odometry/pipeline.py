@@ -41,6 +41,7 @@ from .._timing import stage
 from ..structures.gauss_newton import MIN_PAIRS, DeviceGaussNewton
 from ..structures.sweep import ScanPreprocessor
 from ..structures.voxel_map import VoxelHashMap
+from ..summary import FrontEndSummary
 from .bootstrap import Bootstrap
 from .config import OdometryConfig
 from .frontend import FPFHFrontEnd, TCKDDFrontEnd
@@ -139,18 +140,18 @@ class KDDOdometry:
         self.frames: list[FrameRecord] = []
         self._skipped = 0  # sweeps before the first usable one: lost, initial pose, not the odometry's frames
 
-    def front_end_summary(self) -> dict:
-        """What ran so far (``summary.json`` and the CLI): the resolved ``mode`` and ``schedule``, per front-end the
-        sweeps it ran on, the front-end guesses taken, the sweeps in doubt, and the unexplained and lost frames."""
+    def front_end_summary(self) -> FrontEndSummary:
+        """What ran so far (``summary.json`` and the CLI): the resolved mode and schedule, per front-end the sweeps
+        it ran on, the front-end guesses taken, the sweeps in doubt, and the unexplained and lost frames."""
         runs: dict[str, int] = {}
         for record in self.frames:
             for name in filter(None, record.front_end.split("+")):
                 runs[name] = runs.get(name, 0) + 1
-        return {"mode": self.mode, "schedule": self.config.front_end.front_end_schedule, "runs": runs,
-                "guesses_taken": sum(r.guess == "ransac" for r in self.frames),
-                "doubts": sum(r.doubt for r in self.frames),
-                "unexplained": [r.index for r in self.frames if r.unexplained],
-                "lost": [r.index for r in self.frames if r.lost]}
+        return FrontEndSummary(self.mode, self.config.front_end.front_end_schedule, runs,
+                               guesses_taken=sum(r.guess == "ransac" for r in self.frames),
+                               doubts=sum(r.doubt for r in self.frames),
+                               unexplained=[r.index for r in self.frames if r.unexplained],
+                               lost=[r.index for r in self.frames if r.lost])
 
     def register_frame(self, points, timestamps=None) -> np.ndarray:
         """Register one sweep and return its pose (on the CPU with ``config.torch_threads`` torch threads).
@@ -263,7 +264,7 @@ class KDDOdometry:
                                 target=registered and sweep.phase.target)
         if keep:
             self.threshold.update(np.linalg.inv(best.start) @ pose)
-            self.map.update_unchecked(clouds.frame, pose, self._uncertainty(clouds.frame))
+            self.map.integrate(clouds.frame, pose, self._uncertainty(clouds.frame))
             self.motion.update(sweep.last, pose, corrected=best.guess == "ransac" and sweep.phase.moving)
 
     def _uncertainty(self, frame: torch.Tensor) -> torch.Tensor | None:

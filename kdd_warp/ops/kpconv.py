@@ -139,7 +139,7 @@ def neighbor_scale(
     return 1.0 / counts.clamp(min=1).to(dtype)
 
 
-def kpconv_unchecked(
+def convolve(
     q_points: torch.Tensor,
     s_points: torch.Tensor,
     neighbors: torch.Tensor,
@@ -218,4 +218,4 @@ def kpconv(
     """
     _check_inputs(q_points, s_points, neighbors, features, kernel_points, weights, normalize)
     sigma = check_positive("sigma", sigma)
-    return kpconv_unchecked(q_points, s_points, neighbors, features, kernel_points, weights, sigma, normalize)
+    return convolve(q_points, s_points, neighbors, features, kernel_points, weights, sigma, normalize)

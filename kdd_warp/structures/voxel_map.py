@@ -57,6 +57,19 @@ class Surfels(NamedTuple):
     normals: torch.Tensor
 
 
+class MapNearest(NamedTuple):
+    """Each query's nearest map point, ``point`` ``[M, 3]`` float64 world, at ``distance`` ``[M]`` float32 (``inf``
+    and the origin where no point is near), and nearest surfel: ``surfel_point`` (float64 world), ``surfel_normal``
+    (float32) ``[M, 3]`` and ``surfel_distance`` ``[M]`` (to the surfel's point; ``inf`` where none, with the origin
+    and a zero normal)."""
+
+    point: torch.Tensor
+    distance: torch.Tensor
+    surfel_point: torch.Tensor
+    surfel_normal: torch.Tensor
+    surfel_distance: torch.Tensor
+
+
 class VoxelHashMap:
     """Voxel hash map on one device (``"cpu"`` or ``"cuda[:N]"``); points are stored as float32 coordinates
     relative to ``origin`` (see the module docstring).
@@ -204,10 +217,10 @@ class VoxelHashMap:
                                  "keys' range of ±2^20 voxels (recenter the map first)")
         self._insert(_frame.local(points, self.origin), uncertainty, np.eye(4))
 
-    def insert_unchecked(self, points: torch.Tensor, uncertainty: torch.Tensor | None = None,
+    def insert_moved(self, points: torch.Tensor, uncertainty: torch.Tensor | None = None,
                          transform: np.ndarray | None = None) -> None:
-        """:meth:`insert` without the checks (the pipeline's hot path) of float32-safe ``points`` (e.g. sensor
-        frame) moved by ``transform`` (4×4 ``T_world_sensor``, default identity)."""
+        """Unchecked core of :meth:`insert` (the pipeline's hot path): float32-safe ``points`` (e.g. sensor frame)
+        moved by ``transform`` (4×4 ``T_world_sensor``, default identity)."""
         T = np.eye(4) if transform is None else np.asarray(transform, dtype=np.float64)
         self._insert(points.float().contiguous(), uncertainty, self.local_pose(T))
 
@@ -256,28 +269,25 @@ class VoxelHashMap:
         origin, insert sensor-frame ``points`` moved by ``pose`` (4×4 ``T_world_sensor``), then drop voxels beyond
         ``max_range`` of the sensor position. Checked as :meth:`insert`; ``pose`` a rigid 4×4."""
         self._check_insert(points, uncertainty)
-        self.update_unchecked(points, check_transform("pose", pose), uncertainty)
+        self.integrate(points, check_transform("pose", pose), uncertainty)
 
-    def update_unchecked(self, points: torch.Tensor, pose: np.ndarray, uncertainty: torch.Tensor | None = None) -> None:
-        """:meth:`update` without the checks (the pipeline's hot path)."""
+    def integrate(self, points: torch.Tensor, pose: np.ndarray, uncertainty: torch.Tensor | None = None) -> None:
+        """Unchecked core of :meth:`update` (the pipeline's hot path): integrate a sweep into the map."""
         if np.linalg.norm(pose[:3, 3] - self.origin) > self.recenter_distance:
             self.recenter(pose[:3, 3])
         if points.shape[0]:
-            self.insert_unchecked(points, uncertainty, pose)
+            self.insert_moved(points, uncertainty, pose)
         self.remove_far(pose[:3, 3])
 
     # -- queries -------------------------------------------------------------------------------------------
-    def nearest(self, queries: torch.Tensor) -> dict[str, torch.Tensor]:
+    def nearest(self, queries: torch.Tensor) -> MapNearest:
         """Nearest map point and nearest surfel among the 27 voxels around each query.
 
         Args:
             queries: ``[M, 3]`` float32/float64 world points on the map's device.
 
         Returns:
-            dict of tensors on the map's device: ``point`` ``[M, 3]`` float64 world and ``distance`` ``[M]``
-            float32 (``inf`` and the origin where no point is near), ``surfel_point`` (float64 world),
-            ``surfel_normal`` (float32) ``[M, 3]`` and ``surfel_distance`` ``[M]`` (distance to the surfel's point;
-            ``inf`` where none, with the origin and a zero normal).
+            :class:`MapNearest` of tensors on the map's device.
         """
         self._check("queries", queries)
         m = queries.shape[0]
@@ -295,8 +305,8 @@ class VoxelHashMap:
                                   _warp.to_warp(out["point"], wp.vec3),
                                   _warp.to_warp(d2), _warp.to_warp(out["surfel_point"], wp.vec3),
                                   _warp.to_warp(out["surfel_normal"], wp.vec3), _warp.to_warp(sd2)])
-        return {"point": self._world(out["point"]), "surfel_point": self._world(out["surfel_point"]),
-                "surfel_normal": out["surfel_normal"], "distance": d2.sqrt(), "surfel_distance": sd2.sqrt()}
+        return MapNearest(self._world(out["point"]), d2.sqrt(), self._world(out["surfel_point"]),
+                          out["surfel_normal"], sd2.sqrt())
 
     def _world(self, local: torch.Tensor) -> torch.Tensor:
         """Local float32 coordinates as float64 world coordinates."""
