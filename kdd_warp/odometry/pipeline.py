@@ -44,11 +44,11 @@ from ..structures.voxel_map import VoxelHashMap
 from ..summary import FrontEndSummary
 from .bootstrap import Bootstrap
 from .config import OdometryConfig
+from .context import Candidate, Guess, Phase, Sweep
 from .frontend import FPFHFrontEnd, TCKDDFrontEnd
 from .guess import GuessValidation
 from .motion import ConstantVelocity
 from .policy import FrontEndPolicy
-from .sweep import Candidate, Guess, Phase, Sweep
 from .threshold import AdaptiveThreshold
 
 
@@ -202,7 +202,7 @@ class KDDOdometry:
 
     def _begin(self, points, timestamps) -> Sweep:
         """The sweep's points and timestamps as tensors on the device (timestamps None without deskew), its
-        :class:`~.sweep.Phase`, the last pose and the constant-velocity prediction."""
+        :class:`~.context.Phase`, the last pose and the constant-velocity prediction."""
         points = as_points("points", points, self.device)
         stamps = None
         if timestamps is not None:

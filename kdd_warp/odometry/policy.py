@@ -15,9 +15,9 @@ from collections.abc import Callable
 from .._timing import stage
 from ..structures.sweep import ScanPreprocessor
 from ..structures.voxel_map import VoxelHashMap
+from .context import Candidate, Sweep
 from .frontend import FrontEnd
 from .guess import GuessValidation
-from .sweep import Candidate, Sweep
 
 Register = Callable[[Sweep, Candidate], Candidate]
 

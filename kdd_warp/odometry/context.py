@@ -1,4 +1,4 @@
-"""What one sweep carries through ``register_frame``: its phase, its context and the registrations that compete."""
+"""The sweep context of ``register_frame``: a sweep's phase, what it carries, and the registrations that compete."""
 
 from __future__ import annotations
 
