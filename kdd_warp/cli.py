@@ -17,6 +17,7 @@ from pathlib import Path
 
 from . import __version__
 from .odometry.config import MODES
+from .summary import FrontEndSummary, RunSummary
 
 # What a user's mistake raises inside the library: reported in one line, exit 2 (KDD_WARP_DEBUG=1 re-raises).
 USER_ERRORS = (ValueError, TypeError, OSError, ImportError, EOFError, RuntimeError, pickle.UnpicklingError)
@@ -138,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
             raise
         from .runner import RunStopped
 
-        partial = f"; results of the {e.summary['frames']} frames done written to {e.out}" \
+        partial = f"; results of the {e.summary.frames} frames done written to {e.out}" \
             if isinstance(e, RunStopped) else ""
         print(f"{prefix}: error: {_one_line(e)}{partial}", file=sys.stderr)
         return 2
@@ -156,7 +157,8 @@ def _partial(args) -> str:
 
 
 def check_device(device: str, argument: str = "--device") -> str:
-    """``device`` as given, or a ``ValueError`` saying why it cannot run here."""
+    """``device`` as given, or a ``ValueError`` saying why it cannot run here (``_checks.check_device``, imported
+    here so that the CLI starts without torch)."""
     from ._checks import check_device as check
 
     check(argument, device)
@@ -209,7 +211,7 @@ def _print_metrics(m: dict) -> None:
 
 def cmd_eval(args) -> int:
     from .evaluation.metrics import associate, read_poses, trajectory_metrics
-    from .runner import write_json
+    from .summary import write_json
 
     align = "sim3" if args.correct_scale else args.align
     json_path = _output_file(args.json, "--json", ".json", args.force)
@@ -241,18 +243,18 @@ def cmd_eval(args) -> int:
 
 def _odometry_config(args):
     """The config of ``--config`` and ``--mode``, its checkpoint checked."""
-    import dataclasses
 
     from .odometry.config import OdometryConfig
 
     if args.config and not args.config.is_file():
         raise ValueError(f"--config {args.config}: no such file")
     config = OdometryConfig.load_yaml(args.config) if args.config else OdometryConfig(mode=args.mode or "auto")
-    if args.mode and config.mode != args.mode:
-        config = dataclasses.replace(config, mode=args.mode)
-    if config.mode == "tckdd":
-        what = f"model_path in {args.config}" if config.model_path and args.config else "the TCKDD weights"
-        check_checkpoint(config.weights_path, what)
+    if args.mode and config.front_end.mode != args.mode:
+        config = config.replace(mode=args.mode)
+    front_end = config.front_end
+    if front_end.resolved_mode() == "tckdd":
+        what = f"model_path in {args.config}" if front_end.model_path and args.config else "the TCKDD weights"
+        check_checkpoint(front_end.weights_path, what)
     return config
 
 
@@ -307,7 +309,8 @@ def cmd_odometry(args) -> int:
     from tqdm import tqdm
 
     from .datasets import open_sequence
-    from .runner import check_map_path, results_dir, run_sequence
+    from .runner import results_dir, run_sequence
+    from .summary import check_map_path
 
     device = check_device(args.device)
     config = _odometry_config(args)
@@ -341,18 +344,18 @@ def cmd_odometry(args) -> int:
 
         summary = run_sequence(sequence, out, config, device, max_frames=n, on_frame=on_frame,
                                save_map=args.save_map)
-    if summary.get("metrics"):
-        _print_metrics(summary["metrics"])
-    print(f"{summary['frames']} frames in {summary['wall_s']:.1f} s: {_speed(summary)}; "
-          f"map {summary['map_memory_bytes'] / 2**20:.1f} MiB; results in {out}")
-    if fe := summary["front_end"]:
+    if summary.metrics:
+        _print_metrics(summary.metrics)
+    print(f"{summary.frames} frames in {summary.wall_s:.1f} s: {_speed(summary)}; "
+          f"map {summary.map_memory_bytes / 2**20:.1f} MiB; results in {out}")
+    if fe := summary.front_end:
         print(_front_end_line(fe))
-    if summary["lost_frames"]:
-        unread = f", {len(summary['bad_frames'])} of them unreadable" if summary["bad_frames"] else ""
-        lost = len(summary["lost_frames"])
+    if summary.lost_frames:
+        unread = f", {len(summary.bad_frames)} of them unreadable" if summary.bad_frames else ""
+        lost = len(summary.lost_frames)
         print(f"{_plural(lost, 'frame')} lost (constant-velocity poses{unread}): see {out / 'summary.json'}")
-    if summary["tracked_frames"] == 0:
-        print(f"kdd-warp odometry: error: no frame was tracked (all {summary['frames']} lost); "
+    if summary.tracked_frames == 0:
+        print(f"kdd-warp odometry: error: no frame was tracked (all {summary.frames} lost); "
               f"see {out / 'summary.json'}", file=sys.stderr)
         return 1
     return 0
@@ -375,31 +378,30 @@ def _frames(indices: list[int]) -> str:
     return f"frame{'s' if len(indices) > 1 else ''} {shown}"
 
 
-def _speed(summary: dict) -> str:
+def _speed(summary: RunSummary) -> str:
     """The frames/s of a run's summary and the frames it leaves out, in words."""
-    warm, fps = summary["warmup_frames"], summary["fps"]
-    how = "compiling them on this first run" if summary["compiled_kernels"] else "from the kernel cache"
+    warm, fps = summary.warmup_frames, summary.fps
+    how = "compiling them on this first run" if summary.compiled_kernels else "from the kernel cache"
     if fps is None:
         return f"every frame loaded Warp kernels ({how}), so no steady frames/s"
     if not warm:
         return f"{fps:.2f} frames/s"
-    steady = summary["frames"] - len(warm)
+    steady = summary.frames - len(warm)
     return (f"{fps:.2f} frames/s over the {_plural(steady, 'frame')} that loaded no Warp kernels ({_frames(warm)} "
-            f"loaded them in {summary['warmup_s']:.1f} s, {how})")
+            f"loaded them in {summary.warmup_s:.1f} s, {how})")
 
 
 FRONT_ENDS = {"fpfh": "FPFH", "tckdd": "TCKDD"}
 
 
-def _front_end_line(fe: dict) -> str:
+def _front_end_line(fe: FrontEndSummary) -> str:
     """What the front-ends did (``KDDOdometry.front_end_summary``), in words."""
-    runs = fe.get("runs") or {}
-    ran = ", ".join(f"{FRONT_ENDS.get(name, name)} on {_plural(count, 'sweep')}" for name, count in runs.items())
-    when = "every sweep" if fe["schedule"] == "always" else \
-        f"the first motion and the sweeps in doubt ({fe['doubts']} here)"
-    unexplained = ", ".join(map(str, fe["unexplained"])) or "none"
-    return (f"front-end: {fe['mode']} mode, guesses on {when}: {ran or 'no front-end ran'}; "
-            f"{_plural(fe['guesses_taken'], 'guess', 'guesses')} taken; unexplained frames: {unexplained}")
+    ran = ", ".join(f"{FRONT_ENDS.get(name, name)} on {_plural(count, 'sweep')}" for name, count in fe.runs.items())
+    when = "every sweep" if fe.schedule == "always" else \
+        f"the first motion and the sweeps in doubt ({fe.doubts} here)"
+    unexplained = ", ".join(map(str, fe.unexplained)) or "none"
+    return (f"front-end: {fe.mode} mode, guesses on {when}: {ran or 'no front-end ran'}; "
+            f"{_plural(fe.guesses_taken, 'guess', 'guesses')} taken; unexplained frames: {unexplained}")
 
 
 class _CompileNotice:
@@ -443,8 +445,6 @@ class _CompileNotice:
 
 
 def cmd_config(args) -> int:
-    import dataclasses
-
     import yaml
 
     from .odometry.config import OdometryConfig
@@ -452,9 +452,10 @@ def cmd_config(args) -> int:
     if args.file is not None:
         if not args.file.is_file():
             raise ValueError(f"{args.file}: no such file")
-        values = OdometryConfig.load_yaml(args.file).to_dict()
+        config = OdometryConfig.load_yaml(args.file)
+        values = config.replace(mode=config.front_end.resolved_mode()).to_dict()
     elif args.dump:
-        values = {f.name: f.default for f in dataclasses.fields(OdometryConfig)}
+        values = OdometryConfig().to_dict()
     else:
         raise ValueError("pass --dump (the defaults) or a config file to check")
     print(yaml.safe_dump(values, sort_keys=False), end="")

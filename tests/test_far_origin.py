@@ -25,8 +25,8 @@ from kdd_warp import grid_subsample, icp, knn, radius_neighbors, register
 from kdd_warp.datasets.synthetic import SyntheticScene, simulate_scan
 from kdd_warp.odometry.config import OdometryConfig
 from kdd_warp.odometry.pipeline import KDDOdometry
-from kdd_warp.ops.voxel_map import VoxelHashMap
 from kdd_warp.se3 import se3_exp
+from kdd_warp.structures.voxel_map import VoxelHashMap
 
 OFFSETS = (0.0, 1e3, 1e5, 5e6)
 # The long drive (bench/long_drive.py runs it beside KISS-ICP): 30 m/s at 10 Hz, 3 m a sweep from a standing start,
@@ -152,7 +152,7 @@ def test_voxel_map_same_answers_far_from_origin(off, device):
         m.recenter(shift)
         m.insert(on(pts + shift, device))
         out = m.nearest(on(queries + shift, device))
-        answers.append((out["distance"].cpu().numpy(), out["point"].cpu().numpy() - shift, m.num_voxels,
+        answers.append((out.distance.cpu().numpy(), out.point.cpu().numpy() - shift, m.num_voxels,
                         m.num_points))
     (d0, p0, v0, n0), (d1, p1, v1, n1) = answers
     assert (v0, n0) == (v1, n1)
@@ -166,12 +166,12 @@ def test_voxel_map_keys_never_alias(device):
     m = VoxelHashMap(voxel_size=0.05, max_range=50.0, device=device)
     m.insert(torch.zeros(1, 3, dtype=torch.float64, device=device))
     far = torch.tensor([[2**21 * 0.05, 0.0, 0.0]], dtype=torch.float64, device=device)
-    assert math.isinf(float(m.nearest(far)["distance"][0]))
+    assert math.isinf(float(m.nearest(far).distance[0]))
     with pytest.raises(ValueError, match="keys' range"):
         m.insert(far)
     m.recenter(far[0].cpu().numpy())  # the map follows: the old point is out of range and dropped, the far one fits
     m.insert(far)
-    assert m.num_points == 1 and float(m.nearest(far)["distance"][0]) == 0.0
+    assert m.num_points == 1 and float(m.nearest(far).distance[0]) == 0.0
 
 
 def test_voxel_map_recenter_keeps_contents(device):
@@ -183,14 +183,14 @@ def test_voxel_map_recenter_keeps_contents(device):
     m.insert(on(pts, device))
     before = (np.sort(m.points().cpu().numpy(), 0), np.sort(m.surfels()[0].cpu().numpy(), 0), m.num_surfels)
     q = on(rng.uniform(-30, 30, (300, 3)), device)
-    d_before = m.nearest(q)["distance"].cpu().numpy()
+    d_before = m.nearest(q).distance.cpu().numpy()
     m.recenter([37.3, -12.6, 4.4])
     np.testing.assert_array_equal(m.origin, [37.0, -13.0, 4.0])
     after = (np.sort(m.points().cpu().numpy(), 0), np.sort(m.surfels()[0].cpu().numpy(), 0), m.num_surfels)
     np.testing.assert_allclose(after[0], before[0], atol=1e-5)
     np.testing.assert_allclose(after[1], before[1], atol=1e-5)
     assert after[2] == before[2]
-    np.testing.assert_allclose(m.nearest(q)["distance"].cpu().numpy(), d_before, atol=1e-5)
+    np.testing.assert_allclose(m.nearest(q).distance.cpu().numpy(), d_before, atol=1e-5)
 
 
 @pytest.mark.data
@@ -240,7 +240,7 @@ def test_long_icp_drive(device):
 
 def test_key_ranges_checked_at_construction():
     """A map or a scan crop whose range spans more voxels than the keys hold is refused (keys would alias)."""
-    from kdd_warp.ops.sweep import ScanPreprocessor
+    from kdd_warp.structures.sweep import ScanPreprocessor
 
     with pytest.raises(ValueError, match="2\\^20"):
         VoxelHashMap(voxel_size=0.05, max_range=6e4)

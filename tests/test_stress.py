@@ -13,7 +13,7 @@ from neighbor_reference import assert_neighbors_match, radius_reference, subsamp
 from scipy.spatial import cKDTree
 
 from kdd_warp import estimate_normals, grid_subsample, knn, match_descriptors, radius_neighbors
-from kdd_warp.ops.voxel_map import VoxelHashMap
+from kdd_warp.structures.voxel_map import VoxelHashMap
 
 pytestmark = pytest.mark.slow
 OFFSET = np.array([5e6, -4.5e6, 5e4])  # UTM-like, whole metres: voxel boundaries stay where they are
@@ -40,8 +40,8 @@ def check_map_holds(m: VoxelHashMap, points: np.ndarray, device: str) -> None:
     assert m.capacity >= len(points) / 0.75
     rows = np.random.default_rng(0).choice(len(points), 50_000, replace=False)
     found = m.nearest(torch.from_numpy(points[rows] + OFFSET).to(device))
-    np.testing.assert_allclose(found["point"].cpu().numpy() - OFFSET, points[rows], atol=1e-4)
-    assert float(found["distance"].max()) < 1e-4
+    np.testing.assert_allclose(found.point.cpu().numpy() - OFFSET, points[rows], atol=1e-4)
+    assert float(found.distance.max()) < 1e-4
 
 
 def test_map_grows_past_a_million_voxels_in_one_insert(device):

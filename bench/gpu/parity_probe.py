@@ -66,7 +66,7 @@ def main(device: str, out: str, cpu: str | None = None) -> None:
         from kdd_warp.ops.icp import icp
 
         c = OdometryConfig(mode="icp")
-        v = c.voxel_size
+        v = c.map.voxel_size
         with np.load(cpu) as ref:
             a, b = saved["raycast0"], ref["raycast0"]
             print(f"ray cast of frame 0: {len(a)} points vs the CPU's {len(b)}; largest coordinate difference "
@@ -78,7 +78,7 @@ def main(device: str, out: str, cpu: str | None = None) -> None:
                    for k in frames])
             for k in range(1):
                 t = {c: torch.from_numpy(ref[f"s2s{k}/{c}"]).to(device) for c in ("source", "target", "normals")}
-                result = icp(t["source"], t["target"], ref[f"s2s{k}/guess"], v, v / 3.0, c.max_iterations, c.tolerance,
+                result = icp(t["source"], t["target"], ref[f"s2s{k}/guess"], v, v / 3.0, c.icp.max_iterations, c.icp.tolerance,
                              t["normals"])
                 saved[f"replay{k}/motion"] = result.transformation
                 gap = np.abs(result.transformation - ref[f"s2s{k}/motion"]).max()
