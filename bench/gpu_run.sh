@@ -23,14 +23,17 @@ compiled() {  # which modules Warp had to build on this machine (none, when the 
 }
 if [ "${1:-}" = train ]; then
   name=tckdd_kitti_gpu.pt
-  python3 bench/train_tckdd.py --out /tmp/run --width "${GPU_TRAIN_WIDTH:-0.39}" --scenes 24 --device cuda \
-    --steps 100000 --min-distance 10 3 --max-tilt 8 --minutes "${GPU_TRAIN_MINUTES:-8}" --checkpoint-every 100 \
-    --ship "$name" --rotations 8 --note "$(tail -2 "$OUT/install.txt" | head -1), ${GPU_TRAIN_MINUTES:-8} min" 2>&1 | tr '\r' '\n' \
+  (cd /tmp && python3 -m kdd_warp.cli train --source recipe --out /tmp/run --width "${GPU_TRAIN_WIDTH:-0.39}" \
+    --scenes 24 --device cuda --steps 100000 --min-distance 10 3 --max-tilt 8 --minutes "${GPU_TRAIN_MINUTES:-8}" \
+    --checkpoint-every 100 --threads 1 --ship "$name" --rotations 8 \
+    --note "$(tail -2 "$OUT/install.txt" | head -1), ${GPU_TRAIN_MINUTES:-8} min") 2>&1 | tr '\r' '\n' \
     | awk '!/^train:/ || NR % 500 == 1' | tee "$OUT/train.log"
-  cp "kdd_warp/models/weights/$name" "kdd_warp/models/weights/${name%.pt}.json" /tmp/run/loss.png "$OUT/"
+  w=/tmp/site/kdd_warp/models/weights  # --ship writes beside the installed package
+  cp "$w/$name" "$w/${name%.pt}.json" /tmp/run/loss.png "$OUT/"
   exit
 fi
-# -m "kernel or cuda": the tests that take the device fixture or need CUDA. A test past its timeout ends its xdist worker (thread
+# -m "kernel or cuda": the tests that take the device fixture or need CUDA. A test past its timeout ends its
+# xdist worker (thread
 # method: a hung kernel cannot be interrupted, only its process ended); xdist reports it failed and goes on.
 (cd /tmp && timeout "${TEST_TIMEOUT:-330}" python3 -m pytest "$OLDPWD/tests" -q -p no:cacheprovider -p failure_log \
   -n "${TEST_WORKERS:-8}" --timeout="${PER_TEST_TIMEOUT:-180}" --timeout-method=thread -m "kernel or cuda" \
