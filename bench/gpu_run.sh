@@ -33,8 +33,8 @@ if [ "${1:-}" = train ]; then
   exit
 fi
 # -m "kernel or cuda": the tests that take the device fixture or need CUDA. A test past its timeout ends its
-# xdist worker (thread
-# method: a hung kernel cannot be interrupted, only its process ended); xdist reports it failed and goes on.
+# xdist worker (thread method: a hung kernel cannot be interrupted, only its process ended); xdist reports the
+# test failed, starts another worker and goes on.
 (cd /tmp && timeout "${TEST_TIMEOUT:-330}" python3 -m pytest "$OLDPWD/tests" -q -p no:cacheprovider -p failure_log \
   -n "${TEST_WORKERS:-8}" --timeout="${PER_TEST_TIMEOUT:-180}" --timeout-method=thread -m "kernel or cuda" \
   "$@" 2>&1 | tee "$OUT/tests.log" | tail -25)
