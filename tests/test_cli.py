@@ -387,18 +387,21 @@ def test_no_tracked_frame_exits_1(tmp_path, fake_odometry, capsys):
 
 
 def test_front_end_line_is_words():
-    from kdd_warp.cli import _front_end_line
+    from dataclasses import replace
 
-    fe = {"mode": "icp", "schedule": "doubt", "runs": {"fpfh": 1}, "guesses_taken": 0, "doubts": 0,
-          "unexplained": [], "lost": []}
+    from kdd_warp.cli import _front_end_line
+    from kdd_warp.summary import FrontEndSummary
+
+    fe = FrontEndSummary(mode="icp", schedule="doubt", runs={"fpfh": 1}, guesses_taken=0, doubts=0, unexplained=[],
+                         lost=[])
     line = _front_end_line(fe)
     assert line == ("front-end: icp mode, guesses on the first motion and the sweeps in doubt (0 here): FPFH on 1 "
                     "sweep; 0 guesses taken; unexplained frames: none")
-    fe.update(schedule="always", mode="tckdd", runs={"tckdd": 3, "fpfh": 1}, guesses_taken=1, unexplained=[4, 7])
+    fe = replace(fe, schedule="always", mode="tckdd", runs={"tckdd": 3, "fpfh": 1}, guesses_taken=1,
+                 unexplained=[4, 7])
     assert _front_end_line(fe) == ("front-end: tckdd mode, guesses on every sweep: TCKDD on 3 sweeps, FPFH on 1 sweep; "
                                    "1 guess taken; unexplained frames: 4, 7")
-    fe["runs"] = {}
-    assert "no front-end ran" in _front_end_line(fe)
+    assert "no front-end ran" in _front_end_line(replace(fe, runs={}))
 
 
 def test_mode_flag_overrides_the_config(tmp_path, fake_odometry):
