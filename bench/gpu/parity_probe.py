@@ -76,13 +76,11 @@ def main(device: str, out: str, cpu: str | None = None) -> None:
             print("flags (lost, unexplained, degenerate, iterations, inliers) here / CPU:",
                   [(saved[k.replace("pose", "flags")].tolist(), ref[k.replace("pose", "flags")].tolist())
                    for k in frames])
-            for k in range(1):
-                t = {c: torch.from_numpy(ref[f"s2s{k}/{c}"]).to(device) for c in ("source", "target", "normals")}
-                result = icp(t["source"], t["target"], ref[f"s2s{k}/guess"], v, v / 3.0, c.icp.max_iterations, c.icp.tolerance,
-                             t["normals"])
-                saved[f"replay{k}/motion"] = result.transformation
-                gap = np.abs(result.transformation - ref[f"s2s{k}/motion"]).max()
-                print(f"s2s{k}: replayed motion vs CPU {gap:.2e}")
+            t = {c: torch.from_numpy(ref[f"s2s0/{c}"]).to(device) for c in ("source", "target", "normals")}
+            result = icp(t["source"], t["target"], ref["s2s0/guess"], v, v / 3.0, c.icp.max_iterations,
+                         c.icp.tolerance, t["normals"])
+            saved["replay0/motion"] = result.transformation
+            print(f"s2s0: replayed motion vs CPU {np.abs(result.transformation - ref['s2s0/motion']).max():.2e}")
     np.savez_compressed(out, **saved)
     print(f"{out}: {calls[0]} scan-to-scan registrations, {len(saved)} arrays")
 
