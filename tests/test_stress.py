@@ -123,22 +123,35 @@ def test_million_point_normals(device):
     np.testing.assert_allclose(normals.normals.cpu().numpy()[rows][clear], ref, atol=1e-6)
 
 
+def nearest_two(a: torch.Tensor, b: torch.Tensor, chunk: int = 2048):
+    """float64 references without a full distance matrix: per row of ``a`` the nearest column of ``b`` and the two
+    smallest distances; per column of ``b`` the nearest row and the two smallest distances."""
+    row_best, row_index, col_best, col_index = [], [], None, None
+    for i in range(0, len(a), chunk):
+        d = torch.cdist(a[i : i + chunk], b)
+        top = d.topk(2, dim=1, largest=False)
+        row_best.append(top.values)
+        row_index.append(top.indices[:, 0])
+        top = d.topk(2, dim=0, largest=False)
+        values, indices = top.values, top.indices + i
+        if col_best is not None:  # merge with the running two best of every column
+            values, order = torch.cat([col_best, values]).topk(2, dim=0, largest=False)
+            indices = torch.cat([col_index, indices]).gather(0, order)
+        col_best, col_index = values, indices
+    return torch.cat(row_best), torch.cat(row_index), col_best.T, col_index[0]
+
+
 def test_matching_100k_by_100k(device):
     gpu_only(device)
     g = torch.Generator().manual_seed(7)
     a, b = torch.randn(100_000, 32, generator=g), torch.randn(100_000, 32, generator=g)
     pairs = match_descriptors(a.to(device), b.to(device)).cpu().numpy()
-    ad, bd = a.double().to(device), b.double().to(device)
-    d_ab = torch.cat([torch.cdist(ad[i : i + 4096], bd) for i in range(0, len(ad), 4096)])
-    best_b, second_b = d_ab.topk(2, dim=1, largest=False).values.T.cpu().numpy()
-    nearest_b = d_ab.argmin(1).cpu().numpy()
-    col = d_ab.topk(2, dim=0, largest=False)
-    best_a, second_a = col.values.cpu().numpy()
-    nearest_a = col.indices[0].cpu().numpy()
+    row_best, nearest_b, col_best, nearest_a = (t.cpu().numpy() for t in nearest_two(a.double().to(device),
+                                                                                        b.double().to(device)))
     ref = {(i, int(j)) for i, j in enumerate(nearest_b) if nearest_a[j] == i}
     got = {(int(i), int(j)) for i, j in pairs}
-    tie = 1e-5 * float(best_b.max())  # float32 expansion |a|² − 2a·b + |b|²: ambiguity near ties only
+    tie = 1e-5 * float(row_best[:, 0].max())  # float32 expansion |a|² − 2a·b + |b|²: ambiguity near ties only
     for i, j in got ^ ref:
-        assert second_b[i] - best_b[i] < tie or second_a[j] - best_a[j] < tie, (i, j)
+        assert row_best[i, 1] - row_best[i, 0] < tie or col_best[j, 1] - col_best[j, 0] < tie, (i, j)
     assert len(got ^ ref) <= len(ref) // 1000
     assert len(ref) > 1000

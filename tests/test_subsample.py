@@ -151,7 +151,12 @@ def test_batch_clouds_have_their_own_bounds(device, mode):
     pts = torch.from_numpy(np.concatenate([near, far])).to(device)
     got = grid_subsample(pts, 0.5, torch.tensor([400, 0, 300], device=device), mode=mode)
     alone = [grid_subsample(torch.from_numpy(c).to(device), 0.5, mode=mode) for c in (near, far)]
-    np.testing.assert_array_equal(got.points.cpu().numpy(), torch.cat([a.points for a in alone]).cpu().numpy())
+    expected = torch.cat([a.points for a in alone]).cpu().numpy()
+    if mode == "barycenter" and device != "cpu":  # CUDA's float32 atomic sums add in the threads' order: an ulp
+        ulp = np.finfo(np.float32).eps  # of the local sums (|x| < 3), and so of the float32 output's rounding
+        np.testing.assert_allclose(got.points.cpu().numpy(), expected, rtol=4 * ulp, atol=4 * 3 * ulp)
+    else:
+        np.testing.assert_array_equal(got.points.cpu().numpy(), expected)
     assert got.lengths.tolist() == [len(alone[0].points), 0, len(alone[1].points)]
     wide = torch.tensor([[0.0, 0, 0], [0.5, 0, 0], [-1000.0, 0, 0], [1000.0, 0, 0]], device=device)
     with pytest.raises(ValueError, match="voxel_size"):
