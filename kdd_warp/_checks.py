@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import numbers
+from collections.abc import Sequence
 
 import numpy as np
 import torch
@@ -133,6 +134,21 @@ def check_bool(name: str, value) -> bool:
     if not isinstance(value, (bool, np.bool_)):
         raise TypeError(f"{name} must be a bool, got {type(value).__name__} {value!r}")
     return bool(value)
+
+
+def check_vector3(name: str, value) -> tuple[float, float, float]:
+    """3 finite numbers (a sequence, or a 1-d array or tensor): ``TypeError`` for anything but numbers,
+    ``ValueError`` for another count or a NaN/inf."""
+    if isinstance(value, (torch.Tensor, np.ndarray)) and value.ndim != 1:
+        raise ValueError(f"{name} must be 3 numbers, got shape {tuple(value.shape)}")
+    values = value.tolist() if isinstance(value, (torch.Tensor, np.ndarray)) else value
+    if isinstance(values, (str, bytes)) or not isinstance(values, Sequence):
+        raise TypeError(f"{name} must be a sequence of 3 numbers, got {type(value).__name__}")
+    if not all(is_number(v) for v in values):
+        raise TypeError(f"{name} must hold numbers, got {value!r}")
+    if len(values) != 3 or not all(np.isfinite(float(v)) for v in values):
+        raise ValueError(f"{name} must be 3 finite numbers, got {value!r}")
+    return float(values[0]), float(values[1]), float(values[2])
 
 
 def check_memory(what: str, nbytes: int, cause: str) -> None:

@@ -338,6 +338,11 @@ def test_bad_input():
         VoxelHashMap(voxel_size=0.0)
     with pytest.raises(ValueError, match="position"):
         m.remove_far([np.nan, 0, 0])
+    for position, error in (([1.0, 2.0], ValueError), ("abc", TypeError), (None, TypeError), ([1, "x", 2], TypeError),
+                            (np.zeros((1, 3)), ValueError), ([2e9, 0, 0], ValueError)):
+        for call in (m.remove_far, m.recenter):
+            with pytest.raises(error, match="position"):
+                call(position)
     if torch.cuda.is_available():
         with pytest.raises(ValueError, match="queries"):
             m.nearest(torch.zeros(2, 3, device="cuda"))
@@ -380,3 +385,20 @@ def test_surfel_spread_is_a_variance(device, n):
     m.insert(torch.tensor(np.concatenate(rows), device=device))
     surfel_voxels = {int(np.floor(p[0])) for p in m.surfels()[0].cpu().numpy()}
     assert surfel_voxels == {x for x, is_surfel in expected.items() if is_surfel}
+
+
+def test_empty_map_takes_its_origin_from_far_points(device):
+    """Georeferenced points (5e6 m) go into a new map, which moves its origin to them; a map that holds voxels
+    keeps its origin and refuses points beyond its keys' range."""
+    rng = np.random.default_rng(7)
+    offset = np.array([5e5, 5e6, 30.0])
+    pts = rng.uniform(-20, 20, (2000, 3)) + offset
+    m = VoxelHashMap(voxel_size=1.0, max_points_per_voxel=5, max_range=100.0, device=device)
+    m.insert(torch.tensor(pts, device=device))
+    assert np.abs(m.origin - offset).max() <= 21.0 and (m.origin == np.round(m.origin)).all()
+    ref = VoxelHashMap(voxel_size=1.0, max_points_per_voxel=5, max_range=100.0, device=device)
+    ref.insert(torch.tensor(pts - m.origin, device=device))  # the same voxels, at the origin
+    here, there = m.points().cpu().numpy() - m.origin, ref.points().cpu().numpy()
+    np.testing.assert_allclose(sorted_rows(here), sorted_rows(there), atol=1e-5)
+    with pytest.raises(ValueError, match="keys' range"):
+        m.insert(torch.tensor(pts - offset, device=device))

@@ -5,12 +5,11 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import NamedTuple
 
-import numpy as np
 import torch
 import warp as wp
 
 from .. import _warp
-from .._checks import check_points, check_positive, is_number
+from .._checks import check_points, check_positive, check_vector3
 from ..kernels import normals as K
 from .neighbors import check_table, knn_search, radius_search
 
@@ -22,20 +21,6 @@ class Normals(NamedTuple):
 
     normals: torch.Tensor
     curvature: torch.Tensor
-
-
-def _check_viewpoint(viewpoint) -> tuple[float, float, float]:
-    """3 finite numbers: ``TypeError`` for anything but a sequence/array of numbers, ``ValueError`` otherwise."""
-    if isinstance(viewpoint, (torch.Tensor, np.ndarray)) and viewpoint.ndim != 1:
-        raise ValueError(f"viewpoint must be 3 numbers, got shape {tuple(viewpoint.shape)}")
-    values = viewpoint.tolist() if isinstance(viewpoint, (torch.Tensor, np.ndarray)) else viewpoint
-    if isinstance(values, (str, bytes)) or not isinstance(values, Sequence):
-        raise TypeError(f"viewpoint must be a sequence of 3 numbers, got {type(viewpoint).__name__}")
-    if not all(is_number(v) for v in values):
-        raise TypeError(f"viewpoint must hold numbers, got {viewpoint!r}")
-    if len(values) != 3 or not all(np.isfinite(float(v)) for v in values):
-        raise ValueError(f"viewpoint must be 3 finite numbers, got {viewpoint!r}")
-    return float(values[0]), float(values[1]), float(values[2])
 
 
 def neighborhoods(points: torch.Tensor, radius: float | None, k: int) -> torch.Tensor:
@@ -95,5 +80,5 @@ def estimate_normals(
     radius = None if radius is None else check_positive("radius", radius)
     k = DEFAULT_NEIGHBORS if k is None else check_positive("k", k, integer=True)
     check_table("k", k, points.shape[0])
-    viewpoint = _check_viewpoint(viewpoint)
+    viewpoint = check_vector3("viewpoint", viewpoint)
     return normals_from_neighbors(points, neighborhoods(points, radius, k), viewpoint)

@@ -40,6 +40,7 @@ from .._checks import (
     check_same_device,
     check_tensor,
     check_transform,
+    check_vector3,
 )
 from .._limits import MAX_POINTS_PER_VOXEL
 from ..kernels import voxel_map as K
@@ -59,15 +60,10 @@ class Surfels(NamedTuple):
 
 
 def _position(position) -> np.ndarray:
-    """``position`` as 3 finite float64 world coordinates within ``±COORDINATE_LIMIT``, or a ``ValueError``."""
-    try:
-        pos = np.asarray(position, dtype=np.float64)
-    except (TypeError, ValueError):
-        pos = None
-    if pos is None or pos.shape != (3,):
-        raise ValueError(f"position must be 3 numbers (x, y, z in metres), got {position!r}")
+    """``position`` as 3 finite float64 world coordinates within ``±COORDINATE_LIMIT``, or a clear error."""
+    pos = np.array(check_vector3("position", position))
     if not (np.abs(pos) <= _frame.COORDINATE_LIMIT).all():
-        raise ValueError(f"position must be finite and within ±{_frame.COORDINATE_LIMIT:g} m, got {pos.tolist()}")
+        raise ValueError(f"position must be within ±{_frame.COORDINATE_LIMIT:g} m, got {pos.tolist()}")
     return pos
 
 
@@ -232,7 +228,7 @@ class VoxelHashMap:
         if points.shape[0]:
             lo, hi = (np.array(b) for b in _frame.bounds(points, "points"))
             if self._reach(lo, hi) >= KEY_REACH and self.empty:
-                self.recenter((lo + hi) / 2)
+                self.recenter(_frame.centre(lo.tolist(), hi.tolist()))
             if self._reach(lo, hi) >= KEY_REACH:
                 raise ValueError(f"points lie {self._reach(lo, hi) * self.voxel_size:g} m from the map's origin "
                                  f"{self.origin.tolist()}: beyond the keys' range of ±2^20 voxels (recenter the map "
