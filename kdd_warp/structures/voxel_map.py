@@ -16,7 +16,8 @@ the origin to the sensor (:meth:`recenter`) whenever the sensor is more than ``r
 ``max_range``) from it, so stored coordinates stay within about twice ``max_range`` of the origin however far the
 drive goes. Methods take and return world coordinates and ``T_world_sensor`` poses, except :meth:`icp_launcher`,
 whose Gauss-Newton transform is the local pose (:meth:`local_pose`). Keys cover ±2²⁰ voxels around the origin:
-inserting points beyond raises ``ValueError``; queries beyond find nothing. ``docs/voxel_map.md`` has the rules.
+inserting points beyond raises ``ValueError`` (an empty map first moves its origin to them); queries beyond find
+nothing. ``docs/voxel_map.md`` has the rules.
 """
 
 from __future__ import annotations
@@ -123,14 +124,18 @@ class VoxelHashMap:
         self.device = check_device("device", device)
         initial_capacity = check_positive("initial_capacity", initial_capacity, integer=True)
         self._initial_capacity = 1 << max(4, (initial_capacity - 1).bit_length())
-        check_memory(f"a table of {self._initial_capacity} voxels of {self.max_points_per_voxel} points",
-                     self._initial_capacity * (VOXEL_BYTES + 12 * self.max_points_per_voxel),
-                     f"max_points_per_voxel={self.max_points_per_voxel}, initial_capacity={initial_capacity}")
+        self._check_table_memory(self._initial_capacity, f"max_points_per_voxel={self.max_points_per_voxel}, "
+                                                         f"initial_capacity={initial_capacity}")
         self._cache_tensors: tuple[torch.Tensor, ...] | None = None
         self._evaluation: DeviceGaussNewton | None = None  # buffers of one-off icp_system calls
         self.clear()
 
     # -- storage -------------------------------------------------------------------------------------------
+    def _check_table_memory(self, capacity: int, cause: str) -> None:
+        """Refuse, before allocating, a table of ``capacity`` slots over ``MEMORY_LIMIT``."""
+        check_memory(f"a table of {capacity} voxels of {self.max_points_per_voxel} points",
+                     capacity * (VOXEL_BYTES + 12 * self.max_points_per_voxel), cause)
+
     def _allocate(self, capacity: int) -> dict[str, torch.Tensor]:
         d = self.device
         return {
@@ -175,8 +180,7 @@ class VoxelHashMap:
 
     def _rehash(self, capacity: int, shift: tuple[int, int, int] = (0, 0, 0)) -> None:
         """Move the voxels into a fresh table of ``capacity`` slots, moved by ``−shift`` voxels."""
-        check_memory(f"a table of {capacity} voxels of {self.max_points_per_voxel} points",
-                     capacity * (VOXEL_BYTES + 12 * self.max_points_per_voxel), "the map's contents")
+        self._check_table_memory(capacity, "the map's contents")
         new = self._allocate(capacity)
         lost = torch.zeros(1, dtype=torch.int32, device=self.device)
         with _warp.scoped(new["keys"]) as device:
@@ -226,18 +230,21 @@ class VoxelHashMap:
         first moves its origin to the middle of the points (:meth:`recenter`), e.g. for georeferenced clouds."""
         self._check_insert(points, uncertainty)
         if points.shape[0]:
-            lo, hi = (np.array(b) for b in _frame.bounds(points, "points"))
-            if self._reach(lo, hi) >= KEY_REACH and self.empty:
-                self.recenter(_frame.centre(lo.tolist(), hi.tolist()))
-            if self._reach(lo, hi) >= KEY_REACH:
-                raise ValueError(f"points lie {self._reach(lo, hi) * self.voxel_size:g} m from the map's origin "
+            lo, hi = _frame.bounds(points, "points")
+            reach = self._reach(lo, hi)
+            if reach >= KEY_REACH and self.empty:
+                self.recenter(_frame.centre(lo, hi))
+                reach = self._reach(lo, hi)
+            if reach >= KEY_REACH:
+                raise ValueError(f"points lie {reach * self.voxel_size:g} m from the map's origin "
                                  f"{self.origin.tolist()}: beyond the keys' range of ±2^20 voxels (recenter the map "
                                  "first)")
         self._insert(_frame.local(points, self.origin), uncertainty, np.eye(4))
 
-    def _reach(self, lo: np.ndarray, hi: np.ndarray) -> float:
+    def _reach(self, lo: list[float], hi: list[float]) -> float:
         """How many voxels the box ``[lo, hi]`` (world) reaches from the origin along any axis."""
-        return max(np.abs(lo - self.origin).max(), np.abs(hi - self.origin).max()) / self.voxel_size
+        return float(np.maximum(np.abs(np.subtract(lo, self.origin)), np.abs(np.subtract(hi, self.origin))).max()
+                     / self.voxel_size)
 
     def insert_moved(self, points: torch.Tensor, uncertainty: torch.Tensor | None = None,
                          transform: np.ndarray | None = None) -> None:
