@@ -111,8 +111,9 @@ ODOMETRY_FRAMES, ODOMETRY_AZIMUTH = 6, 400
 ULP_DRAWS = 5  # perturbed runs that measure the odometry case's sensitivity
 
 
-def simulate_odometry_scans() -> list[np.ndarray]:
-    """The odometry case's sweeps, ray-cast on the CPU (the fixture stores them: see :func:`odometry_scans`)."""
+def simulate_odometry_scans() -> list[dict[str, np.ndarray]]:
+    """The odometry case's sweeps, ray-cast on the CPU and packed for the fixture (read back by
+    :func:`odometry_scans`)."""
     from kdd_warp.datasets.synthetic import SyntheticScene, simulate_scan
 
     scene = SyntheticScene(seed=4, n_frames=ODOMETRY_FRAMES, speed=8.0)
