@@ -150,10 +150,11 @@ def _write_results(sequence: Sequence, out: Path, odometry, poses: list[np.ndarr
     _write_timings(out, timings)
     loading = set(warmup["frames"])
     steady = [row["total_s"] for row in timings if row["frame"] not in loading]
+    steady_s = sum(steady)
     lost = [i for i, f in enumerate(odometry.frames[:n]) if getattr(f, "lost", False)]
     summary = RunSummary(
         complete=stopped is None, frames=n, tracked_frames=n - len(lost), wall_s=wall, first_frame_s=first_s,
-        fps=len(steady) / sum(steady) if steady and sum(steady) > 0 else None, warmup_frames=sorted(loading),
+        fps=len(steady) / steady_s if steady_s > 0 else None, warmup_frames=sorted(loading),
         warmup_s=sum(row["total_s"] for row in timings if row["frame"] in loading),
         compiled_kernels=warmup["compiled"], device=str(device), map_memory_bytes=int(odometry.map.memory_bytes()),
         lost_frames=lost, bad_frames=bad,
