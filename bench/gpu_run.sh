@@ -9,7 +9,7 @@
 #   GPU_TRAIN_MINUTES=8 bash bench/gpu_run.sh train         TCKDD training on CUDA, weights to $OUT
 # Everything is written to $OUT as it goes (6 of the 8 files a call brings back): install.txt (card and versions last),
 # failures.txt (each failing test and its first error line, as it fails; counts last), tests.log, cache.txt,
-# gpu_suite.json and gpu_suite.log.
+# gpu_suite.json, gpu_suite.log and profile.txt (bench/gpu/profile_sweep.py and bench/sweep_syncs.py on CUDA).
 set -uo pipefail
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 CACHE=.device/kernel_cache.tar.xz
@@ -39,6 +39,10 @@ fi
   -n "${TEST_WORKERS:-8}" --timeout="${PER_TEST_TIMEOUT:-180}" --timeout-method=thread -m "kernel or cuda" \
   "$@" 2>&1 | tee "$OUT/tests.log" | tail -25)
 compiled
-timeout "${SUITE_TIMEOUT:-120}" python3 bench/gpu_suite.py --json "$OUT/gpu_suite.json" ${SUITE_ARGS:-} 2>&1 \
+timeout "${SUITE_TIMEOUT:-180}" python3 bench/gpu_suite.py --json "$OUT/gpu_suite.json" ${SUITE_ARGS:-} 2>&1 \
   | tee "$OUT/gpu_suite.log" | tail -40
+for mode in ${PROFILE_MODES:-icp}; do
+  timeout "${PROFILE_TIMEOUT:-90}" python3 bench/gpu/profile_sweep.py --mode "$mode" 2>&1 | tee -a "$OUT/profile.txt"
+done
+timeout 60 python3 bench/sweep_syncs.py --device cuda --azimuth 2000 2>&1 | tee -a "$OUT/profile.txt"
 compiled

@@ -1,0 +1,98 @@
+"""Where an odometry sweep's time goes on CUDA: wall time per sweep against the GPU's busy time, kernels and syncs.
+
+    python bench/gpu/profile_sweep.py [--mode icp] [--frames 60] [--azimuth 2000] [--profiled 20]
+
+Runs ``KDDOdometry`` over a generated 64-beam sequence (10 m/s, 10 Hz) on CUDA. Steady state is every sweep from
+frame 10 on (no compile, no bootstrap): prints the median and mean wall time per sweep and its stages, then
+profiles ``--profiled`` steady sweeps with ``torch.profiler`` (CUPTI sees Warp's kernels too) and prints per sweep
+the kernels launched, their summed GPU time, the host-device synchronisations and copies, and the kernels and
+runtime calls that take most.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from collections import Counter, defaultdict
+
+import numpy as np
+import torch
+
+
+def sequence(frames: int, azimuth: int) -> list[torch.Tensor]:
+    from kdd_warp.datasets import SyntheticScene, simulate_scan
+
+    scene = SyntheticScene(seed=2, n_frames=frames, speed=10.0, rate_hz=10.0)
+    world = scene.trajectory.poses(scene.frame_time(np.arange(frames)))
+    return [torch.from_numpy(simulate_scan(scene, world[i], None, azimuth, 0.01, seed=i).points).cuda()
+            for i in range(frames)]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--mode", default="icp")
+    parser.add_argument("--frames", type=int, default=60)
+    parser.add_argument("--azimuth", type=int, default=2000)
+    parser.add_argument("--profiled", type=int, default=20)
+    args = parser.parse_args()
+    from kdd_warp import KDDOdometry, OdometryConfig
+
+    sweeps = sequence(args.frames, args.azimuth)
+    odometry = KDDOdometry(OdometryConfig(mode=args.mode), device="cuda")
+    wall = []
+    for sweep in sweeps:
+        torch.cuda.synchronize()
+        start = time.perf_counter()
+        odometry.register_frame(sweep)
+        torch.cuda.synchronize()
+        wall.append(time.perf_counter() - start)
+    steady = wall[10:]
+    stages = {k: 1e3 * statistics.median(f.timings[k] for f in odometry.frames[10:])
+              for k in ("preprocess", "front_end", "icp", "update")}
+    print(f"mode {args.mode}, {sweeps[10].shape[0]} points a sweep, frames 10-{args.frames - 1}: "
+          f"median {1e3 * statistics.median(steady):.2f} ms ({1 / statistics.median(steady):.0f} frames/s), "
+          f"mean {1e3 * statistics.mean(steady):.2f} ms; median stage ms "
+          + ", ".join(f"{k} {v:.2f}" for k, v in stages.items())
+          + f"; {statistics.mean(f.iterations for f in odometry.frames[10:]):.1f} GN iterations")
+
+    odometry.reset()
+    for sweep in sweeps[:10]:
+        odometry.register_frame(sweep)
+    profiled = sweeps[10:10 + args.profiled]
+    activities = [torch.profiler.ProfilerActivity.CPU, torch.profiler.ProfilerActivity.CUDA]
+    torch.cuda.synchronize()
+    with torch.profiler.profile(activities=activities) as prof:
+        start = time.perf_counter()
+        for sweep in profiled:
+            odometry.register_frame(sweep)
+        torch.cuda.synchronize()
+        seconds = time.perf_counter() - start
+    n = len(profiled)
+    kernels, kernel_us, runtime = Counter(), defaultdict(float), Counter()
+    runtime_us = defaultdict(float)
+    for event in prof.events():
+        device_type = str(getattr(event, "device_type", ""))
+        if "CUDA" in device_type and event.device_time_total > 0:
+            kernels[event.name] += 1
+            kernel_us[event.name] += event.device_time_total
+        elif event.name.startswith(("cuda", "cu")):
+            runtime[event.name] += 1
+            runtime_us[event.name] += event.cpu_time_total
+    busy = sum(kernel_us.values()) / n
+    print(f"profiled {n} sweeps: wall {1e3 * seconds / n:.2f} ms a sweep (under the profiler), GPU busy "
+          f"{busy / 1e3:.3f} ms a sweep in {sum(kernels.values()) / n:.1f} kernels/copies")
+    syncs = sum(v for k, v in runtime.items() if "Synchronize" in k)
+    copies = sum(v for k, v in runtime.items() if "Memcpy" in k)
+    print(f"per sweep: {syncs / n:.1f} synchronise calls, {copies / n:.1f} memcpy calls, "
+          f"{runtime.get('cudaLaunchKernel', 0) / n + runtime.get('cuLaunchKernel', 0) / n:.1f} kernel launches")
+    print("GPU time by kernel, per sweep (us, count):")
+    for name, us in sorted(kernel_us.items(), key=lambda kv: -kv[1])[:20]:
+        print(f"  {us / n:8.1f} us  {kernels[name] / n:5.1f}x  {name[:90]}")
+    print("runtime calls, per sweep (host us, count):")
+    for name, us in sorted(runtime_us.items(), key=lambda kv: -kv[1])[:12]:
+        print(f"  {us / n:8.1f} us  {runtime[name] / n:5.1f}x  {name}")
+
+
+if __name__ == "__main__":
+    main()
