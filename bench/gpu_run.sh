@@ -41,6 +41,16 @@ fi
 compiled
 timeout "${SUITE_TIMEOUT:-180}" python3 bench/gpu_suite.py --json "$OUT/gpu_suite.json" ${SUITE_ARGS:-} 2>&1 \
   | tee "$OUT/gpu_suite.log" | tail -40
+# the baseline in the same call, when staged: .device/base_pkg.tar.gz (the package of an earlier commit, kernels
+# inside) and .device/base_cache.tar.xz (its cubins), made by `bash bench/gpu/stage_base.sh COMMIT`
+if [ -f .device/base_pkg.tar.gz ]; then
+  mkdir -p /tmp/base && tar -xzf .device/base_pkg.tar.gz -C /tmp/base
+  [ -f .device/base_cache.tar.xz ] && python3 bench/gpu/cache.py unpack .device/base_cache.tar.xz "$WARP_CACHE_PATH"
+  echo "== baseline: $(cat /tmp/base/kdd_warp/BASE_COMMIT 2>/dev/null)" | tee -a "$OUT/profile.txt"
+  (cd /tmp && PYTHONPATH=/tmp/base:$PYTHONPATH timeout "${PROFILE_TIMEOUT:-90}" python3 "$OLDPWD/bench/gpu/profile_sweep.py" \
+    --mode icp 2>&1 | tee -a "$OUT/profile.txt")
+  echo "== this tree" | tee -a "$OUT/profile.txt"
+fi
 for mode in ${PROFILE_MODES:-icp}; do
   timeout "${PROFILE_TIMEOUT:-90}" python3 bench/gpu/profile_sweep.py --mode "$mode" 2>&1 | tee -a "$OUT/profile.txt"
 done

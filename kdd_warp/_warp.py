@@ -95,6 +95,40 @@ def scoped(t: torch.Tensor) -> Iterator[str]:
         yield device
 
 
+class Staged:
+    """A device tensor the host writes without a stream synchronisation: on CUDA the values go through a pinned twin
+    (a copy from pageable memory waits for the stream) and copy asynchronously, in stream order; a write first waits
+    for the previous copy (an event, normally long done) so it never overwrites values still in flight."""
+
+    def __init__(self, shape: tuple[int, ...], dtype: torch.dtype, device: torch.device):
+        self.device = torch.device(device)
+        self.tensor = torch.zeros(shape, dtype=dtype, device=self.device)
+        cuda = self.device.type == "cuda"
+        self._host = torch.zeros(shape, dtype=dtype, pin_memory=cuda) if cuda else self.tensor
+        self._copied = torch.cuda.Event() if cuda else None
+
+    def write(self, values) -> torch.Tensor:
+        """Set the tensor to ``values`` (array-like of its shape, or a scalar) and return it."""
+        if self._copied is not None:
+            self._copied.synchronize()
+        self._host.copy_(torch.as_tensor(values, dtype=self.tensor.dtype))
+        if self._copied is not None:
+            self.tensor.copy_(self._host, non_blocking=True)
+            self._copied.record()
+        return self.tensor
+
+
+def to_host(*tensors: torch.Tensor) -> list[torch.Tensor]:
+    """CPU copies of device tensors with one stream synchronisation in all (pinned, asynchronous copies)."""
+    if not tensors or tensors[0].device.type != "cuda":
+        return [t.clone() for t in tensors]
+    host = [torch.empty(t.shape, dtype=t.dtype, pin_memory=True) for t in tensors]
+    for h, t in zip(host, tensors, strict=True):
+        h.copy_(t, non_blocking=True)
+    torch.cuda.current_stream(tensors[0].device).synchronize()
+    return host
+
+
 def vec3_type(dtype: torch.dtype):
     """The Warp 3-vector type matching a float tensor dtype."""
     return wp.vec3d if dtype == torch.float64 else wp.vec3f

@@ -3,9 +3,10 @@
 A run's buffers travel as one :class:`GaussNewtonRun` (the :class:`~.normal_equations.NormalEquations` a system
 kernel reduces into, the transform and the state). The normal equations stay where a system kernel reduced them;
 one thread checks the rank (cyclic Jacobi eigenvalues of the 6×6 matrix), solves by Cholesky in float64 and
-left-multiplies ``exp(ξ)`` onto the transform, so the host reads the state only when it wants to know whether to
-stop. A system kernel returns at once when the run has stopped (:func:`running`), so extra launches are no-ops;
-the step zeroes the sums after reading them, so an iteration is exactly two launches.
+left-multiplies ``exp(ξ)`` onto the transform, and clears ``active[0]`` when the run stops: the condition of a
+captured loop (``wp.capture_while``), so the iterations need no host read. A system kernel returns at once when the
+run has stopped (:func:`running`); the step zeroes the sums after reading them, so an iteration is exactly two
+launches.
 
 ``state`` (int32): ``[iterations, status, pairs of the last system]``; status RUNNING, CONVERGED (``‖ξ‖ <
 tolerance``), DEGENERATE (too few pairs or ``λ_min ≤ rank_tol·λ_max``: the transform is left as it was) or
@@ -28,11 +29,13 @@ JACOBI_SWEEPS = wp.constant(16)
 
 @wp.struct
 class GaussNewtonRun:
-    """A run's device buffers: the system's sums, ``transform[0]`` (the estimate) and ``state`` (see above)."""
+    """A run's device buffers: the system's sums, ``transform[0]`` (the estimate), ``state`` (see above) and
+    ``active[0]`` (1 while RUNNING, then 0)."""
 
     system: NormalEquations
     transform: wp.array(dtype=wp.mat44d)
     state: wp.array(dtype=wp.int32)
+    active: wp.array(dtype=wp.int32)
 
 
 @wp.struct
@@ -122,12 +125,9 @@ def cholesky_solve(A: wp.spatial_matrixd, b: wp.spatial_vectord):
     return x
 
 
-@wp.kernel
-def gauss_newton_step(run: GaussNewtonRun, rule: StopRule):
-    """One thread: ``ξ = −H⁻¹g``, ``T ← exp(ξ)·T``, and the run's status (see the module docstring); the sums are
-    zeroed for the next system launch."""
-    if not running(run):
-        return
+@wp.func
+def advance(run: GaussNewtonRun, rule: StopRule):
+    """The step of a running run."""
     state = run.state
     system = run.system
     iteration = state[0] + 1
@@ -158,3 +158,12 @@ def gauss_newton_step(run: GaussNewtonRun, rule: StopRule):
         state[1] = CONVERGED
     elif iteration >= rule.max_iterations:
         state[1] = EXHAUSTED
+
+
+@wp.kernel
+def gauss_newton_step(run: GaussNewtonRun, rule: StopRule):
+    """One thread: ``ξ = −H⁻¹g``, ``T ← exp(ξ)·T``, and the run's status (see the module docstring); the sums are
+    zeroed for the next system launch."""
+    if running(run):
+        advance(run, rule)
+    run.active[0] = wp.where(running(run), 1, 0)

@@ -339,29 +339,29 @@ def nearest(
 
 
 @wp.struct
-class PairRule:
-    """Which scan-to-map pairs :func:`icp_system` makes and how it weighs them: a plane pair on the nearest surfel
-    whose point is within ``sqrt(surfel_range2)`` and no farther than the nearest map point, when ``|n·(x − s)| ≤
-    max_distance``; else the nearest point within ``max_distance`` (metres); Geman-McClure scale ``kernel``
-    (m², :mod:`.normal_equations`)."""
+class ScanSource:
+    """What :func:`icp_system` reads when it runs, so a captured launch replays on new contents: the source points
+    (``points[:count[0]]``, sensor frame) and the pair rule ``rule = [max_distance, surfel_range², kernel]``: a plane
+    pair on the nearest surfel whose point is within ``surfel_range`` and no farther than the nearest map point, when
+    ``|n·(x − s)| ≤ max_distance``; else the nearest point within ``max_distance`` (metres); Geman-McClure scale
+    ``kernel`` (m², :mod:`.normal_equations`)."""
 
-    max_distance: wp.float64
-    surfel_range2: float
-    kernel: wp.float64
+    points: wp.array(dtype=wp.vec3)
+    count: wp.array(dtype=wp.int32)
+    rule: wp.array(dtype=wp.float64)
 
 
 @wp.kernel
 def icp_system(
-    source: wp.array(dtype=wp.vec3),
+    source: ScanSource,
     voxel: wp.float64,
     table: VoxelTable,
     cache: SearchCache,
-    rule: PairRule,
     stride: int,
     run: GaussNewtonRun,
 ):
-    """Scan-to-map normal equations into ``run.system``: each source point ``x = T·p`` pairs by ``rule``
-    (:class:`PairRule`); thread ``t`` takes points ``t, t + stride, …``. With a non-empty ``cache`` (one entry
+    """Scan-to-map normal equations into ``run.system``: each source point ``x = T·p`` pairs by the source's rule
+    (:class:`ScanSource`); thread ``t`` takes points ``t, t + stride, …``. With a non-empty ``cache`` (an entry
     per source point) the searches go through :func:`cached_search`. ``T = run.transform[0]``; nothing is done
     once the run has stopped (``kernels.gauss_newton``)."""
     if not running(run):
@@ -369,9 +369,12 @@ def icp_system(
     H, g, chi2, pairs = no_pairs()
     use_cache = cache.key.shape[0] > 0
     T = run.transform[0]
+    max_distance = source.rule[0]
+    surfel_range2 = float(source.rule[1])
+    kernel = source.rule[2]
     i = wp.tid()
-    while i < source.shape[0]:
-        x = wp.transform_point(T, wp.vec3d(source[i]))
+    while i < source.count[0]:
+        x = wp.transform_point(T, wp.vec3d(source.points[i]))
         q32 = wp.vec3(x)
         if use_cache:
             p, d2, k, sd2 = cached_search(q32, voxel, table, cache, i)
@@ -379,16 +382,16 @@ def icp_system(
             p, d2, _, k, sd2, _ = search(q32, voxel, table)
         q = wp.vec3d(p)
         n = wp.vec3d()
-        paired = wp.float64(d2) <= rule.max_distance * rule.max_distance
-        if k >= 0 and sd2 <= rule.surfel_range2 and sd2 <= d2:
+        paired = wp.float64(d2) <= max_distance * max_distance
+        if k >= 0 and sd2 <= surfel_range2 and sd2 <= d2:
             s = wp.vec3d(table.surfel_points[k])
             normal = wp.vec3d(table.surfel_normals[k])
-            if wp.abs(wp.dot(normal, x - s)) <= rule.max_distance:  # the plane pair takes precedence
+            if wp.abs(wp.dot(normal, x - s)) <= max_distance:  # the plane pair takes precedence
                 q = s
                 n = normal
                 paired = True
         if paired:
-            H, g, chi2 = add_pair(H, g, chi2, x, q, n, rule.kernel)
+            H, g, chi2 = add_pair(H, g, chi2, x, q, n, kernel)
             pairs += 1
         i += stride
     flush(H, g, chi2, pairs, run.system)

@@ -268,8 +268,6 @@ CASES = [
     ("voxel-map-update-points-list", lambda: VoxelHashMap().update(PTS.tolist(), EYE), TypeError, "points"),
     ("voxel-map-update-points-numpy", lambda: VoxelHashMap().update(PTS.numpy(), EYE), TypeError, "points"),
     ("voxel-map-update-points-shape", lambda: VoxelHashMap().update(torch.zeros(5, 7), EYE), ValueError, "points"),
-    ("voxel-map-search-cache-negative", lambda: VoxelHashMap().search_cache(-1), ValueError, "m must be >= 0"),
-    ("voxel-map-search-cache-tensor", lambda: VoxelHashMap().search_cache(torch.zeros(3)), TypeError, "m must"),
     ("map-ply-fd", lambda: write_map_ply(1, *3 * (np.zeros((0, 3)),)), TypeError, "path"),
     ("map-ply-bool", lambda: write_map_ply(True, *3 * (np.zeros((0, 3)),)), TypeError, "path"),
     # KDDOdometry
@@ -410,3 +408,4 @@ def test_empty_clouds_give_empty_results(op):
     elif op == "kpconv":
         out = _kpconv(q_points=EMPTY, neighbors=NEIGHBORS[:0])
         assert out.shape == (0, 2)
+

@@ -237,14 +237,19 @@ def test_cached_icp_system_equals_uncached(device, motion):
     m.insert(torch.tensor(pts, device=device))
     source = torch.tensor(np.concatenate([rng.uniform(-4, 16, (800, 3)), pts[:300]]), dtype=torch.float32,
                           device=device)
-    cache = m.search_cache(source.shape[0])
+    from kdd_warp.structures.gauss_newton import DeviceGaussNewton
+    from kdd_warp.structures.voxel_map import ScanInputs
+
+    gn, inputs = DeviceGaussNewton(device), ScanInputs(device)
+    inputs.load(source, 0.4, 0.1, 1.0)  # once: the cache carries over the steps
+    cached_launch = m.icp_launcher(inputs, gn).launch
     for step in range(8):
         if motion == "converging":
             xi = np.array([0.3, -0.2, 0.1, 0.02, 0.03, -0.02]) * 0.3**step
         else:
             xi = rng.normal(0, 0.4, 6) * np.array([1, 1, 1, 0.1, 0.1, 0.1])
         T = se3_exp(xi)
-        cached = m.icp_system(source, T, 0.4, 0.1, 1.0, cache)
+        cached = gn.evaluate(cached_launch, m.local_pose(T))
         fresh = m.icp_system(source, T, 0.4, 0.1, 1.0)
         assert cached[3] == fresh[3] > 0
         for a, b in zip(cached[:3], fresh[:3], strict=True):
@@ -275,6 +280,7 @@ def test_device_gauss_newton_equals_host_loop(device, case):
     """Solve and update on the device (DeviceGaussNewton) = the host loop (gauss_newton) on the same system:
     transform, iterations, flags and pairs."""
     from kdd_warp.structures.gauss_newton import DeviceGaussNewton
+    from kdd_warp.structures.voxel_map import ScanInputs
 
     rng = np.random.default_rng(19)
     if case == "degenerate":  # one plane: point-to-plane pairs only constrain three of six directions
@@ -291,14 +297,53 @@ def test_device_gauss_newton_equals_host_loop(device, case):
     iterations = 3 if case == "exhausted" else 50
     args = (0.5, 0.2, 1.0)
     host = host_gauss_newton(lambda T: m.icp_system(source, T, *args), np.eye(4), iterations, 1e-8)
-    gn = DeviceGaussNewton(device, check_every=3)
-    dev = gn.run(m.icp_launcher(source, gn, *args, m.search_cache(source.shape[0])), np.eye(4), iterations, 1e-8)
+    gn, inputs = DeviceGaussNewton(device), ScanInputs(device)
+    inputs.load(source, *args)
+    system = m.icp_launcher(inputs, gn)
+    dev = gn.run(system.launch, np.eye(4), iterations, 1e-8, key=system.key)
     assert (dev.iterations, dev.converged, dev.degenerate, dev.pairs) == (
         host.iterations, host.converged, host.degenerate, host.pairs)
     np.testing.assert_allclose(dev.transform, host.transform, atol=1e-9)
     assert dev.converged == (case == "converges") and dev.degenerate == (case in ("degenerate", "no_pairs"))
     if case == "converges":
         np.testing.assert_allclose(dev.transform, T_true, atol=1e-3)
+
+
+def test_replayed_gauss_newton_graph_equals_fresh_runs(device):
+    """A run whose key matches replays the captured loop on the buffers' new contents (source, its size, the pair
+    rule, the start): each replay equals a run captured afresh, and a larger source (new buffers) or a rebuilt table
+    changes the key."""
+    from kdd_warp.structures.gauss_newton import DeviceGaussNewton
+    from kdd_warp.structures.voxel_map import ScanInputs
+
+    rng = np.random.default_rng(23)
+    pts = np.concatenate([rng.uniform(-4, 4, (2000, 3)), planar_voxels(rng)])
+    m = VoxelHashMap(voxel_size=1.0, min_point_distance=0.0, plane_tolerance=0.01, device=device)
+    m.insert(torch.tensor(pts, device=device))
+    replaying, inputs = DeviceGaussNewton(device), ScanInputs(device)
+    keys = []
+    for step, (n, args) in enumerate([(900, (0.5, 0.2, 1.0)), (700, (0.3, 0.1, 0.5)), (900, (0.8, 0.3, 1.0)),
+                                      (1200, (0.5, 0.2, 1.0))]):
+        T_true = se3_exp(rng.normal(0, 0.04, 6))
+        source = torch.tensor((pts[rng.choice(len(pts), n, replace=False)] - T_true[:3, 3]) @ T_true[:3, :3],
+                              dtype=torch.float32, device=device)
+        start = se3_exp(rng.normal(0, 0.01, 6))
+        inputs.load(source, *args)
+        system = m.icp_launcher(inputs, replaying)
+        keys.append(system.key)
+        replayed = replaying.run(system.launch, start, 30, 1e-8, key=system.key)
+        fresh_gn, fresh_inputs = DeviceGaussNewton(device), ScanInputs(device)
+        fresh_inputs.load(source, *args)
+        fresh = fresh_gn.run(m.icp_launcher(fresh_inputs, fresh_gn).launch, start, 30, 1e-8)
+        assert replayed.converged and fresh.converged and replayed.pairs > 100
+        if str(device) == "cpu":  # one thread: the same sums bit for bit
+            assert (replayed.iterations, replayed.pairs) == (fresh.iterations, fresh.pairs), step
+            np.testing.assert_array_equal(replayed.transform, fresh.transform)
+        else:  # CUDA's float64 atomics add in thread order
+            np.testing.assert_allclose(replayed.transform, fresh.transform, atol=1e-7)
+    assert keys[0] == keys[1] == keys[2] != keys[3]  # 1200 points outgrow the buffers
+    m.recenter([3.0, 0.0, 0.0])
+    assert m.icp_launcher(inputs, replaying).key != keys[3]
 
 
 def test_memory_and_export(tmp_path, device):

@@ -40,7 +40,7 @@ from .._checks import as_points, as_tensor, check_device, check_tensor, check_tr
 from .._timing import stage
 from ..structures.gauss_newton import MIN_PAIRS, DeviceGaussNewton
 from ..structures.sweep import ScanPreprocessor
-from ..structures.voxel_map import VoxelHashMap
+from ..structures.voxel_map import ScanInputs, VoxelHashMap
 from ..summary import FrontEndSummary
 from .bootstrap import Bootstrap
 from .config import OdometryConfig
@@ -129,6 +129,7 @@ class KDDOdometry:
                                      GuessValidation(c.validation), self.preprocess, self.map,
                                      c.validation.guess_support_radius)
         self._gauss_newton = DeviceGaussNewton(self.device)  # solve and update on the device, buffers reused
+        self._scan = ScanInputs(self.device)  # the registration points and pair rule the captured ICP loop reads
         self.reset()
 
     def reset(self) -> None:
@@ -237,12 +238,12 @@ class KDDOdometry:
         """Scan-to-map ICP from the candidate's start at the adaptive threshold's distance and kernel scale; None
         when degenerate or with fewer than ``MIN_PAIRS`` pairs."""
         c = self.config.icp
-        source = candidate.clouds.source
         surfel_range = self.config.map.voxel_size if c.surfel_range is None else c.surfel_range
-        cache = self.map.search_cache(source.shape[0])  # the map is fixed during the iterations
-        system = self.map.icp_launcher(source, self._gauss_newton, self.threshold.max_distance,
-                                       self.threshold.kernel_scale, surfel_range, cache)
-        gn = self._gauss_newton.run(system, self.map.local_pose(candidate.start), c.max_iterations, c.tolerance)
+        self._scan.load(candidate.clouds.source, self.threshold.max_distance, self.threshold.kernel_scale,
+                        surfel_range)
+        system = self.map.icp_launcher(self._scan, self._gauss_newton)  # the same buffers sweep after sweep:
+        gn = self._gauss_newton.run(system.launch, self.map.local_pose(candidate.start), c.max_iterations,
+                                    c.tolerance, key=system.key)  # the captured loop is replayed
         candidate.iterations, candidate.inliers, candidate.degenerate = gn.iterations, gn.pairs, gn.degenerate
         return None if gn.degenerate or gn.pairs < MIN_PAIRS else self.map.world_pose(gn.transform)
 

@@ -2,14 +2,17 @@
 
 :class:`DeviceGaussNewton` owns the buffers a run needs (normal-equation sums, pair count, transform, state),
 allocated once and reused run after run. A system kernel reads the transform and the state from them and
-writes the sums; the step kernel solves and updates; the host reads the state only every ``check_every``
-iterations (each read is a device synchronisation) and once at the end. Same iterates as the host loop
-``T ← exp(−H⁻¹g)·T`` (``tests/test_voxel_map.py`` keeps one as the reference) up to float64 rounding.
+writes the sums; the step kernel solves, updates and decides whether to go on. The loop over the two launches is one
+captured graph (``wp.capture_while`` on the step's ``active`` flag, on the CPU as on CUDA), so a run costs one graph
+launch and one read of its result (a single device synchronisation); a launch whose ``key`` says it reads the same
+buffers replays the graph it captured last. Same iterates as the host loop ``T ← exp(−H⁻¹g)·T``
+(``tests/test_voxel_map.py`` keeps one as the reference) up to float64 rounding.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import contextlib
+from collections.abc import Callable, Hashable
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -84,26 +87,27 @@ class GaussNewtonResult:
 
 class DeviceGaussNewton:
     """Buffers and driver of device-side Gauss-Newton runs on ``device``. ``buffers`` is the
-    :class:`~kdd_warp.kernels.gauss_newton.GaussNewtonRun` a system kernel takes (its sums are zero when it runs).
+    :class:`~kdd_warp.kernels.gauss_newton.GaussNewtonRun` a system kernel takes (its sums are zero when it runs)."""
 
-    No CUDA graph: the system launch's arguments (source, map, cache) change every frame, so a graph would be
-    captured per run for a handful of two-launch iterations, which costs more than the launches it saves."""
-
-    def __init__(self, device: torch.device | str, check_every: int | None = None):
+    def __init__(self, device: torch.device | str):
         self.device = torch.device(device)
-        self.check_every = (1 if self.device.type == "cpu" else 4) if check_every is None else int(check_every)
         self._sums = SystemSums(self.device)
-        self._transform = torch.eye(4, dtype=torch.float64, device=self.device).unsqueeze(0)
+        self._transform = _warp.Staged((1, 4, 4), torch.float64, self.device)
         self._state = torch.zeros(3, dtype=torch.int32, device=self.device)
+        self._active = torch.zeros(1, dtype=torch.int32, device=self.device)
         self.buffers = K.GaussNewtonRun()
         self.buffers.system = self._sums.view
-        self.buffers.transform = _warp.to_warp(self._transform, wp.mat44d)
+        self.buffers.transform = _warp.to_warp(self._transform.tensor, wp.mat44d)
         self.buffers.state = _warp.to_warp(self._state)
+        self.buffers.active = _warp.to_warp(self._active)
+        self._graph: wp.Graph | None = None
+        self._graph_key: Hashable | None = None
 
     def _reset(self, transform: np.ndarray) -> None:
-        """Start a run at ``transform``: state RUNNING, sums and pair count zero."""
-        self._transform[0] = torch.as_tensor(transform, dtype=torch.float64)
+        """Start a run at ``transform``: state RUNNING, active, sums and pair count zero."""
+        self._transform.write(np.asarray(transform, dtype=np.float64)[None])
         self._state.zero_()
+        self._active.fill_(1)
         self._sums.zero_()
 
     def evaluate(self, launch_system: Callable[[], None], transform: np.ndarray) -> System:
@@ -113,22 +117,43 @@ class DeviceGaussNewton:
             launch_system()
         return self._sums.read()
 
-    def run(self, launch_system: Callable[[], None], init: np.ndarray, max_iterations: int,
-            tolerance: float) -> GaussNewtonResult:
+    def run(self, launch_system: Callable[[], None], init: np.ndarray, max_iterations: int, tolerance: float,
+            key: Hashable | None = None) -> GaussNewtonResult:
         """Iterate ``launch_system()`` (one system launch on these buffers) and the step kernel from ``init``
-        until convergence, degeneracy or ``max_iterations`` (< 2³¹: the step kernel takes an int32)."""
+        until convergence, degeneracy or ``max_iterations`` (< 2³¹: the step kernel takes an int32), as one captured
+        graph. ``key``: equal to the last run's when ``launch_system`` reads the same buffers (whose contents may
+        change), so that run's graph is replayed; None captures anew."""
         _frame.check_iterations("max_iterations", max_iterations)
+        graph_key = None if key is None else (key, int(max_iterations), float(tolerance))
         self._reset(init)
+        with _warp.scoped(self._state) as device:
+            if graph_key is None or graph_key != self._graph_key:
+                self._graph_key = None
+                self._graph = self._capture(device, launch_system, int(max_iterations), float(tolerance))
+                self._graph_key = graph_key
+            wp.capture_launch(self._graph)
+        state, transform = _warp.to_host(self._state, self._transform.tensor[0])
+        iterations, status, pairs = state.tolist()
+        return GaussNewtonResult(transform.numpy().copy(), iterations, status == int(K.CONVERGED),
+                                 status == int(K.DEGENERATE), pairs)
+
+    def _capture(self, device: str, launch_system: Callable[[], None], max_iterations: int,
+                 tolerance: float) -> wp.Graph:
+        """The loop ``while active: launch_system(); step()`` as a graph on Warp ``device`` (captured on a side
+        stream on CUDA: the legacy default stream cannot capture)."""
         rule = K.StopRule()
         rule.min_pairs, rule.rank_tol = MIN_PAIRS, wp.float64(RANK_TOL)
-        rule.tolerance, rule.max_iterations = wp.float64(tolerance), int(max_iterations)
-        with _warp.scoped(self._state) as device:
-            step = wp.launch(K.gauss_newton_step, 1, device=device, record_cmd=True, inputs=[self.buffers, rule])
-            for it in range(1, max_iterations + 1):  # two launches per iteration (the step re-zeroes the sums)
-                launch_system()
-                step.launch()
-                if it % self.check_every == 0 and int(self._state[1]) != int(K.RUNNING):
-                    break
-        iterations, status, pairs = self._state.tolist()
-        return GaussNewtonResult(self._transform[0].cpu().numpy().copy(), iterations, status == int(K.CONVERGED),
-                                 status == int(K.DEGENERATE), pairs)
+        rule.tolerance, rule.max_iterations = wp.float64(tolerance), max_iterations
+        step = wp.launch(K.gauss_newton_step, 1, device=device, record_cmd=True, inputs=[self.buffers, rule])
+
+        def iteration() -> None:
+            launch_system()
+            step.launch()
+
+        stream = None if device == "cpu" else wp.Stream(device)
+        with contextlib.ExitStack() as scope:
+            if stream is not None:
+                scope.enter_context(wp.ScopedStream(stream))
+            capture = scope.enter_context(wp.ScopedCapture(device=device, stream=stream, force_module_load=False))
+            wp.capture_while(self.buffers.active, iteration)
+        return capture.graph

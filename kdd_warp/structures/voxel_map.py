@@ -22,8 +22,9 @@ nothing. ``docs/voxel_map.md`` has the rules.
 
 from __future__ import annotations
 
+import itertools
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Hashable
 from typing import NamedTuple
 
 import numpy as np
@@ -51,6 +52,7 @@ LOAD_LIMIT = 0.5  # claimed slots (live + tombstones) per capacity before a reha
 HARD_LIMIT = 0.75  # claims are refused beyond this (the insert then grows the table and retries)
 KEY_REACH = K.KEY_RANGE // 2 - 1  # voxels from the origin that inserted points may reach along an axis
 VOXEL_BYTES = 40  # per table slot besides its points: key, count, flags, surfel point and normal
+_generations = itertools.count()  # buffer generations, unique in the process: the keys of captured launches
 
 
 class Surfels(NamedTuple):
@@ -66,6 +68,59 @@ def _position(position) -> np.ndarray:
     if not (np.abs(pos) <= _frame.COORDINATE_LIMIT).all():
         raise ValueError(f"position must be within ±{_frame.COORDINATE_LIMIT:g} m, got {pos.tolist()}")
     return pos
+
+
+class ScanInputs:
+    """The device buffers a scan-to-map system launch reads when it runs (the kernels' :class:`ScanSource` and, with
+    ``cached``, its search cache): a Gauss-Newton loop captured over a launch replays on whatever :meth:`load` put
+    there. They grow with the largest source loaded (new buffers, a new ``generation``)."""
+
+    def __init__(self, device: torch.device, cached: bool = True):
+        self.device, self.cached = torch.device(device), cached
+        self._rule = _warp.Staged((3,), torch.float64, self.device)
+        self._count = torch.zeros(1, dtype=torch.int32, device=self.device)
+        self._allocate(0)
+
+    def _allocate(self, capacity: int) -> None:
+        d, m = self.device, capacity if self.cached else 0
+        self._points = torch.zeros((capacity, 3), dtype=torch.float32, device=d)
+        f32, vec = torch.float32, (m, 3)
+        self._cache = (torch.empty(m, dtype=torch.int64, device=d), torch.empty(vec, dtype=f32, device=d),
+                       torch.empty(vec, dtype=f32, device=d), torch.empty(m, dtype=f32, device=d),
+                       torch.empty(m, dtype=torch.int32, device=d), torch.empty(m, dtype=f32, device=d))
+        self.source = K.ScanSource()
+        self.source.points = _warp.to_warp(self._points, wp.vec3)
+        self.source.count, self.source.rule = _warp.to_warp(self._count), _warp.to_warp(self._rule.tensor)
+        key, anchor, point, point_bound, surfel, surfel_bound = self._cache
+        self.cache = K.SearchCache()
+        self.cache.key, self.cache.point_bound, self.cache.surfel, self.cache.surfel_bound = (
+            _warp.to_warp(t) for t in (key, point_bound, surfel, surfel_bound))
+        self.cache.anchor, self.cache.point = _warp.to_warp(anchor, wp.vec3), _warp.to_warp(point, wp.vec3)
+        self.generation = next(_generations)
+
+    @property
+    def capacity(self) -> int:
+        return self._points.shape[0]
+
+    def load(self, source: torch.Tensor, max_distance: float, kernel_scale: float, surfel_range: float) -> None:
+        """Sensor-frame float32 ``source`` ``[M, 3]`` and the pair rule (see :meth:`VoxelHashMap.icp_launcher`); the
+        search cache starts empty. Unchecked."""
+        m = source.shape[0]
+        if m > self.capacity:
+            self._allocate(max(m, self.capacity + self.capacity // 4))
+        self._points[:m].copy_(source)
+        self._count.fill_(m)
+        self._rule.write([max_distance, surfel_range**2, kernel_scale])
+        if self.cached:
+            self._cache[0][:m].fill_(-1)  # no search yet (voxel keys are >= 0)
+
+
+class SystemLaunch(NamedTuple):
+    """A recorded system launch on a :class:`~.gauss_newton.DeviceGaussNewton`'s buffers and the ``key`` of the buffers
+    it reads (equal keys: a captured loop over it can be replayed, see :meth:`~.gauss_newton.DeviceGaussNewton.run`)."""
+
+    launch: Callable[[], None]
+    key: Hashable
 
 
 class MapNearest(NamedTuple):
@@ -126,8 +181,7 @@ class VoxelHashMap:
         self._initial_capacity = 1 << max(4, (initial_capacity - 1).bit_length())
         self._check_table_memory(self._initial_capacity, f"max_points_per_voxel={self.max_points_per_voxel}, "
                                                          f"initial_capacity={initial_capacity}")
-        self._cache_tensors: tuple[torch.Tensor, ...] | None = None
-        self._evaluation: DeviceGaussNewton | None = None  # buffers of one-off icp_system calls
+        self._evaluation: tuple[DeviceGaussNewton, ScanInputs] | None = None  # buffers of one-off icp_system calls
         self.clear()
 
     # -- storage -------------------------------------------------------------------------------------------
@@ -159,7 +213,8 @@ class VoxelHashMap:
         return table
 
     def _set_table(self, t: dict[str, torch.Tensor]) -> None:
-        self._t, self._table = t, self._warp_table(t)
+        self._t, self._table, self._generation = t, self._warp_table(t), next(_generations)
+        self._launches: dict[int, tuple[DeviceGaussNewton, SystemLaunch]] = {}  # on this table, by inputs
 
     def clear(self) -> None:
         """Drop every voxel; the origin returns to the world origin."""
@@ -347,56 +402,36 @@ class VoxelHashMap:
         """Local float32 coordinates as float64 world coordinates."""
         return local.double() + torch.as_tensor(self.origin, device=local.device)
 
-    def search_cache(self, m: int) -> K.SearchCache:
-        """A fresh search cache for ``m`` source points, for :meth:`icp_system` calls while the map is unchanged
-        (one frame's Gauss-Newton iterations; ``m = 0``: an empty cache, every search runs). Its buffers are
-        reused from call to call, grown as needed."""
-        m = check_int("m", m, low=0)
-        if self._cache_tensors is None or self._cache_tensors[0].shape[0] < m:
-            d = self.device
-            self._cache_tensors = (torch.empty(m, dtype=torch.int64, device=d),
-                                   torch.empty((m, 3), dtype=torch.float32, device=d),
-                                   torch.empty((m, 3), dtype=torch.float32, device=d),
-                                   torch.empty(m, dtype=torch.float32, device=d),
-                                   torch.empty(m, dtype=torch.int32, device=d),
-                                   torch.empty(m, dtype=torch.float32, device=d))
-        key, anchor, point, point_bound, surfel, surfel_bound = (t[:m] for t in self._cache_tensors)
-        key.fill_(-1)  # no search yet (voxel keys are >= 0)
-        cache = K.SearchCache()
-        cache.key, cache.point_bound, cache.surfel, cache.surfel_bound = (
-            _warp.to_warp(t) for t in (key, point_bound, surfel, surfel_bound))
-        cache.anchor, cache.point = _warp.to_warp(anchor, wp.vec3), _warp.to_warp(point, wp.vec3)
-        return cache
-
-    def icp_launcher(self, source: torch.Tensor, gn: DeviceGaussNewton, max_distance: float, kernel_scale: float,
-                     surfel_range: float, cache: K.SearchCache | None = None) -> Callable[[], None]:
-        """A recorded scan-to-map system launch (see :func:`kdd_warp.kernels.voxel_map.icp_system`) for
-        sensor-frame float32 ``source`` ``[M, 3]`` on ``gn``'s buffers, for :meth:`DeviceGaussNewton.run` from a
-        :meth:`local_pose` (its transform is the local ``T``: bring it back with :meth:`world_pose`). Pairs within
-        ``max_distance`` (metres; plane pairs on surfels within ``surfel_range``) weighted by Geman-McClure with
-        ``κ = kernel_scale`` (m², ``docs/icp.md``); ``cache`` (from :meth:`search_cache`, for this ``source``)
-        skips the searches it proves unchanged. Unchecked (hot path)."""
-        cache = self.search_cache(0) if cache is None else cache
-        rule = K.PairRule()
-        rule.max_distance, rule.surfel_range2, rule.kernel = (wp.float64(max_distance), surfel_range**2,
-                                                              wp.float64(kernel_scale))
-        with _warp.scoped(source) as device:
-            threads = system_threads(source.shape[0], device)
+    def icp_launcher(self, inputs: ScanInputs, gn: DeviceGaussNewton) -> SystemLaunch:
+        """A recorded scan-to-map system launch (see :func:`kdd_warp.kernels.voxel_map.icp_system`) over ``inputs``
+        on ``gn``'s buffers, for :meth:`DeviceGaussNewton.run` from a :meth:`local_pose` (its transform is the local
+        ``T``: bring it back with :meth:`world_pose`). It pairs the sensor-frame source that ``inputs`` holds within
+        its ``max_distance`` (metres; plane pairs on surfels within ``surfel_range``) weighted by Geman-McClure with
+        ``κ = kernel_scale`` (m², ``docs/icp.md``); a cached ``inputs`` skips the searches it proves unchanged (the
+        map must not change between its :meth:`ScanInputs.load` and the launches). Valid until the table is rebuilt
+        (growth, :meth:`recenter`): its key changes then. Unchecked (hot path)."""
+        known = self._launches.get(inputs.generation)
+        if known is not None and known[0] is gn:
+            return known[1]
+        with _warp.scoped(inputs._count) as device:
+            threads = system_threads(max(inputs.capacity, 1), device)
             launch = wp.launch(K.icp_system, threads, device=device, record_cmd=True,
-                               inputs=[_warp.to_warp(source, wp.vec3), wp.float64(self.voxel_size), self._table,
-                                       cache, rule, threads, gn.buffers])
-        return launch.launch
+                               inputs=[inputs.source, wp.float64(self.voxel_size), self._table, inputs.cache, threads,
+                                       gn.buffers])
+        system = SystemLaunch(launch.launch, (self._generation, inputs.generation, id(gn)))
+        self._launches[inputs.generation] = gn, system
+        return system
 
     def icp_system(self, source: torch.Tensor, transform: np.ndarray, max_distance: float, kernel_scale: float,
-                   surfel_range: float, cache: K.SearchCache | None = None) -> System:
+                   surfel_range: float) -> System:
         """The scan-to-map Gauss-Newton system at ``transform`` (``T_world_sensor``), once: a
         :class:`~.gauss_newton.System` ``(H, g, chi2, pairs)`` (see :meth:`icp_launcher`; twists about
         the local origin). Unchecked."""
         if self._evaluation is None:
-            self._evaluation = DeviceGaussNewton(self.device)
-        launch = (self.icp_launcher(source, self._evaluation, max_distance, kernel_scale, surfel_range, cache)
-                  if source.shape[0] else lambda: None)  # an empty source: the zero system
-        return self._evaluation.evaluate(launch, self.local_pose(transform))
+            self._evaluation = DeviceGaussNewton(self.device), ScanInputs(self.device, cached=False)
+        gn, inputs = self._evaluation
+        inputs.load(source, max_distance, kernel_scale, surfel_range)
+        return gn.evaluate(self.icp_launcher(inputs, gn).launch, self.local_pose(transform))
 
     def support(self, source: torch.Tensor, transform: np.ndarray, radius: float) -> int:
         """How many points of sensor-frame ``source`` have a map point (or, within ``radius`` of a surfel, its
