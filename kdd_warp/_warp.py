@@ -10,7 +10,7 @@ from __future__ import annotations
 import contextlib
 import os
 import sys
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import torch
 import warp as wp
@@ -116,6 +116,21 @@ class Staged:
             self.tensor.copy_(self._host, non_blocking=True)
             self._copied.record()
         return self.tensor
+
+
+def capture(device: str, body: Callable[[], None], modules: tuple = ()) -> wp.Graph:
+    """The Warp work ``body()`` issues on Warp ``device``, captured as a graph for ``wp.capture_launch`` (on CUDA on a
+    side stream: torch's legacy default stream cannot capture). The kernel ``modules`` it launches are loaded first
+    (a module cannot load during a capture; a recorded launch has loaded its own)."""
+    for module in modules:
+        wp.load_module(module, device=device)
+    stream = None if device == "cpu" else wp.Stream(device)
+    with contextlib.ExitStack() as scope:
+        if stream is not None:
+            scope.enter_context(wp.ScopedStream(stream))
+        recording = scope.enter_context(wp.ScopedCapture(device=device, stream=stream, force_module_load=False))
+        body()
+    return recording.graph
 
 
 def to_host(*tensors: torch.Tensor) -> list[torch.Tensor]:

@@ -8,6 +8,9 @@ does the same with ``v_b`` over the stage-A points only (KISS-ICP's two-stage su
 Voxels are hashed into first-point tables (``voxel_hash.FirstPoints``) by their keys around the sensor
 (``voxel_hash.local_key``: ±2²⁰ voxels, which the crop keeps every point within, see ``structures/sweep.py``; a point
 without a key is dropped as cropped); the tables are reused across frames.
+
+The kernels run over a buffer's capacity and read the sweep's point count from ``count[0]``, so one captured graph
+serves every sweep that fits: threads past the count flag nothing.
 """
 
 import warp as wp
@@ -22,22 +25,28 @@ TABLE = 1025
 
 @wp.struct
 class Deskew:
-    """Per-point ``stamps`` (empty: no deskew), their ``(min, max)`` in ``bounds`` and the table of ``TABLE`` poses
-    ``exp((s − 1)·ξ)`` (``rotations``, ``translations``)."""
+    """Per-point ``stamps`` (empty: no deskew), their ``(min, max)`` in ``bounds``, the sweep motion ``ξ = (ρ, φ)``
+    (``motion``, 6 values) and the table of ``TABLE`` poses ``exp((s − 1)·ξ)`` (``rotations``, ``translations``)."""
 
     stamps: wp.array(dtype=wp.float64)
     bounds: wp.array(dtype=wp.float64)
+    motion: wp.array(dtype=wp.float64)
     rotations: wp.array(dtype=wp.mat33d)
     translations: wp.array(dtype=wp.vec3d)
 
 
 @wp.kernel
-def sweep_table(rho: wp.vec3d, phi: wp.vec3d, deskew: Deskew):
-    """Entry ``k``: the pose ``exp((s − 1)·ξ)`` at sweep fraction ``s = k / (TABLE − 1)``."""
+def sweep_table(deskew: Deskew):
+    """Entry ``k``: the pose ``exp((s − 1)·ξ)`` at sweep fraction ``s = k / (TABLE − 1)``; entry 0 also resets the
+    stamps' bounds for :func:`stamp_range`."""
     k = wp.tid()
+    if k == 0:
+        deskew.bounds[0] = wp.float64(wp.inf)
+        deskew.bounds[1] = -wp.float64(wp.inf)
+    xi = deskew.motion
     s = wp.float64(k) / wp.float64(deskew.rotations.shape[0] - 1)
     a = s - wp.float64(1.0)
-    R, t = se3_exp(a * rho, a * phi)
+    R, t = se3_exp(a * wp.vec3d(xi[0], xi[1], xi[2]), a * wp.vec3d(xi[3], xi[4], xi[5]))
     deskew.rotations[k] = R
     deskew.translations[k] = t
 
@@ -55,9 +64,11 @@ def deskew_interpolated(p: wp.vec3, s: wp.float64, deskew: Deskew) -> wp.vec3:
 
 
 @wp.kernel
-def stamp_range(deskew: Deskew):
-    """``bounds = (min, max)`` of the stamps (``bounds`` starts at ``(+inf, −inf)``)."""
+def stamp_range(deskew: Deskew, count: wp.array(dtype=wp.int32)):
+    """``bounds = (min, max)`` of the first ``count[0]`` stamps (``bounds`` starts at ``(+inf, −inf)``)."""
     i = wp.tid()
+    if i >= count[0]:
+        return
     wp.atomic_min(deskew.bounds, 0, deskew.stamps[i])
     wp.atomic_max(deskew.bounds, 1, deskew.stamps[i])
 
@@ -78,6 +89,7 @@ def sweep_fraction(t: wp.float64, lo: wp.float64, hi: wp.float64) -> wp.float64:
 @wp.kernel
 def crop_deskew_voxelize(
     points: wp.array(dtype=wp.vec3),
+    count: wp.array(dtype=wp.int32),
     min_range: float,
     max_range: float,
     deskew: Deskew,
@@ -86,11 +98,13 @@ def crop_deskew_voxelize(
     out: wp.array(dtype=wp.vec3),
 ):
     """Crop to ``[min_range, max_range]`` (sensor frame), deskew when stamps are given, write the point to ``out``
-    and hash each kept point into its stage-A voxel (``stage_a.slot``: -1 where cropped)."""
+    and hash each kept point into its stage-A voxel (``stage_a.slot``: -1 where cropped, and past the count)."""
     i = wp.tid()
+    stage_a.slot[i] = -1
+    if i >= count[0]:
+        return
     p = points[i]
     r = wp.length(p)
-    stage_a.slot[i] = -1
     if r < min_range or r > max_range:
         return
     if deskew.stamps.shape[0] > 0:

@@ -11,7 +11,6 @@ buffers replays the graph it captured last. Same iterates as the host loop ``T â
 
 from __future__ import annotations
 
-import contextlib
 from collections.abc import Callable, Hashable
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -139,8 +138,7 @@ class DeviceGaussNewton:
 
     def _capture(self, device: str, launch_system: Callable[[], None], max_iterations: int,
                  tolerance: float) -> wp.Graph:
-        """The loop ``while active: launch_system(); step()`` as a graph on Warp ``device`` (captured on a side
-        stream on CUDA: the legacy default stream cannot capture)."""
+        """The loop ``while active: launch_system(); step()`` as a graph on Warp ``device``."""
         rule = K.StopRule()
         rule.min_pairs, rule.rank_tol = MIN_PAIRS, wp.float64(RANK_TOL)
         rule.tolerance, rule.max_iterations = wp.float64(tolerance), max_iterations
@@ -150,10 +148,4 @@ class DeviceGaussNewton:
             launch_system()
             step.launch()
 
-        stream = None if device == "cpu" else wp.Stream(device)
-        with contextlib.ExitStack() as scope:
-            if stream is not None:
-                scope.enter_context(wp.ScopedStream(stream))
-            capture = scope.enter_context(wp.ScopedCapture(device=device, stream=stream, force_module_load=False))
-            wp.capture_while(self.buffers.active, iteration)
-        return capture.graph
+        return _warp.capture(device, lambda: wp.capture_while(self.buffers.active, iteration))

@@ -1,13 +1,13 @@
 """ScanPreprocessor: the odometry's per-sweep crop, deskew and two-stage first-point voxel subsampling in one pass.
 
-Buffers (hash tables, flags, outputs) live on the device and are reused across frames, growing only when a larger
-sweep arrives; a frame costs five launches, three scans and one host read (the three output sizes). The outputs
+Buffers (input, hash tables, flags, outputs) live on the device and are reused across frames, growing only when a
+larger sweep arrives. The pass (five launches, three scans) is captured once per buffer size and deskew setting and
+replayed: a frame costs the input copies, one graph launch and one host read (the three output sizes). The outputs
 are fresh tensors.
 """
 
 from __future__ import annotations
 
-import math
 from typing import NamedTuple
 
 import numpy as np
@@ -48,17 +48,36 @@ class ScanPreprocessor:
         self._n = -1
 
     def _allocate(self, n: int) -> None:
-        d = self.device
+        """Buffers for sweeps of up to ``n`` points and their Warp views (the graphs captured over them)."""
+        d, w = self.device, _warp.to_warp
         capacity = table_capacity(n)
+        self._points = torch.zeros((n, 3), dtype=torch.float32, device=d)
+        self._stamps = torch.zeros(n, dtype=torch.float64, device=d)
+        self._count = torch.zeros(1, dtype=torch.int32, device=d)
+        self._motion = _warp.Staged((6,), torch.float64, d)
         self._keys = torch.empty((2, capacity), dtype=torch.int64, device=d)
         self._first = torch.empty((2, capacity), dtype=torch.int32, device=d)
-        self._ints = torch.empty(8 * n, dtype=torch.int32, device=d)  # slots [2, n], flags [3, n], ranks [3, n]
+        ints = torch.empty(8 * n, dtype=torch.int32, device=d).view(8, n)  # slots [2, n], flags [3, n], ranks [3, n]
+        slots, flags, ranks = ints.split([2, 3, 3])
         self._moved = torch.empty((n, 3), dtype=torch.float32, device=d)
         self._counts = torch.zeros(3, dtype=torch.int32, device=d)
-        self._bounds = torch.empty(2, dtype=torch.float64, device=d)
-        self._rotations = torch.empty((K.TABLE, 3, 3), dtype=torch.float64, device=d)
-        self._translations = torch.empty((K.TABLE, 3), dtype=torch.float64, device=d)
-        self._no_stamps = torch.empty(0, dtype=torch.float64, device=d)
+        self._out = torch.empty((3, n, 3), dtype=torch.float32, device=d)
+        self._stages = [first_point_table(self._keys[s], self._first[s], slots[s]) for s in range(2)]
+        self._flags, self._ranks = [w(f) for f in flags], [w(r) for r in ranks]
+        self._views = {"keys": w(self._keys), "first": w(self._first), "points": w(self._points, wp.vec3),
+                       "count": w(self._count), "moved": w(self._moved, wp.vec3), "out": w(self._out, wp.vec3)}
+        self._levels = K.Levels()
+        self._levels.flags, self._levels.ranks, self._levels.counts = w(flags), w(ranks), w(self._counts)
+        self._deskew = {}
+        for deskewed in (False, True):
+            deskew = K.Deskew()
+            deskew.bounds = w(torch.empty(2, dtype=torch.float64, device=d))
+            deskew.rotations = w(torch.empty((K.TABLE, 3, 3), dtype=torch.float64, device=d), wp.mat33d)
+            deskew.translations = w(torch.empty((K.TABLE, 3), dtype=torch.float64, device=d), wp.vec3d)
+            deskew.motion = w(self._motion.tensor)
+            deskew.stamps = w(self._stamps if deskewed else torch.empty(0, dtype=torch.float64, device=d))
+            self._deskew[deskewed] = deskew
+        self._graphs: dict[bool, wp.Graph] = {}
         self._n = n
 
     def __call__(self, points: torch.Tensor, stamps: torch.Tensor | None, motion: np.ndarray) -> SweepClouds:
@@ -66,40 +85,41 @@ class ScanPreprocessor:
         ``[0, 1]`` or seconds; None: no deskew) on the preprocessor's device; ``motion`` the 4×4 sweep motion.
         Returns the :class:`SweepClouds`. Unchecked (the pipeline validates)."""
         n = points.shape[0]
-        empty = torch.zeros((0, 3), dtype=torch.float32, device=self.device)
         if n == 0:
+            empty = torch.zeros((0, 3), dtype=torch.float32, device=self.device)
             return SweepClouds(empty, empty, empty)
         if n > self._n:
             self._allocate(n)
-        p32 = points.float().contiguous()
-        slots, flags, ranks = self._ints[:8 * n].view(8, n).split([2, 3, 3])
-        xi = se3_log(motion)
-        with _warp.scoped(p32) as device:
-            w = _warp.to_warp
-            w(self._keys).fill_(-1)  # Warp fills on torch's stream: no torch thread pool on the hot path
-            w(self._first).fill_(INT32_MAX)
-            stage_a, stage_b = (first_point_table(self._keys[s], self._first[s], slots[s]) for s in range(2))
-            deskew = K.Deskew()
-            deskew.bounds, deskew.rotations = w(self._bounds), w(self._rotations, wp.mat33d)
-            deskew.translations = w(self._translations, wp.vec3d)
-            deskew.stamps = w(self._no_stamps if stamps is None else stamps.double().contiguous())
-            if stamps is not None:
-                self._bounds[0], self._bounds[1] = math.inf, -math.inf
-                wp.launch(K.stamp_range, n, device=device, inputs=[deskew])
-                wp.launch(K.sweep_table, K.TABLE, device=device,
-                          inputs=[wp.vec3d(*xi[:3].tolist()), wp.vec3d(*xi[3:].tolist()), deskew])
-            moved = w(self._moved[:n], wp.vec3)
-            wp.launch(K.crop_deskew_voxelize, n, device=device,
-                      inputs=[w(p32, wp.vec3), self.min_range, self.max_range, deskew, wp.float64(self.voxel_a),
-                              stage_a, moved])
-            wp.launch(K.voxelize_firsts, n, device=device,
-                      inputs=[stage_a, moved, wp.float64(self.voxel_b), stage_b, w(flags)])
-            wp.launch(K.mark_stage_b, n, device=device, inputs=[stage_b, w(flags)])
-            for level in range(3):
-                wp.utils.array_scan(w(flags[level]), w(ranks[level]), inclusive=False)
-            out = torch.empty((3, n, 3), dtype=torch.float32, device=self.device)  # the caller keeps the outputs
-            levels = K.Levels()
-            levels.flags, levels.ranks, levels.counts = w(flags), w(ranks), w(self._counts)
-            wp.launch(K.compact, n, device=device, inputs=[moved, levels, w(out, wp.vec3)])
-        scan, frame, source = (int(c) for c in self._counts.tolist())
-        return SweepClouds(out[0, :scan], out[1, :frame], out[2, :source])
+        self._points[:n].copy_(points)  # float32, as the pass reads it
+        self._count.fill_(n)
+        deskewed = stamps is not None
+        if deskewed:
+            self._stamps[:n].copy_(stamps)
+        self._motion.write(se3_log(motion))
+        with _warp.scoped(self._count) as device:
+            if deskewed not in self._graphs:
+                self._graphs[deskewed] = _warp.capture(device, lambda: self._pass(device, deskewed), (K,))
+            wp.capture_launch(self._graphs[deskewed])
+        scan, frame, source = self._counts.tolist()
+        out = self._out
+        return SweepClouds(out[0, :scan].clone(), out[1, :frame].clone(), out[2, :source].clone())
+
+    def _pass(self, device: str, deskewed: bool) -> None:
+        """The pass over the buffers' capacity (the kernels read the sweep's size from ``count``)."""
+        v, n, deskew = self._views, self._n, self._deskew[deskewed]
+        v["keys"].fill_(-1)
+        v["first"].fill_(INT32_MAX)
+        stage_a, stage_b = self._stages
+        if deskewed:
+            wp.launch(K.sweep_table, K.TABLE, device=device, inputs=[deskew])
+            wp.launch(K.stamp_range, n, device=device, inputs=[deskew, v["count"]])
+        wp.launch(K.crop_deskew_voxelize, n, device=device,
+                  inputs=[v["points"], v["count"], self.min_range, self.max_range, deskew, wp.float64(self.voxel_a),
+                          stage_a, v["moved"]])
+        flags = self._levels.flags
+        wp.launch(K.voxelize_firsts, n, device=device,
+                  inputs=[stage_a, v["moved"], wp.float64(self.voxel_b), stage_b, flags])
+        wp.launch(K.mark_stage_b, n, device=device, inputs=[stage_b, flags])
+        for level in range(3):
+            wp.utils.array_scan(self._flags[level], self._ranks[level], inclusive=False)
+        wp.launch(K.compact, n, device=device, inputs=[v["moved"], self._levels, v["out"]])
