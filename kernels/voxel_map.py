@@ -65,24 +65,36 @@ class InsertRule:
 @wp.kernel
 def insert_keys(
     points: wp.array(dtype=wp.vec3),
+    count: wp.array(dtype=wp.int32),
     uncertainty: wp.array(dtype=wp.float32),
-    transform: wp.mat44d,
+    transform: wp.array(dtype=wp.mat44d),
     voxel: wp.float64,
     rule: InsertRule,
     moved: wp.array(dtype=wp.vec3),
     keys: wp.array(dtype=wp.int64),
 ):
-    """Each point moved by ``transform`` (``moved``) and its voxel key, ``EMPTY`` for a point that ``rule`` refuses
-    outright (``u > point_max_uncertainty``; ``uncertainty`` per point, or an empty array: every point passes) or that
-    lies beyond the keys' range (the map's checks keep inserts within it)."""
+    """Each of the first ``count[0]`` points moved by ``transform[0]`` (``moved``) and its voxel key, ``EMPTY`` for a
+    point that ``rule`` refuses outright (``u > point_max_uncertainty``; ``uncertainty`` per point, or an empty
+    array: every point passes), that lies beyond the keys' range (the map's checks keep inserts within it) or that
+    is past the count."""
     i = wp.tid()
-    p = wp.vec3(wp.transform_point(transform, wp.vec3d(points[i])))
+    if i >= count[0]:
+        keys[i] = EMPTY
+        return
+    p = wp.vec3(wp.transform_point(transform[0], wp.vec3d(points[i])))
     moved[i] = p
     key = local_key(p, voxel)
     if uncertainty.shape[0] > 0:
         if uncertainty[i] > rule.point_max_uncertainty:
             key = EMPTY
     keys[i] = key
+
+
+@wp.kernel
+def iota(rows: wp.array(dtype=wp.int64)):
+    """``rows[i] = i``."""
+    i = wp.tid()
+    rows[i] = wp.int64(i)
 
 
 @wp.func
@@ -110,12 +122,13 @@ def insert_runs(
     table: VoxelTable,
     rule: InsertRule,
     refused: wp.array(dtype=wp.int32),
+    refusals: wp.array(dtype=wp.int32),
 ):
     """Insert the points of each run of equal ``keys`` (sorted, stably: ``order[r]`` is the point at sorted row
     ``r``) into its voxel, one thread per run, in point order: the map's contents do not depend on the thread
     schedule and equal those of a sequential insert. A point may open the voxel when it has no uncertainty or
     ``u ≤ voxel_max_uncertainty``; when the table refuses the claim (``rule.max_used``), that point and every later
-    one of the run that may open it set ``refused[i]`` (they retry in a grown table)."""
+    one of the run that may open it set ``refused[i]`` and count in ``refusals[0]`` (they retry in a grown table)."""
     r = wp.tid()
     key = keys[r]
     if key == EMPTY or (r > 0 and keys[r - 1] == key):
@@ -136,6 +149,7 @@ def insert_runs(
             if slot < 0:
                 refusing = True
                 refused[i] = 1
+                wp.atomic_add(refusals, 0, 1)
                 continue
         add_point(table, slot, moved[i], rule.min_distance2)
 

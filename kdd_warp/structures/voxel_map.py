@@ -70,6 +70,41 @@ def _position(position) -> np.ndarray:
     return pos
 
 
+class InsertBuffers:
+    """Device buffers of an insert's first pass (keys, a stable sort, one thread per voxel run), captured once per
+    buffer size and table and replayed: the points, their count and uncertainties, the transform, and the pass's
+    outputs (moved points, keys, sorted keys and rows, refusals)."""
+
+    def __init__(self, device: torch.device, n: int):
+        d, w = torch.device(device), _warp.to_warp
+        self.device, self.capacity = d, n
+        self.points = torch.zeros((n, 3), dtype=torch.float32, device=d)
+        self.uncertainty = torch.zeros(n, dtype=torch.float32, device=d)
+        self.count = torch.zeros(1, dtype=torch.int32, device=d)
+        self.transform = _warp.Staged((1, 4, 4), torch.float64, d)
+        self.moved = torch.zeros((n, 3), dtype=torch.float32, device=d)
+        self.keys = torch.zeros(n, dtype=torch.int64, device=d)
+        self.sorted_keys = torch.zeros(2 * n, dtype=torch.int64, device=d)  # the radix sort's scratch: 2n
+        self.rows = torch.zeros(2 * n, dtype=torch.int64, device=d)
+        self.refused = torch.zeros(n, dtype=torch.int32, device=d)
+        self.refusals = torch.zeros(1, dtype=torch.int32, device=d)
+        self.view = {name: w(getattr(self, name)) for name in ("uncertainty", "count", "keys", "sorted_keys", "rows",
+                                                                "refused", "refusals")}
+        self.view.update(points=w(self.points, wp.vec3), moved=w(self.moved, wp.vec3),
+                         transform=w(self.transform.tensor, wp.mat44d), no_uncertainty=w(torch.empty(0, device=d)),
+                         run_keys=w(self.sorted_keys[:n]), run_rows=w(self.rows[:n]))
+        self.graphs: dict[tuple[int, bool], wp.Graph] = {}  # by table generation and gating
+        self.generation = next(_generations)
+
+    def load(self, p32: torch.Tensor, uncertainty: torch.Tensor | None, transform: np.ndarray) -> None:
+        n = p32.shape[0]
+        self.points[:n].copy_(p32)
+        if uncertainty is not None:
+            self.uncertainty[:n].copy_(uncertainty)
+        self.count.fill_(n)
+        self.transform.write(transform[None])
+
+
 class ScanInputs:
     """The device buffers a scan-to-map system launch reads when it runs (the kernels' :class:`ScanSource` and, with
     ``cached``, its search cache): a Gauss-Newton loop captured over a launch replays on whatever :meth:`load` put
@@ -182,6 +217,7 @@ class VoxelHashMap:
         self._check_table_memory(self._initial_capacity, f"max_points_per_voxel={self.max_points_per_voxel}, "
                                                          f"initial_capacity={initial_capacity}")
         self._evaluation: tuple[DeviceGaussNewton, ScanInputs] | None = None  # buffers of one-off icp_system calls
+        self._insert_buffers: InsertBuffers | None = None
         self.clear()
 
     # -- storage -------------------------------------------------------------------------------------------
@@ -310,35 +346,79 @@ class VoxelHashMap:
 
     def _insert(self, p32: torch.Tensor, uncertainty: torch.Tensor | None, transform: np.ndarray) -> None:
         """Insert float32 ``p32`` moved by ``transform`` into the local frame: keys per point, a stable sort by key,
-        then one thread per voxel adds its points in point order (the contents do not depend on the schedule)."""
-        T = wp.mat44d(*transform.ravel().tolist())
-        u32 = torch.empty(0, device=self.device) if uncertainty is None else uncertainty.float().contiguous()
+        then one thread per voxel adds its points in point order (the contents do not depend on the schedule). The
+        first pass is a replayed graph with one host read (refusals and claimed slots); points refused for lack of
+        space retry in a table at least twice as large."""
+        n = p32.shape[0]
+        if n:
+            refusals, used = self._first_pass(p32, uncertainty, transform)
+            buffers = self._insert_buffers
+            if refusals:
+                order = torch.nonzero(buffers.refused[:n], as_tuple=True)[0]  # in point order
+                used = self._retry(order, buffers.keys[:n], buffers.moved[:n], uncertainty)
+            if used > LOAD_LIMIT * self.capacity:
+                self._grow_for(self.num_voxels)
+        self._fit_surfels()
+
+    def _rule(self) -> K.InsertRule:
         rule = K.InsertRule()
         rule.point_max_uncertainty, rule.voxel_max_uncertainty = self.point_max_uncertainty, self.voxel_max_uncertainty
         rule.min_distance2 = self.min_point_distance**2
+        rule.max_used = int(HARD_LIMIT * self.capacity)
+        return rule
+
+    def _first_pass(self, p32: torch.Tensor, uncertainty: torch.Tensor | None, transform: np.ndarray) -> list[int]:
+        """The captured first pass over ``n`` points; ``[refusals, claimed slots]``."""
         n = p32.shape[0]
-        moved = torch.empty((n, 3), dtype=torch.float32, device=self.device)
-        keys = torch.empty(n, dtype=torch.int64, device=self.device)
-        with _warp.scoped(p32) as device:
-            if n:
-                wp.launch(K.insert_keys, n, device=device,
-                          inputs=[_warp.to_warp(p32, wp.vec3), _warp.to_warp(u32), T, wp.float64(self.voxel_size),
-                                  rule, _warp.to_warp(moved, wp.vec3), _warp.to_warp(keys)])
-            order = torch.arange(n, device=self.device)
-            while order.numel():  # a pass that refuses points at least doubles the table: bounded by the memory limit
+        if self._insert_buffers is None or self._insert_buffers.capacity < n:
+            self._insert_buffers = InsertBuffers(self.device, max(n, 2 * (0 if self._insert_buffers is None
+                                                                         else self._insert_buffers.capacity)))
+        buffers = self._insert_buffers
+        buffers.load(p32, uncertainty, transform)
+        gated = uncertainty is not None
+        with _warp.scoped(buffers.count) as device:
+            graph = buffers.graphs.get((self._generation, gated))
+            if graph is None:
+                graph = _warp.capture(device, lambda: self._record_first_pass(device, gated), (K,))
+                buffers.graphs = {(self._generation, gated): graph,
+                                  **{k: g for k, g in buffers.graphs.items() if k[0] == self._generation}}
+            wp.capture_launch(graph)
+        refusals, used = _warp.to_host(buffers.refusals, self._t["used"])
+        return [int(refusals[0]), int(used[0])]
+
+    def _record_first_pass(self, device: str, gated: bool) -> None:
+        b = self._insert_buffers
+        v, m = b.view, b.capacity
+        u = v["uncertainty"] if gated else v["no_uncertainty"]
+        v["refused"].zero_()
+        v["refusals"].zero_()
+        rule = self._rule()
+        wp.launch(K.insert_keys, m, device=device, inputs=[v["points"], v["count"], u, v["transform"],
+                                                           wp.float64(self.voxel_size), rule, v["moved"], v["keys"]])
+        wp.copy(v["sorted_keys"], v["keys"], count=m)
+        wp.launch(K.iota, m, device=device, inputs=[v["rows"]])
+        wp.utils.radix_sort_pairs(v["sorted_keys"], v["rows"], m)
+        wp.launch(K.insert_runs, m, device=device, inputs=[v["run_keys"], v["run_rows"], v["moved"], u, self._table,
+                                                           rule, v["refused"], v["refusals"]])
+
+    def _retry(self, order: torch.Tensor, keys: torch.Tensor, moved: torch.Tensor,
+               uncertainty: torch.Tensor | None) -> int:
+        """Insert the refused points ``order`` (in point order) again, each pass into a table at least twice as large
+        (bounded by the memory limit); the claimed slots after the last."""
+        u32 = torch.empty(0, device=self.device) if uncertainty is None else uncertainty.float().contiguous()
+        n = keys.shape[0]
+        with _warp.scoped(keys) as device:
+            while order.numel():
+                self._grow_for(self.num_voxels + order.numel(), 2 * self.capacity)
                 sorted_keys, rows = torch.sort(keys[order], stable=True)
                 order = order[rows]
                 refused = torch.zeros(n, dtype=torch.int32, device=self.device)
-                rule.max_used = int(HARD_LIMIT * self.capacity)
                 wp.launch(K.insert_runs, order.numel(), device=device,
                           inputs=[_warp.to_warp(sorted_keys), _warp.to_warp(order), _warp.to_warp(moved, wp.vec3),
-                                  _warp.to_warp(u32), self._table, rule, _warp.to_warp(refused)])
-                order = torch.nonzero(refused, as_tuple=True)[0]  # in point order
-                if order.numel():  # refused for lack of space: they retry in a table at least twice as large
-                    self._grow_for(self.num_voxels + order.numel(), 2 * self.capacity)
-                elif int(self._t["used"].item()) > LOAD_LIMIT * self.capacity:
-                    self._grow_for(self.num_voxels)
-        self._fit_surfels()
+                                  _warp.to_warp(u32), self._table, self._rule(), _warp.to_warp(refused),
+                                  _warp.to_warp(torch.zeros(1, dtype=torch.int32, device=self.device))])
+                order = torch.nonzero(refused, as_tuple=True)[0]
+        return int(self._t["used"].item())
 
     def _fit_surfels(self) -> None:
         with _warp.scoped(self._t["keys"]) as device:
