@@ -4,7 +4,8 @@
 
 Runs ``KDDOdometry`` over a generated 64-beam sequence and counts, per sweep, the Warp kernel launches
 (``wp.launch``) and the device-to-host reads torch makes (``Tensor.item``/``tolist``/``numpy``/``__bool__``/
-``__int__``/``__float__``, ``torch.nonzero``, a copy to the CPU): on CUDA each read waits for the device. Prints
+``__int__``/``__float__``, ``torch.nonzero``, a copy to the CPU, ``kdd_warp._warp.to_host``, whose host copies are
+not counted again): on CUDA each read waits for the device. Prints
 the median and range over the sweeps after the bootstrap, and the calls that read most. On the CPU there is no
 wait, but the count is the same code path's, so it is the figure to drive down before a GPU call.
 """
@@ -30,6 +31,7 @@ class Counts:
 
     def __init__(self):
         self.launches = 0
+        self.graphs = 0
         self.reads = 0
         self.sites: Counter[str] = Counter()
 
@@ -50,11 +52,19 @@ def patch(counts: Counts) -> None:
         return launch(*args, **kwargs)
 
     wp.launch = counted_launch
+    capture_launch = wp.capture_launch
+
+    def counted_capture_launch(*args, **kwargs):
+        counts.graphs += 1
+        return capture_launch(*args, **kwargs)
+
+    wp.capture_launch = counted_capture_launch
     for name in READS:
         original = getattr(torch.Tensor, name)
 
         def counted(self, *args, _original=original, **kwargs):
-            counts.read()
+            if not getattr(self, "_host_copy", False):
+                counts.read()
             return _original(self, *args, **kwargs)
 
         setattr(torch.Tensor, name, counted)
@@ -71,6 +81,18 @@ def patch(counts: Counts) -> None:
         return to(self, *args, **kwargs)
 
     torch.nonzero, torch.Tensor.to = counted_nonzero, counted_to
+    from kdd_warp import _warp
+
+    to_host = _warp.to_host
+
+    def counted_to_host(*tensors):
+        counts.read()
+        copies = to_host(*tensors)
+        for copy in copies:
+            copy._host_copy = True
+        return copies
+
+    _warp.to_host = counted_to_host
 
 
 def main() -> None:
@@ -92,13 +114,13 @@ def main() -> None:
     patch(counts)
     per_sweep = []
     for i, sweep in enumerate(sweeps):
-        before = (counts.launches, counts.reads)
+        before = (counts.launches, counts.reads, counts.graphs)
         if i == 5:
             counts.sites.clear()
         odometry.register_frame(sweep)
-        per_sweep.append((counts.launches - before[0], counts.reads - before[1]))
+        per_sweep.append((counts.launches - before[0], counts.reads - before[1], counts.graphs - before[2]))
     steady = per_sweep[5:]  # after the bootstrap (frames 1-3) and the first scan-to-map sweep
-    for what, k in (("Warp launches", 0), ("host reads", 1)):
+    for what, k in (("Warp launches (outside graphs)", 0), ("graph launches", 2), ("host reads", 1)):
         values = [row[k] for row in steady]
         print(f"{what} per sweep: median {statistics.median(values):g}, {min(values)}-{max(values)} "
               f"(frames 5-{args.frames - 1}, {args.device}, mode {args.mode}, {sweeps[5].shape[0]} points a sweep)")

@@ -383,8 +383,7 @@ class VoxelHashMap:
                 buffers.graphs = {(self._generation, gated): graph,
                                   **{k: g for k, g in buffers.graphs.items() if k[0] == self._generation}}
             wp.capture_launch(graph)
-        refusals, used = _warp.to_host(buffers.refusals, self._t["used"])
-        return [int(refusals[0]), int(used[0])]
+        return _warp.to_host(torch.cat([buffers.refusals, self._t["used"]]))[0].tolist()
 
     def _record_first_pass(self, device: str, gated: bool) -> None:
         b = self._insert_buffers
