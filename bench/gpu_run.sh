@@ -16,6 +16,10 @@ CACHE=.device/kernel_cache.tar.xz
 [ -f "$CACHE" ] || { echo "no $CACHE: every module compiles here" | tee "$OUT/cache.txt"; CACHE=; }
 bash .device/on-gpu.sh $CACHE 2>&1 | tee "$OUT/install.txt" | tail -3
 [ "${PIPESTATUS[0]}" = 0 ] || exit 1
+# KeOps, the kNN anchor of bench/gpu_suite.py, when staged: pure-Python wheels in .device/keops (pykeops, keopscore,
+# pybind11: `pip download` + `pip wheel` here); it compiles its kernels there with the image's CUDA
+[ -d .device/keops ] && python3 -m pip install -q --no-index --no-deps --target /tmp/site .device/keops/*.whl \
+  2>&1 | tail -2 | tee -a "$OUT/install.txt"
 export PYTHONPATH=/tmp/site:$PWD/bench/gpu:${PYTHONPATH:-} PYTHONUNBUFFERED=1 KDD_WARP_TEST_DEVICES=cuda
 export WARP_CACHE_PATH=/tmp/warp-cache NCCL_NVLS_ENABLE=0 FAILURE_LOG="$OUT/failures.txt"
 compiled() {  # which modules Warp had to build on this machine (none, when the archive matches the tree)

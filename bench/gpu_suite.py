@@ -101,12 +101,33 @@ def register_neighbors():
         case(
             name="knn", size=f"{n // 1000}k, k=16", make=make,
             run=lambda p: kdd_warp.knn(p, p, 16),
-            bytes_moved=n * (12 + 16 * 12) + 30 * n * 12, items=n,
+            bytes_moved=n * (12 + 16 * 12) + 30 * n * 12, items=n, **knn_anchor(n),
         )
         case(
             name="grid_subsample", size=f"{n // 1000}k, v=0.3 barycenter", make=make,
             run=lambda p: kdd_warp.grid_subsample(p, 0.3), bytes_moved=n * (12 * 3 + 8 * 4), items=n,
         )
+
+
+def knn_anchor(n: int, queries: int = 16384) -> dict:
+    """The kNN case's baseline over ``n`` points: KeOps ``argKmin`` (brute force, tiled on the fly; beyond 100 k
+    points on ``queries`` of them, scaled by ``n / queries``) where pykeops is installed and compiles, else none."""
+    try:
+        from pykeops.torch import LazyTensor
+
+        def keops_knn(q, p, k=16):
+            d2 = ((LazyTensor(q[:, None, :]) - LazyTensor(p[None, :, :])) ** 2).sum(-1)
+            return d2.argKmin(k, dim=1)
+
+        probe = torch.rand(64, 3, device=DEVICE)
+        keops_knn(probe, probe)  # compiles the formula once, here
+        if n <= 100_000:
+            return {"baseline": lambda p: keops_knn(p, p), "baseline_name": "KeOps argKmin"}
+        return {"baseline": lambda p: keops_knn(p[:queries], p), "extra": {"baseline_scale": n / queries},
+                "baseline_name": f"KeOps argKmin ({queries // 1024}k queries, x n/{queries // 1024}k)"}
+    except Exception as e:  # no pykeops, or no compiler for it: the case runs without an anchor
+        print(f"knn anchor: KeOps unavailable ({type(e).__name__}: {str(e)[:120]})")
+        return {}
 
 
 def register_kpconv():
