@@ -36,27 +36,31 @@ if [ "${1:-}" = train ]; then
   cp "$w/$name" "$w/${name%.pt}.json" /tmp/run/loss.png "$OUT/"
   exit
 fi
-# -m "kernel or cuda": the tests that take the device fixture or need CUDA. A test past its timeout ends its
-# xdist worker (thread method: a hung kernel cannot be interrupted, only its process ended); xdist reports the
-# test failed, starts another worker and goes on.
-(cd /tmp && timeout "${TEST_TIMEOUT:-330}" python3 -m pytest "$OLDPWD/tests" -q -p no:cacheprovider -p failure_log \
-  -n "${TEST_WORKERS:-8}" --timeout="${PER_TEST_TIMEOUT:-180}" --timeout-method=thread -m "kernel or cuda" \
-  "$@" 2>&1 | tee "$OUT/tests.log" | tail -25)
-compiled
-timeout "${SUITE_TIMEOUT:-180}" python3 bench/gpu_suite.py --json "$OUT/gpu_suite.json" ${SUITE_ARGS:-} 2>&1 \
-  | tee "$OUT/gpu_suite.log" | tail -40
-# the baseline in the same call, when staged: .device/base_pkg.tar.gz (the package of an earlier commit, kernels
+# Order: the sweep profiles (the baseline first), the op suite, then the tests, so a call cut short keeps the figures.
+# The baseline in the same call, when staged: .device/base_pkg.tar.gz (the package of an earlier commit, kernels
 # inside) and .device/base_cache.tar.xz (its cubins), made by `bash bench/gpu/stage_base.sh COMMIT`
 if [ -f .device/base_pkg.tar.gz ]; then
   mkdir -p /tmp/base && tar -xzf .device/base_pkg.tar.gz -C /tmp/base
   [ -f .device/base_cache.tar.xz ] && python3 bench/gpu/cache.py unpack .device/base_cache.tar.xz "$WARP_CACHE_PATH"
   echo "== baseline: $(cat /tmp/base/kdd_warp/BASE_COMMIT 2>/dev/null)" | tee -a "$OUT/profile.txt"
   (cd /tmp && PYTHONPATH=/tmp/base:$PYTHONPATH timeout "${PROFILE_TIMEOUT:-90}" python3 "$OLDPWD/bench/gpu/profile_sweep.py" \
-    --mode icp 2>&1 | tee -a "$OUT/profile.txt")
+    --mode icp --frames "${PROFILE_FRAMES:-60}" 2>&1 | tee -a "$OUT/profile.txt"
+   PYTHONPATH=/tmp/base:$PYTHONPATH timeout 60 python3 "$OLDPWD/bench/sweep_syncs.py" --device cuda --azimuth 2000 \
+    --frames 14 2>&1 | grep "per sweep" | tee -a "$OUT/profile.txt")
   echo "== this tree" | tee -a "$OUT/profile.txt"
 fi
-for mode in ${PROFILE_MODES:-icp}; do
-  timeout "${PROFILE_TIMEOUT:-90}" python3 bench/gpu/profile_sweep.py --mode "$mode" 2>&1 | tee -a "$OUT/profile.txt"
+for run in ${PROFILE_RUNS:-icp:doubt}; do  # mode:schedule
+  timeout "${PROFILE_TIMEOUT:-90}" python3 bench/gpu/profile_sweep.py --mode "${run%%:*}" --schedule "${run#*:}" \
+    --frames "${PROFILE_FRAMES:-60}" 2>&1 | tee -a "$OUT/profile.txt"
 done
-timeout 60 python3 bench/sweep_syncs.py --device cuda --azimuth 2000 2>&1 | tee -a "$OUT/profile.txt"
+(cd /tmp && timeout 60 python3 "$OLDPWD/bench/sweep_syncs.py" --device cuda --azimuth 2000 --frames 14 2>&1 \
+  | tee -a "$OUT/profile.txt")
+timeout "${SUITE_TIMEOUT:-180}" python3 bench/gpu_suite.py --json "$OUT/gpu_suite.json" ${SUITE_ARGS:-} 2>&1 \
+  | tee "$OUT/gpu_suite.log" | tail -40
+# -m "kernel or cuda": the tests that take the device fixture or need CUDA. A test past its timeout ends its
+# xdist worker (thread method: a hung kernel cannot be interrupted, only its process ended); xdist reports the
+# test failed, starts another worker and goes on.
+(cd /tmp && timeout "${TEST_TIMEOUT:-330}" python3 -m pytest "$OLDPWD/tests" -q -p no:cacheprovider -p failure_log \
+  -n "${TEST_WORKERS:-8}" --timeout="${PER_TEST_TIMEOUT:-180}" --timeout-method=thread -m "kernel or cuda" \
+  "$@" 2>&1 | tee "$OUT/tests.log" | tail -25)
 compiled

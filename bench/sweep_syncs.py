@@ -3,7 +3,7 @@
     python bench/sweep_syncs.py [--device cpu|cuda] [--mode icp] [--frames 24] [--azimuth 1000]
 
 Runs ``KDDOdometry`` over a generated 64-beam sequence and counts, per sweep, the Warp kernel launches
-(``wp.launch``) and the device-to-host reads torch makes (``Tensor.item``/``tolist``/``numpy``/``__bool__``/
+(``wp.launch``, replays of recorded launches) and graph launches (``wp.capture_launch``), and the device-to-host reads torch makes (``Tensor.item``/``tolist``/``numpy``/``__bool__``/
 ``__int__``/``__float__``, ``torch.nonzero``, a copy to the CPU, ``kdd_warp._warp.to_host``, whose host copies are
 not counted again): on CUDA each read waits for the device. Prints
 the median and range over the sweeps after the bootstrap, and the calls that read most. On the CPU there is no
@@ -52,6 +52,13 @@ def patch(counts: Counts) -> None:
         return launch(*args, **kwargs)
 
     wp.launch = counted_launch
+    replay = wp.Launch.launch  # a recorded launch (record_cmd=True) replayed
+
+    def counted_replay(self, *args, **kwargs):
+        counts.launches += 1
+        return replay(self, *args, **kwargs)
+
+    wp.Launch.launch = counted_replay
     capture_launch = wp.capture_launch
 
     def counted_capture_launch(*args, **kwargs):
@@ -83,7 +90,9 @@ def patch(counts: Counts) -> None:
     torch.nonzero, torch.Tensor.to = counted_nonzero, counted_to
     from kdd_warp import _warp
 
-    to_host = _warp.to_host
+    to_host = getattr(_warp, "to_host", None)  # an older tree (a baseline) has none
+    if to_host is None:
+        return
 
     def counted_to_host(*tensors):
         counts.read()

@@ -1,6 +1,6 @@
 """Where an odometry sweep's time goes on CUDA: wall time per sweep against the GPU's busy time, kernels and syncs.
 
-    python bench/gpu/profile_sweep.py [--mode icp] [--frames 60] [--azimuth 2000] [--profiled 20]
+    python bench/gpu/profile_sweep.py [--mode icp] [--schedule doubt] [--frames 60] [--azimuth 2000] [--profiled 20]
 
 Runs ``KDDOdometry`` over a generated 64-beam sequence (10 m/s, 10 Hz) on CUDA. Steady state is every sweep from
 frame 10 on (no compile, no bootstrap): prints the median and mean wall time per sweep and its stages, then
@@ -32,6 +32,7 @@ def sequence(frames: int, azimuth: int) -> list[torch.Tensor]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--mode", default="icp")
+    parser.add_argument("--schedule", default="doubt", help="front_end_schedule: doubt or always")
     parser.add_argument("--frames", type=int, default=60)
     parser.add_argument("--azimuth", type=int, default=2000)
     parser.add_argument("--profiled", type=int, default=20)
@@ -39,7 +40,7 @@ def main() -> None:
     from kdd_warp import KDDOdometry, OdometryConfig
 
     sweeps = sequence(args.frames, args.azimuth)
-    odometry = KDDOdometry(OdometryConfig(mode=args.mode), device="cuda")
+    odometry = KDDOdometry(OdometryConfig(mode=args.mode, front_end_schedule=args.schedule), device="cuda")
     wall = []
     for sweep in sweeps:
         torch.cuda.synchronize()
@@ -50,7 +51,7 @@ def main() -> None:
     steady = wall[10:]
     stages = {k: 1e3 * statistics.median(f.timings[k] for f in odometry.frames[10:])
               for k in ("preprocess", "front_end", "icp", "update")}
-    print(f"mode {args.mode}, {sweeps[10].shape[0]} points a sweep, frames 10-{args.frames - 1}: "
+    print(f"mode {args.mode} ({args.schedule}), {sweeps[10].shape[0]} points a sweep, frames 10-{args.frames - 1}: "
           f"median {1e3 * statistics.median(steady):.2f} ms ({1 / statistics.median(steady):.0f} frames/s), "
           f"mean {1e3 * statistics.mean(steady):.2f} ms; median stage ms "
           + ", ".join(f"{k} {v:.2f}" for k, v in stages.items())
