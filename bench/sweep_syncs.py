@@ -3,11 +3,11 @@
     python bench/sweep_syncs.py [--device cpu|cuda] [--mode icp] [--frames 24] [--azimuth 1000]
 
 Runs ``KDDOdometry`` over a generated 64-beam sequence and counts, per sweep, the Warp kernel launches
-(``wp.launch``, replays of recorded launches) and graph launches (``wp.capture_launch``), and the device-to-host reads torch makes (``Tensor.item``/``tolist``/``numpy``/``__bool__``/
-``__int__``/``__float__``, ``torch.nonzero``, a copy to the CPU, ``kdd_warp._warp.to_host``, whose host copies are
-not counted again): on CUDA each read waits for the device. Prints
-the median and range over the sweeps after the bootstrap, and the calls that read most. On the CPU there is no
-wait, but the count is the same code path's, so it is the figure to drive down before a GPU call.
+(``wp.launch`` and replays of recorded launches), the graph launches (``wp.capture_launch``) and the device-to-host
+reads (``Tensor.item``/``tolist``/``numpy``/``__bool__``/``__int__``/``__float__``, ``torch.nonzero``, a copy to the
+CPU, one per ``kdd_warp._warp.to_host``, whose host copies are not counted again): on CUDA each read waits for the
+device. Prints the median and range over the sweeps after the bootstrap, and the calls that read most. On the CPU
+there is no wait, but the count is the same code path's, so it is the figure to drive down before a GPU call.
 """
 
 from __future__ import annotations
