@@ -42,7 +42,7 @@ def normal_equations(
         H, g, chi2 = add_pair(H, g, chi2, x, tgt[i], normal_of(normals, has_normals, i), kernel)
         pairs += 1
         i += stride
-    flush(H, g, chi2, pairs, out)
+    flush(H, g, chi2, pairs, out, wp.tid())
 
 
 @wp.kernel
@@ -74,4 +74,4 @@ def nearest_normal_equations(
             H, g, chi2 = add_pair(H, g, chi2, x, tgt[j], normal_of(normals, has_normals, j), kernel)
             pairs += 1
         i += stride
-    flush(H, g, chi2, pairs, run.system)
+    flush(H, g, chi2, pairs, run.system, wp.tid())

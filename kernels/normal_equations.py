@@ -9,8 +9,10 @@ callers pass a length in metres as the number ``κ``).
 
 A system kernel's thread starts from :func:`no_pairs`, accumulates its pairs in registers (:func:`add_pair`) and
 adds them once into the device-memory :class:`NormalEquations` (:func:`flush`), which keeps the float64 atomics
-few. (The partial sums are plain locals, not a struct: a struct carried through a loop's branches costs the CPU
-ICP pass 30%.)
+few. On CUDA the threads add into one of ``R`` partial rows (thread ``t`` into row ``1 + t mod R``), so no more than
+``threads / R`` atomics meet at one address, and :func:`fold_partials` adds the rows into row 0; on the CPU
+(``R = 0``, one thread) the sum goes straight to row 0. (The partial sums are plain locals, not a struct: a struct
+carried through a loop's branches costs the CPU ICP pass 30%.)
 """
 
 import warp as wp
@@ -22,7 +24,8 @@ PLANE_EPS = wp.constant(wp.float64(1e-24))  # a squared normal length below this
 
 @wp.struct
 class NormalEquations:
-    """The reduced system in device memory, one row each: ``JᵀWJ``, ``JᵀWr``, ``χ²`` and the pair count."""
+    """The reduced system in device memory: ``JᵀWJ``, ``JᵀWr``, ``χ²`` and the pair count, row 0 the total and rows
+    ``1 … R`` the partial sums a system launch adds into before :func:`fold_partials` (none on the CPU)."""
 
     H: wp.array(dtype=wp.spatial_matrixd)
     g: wp.array(dtype=wp.spatial_vectord)
@@ -84,8 +87,33 @@ def add_pair(
 
 
 @wp.func
-def flush(H: wp.spatial_matrixd, g: wp.spatial_vectord, chi2: wp.float64, pairs: int, out: NormalEquations):
-    """Add one thread's partial system into the single-row outputs."""
+def flush(H: wp.spatial_matrixd, g: wp.spatial_vectord, chi2: wp.float64, pairs: int, out: NormalEquations, t: int):
+    """Add thread ``t``'s partial system into its row of the outputs (row 0 where there are no partial rows)."""
+    partials = out.H.shape[0] - 1
+    row = int(0)
+    if partials > 0:
+        row = 1 + t % partials
+    wp.atomic_add(out.H, row, H)
+    wp.atomic_add(out.g, row, g)
+    wp.atomic_add(out.chi2, row, chi2)
+    wp.atomic_add(out.pairs, row, pairs)
+
+
+@wp.kernel
+def fold_partials(out: NormalEquations, rows_per_thread: int):
+    """Thread ``k`` adds partial rows ``1 + k·rows_per_thread …`` into row 0 and zeroes them."""
+    k = wp.tid()
+    H, g, chi2, pairs = no_pairs()
+    first = 1 + k * rows_per_thread
+    for r in range(first, wp.min(first + rows_per_thread, out.H.shape[0])):
+        H += out.H[r]
+        g += out.g[r]
+        chi2 += out.chi2[r]
+        pairs += out.pairs[r]
+        out.H[r] = wp.spatial_matrixd()
+        out.g[r] = wp.spatial_vectord()
+        out.chi2[r] = wp.float64(0.0)
+        out.pairs[r] = 0
     wp.atomic_add(out.H, 0, H)
     wp.atomic_add(out.g, 0, g)
     wp.atomic_add(out.chi2, 0, chi2)

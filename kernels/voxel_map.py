@@ -408,4 +408,4 @@ def icp_system(
             H, g, chi2 = add_pair(H, g, chi2, x, q, n, kernel)
             pairs += 1
         i += stride
-    flush(H, g, chi2, pairs, run.system)
+    flush(H, g, chi2, pairs, run.system, wp.tid())

@@ -83,6 +83,47 @@ def test_normal_equations_match_numpy(device, dtype):
             np.testing.assert_allclose(float(chi2), ref[2], rtol=1e-9)
 
 
+@pytest.mark.parametrize("threads, partial_rows", [(1, 0), (37, 5), (300, 128)])
+def test_partial_rows_fold_into_the_total(device, threads, partial_rows):
+    """Threads adding into partial rows (CUDA's layout, here on any device and any thread count) then folded give
+    the numpy reference's system, the pair count exactly, and leave the partial rows zero."""
+    import math
+
+    import warp as wp
+    from kdd_warp.kernels import icp as K
+    from kdd_warp.kernels import normal_equations as NE
+
+    from kdd_warp import _warp
+
+    rng = np.random.default_rng(5)
+    n = 2000
+    src = rng.normal(scale=10.0, size=(n, 3))
+    T = random_transform(rng, 0.2, 1.0)
+    tgt = src @ T[:3, :3].T + T[:3, 3] + rng.normal(scale=0.2, size=(n, 3))
+    normals = rng.normal(size=(n, 3))
+    s, t, nm = (torch.tensor(a, dtype=torch.float64, device=device) for a in (src, tgt, normals))
+    rows = 1 + partial_rows
+    H, g = torch.zeros((rows, 6, 6), dtype=torch.float64, device=device), torch.zeros((rows, 6), dtype=torch.float64,
+                                                                                     device=device)
+    chi2, pairs = torch.zeros(rows, dtype=torch.float64, device=device), torch.zeros(rows, dtype=torch.int32,
+                                                                                   device=device)
+    out = NE.NormalEquations()
+    out.H, out.g = _warp.to_warp(H, wp.spatial_matrixd), _warp.to_warp(g, wp.spatial_vectord)
+    out.chi2, out.pairs = _warp.to_warp(chi2), _warp.to_warp(pairs)
+    with _warp.scoped(s) as wdevice:
+        wp.launch(K.normal_equations, threads, device=wdevice,
+                  inputs=[_warp.to_warp(s, wp.vec3d), _warp.to_warp(t, wp.vec3d), _warp.to_warp(nm, wp.vec3d),
+                          wp.mat44d(*T.ravel().tolist()), wp.float64(0.5), threads, out])
+        if partial_rows:
+            assert int(pairs[0]) == 0 and int(pairs.sum()) == n
+            wp.launch(NE.fold_partials, math.ceil(partial_rows / 4), device=wdevice, inputs=[out, 4])
+    ref = reference_normal_equations(src, tgt, normals, T, 0.5)
+    np.testing.assert_allclose(H[0].cpu().numpy(), ref[0], rtol=1e-9, atol=1e-9 * np.abs(ref[0]).max())
+    np.testing.assert_allclose(g[0].cpu().numpy(), ref[1], rtol=1e-9, atol=1e-9 * np.abs(ref[1]).max())
+    np.testing.assert_allclose(float(chi2[0]), ref[2], rtol=1e-9)
+    assert int(pairs[0]) == n and not pairs[1:].any() and not H[1:].any() and not chi2[1:].any()
+
+
 def test_normal_equations_adversarial(device):
     """Zero residuals, huge residuals (weights → 0), coordinates at kilometres, a single pair."""
     rng = np.random.default_rng(1)

@@ -11,6 +11,7 @@ buffers replays the graph it captured last. Same iterates as the host loop ``T �
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Hashable
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -25,7 +26,9 @@ from ..kernels import normal_equations
 
 MIN_PAIRS = 6  # fewer correspondences than unknowns: degenerate
 RANK_TOL = 1e-10  # smallest / largest eigenvalue of JᵀWJ below this: degenerate (e.g. one plane)
-CUDA_THREADS = 8192  # a system kernel's threads on CUDA at most (each reduces a strided subset of the pairs)
+CUDA_THREADS = 16384  # a system kernel's threads on CUDA at most (each reduces a strided subset of the pairs)
+CUDA_PARTIAL_ROWS = 128  # the rows they add into on CUDA (128 atomics per address at most), folded 4 per thread
+ROWS_PER_FOLD = 4
 
 
 def system_threads(n: int, device: str) -> int:
@@ -53,26 +56,41 @@ class System(NamedTuple):
 
 
 class SystemSums:
-    """Zeroed float64 sums ``JᵀWJ, JᵀWr, χ²`` and the int32 pair count on ``device``; ``view`` is the kernels'
+    """Zeroed float64 sums ``JᵀWJ, JᵀWr, χ²`` and the int32 pair count on ``device``, row 0 and, on CUDA,
+    ``CUDA_PARTIAL_ROWS`` partial rows that :meth:`fold` adds into it; ``view`` is the kernels'
     :class:`~kdd_warp.kernels.normal_equations.NormalEquations` over them (zero-copy)."""
 
     def __init__(self, device: torch.device):
-        self._values = torch.zeros(6 * 6 + 6 + 1, dtype=torch.float64, device=device)  # JᵀWJ, JᵀWr, χ²
-        self._pairs = torch.zeros(1, dtype=torch.int32, device=device)
+        device = torch.device(device)
+        rows = 1 + (CUDA_PARTIAL_ROWS if device.type == "cuda" else 0)
+        self._H = torch.zeros((rows, 6, 6), dtype=torch.float64, device=device)
+        self._g = torch.zeros((rows, 6), dtype=torch.float64, device=device)
+        self._chi2 = torch.zeros(rows, dtype=torch.float64, device=device)
+        self._pairs = torch.zeros(rows, dtype=torch.int32, device=device)
         self.view = normal_equations.NormalEquations()
-        self.view.H = _warp.to_warp(self._values[:36].view(1, 6, 6), wp.spatial_matrixd)
-        self.view.g = _warp.to_warp(self._values[36:42].view(1, 6), wp.spatial_vectord)
-        self.view.chi2 = _warp.to_warp(self._values[42:])
-        self.view.pairs = _warp.to_warp(self._pairs)
+        self.view.H = _warp.to_warp(self._H, wp.spatial_matrixd)
+        self.view.g = _warp.to_warp(self._g, wp.spatial_vectord)
+        self.view.chi2, self.view.pairs = _warp.to_warp(self._chi2), _warp.to_warp(self._pairs)
+        self._fold = None
+        if rows > 1:
+            with _warp.scoped(self._H) as wdevice:
+                self._fold = wp.launch(normal_equations.fold_partials, math.ceil((rows - 1) / ROWS_PER_FOLD),
+                                       device=wdevice, record_cmd=True, inputs=[self.view, ROWS_PER_FOLD])
 
     def zero_(self) -> None:
-        self._values.zero_()
-        self._pairs.zero_()
+        for t in (self._H, self._g, self._chi2, self._pairs):
+            t.zero_()
+
+    def fold(self) -> None:
+        """Add the partial rows into row 0 (nothing on the CPU, which has none); inside a Warp device scope."""
+        if self._fold is not None:
+            self._fold.launch()
 
     def read(self) -> System:
-        """The sums as fresh tensors, and the pair count."""
-        values = self._values.clone()
-        return System(values[:36].view(6, 6), values[36:42], values[42], int(self._pairs.item()))
+        """The sums (folded) as fresh tensors, and the pair count."""
+        with _warp.scoped(self._H):
+            self.fold()
+        return System(self._H[0].clone(), self._g[0].clone(), self._chi2[0].clone(), int(self._pairs[0].item()))
 
 
 @dataclass
@@ -146,6 +164,7 @@ class DeviceGaussNewton:
 
         def iteration() -> None:
             launch_system()
+            self._sums.fold()
             step.launch()
 
         return _warp.capture(device, lambda: wp.capture_while(self.buffers.active, iteration))

@@ -1,9 +1,9 @@
 """ScanPreprocessor: the odometry's per-sweep crop, deskew and two-stage first-point voxel subsampling in one pass.
 
-Buffers (input, hash tables, flags, outputs) live on the device and are reused across frames, growing only when a
-larger sweep arrives. The pass (five launches, three scans) is captured once per buffer size and deskew setting and
-replayed: a frame costs the input copies, one graph launch and one host read (the three output sizes). The outputs
-are fresh tensors.
+Buffers (input, hash tables, flags, outputs) live on the device and are reused across frames, growing (by at least a
+quarter) only when a larger sweep arrives. The pass (five launches, three scans) is captured once per buffer size and
+deskew setting and replayed: a frame costs the input copies, one graph launch and one host read (the three output
+sizes). The outputs are fresh tensors.
 """
 
 from __future__ import annotations
@@ -88,8 +88,8 @@ class ScanPreprocessor:
         if n == 0:
             empty = torch.zeros((0, 3), dtype=torch.float32, device=self.device)
             return SweepClouds(empty, empty, empty)
-        if n > self._n:
-            self._allocate(n)
+        if n > self._n:  # with headroom: a slightly larger sweep does not rebuild the buffers and their graphs
+            self._allocate(max(n, self._n + self._n // 4))
         self._points[:n].copy_(points)  # float32, as the pass reads it
         self._count.fill_(n)
         deskewed = stamps is not None
