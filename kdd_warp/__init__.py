@@ -28,6 +28,7 @@ _EXPORTS = {
     "VoxelHashMap": "structures.voxel_map",
     "OdometryConfig": "odometry.config",
     "KDDOdometry": "odometry.pipeline",
+    "BatchOdometry": "odometry.batch",
 }
 
 __all__ = ["__version__", *_EXPORTS]

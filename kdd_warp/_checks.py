@@ -69,12 +69,12 @@ def as_tensor(name: str, value, device: torch.device | None) -> torch.Tensor:
     return value
 
 
-def as_points(name: str, cloud, device: torch.device | None) -> torch.Tensor:
+def as_points(name: str, cloud, device: torch.device | None, finite: bool = True) -> torch.Tensor:
     """A checked ``[N, 3]`` tensor of a tensor, a float numpy array or an Open3D point cloud (see
-    :func:`as_tensor`; no open3d import)."""
+    :func:`as_tensor`; no open3d import), finite unless ``finite`` is off."""
     if type(cloud).__module__.startswith("open3d"):
         cloud = np.asarray(cloud.points)
-    return check_points(name, as_tensor(name, cloud, device))
+    return check_points(name, as_tensor(name, cloud, device), finite)
 
 
 def check_same_device(**tensors: torch.Tensor | None) -> torch.device:

@@ -122,10 +122,10 @@ def cholesky_solve(A: wp.spatial_matrixd, b: wp.spatial_vectord):
     return x
 
 
-@wp.kernel
-def gauss_newton_step(run: GaussNewtonRun, rule: StopRule):
-    """One thread: ``ξ = −H⁻¹g``, ``T ← exp(ξ)·T``, and the run's status (see the module docstring); the sums are
-    zeroed for the next system launch."""
+@wp.func
+def step_run(run: GaussNewtonRun, rule: StopRule):
+    """``ξ = −H⁻¹g``, ``T ← exp(ξ)·T``, and the run's status (see the module docstring); the sums are zeroed for
+    the next system launch."""
     if not running(run):
         return
     state = run.state
@@ -158,3 +158,9 @@ def gauss_newton_step(run: GaussNewtonRun, rule: StopRule):
         state[1] = CONVERGED
     elif iteration >= rule.max_iterations:
         state[1] = EXHAUSTED
+
+
+@wp.kernel
+def gauss_newton_step(run: GaussNewtonRun, rule: StopRule):
+    """One thread: :func:`step_run`."""
+    step_run(run, rule)

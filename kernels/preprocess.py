@@ -31,15 +31,20 @@ class Deskew:
     translations: wp.array(dtype=wp.vec3d)
 
 
-@wp.kernel
-def sweep_table(rho: wp.vec3d, phi: wp.vec3d, deskew: Deskew):
-    """Entry ``k``: the pose ``exp((s − 1)·ξ)`` at sweep fraction ``s = k / (TABLE − 1)``."""
-    k = wp.tid()
+@wp.func
+def table_pose(k: int, rho: wp.vec3d, phi: wp.vec3d, deskew: Deskew):
+    """Entry ``k`` of the table: the pose ``exp((s − 1)·ξ)`` at sweep fraction ``s = k / (TABLE − 1)``."""
     s = wp.float64(k) / wp.float64(deskew.rotations.shape[0] - 1)
     a = s - wp.float64(1.0)
     R, t = se3_exp(a * rho, a * phi)
     deskew.rotations[k] = R
     deskew.translations[k] = t
+
+
+@wp.kernel
+def sweep_table(rho: wp.vec3d, phi: wp.vec3d, deskew: Deskew):
+    """Entry ``k``: :func:`table_pose`."""
+    table_pose(wp.tid(), rho, phi, deskew)
 
 
 @wp.func
@@ -75,8 +80,9 @@ def sweep_fraction(t: wp.float64, lo: wp.float64, hi: wp.float64) -> wp.float64:
     return one
 
 
-@wp.kernel
-def crop_deskew_voxelize(
+@wp.func
+def crop_deskew_point(
+    i: int,
     points: wp.array(dtype=wp.vec3),
     min_range: float,
     max_range: float,
@@ -85,9 +91,7 @@ def crop_deskew_voxelize(
     stage_a: FirstPoints,
     out: wp.array(dtype=wp.vec3),
 ):
-    """Crop to ``[min_range, max_range]`` (sensor frame), deskew when stamps are given, write the point to ``out``
-    and hash each kept point into its stage-A voxel (``stage_a.slot``: -1 where cropped)."""
-    i = wp.tid()
+    """Point ``i`` of :func:`crop_deskew_voxelize`."""
     p = points[i]
     r = wp.length(p)
     stage_a.slot[i] = -1
@@ -102,15 +106,30 @@ def crop_deskew_voxelize(
 
 
 @wp.kernel
-def voxelize_firsts(
+def crop_deskew_voxelize(
+    points: wp.array(dtype=wp.vec3),
+    min_range: float,
+    max_range: float,
+    deskew: Deskew,
+    voxel: wp.float64,
+    stage_a: FirstPoints,
+    out: wp.array(dtype=wp.vec3),
+):
+    """Crop to ``[min_range, max_range]`` (sensor frame), deskew when stamps are given, write the point to ``out``
+    and hash each kept point into its stage-A voxel (``stage_a.slot``: -1 where cropped)."""
+    crop_deskew_point(wp.tid(), points, min_range, max_range, deskew, voxel, stage_a, out)
+
+
+@wp.func
+def voxelize_first(
+    i: int,
     stage_a: FirstPoints,
     points: wp.array(dtype=wp.vec3),
     voxel: wp.float64,
     stage_b: FirstPoints,
     flags: wp.array2d(dtype=wp.int32),
 ):
-    """Stage B over the stage-A points; ``flags[0]``: kept, ``flags[1]``: stage-A point."""
-    i = wp.tid()
+    """Point ``i`` of :func:`voxelize_firsts`."""
     stage_b.slot[i] = -1
     flags[0, i] = wp.where(stage_a.slot[i] >= 0, 1, 0)
     flags[1, i] = 0
@@ -120,6 +139,18 @@ def voxelize_firsts(
     key = local_key(points[i], voxel)
     if key != EMPTY:
         keep_first(stage_b, i, key)
+
+
+@wp.kernel
+def voxelize_firsts(
+    stage_a: FirstPoints,
+    points: wp.array(dtype=wp.vec3),
+    voxel: wp.float64,
+    stage_b: FirstPoints,
+    flags: wp.array2d(dtype=wp.int32),
+):
+    """Stage B over the stage-A points; ``flags[0]``: kept, ``flags[1]``: stage-A point."""
+    voxelize_first(wp.tid(), stage_a, points, voxel, stage_b, flags)
 
 
 @wp.kernel

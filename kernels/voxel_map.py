@@ -101,8 +101,11 @@ def add_point(table: VoxelTable, slot: int, p: wp.vec3, min_distance2: float):
     table.counts[slot] = n + 1
 
 
-@wp.kernel
-def insert_runs(
+@wp.func
+def insert_run(
+    r: int,
+    begin: int,
+    end: int,
     keys: wp.array(dtype=wp.int64),
     order: wp.array(dtype=wp.int64),
     moved: wp.array(dtype=wp.vec3),
@@ -111,18 +114,13 @@ def insert_runs(
     rule: InsertRule,
     refused: wp.array(dtype=wp.int32),
 ):
-    """Insert the points of each run of equal ``keys`` (sorted, stably: ``order[r]`` is the point at sorted row
-    ``r``) into its voxel, one thread per run, in point order: the map's contents do not depend on the thread
-    schedule and equal those of a sequential insert. A point may open the voxel when it has no uncertainty or
-    ``u ≤ voxel_max_uncertainty``; when the table refuses the claim (``rule.max_used``), that point and every later
-    one of the run that may open it set ``refused[i]`` (they retry in a grown table)."""
-    r = wp.tid()
+    """The thread of sorted row ``r`` of :func:`insert_runs`, whose keys are rows ``[begin, end)``: when ``r``
+    starts a run, insert the run's points."""
     key = keys[r]
-    if key == EMPTY or (r > 0 and keys[r - 1] == key):
+    if key == EMPTY or (r > begin and keys[r - 1] == key):
         return
     slot = find(table.keys, key)
     refusing = bool(False)
-    end = keys.shape[0]
     j = r
     while j < end and keys[j] == key:
         i = int(order[j])
@@ -141,12 +139,26 @@ def insert_runs(
 
 
 @wp.kernel
-def fit_surfels(table: VoxelTable, min_points: int, tolerance: wp.float64, min_spread2: wp.float64):
-    """Test each voxel once, when it first holds ``min_points`` points: if every point lies within ``tolerance``
-    of the least-squares plane and the points spread over it (the middle eigenvalue of their covariance, scatter
-    / n, ``>= min_spread2``, so the normal is well defined), the voxel becomes a surfel (its point nearest the
-    centroid and the plane's unit normal) and drops its points."""
-    s = wp.tid()
+def insert_runs(
+    keys: wp.array(dtype=wp.int64),
+    order: wp.array(dtype=wp.int64),
+    moved: wp.array(dtype=wp.vec3),
+    uncertainty: wp.array(dtype=wp.float32),
+    table: VoxelTable,
+    rule: InsertRule,
+    refused: wp.array(dtype=wp.int32),
+):
+    """Insert the points of each run of equal ``keys`` (sorted, stably: ``order[r]`` is the point at sorted row
+    ``r``) into its voxel, one thread per run, in point order: the map's contents do not depend on the thread
+    schedule and equal those of a sequential insert. A point may open the voxel when it has no uncertainty or
+    ``u ≤ voxel_max_uncertainty``; when the table refuses the claim (``rule.max_used``), that point and every later
+    one of the run that may open it set ``refused[i]`` (they retry in a grown table)."""
+    insert_run(wp.tid(), 0, keys.shape[0], keys, order, moved, uncertainty, table, rule, refused)
+
+
+@wp.func
+def fit_surfel(table: VoxelTable, s: int, min_points: int, tolerance: wp.float64, min_spread2: wp.float64):
+    """Slot ``s`` of :func:`fit_surfels`."""
     slots = table.slots
     n = wp.min(table.counts[s], slots.shape[1])
     if table.keys[s] < wp.int64(0) or n < min_points or (table.flags[s] & FITTED) != 0:
@@ -182,9 +194,17 @@ def fit_surfels(table: VoxelTable, min_points: int, tolerance: wp.float64, min_s
 
 
 @wp.kernel
-def remove_far(table: VoxelTable, voxel: wp.float64, position: wp.vec3d, max_range: wp.float64):
-    """Tombstone every voxel whose centre is farther than ``max_range`` from ``position``."""
-    s = wp.tid()
+def fit_surfels(table: VoxelTable, min_points: int, tolerance: wp.float64, min_spread2: wp.float64):
+    """Test each voxel once, when it first holds ``min_points`` points: if every point lies within ``tolerance``
+    of the least-squares plane and the points spread over it (the middle eigenvalue of their covariance, scatter
+    / n, ``>= min_spread2``, so the normal is well defined), the voxel becomes a surfel (its point nearest the
+    centroid and the plane's unit normal) and drops its points."""
+    fit_surfel(table, wp.tid(), min_points, tolerance, min_spread2)
+
+
+@wp.func
+def remove_if_far(table: VoxelTable, s: int, voxel: wp.float64, position: wp.vec3d, max_range: wp.float64):
+    """Slot ``s`` of :func:`remove_far`."""
     key = table.keys[s]
     if key < wp.int64(0):
         return
@@ -197,6 +217,12 @@ def remove_far(table: VoxelTable, voxel: wp.float64, position: wp.vec3d, max_ran
         table.keys[s] = TOMBSTONE
         table.counts[s] = 0
         table.flags[s] = 0
+
+
+@wp.kernel
+def remove_far(table: VoxelTable, voxel: wp.float64, position: wp.vec3d, max_range: wp.float64):
+    """Tombstone every voxel whose centre is farther than ``max_range`` from ``position``."""
+    remove_if_far(table, wp.tid(), voxel, position, max_range)
 
 
 @wp.kernel
@@ -350,6 +376,29 @@ class PairRule:
     kernel: wp.float64
 
 
+@wp.func
+def map_pair(x: wp.vec3d, voxel: wp.float64, table: VoxelTable, cache: SearchCache, i: int, use_cache: bool,
+             rule: PairRule):
+    """Source point ``i`` at ``x`` paired by ``rule``: ``(paired, q, n)``, the target point and the plane normal
+    (zero for a point pair); the search goes through :func:`cached_search` with ``use_cache``."""
+    q32 = wp.vec3(x)
+    if use_cache:
+        p, d2, k, sd2 = cached_search(q32, voxel, table, cache, i)
+    else:
+        p, d2, _, k, sd2, _ = search(q32, voxel, table)
+    q = wp.vec3d(p)
+    n = wp.vec3d()
+    paired = wp.float64(d2) <= rule.max_distance * rule.max_distance
+    if k >= 0 and sd2 <= rule.surfel_range2 and sd2 <= d2:
+        s = wp.vec3d(table.surfel_points[k])
+        normal = wp.vec3d(table.surfel_normals[k])
+        if wp.abs(wp.dot(normal, x - s)) <= rule.max_distance:  # the plane pair takes precedence
+            q = s
+            n = normal
+            paired = True
+    return paired, q, n
+
+
 @wp.kernel
 def icp_system(
     source: wp.array(dtype=wp.vec3),
@@ -372,21 +421,7 @@ def icp_system(
     i = wp.tid()
     while i < source.shape[0]:
         x = wp.transform_point(T, wp.vec3d(source[i]))
-        q32 = wp.vec3(x)
-        if use_cache:
-            p, d2, k, sd2 = cached_search(q32, voxel, table, cache, i)
-        else:
-            p, d2, _, k, sd2, _ = search(q32, voxel, table)
-        q = wp.vec3d(p)
-        n = wp.vec3d()
-        paired = wp.float64(d2) <= rule.max_distance * rule.max_distance
-        if k >= 0 and sd2 <= rule.surfel_range2 and sd2 <= d2:
-            s = wp.vec3d(table.surfel_points[k])
-            normal = wp.vec3d(table.surfel_normals[k])
-            if wp.abs(wp.dot(normal, x - s)) <= rule.max_distance:  # the plane pair takes precedence
-                q = s
-                n = normal
-                paired = True
+        paired, q, n = map_pair(x, voxel, table, cache, i, use_cache, rule)
         if paired:
             H, g, chi2 = add_pair(H, g, chi2, x, q, n, rule.kernel)
             pairs += 1

@@ -38,7 +38,7 @@ import torch
 
 from .._checks import as_points, as_tensor, check_device, check_tensor, check_transform
 from .._timing import stage
-from ..structures.gauss_newton import MIN_PAIRS, DeviceGaussNewton
+from ..structures.gauss_newton import MIN_PAIRS, DeviceGaussNewton, GaussNewtonResult
 from ..structures.sweep import ScanPreprocessor
 from ..structures.voxel_map import VoxelHashMap
 from ..summary import FrontEndSummary
@@ -172,18 +172,14 @@ class KDDOdometry:
             with stage(sweep.timings, "total"):
                 with stage(sweep.timings, "preprocess"):  # crop, deskew with the last motion, subsample at α·v, β·v
                     sweep.clouds = self.preprocess(sweep.points, sweep.stamps, self.motion.delta)
-                best = None
-                if sweep.clouds.source.shape[0] >= self.config.preprocessing.min_points:
-                    self.policy.observe(sweep)
-                    best = self.policy.guess(sweep)  # the prediction, or a front-end's motion where preferred
+                best = self._guess(sweep)  # the prediction, or a front-end's motion where preferred
+                if best is not None:
                     best = self._register(sweep, best)  # scan-to-scan while bootstrapping, else scan-to-map
-                    best = self.policy.second_opinion(sweep, best, self._register)  # in doubt: the front-end's too
-                    self.policy.replace(sweep, best)
-                lost = best is None or best.pose is None  # judge: lost (the prediction stands) ...
-                unexplained = best is not None and self.policy.judge(sweep, best)  # ... or an unexplained jump
-                pose = sweep.prediction if lost else best.pose
-                with stage(sweep.timings, "update"):  # the bootstrap's target, the map, threshold and motion model
-                    self._update(sweep, best, pose, keep=not lost and not unexplained)
+                best, pose, lost, unexplained = self._settle(sweep, best)  # second opinion, judge
+                with stage(sweep.timings, "update"):  # the bootstrap's target, threshold and motion model, the map
+                    frame = self._update(sweep, best, pose, keep=not lost and not unexplained)
+                    if frame is not None:
+                        self.map.integrate(frame, pose, self._uncertainty(frame))
             return self._record(sweep, best, pose, lost, unexplained)
 
     # -- steps ---------------------------------------------------------------------------------------------
@@ -209,10 +205,22 @@ class KDDOdometry:
             stamps = check_tensor("timestamps", as_tensor("timestamps", timestamps, self.device), ndim=1)
             if stamps.shape[0] != points.shape[0]:
                 raise ValueError(f"timestamps has {stamps.shape[0]} rows but points has {points.shape[0]}")
+        return self._start(points, stamps)
+
+    def _start(self, points: torch.Tensor, stamps: torch.Tensor | None) -> Sweep:
+        """The :class:`~.context.Sweep` of checked ``points`` and ``stamps`` (dropped without deskew)."""
         last = self.poses[-1] if self.poses else self.initial_pose
         phase = Phase.of(len(self.poses) - self._skipped, self.config.bootstrap.bootstrap_frames)
         return Sweep(len(self.poses), phase, points, stamps if self.config.preprocessing.deskew else None, last,
                      self.motion.predict(last), self.threshold.sigma)
+
+    def _guess(self, sweep: Sweep) -> Candidate | None:
+        """For a usable sweep (at least ``min_points`` registration points), which the front-ends then observe, the
+        first registration's start (:meth:`~.policy.FrontEndPolicy.guess`); None for another."""
+        if sweep.clouds.source.shape[0] < self.config.preprocessing.min_points:
+            return None
+        self.policy.observe(sweep)
+        return self.policy.guess(sweep)
 
     def _register(self, sweep: Sweep, candidate: Candidate) -> Candidate:
         """Register ``candidate`` from its start: the bootstrap (frames 1 to ``bootstrap_frames``), else scan-to-map
@@ -243,6 +251,11 @@ class KDDOdometry:
         system = self.map.icp_launcher(source, self._gauss_newton, self.threshold.max_distance,
                                        self.threshold.kernel_scale, surfel_range, cache)
         gn = self._gauss_newton.run(system, self.map.local_pose(candidate.start), c.max_iterations, c.tolerance)
+        return self._icp_pose(candidate, gn)
+
+    def _icp_pose(self, candidate: Candidate, gn: GaussNewtonResult) -> np.ndarray | None:
+        """The scan-to-map run ``gn``'s summary into ``candidate``, and its world pose (None when degenerate or with
+        fewer than ``MIN_PAIRS`` pairs)."""
         candidate.iterations, candidate.inliers, candidate.degenerate = gn.iterations, gn.pairs, gn.degenerate
         return None if gn.degenerate or gn.pairs < MIN_PAIRS else self.map.world_pose(gn.transform)
 
@@ -253,19 +266,32 @@ class KDDOdometry:
             return 0.0
         return self.map.support(source, candidate.pose, self.config.validation.guess_support_radius) / source.shape[0]
 
-    def _update(self, sweep: Sweep, best: Candidate | None, pose: np.ndarray, keep: bool) -> None:
+    def _settle(self, sweep: Sweep, best: Candidate | None) -> tuple[Candidate | None, np.ndarray, bool, bool]:
+        """A registration in doubt gets the front-end's second opinion (the better-supported one is kept); then the
+        judgement: ``(best, pose, lost, unexplained)``, lost when nothing registered (the prediction stands),
+        unexplained for an unexplained jump."""
+        if best is not None:
+            best = self.policy.second_opinion(sweep, best, self._register)
+            self.policy.replace(sweep, best)
+        lost = best is None or best.pose is None
+        unexplained = best is not None and self.policy.judge(sweep, best)
+        return best, sweep.prediction if lost else best.pose, lost, unexplained
+
+    def _update(self, sweep: Sweep, best: Candidate | None, pose: np.ndarray, keep: bool) -> torch.Tensor | None:
         """After a registration: at frame 1 the map of the deskewed sweep 0, the bootstrap's next target; for a
-        registered, explained sweep (``keep``) the threshold, the map and the motion model."""
+        registered, explained sweep (``keep``) the threshold and the motion model. Returns the sensor-frame points
+        the map integrates at ``pose`` (``keep``), else None."""
         registered = best is not None and best.pose is not None
         if registered and best.first_sweep is not None:
             self.bootstrap.restart_map(self.map, best.first_sweep, sweep.last)
         clouds = sweep.clouds if best is None else best.clouds
         self.bootstrap.remember(sweep.points, sweep.stamps, clouds, start=sweep.phase.start,
                                 target=registered and sweep.phase.target)
-        if keep:
-            self.threshold.update(np.linalg.inv(best.start) @ pose)
-            self.map.integrate(clouds.frame, pose, self._uncertainty(clouds.frame))
-            self.motion.update(sweep.last, pose, corrected=best.guess == "ransac" and sweep.phase.moving)
+        if not keep:
+            return None
+        self.threshold.update(np.linalg.inv(best.start) @ pose)
+        self.motion.update(sweep.last, pose, corrected=best.guess == "ransac" and sweep.phase.moving)
+        return clouds.frame
 
     def _uncertainty(self, frame: torch.Tensor) -> torch.Tensor | None:
         """The TCKDD saliency of the map points when a saliency gate is set (the network then describes every

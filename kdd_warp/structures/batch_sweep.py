@@ -1,0 +1,121 @@
+"""The sweep pass of many drives at once: :class:`~.sweep.ScanPreprocessor`'s crop, deskew and two-stage subsampling
+over stacked sweeps (``kernels/batch_odometry.py``).
+
+Each drive has its own first-point tables (segments of one buffer), deskew bounds and pose table; a point's drive
+picks them. The flags are scanned over the stacked points, so the compacted outputs come out stacked drive after
+drive, and each drive's rows are those of its single pass. A step costs seven launches, three scans and one host
+read (every drive's three output sizes). Buffers are reused across steps, growing only when a larger batch comes.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+import warp as wp
+
+from .. import _warp
+from .._limits import INT32_MAX
+from ..kernels import batch_odometry as B
+from ..kernels import preprocess as K
+from ..kernels import voxel_hash
+from ..ops.subsample import table_capacity
+from ..se3 import se3_log
+from .batch_voxel_map import stacked_rows
+from .sweep import ScanPreprocessor, SweepClouds
+
+
+class BatchPreprocessor:
+    """The pass of ``preprocess`` (a :class:`ScanPreprocessor`: ranges, voxel sizes, device) over many sweeps."""
+
+    def __init__(self, preprocess: ScanPreprocessor):
+        self.min_range, self.max_range = preprocess.min_range, preprocess.max_range
+        self.voxel_a, self.voxel_b = preprocess.voxel_a, preprocess.voxel_b
+        self.device = preprocess.device
+        self._shape = (-1, -1, -1)  # drives, points, table capacity allocated
+
+    def _allocate(self, drives: int, n: int, capacity: int) -> None:
+        d = self.device
+        self._keys = torch.empty(2 * drives * capacity, dtype=torch.int64, device=d)
+        self._first = torch.empty(2 * drives * capacity, dtype=torch.int32, device=d)
+        self._ints = torch.empty(8 * n, dtype=torch.int32, device=d)  # slots [2, n], flags [3, n], ranks [3, n]
+        self._moved = torch.empty((n, 3), dtype=torch.float32, device=d)
+        self._counts = torch.zeros(3, dtype=torch.int32, device=d)
+        self._bounds = torch.empty((drives, 2), dtype=torch.float64, device=d)
+        self._rotations = torch.empty((drives, K.TABLE, 3, 3), dtype=torch.float64, device=d)
+        self._translations = torch.empty((drives, K.TABLE, 3), dtype=torch.float64, device=d)
+        self._shape = (drives, n, capacity)
+
+    def __call__(self, points: Sequence[torch.Tensor], stamps: Sequence[torch.Tensor | None],
+                 motions: Sequence[np.ndarray]) -> list[SweepClouds]:
+        """Per drive, ``ScanPreprocessor(points[d], stamps[d], motions[d])``: ``points[d]`` ``[N_d, 3]``
+        float32/float64 on the device, optional ``stamps[d]`` ``[N_d]`` (None: no deskew), ``motions[d]`` 4×4.
+        Unchecked (the pipeline validates)."""
+        counts = [p.shape[0] for p in points]
+        total = sum(counts)
+        if total == 0:
+            empty = torch.zeros((0, 3), dtype=torch.float32, device=self.device)
+            return [SweepClouds(empty, empty, empty) for _ in points]
+        drives, capacity = len(points), table_capacity(max(counts))
+        if drives > self._shape[0] or total > self._shape[1] or capacity > self._shape[2]:
+            self._allocate(max(drives, self._shape[0]), max(total, self._shape[1]), max(capacity, self._shape[2]))
+        size = 2 * drives * capacity
+        keys, first = self._keys[:size].view(2, drives, capacity), self._first[:size].view(2, drives, capacity)
+        slots, flags, ranks = self._ints[:8 * total].view(8, total).split([2, 3, 3])
+        p32 = torch.cat([p.float() for p in points]).contiguous()
+        drive, starts = stacked_rows(counts, self.device)
+        deskewed = [s is not None for s in stamps]
+        stacked_stamps = torch.cat([s.double() if s is not None else torch.zeros(n, dtype=torch.float64,
+                                                                                device=self.device)
+                                    for s, n in zip(stamps, counts, strict=True)]).contiguous()
+        xi = np.stack([se3_log(m) for m in motions])
+        w = _warp.to_warp
+        with _warp.scoped(p32) as device:
+            w(keys).fill_(-1)  # Warp fills on torch's stream: no torch thread pool on the hot path
+            w(first).fill_(INT32_MAX)
+            stages = [[self._first_points(s, d, keys, first, slots) for d in range(drives)] for s in range(2)]
+            stage_a, stage_b = (wp.array(t, dtype=voxel_hash.FirstPoints, device=device) for t in stages)
+            no_stamps = w(torch.empty(0, dtype=torch.float64, device=self.device))
+            deskews = []
+            for d in range(drives):
+                deskew = K.Deskew()
+                deskew.bounds, deskew.rotations = w(self._bounds[d]), w(self._rotations[d], wp.mat33d)
+                deskew.translations = w(self._translations[d], wp.vec3d)
+                deskew.stamps = w(stacked_stamps) if deskewed[d] else no_stamps
+                deskews.append(deskew)
+            deskews = wp.array(deskews, dtype=K.Deskew, device=device)
+            drive_w = w(drive)
+            if any(deskewed):
+                self._bounds[:drives, 0], self._bounds[:drives, 1] = math.inf, -math.inf
+                wp.launch(B.stamp_ranges, total, device=device, inputs=[drive_w, deskews])
+                wp.launch(B.sweep_tables, (drives, K.TABLE), device=device,
+                          inputs=[wp.array(xi[:, :3], dtype=wp.vec3d, device=device),
+                                  wp.array(xi[:, 3:], dtype=wp.vec3d, device=device), deskews])
+            moved = w(self._moved[:total], wp.vec3)
+            wp.launch(B.crop_deskew_voxelize, total, device=device,
+                      inputs=[w(p32, wp.vec3), drive_w, self.min_range, self.max_range, deskews,
+                              wp.float64(self.voxel_a), stage_a, moved])
+            wp.launch(B.voxelize_firsts, total, device=device,
+                      inputs=[drive_w, stage_a, moved, wp.float64(self.voxel_b), stage_b, w(flags)])
+            wp.launch(B.mark_stage_b, total, device=device, inputs=[drive_w, stage_b, w(flags)])
+            for level in range(3):
+                wp.utils.array_scan(w(flags[level]), w(ranks[level]), inclusive=False)
+            out = torch.empty((3, total, 3), dtype=torch.float32, device=self.device)  # the caller keeps the outputs
+            levels = K.Levels()
+            levels.flags, levels.ranks, levels.counts = w(flags), w(ranks), w(self._counts)
+            wp.launch(K.compact, total, device=device, inputs=[moved, levels, w(out, wp.vec3)])
+        rows = torch.cat([ranks, ranks[:, -1:] + flags[:, -1:]], 1)  # each point's output row, and the total
+        ends = rows[:, starts.long()].tolist()  # the one host read: each drive's first row per level, the total
+        return [SweepClouds(*(out[level, ends[level][d]:ends[level][d + 1]] for level in range(3)))
+                for d in range(drives)]
+
+    @staticmethod
+    def _first_points(stage: int, d: int, keys: torch.Tensor, first: torch.Tensor,
+                      slots: torch.Tensor) -> voxel_hash.FirstPoints:
+        """Drive ``d``'s first-point table of ``stage``: its segments of the tables, the stacked slots."""
+        table = voxel_hash.FirstPoints()
+        table.keys, table.first, table.slot = (_warp.to_warp(keys[stage, d]), _warp.to_warp(first[stage, d]),
+                                               _warp.to_warp(slots[stage]))
+        return table

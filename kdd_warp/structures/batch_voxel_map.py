@@ -1,0 +1,170 @@
+"""The voxel maps of many drives, updated and searched together (``kernels/batch_odometry.py``).
+
+:class:`VoxelMaps` keeps each drive's :class:`~.voxel_map.VoxelHashMap` (its own table, origin and growth) and runs
+the map's hot steps for a set of drives in one launch each: the scan-to-map systems and the support counts of
+stacked sources, and the integration of stacked sweeps (keys, a sort by drive then key, the run insert, the
+surfel fit, the far-voxel removal). A drive's map ends as the single map's would: its contents do not depend on
+its table's capacity, which the batch may grow earlier than the single map does (before an insert, so that no
+claim is refused). Recentring and growth stay per drive (rare).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import numpy as np
+import torch
+import warp as wp
+
+from .. import _warp
+from ..kernels import batch_odometry as B
+from ..kernels import voxel_map as K
+from .batch_gauss_newton import BatchGaussNewton
+from .gauss_newton import CUDA_THREADS
+from .voxel_map import HARD_LIMIT, LOAD_LIMIT, VoxelHashMap, _position
+
+
+def stacked_rows(counts: Sequence[int], device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """Of clouds of ``counts`` rows stacked: ``(drive, starts)``, each row's position in ``counts`` (int32 ``[P]``)
+    and each cloud's first row (int32 ``[len(counts) + 1]``, the total last)."""
+    sizes = torch.as_tensor(list(counts), dtype=torch.int64)
+    starts = torch.zeros(len(counts) + 1, dtype=torch.int32)
+    starts[1:] = torch.cumsum(sizes, 0)
+    drive = torch.repeat_interleave(torch.arange(len(counts), dtype=torch.int32), sizes)
+    return drive.to(device), starts.to(device)
+
+
+class VoxelMaps:
+    """The drives' ``maps`` (one :class:`VoxelHashMap` each, one device, one configuration); methods take the
+    drives they act on (indices into ``maps``), in the order of the stacked clouds they are given."""
+
+    def __init__(self, maps: Sequence[VoxelHashMap]):
+        self.maps = list(maps)
+        first = self.maps[0]
+        self.device = first.device
+        self._wdevice = _warp.device_name(self.device)
+        self.voxel_size = first.voxel_size
+
+    def tables(self, drives: Sequence[int]) -> wp.array:
+        """The drives' current tables as a Warp array of :class:`~kdd_warp.kernels.voxel_map.VoxelTable`."""
+        return wp.array([self.maps[d]._table for d in drives], dtype=K.VoxelTable, device=self._wdevice)
+
+    def _width(self, drives: Sequence[int]) -> int:
+        return max(self.maps[d].capacity for d in drives)
+
+    def stats(self, drives: Sequence[int]) -> list[tuple[int, int]]:
+        """Each drive's ``(live voxels, claimed slots)``: one launch, one host read."""
+        if not drives:
+            return []
+        stats = torch.zeros((len(drives), 2), dtype=torch.int32, device=self.device)
+        with _warp.scoped(stats) as device:
+            wp.launch(B.table_stats, (len(drives), self._width(drives)), device=device,
+                      inputs=[self.tables(drives), _warp.to_warp(stats)])
+        return [tuple(row) for row in stats.tolist()]
+
+    def icp_launcher(self, drives: Sequence[int], source: torch.Tensor, counts: Sequence[int], gn: BatchGaussNewton,
+                     max_distances: Sequence[float], kernel_scales: Sequence[float], surfel_range: float,
+                     cache: K.SearchCache | None = None) -> Callable[[], None]:
+        """A recorded launch of every drive's scan-to-map system (as :meth:`VoxelHashMap.icp_launcher`, per drive
+        its ``max_distances`` and ``kernel_scales``) over the stacked sensor-frame float32 ``source`` (``counts``
+        rows per drive) on ``gn``'s runs of ``drives``; ``cache``: a stacked search cache
+        (:meth:`VoxelHashMap.search_cache` of the total rows). Unchecked (hot path)."""
+        cache = self.maps[0].search_cache(0) if cache is None else cache
+        rules = []
+        for max_distance, kernel_scale in zip(max_distances, kernel_scales, strict=True):
+            rule = K.PairRule()
+            rule.max_distance, rule.surfel_range2, rule.kernel = (wp.float64(max_distance), surfel_range**2,
+                                                                  wp.float64(kernel_scale))
+            rules.append(rule)
+        _, starts = stacked_rows(counts, self.device)
+        threads = 1 if self.device.type == "cpu" else max(1, min(max(counts), CUDA_THREADS))
+        with _warp.scoped(source) as device:
+            launch = wp.launch(B.icp_systems, (len(drives), threads), device=device, record_cmd=True,
+                               inputs=[_warp.to_warp(source, wp.vec3), _warp.to_warp(starts),
+                                       wp.float64(self.voxel_size), self.tables(drives), cache,
+                                       wp.array(rules, dtype=K.PairRule, device=device), threads,
+                                       gn.runs(drives)])
+        return launch.launch
+
+    def support(self, drives: Sequence[int], source: torch.Tensor, counts: Sequence[int], poses: Sequence[np.ndarray],
+                radius: float, gn: BatchGaussNewton) -> list[int]:
+        """Per drive, :meth:`VoxelHashMap.support` of its rows of ``source`` at its world ``poses``: one launch,
+        one host read."""
+        launch = self.icp_launcher(drives, source, counts, gn, [radius] * len(drives), [radius] * len(drives), radius)
+        local = [self.maps[d].local_pose(pose) for d, pose in zip(drives, poses, strict=True)]
+        return gn.evaluate(launch, drives, local)
+
+    def integrate(self, drives: Sequence[int], points: torch.Tensor, counts: Sequence[int],
+                  poses: Sequence[np.ndarray]) -> dict[int, Exception]:
+        """:meth:`VoxelHashMap.integrate` of each drive's rows of the stacked sensor-frame ``points`` at its
+        4×4 ``T_world_sensor`` pose. A drive whose recentring or growth raises is left out, its error returned
+        (drive → exception); the others are integrated."""
+        failed: dict[int, Exception] = {}
+        rows = dict(zip(drives, zip(np.cumsum([0, *counts])[:-1].tolist(), counts, strict=True), strict=True))
+        for d, pose in zip(drives, poses, strict=True):
+            m = self.maps[d]
+            try:
+                _position(pose[:3, 3])
+                if np.linalg.norm(pose[:3, 3] - m.origin) > m.recenter_distance:
+                    m.recenter(pose[:3, 3])
+            except Exception as e:  # noqa: BLE001 - the drive leaves the batch with its error
+                failed[d] = e
+        ready = [d for d in drives if d not in failed]
+        for d, (live, used) in zip(ready, self.stats(ready), strict=True):
+            m, n = self.maps[d], rows[d][1]
+            try:  # room for every point to open a voxel: no claim is refused
+                if used + n > int(HARD_LIMIT * m.capacity):
+                    m._grow_for(live + n)
+                elif used > LOAD_LIMIT * m.capacity:
+                    m._grow_for(live)
+            except Exception as e:  # noqa: BLE001
+                failed[d] = e
+        if failed:
+            keep = [j for j, d in enumerate(drives) if d not in failed]
+            index = [torch.arange(start, start + n) for start, n in (rows[drives[j]] for j in keep)]
+            points = points[torch.cat(index).to(self.device)] if keep else points[:0]
+            drives, counts, poses = ([x[j] for j in keep] for x in (drives, counts, poses))
+        if drives:
+            self._integrate(drives, points, counts, poses)
+        return failed
+
+    def _integrate(self, drives: Sequence[int], points: torch.Tensor, counts: Sequence[int],
+                   poses: Sequence[np.ndarray]) -> None:
+        maps = [self.maps[d] for d in drives]
+        first = maps[0]
+        tables = self.tables(drives)
+        n = points.shape[0]
+        with _warp.scoped(points) as device:
+            if n:
+                w = _warp.to_warp
+                drive, starts = stacked_rows(counts, self.device)
+                transforms = torch.as_tensor(np.stack([m.local_pose(p) for m, p in zip(maps, poses, strict=True)]),
+                                             dtype=torch.float64).to(self.device)
+                moved = torch.empty((n, 3), dtype=torch.float32, device=self.device)
+                keys = torch.empty(n, dtype=torch.int64, device=self.device)
+                wp.launch(B.insert_keys, n, device=device,
+                          inputs=[w(points.float().contiguous(), wp.vec3), w(drive), w(transforms, wp.mat44d),
+                                  wp.float64(self.voxel_size), w(moved, wp.vec3), w(keys)])
+                sorted_keys, rows = torch.sort(keys, stable=True)  # by key, then by drive: per drive by key, stably
+                _, by_drive = torch.sort(drive[rows], stable=True)
+                order, sorted_keys = rows[by_drive], sorted_keys[by_drive]
+                rules = []
+                for m in maps:
+                    rule = K.InsertRule()
+                    rule.point_max_uncertainty, rule.voxel_max_uncertainty = (m.point_max_uncertainty,
+                                                                              m.voxel_max_uncertainty)
+                    rule.min_distance2, rule.max_used = m.min_point_distance**2, int(HARD_LIMIT * m.capacity)
+                    rules.append(rule)
+                refused = torch.zeros(n, dtype=torch.int32, device=self.device)  # none: the tables have room
+                wp.launch(B.insert_runs, n, device=device,
+                          inputs=[w(sorted_keys), w(order), w(drive), w(starts), w(moved, wp.vec3),
+                                  w(torch.empty(0, device=self.device)), tables,
+                                  wp.array(rules, dtype=K.InsertRule, device=device), w(refused)])
+            width = self._width(drives)
+            wp.launch(B.fit_surfels, (len(drives), width), device=device,
+                      inputs=[tables, first.surfel_min_points, wp.float64(first.plane_tolerance),
+                              wp.float64((0.1 * self.voxel_size) ** 2)])
+            positions = np.stack([p[:3, 3] - m.origin for m, p in zip(maps, poses, strict=True)])
+            wp.launch(B.remove_far, (len(drives), width), device=device,
+                      inputs=[tables, wp.float64(self.voxel_size),
+                              wp.array(positions, dtype=wp.vec3d, device=device), wp.float64(first.max_range)])
