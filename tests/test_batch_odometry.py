@@ -132,6 +132,19 @@ def test_icp_batch_equals_single_runs(device):
     assert batch.poses == [[], [], []] and all(d.map.empty for d in batch.drives)
 
 
+@pytest.mark.parametrize("config", [OdometryConfig(), OdometryConfig(mode="fpfh", front_end_schedule="always")],
+                         ids=["default", "fpfh-always"])
+def test_front_end_modes_equal_single_runs(device, config):
+    """The default mode (TCKDD second opinions in doubt) and FPFH on every sweep: a sensor dropout in drive 0
+    puts its registration in doubt, and the front-end's guess, registered per drive, is taken."""
+    seq = drive_sweeps(1, 10)
+    drives = [(seq[:4] + seq[7:], schedule(7, 7), True), (drive_sweeps(2, 6), schedule(7, 6, first=1), False)]
+    batch, singles = run_both(device, config, drives)
+    assert_same_runs(batch, singles, exact=device == "cpu")
+    if config.front_end.front_end_schedule == "doubt":
+        assert batch.drives[0].frames[4].doubt and batch.drives[0].frames[4].guess == "ransac"
+
+
 def test_far_origin_drives(device):
     """Drives 5e6 m from the origin equal their single runs, and their motion that of a drive at the origin."""
     start = np.eye(4)
