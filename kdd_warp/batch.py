@@ -132,6 +132,13 @@ def sources_from(paths: Iterable[Path | str], kitti_ids: Iterable[str | int] | N
     return [SequenceSource(paths[0], f"{k:02d}" if isinstance(k, int) else str(k), columns=columns) for k in kitti_ids]
 
 
+def group_sequences(lengths: Iterable[int], per_group: int) -> list[list[int]]:
+    """The sequences (by index) in groups of ``per_group`` that step together: the longest first, so each group's
+    sequences end close together (a group lasts as long as its longest one)."""
+    order = sorted(range(len(lengths := list(lengths))), key=lambda i: -lengths[i])
+    return [order[i:i + per_group] for i in range(0, len(order), per_group)]
+
+
 def run_batch(sources: Iterable[SequenceSource | Path | str], out: Path | str, config: OdometryConfig | None = None,
               device: str = "cpu", workers: int | None = None, address: str | None = None,
               max_frames: int | None = None, save_map: str | None = None, progress: bool = True,

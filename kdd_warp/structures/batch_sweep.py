@@ -40,13 +40,46 @@ class BatchPreprocessor:
         d = self.device
         self._keys = torch.empty(2 * drives * capacity, dtype=torch.int64, device=d)
         self._first = torch.empty(2 * drives * capacity, dtype=torch.int32, device=d)
-        self._ints = torch.empty(8 * n, dtype=torch.int32, device=d)  # slots [2, n], flags [3, n], ranks [3, n]
+        self._slots = torch.empty((2, n), dtype=torch.int32, device=d)
+        self._ints = torch.empty(6 * n, dtype=torch.int32, device=d)  # flags [3, n], ranks [3, n]
+        self._stamps = torch.empty(n, dtype=torch.float64, device=d)
         self._moved = torch.empty((n, 3), dtype=torch.float32, device=d)
         self._counts = torch.zeros(3, dtype=torch.int32, device=d)
         self._bounds = torch.empty((drives, 2), dtype=torch.float64, device=d)
         self._rotations = torch.empty((drives, K.TABLE, 3, 3), dtype=torch.float64, device=d)
         self._translations = torch.empty((drives, K.TABLE, 3), dtype=torch.float64, device=d)
         self._shape = (drives, n, capacity)
+        self._structs: dict[tuple, tuple[wp.array, wp.array, wp.array]] = {}
+
+    def _tables(self, drives: int, capacity: int, deskewed: tuple[bool, ...]) -> tuple[wp.array, wp.array, wp.array]:
+        """The drives' stage-A and stage-B first-point tables (their segments of the tables, the stacked slots) and
+        their :class:`~kdd_warp.kernels.preprocess.Deskew` (stamps: the stacked ones where ``deskewed``), as Warp
+        arrays; kept for the next call of the same shape."""
+        key = (drives, capacity, deskewed)
+        if key not in self._structs:
+            if len(self._structs) >= 64:
+                self._structs.clear()
+            w, device = _warp.to_warp, _warp.device_name(self.device)
+            size = 2 * drives * capacity
+            keys, first = self._keys[:size].view(2, drives, capacity), self._first[:size].view(2, drives, capacity)
+            stages = []
+            for stage in range(2):
+                tables = []
+                for d in range(drives):
+                    table = voxel_hash.FirstPoints()
+                    table.keys, table.first, table.slot = w(keys[stage, d]), w(first[stage, d]), w(self._slots[stage])
+                    tables.append(table)
+                stages.append(wp.array(tables, dtype=voxel_hash.FirstPoints, device=device))
+            no_stamps = w(torch.empty(0, dtype=torch.float64, device=self.device))
+            deskews = []
+            for d in range(drives):
+                deskew = K.Deskew()
+                deskew.bounds, deskew.rotations = w(self._bounds[d]), w(self._rotations[d], wp.mat33d)
+                deskew.translations = w(self._translations[d], wp.vec3d)
+                deskew.stamps = w(self._stamps) if deskewed[d] else no_stamps
+                deskews.append(deskew)
+            self._structs[key] = (*stages, wp.array(deskews, dtype=K.Deskew, device=device))
+        return self._structs[key]
 
     def __call__(self, points: Sequence[torch.Tensor], stamps: Sequence[torch.Tensor | None],
                  motions: Sequence[np.ndarray]) -> list[SweepClouds]:
@@ -62,37 +95,28 @@ class BatchPreprocessor:
         if drives > self._shape[0] or total > self._shape[1] or capacity > self._shape[2]:
             self._allocate(max(drives, self._shape[0]), max(total, self._shape[1]), max(capacity, self._shape[2]))
         size = 2 * drives * capacity
-        keys, first = self._keys[:size].view(2, drives, capacity), self._first[:size].view(2, drives, capacity)
-        slots, flags, ranks = self._ints[:8 * total].view(8, total).split([2, 3, 3])
+        flags, ranks = self._ints[:6 * total].view(6, total).split([3, 3])
         p32 = torch.cat([p.float() for p in points]).contiguous()
         drive, starts = stacked_rows(counts, self.device)
-        deskewed = [s is not None for s in stamps]
-        stacked_stamps = torch.cat([s.double() if s is not None else torch.zeros(n, dtype=torch.float64,
-                                                                                device=self.device)
-                                    for s, n in zip(stamps, counts, strict=True)]).contiguous()
-        xi = np.stack([se3_log(m) for m in motions])
+        deskewed = tuple(s is not None for s in stamps)
+        row = 0
+        for s, n in zip(stamps, counts, strict=True):
+            if s is not None:
+                self._stamps[row:row + n] = s
+            row += n
         w = _warp.to_warp
         with _warp.scoped(p32) as device:
-            w(keys).fill_(-1)  # Warp fills on torch's stream: no torch thread pool on the hot path
-            w(first).fill_(INT32_MAX)
-            stages = [[self._first_points(s, d, keys, first, slots) for d in range(drives)] for s in range(2)]
-            stage_a, stage_b = (wp.array(t, dtype=voxel_hash.FirstPoints, device=device) for t in stages)
-            no_stamps = w(torch.empty(0, dtype=torch.float64, device=self.device))
-            deskews = []
-            for d in range(drives):
-                deskew = K.Deskew()
-                deskew.bounds, deskew.rotations = w(self._bounds[d]), w(self._rotations[d], wp.mat33d)
-                deskew.translations = w(self._translations[d], wp.vec3d)
-                deskew.stamps = w(stacked_stamps) if deskewed[d] else no_stamps
-                deskews.append(deskew)
-            deskews = wp.array(deskews, dtype=K.Deskew, device=device)
+            w(self._keys[:size]).fill_(-1)  # Warp fills on torch's stream: no torch thread pool on the hot path
+            w(self._first[:size]).fill_(INT32_MAX)
+            stage_a, stage_b, deskews = self._tables(drives, capacity, deskewed)
             drive_w = w(drive)
             if any(deskewed):
+                xi = np.stack([se3_log(m) for m in motions])
                 self._bounds[:drives, 0], self._bounds[:drives, 1] = math.inf, -math.inf
                 wp.launch(B.stamp_ranges, total, device=device, inputs=[drive_w, deskews])
                 wp.launch(B.sweep_tables, (drives, K.TABLE), device=device,
-                          inputs=[wp.array(xi[:, :3], dtype=wp.vec3d, device=device),
-                                  wp.array(xi[:, 3:], dtype=wp.vec3d, device=device), deskews])
+                          inputs=[wp.array(np.ascontiguousarray(xi[:, :3]), dtype=wp.vec3d, device=device),
+                                  wp.array(np.ascontiguousarray(xi[:, 3:]), dtype=wp.vec3d, device=device), deskews])
             moved = w(self._moved[:total], wp.vec3)
             wp.launch(B.crop_deskew_voxelize, total, device=device,
                       inputs=[w(p32, wp.vec3), drive_w, self.min_range, self.max_range, deskews,
@@ -110,12 +134,3 @@ class BatchPreprocessor:
         ends = rows[:, starts.long()].tolist()  # the one host read: each drive's first row per level, the total
         return [SweepClouds(*(out[level, ends[level][d]:ends[level][d + 1]] for level in range(3)))
                 for d in range(drives)]
-
-    @staticmethod
-    def _first_points(stage: int, d: int, keys: torch.Tensor, first: torch.Tensor,
-                      slots: torch.Tensor) -> voxel_hash.FirstPoints:
-        """Drive ``d``'s first-point table of ``stage``: its segments of the tables, the stacked slots."""
-        table = voxel_hash.FirstPoints()
-        table.keys, table.first, table.slot = (_warp.to_warp(keys[stage, d]), _warp.to_warp(first[stage, d]),
-                                               _warp.to_warp(slots[stage]))
-        return table

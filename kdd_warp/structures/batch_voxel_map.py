@@ -44,23 +44,36 @@ class VoxelMaps:
         self.device = first.device
         self._wdevice = _warp.device_name(self.device)
         self.voxel_size = first.voxel_size
+        self._tables: dict[tuple[int, ...], tuple[list[K.VoxelTable], wp.array]] = {}
+        self._stats: dict[int, tuple[K.VoxelTable, int, int]] = {}  # drive -> (its table, live voxels, claimed)
 
     def tables(self, drives: Sequence[int]) -> wp.array:
-        """The drives' current tables as a Warp array of :class:`~kdd_warp.kernels.voxel_map.VoxelTable`."""
-        return wp.array([self.maps[d]._table for d in drives], dtype=K.VoxelTable, device=self._wdevice)
+        """The drives' current tables as a Warp array of :class:`~kdd_warp.kernels.voxel_map.VoxelTable` (kept
+        while no drive's table changes: a rehash or a clear makes a new one)."""
+        key, current = tuple(drives), [self.maps[d]._table for d in drives]
+        kept = self._tables.get(key)
+        if kept is None or any(a is not b for a, b in zip(kept[0], current, strict=True)):
+            if len(self._tables) >= 64:  # drives come and go: keep the recent subsets only
+                self._tables.clear()
+            kept = self._tables[key] = (current, wp.array(current, dtype=K.VoxelTable, device=self._wdevice))
+        return kept[1]
 
     def _width(self, drives: Sequence[int]) -> int:
         return max(self.maps[d].capacity for d in drives)
 
     def stats(self, drives: Sequence[int]) -> list[tuple[int, int]]:
-        """Each drive's ``(live voxels, claimed slots)``: one launch, one host read."""
-        if not drives:
-            return []
-        stats = torch.zeros((len(drives), 2), dtype=torch.int32, device=self.device)
-        with _warp.scoped(stats) as device:
-            wp.launch(B.table_stats, (len(drives), self._width(drives)), device=device,
-                      inputs=[self.tables(drives), _warp.to_warp(stats)])
-        return [tuple(row) for row in stats.tolist()]
+        """Each drive's ``(live voxels, claimed slots)``: one launch and one host read for the drives whose table
+        changed since it was last counted (an integration here, a rehash or a clear: maps change only so while
+        they are batched)."""
+        missing = [d for d in drives if self._stats.get(d, (None,))[0] is not self.maps[d]._table]
+        if missing:
+            stats = torch.zeros((len(missing), 2), dtype=torch.int32, device=self.device)
+            with _warp.scoped(stats) as device:
+                wp.launch(B.table_stats, (len(missing), self._width(missing)), device=device,
+                          inputs=[self.tables(missing), _warp.to_warp(stats)])
+            for d, (live, used) in zip(missing, stats.tolist(), strict=True):
+                self._stats[d] = (self.maps[d]._table, live, used)
+        return [self._stats[d][1:] for d in drives]
 
     def icp_launcher(self, drives: Sequence[int], source: torch.Tensor, counts: Sequence[int], gn: BatchGaussNewton,
                      max_distances: Sequence[float], kernel_scales: Sequence[float], surfel_range: float,
@@ -131,6 +144,8 @@ class VoxelMaps:
     def _integrate(self, drives: Sequence[int], points: torch.Tensor, counts: Sequence[int],
                    poses: Sequence[np.ndarray]) -> None:
         maps = [self.maps[d] for d in drives]
+        for d in drives:
+            self._stats.pop(d, None)
         first = maps[0]
         tables = self.tables(drives)
         n = points.shape[0]

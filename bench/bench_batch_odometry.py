@@ -1,0 +1,174 @@
+"""Aggregate throughput of :class:`~kdd_warp.BatchOdometry`: K drives on one device stepping together.
+
+For each K (default 1, 2, 4, 8, 16) a batch of K drives registers ``--frames`` distorted synthetic sweeps each (with
+timestamps); the first ``--warmup`` steps (kernel loading, the first motion, the bootstrap) are not timed, and the
+steady steps' aggregate frames/s is ``K × steps / seconds``, the best of ``--rounds`` runs. Drive ``k`` drives
+scene ``k mod 4`` from frame ``2·(k div 4)`` on (distinct sweeps, four scenes cast). Beside them: one
+``KDDOdometry`` on drive 0's sweeps (the single path). Memory per drive: the maps' table bytes, and on CUDA the
+peak device memory of the run over the K drives (the sweeps, uploaded first, not counted). On the CPU Warp's
+kernels are single-threaded and torch runs one thread: the figures are per CPU core.
+
+Then the projection for the 11 KITTI odometry training sequences on an 8-GPU node at each K's measured per-drive
+rate (aggregate / K): list scheduling of the sequences over 8·K slots (a slot takes the next sequence when its drive
+ends) and the static groups of ``kdd-warp odometry --ray --per-gpu K`` (K sequences a task, the longest first; a
+task lasts as long as its longest sequence), beside one drive per card (K = 1). Conservative: a card with fewer than
+K drives left steps them at the K-drive rate.
+
+Run: ``python bench/bench_batch_odometry.py --device cuda --json OUT.json`` (no Ray, no Open3D).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import heapq
+import json
+import platform
+import time
+
+import numpy as np
+import torch
+import warp as wp
+
+from kdd_warp import BatchOdometry, KDDOdometry, OdometryConfig
+from kdd_warp.batch import group_sequences
+from kdd_warp.datasets.synthetic import SyntheticScene, simulate_scan
+
+KITTI_LENGTHS = (4541, 1101, 4661, 801, 271, 2761, 1101, 1101, 4071, 1591, 1201)  # sequences 00-10
+SCENES = 4
+GPUS = 8
+
+
+def drives(n_drives: int, frames: int, n_azimuth: int, device: str) -> list[list[tuple[torch.Tensor, torch.Tensor]]]:
+    """``n_drives`` sweep lists of ``frames`` (points, timestamps) on ``device``."""
+    per_scene = frames + 2 * ((n_drives - 1) // SCENES)
+    scans = []
+    for seed in range(min(n_drives, SCENES)):
+        scene = SyntheticScene(seed=seed + 1, n_frames=per_scene, speed=10.0, rate_hz=10.0)
+        world = scene.trajectory.poses(scene.frame_time(np.arange(per_scene)))
+        scans.append([simulate_scan(scene, world[i], scene.sweep_poses(i, n_azimuth), n_azimuth, 0.01, seed=i)
+                      for i in range(per_scene)])
+    out = []
+    for k in range(n_drives):
+        first = 2 * (k // SCENES)
+        out.append([(torch.as_tensor(f.points, device=device), torch.as_tensor(f.timestamps, device=device))
+                    for f in scans[k % SCENES][first:first + frames]])
+    return out
+
+
+def sync(device: str) -> None:
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def table_bytes(odometry: KDDOdometry) -> int:
+    m = odometry.map
+    return m.capacity * (40 + 12 * m.max_points_per_voxel)
+
+
+def run_batch(config: OdometryConfig, sweeps: list, warmup: int, device: str) -> dict:
+    k = len(sweeps)
+    if device.startswith("cuda"):
+        torch.cuda.reset_peak_memory_stats()
+        base = torch.cuda.memory_allocated()
+    batch = BatchOdometry(config, k, device=device)
+    steps = len(sweeps[0])
+    for step in range(steps):
+        if step == warmup:
+            sync(device)
+            start = time.perf_counter()
+        batch.register_frames([s[step][0] for s in sweeps], [s[step][1] for s in sweeps])
+    sync(device)
+    seconds = time.perf_counter() - start
+    row = {"drives": k, "fps": k * (steps - warmup) / seconds, "step_ms": 1e3 * seconds / (steps - warmup),
+           "map_table_bytes_per_drive": float(np.mean([table_bytes(d) for d in batch.drives])),
+           "lost": sum(r.lost for d in batch.drives for r in d.frames), "errors": sum(e is not None for e in batch.errors)}
+    if device.startswith("cuda"):
+        row["peak_bytes_per_drive"] = (torch.cuda.max_memory_allocated() - base) / k
+    return row
+
+
+def run_single(config: OdometryConfig, sweeps: list, warmup: int, device: str) -> float:
+    odometry = KDDOdometry(config, device)
+    for step, (points, stamps) in enumerate(sweeps):
+        if step == warmup:
+            sync(device)
+            start = time.perf_counter()
+        odometry.register_frame(points, stamps)
+    sync(device)
+    return (len(sweeps) - warmup) / (time.perf_counter() - start)
+
+
+def list_schedule(lengths, slots: int, fps: float) -> float:
+    """Wall seconds of the sequences ``lengths`` (sweeps) over ``slots`` drives each stepping at ``fps``: a free slot
+    takes the longest sequence left."""
+    loads = [0.0] * slots
+    for n in sorted(lengths, reverse=True):
+        heapq.heapreplace(loads, loads[0] + n)
+    return max(loads) / fps
+
+
+def static_groups(lengths, k: int, gpus: int, fps: float) -> float:
+    """Wall seconds of ``--per-gpu k`` tasks (groups of :func:`kdd_warp.batch.group_sequences`) over ``gpus``
+    cards: a task lasts its longest sequence at ``fps`` per drive; a free card takes the longest task left."""
+    tasks = sorted((max(lengths[i] for i in g) for g in group_sequences(lengths, k)), reverse=True)
+    return list_schedule(tasks, gpus, fps)
+
+
+def projection(rows: list[dict]) -> list[dict]:
+    base = next((r for r in rows if r["drives"] == 1), rows[0])
+    one_per_card = list_schedule(KITTI_LENGTHS, GPUS, base["fps"] / base["drives"])
+    out = []
+    for r in rows:
+        rate = r["fps"] / r["drives"]
+        listed = list_schedule(KITTI_LENGTHS, GPUS * r["drives"], rate)
+        out.append({"drives_per_card": r["drives"], "per_drive_fps": rate, "list_scheduling_s": listed,
+                    "ray_groups_s": static_groups(KITTI_LENGTHS, r["drives"], GPUS, rate),
+                    "one_drive_per_card_s": one_per_card, "speedup": one_per_card / listed})
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--drives", default="1,2,4,8,16")
+    parser.add_argument("--mode", default="icp", help="odometry mode (icp, fpfh, tckdd, auto)")
+    parser.add_argument("--frames", type=int, default=16)
+    parser.add_argument("--warmup", type=int, default=6)
+    parser.add_argument("--azimuth", type=int, default=2000, help="azimuth columns per sweep (2000: ~125 k points)")
+    parser.add_argument("--rounds", type=int, default=2)
+    parser.add_argument("--json", help="write the results here")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    counts = [int(k) for k in args.drives.split(",")]
+    config = OdometryConfig(mode=args.mode)
+    sweeps = drives(max(counts), args.frames, args.azimuth, args.device)
+    points = float(np.mean([p.shape[0] for s in sweeps for p, _ in s]))
+    print(f"{args.device}: {points:.0f} points per sweep, {args.frames} steps ({args.warmup} not timed), "
+          f"mode {args.mode}")
+    single = max(run_single(config, sweeps[0], args.warmup, args.device) for _ in range(args.rounds))
+    print(f"single KDDOdometry: {single:.1f} frames/s")
+    rows = []
+    for k in counts:
+        runs = [run_batch(config, sweeps[:k], args.warmup, args.device) for _ in range(args.rounds)]
+        row = max(runs, key=lambda r: r["fps"])
+        rows.append(row)
+        memory = f", peak {row['peak_bytes_per_drive'] / 2**20:.0f} MiB" if "peak_bytes_per_drive" in row else ""
+        print(f"K={k:3d}: {row['fps']:8.1f} frames/s aggregate, {row['step_ms']:7.1f} ms/step, map table "
+              f"{row['map_table_bytes_per_drive'] / 2**20:.1f} MiB{memory} per drive")
+    projected = projection(rows)
+    for p in projected:
+        print(f"KITTI 00-10 on {GPUS} cards, K={p['drives_per_card']:2d}: list scheduling {p['list_scheduling_s']:7.0f} s,"
+              f" --per-gpu groups {p['ray_groups_s']:7.0f} s, one drive per card {p['one_drive_per_card_s']:7.0f} s")
+    device_name = torch.cuda.get_device_name() if args.device.startswith("cuda") else platform.processor()
+    result = {"date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+              "device": args.device, "device_name": device_name, "torch": torch.__version__, "warp": wp.__version__,
+              "mode": args.mode, "points_per_sweep": points, "frames": args.frames, "warmup": args.warmup,
+              "single_fps": single, "batches": rows, "kitti_projection": projected}
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(result, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()
