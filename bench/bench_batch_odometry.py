@@ -82,7 +82,8 @@ def run_batch(config: OdometryConfig, sweeps: list, warmup: int, device: str) ->
     seconds = time.perf_counter() - start
     row = {"drives": k, "fps": k * (steps - warmup) / seconds, "step_ms": 1e3 * seconds / (steps - warmup),
            "map_table_bytes_per_drive": float(np.mean([table_bytes(d) for d in batch.drives])),
-           "lost": sum(r.lost for d in batch.drives for r in d.frames), "errors": sum(e is not None for e in batch.errors)}
+           "lost": sum(r.lost for d in batch.drives for r in d.frames),
+           "errors": sum(e is not None for e in batch.errors)}
     if device.startswith("cuda"):
         row["peak_bytes_per_drive"] = (torch.cuda.max_memory_allocated() - base) / k
     return row
@@ -158,8 +159,9 @@ def main() -> None:
               f"{row['map_table_bytes_per_drive'] / 2**20:.1f} MiB{memory} per drive")
     projected = projection(rows)
     for p in projected:
-        print(f"KITTI 00-10 on {GPUS} cards, K={p['drives_per_card']:2d}: list scheduling {p['list_scheduling_s']:7.0f} s,"
-              f" --per-gpu groups {p['ray_groups_s']:7.0f} s, one drive per card {p['one_drive_per_card_s']:7.0f} s")
+        print(f"KITTI 00-10 on {GPUS} cards, K={p['drives_per_card']:2d}: list scheduling "
+              f"{p['list_scheduling_s']:7.0f} s, --per-gpu groups {p['ray_groups_s']:7.0f} s, one drive per card "
+              f"{p['one_drive_per_card_s']:7.0f} s")
     device_name = torch.cuda.get_device_name() if args.device.startswith("cuda") else platform.processor()
     result = {"date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
               "device": args.device, "device_name": device_name, "torch": torch.__version__, "warp": wp.__version__,

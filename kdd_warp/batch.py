@@ -63,7 +63,9 @@ class SequenceSource:
 class SequenceResult:
     """One row of the batch table. ``status``: ``"ok"``, ``"failed"`` (``error`` says why; ``traceback`` for
     exceptions in the run) or ``"cancelled"`` (stopped by Ctrl-C). ``attempts``: the runs started (2 after a retry;
-    0: unknown). The figures come from the run's ``summary`` (None when it has none, e.g. no ground truth)."""
+    0: unknown). The figures come from the run's ``summary`` (None when it has none, e.g. no ground truth); with
+    ``per_gpu``, ``drives`` is how many sequences stepped together in its ``BatchOdometry`` and ``card_fps`` their
+    aggregate frames/s on the one device (``fps`` is then this sequence's own rate)."""
 
     name: str
     path: str
@@ -85,6 +87,8 @@ class SequenceResult:
     doubts: int | None = None
     unexplained_frames: int | None = None
     device: str | None = None
+    drives: int | None = None
+    card_fps: float | None = None
     attempts: int = 0
     traceback: str | None = None
     summary: RunSummary | None = None
@@ -142,7 +146,8 @@ def group_sequences(lengths: Iterable[int], per_group: int) -> list[list[int]]:
 def run_batch(sources: Iterable[SequenceSource | Path | str], out: Path | str, config: OdometryConfig | None = None,
               device: str = "cpu", workers: int | None = None, address: str | None = None,
               max_frames: int | None = None, save_map: str | None = None, progress: bool = True,
-              on_result: Callable[[SequenceResult], None] | None = None) -> list[SequenceResult]:
+              on_result: Callable[[SequenceResult], None] | None = None,
+              per_gpu: int | None = None) -> list[SequenceResult]:
     """Run odometry on every source with one config; returns one :class:`SequenceResult` per source, in order.
 
     ``workers``: start a local Ray with that many CPUs; ``address``: join that Ray cluster (``"auto"``, a GCS
@@ -151,32 +156,49 @@ def run_batch(sources: Iterable[SequenceSource | Path | str], out: Path | str, c
     kdd_warp and must see the inputs and ``out`` at the same paths. ``max_frames`` caps each sequence;
     ``save_map`` (a file name such as ``map.ply``) exports each final map into its sequence's folder.
     ``on_result`` is called in this process as each sequence ends. A single tqdm bar counts the frames of all
-    sequences (``progress=False``: none).
+    sequences (``progress=False``: none). ``per_gpu``: each task (each run here without Ray) steps that many
+    sequences together in one :class:`~kdd_warp.odometry.batch.BatchOdometry` on its device
+    (:func:`~kdd_warp.batch_runner.run_sequences`), grouped longest first (:func:`group_sequences`: this process
+    opens each sequence to count its frames).
     """
     if isinstance(sources, (str, os.PathLike, SequenceSource)):
         raise TypeError("sources must be a list of paths or SequenceSources, not one of them")
     sources = [s if isinstance(s, SequenceSource) else SequenceSource(s) for s in sources]
-    _check_batch(sources, out, config, device, workers, address, max_frames, save_map)
+    _check_batch(sources, out, config, device, workers, address, max_frames, save_map, per_gpu)
     out = Path(out).expanduser().resolve()
     out.mkdir(parents=True, exist_ok=True)
     config = config if config is not None else OdometryConfig()
     task = dict(out_root=out, config=config, device=device, max_frames=max_frames, save_map=save_map)
+    groups = [[s] for s in sources] if per_gpu is None else [
+        [sources[i] for i in group] for group in group_sequences(_lengths(sources, max_frames), per_gpu)]
     ray = _ray() if workers is not None or address is not None or _ray_initialised() else None
     if ray is None:
-        return _Batch(sources, out, progress, on_result, {"device": device}).serial(task)
+        return _Batch(sources, out, progress, on_result, {"device": device, "per_gpu": per_gpu}).serial(groups, task)
     started = _connect(ray, workers, address)
     try:
         if device.startswith("cuda") and ray.cluster_resources().get("GPU", 0) < 1:
             raise ValueError("--device cuda: the Ray cluster has no GPU")
         info = {"device": device, "workers": workers, "address": address,
-                "cluster_cpus": ray.cluster_resources().get("CPU", 0)}
-        return _Batch(sources, out, progress, on_result, info).on_ray(ray, task)
+                "cluster_cpus": ray.cluster_resources().get("CPU", 0), "per_gpu": per_gpu}
+        return _Batch(sources, out, progress, on_result, info).on_ray(ray, groups, task)
     finally:
         if started:
             ray.shutdown()
 
 
-def _check_batch(sources, out, config, device, workers, address, max_frames, save_map) -> None:
+def _lengths(sources: list[SequenceSource], max_frames: int | None) -> list[int]:
+    """Each sequence's frames to run, to group them (0 where it cannot be opened: its run reports why)."""
+    lengths = []
+    for s in sources:
+        try:
+            n = len(s.open())
+        except Exception:  # noqa: BLE001 - the sequence's own run fails with the error
+            n = 0
+        lengths.append(n if max_frames is None else min(n, max_frames))
+    return lengths
+
+
+def _check_batch(sources, out, config, device, workers, address, max_frames, save_map, per_gpu) -> None:
     if not sources:
         raise ValueError("the batch has no sequences")
     names = [s.name for s in sources]
@@ -196,7 +218,7 @@ def _check_batch(sources, out, config, device, workers, address, max_frames, sav
         raise ValueError("on Ray each task gets one GPU as 'cuda': pass device='cuda', not an index")
     if workers is not None and address is not None:
         raise ValueError("give workers (a local Ray) or address (a Ray cluster), not both")
-    for name, value in (("workers", workers), ("max_frames", max_frames)):
+    for name, value in (("workers", workers), ("max_frames", max_frames), ("per_gpu", per_gpu)):
         if value is not None and (isinstance(value, bool) or not isinstance(value, int)):
             raise TypeError(f"{name} must be an int, got {type(value).__name__}")
         if value is not None and value < 1:
@@ -263,14 +285,61 @@ def run_source(source: SequenceSource, out_root: Path, config: OdometryConfig, d
     return result
 
 
-def _ray_task(source: SequenceSource, progress, **task) -> SequenceResult:
+def run_group(sources: list[SequenceSource], out_root: Path, config: OdometryConfig, device: str,
+              max_frames: int | None, save_map: str | None, report: Report, attempt: int = 1) -> list[SequenceResult]:
+    """A group of a ``per_gpu`` batch (a Ray task's body): the sequences stepping together through one
+    ``BatchOdometry`` (:func:`~kdd_warp.batch_runner.run_sequences`) into ``out_root/<name>``. A sequence that
+    cannot be opened, or whose drive stops, becomes a ``"failed"`` result; an error of the whole group fails every
+    sequence still running."""
+    from .batch_runner import run_sequences
+
+    results = {s.name: SequenceResult(s.name, str(s.path), str(out_root / s.name), attempts=attempt)
+               for s in sources}
+
+    def failed(name: str, error: str, trace: str | None = None) -> None:
+        results[name].status, results[name].error, results[name].traceback = "failed", error, trace
+
+    opened = []
+    for s in sources:
+        try:
+            sequence = s.open()
+            if len(sequence) == 0:
+                raise ValueError("the sequence has no scans")
+            sequence[0]  # noqa: B018 - a sequence whose first scan cannot be read fails, as a single run does
+            opened.append((s, sequence))
+            report(s.name, 0, len(sequence) if max_frames is None else min(max_frames, len(sequence)))
+        except Exception as e:  # noqa: BLE001 - the group goes on without it
+            failed(s.name, f"{type(e).__name__}: {e}", traceback.format_exc())
+    if not opened:
+        return [results[s.name] for s in sources]
+    try:
+        run = run_sequences([seq for _, seq in opened], [out_root / s.name for s, _ in opened], config, device,
+                            max_frames, on_frame=lambda k, i, n: report(opened[k][0].name, i + 1, n),
+                            save_map=save_map)
+    except Exception as e:  # noqa: BLE001 - e.g. the batch cannot be built on this device
+        for s, _ in opened:
+            failed(s.name, f"{type(e).__name__}: {e}", traceback.format_exc())
+    else:
+        for (s, _), summary in zip(opened, run.summaries, strict=True):
+            result = results[s.name]
+            result.take_summary(summary, config)
+            result.drives, result.card_fps = len(opened), run.fps
+            if not summary.complete:
+                failed(s.name, summary.stopped)
+    return [results[s.name] for s in sources]
+
+
+def _ray_task(sources: list[SequenceSource], progress, grouped: bool, **task) -> list[SequenceResult]:
     import ray
 
     try:  # counted before the run goes on, so that a worker dying soon after cannot lose the attempt
-        attempt = ray.get(progress.start.remote(source.name), timeout=60)
+        attempt = max(ray.get([progress.start.remote(s.name) for s in sources], timeout=60))
     except ray.exceptions.RayError:  # no progress actor: the run matters more than its bar (attempts unknown)
         attempt = 0
-    return run_source(source, report=lambda *update: progress.update.remote(*update), attempt=attempt, **task)
+    report = lambda *update: progress.update.remote(*update)  # noqa: E731
+    if grouped:
+        return run_group(sources, report=report, attempt=attempt, **task)
+    return [run_source(sources[0], report=report, attempt=attempt, **task)]
 
 
 class _Progress:
@@ -305,24 +374,29 @@ class _Batch:
         self.bar = tqdm(total=0, unit="frame", disable=not progress, dynamic_ncols=True)
         self.start = time.perf_counter()
 
-    def serial(self, task: dict) -> list[SequenceResult]:
+    def serial(self, groups: list[list[SequenceSource]], task: dict) -> list[SequenceResult]:
         def report(name: str, done: int, total: int) -> None:
             self.frames[name] = (done, total)
             self._refresh()
 
         try:
-            for source in self.sources:
-                self._finish(run_source(source, report=report, **task))
+            for group in groups:
+                if self.info.get("per_gpu") is None:
+                    self._finish(run_source(group[0], report=report, **task))
+                    continue
+                for result in run_group(group, report=report, **task):
+                    self._finish(result)
         except KeyboardInterrupt:
             self._stop()
             raise
         return self._close()
 
-    def on_ray(self, ray, task: dict) -> list[SequenceResult]:
+    def on_ray(self, ray, groups: list[list[SequenceSource]], task: dict) -> list[SequenceResult]:
         resources = {"num_cpus": 1, "num_gpus": 1} if task["device"].startswith("cuda") else {"num_cpus": 1}
         remote = ray.remote(max_retries=1, **resources)(_ray_task)
         progress = ray.remote(num_cpus=0)(_Progress).remote()
-        pending = {remote.remote(s, progress, **task): s for s in self.sources}
+        grouped = self.info.get("per_gpu") is not None
+        pending = {remote.remote(group, progress, grouped, **task): group for group in groups}
         starts: dict[str, int] = {}
         poll = progress.snapshot.remote()
 
@@ -340,27 +414,30 @@ class _Batch:
             self.frames.update({k: v for k, v in frames.items() if k not in self.results})
             self._refresh()
 
-        def collect(ref) -> SequenceResult:
-            source = pending.pop(ref)
+        def collect(ref) -> list[SequenceResult]:
+            group = pending.pop(ref)
             try:
                 return ray.get(ref)
             except ray.exceptions.RayError as e:  # the worker died on both attempts, ran out of memory, ...
                 read_progress(timeout=2.0)
-                return SequenceResult(source.name, str(source.path), str(self.out / source.name), "failed",
-                                      f"{type(e).__name__}: {e}".splitlines()[0], attempts=starts.get(source.name, 0))
+                return [SequenceResult(s.name, str(s.path), str(self.out / s.name), "failed",
+                                       f"{type(e).__name__}: {e}".splitlines()[0], attempts=starts.get(s.name, 0))
+                        for s in group]
 
         try:
             while pending:
                 ready, _ = ray.wait(list(pending), num_returns=1, timeout=0.25)
                 read_progress(timeout=0)
                 for ref in ready:
-                    self._finish(collect(ref))
+                    for result in collect(ref):
+                        self._finish(result)
         except KeyboardInterrupt:
             finished, running = ray.wait(list(pending), num_returns=len(pending), timeout=0) if pending else ([], [])
             for ref in running:
                 ray.cancel(ref)
             for ref in finished:  # ended before the interrupt: kept (on_result is not called any more)
-                self._finish(collect(ref), notify=False)
+                for result in collect(ref):
+                    self._finish(result, notify=False)
             self._stop(starts)
             raise
         return self._close()

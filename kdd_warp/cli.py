@@ -73,6 +73,8 @@ def _parser() -> argparse.ArgumentParser:
     odo.add_argument("--sequence", nargs="+", help="KITTI sequence ids when PATH is a dataset root with sequences/")
     odo.add_argument("--workers", type=_count(1), help="batch on a local Ray with N CPUs (needs kdd-warp[ray])")
     odo.add_argument("--ray", metavar="ADDRESS", help="batch on the Ray cluster at ADDRESS (e.g. auto, host:6379)")
+    odo.add_argument("--per-gpu", type=_count(1), metavar="K",
+                     help="batch: each task (each device) steps K sequences together in one BatchOdometry")
     odo.add_argument("--columns", type=_count(3), default=4, help="float32 values per point in .bin scans (default 4)")
     odo.add_argument("--frames", type=_count(1), help="process at most N frames (synthetic: generate N, default 30)")
     odo.add_argument("--seed", type=int, default=0, help="synthetic scene seed")
@@ -265,9 +267,10 @@ def _odometry_command(args):
     if not args.synthetic and not args.path:
         raise ValueError("give a sequence folder PATH, or --synthetic for a generated sequence")
     ids = args.sequence or []
-    if len(args.path) > 1 or len(ids) > 1 or args.workers is not None or args.ray is not None:
+    if len(args.path) > 1 or len(ids) > 1 or args.workers is not None or args.ray is not None \
+            or args.per_gpu is not None:
         if args.synthetic:
-            raise ValueError("--workers and --ray batch the sequences given as PATHs, not --synthetic")
+            raise ValueError("--workers, --ray and --per-gpu batch the sequences given as PATHs, not --synthetic")
         return cmd_batch
     args.path = args.path[0] if args.path else None
     args.sequence = ids[0] if ids else None
@@ -288,7 +291,8 @@ def cmd_batch(args) -> int:
     print(f"results in {out}")
     try:
         results = run_batch(sources, out, config, device, workers=args.workers, address=args.ray,
-                            max_frames=args.frames, save_map=save_map, progress=not args.no_progress)
+                            max_frames=args.frames, save_map=save_map, progress=not args.no_progress,
+                            per_gpu=args.per_gpu)
     except KeyboardInterrupt:
         print(f"kdd-warp odometry: interrupted; what finished is in {out / 'batch.csv'}", file=sys.stderr)
         return 130
@@ -299,6 +303,13 @@ def cmd_batch(args) -> int:
                    ((r.fps, 10, 2), (r.kitti_translation_pct, 9, 3), (r.ate_rmse_m, 9, 4))]
         print(f"{r.name:<16}{r.status:<10}{r.frames or 0:>7}{''.join(figures)}{r.lost_frames or 0:>6}  "
               f"{r.front_end or '-'}" + (f"  {r.error}" if r.error else ""))
+    if args.per_gpu is not None:
+        cards = {}
+        for r in results:
+            if r.card_fps is not None:
+                cards.setdefault((r.card_fps, r.drives), []).append(r.name)
+        for (fps, drives), names in cards.items():
+            print(f"{drives} sequences together ({', '.join(names)}): {fps:.2f} frames/s aggregate on one device")
     print(f"results in {out}/<sequence>/, table {out / 'batch.csv'}, plot {out / 'batch.png'}")
     return 0 if all(r.status == "ok" for r in results) else 1
 

@@ -126,6 +126,27 @@ def test_serial_batch_matches_single_runs_and_reports_failures(sequences, single
     assert table["frames"] == 3 * N_FRAMES and table["ok"] == 3 and "Traceback" in table["rows"][1]["traceback"]
 
 
+def test_serial_per_gpu_groups_match_single_runs(sequences, singles, tmp_path):
+    """``per_gpu=2``: two groups stepping in one BatchOdometry each; the outputs are the single runs' (the NaN
+    frame flagged lost in its own sequence only), a sequence that cannot start fails alone."""
+    corrupt = _corrupt_first_scan(sequences[1], tmp_path / "corrupt")
+    nan = _nan_frame(sequences[1], tmp_path / "nan_frame")
+    run_sequence(open_sequence(nan), tmp_path / "single" / "nan_frame", ICP)
+    results = run_batch([sequences[0], corrupt, nan, sequences[2]], tmp_path / "out", ICP, progress=False,
+                        per_gpu=2)
+    assert [r.name for r in results] == ["drive0", "corrupt", "nan_frame", "drive2"]
+    _same_as_single(results[0], singles)
+    _same_as_single(results[3], singles)
+    assert results[1].status == "failed" and "000000.bin" in results[1].error and results[1].drives is None
+    assert results[2].status == "ok" and results[2].bad_frames == 1 and results[2].lost_frames >= 1
+    assert (Path(results[2].out) / "poses_kitti.txt").read_bytes() == \
+        (tmp_path / "single" / "nan_frame" / "poses_kitti.txt").read_bytes()
+    assert [r.drives for r in results] == [1, None, 2, 2]  # groups in order of length: (drive0, corrupt), (nan, 2)
+    assert results[2].card_fps == results[3].card_fps > 0
+    table = json.loads((tmp_path / "out" / "batch.json").read_text())
+    assert table["per_gpu"] == 2 and table["rows"][2]["card_fps"] == results[2].card_fps
+
+
 def test_serial_ctrl_c_writes_what_finished(sequences, tmp_path):
     def interrupt(result):
         raise KeyboardInterrupt
@@ -220,6 +241,36 @@ def test_ray_cli_joins_a_cluster_and_failures_do_not_stop_the_others(ray_session
         assert (run / "drive0" / name).read_bytes() == (ref / name).read_bytes()
     with pytest.raises(ValueError, match="no GPU"):  # num_gpus=1 tasks would never be scheduled: refused at once
         run_batch(sequences, tmp_path / "cuda", ICP, device="cuda")
+
+
+def test_ray_per_gpu_groups_match_single_runs(ray_session, sequences, singles, tmp_path):
+    results = run_batch(sequences, tmp_path, ICP, progress=False, per_gpu=2)
+    for r in results:
+        _same_as_single(r, singles)
+        assert r.attempts == 1
+    assert [r.drives for r in results] == [2, 2, 1]
+    assert json.loads((tmp_path / "batch.json").read_text())["per_gpu"] == 2
+
+
+def test_ray_per_gpu_tasks_take_a_gpu_each(sequences, tmp_path):
+    """On a Ray cluster of two declared GPUs (another process), ``device="cuda"`` tasks of a ``per_gpu`` batch are
+    scheduled one GPU each and run their group (without CUDA here each group reports the device's error)."""
+    pytest.importorskip("ray")
+    script = f"""
+import json, ray
+from kdd_warp.batch import run_batch
+from kdd_warp.odometry.config import OdometryConfig
+ray.init(num_cpus=2, num_gpus=2, include_dashboard=False, log_to_driver=False, object_store_memory=100 * 2**20)
+results = run_batch({[str(p) for p in sequences]!r}, {str(tmp_path / "out")!r}, OdometryConfig(mode="icp"),
+                    device="cuda", progress=False, per_gpu=2)
+print(json.dumps([[r.status, r.error, r.attempts, r.drives] for r in results]))
+"""
+    run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-2000:]
+    rows = json.loads(run.stdout.strip().splitlines()[-1])
+    assert len(rows) == 3 and all(attempts == 1 for _, _, attempts, _ in rows)
+    for status, error, _, drives in rows:
+        assert (status, drives) in (("ok", 2), ("ok", 1)) or "cuda" in error.lower()
 
 
 class _ExitsAt(Sequence):
