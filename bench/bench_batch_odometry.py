@@ -11,8 +11,8 @@ kernels are single-threaded and torch runs one thread: the figures are per CPU c
 Then the projection for the 11 KITTI odometry training sequences on an 8-GPU node at each K's measured per-drive
 rate (aggregate / K): list scheduling of the sequences over 8·K slots (a slot takes the next sequence when its drive
 ends) and the static groups of ``kdd-warp odometry --ray --per-gpu K`` (K sequences a task, the longest first; a
-task lasts as long as its longest sequence), beside one drive per card (K = 1). Conservative: a card with fewer than
-K drives left steps them at the K-drive rate.
+task lasts as long as its longest sequence), beside one single ``KDDOdometry`` per card (today's Ray batch).
+Conservative: a card with fewer than K drives left steps them at the K-drive rate.
 
 Run: ``python bench/bench_batch_odometry.py --device cuda --json OUT.json`` (no Ray, no Open3D).
 """
@@ -116,9 +116,9 @@ def static_groups(lengths, k: int, gpus: int, fps: float) -> float:
     return list_schedule(tasks, gpus, fps)
 
 
-def projection(rows: list[dict]) -> list[dict]:
-    base = next((r for r in rows if r["drives"] == 1), rows[0])
-    one_per_card = list_schedule(KITTI_LENGTHS, GPUS, base["fps"] / base["drives"])
+def projection(rows: list[dict], single_fps: float) -> list[dict]:
+    """Per K: the KITTI sequences' wall time on ``GPUS`` cards, beside one single ``KDDOdometry`` per card."""
+    one_per_card = list_schedule(KITTI_LENGTHS, GPUS, single_fps)
     out = []
     for r in rows:
         rate = r["fps"] / r["drives"]
@@ -157,7 +157,7 @@ def main() -> None:
         memory = f", peak {row['peak_bytes_per_drive'] / 2**20:.0f} MiB" if "peak_bytes_per_drive" in row else ""
         print(f"K={k:3d}: {row['fps']:8.1f} frames/s aggregate, {row['step_ms']:7.1f} ms/step, map table "
               f"{row['map_table_bytes_per_drive'] / 2**20:.1f} MiB{memory} per drive")
-    projected = projection(rows)
+    projected = projection(rows, single)
     for p in projected:
         print(f"KITTI 00-10 on {GPUS} cards, K={p['drives_per_card']:2d}: list scheduling "
               f"{p['list_scheduling_s']:7.0f} s, --per-gpu groups {p['ray_groups_s']:7.0f} s, one drive per card "

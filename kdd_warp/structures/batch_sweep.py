@@ -51,35 +51,33 @@ class BatchPreprocessor:
         self._shape = (drives, n, capacity)
         self._structs: dict[tuple, tuple[wp.array, wp.array, wp.array]] = {}
 
-    def _tables(self, drives: int, capacity: int, deskewed: tuple[bool, ...]) -> tuple[wp.array, wp.array, wp.array]:
-        """The drives' stage-A and stage-B first-point tables (their segments of the tables, the stacked slots) and
-        their :class:`~kdd_warp.kernels.preprocess.Deskew` (stamps: the stacked ones where ``deskewed``), as Warp
-        arrays; kept for the next call of the same shape."""
-        key = (drives, capacity, deskewed)
-        if key not in self._structs:
+    def _tables(self, deskewed: tuple[bool, ...]) -> tuple[wp.array, wp.array, wp.array]:
+        """The drives' stage-A and stage-B first-point tables (their segments of the allocated tables, the stacked
+        slots) and their :class:`~kdd_warp.kernels.preprocess.Deskew` (stamps: the stacked ones where
+        ``deskewed``), as Warp arrays; kept while the buffers are."""
+        if deskewed not in self._structs:
             if len(self._structs) >= 64:
                 self._structs.clear()
             w, device = _warp.to_warp, _warp.device_name(self.device)
-            size = 2 * drives * capacity
-            keys, first = self._keys[:size].view(2, drives, capacity), self._first[:size].view(2, drives, capacity)
+            keys, first = self._keys.view(2, *self._shape[::2]), self._first.view(2, *self._shape[::2])
             stages = []
             for stage in range(2):
                 tables = []
-                for d in range(drives):
+                for d in range(len(deskewed)):
                     table = voxel_hash.FirstPoints()
                     table.keys, table.first, table.slot = w(keys[stage, d]), w(first[stage, d]), w(self._slots[stage])
                     tables.append(table)
                 stages.append(wp.array(tables, dtype=voxel_hash.FirstPoints, device=device))
             no_stamps = w(torch.empty(0, dtype=torch.float64, device=self.device))
             deskews = []
-            for d in range(drives):
+            for d in range(len(deskewed)):
                 deskew = K.Deskew()
                 deskew.bounds, deskew.rotations = w(self._bounds[d]), w(self._rotations[d], wp.mat33d)
                 deskew.translations = w(self._translations[d], wp.vec3d)
                 deskew.stamps = w(self._stamps) if deskewed[d] else no_stamps
                 deskews.append(deskew)
-            self._structs[key] = (*stages, wp.array(deskews, dtype=K.Deskew, device=device))
-        return self._structs[key]
+            self._structs[deskewed] = (*stages, wp.array(deskews, dtype=K.Deskew, device=device))
+        return self._structs[deskewed]
 
     def __call__(self, points: Sequence[torch.Tensor], stamps: Sequence[torch.Tensor | None],
                  motions: Sequence[np.ndarray]) -> list[SweepClouds]:
@@ -94,7 +92,6 @@ class BatchPreprocessor:
         drives, capacity = len(points), table_capacity(max(counts))
         if drives > self._shape[0] or total > self._shape[1] or capacity > self._shape[2]:
             self._allocate(max(drives, self._shape[0]), max(total, self._shape[1]), max(capacity, self._shape[2]))
-        size = 2 * drives * capacity
         flags, ranks = self._ints[:6 * total].view(6, total).split([3, 3])
         p32 = torch.cat([p.float() for p in points]).contiguous()
         drive, starts = stacked_rows(counts, self.device)
@@ -106,9 +103,9 @@ class BatchPreprocessor:
             row += n
         w = _warp.to_warp
         with _warp.scoped(p32) as device:
-            w(self._keys[:size]).fill_(-1)  # Warp fills on torch's stream: no torch thread pool on the hot path
-            w(self._first[:size]).fill_(INT32_MAX)
-            stage_a, stage_b, deskews = self._tables(drives, capacity, deskewed)
+            w(self._keys).fill_(-1)  # Warp fills on torch's stream: no torch thread pool on the hot path
+            w(self._first).fill_(INT32_MAX)
+            stage_a, stage_b, deskews = self._tables(deskewed)
             drive_w = w(drive)
             if any(deskewed):
                 xi = np.stack([se3_log(m) for m in motions])

@@ -46,6 +46,7 @@ class VoxelMaps:
         self.voxel_size = first.voxel_size
         self._tables: dict[tuple[int, ...], tuple[list[K.VoxelTable], wp.array]] = {}
         self._stats: dict[int, tuple[K.VoxelTable, int, int]] = {}  # drive -> (its table, live voxels, claimed)
+        self._no_cache = first.search_cache(0)  # an empty cache: every search runs
 
     def tables(self, drives: Sequence[int]) -> wp.array:
         """The drives' current tables as a Warp array of :class:`~kdd_warp.kernels.voxel_map.VoxelTable` (kept
@@ -82,7 +83,7 @@ class VoxelMaps:
         its ``max_distances`` and ``kernel_scales``) over the stacked sensor-frame float32 ``source`` (``counts``
         rows per drive) on ``gn``'s runs of ``drives``; ``cache``: a stacked search cache
         (:meth:`VoxelHashMap.search_cache` of the total rows). Unchecked (hot path)."""
-        cache = self.maps[0].search_cache(0) if cache is None else cache
+        cache = self._no_cache if cache is None else cache
         rules = []
         for max_distance, kernel_scale in zip(max_distances, kernel_scales, strict=True):
             rule = K.PairRule()
