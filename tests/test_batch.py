@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from kdd_warp.batch import SequenceSource, run_batch, sources_from
+from kdd_warp.batch import SequenceSource, group_sequences, run_batch, sources_from
 from kdd_warp.cli import main
 from kdd_warp.datasets import open_sequence
 from kdd_warp.datasets.frame import Sequence
@@ -126,6 +126,11 @@ def test_serial_batch_matches_single_runs_and_reports_failures(sequences, single
     assert table["frames"] == 3 * N_FRAMES and table["ok"] == 3 and "Traceback" in table["rows"][1]["traceback"]
 
 
+def test_groups_take_the_longest_sequences_first():
+    assert group_sequences([5, 1, 3, 4, 3], 2) == [[0, 3], [2, 4], [1]]
+    assert group_sequences([2, 2], 5) == [[0, 1]] and group_sequences([], 3) == []
+
+
 def test_serial_per_gpu_groups_match_single_runs(sequences, singles, tmp_path):
     """``per_gpu=2``: two groups stepping in one BatchOdometry each; the outputs are the single runs' (the NaN
     frame flagged lost in its own sequence only), a sequence that cannot start fails alone."""
@@ -172,6 +177,10 @@ def test_bad_arguments(sequences, tmp_path):
         run_batch(sequences, tmp_path, ICP, workers=0)
     with pytest.raises(ValueError, match="not both"):
         run_batch(sequences, tmp_path, ICP, workers=1, address="auto")
+    with pytest.raises(ValueError, match="per_gpu"):
+        run_batch(sequences, tmp_path, ICP, per_gpu=0)
+    with pytest.raises(TypeError, match="per_gpu"):
+        run_batch(sequences, tmp_path, ICP, per_gpu=2.0)
     with pytest.raises(ValueError, match="device"):
         run_batch(sequences, tmp_path, ICP, device="tpu")
     for save_map in ("maps/map.ply", "map.pcd"):
@@ -207,8 +216,17 @@ def test_cli_batch_of_a_kitti_root(sequences, tmp_path, capsys):
     assert "00 " in printed and "batch.csv" in printed
     assert main(["odometry", str(sequences[0]), str(tmp_path / "nope"), "--config", str(config),
                  "--out", str(tmp_path / "out2"), "--no-progress"]) == 1  # a failed sequence: exit 1
-    for argv in (["odometry"], ["odometry", "--synthetic", "--workers", "2"], ["odometry", "x", "--synthetic"]):
+    for argv in (["odometry"], ["odometry", "--synthetic", "--workers", "2"], ["odometry", "x", "--synthetic"],
+                 ["odometry", "--synthetic", "--per-gpu", "2"]):
         assert main(argv) == 2  # one error line (tests/test_cli_errors.py)
+    with pytest.raises(SystemExit) as exit_:
+        main(["odometry", "x", "--per-gpu", "0"])
+    assert exit_.value.code == 2
+    capsys.readouterr()
+    assert main(["odometry", *map(str, sequences[:2]), "--per-gpu", "2", "--frames", "3", "--config", str(config),
+                 "--out", str(tmp_path / "out3"), "--no-progress"]) == 0
+    assert "2 sequences together (drive0, drive1):" in capsys.readouterr().out
+    assert [r["drives"] for r in _table(tmp_path / "out3" / "latest")] == ["2", "2"]
 
 
 # -- on a local Ray cluster -----------------------------------------------------------------------------------------

@@ -274,6 +274,30 @@ def test_batched_map_integration_equals_single_maps(device):
                                                       (alone[0].num_voxels, batched[0]._t["used"].item())]
 
 
+def test_a_map_that_fails_to_recentre_is_left_out(device, monkeypatch):
+    """A drive whose recentring raises is left out of the integration, with its error; the others are
+    integrated."""
+    rng = np.random.default_rng(3)
+    batched = [VoxelHashMap(voxel_size=1.0, max_range=60.0, device=device) for _ in range(3)]
+    alone = [VoxelHashMap(voxel_size=1.0, max_range=60.0, device=device) for _ in range(3)]
+    clouds = [torch.as_tensor(rng.uniform(-20, 20, (500 + 100 * k, 3)), dtype=torch.float32, device=device)
+              for k in range(3)]
+    poses = [np.eye(4) for _ in range(3)]
+    poses[1][:3, 3] = [500.0, 0, 0]  # drive 1 must recentre
+
+    def refuse(position):
+        raise ValueError("no room")
+
+    monkeypatch.setattr(batched[1], "recenter", refuse)
+    failed = VoxelMaps(batched).integrate([2, 1, 0], torch.cat(clouds[::-1]), [c.shape[0] for c in clouds[::-1]],
+                                          poses[::-1])
+    assert list(failed) == [1] and str(failed[1]) == "no room"
+    for k in (0, 2):
+        alone[k].integrate(clouds[k], poses[k])
+        assert same_map(batched[k], alone[k])
+    assert batched[1].empty
+
+
 def test_batched_gauss_newton_equals_single_runs(device):
     """Scan-to-map runs of two drives on their maps, and their support, equal the single runs (bitwise on the
     CPU)."""
