@@ -84,12 +84,8 @@ class VoxelMaps:
         rows per drive) on ``gn``'s runs of ``drives``; ``cache``: a stacked search cache
         (:meth:`VoxelHashMap.search_cache` of the total rows). Unchecked (hot path)."""
         cache = self._no_cache if cache is None else cache
-        rules = []
-        for max_distance, kernel_scale in zip(max_distances, kernel_scales, strict=True):
-            rule = K.PairRule()
-            rule.max_distance, rule.surfel_range2, rule.kernel = (wp.float64(max_distance), surfel_range**2,
-                                                                  wp.float64(kernel_scale))
-            rules.append(rule)
+        rules = np.zeros(len(drives), dtype=K.PairRule.numpy_dtype())  # the drives' PairRules
+        rules["max_distance"], rules["surfel_range2"], rules["kernel"] = max_distances, surfel_range**2, kernel_scales
         _, starts = stacked_rows(counts, self.device)
         threads = 1 if self.device.type == "cpu" else max(1, min(max(counts), CUDA_THREADS))
         with _warp.scoped(source) as device:
@@ -164,13 +160,11 @@ class VoxelMaps:
                 sorted_keys, rows = torch.sort(keys, stable=True)  # by key, then by drive: per drive by key, stably
                 _, by_drive = torch.sort(drive[rows], stable=True)
                 order, sorted_keys = rows[by_drive], sorted_keys[by_drive]
-                rules = []
-                for m in maps:
-                    rule = K.InsertRule()
-                    rule.point_max_uncertainty, rule.voxel_max_uncertainty = (m.point_max_uncertainty,
-                                                                              m.voxel_max_uncertainty)
-                    rule.min_distance2, rule.max_used = m.min_point_distance**2, int(HARD_LIMIT * m.capacity)
-                    rules.append(rule)
+                rules = np.zeros(len(maps), dtype=K.InsertRule.numpy_dtype())  # the drives' InsertRules
+                rules["point_max_uncertainty"] = [m.point_max_uncertainty for m in maps]
+                rules["voxel_max_uncertainty"] = [m.voxel_max_uncertainty for m in maps]
+                rules["min_distance2"] = [m.min_point_distance**2 for m in maps]
+                rules["max_used"] = [int(HARD_LIMIT * m.capacity) for m in maps]
                 refused = torch.zeros(n, dtype=torch.int32, device=self.device)  # none: the tables have room
                 wp.launch(B.insert_runs, n, device=device,
                           inputs=[w(sorted_keys), w(order), w(drive), w(starts), w(moved, wp.vec3),
