@@ -129,6 +129,16 @@ def projection(rows: list[dict], single_fps: float) -> list[dict]:
     return out
 
 
+def cpu_name() -> str:
+    """The CPU's model name (``/proc/cpuinfo``), else the platform's processor string."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            names = [line.split(":", 1)[1].strip() for line in f if line.startswith("model name")]
+        return f"{names[0]} ({len(names)} cores)" if names else platform.processor()
+    except OSError:
+        return platform.processor()
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--device", default="cpu")
@@ -162,7 +172,7 @@ def main() -> None:
         print(f"KITTI 00-10 on {GPUS} cards, K={p['drives_per_card']:2d}: list scheduling "
               f"{p['list_scheduling_s']:7.0f} s, --per-gpu groups {p['ray_groups_s']:7.0f} s, one drive per card "
               f"{p['one_drive_per_card_s']:7.0f} s")
-    device_name = torch.cuda.get_device_name() if args.device.startswith("cuda") else platform.processor()
+    device_name = torch.cuda.get_device_name() if args.device.startswith("cuda") else cpu_name()
     result = {"date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
               "device": args.device, "device_name": device_name, "torch": torch.__version__, "warp": wp.__version__,
               "mode": args.mode, "points_per_sweep": points, "frames": args.frames, "warmup": args.warmup,
