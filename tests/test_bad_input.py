@@ -12,6 +12,7 @@ import torch
 import kdd_warp
 from kdd_warp import (
     TCKDD,
+    BatchOdometry,
     KDDOdometry,
     VoxelHashMap,
     estimate_normals,
@@ -32,6 +33,7 @@ from kdd_warp.models.tckdd import FORMAT
 
 G = torch.Generator().manual_seed(0)
 PTS = torch.rand(40, 3, generator=G, dtype=torch.float64) * 2.0
+ICP_MODE = kdd_warp.OdometryConfig(mode="icp")
 NAN = PTS.clone()
 NAN[3, 1] = float("nan")
 INF = PTS.clone()
@@ -279,6 +281,16 @@ CASES = [
     ("odometry-points-list", lambda: KDDOdometry().register_frame(PTS.tolist()), TypeError, "points"),
     ("odometry-timestamps-rows", lambda: KDDOdometry().register_frame(PTS, torch.zeros(3)), ValueError,
      "timestamps"),
+    # BatchOdometry
+    ("batchodometry-n-drives", lambda: BatchOdometry(ICP_MODE, 0), ValueError, "n_drives"),
+    ("batchodometry-config", lambda: BatchOdometry({"voxel_size": 1.0}, 2), TypeError, "config"),
+    ("batchodometry-sweep-count", lambda: BatchOdometry(ICP_MODE, 2).register_frames([PTS]), ValueError,
+     "points has 1 sweeps for 2 drives"),
+    ("batchodometry-sweep-shape", lambda: BatchOdometry(ICP_MODE, 2).register_frames([PTS, PTS[:, :2]]), ValueError,
+     "points[1]"),
+    ("batchodometry-timestamps-rows",
+     lambda: BatchOdometry(ICP_MODE, 2).register_frames([PTS, PTS], [None, torch.zeros(3)]), ValueError,
+     "timestamps[1]"),
 ]
 if not torch.cuda.is_available():
     CASES += [

@@ -163,13 +163,9 @@ class BatchOdometry:
         active = [k for k, s in enumerate(checked) if s is not None and self.errors[k] is None]
         sweeps: dict[int, Sweep] = {}
         for k, finite in zip(active, self._finite([checked[k] for k in active]), strict=True):
-            if not finite:  # the single run's check names the fault
-                try:
-                    self.drives[k]._begin(*checked[k])
-                    message = "points or timestamps contain NaN or inf"
-                except (ValueError, TypeError) as e:
-                    message = str(e)
-                self.bad_frames[k].append((len(self.drives[k].poses), message))
+            if not finite:  # the single run's check's words
+                name = "points" if not bool(torch.isfinite(checked[k][0]).all()) else "timestamps"
+                self.bad_frames[k].append((len(self.drives[k].poses), f"{name} contains NaN or inf"))
                 checked[k] = (torch.zeros((0, 3), dtype=torch.float32, device=self.device), None)
             sweeps[k] = self.drives[k]._start(*checked[k])
         self._preprocess_all(active, sweeps)
