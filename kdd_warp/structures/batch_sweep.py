@@ -108,7 +108,7 @@ class BatchPreprocessor:
             stage_a, stage_b, deskews = self._tables(deskewed)
             drive_w = w(drive)
             if any(deskewed):
-                xi = np.stack([se3_log(m) for m in motions])
+                xi = np.stack([se3_log(m) if d else np.zeros(6) for m, d in zip(motions, deskewed, strict=True)])
                 self._bounds[:drives, 0], self._bounds[:drives, 1] = math.inf, -math.inf
                 wp.launch(B.stamp_ranges, total, device=device, inputs=[drive_w, deskews])
                 wp.launch(B.sweep_tables, (drives, K.TABLE), device=device,
