@@ -5,8 +5,8 @@ kernel reduces into, the transform and the state). The normal equations stay whe
 one thread checks the rank (cyclic Jacobi eigenvalues of the 6×6 matrix), solves by Cholesky in float64 and
 left-multiplies ``exp(ξ)`` onto the transform, and clears ``active[0]`` when the run stops: the condition of a
 captured loop (``wp.capture_while``), so the iterations need no host read. A system kernel returns at once when the
-run has stopped (:func:`running`); the step zeroes the sums after reading them, so an iteration is exactly two
-launches.
+run has stopped (:func:`running`); the step zeroes the sums after reading them, so an iteration is the system
+launch, the fold of its partial rows on CUDA (``normal_equations.fold_partials``) and the step.
 
 ``state`` (int32): ``[iterations, status, pairs of the last system]``; status RUNNING, CONVERGED (``‖ξ‖ <
 tolerance``), DEGENERATE (too few pairs or ``λ_min ≤ rank_tol·λ_max``: the transform is left as it was) or
@@ -126,8 +126,11 @@ def cholesky_solve(A: wp.spatial_matrixd, b: wp.spatial_vectord):
 
 
 @wp.func
-def advance(run: GaussNewtonRun, rule: StopRule):
-    """The step of a running run."""
+def step_run(run: GaussNewtonRun, rule: StopRule):
+    """``ξ = −H⁻¹g``, ``T ← exp(ξ)·T``, and the run's status (see the module docstring); the sums are zeroed for
+    the next system launch."""
+    if not running(run):
+        return
     state = run.state
     system = run.system
     iteration = state[0] + 1
@@ -162,8 +165,6 @@ def advance(run: GaussNewtonRun, rule: StopRule):
 
 @wp.kernel
 def gauss_newton_step(run: GaussNewtonRun, rule: StopRule):
-    """One thread: ``ξ = −H⁻¹g``, ``T ← exp(ξ)·T``, and the run's status (see the module docstring); the sums are
-    zeroed for the next system launch."""
-    if running(run):
-        advance(run, rule)
+    """One thread: :func:`step_run`, and ``active`` (the condition of a captured loop) cleared once it stops."""
+    step_run(run, rule)
     run.active[0] = wp.where(running(run), 1, 0)

@@ -26,7 +26,8 @@ TABLE = 1025
 @wp.struct
 class Deskew:
     """Per-point ``stamps`` (empty: no deskew), their ``(min, max)`` in ``bounds``, the sweep motion ``ξ = (ρ, φ)``
-    (``motion``, 6 values) and the table of ``TABLE`` poses ``exp((s − 1)·ξ)`` (``rotations``, ``translations``)."""
+    (``motion``, 6 values; the single sweep's table reads it there) and the table of ``TABLE`` poses
+    ``exp((s − 1)·ξ)`` (``rotations``, ``translations``)."""
 
     stamps: wp.array(dtype=wp.float64)
     bounds: wp.array(dtype=wp.float64)
@@ -35,20 +36,26 @@ class Deskew:
     translations: wp.array(dtype=wp.vec3d)
 
 
+@wp.func
+def table_pose(k: int, rho: wp.vec3d, phi: wp.vec3d, deskew: Deskew):
+    """Entry ``k`` of the table: the pose ``exp((s − 1)·ξ)`` at sweep fraction ``s = k / (TABLE − 1)``."""
+    s = wp.float64(k) / wp.float64(deskew.rotations.shape[0] - 1)
+    a = s - wp.float64(1.0)
+    R, t = se3_exp(a * rho, a * phi)
+    deskew.rotations[k] = R
+    deskew.translations[k] = t
+
+
 @wp.kernel
 def sweep_table(deskew: Deskew):
-    """Entry ``k``: the pose ``exp((s − 1)·ξ)`` at sweep fraction ``s = k / (TABLE − 1)``; entry 0 also resets the
-    stamps' bounds for :func:`stamp_range`."""
+    """Entry ``k``: :func:`table_pose` of the motion in ``deskew.motion``; entry 0 also resets the stamps' bounds for
+    :func:`stamp_range`."""
     k = wp.tid()
     if k == 0:
         deskew.bounds[0] = wp.float64(wp.inf)
         deskew.bounds[1] = -wp.float64(wp.inf)
     xi = deskew.motion
-    s = wp.float64(k) / wp.float64(deskew.rotations.shape[0] - 1)
-    a = s - wp.float64(1.0)
-    R, t = se3_exp(a * wp.vec3d(xi[0], xi[1], xi[2]), a * wp.vec3d(xi[3], xi[4], xi[5]))
-    deskew.rotations[k] = R
-    deskew.translations[k] = t
+    table_pose(k, wp.vec3d(xi[0], xi[1], xi[2]), wp.vec3d(xi[3], xi[4], xi[5]), deskew)
 
 
 @wp.func
@@ -86,6 +93,31 @@ def sweep_fraction(t: wp.float64, lo: wp.float64, hi: wp.float64) -> wp.float64:
     return one
 
 
+@wp.func
+def crop_deskew_point(
+    i: int,
+    points: wp.array(dtype=wp.vec3),
+    min_range: float,
+    max_range: float,
+    deskew: Deskew,
+    voxel: wp.float64,
+    stage_a: FirstPoints,
+    out: wp.array(dtype=wp.vec3),
+):
+    """Point ``i`` of :func:`crop_deskew_voxelize`."""
+    p = points[i]
+    r = wp.length(p)
+    stage_a.slot[i] = -1
+    if r < min_range or r > max_range:
+        return
+    if deskew.stamps.shape[0] > 0:
+        p = deskew_interpolated(p, sweep_fraction(deskew.stamps[i], deskew.bounds[0], deskew.bounds[1]), deskew)
+    out[i] = p
+    key = local_key(p, voxel)
+    if key != EMPTY:
+        keep_first(stage_a, i, key)
+
+
 @wp.kernel
 def crop_deskew_voxelize(
     points: wp.array(dtype=wp.vec3),
@@ -100,19 +132,31 @@ def crop_deskew_voxelize(
     """Crop to ``[min_range, max_range]`` (sensor frame), deskew when stamps are given, write the point to ``out``
     and hash each kept point into its stage-A voxel (``stage_a.slot``: -1 where cropped, and past the count)."""
     i = wp.tid()
-    stage_a.slot[i] = -1
     if i >= count[0]:
+        stage_a.slot[i] = -1
         return
-    p = points[i]
-    r = wp.length(p)
-    if r < min_range or r > max_range:
+    crop_deskew_point(i, points, min_range, max_range, deskew, voxel, stage_a, out)
+
+
+@wp.func
+def voxelize_first(
+    i: int,
+    stage_a: FirstPoints,
+    points: wp.array(dtype=wp.vec3),
+    voxel: wp.float64,
+    stage_b: FirstPoints,
+    flags: wp.array2d(dtype=wp.int32),
+):
+    """Point ``i`` of :func:`voxelize_firsts`."""
+    stage_b.slot[i] = -1
+    flags[0, i] = wp.where(stage_a.slot[i] >= 0, 1, 0)
+    flags[1, i] = 0
+    if not is_first(stage_a, i):
         return
-    if deskew.stamps.shape[0] > 0:
-        p = deskew_interpolated(p, sweep_fraction(deskew.stamps[i], deskew.bounds[0], deskew.bounds[1]), deskew)
-    out[i] = p
-    key = local_key(p, voxel)
+    flags[1, i] = 1
+    key = local_key(points[i], voxel)
     if key != EMPTY:
-        keep_first(stage_a, i, key)
+        keep_first(stage_b, i, key)
 
 
 @wp.kernel
@@ -124,16 +168,7 @@ def voxelize_firsts(
     flags: wp.array2d(dtype=wp.int32),
 ):
     """Stage B over the stage-A points; ``flags[0]``: kept, ``flags[1]``: stage-A point."""
-    i = wp.tid()
-    stage_b.slot[i] = -1
-    flags[0, i] = wp.where(stage_a.slot[i] >= 0, 1, 0)
-    flags[1, i] = 0
-    if not is_first(stage_a, i):
-        return
-    flags[1, i] = 1
-    key = local_key(points[i], voxel)
-    if key != EMPTY:
-        keep_first(stage_b, i, key)
+    voxelize_first(wp.tid(), stage_a, points, voxel, stage_b, flags)
 
 
 @wp.kernel

@@ -113,6 +113,46 @@ def add_point(table: VoxelTable, slot: int, p: wp.vec3, min_distance2: float):
     table.counts[slot] = n + 1
 
 
+@wp.func
+def insert_run(
+    r: int,
+    begin: int,
+    end: int,
+    keys: wp.array(dtype=wp.int64),
+    order: wp.array(dtype=wp.int64),
+    moved: wp.array(dtype=wp.vec3),
+    uncertainty: wp.array(dtype=wp.float32),
+    table: VoxelTable,
+    rule: InsertRule,
+    refused: wp.array(dtype=wp.int32),
+) -> int:
+    """The thread of sorted row ``r`` of :func:`insert_runs`, whose keys are rows ``[begin, end)``: when ``r``
+    starts a run, insert the run's points; returns how many it refused."""
+    key = keys[r]
+    if key == EMPTY or (r > begin and keys[r - 1] == key):
+        return 0
+    slot = find(table.keys, key)
+    refusing = bool(False)
+    refusals = int(0)
+    j = r
+    while j < end and keys[j] == key:
+        i = int(order[j])
+        j += 1
+        if slot < 0:
+            if uncertainty.shape[0] > 0:
+                if uncertainty[i] > rule.voxel_max_uncertainty:
+                    continue
+            if not refusing:
+                slot = find_or_claim(table.keys, key, table.used, rule.max_used)
+            if slot < 0:
+                refusing = True
+                refused[i] = 1
+                refusals += 1
+                continue
+        add_point(table, slot, moved[i], rule.min_distance2)
+    return refusals
+
+
 @wp.kernel
 def insert_runs(
     keys: wp.array(dtype=wp.int64),
@@ -129,38 +169,14 @@ def insert_runs(
     schedule and equal those of a sequential insert. A point may open the voxel when it has no uncertainty or
     ``u ≤ voxel_max_uncertainty``; when the table refuses the claim (``rule.max_used``), that point and every later
     one of the run that may open it set ``refused[i]`` and count in ``refusals[0]`` (they retry in a grown table)."""
-    r = wp.tid()
-    key = keys[r]
-    if key == EMPTY or (r > 0 and keys[r - 1] == key):
-        return
-    slot = find(table.keys, key)
-    refusing = bool(False)
-    end = keys.shape[0]
-    j = r
-    while j < end and keys[j] == key:
-        i = int(order[j])
-        j += 1
-        if slot < 0:
-            if uncertainty.shape[0] > 0:
-                if uncertainty[i] > rule.voxel_max_uncertainty:
-                    continue
-            if not refusing:
-                slot = find_or_claim(table.keys, key, table.used, rule.max_used)
-            if slot < 0:
-                refusing = True
-                refused[i] = 1
-                wp.atomic_add(refusals, 0, 1)
-                continue
-        add_point(table, slot, moved[i], rule.min_distance2)
+    refusing = insert_run(wp.tid(), 0, keys.shape[0], keys, order, moved, uncertainty, table, rule, refused)
+    if refusing > 0:
+        wp.atomic_add(refusals, 0, refusing)
 
 
-@wp.kernel
-def fit_surfels(table: VoxelTable, min_points: int, tolerance: wp.float64, min_spread2: wp.float64):
-    """Test each voxel once, when it first holds ``min_points`` points: if every point lies within ``tolerance``
-    of the least-squares plane and the points spread over it (the middle eigenvalue of their covariance, scatter
-    / n, ``>= min_spread2``, so the normal is well defined), the voxel becomes a surfel (its point nearest the
-    centroid and the plane's unit normal) and drops its points."""
-    s = wp.tid()
+@wp.func
+def fit_surfel(table: VoxelTable, s: int, min_points: int, tolerance: wp.float64, min_spread2: wp.float64):
+    """Slot ``s`` of :func:`fit_surfels`."""
     slots = table.slots
     n = wp.min(table.counts[s], slots.shape[1])
     if table.keys[s] < wp.int64(0) or n < min_points or (table.flags[s] & FITTED) != 0:
@@ -196,9 +212,17 @@ def fit_surfels(table: VoxelTable, min_points: int, tolerance: wp.float64, min_s
 
 
 @wp.kernel
-def remove_far(table: VoxelTable, voxel: wp.float64, position: wp.vec3d, max_range: wp.float64):
-    """Tombstone every voxel whose centre is farther than ``max_range`` from ``position``."""
-    s = wp.tid()
+def fit_surfels(table: VoxelTable, min_points: int, tolerance: wp.float64, min_spread2: wp.float64):
+    """Test each voxel once, when it first holds ``min_points`` points: if every point lies within ``tolerance``
+    of the least-squares plane and the points spread over it (the middle eigenvalue of their covariance, scatter
+    / n, ``>= min_spread2``, so the normal is well defined), the voxel becomes a surfel (its point nearest the
+    centroid and the plane's unit normal) and drops its points."""
+    fit_surfel(table, wp.tid(), min_points, tolerance, min_spread2)
+
+
+@wp.func
+def remove_if_far(table: VoxelTable, s: int, voxel: wp.float64, position: wp.vec3d, max_range: wp.float64):
+    """Slot ``s`` of :func:`remove_far`."""
     key = table.keys[s]
     if key < wp.int64(0):
         return
@@ -211,6 +235,12 @@ def remove_far(table: VoxelTable, voxel: wp.float64, position: wp.vec3d, max_ran
         table.keys[s] = TOMBSTONE
         table.counts[s] = 0
         table.flags[s] = 0
+
+
+@wp.kernel
+def remove_far(table: VoxelTable, voxel: wp.float64, position: wp.vec3d, max_range: wp.float64):
+    """Tombstone every voxel whose centre is farther than ``max_range`` from ``position``."""
+    remove_if_far(table, wp.tid(), voxel, position, max_range)
 
 
 @wp.kernel
@@ -353,12 +383,45 @@ def nearest(
 
 
 @wp.struct
+class PairRule:
+    """Which scan-to-map pairs :func:`map_pair` makes and how they are weighed: a plane pair on the nearest surfel
+    whose point is within ``sqrt(surfel_range2)`` and no farther than the nearest map point, when ``|n·(x − s)| ≤
+    max_distance``; else the nearest point within ``max_distance`` (metres); Geman-McClure scale ``kernel``
+    (m², :mod:`.normal_equations`)."""
+
+    max_distance: wp.float64
+    surfel_range2: float
+    kernel: wp.float64
+
+
+@wp.func
+def map_pair(x: wp.vec3d, voxel: wp.float64, table: VoxelTable, cache: SearchCache, i: int, use_cache: bool,
+             rule: PairRule):
+    """Source point ``i`` at ``x`` paired by ``rule``: ``(paired, q, n)``, the target point and the plane normal
+    (zero for a point pair); the search goes through :func:`cached_search` with ``use_cache``."""
+    q32 = wp.vec3(x)
+    if use_cache:
+        p, d2, k, sd2 = cached_search(q32, voxel, table, cache, i)
+    else:
+        p, d2, _, k, sd2, _ = search(q32, voxel, table)
+    q = wp.vec3d(p)
+    n = wp.vec3d()
+    paired = wp.float64(d2) <= rule.max_distance * rule.max_distance
+    if k >= 0 and sd2 <= rule.surfel_range2 and sd2 <= d2:
+        s = wp.vec3d(table.surfel_points[k])
+        normal = wp.vec3d(table.surfel_normals[k])
+        if wp.abs(wp.dot(normal, x - s)) <= rule.max_distance:  # the plane pair takes precedence
+            q = s
+            n = normal
+            paired = True
+    return paired, q, n
+
+
+@wp.struct
 class ScanSource:
     """What :func:`icp_system` reads when it runs, so a captured launch replays on new contents: the source points
-    (``points[:count[0]]``, sensor frame) and the pair rule ``rule = [max_distance, surfel_range², kernel]``: a plane
-    pair on the nearest surfel whose point is within ``surfel_range`` and no farther than the nearest map point, when
-    ``|n·(x − s)| ≤ max_distance``; else the nearest point within ``max_distance`` (metres); Geman-McClure scale
-    ``kernel`` (m², :mod:`.normal_equations`)."""
+    (``points[:count[0]]``, sensor frame) and the :class:`PairRule` as ``rule = [max_distance, surfel_range²,
+    kernel]``."""
 
     points: wp.array(dtype=wp.vec3)
     count: wp.array(dtype=wp.int32)
@@ -375,37 +438,24 @@ def icp_system(
     run: GaussNewtonRun,
 ):
     """Scan-to-map normal equations into ``run.system``: each source point ``x = T·p`` pairs by the source's rule
-    (:class:`ScanSource`); thread ``t`` takes points ``t, t + stride, …``. With a non-empty ``cache`` (an entry
-    per source point) the searches go through :func:`cached_search`. ``T = run.transform[0]``; nothing is done
-    once the run has stopped (``kernels.gauss_newton``)."""
+    (:class:`ScanSource`, :func:`map_pair`); thread ``t`` takes points ``t, t + stride, …``. With a non-empty
+    ``cache`` (an entry per source point) the searches go through :func:`cached_search`. ``T = run.transform[0]``;
+    nothing is done once the run has stopped (``kernels.gauss_newton``)."""
     if not running(run):
         return
     H, g, chi2, pairs = no_pairs()
     use_cache = cache.key.shape[0] > 0
     T = run.transform[0]
-    max_distance = source.rule[0]
-    surfel_range2 = float(source.rule[1])
-    kernel = source.rule[2]
+    rule = PairRule()
+    rule.max_distance = source.rule[0]
+    rule.surfel_range2 = float(source.rule[1])
+    rule.kernel = source.rule[2]
     i = wp.tid()
     while i < source.count[0]:
         x = wp.transform_point(T, wp.vec3d(source.points[i]))
-        q32 = wp.vec3(x)
-        if use_cache:
-            p, d2, k, sd2 = cached_search(q32, voxel, table, cache, i)
-        else:
-            p, d2, _, k, sd2, _ = search(q32, voxel, table)
-        q = wp.vec3d(p)
-        n = wp.vec3d()
-        paired = wp.float64(d2) <= max_distance * max_distance
-        if k >= 0 and sd2 <= surfel_range2 and sd2 <= d2:
-            s = wp.vec3d(table.surfel_points[k])
-            normal = wp.vec3d(table.surfel_normals[k])
-            if wp.abs(wp.dot(normal, x - s)) <= max_distance:  # the plane pair takes precedence
-                q = s
-                n = normal
-                paired = True
+        paired, q, n = map_pair(x, voxel, table, cache, i, use_cache, rule)
         if paired:
-            H, g, chi2 = add_pair(H, g, chi2, x, q, n, kernel)
+            H, g, chi2 = add_pair(H, g, chi2, x, q, n, rule.kernel)
             pairs += 1
         i += stride
     flush(H, g, chi2, pairs, run.system, wp.tid())

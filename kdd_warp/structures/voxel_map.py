@@ -70,6 +70,21 @@ def _position(position) -> np.ndarray:
     return pos
 
 
+def search_cache(m: int, device: torch.device) -> tuple[K.SearchCache, torch.Tensor]:
+    """A search cache for ``m`` source points on ``device`` (``m = 0``: an empty cache, every search runs) and its
+    key tensor, filled with -1 (no search yet; voxel keys are >= 0); the Warp views keep their tensors alive."""
+    f32, vec = torch.float32, (m, 3)
+    tensors = (torch.full((m,), -1, dtype=torch.int64, device=device), torch.empty(vec, dtype=f32, device=device),
+               torch.empty(vec, dtype=f32, device=device), torch.empty(m, dtype=f32, device=device),
+               torch.empty(m, dtype=torch.int32, device=device), torch.empty(m, dtype=f32, device=device))
+    key, anchor, point, point_bound, surfel, surfel_bound = tensors
+    cache = K.SearchCache()
+    cache.key, cache.point_bound, cache.surfel, cache.surfel_bound = (
+        _warp.to_warp(t) for t in (key, point_bound, surfel, surfel_bound))
+    cache.anchor, cache.point = _warp.to_warp(anchor, wp.vec3), _warp.to_warp(point, wp.vec3)
+    return cache, key
+
+
 class InsertBuffers:
     """Device buffers of an insert's first pass (keys, a stable sort, one thread per voxel run), captured once per
     buffer size and table and replayed: the points, their count and uncertainties, the transform, and the pass's
@@ -119,18 +134,10 @@ class ScanInputs:
     def _allocate(self, capacity: int) -> None:
         d, m = self.device, capacity if self.cached else 0
         self._points = torch.zeros((capacity, 3), dtype=torch.float32, device=d)
-        f32, vec = torch.float32, (m, 3)
-        self._cache = (torch.empty(m, dtype=torch.int64, device=d), torch.empty(vec, dtype=f32, device=d),
-                       torch.empty(vec, dtype=f32, device=d), torch.empty(m, dtype=f32, device=d),
-                       torch.empty(m, dtype=torch.int32, device=d), torch.empty(m, dtype=f32, device=d))
         self.source = K.ScanSource()
         self.source.points = _warp.to_warp(self._points, wp.vec3)
         self.source.count, self.source.rule = _warp.to_warp(self._count), _warp.to_warp(self._rule.tensor)
-        key, anchor, point, point_bound, surfel, surfel_bound = self._cache
-        self.cache = K.SearchCache()
-        self.cache.key, self.cache.point_bound, self.cache.surfel, self.cache.surfel_bound = (
-            _warp.to_warp(t) for t in (key, point_bound, surfel, surfel_bound))
-        self.cache.anchor, self.cache.point = _warp.to_warp(anchor, wp.vec3), _warp.to_warp(point, wp.vec3)
+        self.cache, self._cache_keys = search_cache(m, d)
         self.generation = next(_generations)
 
     @property
@@ -147,7 +154,7 @@ class ScanInputs:
         self._count.fill_(m)
         self._rule.write([max_distance, surfel_range**2, kernel_scale])
         if self.cached:
-            self._cache[0][:m].fill_(-1)  # no search yet (voxel keys are >= 0)
+            self._cache_keys[:m].fill_(-1)  # no search yet (voxel keys are >= 0)
 
 
 class SystemLaunch(NamedTuple):
