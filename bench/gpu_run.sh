@@ -39,7 +39,7 @@ fi
 # Order: the sweep profiles (the baseline first), the op suite, then the tests, so a call cut short keeps the figures.
 # The baseline in the same call, when staged: .device/base_pkg.tar.gz (the package of an earlier commit, kernels
 # inside) and .device/base_cache.tar.xz (its cubins), made by `bash bench/gpu/stage_base.sh COMMIT`
-if [ -f .device/base_pkg.tar.gz ]; then
+if [ -f .device/base_pkg.tar.gz ] && [ -z "${SKIP_BASE:-}" ]; then
   mkdir -p /tmp/base && tar -xzf .device/base_pkg.tar.gz -C /tmp/base
   [ -f .device/base_cache.tar.xz ] && python3 bench/gpu/cache.py unpack .device/base_cache.tar.xz "$WARP_CACHE_PATH"
   echo "== baseline: $(cat /tmp/base/kdd_warp/BASE_COMMIT 2>/dev/null)" | tee -a "$OUT/profile.txt"
@@ -55,8 +55,13 @@ for run in ${PROFILE_RUNS:-icp:doubt}; do  # mode:schedule
 done
 (cd /tmp && timeout 60 python3 "$OLDPWD/bench/sweep_syncs.py" --device cuda --azimuth 2000 --frames 14 2>&1 \
   | tee -a "$OUT/profile.txt")
-timeout "${SUITE_TIMEOUT:-180}" python3 bench/gpu_suite.py --json "$OUT/gpu_suite.json" ${SUITE_ARGS:-} 2>&1 \
-  | tee "$OUT/gpu_suite.log" | tail -40
+# BATCH_MODES="icp auto": bench/bench_batch_odometry.py for K = 1…16 drives (log appended to profile.txt)
+for mode in ${BATCH_MODES:-}; do
+  timeout "${BATCH_TIMEOUT:-150}" python3 bench/bench_batch_odometry.py --device cuda --mode "$mode" \
+    --json "$OUT/batch_$mode.json" 2>&1 | tee -a "$OUT/profile.txt" | tail -30
+done
+[ -z "${SKIP_SUITE:-}" ] && timeout "${SUITE_TIMEOUT:-180}" python3 bench/gpu_suite.py --json "$OUT/gpu_suite.json" \
+  ${SUITE_ARGS:-} 2>&1 | tee "$OUT/gpu_suite.log" | tail -40
 # -m "kernel or cuda": the tests that take the device fixture or need CUDA. A test past its timeout ends its
 # xdist worker (thread method: a hung kernel cannot be interrupted, only its process ended); xdist reports the
 # test failed, starts another worker and goes on.
