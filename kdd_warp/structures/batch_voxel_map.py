@@ -24,14 +24,19 @@ from .gauss_newton import CUDA_THREADS
 from .voxel_map import HARD_LIMIT, LOAD_LIMIT, VoxelHashMap, _position
 
 
+def row_starts(counts: Sequence[int], device: torch.device) -> torch.Tensor:
+    """Of clouds of ``counts`` rows stacked: each cloud's first row (int32 ``[len(counts) + 1]``, the total last)."""
+    return torch.as_tensor(np.cumsum([0, *counts]), dtype=torch.int32).to(device)
+
+
 def stacked_rows(counts: Sequence[int], device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
     """Of clouds of ``counts`` rows stacked: ``(drive, starts)``, each row's position in ``counts`` (int32 ``[P]``)
-    and each cloud's first row (int32 ``[len(counts) + 1]``, the total last)."""
-    sizes = torch.as_tensor(list(counts), dtype=torch.int64)
-    starts = torch.zeros(len(counts) + 1, dtype=torch.int32)
-    starts[1:] = torch.cumsum(sizes, 0)
-    drive = torch.repeat_interleave(torch.arange(len(counts), dtype=torch.int32), sizes)
-    return drive.to(device), starts.to(device)
+    and :func:`row_starts`."""
+    starts = row_starts(counts, device)
+    sizes = (starts[1:] - starts[:-1]).long()
+    drive = torch.repeat_interleave(torch.arange(len(counts), dtype=torch.int32, device=device), sizes,
+                                    output_size=int(sum(counts)))  # output_size: no host read on CUDA
+    return drive, starts
 
 
 class VoxelMaps:
@@ -86,7 +91,7 @@ class VoxelMaps:
         cache = self._no_cache if cache is None else cache
         rules = np.zeros(len(drives), dtype=K.PairRule.numpy_dtype())  # the drives' PairRules
         rules["max_distance"], rules["surfel_range2"], rules["kernel"] = max_distances, surfel_range**2, kernel_scales
-        _, starts = stacked_rows(counts, self.device)
+        starts = row_starts(counts, self.device)
         threads = 1 if self.device.type == "cpu" else max(1, min(max(counts), CUDA_THREADS))
         with _warp.scoped(source) as device:
             launch = wp.launch(B.icp_systems, (len(drives), threads), device=device, record_cmd=True,
