@@ -14,7 +14,8 @@ ends) and the static groups of ``kdd-warp odometry --ray --per-gpu K`` (K sequen
 task lasts as long as its longest sequence), beside one single ``KDDOdometry`` per card (today's Ray batch).
 Conservative: a card with fewer than K drives left steps them at the K-drive rate.
 
-Run: ``python bench/bench_batch_odometry.py --device cuda --json OUT.json`` (no Ray, no Open3D).
+Run: ``python bench/bench_batch_odometry.py --device cuda --modes icp,auto --json OUT.json`` (no Ray, no Open3D;
+``auto``: the default mode).
 """
 
 from __future__ import annotations
@@ -139,30 +140,14 @@ def cpu_name() -> str:
         return platform.processor()
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--device", default="cpu")
-    parser.add_argument("--drives", default="1,2,4,8,16")
-    parser.add_argument("--mode", default="icp", help="odometry mode (icp, fpfh, tckdd, auto)")
-    parser.add_argument("--frames", type=int, default=16)
-    parser.add_argument("--warmup", type=int, default=6)
-    parser.add_argument("--azimuth", type=int, default=2000, help="azimuth columns per sweep (2000: ~125 k points)")
-    parser.add_argument("--rounds", type=int, default=2)
-    parser.add_argument("--json", help="write the results here")
-    args = parser.parse_args()
-    torch.set_num_threads(1)
-    counts = [int(k) for k in args.drives.split(",")]
-    config = OdometryConfig(mode=args.mode)
-    sweeps = drives(max(counts), args.frames, args.azimuth, args.device)
-    points = float(np.mean([p.shape[0] for s in sweeps for p, _ in s]))
-    print(f"{args.device}: {points:.0f} points per sweep, {args.frames} steps ({args.warmup} not timed), "
-          f"mode {args.mode}")
-    single = max(run_single(config, sweeps[0], args.warmup, args.device) for _ in range(args.rounds))
-    print(f"single KDDOdometry: {single:.1f} frames/s")
+def measure(mode: str, sweeps: list, counts: list[int], warmup: int, rounds: int, device: str) -> dict:
+    """One mode's figures: the single path, each K's best round, the projection (printed as they come)."""
+    config = OdometryConfig(mode=mode)
+    single = max(run_single(config, sweeps[0], warmup, device) for _ in range(rounds))
+    print(f"mode {mode}: single KDDOdometry {single:.1f} frames/s")
     rows = []
     for k in counts:
-        runs = [run_batch(config, sweeps[:k], args.warmup, args.device) for _ in range(args.rounds)]
-        row = max(runs, key=lambda r: r["fps"])
+        row = max((run_batch(config, sweeps[:k], warmup, device) for _ in range(rounds)), key=lambda r: r["fps"])
         rows.append(row)
         memory = f", peak {row['peak_bytes_per_drive'] / 2**20:.0f} MiB" if "peak_bytes_per_drive" in row else ""
         print(f"K={k:3d}: {row['fps']:8.1f} frames/s aggregate, {row['step_ms']:7.1f} ms/step, map table "
@@ -172,14 +157,34 @@ def main() -> None:
         print(f"KITTI 00-10 on {GPUS} cards, K={p['drives_per_card']:2d}: list scheduling "
               f"{p['list_scheduling_s']:7.0f} s, --per-gpu groups {p['ray_groups_s']:7.0f} s, one drive per card "
               f"{p['one_drive_per_card_s']:7.0f} s")
+    return {"single_fps": single, "batches": rows, "kitti_projection": projected}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--drives", default="1,2,4,8,16")
+    parser.add_argument("--modes", default="icp", help="odometry modes, comma-separated (icp, fpfh, tckdd, auto)")
+    parser.add_argument("--frames", type=int, default=16)
+    parser.add_argument("--warmup", type=int, default=6)
+    parser.add_argument("--azimuth", type=int, default=2000, help="azimuth columns per sweep (2000: ~125 k points)")
+    parser.add_argument("--rounds", type=int, default=2)
+    parser.add_argument("--json", help="write the results here")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    counts = [int(k) for k in args.drives.split(",")]
+    sweeps = drives(max(counts), args.frames, args.azimuth, args.device)
+    points = float(np.mean([p.shape[0] for s in sweeps for p, _ in s]))
+    print(f"{args.device}: {points:.0f} points per sweep, {args.frames} steps ({args.warmup} not timed)")
     device_name = torch.cuda.get_device_name() if args.device.startswith("cuda") else cpu_name()
     result = {"date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
               "device": args.device, "device_name": device_name, "torch": torch.__version__, "warp": wp.__version__,
-              "mode": args.mode, "points_per_sweep": points, "frames": args.frames, "warmup": args.warmup,
-              "single_fps": single, "batches": rows, "kitti_projection": projected}
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(result, f, indent=2)
+              "points_per_sweep": points, "frames": args.frames, "warmup": args.warmup, "modes": {}}
+    for mode in args.modes.split(","):
+        result["modes"][mode] = measure(mode, sweeps, counts, args.warmup, args.rounds, args.device)
+        if args.json:  # written after each mode: a run cut short keeps what it measured
+            with open(args.json, "w") as f:
+                json.dump(result, f, indent=2)
 
 
 if __name__ == "__main__":
