@@ -7,13 +7,14 @@ that raises stops its sequence (its results written, ``"complete": false``) and 
 whole batch stops every sequence after their results are written (Ctrl-C too, and it is raised again). A frame's
 ``total_s`` in ``timings`` is its step's wall time, shared by the drives of that step: ``summary.json``'s ``fps``
 is the drive's rate, and :class:`DrivesRun`'s ``fps`` the batch's aggregate frames/s over the steps that loaded no
-Warp kernels.
+Warp kernels. The next step's frames are read in threads while a step runs.
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -47,14 +48,15 @@ class _Drive:
         self.first_s = 0.0
         self.stopped: str | None = None
 
-    def sweep(self, i: int):
-        """Frame ``i``'s points and timestamps; an unreadable frame is an empty sweep (recorded as bad)."""
+    def read(self, i: int) -> tuple[np.ndarray, np.ndarray | None, dict | None]:
+        """Frame ``i``'s points and timestamps, and None; an unreadable frame is an empty sweep and its bad-frame
+        entry."""
         try:
             frame = self.sequence[i]
-            return frame.points, frame.timestamps, int(frame.points.shape[0])
+            return frame.points, frame.timestamps, None
         except FRAME_ERRORS as e:
-            self.bad.append({"frame": i, "file": str(self.sequence.files[i]), "error": str(e)})
-            return np.zeros((0, 3), dtype=np.float32), None, 0
+            return (np.zeros((0, 3), dtype=np.float32), None,
+                    {"frame": i, "file": str(self.sequence.files[i]), "error": str(e)})
 
 
 def run_sequences(sequences: Sequence[FrameSequence], outs: Sequence[Path], config: OdometryConfig | None = None,
@@ -81,10 +83,27 @@ def run_sequences(sequences: Sequence[FrameSequence], outs: Sequence[Path], conf
         batch.config.replace(mode=batch.mode).save_yaml(d.out / "config.yaml")
     start = time.perf_counter()
     steady = {"frames": 0, "seconds": 0.0}
+    steps = max(d.frames for d in drives)
+    reader = ThreadPoolExecutor(max_workers=min(8, len(drives)))  # the next step's frames load during this one
+
+    def read(i: int) -> dict:
+        return {k: reader.submit(d.read, i) for k, d in enumerate(drives) if i < d.frames and d.stopped is None}
+
     try:
-        for i in range(max(d.frames for d in drives)):
-            live = [k for k, d in enumerate(drives) if i < d.frames and batch.errors[k] is None]
-            sweeps = {k: drives[k].sweep(i) for k in live}
+        upcoming = read(0)
+        for i in range(steps):
+            sweeps = {}
+            for k, frame in upcoming.items():
+                try:
+                    points, stamps, bad = frame.result()
+                except Exception as e:  # noqa: BLE001 - the reader failed: this sequence stops, the others go on
+                    drives[k].stopped = f"{type(e).__name__}: {e}"
+                    continue
+                if bad is not None:
+                    drives[k].bad.append(bad)
+                sweeps[k] = (points, stamps, int(points.shape[0]))
+            live = [k for k in sweeps if batch.errors[k] is None]
+            upcoming = read(i + 1) if i + 1 < steps else {}
             loads, stamp = kernel_loads(), kernel_cache_stamp()
             t0 = time.perf_counter()
             poses = batch.register_frames([sweeps[k][0] if k in sweeps else None for k in range(len(drives))],
@@ -115,6 +134,7 @@ def run_sequences(sequences: Sequence[FrameSequence], outs: Sequence[Path], conf
                 steady["frames"] += sum(poses[k] is not None for k in live)
                 steady["seconds"] += seconds
     except BaseException as e:  # every sequence stops; Ctrl-C goes on up
+        reader.shutdown(cancel_futures=True)
         reason = f"{type(e).__name__}: {e}" if str(e) else type(e).__name__
         for d in drives:
             d.stopped = d.stopped or (reason if len(d.poses) < d.frames else None)
@@ -122,6 +142,7 @@ def run_sequences(sequences: Sequence[FrameSequence], outs: Sequence[Path], conf
         if not isinstance(e, Exception):
             raise
         return DrivesRun(summaries, None, time.perf_counter() - start)
+    reader.shutdown()
     summaries = _write_all(batch, drives, time.perf_counter() - start, device)
     if save_map is not None:
         for odometry, d in zip(batch.drives, drives, strict=True):

@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from kdd_warp.batch import SequenceSource, group_sequences, run_batch, sources_from
+from kdd_warp.batch_runner import run_sequences
 from kdd_warp.cli import main
 from kdd_warp.datasets import open_sequence
 from kdd_warp.datasets.frame import Sequence
@@ -150,6 +151,41 @@ def test_serial_per_gpu_groups_match_single_runs(sequences, singles, tmp_path):
     assert results[2].card_fps == results[3].card_fps > 0
     table = json.loads((tmp_path / "out" / "batch.json").read_text())
     assert table["per_gpu"] == 2 and table["rows"][2]["card_fps"] == results[2].card_fps
+
+
+class _ExitsAt(Sequence):
+    """A reader (the documented subclass point: ``_read``) that kills its process when frame ``index`` is read and
+    otherwise reads ``inner``'s frames."""
+
+    def __init__(self, inner: Sequence, index: int):
+        self.files, self.poses, self.times = inner.files, inner.poses, inner.times
+        self.inner, self.index = inner, index
+
+    def fail(self):
+        os._exit(1)
+
+    def _read(self, i: int):
+        if i == self.index:
+            self.fail()
+        return self.inner[i]
+
+
+class _RaisesAt(_ExitsAt):
+    """A reader that raises a non-frame error (a bug of the reader) when frame ``index`` is read."""
+
+    def fail(self):
+        raise RuntimeError("the reader broke")
+
+
+def test_drives_run_a_broken_reader_stops_its_sequence_only(sequences, singles, tmp_path):
+    run = run_sequences([_RaisesAt(open_sequence(sequences[0]), 2), open_sequence(sequences[1])],
+                        [tmp_path / "drive0", tmp_path / "drive1"], ICP)
+    broken, fine = run.summaries
+    assert not broken.complete and broken.frames == 2 and broken.stopped == "RuntimeError: the reader broke"
+    assert fine.complete and fine.frames == N_FRAMES and run.fps is not None
+    for name in ("poses_kitti.txt", "poses_tum.txt"):
+        assert (tmp_path / "drive1" / name).read_bytes() == (singles["drive1"] / name).read_bytes()
+    assert len(read_kitti_poses(tmp_path / "drive0" / "poses_kitti.txt")) == 2
 
 
 def test_serial_ctrl_c_writes_what_finished(sequences, tmp_path):
@@ -289,20 +325,6 @@ print(json.dumps([[r.status, r.error, r.attempts, r.drives] for r in results]))
     assert len(rows) == 3 and all(attempts == 1 for _, _, attempts, _ in rows)
     for status, error, _, drives in rows:
         assert (status, drives) in (("ok", 2), ("ok", 1)) or "cuda" in error.lower()
-
-
-class _ExitsAt(Sequence):
-    """A reader (the documented subclass point: ``_read``) that kills its process when frame ``index`` is read and
-    otherwise reads ``inner``'s frames."""
-
-    def __init__(self, inner: Sequence, index: int):
-        self.files, self.poses, self.times = inner.files, inner.poses, inner.times
-        self.inner, self.index = inner, index
-
-    def _read(self, i: int):
-        if i == self.index:
-            os._exit(1)
-        return self.inner[i]
 
 
 def test_ray_killed_worker_is_retried_once(ray_session, sequences, singles, tmp_path):
