@@ -91,7 +91,8 @@ class BatchPreprocessor:
             return [SweepClouds(empty, empty, empty) for _ in points]
         drives, capacity = len(points), table_capacity(max(counts))
         if drives > self._shape[0] or total > self._shape[1] or capacity > self._shape[2]:
-            self._allocate(max(drives, self._shape[0]), max(total, self._shape[1]), max(capacity, self._shape[2]))
+            rows = 1 << (max(total, self._shape[1]) - 1).bit_length()  # a power of two: sizes that creep up fit
+            self._allocate(max(drives, self._shape[0]), rows, max(capacity, self._shape[2]))
         flags, ranks = self._ints[:6 * total].view(6, total).split([3, 3])
         p32 = torch.cat([p.float() for p in points]).contiguous()
         drive, starts = stacked_rows(counts, self.device)
