@@ -11,7 +11,7 @@ single kernel's. Kernels over tables run ``(N, largest capacity)`` threads; thos
 import warp as wp
 
 from .gauss_newton import GaussNewtonRun, StopRule, running, step_run
-from .normal_equations import add_pair, flush, no_pairs
+from .normal_equations import flush
 from .preprocess import Deskew, crop_deskew_point, table_pose, voxelize_first
 from .voxel_hash import FirstPoints, is_first, local_key
 from .voxel_map import (
@@ -21,7 +21,7 @@ from .voxel_map import (
     VoxelTable,
     fit_surfel,
     insert_run,
-    map_pair,
+    map_sums,
     remove_if_far,
 )
 
@@ -176,20 +176,8 @@ def icp_systems(
     run = runs[d]
     if not running(run):
         return
-    H, g, chi2, pairs = no_pairs()
-    use_cache = cache.key.shape[0] > 0
-    T = run.transform[0]
-    table = tables[d]
-    rule = rules[d]
-    end = starts[d + 1]
-    i = starts[d] + t
-    while i < end:
-        x = wp.transform_point(T, wp.vec3d(source[i]))
-        paired, q, n = map_pair(x, voxel, table, cache, i, use_cache, rule)
-        if paired:
-            H, g, chi2 = add_pair(H, g, chi2, x, q, n, rule.kernel)
-            pairs += 1
-        i += stride
+    H, g, chi2, pairs = map_sums(source, starts[d] + t, starts[d + 1], stride, run.transform[0], voxel, tables[d],
+                                 cache, rules[d])
     flush(H, g, chi2, pairs, run.system)
 
 

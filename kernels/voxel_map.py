@@ -399,6 +399,24 @@ def map_pair(x: wp.vec3d, voxel: wp.float64, table: VoxelTable, cache: SearchCac
     return paired, q, n
 
 
+@wp.func
+def map_sums(source: wp.array(dtype=wp.vec3), first: int, end: int, stride: int, T: wp.mat44d, voxel: wp.float64,
+             table: VoxelTable, cache: SearchCache, rule: PairRule):
+    """The partial system ``(H, g, χ², pairs)`` of source points ``first, first + stride, …`` below ``end`` at
+    ``x = T·p``, each paired by :func:`map_pair` (through ``cache`` when it is not empty)."""
+    H, g, chi2, pairs = no_pairs()
+    use_cache = cache.key.shape[0] > 0
+    i = first
+    while i < end:
+        x = wp.transform_point(T, wp.vec3d(source[i]))
+        paired, q, n = map_pair(x, voxel, table, cache, i, use_cache, rule)
+        if paired:
+            H, g, chi2 = add_pair(H, g, chi2, x, q, n, rule.kernel)
+            pairs += 1
+        i += stride
+    return H, g, chi2, pairs
+
+
 @wp.kernel
 def icp_system(
     source: wp.array(dtype=wp.vec3),
@@ -415,15 +433,6 @@ def icp_system(
     once the run has stopped (``kernels.gauss_newton``)."""
     if not running(run):
         return
-    H, g, chi2, pairs = no_pairs()
-    use_cache = cache.key.shape[0] > 0
-    T = run.transform[0]
-    i = wp.tid()
-    while i < source.shape[0]:
-        x = wp.transform_point(T, wp.vec3d(source[i]))
-        paired, q, n = map_pair(x, voxel, table, cache, i, use_cache, rule)
-        if paired:
-            H, g, chi2 = add_pair(H, g, chi2, x, q, n, rule.kernel)
-            pairs += 1
-        i += stride
+    H, g, chi2, pairs = map_sums(source, wp.tid(), source.shape[0], stride, run.transform[0], voxel, table, cache,
+                                 rule)
     flush(H, g, chi2, pairs, run.system)
