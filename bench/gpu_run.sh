@@ -55,11 +55,9 @@ for run in ${PROFILE_RUNS:-icp:doubt}; do  # mode:schedule
 done
 (cd /tmp && timeout 60 python3 "$OLDPWD/bench/sweep_syncs.py" --device cuda --azimuth 2000 --frames 14 2>&1 \
   | tee -a "$OUT/profile.txt")
-# BATCH_MODES="icp auto": bench/bench_batch_odometry.py for K = 1…16 drives (log appended to profile.txt)
-for mode in ${BATCH_MODES:-}; do
-  timeout "${BATCH_TIMEOUT:-150}" python3 bench/bench_batch_odometry.py --device cuda --mode "$mode" \
-    --json "$OUT/batch_$mode.json" 2>&1 | tee -a "$OUT/profile.txt" | tail -30
-done
+# BATCH_MODES=icp,auto: bench/bench_batch_odometry.py for K = 1…16 drives (log appended to profile.txt)
+[ -n "${BATCH_MODES:-}" ] && timeout "${BATCH_TIMEOUT:-150}" python3 bench/bench_batch_odometry.py --device cuda \
+  --modes "$BATCH_MODES" --json "$OUT/batch.json" 2>&1 | tee -a "$OUT/profile.txt" | tail -30
 [ -z "${SKIP_SUITE:-}" ] && timeout "${SUITE_TIMEOUT:-180}" python3 bench/gpu_suite.py --json "$OUT/gpu_suite.json" \
   ${SUITE_ARGS:-} 2>&1 | tee "$OUT/gpu_suite.log" | tail -40
 # -m "kernel or cuda": the tests that take the device fixture or need CUDA. A test past its timeout ends its
