@@ -62,14 +62,19 @@ def scene(rng, n: int = 3000) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate(pts), np.concatenate(nrm)
 
 
+def noisy_pairs(rng, n: int, scale: float, rotation: float, translation: float, noise: float):
+    """``n`` source points, a random transform, its noisy targets and random normals."""
+    src = rng.normal(scale=scale, size=(n, 3))
+    T = random_transform(rng, rotation, translation)
+    tgt = src @ T[:3, :3].T + T[:3, 3] + rng.normal(scale=noise, size=(n, 3))
+    return src, T, tgt, rng.normal(size=(n, 3))
+
+
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 def test_normal_equations_match_numpy(device, dtype):
     rng = np.random.default_rng(0)
     n = 5000
-    src = rng.normal(scale=20.0, size=(n, 3))
-    T = random_transform(rng, 0.3, 2.0)
-    tgt = src @ T[:3, :3].T + T[:3, 3] + rng.normal(scale=0.3, size=(n, 3))
-    normals = rng.normal(size=(n, 3))
+    src, T, tgt, normals = noisy_pairs(rng, n, 20.0, 0.3, 2.0, 0.3)
     normals[rng.random(n) < 0.4] = 0.0  # mixed: zero normal = point-to-point
     s, t, nm = (torch.tensor(a, dtype=dtype, device=device) for a in (src, tgt, normals))
     for kernel in (0.05, 1.0):
@@ -95,12 +100,8 @@ def test_partial_rows_fold_into_the_total(device, threads, partial_rows):
 
     from kdd_warp import _warp
 
-    rng = np.random.default_rng(5)
     n = 2000
-    src = rng.normal(scale=10.0, size=(n, 3))
-    T = random_transform(rng, 0.2, 1.0)
-    tgt = src @ T[:3, :3].T + T[:3, 3] + rng.normal(scale=0.2, size=(n, 3))
-    normals = rng.normal(size=(n, 3))
+    src, T, tgt, normals = noisy_pairs(np.random.default_rng(5), n, 10.0, 0.2, 1.0, 0.2)
     s, t, nm = (torch.tensor(a, dtype=torch.float64, device=device) for a in (src, tgt, normals))
     rows = 1 + partial_rows
     H, g = torch.zeros((rows, 6, 6), dtype=torch.float64, device=device), torch.zeros((rows, 6), dtype=torch.float64,
