@@ -16,6 +16,7 @@ _EXPORTS = {
     "KittiSequence": "kitti",
     "FolderSequence": "folder",
     "SyntheticScene": "synthetic",
+    "FastTurns": "synthetic",
     "simulate_scan": "synthetic",
     "generate_sequence": "synthetic",
 }

@@ -53,16 +53,75 @@ MATERIALS = tuple(ALBEDO)  # a scan's ``material`` labels index this tuple
 GROUND = tuple(MATERIALS.index(m) for m in ("road", "sidewalk", "terrain"))  # the ground's material labels
 
 
+@dataclass(frozen=True)
+class FastTurns:
+    """Sharp turns added to a drive's heading: each turns at a constant yaw rate for a whole number of sweeps and
+    starts and stops at a sweep boundary, so the sweep a turn starts on and the sweep after it ends are where a
+    constant-velocity prediction is off by a whole sweep's turn.
+
+    Args:
+        degrees_per_sweep: range of a turn's yaw change per sweep (degrees, drawn per turn); the drive's own slow
+            heading change (under 1° a sweep at 10 Hz) adds to it.
+        sweeps: range of the sweeps a turn lasts (drawn per turn).
+        gap: range of the straight sweeps before each turn (the first turn's counted from frame 0).
+
+    Each turn turns back toward the drive's base heading (left or right at random when on it), so the heading
+    stays within one turn of it and the path goes on in one general direction.
+    """
+
+    degrees_per_sweep: tuple[float, float] = (22.0, 28.0)
+    sweeps: tuple[int, int] = (2, 3)
+    gap: tuple[int, int] = (6, 10)
+
+    def __post_init__(self):
+        low, high = _check_range("degrees_per_sweep", self.degrees_per_sweep, integer=False)
+        if high > 45.0:
+            raise ValueError(f"degrees_per_sweep must be at most 45 (a sweep's turn), got {self.degrees_per_sweep}")
+        _check_range("sweeps", self.sweeps, integer=True)
+        _check_range("gap", self.gap, integer=True)
+        if high * self.sweeps[1] >= 90.0:
+            raise ValueError(f"degrees_per_sweep × sweeps must stay below 90° (a turn of {self.sweeps[1]} sweeps at "
+                             f"{high}° each would turn the path back onto the scene)")
+
+    def schedule(self, rng: np.random.Generator, n_frames: int, rate_hz: float) -> np.ndarray:
+        """``[K, 3]`` float64 turns over sweeps ``0 … n_frames - 1``: start time (s), end time (s), yaw rate
+        (rad/s)."""
+        turns, offset, sweep = [], 0.0, 0
+        while True:
+            sweep += int(rng.integers(self.gap[0], self.gap[1] + 1))
+            length = int(rng.integers(self.sweeps[0], self.sweeps[1] + 1))
+            if sweep + length > n_frames:
+                break
+            step = math.radians(rng.uniform(*self.degrees_per_sweep))
+            sign = -math.copysign(1.0, offset) if abs(offset) > 1e-9 else rng.choice([-1.0, 1.0])
+            turns.append((sweep / rate_hz, (sweep + length) / rate_hz, sign * step * rate_hz))
+            offset += sign * step * length
+            sweep += length
+        return np.array(turns, dtype=np.float64).reshape(-1, 3)
+
+
+def _check_range(name: str, value, integer: bool) -> tuple:
+    """A ``(low, high)`` pair of positive numbers (ints when ``integer``) with ``low <= high``."""
+    if not isinstance(value, tuple) or len(value) != 2:
+        raise TypeError(f"{name} must be a (low, high) tuple, got {value!r}")
+    low, high = (check_positive(name, v, integer=integer) for v in value)
+    if low > high:
+        raise ValueError(f"{name} must have low <= high, got {value}")
+    return low, high
+
+
 class Trajectory:
     """A smooth planar drive with small pitch/roll/height oscillations, ``T_world_lidar`` at any time.
 
-    Heading is a sum of two sinusoids (bounded, so the path goes on in one general direction); speed
+    Heading is a sum of two sinusoids (bounded, so the path goes on in one general direction), plus the sharp
+    ``turns`` (``[K, 3]``: start and end time (s), yaw rate (rad/s); :meth:`FastTurns.schedule`) if any; speed
     oscillates ±15 % around ``speed``. Positions are integrated on a 5 ms grid and interpolated.
     """
 
     def __init__(self, rng: np.random.Generator, speed: float, t0: float, t1: float,
-                 sensor_height: float = SENSOR_HEIGHT):
+                 sensor_height: float = SENSOR_HEIGHT, turns: np.ndarray | None = None):
         self.sensor_height = sensor_height
+        self.turns = np.zeros((0, 3)) if turns is None else np.asarray(turns, dtype=np.float64).reshape(-1, 3)
         self.heading_amp = rng.uniform([0.25, 0.08], [0.6, 0.2])
         self.heading_freq = 2 * np.pi / rng.uniform([30.0, 10.0], [60.0, 20.0])
         self.phases = rng.uniform(0, 2 * np.pi, size=6)
@@ -77,7 +136,12 @@ class Trajectory:
 
     def heading(self, t: np.ndarray) -> np.ndarray:
         a, w, p = self.heading_amp, self.heading_freq, self.phases
-        return a[0] * np.sin(w[0] * t + p[0]) + a[1] * np.sin(w[1] * t + p[1])
+        base = a[0] * np.sin(w[0] * t + p[0]) + a[1] * np.sin(w[1] * t + p[1])
+        if not self.turns.shape[0]:
+            return base
+        start, end, rate = self.turns.T
+        turned = np.clip(np.asarray(t)[..., None] - start, 0.0, end - start) * rate
+        return base + turned.sum(axis=-1)
 
     def position_xy(self, t: np.ndarray) -> np.ndarray:
         return np.stack([np.interp(t, self.grid, self.xy[:, 0]), np.interp(t, self.grid, self.xy[:, 1])], axis=-1)
@@ -122,6 +186,8 @@ class SyntheticScene:
         max_range: sensor range (m); sensor_height: mean height of the sensor over the road (m).
         road_half_width: half the road's width (m); building_setback: range of the buildings' distance
             from the road's edge (m), small for narrow streets.
+        fast_turns: sharp turns (:class:`FastTurns`) over the ``n_frames`` sweeps, drawn from a random stream of
+            their own (the base drive is the seed's either way); None: the smooth drive alone.
 
     Attributes: ``trajectory`` (:class:`Trajectory`), ``vertices`` ``[V, 3]`` float32, ``faces``
     ``[F, 3]`` int32, ``materials`` ``[F]`` int8 per-face :data:`MATERIALS` index and ``albedo`` ``[F]`` float32
@@ -130,13 +196,20 @@ class SyntheticScene:
 
     def __init__(self, seed: int = 0, n_frames: int = 30, speed: float = 10.0, rate_hz: float = 10.0,
                  max_range: float = 120.0, sensor_height: float = SENSOR_HEIGHT,
-                 road_half_width: float = ROAD_HALF_WIDTH, building_setback: tuple[float, float] = BUILDING_SETBACK):
+                 road_half_width: float = ROAD_HALF_WIDTH, building_setback: tuple[float, float] = BUILDING_SETBACK,
+                 fast_turns: FastTurns | None = None):
+        if fast_turns is not None and not isinstance(fast_turns, FastTurns):
+            raise TypeError(f"fast_turns must be a FastTurns or None, got {type(fast_turns).__name__}")
         self.seed, self.n_frames, self.rate_hz, self.max_range = seed, n_frames, rate_hz, max_range
         self.road_half_width, self.building_setback = road_half_width, building_setback
         rng = np.random.default_rng(seed)
         margin = (max_range + 10.0) / speed
         self.t_min, self.t_max = -margin, n_frames / rate_hz + margin
-        self.trajectory = Trajectory(rng, speed, self.t_min, self.t_max, sensor_height)
+        turns = None
+        if fast_turns is not None:
+            turns = fast_turns.schedule(np.random.default_rng((seed, 1)), check_positive("n_frames", n_frames,
+                                                                                         integer=True), rate_hz)
+        self.trajectory = Trajectory(rng, speed, self.t_min, self.t_max, sensor_height, turns)
         builder = _MeshBuilder()
         path, tangent = self._path(1.0)
         self._ground(builder, rng)
