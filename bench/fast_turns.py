@@ -2,10 +2,11 @@
 and stopping at a sweep boundary: the constant-velocity prediction is a whole sweep's turn off there; distorted
 sweeps, deskewed with their timestamps): ATE and RPE (kdd_warp.evaluation.metrics), the front-end's runs and
 seconds per sweep, for the default (``mode="auto"``: TCKDD when in doubt), the front-end on every sweep
-(``front_end_schedule="always"``), ``mode="icp"`` and KISS-ICP.
+(``front_end_schedule="always"``), ``mode="icp"``, KISS-ICP, and the default without the rotation doubt
+(``doubt_rotation=inf``, the doubt rule before).
 
-Run: ``python bench/fast_turns.py [--seeds 0 1 2 3] [--frames 60] [--azimuth 800] [--device cpu]
-[--variants default always icp kiss_icp] [--json out.json]``
+Run: ``python bench/fast_turns.py [--seeds 0 1 2] [--frames 40] [--azimuth 700] [--device cpu]
+[--variants default default_no_rotation_doubt always icp kiss_icp] [--json out.json]``
 """
 
 from __future__ import annotations
@@ -25,7 +26,8 @@ from kdd_warp.odometry.config import OdometryConfig
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from fast_turns import drive, run_kdd, run_kiss  # noqa: E402  (the test's drives, one definition)
 
-VARIANTS = {"default": {}, "always": {"front_end_schedule": "always"}, "icp": {"mode": "icp"}, "kiss_icp": None}
+VARIANTS = {"default": {}, "default_no_rotation_doubt": {"doubt_rotation": float("inf")},
+            "always": {"front_end_schedule": "always"}, "icp": {"mode": "icp"}, "kiss_icp": None}
 
 
 def evaluate(name: str, frames, gt: np.ndarray, device: str, settings: dict | None) -> dict:
@@ -46,9 +48,9 @@ def evaluate(name: str, frames, gt: np.ndarray, device: str, settings: dict | No
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3])
-    parser.add_argument("--frames", type=int, default=60)
-    parser.add_argument("--azimuth", type=int, default=800)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--frames", type=int, default=40)
+    parser.add_argument("--azimuth", type=int, default=700)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     parser.add_argument("--json", type=Path)

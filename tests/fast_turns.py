@@ -16,14 +16,15 @@ SPEED = 8.0  # m/s at 10 Hz
 
 
 def drive(seed: int, n_frames: int, n_azimuth: int, device: str = "cpu", turns: FastTurns | None = None,
-          distorted: bool = True) -> tuple[list[Frame], np.ndarray]:
-    """Sweeps (1 cm range noise; ``distorted``: each column cast from its own pose) of a fast-turn drive
-    (``FastTurns()`` by default) and the ground truth ``T_lidar0_lidar``."""
+          distorted: bool = True, sweeps: int | None = None) -> tuple[list[Frame], np.ndarray]:
+    """The first ``sweeps`` (default all) sweeps (1 cm range noise; ``distorted``: each column cast from its own
+    pose) of an ``n_frames`` fast-turn drive (``FastTurns()`` by default) and their ground truth
+    ``T_lidar0_lidar``."""
     scene = SyntheticScene(seed=seed, n_frames=n_frames, speed=SPEED, rate_hz=10.0,
                            fast_turns=FastTurns() if turns is None else turns)
-    world = scene.trajectory.poses(scene.frame_time(np.arange(n_frames)))
+    world = scene.trajectory.poses(scene.frame_time(np.arange(n_frames if sweeps is None else sweeps)))
     frames = [simulate_scan(scene, world[i], scene.sweep_poses(i, n_azimuth) if distorted else None, n_azimuth, 0.01,
-                            seed=seed * 1000 + i, device=device) for i in range(n_frames)]
+                            seed=seed * 1000 + i, device=device) for i in range(world.shape[0])]
     return frames, np.linalg.inv(world[0]) @ world
 
 

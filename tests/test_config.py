@@ -29,7 +29,7 @@ def test_every_field_refuses_the_wrong_type(name):
 
 def test_every_setting_is_in_exactly_one_group():
     names = [f.name for cls in GROUPS.values() for f in dataclasses.fields(cls)]
-    assert len(names) == len(set(names)) == len(GROUP_OF) == 38
+    assert len(names) == len(set(names)) == len(GROUP_OF) == 39
     c = OdometryConfig(voxel_size=0.5, mode="fpfh", torch_threads=None)
     assert (c.map.voxel_size, c.front_end.mode, c.run.torch_threads) == (0.5, "fpfh", None)
     assert OdometryConfig(map=MapConfig(voxel_size=0.5), max_points_per_voxel=7).map == MapConfig(0.5, 7)

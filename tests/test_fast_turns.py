@@ -1,5 +1,6 @@
 """Drives with sharp turns: the generator's turns (20–30° between sweeps, starting and stopping at sweep
-boundaries) and the default odometry on such a drive against KISS-ICP."""
+boundaries) and the default odometry on such a drive against KISS-ICP and against the doubt rule without its turn
+test."""
 
 from __future__ import annotations
 
@@ -7,8 +8,11 @@ import math
 
 import numpy as np
 import pytest
+from fast_turns import drive, run_kdd, run_kiss
 
 from kdd_warp.datasets import FastTurns, SyntheticScene
+from kdd_warp.evaluation.metrics import absolute_trajectory_error, relative_pose_error
+from kdd_warp.odometry.config import OdometryConfig
 
 
 def _yaw_steps(scene: SyntheticScene) -> np.ndarray:
@@ -87,3 +91,36 @@ def test_bad_turn_arguments(kwargs, error):
 def test_bad_fast_turns_type():
     with pytest.raises(TypeError, match="fast_turns"):
         SyntheticScene(seed=0, n_frames=4, fast_turns={"sweeps": (2, 3)})
+
+
+def _accuracy(gt: np.ndarray, poses: np.ndarray) -> tuple[float, float, float]:
+    """ATE (m), RPE translation (m) and rotation (°)."""
+    rpe = relative_pose_error(gt, poses)
+    return absolute_trajectory_error(gt, poses)["rmse"], rpe["translation_rmse"], rpe["rotation_rmse_deg"]
+
+
+@pytest.mark.slow  # about a minute on 2 cores: two default runs with TCKDD in doubt, one KISS-ICP run
+def test_default_follows_fast_turns_at_least_as_well_as_kiss_icp():
+    """The first 20 sweeps of a distorted fast-turn drive (turns of 25° a sweep over sweeps 8–10, deskewed with
+    the timestamps). Measured (CPU): default ATE 0.30 m, RPE 0.30 m / 2.0°; KISS-ICP (which follows no turn) 1.24 m,
+    0.36 m / 9.4°; the default without the turn test (doubt_rotation=inf) 0.62 m, 0.69 m / 2.3°: after the turn
+    ICP from the prediction turned a sweep 3° wrong with full support, and nothing asked the front-end."""
+    pytest.importorskip("kiss_icp")
+    frames, gt = drive(seed=0, n_frames=40, n_azimuth=700, sweeps=20)
+    default = run_kdd(frames, OdometryConfig())
+    assert default.mode == "tckdd"  # the shipped weights
+    ours = _accuracy(gt, np.stack(default.poses))
+    kiss = _accuracy(gt, run_kiss(frames))
+    assert all(a <= b for a, b in zip(ours, kiss, strict=True)), (ours, kiss)
+    no_turn_test = _accuracy(gt, np.stack(run_kdd(frames, OdometryConfig(doubt_rotation=math.inf)).poses))
+    assert no_turn_test[0] > 1.5 * ours[0] and no_turn_test[1] > 1.5 * ours[1], (no_turn_test, ours)
+    summary = default.front_end_summary()
+    turns = [i for i in range(2, 20) if abs(_yaw(gt[i - 1], gt[i]) - _yaw(gt[i - 2], gt[i - 1])) > 20.0]
+    assert turns == [8, 11]  # the turn's start and the sweep after its end: the prediction is 25° off
+    assert all(default.frames[i].doubt for i in turns)
+    assert summary.runs["tckdd"] <= len(frames) // 2  # the front-end stays occasional
+
+
+def _yaw(a: np.ndarray, b: np.ndarray) -> float:
+    step = np.linalg.inv(a) @ b
+    return math.degrees(math.atan2(step[1, 0], step[0, 0]))

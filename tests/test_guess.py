@@ -29,7 +29,8 @@ def test_guess_needs_the_support_margin_once_there_is_a_motion_model():
 
 def test_doubt_rule():
     """In doubt: failed, corrected by more than doubt_correction, or support below doubt_support_ratio × the
-    median of the recent supports (1 before any; then a taken first guess is not judged by its support)."""
+    median of the recent supports (1 before any; then a taken first guess is not judged by its support). (The turn
+    rule: the next test.)"""
     v = _validation(doubt_correction=0.5, doubt_support_ratio=0.8, support_window=5)
     guess = _step(10.0, 0.3)
     assert v.in_doubt(guess, None, 1.0, first_guess_taken=False)
@@ -43,6 +44,23 @@ def test_doubt_rule():
     assert v.median == pytest.approx(0.7)
     assert v.in_doubt(guess, guess, 0.8 * 0.7 - 1e-9, first_guess_taken=True)
     assert not v.in_doubt(guess, guess, 0.8 * 0.7 + 1e-9, first_guess_taken=False)
+
+
+def test_a_turn_from_the_guess_is_in_doubt():
+    """Turned by more than doubt_rotation (degrees) about any axis from the guess: in doubt, whatever the support
+    and the translation; inf turns the rule off."""
+    v = _validation(doubt_rotation=1.0)
+    guess = _step(10.0, 0.3)
+    for axis in range(3):
+        turn = np.zeros(6)
+        for angle, doubt in ((0.99, False), (1.01, True), (-1.01, True)):
+            turn[3 + axis] = np.radians(angle)
+            assert v.in_doubt(guess, guess @ se3_exp(turn), 1.0, first_guess_taken=False) == doubt, (axis, angle)
+    turned = guess @ _step(0.3, np.radians(5.0))  # a turn and a small shift with full support
+    assert v.in_doubt(guess, turned, 1.0, first_guess_taken=True)
+    assert not _validation(doubt_rotation=float("inf")).in_doubt(guess, turned, 1.0, first_guess_taken=True)
+    assert _validation(doubt_rotation=4.9).in_doubt(guess, turned, 1.0, first_guess_taken=True)
+    assert not _validation(doubt_rotation=5.1).in_doubt(guess, turned, 1.0, first_guess_taken=True)
 
 
 def test_unexplained_sweeps_and_the_median_that_follows_them():

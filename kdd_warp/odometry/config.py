@@ -147,13 +147,15 @@ class ValidationConfig:
     """The guess validation (:class:`~.guess.GuessValidation`): support is the share of registration points within
     ``guess_support_radius`` (m) of the map. A front-end guess wins by the factor ``1 + guess_support_margin``; a
     registration is in doubt when it moved more than ``doubt_correction`` (m) from its guess or its support is below
-    ``doubt_support_ratio`` × the median of the last ``support_window`` sweeps; below ``jump_support_ratio`` × it a
-    sweep is an unexplained jump (docs/odometry.md gives how the values were chosen)."""
+    ``doubt_support_ratio`` × the median of the last ``support_window`` sweeps, or turned it more than
+    ``doubt_rotation`` (degrees) from its guess; below ``jump_support_ratio`` × it a sweep is an unexplained jump
+    (docs/odometry.md gives how the values were chosen)."""
 
     guess_support_radius: float = setting(0.5, gt=0)
     guess_support_margin: float = setting(0.05, ge=0)
     doubt_support_ratio: float = setting(0.8, ge=0, le=1)
     doubt_correction: float = setting(0.5, gt=0)
+    doubt_rotation: float = setting(1.0, gt=0, inf=True)
     jump_support_ratio: float = setting(0.5, ge=0, le=1)
     support_window: int = setting(5, ge=1)
 

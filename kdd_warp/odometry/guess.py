@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
+from ..se3 import rotation_angle
 from .config import ValidationConfig
 
 
@@ -13,8 +16,8 @@ class GuessValidation:
 
     - :meth:`prefers`: a front-end guess replaces the constant-velocity prediction when it puts more points within
       ``guess_support_radius`` of the map, by the factor ``1 + guess_support_margin`` once there is a motion model;
-    - :meth:`in_doubt`: a registration failed, moved more than ``doubt_correction`` from its guess, or has less
-      support than ``doubt_support_ratio`` × the median;
+    - :meth:`in_doubt`: a registration failed, moved more than ``doubt_correction`` from its guess, turned more
+      than ``doubt_rotation`` degrees from it, or has less support than ``doubt_support_ratio`` × the median;
     - :meth:`settle`: once a motion model exists, a sweep whose best support is below ``jump_support_ratio`` × the
       median (after an unexplained sweep: ``doubt_support_ratio`` × it) is unexplained; every registered sweep's
       support joins the median, unexplained ones too, so the median follows a support that stays low.
@@ -23,6 +26,7 @@ class GuessValidation:
     def __init__(self, config: ValidationConfig):
         self.margin = config.guess_support_margin
         self.doubt_correction = config.doubt_correction
+        self.doubt_rotation = math.radians(config.doubt_rotation)
         self.doubt_ratio = config.doubt_support_ratio
         self.jump_ratio = config.jump_support_ratio
         self.window = config.support_window
@@ -49,7 +53,10 @@ class GuessValidation:
         rings of a spinning LiDAR move with it) a taken first guess is not judged by its support."""
         if pose is None:
             return True
-        if np.linalg.norm((np.linalg.inv(guess) @ pose)[:3, 3]) > self.doubt_correction:
+        correction = np.linalg.inv(guess) @ pose
+        if np.linalg.norm(correction[:3, 3]) > self.doubt_correction:
+            return True
+        if rotation_angle(correction[:3, :3]) > self.doubt_rotation:
             return True
         if not self._supports and first_guess_taken:
             return False
