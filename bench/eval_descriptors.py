@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -39,6 +40,9 @@ from kdd_warp.ops.matching import match_descriptors
 from kdd_warp.ops.ransac import ransac_register
 from kdd_warp.ops.subsample import subsample
 from kdd_warp.se3 import rotation_angle
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from fast_turns import run_kiss  # noqa: E402  (KISS-ICP at its defaults, one definition)
 
 KEYPOINTS = (5000, 2500, 1000)
 VOXEL = 0.3  # TCKDD "kitti" level-0 grid; FPFH is computed on the same grid
@@ -224,7 +228,7 @@ def odometry_drift(weights: Path, n_frames: int, seeds=ODOMETRY_SEEDS, modes=MOD
             for mode in modes:
                 t = time.perf_counter()
                 if mode == "kiss_icp":
-                    est, records = run_kiss_icp(kept, run_spec.motion_distortion), []
+                    est, records = run_kiss(kept, run_spec.motion_distortion), []
                 else:
                     settings = VARIANTS[mode]
                     odo = KDDOdometry(OdometryConfig(**settings, model_path=str(weights)
@@ -257,21 +261,6 @@ def odometry_drift(weights: Path, n_frames: int, seeds=ODOMETRY_SEEDS, modes=MOD
         out[regime]["mean"] = {mode: {k: float(np.mean([sc[mode][k] for sc in scenes])) for k in keys}
                                for mode in modes}
     return out
-
-
-def run_kiss_icp(frames, deskew: bool) -> np.ndarray:
-    """KISS-ICP's poses (default config; its deskew with the timestamps where the scans are distorted)."""
-    from kiss_icp.config import load_config
-    from kiss_icp.kiss_icp import KissICP
-
-    config = load_config(None)
-    config.data.deskew = deskew
-    kiss = KissICP(config)
-    poses = []
-    for f in frames:
-        kiss.register_frame(f.points.astype(np.float64), f.timestamps.astype(np.float64) if deskew else np.zeros(0))
-        poses.append(kiss.last_pose.copy())
-    return np.stack(poses)
 
 
 def plot_dropout(odometry: dict, path: Path) -> None:

@@ -3,6 +3,8 @@ its hysteresis over the support median."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -61,6 +63,11 @@ def test_a_turn_from_the_guess_is_in_doubt():
     assert not _validation(doubt_rotation=float("inf")).in_doubt(guess, turned, 1.0, first_guess_taken=True)
     assert _validation(doubt_rotation=4.9).in_doubt(guess, turned, 1.0, first_guess_taken=True)
     assert not _validation(doubt_rotation=5.1).in_doubt(guess, turned, 1.0, first_guess_taken=True)
+    for bad in (0.0, -1.0, math.nan):
+        with pytest.raises(ValueError, match="doubt_rotation"):
+            ValidationConfig(doubt_rotation=bad)
+    with pytest.raises(TypeError, match="doubt_rotation"):
+        ValidationConfig(doubt_rotation="1")
 
 
 def test_unexplained_sweeps_and_the_median_that_follows_them():
