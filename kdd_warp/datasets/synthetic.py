@@ -61,7 +61,7 @@ class FastTurns:
 
     Args:
         degrees_per_sweep: range of a turn's yaw change per sweep (degrees, drawn per turn); the drive's own slow
-            heading change (under 1° a sweep at 10 Hz) adds to it.
+            heading change (under 1.5° a sweep at 10 Hz) adds to it.
         sweeps: range of the sweeps a turn lasts (drawn per turn).
         gap: range of the straight sweeps before each turn (the first turn's counted from frame 0).
 
