@@ -29,7 +29,7 @@ import torch
 
 from kdd_warp.ops.icp import icp
 from kdd_warp.structures.gauss_newton import DeviceGaussNewton
-from kdd_warp.structures.voxel_map import VoxelHashMap
+from kdd_warp.structures.voxel_map import ScanInputs, VoxelHashMap
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "small_gicp_pair"
 ITERATIONS, RADIUS, VOXEL, ROUNDS = 30, 1.0, 0.25, 5
@@ -98,11 +98,12 @@ def test_scan_to_map(benchmark, pair):
     m = VoxelHashMap(voxel_size=0.5, max_range=200.0)
     m.insert(torch.tensor(np.asarray(tgt.points)))
     source = torch.tensor(np.asarray(src.points), dtype=torch.float32)
-    gn = DeviceGaussNewton("cpu")
+    gn, inputs = DeviceGaussNewton("cpu"), ScanInputs("cpu")
 
-    def run():
-        system = m.icp_launcher(source, gn, RADIUS, 0.3, RADIUS, m.search_cache(source.shape[0]))
-        return gn.run(system, np.eye(4), ITERATIONS, 1e-12)
+    def run():  # the odometry's way: load the persistent inputs, replay the captured loop
+        inputs.load(source, RADIUS, 0.3, RADIUS)
+        system = m.icp_launcher(inputs, gn)
+        return gn.run(system.launch, np.eye(4), ITERATIONS, 1e-12, key=system.key)
 
     run()
     benchmark.pedantic(run, rounds=ROUNDS, iterations=1)
@@ -127,13 +128,18 @@ def main(label: str) -> None:
     m.insert(scan)
     T = se3_exp(np.array([0.2, -0.1, 0.05, 0.01, 0.005, 0.02]))
     source = ((scan[::4] - torch.from_numpy(T[:3, 3])) @ torch.from_numpy(T[:3, :3])).float()
-    gn = DeviceGaussNewton("cpu")
+    gn, inputs = DeviceGaussNewton("cpu"), ScanInputs("cpu")
+
+    def scan_to_map():
+        inputs.load(source, 1.0, 0.3, 1.0)
+        system = m.icp_launcher(inputs, gn)
+        return gn.run(system.launch, np.eye(4), ITERATIONS, 1e-6, key=system.key)
+
     pairs = torch.from_numpy(np.random.default_rng(0).uniform(-10, 10, (200_000, 3)))
     uncertainty = torch.from_numpy(np.random.default_rng(1).uniform(0, 1, scan.shape[0])).float()
     cases = {
         "icp": lambda: icp(s, t, None, RADIUS, 10.0, ITERATIONS, 1e-12, n),
-        "scan_to_map": lambda: gn.run(m.icp_launcher(source, gn, 1.0, 0.3, 1.0, m.search_cache(source.shape[0])),
-                                      np.eye(4), ITERATIONS, 1e-6),
+        "scan_to_map": scan_to_map,
         "normal_equations_200k": lambda: icp_normal_equations(pairs, pairs, T, 0.5),
         "insert": lambda: VoxelHashMap(voxel_size=0.5, initial_capacity=1 << 16,
                                        point_max_uncertainty=0.9).insert(scan, uncertainty),
