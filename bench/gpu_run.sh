@@ -3,13 +3,18 @@
 #   bash ../shared/device/stage.sh                          # Warp bundle, test-plugin wheels, on-gpu.sh -> .device/
 #   python bench/gpu/cache.py build .device/kernel_cache.tar.xz   # sm_90 cubins of exactly this tree
 #   python tests/real_pairs.py pack                         # the real pairs the register tests need (< 1 MB)
-# then `run` with carry [".device"] and:
-#   bash bench/gpu_run.sh [pytest args...]   every test taking the `device` fixture (slow ones too) on CUDA, each
-#                                            under a timeout that survives a hang, then the GPU benchmark suite
+# optionally `bash bench/gpu/stage_base.sh COMMIT` (a baseline profiled in the same call) and the KeOps wheels in
+# .device/keops; then `run` with carry [".device"] and:
+#   bash bench/gpu_run.sh [pytest args...]   the sweep profiles (baseline first), the GPU benchmark suite, then every
+#                                            test taking the `device` fixture (slow ones too) on CUDA, each under a
+#                                            timeout that survives a hang
 #   GPU_TRAIN_MINUTES=8 bash bench/gpu_run.sh train         TCKDD training on CUDA, weights to $OUT
-# Everything is written to $OUT as it goes (6 of the 8 files a call brings back): install.txt (card and versions last),
+# Switches: PROFILE_RUNS="icp:doubt tckdd:always" (mode:schedule), PROFILE_FRAMES, BATCH_MODES=icp,auto (the
+# BatchOdometry benchmark, K = 1…16), SKIP_BASE=1, SKIP_SUITE=1, and the TEST_/SUITE_/PROFILE_/BATCH_TIMEOUTs.
+# Everything is written to $OUT as it goes (at most 8 files come back): install.txt (card and versions last),
 # failures.txt (each failing test and its first error line, as it fails; counts last), tests.log, cache.txt,
-# gpu_suite.json, gpu_suite.log and profile.txt (bench/gpu/profile_sweep.py and bench/sweep_syncs.py on CUDA).
+# gpu_suite.json, gpu_suite.log, profile.txt (bench/gpu/profile_sweep.py, bench/sweep_syncs.py and the batch
+# benchmark's log) and batch.json.
 set -uo pipefail
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 CACHE=.device/kernel_cache.tar.xz
