@@ -68,14 +68,14 @@ class ScanPreprocessor:
                        "count": w(self._count), "moved": w(self._moved, wp.vec3), "out": w(self._out, wp.vec3)}
         self._levels = K.Levels()
         self._levels.flags, self._levels.ranks, self._levels.counts = w(flags), w(ranks), w(self._counts)
-        self._deskew = {}
-        for deskewed in (False, True):
+        table = (w(torch.empty(2, dtype=torch.float64, device=d)),
+                 w(torch.empty((K.TABLE, 3, 3), dtype=torch.float64, device=d), wp.mat33d),
+                 w(torch.empty((K.TABLE, 3), dtype=torch.float64, device=d), wp.vec3d), w(self._motion.tensor))
+        self._deskew = {}  # by deskewing: the same table, the stamps or none
+        for deskewed, stamps in ((False, torch.empty(0, dtype=torch.float64, device=d)), (True, self._stamps)):
             deskew = K.Deskew()
-            deskew.bounds = w(torch.empty(2, dtype=torch.float64, device=d))
-            deskew.rotations = w(torch.empty((K.TABLE, 3, 3), dtype=torch.float64, device=d), wp.mat33d)
-            deskew.translations = w(torch.empty((K.TABLE, 3), dtype=torch.float64, device=d), wp.vec3d)
-            deskew.motion = w(self._motion.tensor)
-            deskew.stamps = w(self._stamps if deskewed else torch.empty(0, dtype=torch.float64, device=d))
+            deskew.bounds, deskew.rotations, deskew.translations, deskew.motion = table
+            deskew.stamps = w(stamps)
             self._deskew[deskewed] = deskew
         self._graphs: dict[bool, wp.Graph] = {}
         self._n = n
@@ -93,9 +93,9 @@ class ScanPreprocessor:
         self._points[:n].copy_(points)  # float32, as the pass reads it
         self._count.fill_(n)
         deskewed = stamps is not None
-        if deskewed:
+        if deskewed:  # the motion only moves stamped points
             self._stamps[:n].copy_(stamps)
-        self._motion.write(se3_log(motion))
+            self._motion.write(se3_log(motion))
         with _warp.scoped(self._count) as device:
             if deskewed not in self._graphs:
                 self._graphs[deskewed] = _warp.capture(device, lambda: self._pass(device, deskewed), (K,))

@@ -92,7 +92,7 @@ class InsertBuffers:
 
     def __init__(self, device: torch.device, n: int):
         d, w = torch.device(device), _warp.to_warp
-        self.device, self.capacity = d, n
+        self.capacity = n
         self.points = torch.zeros((n, 3), dtype=torch.float32, device=d)
         self.uncertainty = torch.zeros(n, dtype=torch.float32, device=d)
         self.count = torch.zeros(1, dtype=torch.int32, device=d)
@@ -109,7 +109,6 @@ class InsertBuffers:
                          transform=w(self.transform.tensor, wp.mat44d), no_uncertainty=w(torch.empty(0, device=d)),
                          run_keys=w(self.sorted_keys[:n]), run_rows=w(self.rows[:n]))
         self.graphs: dict[tuple[int, bool], wp.Graph] = {}  # by table generation and gating
-        self.generation = next(_generations)
 
     def load(self, p32: torch.Tensor, uncertainty: torch.Tensor | None, transform: np.ndarray) -> None:
         n = p32.shape[0]
@@ -377,9 +376,9 @@ class VoxelHashMap:
     def _first_pass(self, p32: torch.Tensor, uncertainty: torch.Tensor | None, transform: np.ndarray) -> list[int]:
         """The captured first pass over ``n`` points; ``[refusals, claimed slots]``."""
         n = p32.shape[0]
-        if self._insert_buffers is None or self._insert_buffers.capacity < n:
-            self._insert_buffers = InsertBuffers(self.device, max(n, 2 * (0 if self._insert_buffers is None
-                                                                         else self._insert_buffers.capacity)))
+        capacity = 0 if self._insert_buffers is None else self._insert_buffers.capacity
+        if capacity < n:
+            self._insert_buffers = InsertBuffers(self.device, max(n, 2 * capacity))
         buffers = self._insert_buffers
         buffers.load(p32, uncertainty, transform)
         gated = uncertainty is not None
