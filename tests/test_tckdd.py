@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import os
 
 import pytest
@@ -129,6 +131,35 @@ def test_rotation_averaging_is_invariant_to_its_turns():
     for bad in (2.0, True, "2"):
         with pytest.raises(TypeError, match="rotations"):
             model.rotations = bad
+
+
+def test_stacked_turns_equal_separate_passes(device):
+    """The R turns in one stacked pass (``Pyramid.turned``, GroupNorm per copy) give what R separate passes over the
+    turned pyramid give, averaged in the same order."""
+    model = TCKDD("kitti", width=0.0625, seed=3).eval().to(device)
+    pyramid = model.pyramid((scene(2000, 9) - torch.tensor([6.0, 6.0, 1.0])).to(device))
+    rotations = 3
+    stacked = pyramid.turned(rotations)
+    sizes = [p.shape[0] for p in pyramid.points]
+    assert [p.shape[0] for p in stacked.points] == [rotations * n for n in sizes]
+    for level, n in enumerate(sizes):  # copy r indexes its own rows; padding is the stacked support count
+        rows = stacked.neighbors[level].view(rotations, n, -1)
+        padded = pyramid.neighbors[level] == n
+        for r in range(rotations):
+            assert torch.equal(rows[r], torch.where(padded, rotations * n, pyramid.neighbors[level] + r * n))
+    total_d, total_s = 0.0, 0.0
+    with torch.no_grad():
+        for r in range(rotations):
+            a = 2 * math.pi * r / rotations
+            turn_t = torch.tensor([[math.cos(a), math.sin(a), 0.0], [-math.sin(a), math.cos(a), 0.0],
+                                   [0.0, 0.0, 1.0]], device=device)
+            d, s = model.forward_pyramid(dataclasses.replace(pyramid, points=[p @ turn_t for p in pyramid.points]))
+            total_d, total_s = total_d + d, total_s + s
+        d_stacked, s_stacked = model.forward_averaged(pyramid, rotations)
+    d_separate, s_separate = torch.nn.functional.normalize(total_d, dim=1), total_s / rotations
+    tolerance = 1e-6 if device == "cpu" else 1e-5  # CPU: the same GEMMs; a vectorised softplus may round apart
+    torch.testing.assert_close(d_stacked, d_separate, atol=tolerance, rtol=tolerance)
+    torch.testing.assert_close(s_stacked, s_separate, atol=tolerance, rtol=tolerance)
 
 
 def test_save_load(tmp_path):

@@ -5,7 +5,8 @@ Every block maps ``(features [N_s, C_in], q_points [M, 3], s_points [N_s, 3], ne
 ``[M, C_out]``; non-strided blocks have ``q_points is s_points``. Neighbour rows are padded with ``N_s``.
 ``norm`` selects the feature normalisation of a block (:data:`NORMS`): ``"group"`` (GroupNorm over all rows of the
 stacked batch as one sample, the GeoTransformer convention), ``"batch"`` (BatchNorm1d over the rows), ``"layer"``
-(LayerNorm of each row) or ``None``.
+(LayerNorm of each row) or ``None``. ``samples = S > 1`` (every block's last argument) splits the rows into ``S``
+equal consecutive samples that a GroupNorm normalises apart: ``S`` copies of one cloud in one pass.
 """
 
 from __future__ import annotations
@@ -41,11 +42,21 @@ def make_norm(kind: str | None, channels: int) -> nn.Module:
     return nn.Identity()
 
 
-def apply_norm(norm: nn.Module, x: torch.Tensor) -> torch.Tensor:
-    """``norm`` applied to ``[N, C]`` rows; a GroupNorm sees them as one ``[1, C, N]`` sample."""
-    if isinstance(norm, nn.GroupNorm):
-        return norm(x.t().unsqueeze(0)).squeeze(0).t()
-    return norm(x)
+def apply_norm(norm: nn.Module, x: torch.Tensor, samples: int = 1) -> torch.Tensor:
+    """``norm`` applied to ``[N, C]`` rows; a GroupNorm sees them as ``samples`` samples ``[samples, C, N /
+    samples]`` of consecutive rows (one by default)."""
+    if not isinstance(norm, nn.GroupNorm):
+        return norm(x)
+    n, c = x.shape
+    y = norm(x.t().reshape(c, samples, n // samples).transpose(0, 1))  # [samples, C, n / samples]
+    return y.transpose(0, 1).reshape(c, n).t()  # column-major rows, as one sample's transposed view
+
+
+class Same(nn.Identity):
+    """A block's missing unary (the channels already match): its input, whatever ``samples``."""
+
+    def forward(self, x: torch.Tensor, samples: int = 1) -> torch.Tensor:
+        return x
 
 
 class UnaryBlock(nn.Module):
@@ -57,8 +68,8 @@ class UnaryBlock(nn.Module):
         self.norm = make_norm(norm, out_channels)
         self.activation = activation
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = apply_norm(self.norm, self.linear(x))
+    def forward(self, x: torch.Tensor, samples: int = 1) -> torch.Tensor:
+        x = apply_norm(self.norm, self.linear(x), samples)
         return nn.functional.leaky_relu(x, NEGATIVE_SLOPE) if self.activation else x
 
 
@@ -90,8 +101,8 @@ class KPConvBlock(nn.Module):
         self.conv = KPConv(in_channels, out_channels, unit_kernel, radius, sigma, normalize)
         self.norm = make_norm(norm, out_channels)
 
-    def forward(self, x, q_points, s_points, neighbors):
-        x = apply_norm(self.norm, self.conv(x, q_points, s_points, neighbors))
+    def forward(self, x, q_points, s_points, neighbors, samples: int = 1):
+        x = apply_norm(self.norm, self.conv(x, q_points, s_points, neighbors), samples)
         return nn.functional.leaky_relu(x, NEGATIVE_SLOPE)
 
 
@@ -116,13 +127,13 @@ class ResidualBlock(nn.Module):
         super().__init__()
         mid = max(1, out_channels // 4)
         self.strided = strided
-        self.unary1 = UnaryBlock(in_channels, mid, norm=norm) if in_channels != mid else nn.Identity()
+        self.unary1 = UnaryBlock(in_channels, mid, norm=norm) if in_channels != mid else Same()
         self.conv = KPConvBlock(mid, mid, unit_kernel, radius, sigma, norm, normalize)
         self.unary2 = UnaryBlock(mid, out_channels, activation=False, norm=norm)
         self.shortcut = UnaryBlock(in_channels, out_channels, activation=False, norm=norm) \
-            if in_channels != out_channels else nn.Identity()
+            if in_channels != out_channels else Same()
 
-    def forward(self, x, q_points, s_points, neighbors):
-        y = self.unary2(self.conv(self.unary1(x), q_points, s_points, neighbors))
-        shortcut = self.shortcut(max_pool(x, neighbors) if self.strided else x)
+    def forward(self, x, q_points, s_points, neighbors, samples: int = 1):
+        y = self.unary2(self.conv(self.unary1(x, samples), q_points, s_points, neighbors, samples), samples)
+        shortcut = self.shortcut(max_pool(x, neighbors) if self.strided else x, samples)
         return nn.functional.leaky_relu(y + shortcut, NEGATIVE_SLOPE)

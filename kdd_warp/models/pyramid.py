@@ -9,6 +9,7 @@ level ``l > 0`` of level ``l - 1``'s points at ``v * 2^l``. Pooling neighbours (
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -50,6 +51,25 @@ class Pyramid:
     neighbors: list[torch.Tensor]
     pools: list[torch.Tensor]
     upsamples: list[torch.Tensor]
+
+    def turned(self, rotations: int) -> Pyramid:
+        """``rotations`` copies of this one-cloud pyramid stacked, copy ``r`` turned about z by ``2·pi·r /
+        rotations`` (the same neighbourhoods, each copy's indices into its own rows)."""
+        angles = [2 * math.pi * r / rotations for r in range(rotations)]
+        turns_t = torch.tensor([[[math.cos(a), math.sin(a), 0.0], [-math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]]
+                                for a in angles])  # [R, 3, 3] float32, turns of row vectors
+        sizes = [p.shape[0] for p in self.points]
+
+        def stacked(index: torch.Tensor, supports: int) -> torch.Tensor:
+            offsets = supports * torch.arange(rotations, device=index.device).view(-1, 1, 1)
+            copies = torch.where(index == supports, rotations * supports, index + offsets)
+            return copies.reshape(-1, index.shape[1])
+
+        return Pyramid([torch.cat([p @ turn_t.to(p.device) for turn_t in turns_t]) for p in self.points],
+                       [lengths * rotations for lengths in self.lengths],
+                       [stacked(n, sizes[l]) for l, n in enumerate(self.neighbors)],
+                       [stacked(n, sizes[l]) for l, n in enumerate(self.pools)],
+                       [stacked(n, sizes[l + 1]) for l, n in enumerate(self.upsamples)])
 
 
 def get_preset(preset: str | Preset) -> Preset:

@@ -14,9 +14,7 @@ the same neighbourhoods, and the descriptors (re-normalised) and uncertainties a
 
 from __future__ import annotations
 
-import dataclasses
 import functools
-import math
 import os
 import pickle
 import zipfile
@@ -129,22 +127,25 @@ class TCKDD(nn.Module):
         self.descriptor_head = nn.Linear(widths[0], descriptor_dim)
         self.saliency_head = nn.Sequential(UnaryBlock(widths[0], widths[0] // 2), nn.Linear(widths[0] // 2, 1))
 
-    def forward_pyramid(self, pyramid: Pyramid) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(descriptors [N0, D], saliency [N0])`` on the pyramid's level-0 points."""
+    def forward_pyramid(self, pyramid: Pyramid, samples: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(descriptors [N0, D], saliency [N0])`` on the pyramid's level-0 points; ``samples`` equal copies of one
+        cloud stacked (:meth:`~.pyramid.Pyramid.turned`) are normalised apart."""
         p = pyramid.points
         x = torch.ones(p[0].shape[0], 1, device=p[0].device)
         skips = []
         for level, blocks in enumerate(self.encoder):
             for i, block in enumerate(blocks):
                 if level > 0 and i == 0:
-                    x = block(x, p[level], p[level - 1], pyramid.pools[level - 1])
+                    x = block(x, p[level], p[level - 1], pyramid.pools[level - 1], samples)
                 else:
-                    x = block(x, p[level], p[level], pyramid.neighbors[level])
+                    x = block(x, p[level], p[level], pyramid.neighbors[level], samples)
             skips.append(x)
         for level in range(LEVELS - 2, -1, -1):
-            x = self.decoder[level](torch.cat([nearest_upsample(x, pyramid.upsamples[level]), skips[level]], 1))
+            x = self.decoder[level](torch.cat([nearest_upsample(x, pyramid.upsamples[level]), skips[level]], 1),
+                                    samples)
         descriptors = nn.functional.normalize(self.descriptor_head(x), dim=1)
-        saliency = nn.functional.softplus(self.saliency_head(x)[:, 0]) + SIGMA_FLOOR
+        unary, linear = self.saliency_head
+        saliency = nn.functional.softplus(linear(unary(x, samples))[:, 0]) + SIGMA_FLOOR
         return descriptors, saliency
 
     @property
@@ -156,14 +157,15 @@ class TCKDD(nn.Module):
         self.config["rotations"] = check_int("rotations", value, low=1)
 
     def forward_averaged(self, pyramid: Pyramid, rotations: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """:meth:`forward_pyramid` averaged over ``rotations`` evenly spaced turns of the pyramid about z."""
-        descriptors, saliency = 0.0, 0.0
-        for r in range(rotations):
-            c, s = math.cos(2 * math.pi * r / rotations), math.sin(2 * math.pi * r / rotations)
-            turn_t = torch.tensor([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]], device=pyramid.points[0].device)
-            d, sal = self.forward_pyramid(dataclasses.replace(pyramid, points=[p @ turn_t for p in pyramid.points]))
-            descriptors, saliency = descriptors + d, saliency + sal
-        return nn.functional.normalize(descriptors, dim=1), saliency / rotations
+        """:meth:`forward_pyramid` averaged over ``rotations`` evenly spaced turns of the pyramid about z, the turns
+        stacked into one pass."""
+        n = pyramid.points[0].shape[0]
+        descriptors, saliency = self.forward_pyramid(pyramid.turned(rotations), samples=rotations)
+        descriptors, saliency = descriptors.view(rotations, n, -1), saliency.view(rotations, n)
+        mean_descriptor, mean_saliency = descriptors[0], saliency[0]
+        for r in range(1, rotations):  # turn by turn, in order: the sum of separate passes
+            mean_descriptor, mean_saliency = mean_descriptor + descriptors[r], mean_saliency + saliency[r]
+        return nn.functional.normalize(mean_descriptor, dim=1), mean_saliency / rotations
 
     def pyramid(self, points: torch.Tensor, lengths: torch.Tensor | None = None) -> Pyramid:
         """Checked pyramid construction for ``points [N, 3]`` (a stacked batch with ``lengths``). A non-empty input

@@ -1,0 +1,118 @@
+"""Where the TCKDD front-end's time goes, piece by piece: the pyramid, the network, keypoint selection, matching,
+RANSAC and the map's saliency lookup, each synchronised, with its kernel launches and host syncs on CUDA.
+
+    python bench/gpu/profile_front_end.py [--device cuda] [--sweeps 12] [--azimuth 2000] [--rotations 1]
+
+Runs the odometry's front-end pieces (``TCKDDFrontEnd`` with the shipped weights, ``OdometryConfig()``'s settings)
+on consecutive generated 64-beam sweeps (10 m/s, 10 Hz), the first two untimed; prints per piece the median
+milliseconds and, on CUDA, the launches and synchronisations per sweep (``torch.profiler``; CUPTI sees Warp's
+kernels too).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from collections import Counter, defaultdict
+
+import numpy as np
+import torch
+
+
+def sweeps(n: int, azimuth: int, device: str) -> list[torch.Tensor]:
+    from kdd_warp.datasets import SyntheticScene, simulate_scan
+
+    scene = SyntheticScene(seed=2, n_frames=n, speed=10.0, rate_hz=10.0)
+    world = scene.trajectory.poses(scene.frame_time(np.arange(n)))
+    return [torch.from_numpy(simulate_scan(scene, world[i], None, azimuth, 0.01, seed=i).points).to(device)
+            for i in range(n)]
+
+
+def pieces(front_end, config, previous, points: torch.Tensor, rotations: int) -> dict:
+    """The front-end's work on one sweep against the ``previous`` features, as named closures run in order."""
+    from kdd_warp.models.keypoints import select_keypoints
+    from kdd_warp.odometry.frontend import EDGE_RATIO, REFINE_ITERATIONS, SAMPLE_SIZE, TCKDDFeatures
+    from kdd_warp.ops.matching import mutual_pairs
+    from kdd_warp.ops.ransac import ransac_matches
+
+    model, state = front_end.model, {}
+
+    def pyramid():
+        state["pyramid"] = model.pyramid(points)
+
+    def network():
+        p = state["pyramid"]
+        with torch.no_grad():
+            state["out"] = model.forward_averaged(p, rotations) if rotations > 1 else model.forward_pyramid(p)
+
+    def keypoints():
+        level0, (descriptors, saliency) = state["pyramid"].points[0], state["out"]
+        rows = select_keypoints(level0, saliency, min(config.tckdd_keypoints, level0.shape[0]))
+        state["features"] = TCKDDFeatures(level0[rows], descriptors[rows], level0, saliency)
+
+    def matching():
+        state["matches"] = mutual_pairs(state["features"].descriptors, previous.descriptors)
+
+    def ransac():
+        ransac_matches(state["features"].keypoints, previous.keypoints, state["matches"],
+                       n_hypotheses=config.ransac_hypotheses, sample_size=SAMPLE_SIZE,
+                       inlier_threshold=config.ransac_inlier_threshold, edge_ratio=EDGE_RATIO, seed=0,
+                       refine_iterations=REFINE_ITERATIONS)
+
+    return {"pyramid": pyramid, "network": network, "keypoints": keypoints, "matching": matching, "ransac": ransac}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--sweeps", type=int, default=12)
+    parser.add_argument("--azimuth", type=int, default=2000)
+    parser.add_argument("--rotations", type=int, default=1)
+    args = parser.parse_args()
+    from kdd_warp import OdometryConfig
+    from kdd_warp.odometry.frontend import TCKDDFrontEnd
+
+    config = OdometryConfig().front_end
+    cuda = args.device.startswith("cuda")
+    sync = torch.cuda.synchronize if cuda else (lambda: None)
+    front_end = TCKDDFrontEnd(config, torch.device(args.device), saliency_radius=1.0)
+    clouds = sweeps(args.sweeps, args.azimuth, args.device)
+    previous = front_end.features(clouds[0])
+    ms: dict[str, list[float]] = defaultdict(list)
+    launches: dict[str, Counter] = defaultdict(Counter)
+    for i, points in enumerate(clouds[1:], 1):
+        steps = pieces(front_end, config, previous, points, args.rotations)
+        for name, step in steps.items():
+            sync()
+            if cuda and i == len(clouds) - 1:  # the last sweep under the profiler, piece by piece
+                activities = [torch.profiler.ProfilerActivity.CPU, torch.profiler.ProfilerActivity.CUDA]
+                with torch.profiler.profile(activities=activities) as prof:
+                    step()
+                    sync()
+                for event in prof.events():
+                    if "CUDA" in str(getattr(event, "device_type", "")) and event.device_time_total > 0:
+                        launches[name]["kernels"] += 1
+                        launches[name]["gpu_us"] += event.device_time_total
+                    elif "Synchronize" in event.name:
+                        launches[name]["syncs"] += 1
+                continue
+            start = time.perf_counter()
+            step()
+            sync()
+            if i >= 2:
+                ms[name].append(1e3 * (time.perf_counter() - start))
+        previous = front_end.features(points)
+    total = sum(statistics.median(v) for v in ms.values())
+    print(f"{args.device}: TCKDD front-end, {clouds[1].shape[0]} points a sweep, rotations {args.rotations}, "
+          f"median of {len(ms['pyramid'])} sweeps: {total:.2f} ms")
+    for name, values in ms.items():
+        extra = ""
+        if cuda:
+            c = launches[name]
+            extra = f"  {c['kernels']:5d} kernels  {c['gpu_us'] / 1e3:7.3f} ms GPU  {c['syncs']:4d} syncs"
+        print(f"  {name:10s} {statistics.median(values):8.2f} ms{extra}")
+
+
+if __name__ == "__main__":
+    main()
