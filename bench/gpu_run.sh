@@ -10,8 +10,8 @@
 #                                            timeout that survives a hang
 #   GPU_TRAIN_MINUTES=8 bash bench/gpu_run.sh train         TCKDD training on CUDA, weights to $OUT
 # Switches: PROFILE_RUNS="icp:doubt tckdd:always" (mode:schedule), PROFILE_FRAMES, BATCH_MODES=icp,auto (the
-# BatchOdometry benchmark, K = 1…16), FRONT_END=1 (the TCKDD front-end piece by piece), SKIP_BASE=1,
-# SKIP_SUITE=1, and the TEST_/SUITE_/PROFILE_/BATCH_TIMEOUTs.
+# BatchOdometry benchmark, K = 1…16), FRONT_END=1 (the TCKDD front-end piece by piece), REGISTER=1
+# (register() per pair), SKIP_BASE=1, SKIP_SUITE=1, and the TEST_/SUITE_/PROFILE_/BATCH_TIMEOUTs.
 # Everything is written to $OUT as it goes (at most 8 files come back): install.txt (card and versions last),
 # failures.txt (each failing test and its first error line, as it fails; counts last), tests.log, cache.txt,
 # gpu_suite.json, gpu_suite.log, profile.txt (bench/gpu/profile_sweep.py, bench/sweep_syncs.py and the batch
@@ -62,6 +62,8 @@ done
 # FRONT_END=1: the TCKDD front-end piece by piece (bench/gpu/profile_front_end.py; rotations 1, then 8 as register())
 [ -n "${FRONT_END:-}" ] && for r in 1 8; do timeout 60 python3 bench/gpu/profile_front_end.py --rotations $r 2>&1 \
   | tee -a "$OUT/profile.txt"; done
+# REGISTER=1: register() per pair and stage, TCKDD and FPFH, on the packed real pairs and generated ones
+[ -n "${REGISTER:-}" ] && timeout 90 python3 bench/gpu/profile_register.py 2>&1 | tee -a "$OUT/profile.txt"
 (cd /tmp && timeout 60 python3 "$OLDPWD/bench/sweep_syncs.py" --device cuda --azimuth 2000 --frames 14 2>&1 \
   | tee -a "$OUT/profile.txt")
 # BATCH_MODES=icp,auto: bench/bench_batch_odometry.py for K = 1…16 drives (log appended to profile.txt)
