@@ -234,8 +234,9 @@ class KDDOdometry:
                 candidate.clouds, candidate.first_sweep = found.clouds, found.first_sweep
                 candidate.iterations, candidate.inliers = found.iterations, found.inliers
                 candidate.degenerate = found.degenerate
-            elif not self.map.empty:
+            elif not self.map.empty:  # its support counted in the same captured run
                 candidate.pose = self._scan_to_map(candidate)
+                return candidate
             else:
                 candidate.pose = candidate.start
                 return candidate
@@ -243,16 +244,18 @@ class KDDOdometry:
         return candidate
 
     def _scan_to_map(self, candidate: Candidate) -> np.ndarray | None:
-        """Scan-to-map ICP from the candidate's start at the adaptive threshold's distance and kernel scale; None
-        when degenerate or with fewer than ``MIN_PAIRS`` pairs."""
-        c = self.config.icp
+        """Scan-to-map ICP from the candidate's start at the adaptive threshold's distance and kernel scale, and
+        the candidate's support at its end; None when degenerate or with fewer than ``MIN_PAIRS`` pairs."""
+        c, source = self.config.icp, candidate.clouds.source
         surfel_range = self.config.map.voxel_size if c.surfel_range is None else c.surfel_range
-        self._scan.load(candidate.clouds.source, self.threshold.max_distance, self.threshold.kernel_scale,
-                        surfel_range)
+        self._scan.load(source, self.threshold.max_distance, self.threshold.kernel_scale, surfel_range,
+                        self.config.validation.guess_support_radius)
         system = self.map.icp_launcher(self._scan, self._gauss_newton)  # the same buffers sweep after sweep:
         gn = self._gauss_newton.run(system.launch, self.map.local_pose(candidate.start), c.max_iterations,
-                                    c.tolerance, key=system.key)  # the captured loop is replayed
-        return self._icp_pose(candidate, gn)
+                                    c.tolerance, key=system.key, support=system.support)  # the captured run replayed
+        pose = self._icp_pose(candidate, gn)
+        candidate.support = gn.support / source.shape[0] if pose is not None and source.shape[0] else 0.0
+        return pose
 
     def _icp_pose(self, candidate: Candidate, gn: GaussNewtonResult) -> np.ndarray | None:
         """The scan-to-map run ``gn``'s summary into ``candidate``, and its world pose (None when degenerate or with

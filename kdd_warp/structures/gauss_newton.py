@@ -86,6 +86,11 @@ class SystemSums:
         if self._fold is not None:
             self._fold.launch()
 
+    @property
+    def pairs(self) -> torch.Tensor:
+        """The pair count (row 0, 0-d int32; folded only after :meth:`fold`)."""
+        return self._pairs[0]
+
     def read(self) -> System:
         """The sums (folded) as fresh tensors, and the pair count."""
         with _warp.scoped(self._H):
@@ -95,16 +100,21 @@ class SystemSums:
 
 @dataclass
 class GaussNewtonResult:
+    """A run's end: its transform, steps, how it stopped, its pairs at the last system launch and, when the run
+    counted it (``support``), the pairs at the end transform by the support rule (else 0)."""
+
     transform: np.ndarray
     iterations: int
     converged: bool
     degenerate: bool
     pairs: int
+    support: int = 0
 
 
 class DeviceGaussNewton:
     """Buffers and driver of device-side Gauss-Newton runs on ``device``. ``buffers`` is the
-    :class:`~kdd_warp.kernels.gauss_newton.GaussNewtonRun` a system kernel takes (its sums are zero when it runs)."""
+    :class:`~kdd_warp.kernels.gauss_newton.GaussNewtonRun` a system kernel takes (its sums are zero when it runs);
+    ``support_buffers`` the run a support launch takes after the loop: its own sums and state, the run's transform."""
 
     def __init__(self, device: torch.device | str):
         self.device = torch.device(device)
@@ -117,15 +127,23 @@ class DeviceGaussNewton:
         self.buffers.transform = _warp.to_warp(self._transform.tensor, wp.mat44d)
         self.buffers.state = _warp.to_warp(self._state)
         self.buffers.active = _warp.to_warp(self._active)
+        self._support = SystemSums(self.device)
+        self._support_state = torch.zeros(3, dtype=torch.int32, device=self.device)
+        support = self.support_buffers = K.GaussNewtonRun()
+        support.system, support.transform = self._support.view, self.buffers.transform
+        support.state, support.active = _warp.to_warp(self._support_state), self.buffers.active
         self._graph: wp.Graph | None = None
         self._graph_key: Hashable | None = None
 
-    def _reset(self, transform: np.ndarray) -> None:
-        """Start a run at ``transform``: state RUNNING, active, sums and pair count zero."""
+    def _reset(self, transform: np.ndarray, support: bool = False) -> None:
+        """Start a run at ``transform``: state RUNNING, active, sums and pair count zero (the support's too)."""
         self._transform.write(np.asarray(transform, dtype=np.float64)[None])
         self._state.zero_()
         self._active.fill_(1)
         self._sums.zero_()
+        if support:
+            self._support_state.zero_()
+            self._support.zero_()
 
     def evaluate(self, launch_system: Callable[[], None], transform: np.ndarray) -> System:
         """One system launch at ``transform``, no step: its :class:`System` (copies)."""
@@ -135,28 +153,29 @@ class DeviceGaussNewton:
         return self._sums.read()
 
     def run(self, launch_system: Callable[[], None], init: np.ndarray, max_iterations: int, tolerance: float,
-            key: Hashable | None = None) -> GaussNewtonResult:
+            key: Hashable | None = None, support: Callable[[], None] | None = None) -> GaussNewtonResult:
         """Iterate ``launch_system()`` (one system launch on these buffers) and the step kernel from ``init``
-        until convergence, degeneracy or ``max_iterations`` (< 2³¹: the step kernel takes an int32), as one captured
-        graph. ``key``: equal to the last run's when ``launch_system`` reads the same buffers (whose contents may
-        change), so that run's graph is replayed; None captures anew."""
+        until convergence, degeneracy or ``max_iterations`` (< 2³¹: the step kernel takes an int32), then launch
+        ``support()`` (a system launch on ``support_buffers``) once if given, as one captured graph and one read.
+        ``key``: equal to the last run's when the launches read the same buffers (whose contents may change), so
+        that run's graph is replayed; None captures anew."""
         _frame.check_iterations("max_iterations", max_iterations)
-        graph_key = None if key is None else (key, int(max_iterations), float(tolerance))
-        self._reset(init)
+        graph_key = None if key is None else (key, int(max_iterations), float(tolerance), support is not None)
+        self._reset(init, support is not None)
         with _warp.scoped(self._state) as device:
             if graph_key is None or graph_key != self._graph_key:
                 self._graph_key = None
-                self._graph = self._capture(device, launch_system, int(max_iterations), float(tolerance))
+                self._graph = self._capture(device, launch_system, int(max_iterations), float(tolerance), support)
                 self._graph_key = graph_key
             wp.capture_launch(self._graph)
-        state, transform = _warp.to_host(self._state, self._transform.tensor[0])
+        state, transform, supported = _warp.to_host(self._state, self._transform.tensor[0], self._support.pairs)
         iterations, status, pairs = state.tolist()
         return GaussNewtonResult(transform.numpy().copy(), iterations, status == int(K.CONVERGED),
-                                 status == int(K.DEGENERATE), pairs)
+                                 status == int(K.DEGENERATE), pairs, int(supported) if support is not None else 0)
 
-    def _capture(self, device: str, launch_system: Callable[[], None], max_iterations: int,
-                 tolerance: float) -> wp.Graph:
-        """The loop ``while active: launch_system(); step()`` as a graph on Warp ``device``."""
+    def _capture(self, device: str, launch_system: Callable[[], None], max_iterations: int, tolerance: float,
+                 support: Callable[[], None] | None) -> wp.Graph:
+        """The loop ``while active: launch_system(); step()``, then ``support()``, as a graph on Warp ``device``."""
         rule = K.StopRule()
         rule.min_pairs, rule.rank_tol = MIN_PAIRS, wp.float64(RANK_TOL)
         rule.tolerance, rule.max_iterations = wp.float64(tolerance), max_iterations
@@ -167,4 +186,10 @@ class DeviceGaussNewton:
             self._sums.fold()
             step.launch()
 
-        return _warp.capture(device, lambda: wp.capture_while(self.buffers.active, iteration))
+        def body() -> None:
+            wp.capture_while(self.buffers.active, iteration)
+            if support is not None:
+                support()
+                self._support.fold()
+
+        return _warp.capture(device, body)

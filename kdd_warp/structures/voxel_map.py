@@ -127,7 +127,9 @@ class ScanInputs:
     def __init__(self, device: torch.device, cached: bool = True):
         self.device, self.cached = torch.device(device), cached
         self._rule = _warp.Staged((3,), torch.float64, self.device)
+        self._support_rule = _warp.Staged((3,), torch.float64, self.device)
         self._count = torch.zeros(1, dtype=torch.int32, device=self.device)
+        self.no_cache = search_cache(0, self.device)[0]
         self._allocate(0)
 
     def _allocate(self, capacity: int) -> None:
@@ -136,6 +138,9 @@ class ScanInputs:
         self.source = K.ScanSource()
         self.source.points = _warp.to_warp(self._points, wp.vec3)
         self.source.count, self.source.rule = _warp.to_warp(self._count), _warp.to_warp(self._rule.tensor)
+        self.support = K.ScanSource()  # the same points by the support rule
+        self.support.points, self.support.count = self.source.points, self.source.count
+        self.support.rule = _warp.to_warp(self._support_rule.tensor)
         self.cache, self._cache_keys = search_cache(m, d)
         self.generation = next(_generations)
 
@@ -143,25 +148,30 @@ class ScanInputs:
     def capacity(self) -> int:
         return self._points.shape[0]
 
-    def load(self, source: torch.Tensor, max_distance: float, kernel_scale: float, surfel_range: float) -> None:
-        """Sensor-frame float32 ``source`` ``[M, 3]`` and the pair rule (see :meth:`VoxelHashMap.icp_launcher`); the
-        search cache starts empty. Unchecked."""
+    def load(self, source: torch.Tensor, max_distance: float, kernel_scale: float, surfel_range: float,
+             support_radius: float | None = None) -> None:
+        """Sensor-frame float32 ``source`` ``[M, 3]``, the pair rule and the support rule (every range
+        ``support_radius``; see :meth:`VoxelHashMap.icp_launcher`); the search cache starts empty. Unchecked."""
         m = source.shape[0]
         if m > self.capacity:
             self._allocate(max(m, self.capacity + self.capacity // 4))
         self._points[:m].copy_(source)
         self._count.fill_(m)
         self._rule.write([max_distance, surfel_range**2, kernel_scale])
+        if support_radius is not None:
+            self._support_rule.write([support_radius, support_radius**2, support_radius])
         if self.cached:
             self._cache_keys[:m].fill_(-1)  # no search yet (voxel keys are >= 0)
 
 
 class SystemLaunch(NamedTuple):
-    """A recorded system launch on a :class:`~.gauss_newton.DeviceGaussNewton`'s buffers and the ``key`` of the buffers
-    it reads (equal keys: a captured loop over it can be replayed, see :meth:`~.gauss_newton.DeviceGaussNewton.run`)."""
+    """A recorded system launch on a :class:`~.gauss_newton.DeviceGaussNewton`'s buffers, the ``key`` of the buffers
+    it reads (equal keys: a captured loop over it can be replayed, see :meth:`~.gauss_newton.DeviceGaussNewton.run`)
+    and the ``support`` launch: the same source by its support rule on the run's ``support_buffers``."""
 
     launch: Callable[[], None]
     key: Hashable
+    support: Callable[[], None]
 
 
 class MapNearest(NamedTuple):
@@ -494,16 +504,18 @@ class VoxelHashMap:
         its ``max_distance`` (metres; plane pairs on surfels within ``surfel_range``) weighted by Geman-McClure with
         ``κ = kernel_scale`` (m², ``docs/icp.md``); a cached ``inputs`` skips the searches it proves unchanged (the
         map must not change between its :meth:`ScanInputs.load` and the launches). Valid until the table is rebuilt
-        (growth, :meth:`recenter`): its key changes then. Unchecked (hot path)."""
+        (growth, :meth:`recenter`): its key changes then. Its ``support`` launch counts the pairs by the support rule
+        that :meth:`ScanInputs.load` set (as :meth:`support`'s) at the run's transform. Unchecked (hot path)."""
         known = self._launches.get(inputs.generation)
         if known is not None and known[0] is gn:
             return known[1]
         with _warp.scoped(inputs._count) as device:
             threads = system_threads(max(inputs.capacity, 1), device)
-            launch = wp.launch(K.icp_system, threads, device=device, record_cmd=True,
-                               inputs=[inputs.source, wp.float64(self.voxel_size), self._table, inputs.cache, threads,
-                                       gn.buffers])
-        system = SystemLaunch(launch.launch, (self._generation, inputs.generation, id(gn)))
+            launch, support = (wp.launch(K.icp_system, threads, device=device, record_cmd=True,
+                                         inputs=[source, wp.float64(self.voxel_size), self._table, cache, threads, run])
+                               for source, cache, run in ((inputs.source, inputs.cache, gn.buffers),
+                                                          (inputs.support, inputs.no_cache, gn.support_buffers)))
+        system = SystemLaunch(launch.launch, (self._generation, inputs.generation, id(gn)), support.launch)
         self._launches[inputs.generation] = gn, system
         return system
 
