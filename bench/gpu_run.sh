@@ -9,9 +9,10 @@
 #                                            test taking the `device` fixture (slow ones too) on CUDA, each under a
 #                                            timeout that survives a hang
 #   GPU_TRAIN_MINUTES=8 bash bench/gpu_run.sh train         TCKDD training on CUDA, weights to $OUT
-# Switches: PROFILE_RUNS="icp:doubt tckdd:always" (mode:schedule), PROFILE_FRAMES, BATCH_MODES=icp,auto (the
-# BatchOdometry benchmark, K = 1…16), FRONT_END=1 (the TCKDD front-end piece by piece), REGISTER=1
-# (register() per pair), SKIP_BASE=1, SKIP_SUITE=1, and the TEST_/SUITE_/PROFILE_/BATCH_TIMEOUTs.
+# Switches: STEPS (which steps, in which order: see below), PROFILE_RUNS="icp:doubt tckdd:always" (mode:schedule),
+# PROFILE_FRAMES, BATCH_MODES=icp,auto (the BatchOdometry benchmark, K = 1…16), FRONT_END=1 (the TCKDD front-end
+# piece by piece), REGISTER=1 (register() per pair), SKIP_BASE=1, SKIP_SUITE=1, the TEST_/SUITE_/PROFILE_/BATCH_
+# TIMEOUTs.
 # Everything is written to $OUT as it goes (at most 8 files come back): install.txt (card and versions last),
 # failures.txt (each failing test and its first error line, as it fails; counts last), tests.log, cache.txt,
 # gpu_suite.json, gpu_suite.log, profile.txt (bench/gpu/profile_sweep.py, bench/sweep_syncs.py and the batch
@@ -42,10 +43,12 @@ if [ "${1:-}" = train ]; then
   cp "$w/$name" "$w/${name%.pt}.json" /tmp/run/loss.png "$OUT/"
   exit
 fi
-# Order: the sweep profiles (the baseline first), the op suite, then the tests, so a call cut short keeps the figures.
-# The baseline in the same call, when staged: .device/base_pkg.tar.gz (the package of an earlier commit, kernels
-# inside) and .device/base_cache.tar.xz (its cubins), made by `bash bench/gpu/stage_base.sh COMMIT`
-if [ -f .device/base_pkg.tar.gz ] && [ -z "${SKIP_BASE:-}" ]; then
+# Steps, in the order STEPS names them (default: base profiles front_end register syncs batch suite tests: the
+# figures first, so a call cut short keeps them; a step whose switch is unset does nothing).
+# base: the baseline in the same call, when staged: .device/base_pkg.tar.gz (the package of an earlier commit,
+# kernels inside) and .device/base_cache.tar.xz (its cubins), made by `bash bench/gpu/stage_base.sh COMMIT`
+base() {
+  [ -f .device/base_pkg.tar.gz ] && [ -z "${SKIP_BASE:-}" ] || return 0
   mkdir -p /tmp/base && tar -xzf .device/base_pkg.tar.gz -C /tmp/base
   [ -f .device/base_cache.tar.xz ] && python3 bench/gpu/cache.py unpack .device/base_cache.tar.xz "$WARP_CACHE_PATH"
   echo "== baseline: $(cat /tmp/base/kdd_warp/BASE_COMMIT 2>/dev/null)" | tee -a "$OUT/profile.txt"
@@ -54,27 +57,44 @@ if [ -f .device/base_pkg.tar.gz ] && [ -z "${SKIP_BASE:-}" ]; then
    PYTHONPATH=/tmp/base:$PYTHONPATH timeout 60 python3 "$OLDPWD/bench/sweep_syncs.py" --device cuda --azimuth 2000 \
     --frames 14 2>&1 | grep "per sweep" | tee -a "$OUT/profile.txt")
   echo "== this tree" | tee -a "$OUT/profile.txt"
-fi
-for run in ${PROFILE_RUNS:-icp:doubt}; do  # mode:schedule
-  timeout "${PROFILE_TIMEOUT:-90}" python3 bench/gpu/profile_sweep.py --mode "${run%%:*}" --schedule "${run#*:}" \
-    --frames "${PROFILE_FRAMES:-60}" 2>&1 | tee -a "$OUT/profile.txt"
+}
+profiles() {
+  for run in ${PROFILE_RUNS:-icp:doubt}; do  # mode:schedule
+    timeout "${PROFILE_TIMEOUT:-90}" python3 bench/gpu/profile_sweep.py --mode "${run%%:*}" --schedule "${run#*:}" \
+      --frames "${PROFILE_FRAMES:-60}" 2>&1 | tee -a "$OUT/profile.txt"
+  done
+}
+front_end() {  # FRONT_END=1: the TCKDD front-end piece by piece (rotations 1, then 8 as register())
+  [ -n "${FRONT_END:-}" ] || return 0
+  for r in 1 8; do timeout 60 python3 bench/gpu/profile_front_end.py --rotations $r 2>&1 | tee -a "$OUT/profile.txt"; done
+}
+register() {  # REGISTER=1: register() per pair and stage, TCKDD and FPFH, on the packed real pairs and generated ones
+  [ -n "${REGISTER:-}" ] || return 0
+  timeout 90 python3 bench/gpu/profile_register.py 2>&1 | tee -a "$OUT/profile.txt"
+}
+syncs() {
+  (cd /tmp && timeout 60 python3 "$OLDPWD/bench/sweep_syncs.py" --device cuda --azimuth 2000 --frames 14 2>&1 \
+    | tee -a "$OUT/profile.txt")
+}
+batch() {  # BATCH_MODES=icp,auto: bench/bench_batch_odometry.py for K = 1…16 drives (log appended to profile.txt)
+  [ -n "${BATCH_MODES:-}" ] || return 0
+  timeout "${BATCH_TIMEOUT:-150}" python3 bench/bench_batch_odometry.py --device cuda --modes "$BATCH_MODES" \
+    --json "$OUT/batch.json" 2>&1 | tee -a "$OUT/profile.txt" | tail -30
+}
+suite() {
+  [ -z "${SKIP_SUITE:-}" ] || return 0
+  timeout "${SUITE_TIMEOUT:-180}" python3 bench/gpu_suite.py --json "$OUT/gpu_suite.json" ${SUITE_ARGS:-} 2>&1 \
+    | tee "$OUT/gpu_suite.log" | tail -40
+}
+# tests: -m "kernel or cuda", the tests that take the device fixture or need CUDA (the script's arguments added). A
+# test past its timeout ends its xdist worker (thread method: a hung kernel cannot be interrupted, only its process
+# ended); xdist reports the test failed, starts another worker and goes on.
+tests() {
+  (cd /tmp && timeout "${TEST_TIMEOUT:-330}" python3 -m pytest "$OLDPWD/tests" -q -p no:cacheprovider -p failure_log \
+    -n "${TEST_WORKERS:-8}" --timeout="${PER_TEST_TIMEOUT:-180}" --timeout-method=thread -m "kernel or cuda" \
+    "$@" 2>&1 | tee "$OUT/tests.log" | tail -25)
+}
+for step in ${STEPS:-base profiles front_end register syncs batch suite tests}; do
+  "$step" "$@"
 done
-# FRONT_END=1: the TCKDD front-end piece by piece (bench/gpu/profile_front_end.py; rotations 1, then 8 as register())
-[ -n "${FRONT_END:-}" ] && for r in 1 8; do timeout 60 python3 bench/gpu/profile_front_end.py --rotations $r 2>&1 \
-  | tee -a "$OUT/profile.txt"; done
-# REGISTER=1: register() per pair and stage, TCKDD and FPFH, on the packed real pairs and generated ones
-[ -n "${REGISTER:-}" ] && timeout 90 python3 bench/gpu/profile_register.py 2>&1 | tee -a "$OUT/profile.txt"
-(cd /tmp && timeout 60 python3 "$OLDPWD/bench/sweep_syncs.py" --device cuda --azimuth 2000 --frames 14 2>&1 \
-  | tee -a "$OUT/profile.txt")
-# BATCH_MODES=icp,auto: bench/bench_batch_odometry.py for K = 1…16 drives (log appended to profile.txt)
-[ -n "${BATCH_MODES:-}" ] && timeout "${BATCH_TIMEOUT:-150}" python3 bench/bench_batch_odometry.py --device cuda \
-  --modes "$BATCH_MODES" --json "$OUT/batch.json" 2>&1 | tee -a "$OUT/profile.txt" | tail -30
-[ -z "${SKIP_SUITE:-}" ] && timeout "${SUITE_TIMEOUT:-180}" python3 bench/gpu_suite.py --json "$OUT/gpu_suite.json" \
-  ${SUITE_ARGS:-} 2>&1 | tee "$OUT/gpu_suite.log" | tail -40
-# -m "kernel or cuda": the tests that take the device fixture or need CUDA. A test past its timeout ends its
-# xdist worker (thread method: a hung kernel cannot be interrupted, only its process ended); xdist reports the
-# test failed, starts another worker and goes on.
-(cd /tmp && timeout "${TEST_TIMEOUT:-330}" python3 -m pytest "$OLDPWD/tests" -q -p no:cacheprovider -p failure_log \
-  -n "${TEST_WORKERS:-8}" --timeout="${PER_TEST_TIMEOUT:-180}" --timeout-method=thread -m "kernel or cuda" \
-  "$@" 2>&1 | tee "$OUT/tests.log" | tail -25)
 compiled
