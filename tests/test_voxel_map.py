@@ -298,11 +298,16 @@ def test_device_gauss_newton_equals_host_loop(device, case):
     args = (0.5, 0.2, 1.0)
     host = host_gauss_newton(lambda T: m.icp_system(source, T, *args), np.eye(4), iterations, 1e-8)
     gn, inputs = DeviceGaussNewton(device), ScanInputs(device)
-    inputs.load(source, *args)
+    inputs.load(source, *args, support_radius=0.3)
     system = m.icp_launcher(inputs, gn)
     dev = gn.run(system.launch, np.eye(4), iterations, 1e-8, key=system.key)
-    assert (dev.iterations, dev.converged, dev.degenerate, dev.pairs) == (
-        host.iterations, host.converged, host.degenerate, host.pairs)
+    assert (dev.iterations, dev.converged, dev.degenerate, dev.pairs, dev.support) == (
+        host.iterations, host.converged, host.degenerate, host.pairs, 0)
+    counted = gn.run(system.launch, np.eye(4), iterations, 1e-8, key=system.key, support=system.support)
+    assert (counted.iterations, counted.pairs) == (dev.iterations, dev.pairs)  # the support changes no step
+    np.testing.assert_array_equal(counted.transform, dev.transform)
+    assert counted.support == m.support(source, m.world_pose(counted.transform), 0.3)  # at the run's end
+    assert (counted.support > 0) == (case != "no_pairs")
     np.testing.assert_allclose(dev.transform, host.transform, atol=1e-9)
     assert dev.converged == (case == "converges") and dev.degenerate == (case in ("degenerate", "no_pairs"))
     if case == "converges":
