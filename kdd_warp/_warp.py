@@ -83,6 +83,17 @@ def to_warp(t: torch.Tensor, dtype=None) -> wp.array:
     return wp.from_torch(t, dtype=dtype, requires_grad=False)
 
 
+def to_arg(t: torch.Tensor, dtype=None):
+    """A launch argument over a contiguous tensor, cheaper to make than :func:`to_warp`'s view: Warp's array
+    descriptor (``wp.from_torch(..., return_ctype=True)``), for a concrete (non-generic) kernel's ``wp.launch``
+    only. It does not keep the tensor alive: the caller holds it until the launch is queued."""
+    init()
+    if t.numel() == 0 or not t.is_contiguous():
+        return to_warp(t, dtype)
+    return wp.from_torch(t, dtype=_TORCH_TO_WARP[t.dtype] if dtype is None else dtype, requires_grad=False,
+                         return_ctype=True)
+
+
 @contextlib.contextmanager
 def scoped(t: torch.Tensor) -> Iterator[str]:
     """Run Warp launches on ``t``'s device and, on CUDA, on torch's current stream. Yields the device."""

@@ -12,7 +12,7 @@ influence row shared by the warp); on the CPU back-end, which runs one thread at
 Neighbour entries ``>= N`` are padding: zero influence, skipped.
 """
 
-from typing import Any
+from typing import Any, NamedTuple
 
 import warp as wp
 
@@ -156,19 +156,31 @@ def scatter_points(
     grad_queries[row] = gq
 
 
-def _declare_overloads():
+class Overloads(NamedTuple):
+    """The kernels of one scalar type, concrete: a launch of one skips the generic kernel's type inference."""
+
+    influence: wp.Kernel
+    aggregate: wp.Kernel
+    scatter_features: wp.Kernel
+    scatter_points: wp.Kernel
+
+
+def _declare_overloads() -> dict:
+    overloads = {}
     for scalar, vec in ((wp.float32, wp.vec3f), (wp.float64, wp.vec3d)):
         points, rows = wp.array(dtype=vec), wp.array2d(dtype=wp.int64)
         feats, agg = wp.array2d(dtype=scalar), wp.array3d(dtype=scalar)
-        wp.overload(influence, {"queries": points, "supports": points, "neighbors": rows, "kernel_points": points,
-                                "inv_sigma": scalar, "row0": int, "out": agg})
-        wp.overload(aggregate, {"neighbors": rows, "features": feats, "weights": agg, "row0": int, "c_block": int,
-                                "out": agg})
-        wp.overload(scatter_features, {"neighbors": rows, "grad_agg": agg, "weights": agg, "row0": int,
-                                       "c_block": int, "grad_features": feats})
-        wp.overload(scatter_points, {"queries": points, "supports": points, "neighbors": rows, "features": feats,
-                                     "grad_agg": agg, "kernel_points": points, "inv_sigma": scalar, "row0": int,
-                                     "grad_queries": points, "grad_supports": points})
+        overloads[scalar] = Overloads(
+            wp.overload(influence, {"queries": points, "supports": points, "neighbors": rows, "kernel_points": points,
+                                    "inv_sigma": scalar, "row0": int, "out": agg}),
+            wp.overload(aggregate, {"neighbors": rows, "features": feats, "weights": agg, "row0": int, "c_block": int,
+                                    "out": agg}),
+            wp.overload(scatter_features, {"neighbors": rows, "grad_agg": agg, "weights": agg, "row0": int,
+                                           "c_block": int, "grad_features": feats}),
+            wp.overload(scatter_points, {"queries": points, "supports": points, "neighbors": rows, "features": feats,
+                                         "grad_agg": agg, "kernel_points": points, "inv_sigma": scalar, "row0": int,
+                                         "grad_queries": points, "grad_supports": points}))
+    return overloads
 
 
-_declare_overloads()
+OVERLOADS = _declare_overloads()  # by scalar type (wp.float32, wp.float64)

@@ -38,31 +38,35 @@ def _chunks(m: int, k: int, c: int, h: int, device: torch.device) -> list[tuple[
 
 
 class _Views:
-    """Warp views of the op's constant inputs and the launches shared by forward and backward."""
+    """Launch arguments of the op's constant inputs and the launches shared by forward and backward (the concrete
+    kernels of the inputs' scalar type)."""
 
     def __init__(self, q, s, neighbors, kernel_points, sigma: float, channels: int, device: str):
         vec = _warp.vec3_type(q.dtype)
         scalar = wp.float64 if q.dtype == torch.float64 else wp.float32
-        self.q, self.s = _warp.to_warp(q, vec), _warp.to_warp(s, vec)
-        self.neighbors = _warp.to_warp(neighbors)
-        self.kernel_points = _warp.to_warp(kernel_points, vec)
+        self.kernels = K.OVERLOADS[scalar]
+        self.q, self.s = _warp.to_arg(q, vec), _warp.to_arg(s, vec)
+        self.neighbors = _warp.to_arg(neighbors)
+        self.kernel_points = _warp.to_arg(kernel_points, vec)
         self.inv_sigma = scalar(1.0 / sigma)
         self.c_block = max(1, channels) if q.device.type == "cpu" else 1
         self.blocks = -(-channels // self.c_block)
         self.empty = s.shape[0] == 0 or neighbors.shape[1] == 0
         self.device, self.k, self.h = device, kernel_points.shape[0], neighbors.shape[1]
 
-    def influence(self, r0: int, r1: int, like: torch.Tensor) -> wp.array:
+    def influence(self, r0: int, r1: int, like: torch.Tensor) -> tuple[torch.Tensor, object]:
+        """The chunk's influences ``[rows, H, K]`` and their launch argument."""
         out = torch.empty((r1 - r0, self.h, self.k), dtype=like.dtype, device=like.device)
-        wp.launch(K.influence, (r1 - r0, self.h), device=self.device,
-                  inputs=[self.q, self.s, self.neighbors, self.kernel_points, self.inv_sigma, r0, _warp.to_warp(out)])
-        return _warp.to_warp(out)
+        arg = _warp.to_arg(out)
+        wp.launch(self.kernels.influence, (r1 - r0, self.h), device=self.device,
+                  inputs=[self.q, self.s, self.neighbors, self.kernel_points, self.inv_sigma, r0, arg])
+        return out, arg
 
     def aggregate(self, w_features, influence, r0: int, r1: int, like: torch.Tensor) -> torch.Tensor:
         agg = torch.zeros((r1 - r0, self.k, like.shape[1]), dtype=like.dtype, device=like.device)
         if not self.empty:
-            wp.launch(K.aggregate, (r1 - r0, self.blocks), device=self.device,
-                      inputs=[self.neighbors, w_features, influence, r0, self.c_block, _warp.to_warp(agg)])
+            wp.launch(self.kernels.aggregate, (r1 - r0, self.blocks), device=self.device,
+                      inputs=[self.neighbors, w_features, influence[1], r0, self.c_block, _warp.to_arg(agg)])
         return agg
 
 
@@ -76,7 +80,7 @@ class _KPConv(torch.autograd.Function):
         with _warp.scoped(features) as device:
             views = _Views(q, s, neighbors, kernel_points, sigma, c_in, device)
             if not views.empty:
-                w_features = _warp.to_warp(features)
+                w_features = _warp.to_arg(features)
                 for r0, r1 in _chunks(m, k, c_in, views.h, features.device):
                     agg = views.aggregate(w_features, views.influence(r0, r1, features), r0, r1, features)
                     torch.mm(agg.view(r1 - r0, k * c_in), flat_w, out=out[r0:r1])
@@ -103,7 +107,7 @@ class _KPConv(torch.autograd.Function):
             views = _Views(q, s, neighbors, kernel_points, ctx.sigma, c_in, device)
             if not views.empty:
                 vec = _warp.vec3_type(q.dtype)
-                w_features = _warp.to_warp(features)
+                w_features = _warp.to_arg(features)
                 for r0, r1 in _chunks(q.shape[0], k, c_in, views.h, features.device):
                     g = grad[r0:r1]
                     influence = views.influence(r0, r1, features)
@@ -112,16 +116,17 @@ class _KPConv(torch.autograd.Function):
                         grad_w.addmm_(agg.view(r1 - r0, k * c_in).t(), g)
                     if not (need_f or need_points):
                         continue
-                    w_grad_agg = _warp.to_warp(torch.mm(g, flat_w.t()).view(r1 - r0, k, c_in))
+                    grad_agg = torch.mm(g, flat_w.t()).view(r1 - r0, k, c_in)  # held: its launch argument is not
+                    w_grad_agg = _warp.to_arg(grad_agg)
                     if need_f:
-                        wp.launch(K.scatter_features, (r1 - r0, views.blocks), device=device,
-                                  inputs=[views.neighbors, w_grad_agg, influence, r0, views.c_block,
-                                          _warp.to_warp(grad_f)])
+                        wp.launch(views.kernels.scatter_features, (r1 - r0, views.blocks), device=device,
+                                  inputs=[views.neighbors, w_grad_agg, influence[1], r0, views.c_block,
+                                          _warp.to_arg(grad_f)])
                     if need_points:
-                        wp.launch(K.scatter_points, r1 - r0, device=device,
+                        wp.launch(views.kernels.scatter_points, r1 - r0, device=device,
                                   inputs=[views.q, views.s, views.neighbors, w_features, w_grad_agg,
                                           views.kernel_points, views.inv_sigma, r0,
-                                          _warp.to_warp(grad_q, vec), _warp.to_warp(grad_s, vec)])
+                                          _warp.to_arg(grad_q, vec), _warp.to_arg(grad_s, vec)])
         grad_w = grad_w.view(k, c_in, c_out) if need_w else None
         return (grad_q if need_q else None, grad_s if need_s else None, None, grad_f, None, grad_w, None, None)
 
