@@ -7,7 +7,7 @@ extents that would alias). Output voxels are ordered by their first point, which
 whatever the thread schedule. Point indices are global rows of the stacked batch; each cloud has its own table.
 """
 
-from typing import Any
+from typing import Any, NamedTuple
 
 import warp as wp
 
@@ -140,15 +140,25 @@ def nearest_center_index(members: Members, best_d2: wp.array(dtype=float), best_
         wp.atomic_min(best_idx, row, i)
 
 
-def _declare_overloads():
+class Overloads(NamedTuple):
+    """The generic kernels for one point type, concrete: a launch of one skips the type inference."""
+
+    insert_points: wp.Kernel
+    finish_barycenter: wp.Kernel
+
+
+def _declare_overloads() -> dict:
+    overloads = {}
     for vec in (wp.vec3f, wp.vec3d):
         points = wp.array(dtype=vec)
-        wp.overload(insert_points, {"points": points, "offset": int, "lower": points, "cloud": int,
-                                    "voxel": wp.float64, "table": FirstPoints, "cells": wp.array(dtype=wp.vec3l),
-                                    "local": wp.array(dtype=wp.vec3d)})
-        wp.overload(finish_barycenter, {"members": Members, "offset": int, "lower": points, "cloud": int,
-                                        "first_of": wp.array(dtype=wp.int32), "sums": wp.array(dtype=wp.vec3),
-                                        "counts": wp.array(dtype=wp.float32), "out": points})
+        overloads[vec] = Overloads(
+            wp.overload(insert_points, {"points": points, "offset": int, "lower": points, "cloud": int,
+                                        "voxel": wp.float64, "table": FirstPoints, "cells": wp.array(dtype=wp.vec3l),
+                                        "local": wp.array(dtype=wp.vec3d)}),
+            wp.overload(finish_barycenter, {"members": Members, "offset": int, "lower": points, "cloud": int,
+                                            "first_of": wp.array(dtype=wp.int32), "sums": wp.array(dtype=wp.vec3),
+                                            "counts": wp.array(dtype=wp.float32), "out": points}))
+    return overloads
 
 
-_declare_overloads()
+OVERLOADS = _declare_overloads()  # by point type (wp.vec3f, wp.vec3d)

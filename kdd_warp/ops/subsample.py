@@ -122,13 +122,13 @@ def _first_points(points: torch.Tensor, lo: torch.Tensor, voxel_size: float, len
     local = torch.empty((n if with_local else 0, 3), dtype=torch.float64, device=device)
     vec = _warp.vec3_type(points.dtype)
     with _warp.scoped(points) as wdevice:
-        w_points, w_lo = _warp.to_warp(points, vec), _warp.to_warp(lo, vec)
-        w_cells, w_local = _warp.to_warp(cells, wp.vec3l), _warp.to_warp(local, wp.vec3d)
+        w_points, w_lo = _warp.to_arg(points, vec), _warp.to_arg(lo, vec)
+        w_cells, w_local = _warp.to_arg(cells, wp.vec3l), _warp.to_arg(local, wp.vec3d)
         tables = [first_point_table(keys[b0:b1], first[b0:b1], slot) for b0, b1 in zip(bases, bases[1:], strict=False)]
         for (b, s0, s1), table in zip(clouds, tables, strict=True):
-            wp.launch(K.insert_points, s1 - s0, device=wdevice,
+            wp.launch(K.OVERLOADS[vec].insert_points, s1 - s0, device=wdevice,
                       inputs=[w_points, s0, w_lo, b, wp.float64(voxel_size), table, w_cells, w_local])
-        w_first_of, w_flags = _warp.to_warp(first_of), _warp.to_warp(flags)
+        w_first_of, w_flags = _warp.to_arg(first_of), _warp.to_arg(flags)
         for (_, s0, s1), table in zip(clouds, tables, strict=True):
             wp.launch(K.mark_first, s1 - s0, device=wdevice, inputs=[table, s0, w_flags, w_first_of])
     return cells, local, first_of, flags
@@ -142,8 +142,8 @@ def _output_rows(first_of: torch.Tensor, flags: torch.Tensor):
     torch.cumsum(flags, 0, out=rank[1:])
     inverse, first_points = torch.empty(n, dtype=torch.int64, device=first_of.device), torch.empty_like(rank[1:])
     with _warp.scoped(first_of) as wdevice:
-        wp.launch(K.assign_rows, n, device=wdevice, inputs=[_warp.to_warp(first_of), _warp.to_warp(rank[1:]),
-                                                           _warp.to_warp(inverse), _warp.to_warp(first_points)])
+        wp.launch(K.assign_rows, n, device=wdevice, inputs=[_warp.to_arg(first_of), _warp.to_arg(rank[1:]),
+                                                           _warp.to_arg(inverse), _warp.to_arg(first_points)])
     return rank, inverse, first_points
 
 
@@ -176,21 +176,21 @@ def subsample(points: torch.Tensor, voxel_size: float, lengths: list[int], mode:
         if mode == "center_nearest":
             best_d2 = torch.full((n,), math.inf, dtype=torch.float32, device=device)
             best_idx = torch.full((n,), INT32_MAX, dtype=torch.int32, device=device)
-            w_best_d2 = _warp.to_warp(best_d2)
+            w_best_d2 = _warp.to_arg(best_d2)
             wp.launch(K.nearest_center_distance, n, device=wdevice, inputs=[members, w_best_d2])
-            wp.launch(K.nearest_center_index, n, device=wdevice, inputs=[members, w_best_d2, _warp.to_warp(best_idx)])
+            wp.launch(K.nearest_center_index, n, device=wdevice, inputs=[members, w_best_d2, _warp.to_arg(best_idx)])
             sub_lengths, s = _read_sizes(rank, lo, hi, voxel_size, lengths)
             return Subsampled(points[best_idx[:s].long()], sub_lengths, inverse)
-        w_first_of = _warp.to_warp(first_of)
+        w_first_of = _warp.to_arg(first_of)
         sums, counts = torch.zeros((n, 3), dtype=torch.float32, device=device), torch.zeros(n, device=device)
-        w_sums, w_counts = _warp.to_warp(sums, wp.vec3), _warp.to_warp(counts)
+        w_sums, w_counts = _warp.to_arg(sums, wp.vec3), _warp.to_arg(counts)
         wp.launch(K.accumulate_offsets, n, device=wdevice, inputs=[members, w_first_of, w_sums, w_counts])
         sub_lengths, s = _read_sizes(rank, lo, hi, voxel_size, lengths)
         vec = _warp.vec3_type(points.dtype)
         out = torch.empty((s, 3), dtype=points.dtype, device=device)
-        w_out, w_lo = _warp.to_warp(out, vec), _warp.to_warp(lo, vec)
+        w_out, w_lo = _warp.to_arg(out, vec), _warp.to_arg(lo, vec)
         for b, (s0, s1) in enumerate(zip(offsets(lengths), offsets(lengths)[1:], strict=False)):
             if s1 > s0:
-                wp.launch(K.finish_barycenter, s1 - s0, device=wdevice,
+                wp.launch(K.OVERLOADS[vec].finish_barycenter, s1 - s0, device=wdevice,
                           inputs=[members, s0, w_lo, b, w_first_of, w_sums, w_counts, w_out])
     return Subsampled(out, sub_lengths, inverse)
