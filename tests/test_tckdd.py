@@ -73,6 +73,8 @@ def test_pyramid_levels_and_neighbours(device):
         cloud_coarse = torch.arange(coarse.shape[0]) >= pyramid.lengths[level + 1][0]
         assert torch.all(cloud_fine[pools[valid]] == cloud_coarse[rows[valid]])
         up = pyramid.upsamples[level].cpu()[:, 0]
+        assert torch.all(up < coarse.shape[0])  # always found: within the coarse voxel's diagonal
+        assert torch.all(cloud_coarse[up] == cloud_fine)
         assert torch.allclose(d.t()[torch.arange(fine.shape[0]), up], d.min(0).values)
 
 

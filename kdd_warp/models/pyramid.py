@@ -4,7 +4,8 @@ convolution, pooling and upsampling neighbours (KPConv's preprocessing).
 Level ``l`` has voxel ``v * 2^l``, convolution radius ``r * 2^l`` and influence ``sigma * 2^l``. Every level
 is a barycentre subsample (the mean of each voxel's points, never a first point): level 0 of the input at ``v``,
 level ``l > 0`` of level ``l - 1``'s points at ``v * 2^l``. Pooling neighbours (level ``l+1`` queries, level
-``l`` supports) use the radius and limit of level ``l+1``; upsampling takes the 1 nearest coarse point.
+``l`` supports) use the radius and limit of level ``l+1``; upsampling takes the 1 nearest coarse point (a
+radius search over the coarse voxel's diagonal, within which a point's own voxel's barycentre always lies).
 """
 
 from __future__ import annotations
@@ -14,10 +15,11 @@ from dataclasses import dataclass
 
 import torch
 
-from ..ops.neighbors import knn_search, radius_search
+from ..ops.neighbors import radius_search
 from ..ops.subsample import subsample
 
 LEVELS = 5
+UPSAMPLE_REACH = math.sqrt(3.0) * (1.0 + 1e-3)  # voxel diagonals, with a margin over float32 rounding
 
 
 @dataclass(frozen=True)
@@ -95,5 +97,8 @@ def build_pyramid(points: torch.Tensor, lengths: list[int], preset: Preset, leve
                  for l in range(levels)]
     pools = [radius_search(pts[l + 1], pts[l], preset.radius_at(l + 1), limits[l + 1], lens[l + 1], lens[l])[0]
              for l in range(levels - 1)]
-    upsamples = [knn_search(pts[l], pts[l + 1], 1, lens[l], lens[l + 1])[0] for l in range(levels - 1)]
+    # the nearest coarse point is within the coarse voxel's diagonal: its own voxel's barycentre is (a radius search
+    # of one neighbour finds it, no kNN radius guess and retries)
+    upsamples = [radius_search(pts[l], pts[l + 1], UPSAMPLE_REACH * preset.voxel_size * 2 ** (l + 1), 1, lens[l],
+                               lens[l + 1])[0] for l in range(levels - 1)]
     return Pyramid(pts, lens, neighbors, pools, upsamples)
