@@ -1,12 +1,14 @@
 """Where the TCKDD front-end's time goes, piece by piece: the pyramid, the network, keypoint selection, matching,
 RANSAC and the map's saliency lookup, each synchronised, with its kernel launches and host syncs on CUDA.
 
-    python bench/gpu/profile_front_end.py [--device cuda] [--sweeps 12] [--azimuth 2000] [--rotations 1]
+    python bench/gpu/profile_front_end.py [--device cuda] [--sweeps 12] [--azimuth 2000] [--rotations 1] [--floor]
 
 Runs the odometry's front-end pieces (``TCKDDFrontEnd`` with the shipped weights, ``OdometryConfig()``'s settings)
 on consecutive generated 64-beam sweeps (10 m/s, 10 Hz), the first two untimed; prints per piece the median
 milliseconds and, on CUDA, the launches and synchronisations per sweep (``torch.profiler``; CUPTI sees Warp's
-kernels too).
+kernels too). ``--floor`` runs the same pieces on clouds of 320 points in eight clusters 100 m apart, whose kernels
+cost next to nothing: what is left is the host's cost (Python, views, launches, syncs), the floor that a GPU run of
+the real sweeps cannot go below while it is host-bound.
 """
 
 from __future__ import annotations
@@ -27,6 +29,16 @@ def sweeps(n: int, azimuth: int, device: str) -> list[torch.Tensor]:
     world = scene.trajectory.poses(scene.frame_time(np.arange(n)))
     return [torch.from_numpy(simulate_scan(scene, world[i], None, azimuth, 0.01, seed=i).points).to(device)
             for i in range(n)]
+
+
+def clusters(n: int, device: str) -> list[torch.Tensor]:
+    """``n`` clouds of 8 clusters × 40 points (2 m boxes 100 m apart): every pyramid level small."""
+    centres = torch.tensor([[100.0 * (k % 4), 100.0 * (k // 4), 0.0] for k in range(8)])
+    clouds = []
+    for i in range(n):
+        g = torch.Generator().manual_seed(i)
+        clouds.append((centres[:, None] + 2.0 * torch.rand(8, 40, 3, generator=g)).reshape(-1, 3).to(device))
+    return clouds
 
 
 def pieces(front_end, config, previous, points: torch.Tensor, rotations: int) -> dict:
@@ -69,6 +81,7 @@ def main() -> None:
     parser.add_argument("--sweeps", type=int, default=12)
     parser.add_argument("--azimuth", type=int, default=2000)
     parser.add_argument("--rotations", type=int, default=1)
+    parser.add_argument("--floor", action="store_true", help="tiny clustered clouds: the host's cost alone")
     args = parser.parse_args()
     from kdd_warp import OdometryConfig
     from kdd_warp.odometry.frontend import TCKDDFrontEnd
@@ -77,7 +90,7 @@ def main() -> None:
     cuda = args.device.startswith("cuda")
     sync = torch.cuda.synchronize if cuda else (lambda: None)
     front_end = TCKDDFrontEnd(config, torch.device(args.device), saliency_radius=1.0)
-    clouds = sweeps(args.sweeps, args.azimuth, args.device)
+    clouds = clusters(args.sweeps, args.device) if args.floor else sweeps(args.sweeps, args.azimuth, args.device)
     previous = front_end.features(clouds[0])
     ms: dict[str, list[float]] = defaultdict(list)
     launches: dict[str, Counter] = defaultdict(Counter)
@@ -104,7 +117,8 @@ def main() -> None:
                 ms[name].append(1e3 * (time.perf_counter() - start))
         previous = front_end.features(points)
     total = sum(statistics.median(v) for v in ms.values())
-    print(f"{args.device}: TCKDD front-end, {clouds[1].shape[0]} points a sweep, rotations {args.rotations}, "
+    print(f"{args.device}: TCKDD front-end{' host floor' if args.floor else ''}, {clouds[1].shape[0]} points a sweep, "
+          f"rotations {args.rotations}, "
           f"median of {len(ms['pyramid'])} sweeps: {total:.2f} ms")
     for name, values in ms.items():
         extra = ""
