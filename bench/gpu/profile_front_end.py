@@ -18,17 +18,8 @@ import statistics
 import time
 from collections import Counter, defaultdict
 
-import numpy as np
 import torch
-
-
-def sweeps(n: int, azimuth: int, device: str) -> list[torch.Tensor]:
-    from kdd_warp.datasets import SyntheticScene, simulate_scan
-
-    scene = SyntheticScene(seed=2, n_frames=n, speed=10.0, rate_hz=10.0)
-    world = scene.trajectory.poses(scene.frame_time(np.arange(n)))
-    return [torch.from_numpy(simulate_scan(scene, world[i], None, azimuth, 0.01, seed=i).points).to(device)
-            for i in range(n)]
+from profile_sweep import sequence
 
 
 def clusters(n: int, device: str) -> list[torch.Tensor]:
@@ -41,12 +32,9 @@ def clusters(n: int, device: str) -> list[torch.Tensor]:
     return clouds
 
 
-def pieces(front_end, config, previous, points: torch.Tensor, rotations: int) -> dict:
+def pieces(front_end, previous, points: torch.Tensor, rotations: int) -> dict:
     """The front-end's work on one sweep against the ``previous`` features, as named closures run in order."""
-    from kdd_warp.models.keypoints import select_keypoints
-    from kdd_warp.odometry.frontend import EDGE_RATIO, REFINE_ITERATIONS, SAMPLE_SIZE, TCKDDFeatures
     from kdd_warp.ops.matching import mutual_pairs
-    from kdd_warp.ops.ransac import ransac_matches
 
     model, state = front_end.model, {}
 
@@ -59,18 +47,13 @@ def pieces(front_end, config, previous, points: torch.Tensor, rotations: int) ->
             state["out"] = model.forward_averaged(p, rotations) if rotations > 1 else model.forward_pyramid(p)
 
     def keypoints():
-        level0, (descriptors, saliency) = state["pyramid"].points[0], state["out"]
-        rows = select_keypoints(level0, saliency, min(config.tckdd_keypoints, level0.shape[0]))
-        state["features"] = TCKDDFeatures(level0[rows], descriptors[rows], level0, saliency)
+        state["features"] = front_end.select(state["pyramid"].points[0], *state["out"])
 
     def matching():
         state["matches"] = mutual_pairs(state["features"].descriptors, previous.descriptors)
 
     def ransac():
-        ransac_matches(state["features"].keypoints, previous.keypoints, state["matches"],
-                       n_hypotheses=config.ransac_hypotheses, sample_size=SAMPLE_SIZE,
-                       inlier_threshold=config.ransac_inlier_threshold, edge_ratio=EDGE_RATIO, seed=0,
-                       refine_iterations=REFINE_ITERATIONS)
+        front_end.ransac(state["features"], previous, state["matches"])
 
     return {"pyramid": pyramid, "network": network, "keypoints": keypoints, "matching": matching, "ransac": ransac}
 
@@ -90,12 +73,12 @@ def main() -> None:
     cuda = args.device.startswith("cuda")
     sync = torch.cuda.synchronize if cuda else (lambda: None)
     front_end = TCKDDFrontEnd(config, torch.device(args.device), saliency_radius=1.0)
-    clouds = clusters(args.sweeps, args.device) if args.floor else sweeps(args.sweeps, args.azimuth, args.device)
+    clouds = clusters(args.sweeps, args.device) if args.floor else sequence(args.sweeps, args.azimuth, args.device)
     previous = front_end.features(clouds[0])
     ms: dict[str, list[float]] = defaultdict(list)
     launches: dict[str, Counter] = defaultdict(Counter)
     for i, points in enumerate(clouds[1:], 1):
-        steps = pieces(front_end, config, previous, points, args.rotations)
+        steps = pieces(front_end, previous, points, args.rotations)
         for name, step in steps.items():
             sync()
             if cuda and i == len(clouds) - 1:  # the last sweep under the profiler, piece by piece

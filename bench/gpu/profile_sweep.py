@@ -20,12 +20,13 @@ import numpy as np
 import torch
 
 
-def sequence(frames: int, azimuth: int) -> list[torch.Tensor]:
+def sequence(frames: int, azimuth: int, device: str = "cuda") -> list[torch.Tensor]:
+    """``frames`` generated 64-beam sweeps of ``azimuth`` columns (10 m/s, 10 Hz) on ``device``."""
     from kdd_warp.datasets import SyntheticScene, simulate_scan
 
     scene = SyntheticScene(seed=2, n_frames=frames, speed=10.0, rate_hz=10.0)
     world = scene.trajectory.poses(scene.frame_time(np.arange(frames)))
-    return [torch.from_numpy(simulate_scan(scene, world[i], None, azimuth, 0.01, seed=i).points).cuda()
+    return [torch.from_numpy(simulate_scan(scene, world[i], None, azimuth, 0.01, seed=i).points).to(device)
             for i in range(frames)]
 
 

@@ -59,7 +59,7 @@ class Pyramid:
         rotations`` (the same neighbourhoods, each copy's indices into its own rows)."""
         angles = [2 * math.pi * r / rotations for r in range(rotations)]
         turns_t = torch.tensor([[[math.cos(a), math.sin(a), 0.0], [-math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]]
-                                for a in angles])  # [R, 3, 3] float32, turns of row vectors
+                                for a in angles], device=self.points[0].device)  # [R, 3, 3], turns of rows
         sizes = [p.shape[0] for p in self.points]
 
         def stacked(index: torch.Tensor, supports: int) -> torch.Tensor:
@@ -67,7 +67,7 @@ class Pyramid:
             copies = torch.where(index == supports, rotations * supports, index + offsets)
             return copies.reshape(-1, index.shape[1])
 
-        return Pyramid([torch.cat([p @ turn_t.to(p.device) for turn_t in turns_t]) for p in self.points],
+        return Pyramid([torch.cat([p @ turn_t for turn_t in turns_t]) for p in self.points],
                        [lengths * rotations for lengths in self.lengths],
                        [stacked(n, sizes[l]) for l, n in enumerate(self.neighbors)],
                        [stacked(n, sizes[l]) for l, n in enumerate(self.pools)],

@@ -92,13 +92,19 @@ class FrontEnd:
         matches = mutual_pairs(current.descriptors, previous.descriptors)
         if matches.shape[0] < c.ransac_min_inliers:
             return Motion(None, 0)
-        fit = ransac_matches(current.keypoints, previous.keypoints, matches, n_hypotheses=c.ransac_hypotheses,
-                             sample_size=SAMPLE_SIZE, inlier_threshold=c.ransac_inlier_threshold,
-                             edge_ratio=EDGE_RATIO, seed=0, refine_iterations=REFINE_ITERATIONS)
+        fit = self.ransac(current, previous, matches)
         inliers = int(fit.inliers.sum())
         if fit.transform is None or inliers < c.ransac_min_inliers:
             return Motion(None, inliers)
         return Motion(fit.transform, inliers)
+
+    def ransac(self, current: Features, previous: Features, matches: torch.Tensor):
+        """RANSAC of the current keypoints onto the previous ones over the ``[C, 2]`` ``matches`` (the
+        ``ransac_*`` settings): :func:`~kdd_warp.ops.ransac.ransac_matches`' fit."""
+        c = self.config
+        return ransac_matches(current.keypoints, previous.keypoints, matches, n_hypotheses=c.ransac_hypotheses,
+                              sample_size=SAMPLE_SIZE, inlier_threshold=c.ransac_inlier_threshold,
+                              edge_ratio=EDGE_RATIO, seed=0, refine_iterations=REFINE_ITERATIONS)
 
 
 class FPFHFrontEnd(FrontEnd):
@@ -136,9 +142,12 @@ class TCKDDFrontEnd(FrontEnd):
 
     def features(self, points: torch.Tensor) -> TCKDDFeatures:
         """The most salient level-0 points and their descriptors, and every level-0 point with its saliency."""
+        return self.select(*self.model.describe(points, self.rotations))
+
+    def select(self, level0: torch.Tensor, descriptors: torch.Tensor, saliency: torch.Tensor) -> TCKDDFeatures:
+        """The :class:`TCKDDFeatures` of a described sweep: its ``tckdd_keypoints`` most salient level-0 points."""
         from ..models.keypoints import select_keypoints
 
-        level0, descriptors, saliency = self.model.describe(points, self.rotations)
         rows = select_keypoints(level0, saliency, min(self.config.tckdd_keypoints, level0.shape[0]))
         return TCKDDFeatures(level0[rows], descriptors[rows], level0, saliency)
 
