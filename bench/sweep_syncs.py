@@ -1,8 +1,9 @@
 """Launches and host reads per odometry sweep: what keeps the per-sweep path from being one captured graph.
 
-    python bench/sweep_syncs.py [--device cpu|cuda] [--mode icp] [--frames 24] [--azimuth 1000]
+    python bench/sweep_syncs.py [--device cpu|cuda] [--mode icp] [--frames 24] [--azimuth 1000] [--drives K]
 
-Runs ``KDDOdometry`` over a generated 64-beam sequence and counts, per sweep, the Warp kernel launches
+Runs ``KDDOdometry`` (or, with ``--drives K``, a ``BatchOdometry`` of K drives on the same sweeps, per step) over a
+generated 64-beam sequence and counts, per sweep, the Warp kernel launches
 (``wp.launch`` and replays of recorded launches), the graph launches (``wp.capture_launch``) and the device-to-host
 reads (``Tensor.item``/``tolist``/``numpy``/``__bool__``/``__int__``/``__float__``, ``torch.nonzero``, a copy to the
 CPU, one per ``kdd_warp._warp.to_host``, whose host copies are not counted again): on CUDA each read waits for the
@@ -110,15 +111,21 @@ def main() -> None:
     parser.add_argument("--mode", default="icp")
     parser.add_argument("--frames", type=int, default=24)
     parser.add_argument("--azimuth", type=int, default=1000)
+    parser.add_argument("--drives", type=int, default=0, help="K > 0: a BatchOdometry of K drives, counts per step")
     args = parser.parse_args()
-    from kdd_warp import KDDOdometry, OdometryConfig
+    from kdd_warp import BatchOdometry, KDDOdometry, OdometryConfig
     from kdd_warp.datasets import SyntheticScene, simulate_scan
 
     scene = SyntheticScene(seed=0, n_frames=args.frames)
     world = scene.trajectory.poses(scene.frame_time(np.arange(args.frames)))
     sweeps = [torch.from_numpy(simulate_scan(scene, world[i], None, args.azimuth, 0.01, seed=i).points).to(args.device)
               for i in range(args.frames)]
-    odometry = KDDOdometry(OdometryConfig(mode=args.mode), device=args.device)
+    config = OdometryConfig(mode=args.mode)
+    if args.drives:
+        batch = BatchOdometry(config, args.drives, device=args.device)
+        register = lambda sweep: batch.register_frames([sweep] * args.drives)  # noqa: E731
+    else:
+        register = KDDOdometry(config, device=args.device).register_frame
     counts = Counts()
     patch(counts)
     per_sweep = []
@@ -126,16 +133,18 @@ def main() -> None:
         before = (counts.launches, counts.reads, counts.graphs)
         if i == 5:
             counts.sites.clear()
-        odometry.register_frame(sweep)
+        register(sweep)
         per_sweep.append((counts.launches - before[0], counts.reads - before[1], counts.graphs - before[2]))
+    unit = "step" if args.drives else "sweep"
     steady = per_sweep[5:]  # after the bootstrap (frames 1-3) and the first scan-to-map sweep
     for what, k in (("Warp launches (outside graphs)", 0), ("graph launches", 2), ("host reads", 1)):
         values = [row[k] for row in steady]
-        print(f"{what} per sweep: median {statistics.median(values):g}, {min(values)}-{max(values)} "
-              f"(frames 5-{args.frames - 1}, {args.device}, mode {args.mode}, {sweeps[5].shape[0]} points a sweep)")
+        print(f"{what} per {unit}: median {statistics.median(values):g}, {min(values)}-{max(values)} "
+              f"(frames 5-{args.frames - 1}, {args.device}, mode {args.mode}, {sweeps[5].shape[0]} points a sweep"
+              + (f", {args.drives} drives)" if args.drives else ")"))
     print("host reads by call site, frames 5 on:")
     for site, n in counts.sites.most_common(12):
-        print(f"  {n / len(steady):6.1f} a sweep  {site}")
+        print(f"  {n / len(steady):6.1f} a {unit}  {site}")
 
 
 if __name__ == "__main__":

@@ -11,7 +11,7 @@ single kernel's. Kernels over tables run ``(N, largest capacity)`` threads; thos
 import warp as wp
 
 from .gauss_newton import GaussNewtonRun, StopRule, running, step_run
-from .normal_equations import flush
+from .normal_equations import clear, flush
 from .preprocess import Deskew, crop_deskew_point, table_pose, voxelize_first
 from .voxel_hash import FirstPoints, is_first, local_key
 from .voxel_map import (
@@ -185,3 +185,34 @@ def icp_systems(
 def gauss_newton_steps(runs: wp.array(dtype=GaussNewtonRun), rule: StopRule):
     """One thread per drive: the single run's step."""
     step_run(runs[wp.tid()], rule)
+
+
+@wp.func
+def start_run(run: GaussNewtonRun, start: wp.mat44d):
+    """``run`` starts at ``start``: RUNNING, no steps, sums zero."""
+    run.transform[0] = start
+    for i in range(3):
+        run.state[i] = 0
+    clear(run.system)
+
+
+@wp.kernel
+def start_runs(runs: wp.array(dtype=GaussNewtonRun), supports: wp.array(dtype=GaussNewtonRun),
+               starts: wp.array(dtype=wp.mat44d), active: wp.array(dtype=wp.int32)):
+    """Thread ``d``: run ``d`` and its support run (``supports[d]``: its own sums and state, run ``d``'s transform;
+    the run itself when there is none) start at ``starts[d]``; ``active[0]`` set (the condition of the batch's
+    captured loop)."""
+    d = wp.tid()
+    start_run(supports[d], starts[d])
+    start_run(runs[d], starts[d])
+    active[0] = 1
+
+
+@wp.kernel
+def any_running(runs: wp.array(dtype=GaussNewtonRun), active: wp.array(dtype=wp.int32)):
+    """One thread: ``active[0]`` is 1 while any of ``runs`` runs, else 0."""
+    flag = int(0)
+    for d in range(runs.shape[0]):
+        if running(runs[d]):
+            flag = 1
+    active[0] = flag

@@ -16,7 +16,7 @@ EXHAUSTED (``max_iterations`` reached).
 import warp as wp
 
 from .linalg import se3_exp
-from .normal_equations import NormalEquations
+from .normal_equations import NormalEquations, clear
 
 wp.set_module_options({"enable_backward": False})
 
@@ -139,10 +139,7 @@ def step_run(run: GaussNewtonRun, rule: StopRule):
     state[2] = n
     A = system.H[0]
     b = system.g[0]
-    system.H[0] = wp.spatial_matrixd()
-    system.g[0] = wp.spatial_vectord()
-    system.chi2[0] = wp.float64(0.0)
-    system.pairs[0] = 0
+    clear(system)
     lo, hi = eigenvalue_range(A)
     if n < rule.min_pairs or not hi > wp.float64(0.0) or lo <= rule.rank_tol * hi:
         state[1] = DEGENERATE

@@ -34,6 +34,15 @@ class NormalEquations:
 
 
 @wp.func
+def clear(system: NormalEquations):
+    """Zero row 0 of ``system``: the sums a system launch adds into."""
+    system.H[0] = wp.spatial_matrixd()
+    system.g[0] = wp.spatial_vectord()
+    system.chi2[0] = wp.float64(0.0)
+    system.pairs[0] = 0
+
+
+@wp.func
 def geman_mcclure(e2: wp.float64, kernel: wp.float64) -> wp.float64:
     """The weight ``κ² / (κ + e²)²`` of a squared residual ``e2`` (m²) under the kernel scale ``κ`` (m²)."""
     return kernel * kernel / ((kernel + e2) * (kernel + e2))

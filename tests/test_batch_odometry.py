@@ -16,10 +16,10 @@ from kdd_warp.datasets.synthetic import SyntheticScene, simulate_scan
 from kdd_warp.se3 import se3_exp
 from kdd_warp.structures.batch_gauss_newton import BatchGaussNewton
 from kdd_warp.structures.batch_sweep import BatchPreprocessor
-from kdd_warp.structures.batch_voxel_map import VoxelMaps
+from kdd_warp.structures.batch_voxel_map import BatchScanInputs, VoxelMaps
 from kdd_warp.structures.gauss_newton import DeviceGaussNewton
 from kdd_warp.structures.sweep import ScanPreprocessor
-from kdd_warp.structures.voxel_map import ScanInputs, VoxelHashMap, search_cache
+from kdd_warp.structures.voxel_map import ScanInputs, VoxelHashMap
 
 ICP = OdometryConfig(mode="icp")
 N_AZIMUTH = 360  # ~20 k points per sweep
@@ -299,38 +299,50 @@ def test_a_map_that_fails_to_recentre_is_left_out(device, monkeypatch):
 
 
 def test_batched_gauss_newton_equals_single_runs(device):
-    """Scan-to-map runs of two drives on their maps, and their support, equal the single runs (bitwise on the
-    CPU)."""
+    """Scan-to-map runs of three drives on their maps, with their support counts, equal the single runs (bitwise on
+    the CPU); the captured runs replayed on new sources and starts, and on a subset of the drives in another order,
+    equal fresh single runs too."""
     rng = np.random.default_rng(11)
     maps = [VoxelHashMap(voxel_size=1.0, max_range=60.0, device=device) for _ in range(3)]
-    sources, inits = [], []
+    boxes = []
     for k, m in enumerate(maps):
         ground = np.c_[rng.uniform(-30, 30, (3000, 2)), rng.normal(0, 0.01, 3000)]
         walls = np.c_[rng.uniform(-30, 30, 2000), np.full(2000, 12.0 + k), rng.uniform(0, 5, 2000)]
-        box = np.r_[ground, walls, walls[:, [1, 0, 2]]]
-        m.integrate(torch.as_tensor(box, dtype=torch.float32, device=device), np.eye(4))
-        sources.append(torch.as_tensor(box[::3] + rng.normal(0, 0.02, box[::3].shape), dtype=torch.float32,
-                                       device=device))
-        init = np.eye(4)
-        init[:3, 3] = [0.3, -0.2, 0.05 * k]
-        inits.append(init)
-    sources[2] = sources[2][:0]  # no source: degenerate
-    counts = [s.shape[0] for s in sources]
-    gn = BatchGaussNewton(3, device)
-    batch = VoxelMaps(maps)
-    launch = batch.icp_launcher([0, 1, 2], torch.cat(sources), counts, gn, [1.5, 1.0, 1.0], [0.5, 0.3, 0.3], 1.0,
-                                search_cache(sum(counts), torch.device(device))[0])
-    runs = gn.run(launch, [0, 1, 2], inits, 30, 1e-4)
-    pairs = batch.support([1, 0], torch.cat([sources[1], sources[0]]), counts[1::-1], [inits[1], inits[0]], 0.5, gn)
-    for k, (distance, scale) in enumerate([(1.5, 0.5), (1.0, 0.3), (1.0, 0.3)]):
-        single, inputs = DeviceGaussNewton(device), ScanInputs(device)
-        inputs.load(sources[k], distance, scale, 1.0)
-        want = single.run(maps[k].icp_launcher(inputs, single).launch, inits[k], 30, 1e-4)
-        got = runs[k]
-        assert (got.iterations, got.converged, got.degenerate) == (want.iterations, want.converged, want.degenerate)
-        if device == "cpu":
-            assert np.array_equal(got.transform, want.transform) and got.pairs == want.pairs
-        else:
-            np.testing.assert_allclose(got.transform, want.transform, atol=1e-6)
-    assert runs[0].converged and runs[2].degenerate
-    assert pairs == [maps[1].support(sources[1], inits[1], 0.5), maps[0].support(sources[0], inits[0], 0.5)]
+        boxes.append(np.r_[ground, walls, walls[:, [1, 0, 2]]])
+        m.integrate(torch.as_tensor(boxes[k], dtype=torch.float32, device=device), np.eye(4))
+    rules = [(1.5, 0.5), (1.0, 0.3), (1.0, 0.3)]
+    gn, batch = BatchGaussNewton(3, device), VoxelMaps(maps)
+    inputs = BatchScanInputs(3, torch.device(device))
+    keys = []
+    for step, drives in enumerate([[0, 1, 2], [0, 1, 2], [2, 0]]):
+        sources, inits = [], []
+        for k in drives:
+            box = boxes[k][step::3]
+            sources.append(torch.as_tensor(box + rng.normal(0, 0.02, box.shape), dtype=torch.float32, device=device))
+            init = np.eye(4)
+            init[:3, 3] = [0.3, -0.2 + 0.1 * step, 0.05 * k]
+            inits.append(init)
+        if step == 2:
+            sources[0] = sources[0][:0]  # drive 2 has no source: degenerate
+        inputs.load(sources, [rules[k][0] for k in drives], [rules[k][1] for k in drives], 1.0, 0.5)
+        system = batch.icp_launcher(drives, inputs, gn)
+        keys.append(system.key)
+        runs = gn.run(system.launch, drives, inits, 30, 1e-4, key=system.key, support=system.support)
+        for j, k in enumerate(drives):
+            single, single_inputs = DeviceGaussNewton(device), ScanInputs(device)
+            single_inputs.load(sources[j], *rules[k], 1.0, 0.5)
+            launch = maps[k].icp_launcher(single_inputs, single)
+            want = single.run(launch.launch, inits[j], 30, 1e-4, support=launch.support)
+            got = runs[j]
+            assert (got.iterations, got.converged, got.degenerate) == (want.iterations, want.converged,
+                                                                       want.degenerate)
+            if device == "cpu":
+                assert np.array_equal(got.transform, want.transform)
+                assert (got.pairs, got.support) == (want.pairs, want.support)
+            else:
+                np.testing.assert_allclose(got.transform, want.transform, atol=1e-6)
+                assert abs(got.support - want.support) <= 0.01 * want.support + 2
+        assert runs[-1].converged and runs[-1].support == maps[drives[-1]].support(
+            sources[-1], runs[-1].transform, 0.5) > 0
+    assert runs[0].degenerate and runs[0].support == 0
+    assert keys[0] == keys[1] != keys[2]  # the same buffers: replayed; another subset: its own graph

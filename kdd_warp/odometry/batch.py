@@ -11,9 +11,9 @@ runs ``register_frame``'s steps for all of them:
 3. guess, per drive (the front-ends run where the schedule asks: the first motion, or every sweep with
    ``"always"``);
 4. register: the drives that register scan-to-map do so together, one Gauss-Newton system launch and one step
-   launch per iteration for all (:class:`~kdd_warp.structures.batch_gauss_newton.BatchGaussNewton`), and their
-   support in one launch; the bootstrap's scan-to-scan registrations (frames 1 to ``bootstrap_frames``) run per
-   drive;
+   launch per iteration for all and then their support count, captured once and replayed with one host read
+   (:class:`~kdd_warp.structures.batch_gauss_newton.BatchGaussNewton`); the bootstrap's scan-to-scan registrations
+   (frames 1 to ``bootstrap_frames``) run per drive;
 5. settle, per drive (a registration in doubt gets its front-end's second opinion);
 6. update the threshold and motion model per drive, and the maps in one batched integration
    (:class:`~kdd_warp.structures.batch_voxel_map.VoxelMaps`);
@@ -36,8 +36,7 @@ import torch
 from .._checks import as_points, as_tensor, check_int, check_tensor, check_transform
 from ..structures.batch_gauss_newton import BatchGaussNewton
 from ..structures.batch_sweep import BatchPreprocessor
-from ..structures.batch_voxel_map import VoxelMaps
-from ..structures.voxel_map import search_cache
+from ..structures.batch_voxel_map import BatchScanInputs, VoxelMaps
 from .config import OdometryConfig
 from .context import Candidate, Sweep
 from .pipeline import FrameRecord, KDDOdometry
@@ -75,6 +74,7 @@ class BatchOdometry:
         self._preprocess = BatchPreprocessor(first.preprocess)
         self._maps = VoxelMaps([d.map for d in self.drives])
         self._gauss_newton = BatchGaussNewton(n, self.device)
+        self._scans = BatchScanInputs(n, self.device)  # the registration points and pair rules the ICP runs read
         self.reset()
 
     def reset(self) -> None:
@@ -235,24 +235,16 @@ class BatchOdometry:
         t0 = time.perf_counter()
         c, v = self.config.icp, self.config.map.voxel_size
         sources = [best[k].clouds.source for k in icp]
-        counts = [s.shape[0] for s in sources]
         drives = [self.drives[k] for k in icp]
-        cache = search_cache(sum(counts), self.device)[0]  # the maps are fixed during the iterations
-        launch = self._maps.icp_launcher(icp, torch.cat(sources), counts, self._gauss_newton,
-                                         [d.threshold.max_distance for d in drives],
-                                         [d.threshold.kernel_scale for d in drives],
-                                         v if c.surfel_range is None else c.surfel_range, cache)
+        self._scans.load(sources, [d.threshold.max_distance for d in drives],
+                         [d.threshold.kernel_scale for d in drives], v if c.surfel_range is None else c.surfel_range,
+                         self.config.validation.guess_support_radius)
+        system = self._maps.icp_launcher(icp, self._scans, self._gauss_newton)  # the same buffers step after step:
         starts = [d.map.local_pose(best[k].start) for d, k in zip(drives, icp, strict=True)]
-        runs = self._gauss_newton.run(launch, icp, starts, c.max_iterations, c.tolerance)
+        runs = self._gauss_newton.run(system.launch, icp, starts, c.max_iterations, c.tolerance, key=system.key,
+                                      support=system.support)  # the captured runs replayed, their support counted
         for d, k, gn in zip(drives, icp, runs, strict=True):
             best[k].pose = d._icp_pose(best[k], gn)
-        found = [j for j, k in enumerate(icp) if best[k].pose is not None and counts[j]]
-        if found:
-            pairs = self._maps.support([icp[j] for j in found], torch.cat([sources[j] for j in found]),
-                                       [counts[j] for j in found], [best[icp[j]].pose for j in found],
-                                       self.config.validation.guess_support_radius, self._gauss_newton)
-            for j, p in zip(found, pairs, strict=True):
-                best[icp[j]].support = p / counts[j]
         elapsed = time.perf_counter() - t0
         for k in icp:
             sweeps[k].timings["icp"] += elapsed

@@ -253,15 +253,16 @@ class KDDOdometry:
         system = self.map.icp_launcher(self._scan, self._gauss_newton)  # the same buffers sweep after sweep:
         gn = self._gauss_newton.run(system.launch, self.map.local_pose(candidate.start), c.max_iterations,
                                     c.tolerance, key=system.key, support=system.support)  # the captured run replayed
-        pose = self._icp_pose(candidate, gn)
-        candidate.support = gn.support / source.shape[0] if pose is not None and source.shape[0] else 0.0
-        return pose
+        return self._icp_pose(candidate, gn)
 
     def _icp_pose(self, candidate: Candidate, gn: GaussNewtonResult) -> np.ndarray | None:
-        """The scan-to-map run ``gn``'s summary into ``candidate``, and its world pose (None when degenerate or with
-        fewer than ``MIN_PAIRS`` pairs)."""
+        """The scan-to-map run ``gn``'s summary and support share (of a found pose) into ``candidate``, and its world
+        pose (None when degenerate or with fewer than ``MIN_PAIRS`` pairs)."""
         candidate.iterations, candidate.inliers, candidate.degenerate = gn.iterations, gn.pairs, gn.degenerate
-        return None if gn.degenerate or gn.pairs < MIN_PAIRS else self.map.world_pose(gn.transform)
+        found = not gn.degenerate and gn.pairs >= MIN_PAIRS
+        points = candidate.clouds.source.shape[0]
+        candidate.support = gn.support / points if found and points else 0.0
+        return self.map.world_pose(gn.transform) if found else None
 
     def _share(self, candidate: Candidate) -> float:
         """Share of the registration points within ``guess_support_radius`` of the map at the pose."""

@@ -10,7 +10,7 @@ claim is refused). Recentring and growth stay per drive (rare).
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import torch
@@ -21,7 +21,7 @@ from ..kernels import batch_odometry as B
 from ..kernels import voxel_map as K
 from .batch_gauss_newton import BatchGaussNewton
 from .gauss_newton import CUDA_THREADS
-from .voxel_map import HARD_LIMIT, LOAD_LIMIT, VoxelHashMap, _position, search_cache
+from .voxel_map import HARD_LIMIT, LOAD_LIMIT, SystemLaunch, VoxelHashMap, _generations, _position, search_cache
 
 
 def row_starts(counts: Sequence[int], device: torch.device) -> torch.Tensor:
@@ -39,6 +39,57 @@ def stacked_rows(counts: Sequence[int], device: torch.device) -> tuple[torch.Ten
     return drive, starts
 
 
+class BatchScanInputs:
+    """The device buffers the batched scan-to-map launches read when they run (as :class:`~.voxel_map.ScanInputs`
+    for one drive): the stacked sensor-frame sources, each drive's first row, pair rule and support rule, and the
+    stacked search cache. A captured loop over them replays on whatever :meth:`load` put there; the point buffers
+    grow with the largest load (new buffers, a new ``generation``). Up to ``n`` drives."""
+
+    def __init__(self, n: int, device: torch.device):
+        self.device = torch.device(device)
+        self.starts = _warp.Staged((n + 1,), torch.int32, self.device)
+        self.starts_view = _warp.to_warp(self.starts.tensor)
+        rule_bytes = n * K.PairRule.numpy_dtype()["itemsize"]
+        self._rules = [_warp.Staged((rule_bytes,), torch.uint8, self.device) for _ in range(2)]
+        self.rules, self.support_rules = (wp.array(ptr=r.tensor.data_ptr(), dtype=K.PairRule, shape=(n,),
+                                                   device=_warp.device_name(self.device)) for r in self._rules)
+        self._allocate(0)
+
+    def _allocate(self, capacity: int) -> None:
+        self._points = torch.zeros((capacity, 3), dtype=torch.float32, device=self.device)
+        self.points = _warp.to_warp(self._points, wp.vec3)
+        self.cache, self._cache_keys = search_cache(capacity, self.device)
+        self.generation = next(_generations)
+
+    @property
+    def capacity(self) -> int:
+        return self._points.shape[0]
+
+    def load(self, sources: Sequence[torch.Tensor], max_distances: Sequence[float], kernel_scales: Sequence[float],
+             surfel_range: float, support_radius: float) -> None:
+        """Drive ``j``'s sensor-frame float32 ``sources[j]`` ``[M_j, 3]``, its pair rule (as
+        :meth:`VoxelMaps.icp_launcher`'s) and the support rule (every range ``support_radius``); the search cache
+        starts empty. Unchecked."""
+        counts = [s.shape[0] for s in sources]
+        total = sum(counts)
+        if total > self.capacity:
+            self._allocate(max(total, self.capacity + self.capacity // 4))
+        if total:
+            torch.cat(list(sources), out=self._points[:total])
+        n = self.starts.tensor.shape[0] - 1
+        starts = np.full(n + 1, total, dtype=np.int32)
+        starts[:len(counts) + 1] = np.cumsum([0, *counts])
+        self.starts.write(starts)
+        m = len(counts)
+        for staged, (distances, ranges, kernels) in zip(self._rules, ((max_distances, surfel_range**2, kernel_scales),
+                                                                       (support_radius, support_radius**2,
+                                                                        support_radius)), strict=True):
+            rules = np.zeros(n, dtype=K.PairRule.numpy_dtype())
+            rules["max_distance"][:m], rules["surfel_range2"][:m], rules["kernel"][:m] = distances, ranges, kernels
+            staged.write(rules.view(np.uint8))
+        self._cache_keys[:total].fill_(-1)  # no search yet (voxel keys are >= 0)
+
+
 class VoxelMaps:
     """The drives' ``maps`` (one :class:`VoxelHashMap` each, one device, one configuration); methods take the
     drives they act on (indices into ``maps``), in the order of the stacked clouds they are given."""
@@ -52,6 +103,7 @@ class VoxelMaps:
         self._tables: dict[tuple[int, ...], tuple[list[K.VoxelTable], wp.array]] = {}
         self._stats: dict[int, tuple[K.VoxelTable, int, int]] = {}  # drive -> (its table, live voxels, claimed)
         self._no_cache = search_cache(0, first.device)[0]  # an empty cache: every search runs
+        self._launches: dict[tuple, SystemLaunch] = {}
 
     def tables(self, drives: Sequence[int]) -> wp.array:
         """The drives' current tables as a Warp array of :class:`~kdd_warp.kernels.voxel_map.VoxelTable` (kept
@@ -81,33 +133,29 @@ class VoxelMaps:
                 self._stats[d] = (self.maps[d]._table, live, used)
         return [self._stats[d][1:] for d in drives]
 
-    def icp_launcher(self, drives: Sequence[int], source: torch.Tensor, counts: Sequence[int], gn: BatchGaussNewton,
-                     max_distances: Sequence[float], kernel_scales: Sequence[float], surfel_range: float,
-                     cache: K.SearchCache | None = None) -> Callable[[], None]:
+    def icp_launcher(self, drives: Sequence[int], inputs: BatchScanInputs, gn: BatchGaussNewton) -> SystemLaunch:
         """A recorded launch of every drive's scan-to-map system (as :meth:`VoxelHashMap.icp_launcher`, per drive
-        its ``max_distances`` and ``kernel_scales``) over the stacked sensor-frame float32 ``source`` (``counts``
-        rows per drive) on ``gn``'s runs of ``drives``; ``cache``: a stacked search cache
-        (:meth:`VoxelHashMap.search_cache` of the total rows). Unchecked (hot path)."""
-        cache = self._no_cache if cache is None else cache
-        rules = np.zeros(len(drives), dtype=K.PairRule.numpy_dtype())  # the drives' PairRules
-        rules["max_distance"], rules["surfel_range2"], rules["kernel"] = max_distances, surfel_range**2, kernel_scales
-        starts = row_starts(counts, self.device)
-        threads = 1 if self.device.type == "cpu" else max(1, min(max(counts), CUDA_THREADS))
-        with _warp.scoped(source) as device:
-            launch = wp.launch(B.icp_systems, (len(drives), threads), device=device, record_cmd=True,
-                               inputs=[_warp.to_warp(source, wp.vec3), _warp.to_warp(starts),
-                                       wp.float64(self.voxel_size), self.tables(drives), cache,
-                                       wp.array(rules, dtype=K.PairRule, device=device), threads,
-                                       gn.runs(drives)])
-        return launch.launch
-
-    def support(self, drives: Sequence[int], source: torch.Tensor, counts: Sequence[int], poses: Sequence[np.ndarray],
-                radius: float, gn: BatchGaussNewton) -> list[int]:
-        """Per drive, :meth:`VoxelHashMap.support` of its rows of ``source`` at its world ``poses``: one launch,
-        one host read."""
-        launch = self.icp_launcher(drives, source, counts, gn, [radius] * len(drives), [radius] * len(drives), radius)
-        local = [self.maps[d].local_pose(pose) for d, pose in zip(drives, poses, strict=True)]
-        return gn.evaluate(launch, drives, local)
+        its pair rule) over the stacked sources ``inputs`` holds (drive ``drives[j]``'s rows ``j``) on ``gn``'s
+        runs of ``drives``, its ``key`` (equal while the tables and buffers it reads are the same: a captured loop
+        over it can be replayed) and its ``support`` launch (the support rule, on ``gn.support_runs(drives)``).
+        Unchecked (hot path)."""
+        tables = self.tables(drives)
+        key = (tuple(drives), tuple(self.maps[d]._generation for d in drives), inputs.generation, id(gn))
+        known = self._launches.get(key)
+        if known is not None:
+            return known
+        threads = 1 if self.device.type == "cpu" else max(1, min(inputs.capacity, CUDA_THREADS))
+        with _warp.scoped(inputs.starts.tensor) as device:
+            launch, support = (wp.launch(B.icp_systems, (len(drives), threads), device=device, record_cmd=True,
+                                         inputs=[inputs.points, inputs.starts_view, wp.float64(self.voxel_size),
+                                                 tables, cache, rules, threads, runs])
+                               for cache, rules, runs in ((inputs.cache, inputs.rules, gn.runs(drives)),
+                                                          (self._no_cache, inputs.support_rules,
+                                                           gn.support_runs(drives))))
+        if len(self._launches) >= 64:  # drives come and go: keep the recent subsets only
+            self._launches.clear()
+        system = self._launches[key] = SystemLaunch(launch.launch, key, support.launch)
+        return system
 
     def integrate(self, drives: Sequence[int], points: torch.Tensor, counts: Sequence[int],
                   poses: Sequence[np.ndarray]) -> dict[int, Exception]:
