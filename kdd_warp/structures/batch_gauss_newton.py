@@ -100,9 +100,10 @@ class BatchGaussNewton:
                     self._graphs[graph_key] = captured
             wp.capture_launch(captured[0])
         states, transforms, supported = _warp.to_host(self._states[0], self._transforms, self._pairs[1])
+        states, transforms, supported = states.tolist(), transforms.numpy(), supported.tolist()
         counted = support is not None
-        return [GaussNewtonResult(transforms[d].numpy().copy(), *self._summary(states[d].tolist()),
-                                  int(supported[d]) if counted else 0) for d in drives]
+        return [GaussNewtonResult(transforms[d].copy(), *self._summary(states[d]), supported[d] if counted else 0)
+                for d in drives]
 
     @staticmethod
     def _summary(state: list[int]) -> tuple[int, bool, bool, int]:
