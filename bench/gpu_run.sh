@@ -46,7 +46,8 @@ fi
 # Steps, in the order STEPS names them (default: base profiles front_end register syncs batch suite tests: the
 # figures first, so a call cut short keeps them; a step whose switch is unset does nothing).
 # base: the baseline in the same call, when staged: .device/base_pkg.tar.gz (the package of an earlier commit,
-# kernels inside) and .device/base_cache.tar.xz (its cubins), made by `bash bench/gpu/stage_base.sh COMMIT`
+# kernels inside) and .device/base_cache.tar.xz (its cubins), made by `bash bench/gpu/stage_base.sh COMMIT`; with
+# BATCH_MODES set, its ICP-mode batch benchmark (K = 1, 4, 16) too
 base() {
   [ -f .device/base_pkg.tar.gz ] && [ -z "${SKIP_BASE:-}" ] || return 0
   mkdir -p /tmp/base && tar -xzf .device/base_pkg.tar.gz -C /tmp/base
@@ -55,7 +56,10 @@ base() {
   (cd /tmp && PYTHONPATH=/tmp/base:$PYTHONPATH timeout "${PROFILE_TIMEOUT:-90}" python3 "$OLDPWD/bench/gpu/profile_sweep.py" \
     --mode icp --frames "${PROFILE_FRAMES:-60}" 2>&1 | tee -a "$OUT/profile.txt"
    PYTHONPATH=/tmp/base:$PYTHONPATH timeout 60 python3 "$OLDPWD/bench/sweep_syncs.py" --device cuda --azimuth 2000 \
-    --frames 14 2>&1 | grep "per sweep" | tee -a "$OUT/profile.txt")
+    --frames 14 2>&1 | grep "per sweep" | tee -a "$OUT/profile.txt"
+   [ -z "${BATCH_MODES:-}" ] || PYTHONPATH=/tmp/base:$PYTHONPATH timeout "${BATCH_TIMEOUT:-150}" python3 \
+    "$OLDPWD/bench/bench_batch_odometry.py" --device cuda --modes icp --drives 1,4,16 --rounds 1 2>&1 \
+    | grep -v KITTI | tee -a "$OUT/profile.txt")
   echo "== this tree" | tee -a "$OUT/profile.txt"
 }
 profiles() {
