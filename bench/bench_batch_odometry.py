@@ -34,6 +34,7 @@ import warp as wp
 from kdd_warp import BatchOdometry, KDDOdometry, OdometryConfig
 from kdd_warp.batch import group_sequences
 from kdd_warp.datasets.synthetic import SyntheticScene, simulate_scan
+from kdd_warp.structures import batch_voxel_map
 
 KITTI_LENGTHS = (4541, 1101, 4661, 801, 271, 2761, 1101, 1101, 4071, 1591, 1201)  # sequences 00-10
 SCENES = 4
@@ -170,7 +171,11 @@ def main() -> None:
     parser.add_argument("--azimuth", type=int, default=2000, help="azimuth columns per sweep (2000: ~125 k points)")
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--json", help="write the results here")
+    parser.add_argument("--rows-per-thread", type=int, help="the batched system's rows per CUDA thread (default: "
+                        "kdd_warp.structures.batch_voxel_map.ROWS_PER_THREAD)")
     args = parser.parse_args()
+    if args.rows_per_thread:
+        batch_voxel_map.ROWS_PER_THREAD = args.rows_per_thread
     torch.set_num_threads(1)
     counts = [int(k) for k in args.drives.split(",")]
     sweeps = drives(max(counts), args.frames, args.azimuth, args.device)
@@ -179,7 +184,8 @@ def main() -> None:
     device_name = torch.cuda.get_device_name() if args.device.startswith("cuda") else cpu_name()
     result = {"date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
               "device": args.device, "device_name": device_name, "torch": torch.__version__, "warp": wp.__version__,
-              "points_per_sweep": points, "frames": args.frames, "warmup": args.warmup, "modes": {}}
+              "rows_per_thread": batch_voxel_map.ROWS_PER_THREAD, "points_per_sweep": points,
+              "frames": args.frames, "warmup": args.warmup, "modes": {}}
     for mode in args.modes.split(","):
         result["modes"][mode] = measure(mode, sweeps, counts, args.warmup, args.rounds, args.device)
         if args.json:  # written after each mode: a run cut short keeps what it measured

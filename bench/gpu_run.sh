@@ -10,7 +10,7 @@
 #                                            timeout that survives a hang
 #   GPU_TRAIN_MINUTES=8 bash bench/gpu_run.sh train         TCKDD training on CUDA, weights to $OUT
 # Switches: STEPS (which steps, in which order: see below), PROFILE_RUNS="icp:doubt tckdd:always" (mode:schedule),
-# PROFILE_FRAMES, BATCH_MODES=icp,auto (the BatchOdometry benchmark, K = 1…16), FRONT_END=1 (the TCKDD front-end
+# PROFILE_FRAMES, BATCH_MODES=icp,auto (the BatchOdometry benchmark, K = 1…16; BATCH_ARGS, BATCH_ROWS), FRONT_END=1 (the TCKDD front-end
 # piece by piece), REGISTER=1 (register() per pair), SKIP_BASE=1, SKIP_SUITE=1, the TEST_/SUITE_/PROFILE_/BATCH_
 # TIMEOUTs.
 # Everything is written to $OUT as it goes (at most 8 files come back): install.txt (card and versions last),
@@ -80,10 +80,16 @@ syncs() {
   (cd /tmp && timeout 60 python3 "$OLDPWD/bench/sweep_syncs.py" --device cuda --azimuth 2000 --frames 14 2>&1 \
     | tee -a "$OUT/profile.txt")
 }
-batch() {  # BATCH_MODES=icp,auto: bench/bench_batch_odometry.py for K = 1…16 drives (log appended to profile.txt)
+batch() {  # BATCH_MODES=icp,auto: bench/bench_batch_odometry.py for K = 1…16 drives (log appended to profile.txt);
+  # BATCH_ARGS: more of its arguments; BATCH_ROWS="1 4": once per --rows-per-thread (batch_R.json each)
   [ -n "${BATCH_MODES:-}" ] || return 0
-  timeout "${BATCH_TIMEOUT:-150}" python3 bench/bench_batch_odometry.py --device cuda --modes "$BATCH_MODES" \
-    --json "$OUT/batch.json" 2>&1 | tee -a "$OUT/profile.txt" | tail -30
+  for rows in ${BATCH_ROWS:-default}; do
+    local extra="" name=batch
+    [ "$rows" = default ] || { extra="--rows-per-thread $rows"; name=batch_$rows; }
+    echo "== batch benchmark ${extra:-(default rows per thread)}" | tee -a "$OUT/profile.txt"
+    timeout "${BATCH_TIMEOUT:-150}" python3 bench/bench_batch_odometry.py --device cuda --modes "$BATCH_MODES" \
+      --json "$OUT/$name.json" ${BATCH_ARGS:-} $extra 2>&1 | tee -a "$OUT/profile.txt" | tail -30
+  done
 }
 suite() {
   [ -z "${SKIP_SUITE:-}" ] || return 0

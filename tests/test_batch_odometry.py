@@ -142,7 +142,10 @@ def test_front_end_modes_equal_single_runs(device, config):
     batch, singles = run_both(device, config, drives)
     assert_same_runs(batch, singles, exact=device == "cpu")
     if config.front_end.front_end_schedule == "doubt":
-        assert batch.drives[0].frames[4].doubt and batch.drives[0].frames[4].guess == "ransac"
+        dropout = batch.drives[0].frames[4]
+        assert dropout.doubt and "tckdd" in dropout.front_end
+        if device == "cpu":  # taken here; on CUDA the better-supported of two close registrations may differ
+            assert dropout.guess == "ransac"
 
 
 def test_far_origin_drives(device):

@@ -305,7 +305,10 @@ def test_device_gauss_newton_equals_host_loop(device, case):
         host.iterations, host.converged, host.degenerate, host.pairs, 0)
     counted = gn.run(system.launch, np.eye(4), iterations, 1e-8, key=system.key, support=system.support)
     assert (counted.iterations, counted.pairs) == (dev.iterations, dev.pairs)  # the support changes no step
-    np.testing.assert_array_equal(counted.transform, dev.transform)
+    if device == "cpu":
+        np.testing.assert_array_equal(counted.transform, dev.transform)
+    else:  # CUDA's float64 atomics add in any order
+        np.testing.assert_allclose(counted.transform, dev.transform, rtol=0, atol=1e-12)
     assert counted.support == m.support(source, m.world_pose(counted.transform), 0.3)  # at the run's end
     assert (counted.support > 0) == (case != "no_pairs")
     np.testing.assert_allclose(dev.transform, host.transform, atol=1e-9)

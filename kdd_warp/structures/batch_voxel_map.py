@@ -10,6 +10,7 @@ claim is refused). Recentring and growth stay per drive (rare).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -22,6 +23,15 @@ from ..kernels import voxel_map as K
 from .batch_gauss_newton import BatchGaussNewton
 from .gauss_newton import CUDA_THREADS
 from .voxel_map import HARD_LIMIT, LOAD_LIMIT, SystemLaunch, VoxelHashMap, _generations, _position, search_cache
+
+ROWS_PER_THREAD = 1  # a batched system thread's rows of a mean-sized drive on CUDA (see system_threads)
+
+
+def system_threads(capacity: int, drives: int) -> int:
+    """A batched system launch's threads per drive on CUDA, for stacked sources of ``capacity`` rows over ``drives``:
+    ``ROWS_PER_THREAD`` rows of a mean drive per thread, at most ``CUDA_THREADS``. Every thread of a drive adds into
+    its one row of sums (no partial rows), so more threads than its rows only add atomics there."""
+    return max(1, min(CUDA_THREADS, math.ceil(capacity / (drives * ROWS_PER_THREAD))))
 
 
 def row_starts(counts: Sequence[int], device: torch.device) -> torch.Tensor:
@@ -144,7 +154,7 @@ class VoxelMaps:
         known = self._launches.get(key)
         if known is not None:
             return known
-        threads = 1 if self.device.type == "cpu" else max(1, min(inputs.capacity, CUDA_THREADS))
+        threads = 1 if self.device.type == "cpu" else system_threads(inputs.capacity, len(drives))
         with _warp.scoped(inputs.starts.tensor) as device:
             launch, support = (wp.launch(B.icp_systems, (len(drives), threads), device=device, record_cmd=True,
                                          inputs=[inputs.points, inputs.starts_view, wp.float64(self.voxel_size),
