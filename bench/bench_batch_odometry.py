@@ -184,8 +184,8 @@ def main() -> None:
     device_name = torch.cuda.get_device_name() if args.device.startswith("cuda") else cpu_name()
     result = {"date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
               "device": args.device, "device_name": device_name, "torch": torch.__version__, "warp": wp.__version__,
-              "rows_per_thread": batch_voxel_map.ROWS_PER_THREAD, "points_per_sweep": points,
-              "frames": args.frames, "warmup": args.warmup, "modes": {}}
+              "rows_per_thread": getattr(batch_voxel_map, "ROWS_PER_THREAD", None),  # None: an older tree
+              "points_per_sweep": points, "frames": args.frames, "warmup": args.warmup, "modes": {}}
     for mode in args.modes.split(","):
         result["modes"][mode] = measure(mode, sweeps, counts, args.warmup, args.rounds, args.device)
         if args.json:  # written after each mode: a run cut short keeps what it measured
