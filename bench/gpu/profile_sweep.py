@@ -1,12 +1,13 @@
 """Where an odometry sweep's time goes on CUDA: wall time per sweep against the GPU's busy time, kernels and syncs.
 
     python bench/gpu/profile_sweep.py [--mode icp] [--schedule doubt] [--frames 60] [--azimuth 2000] [--profiled 20]
+                                      [--drives K]
 
 Runs ``KDDOdometry`` over a generated 64-beam sequence (10 m/s, 10 Hz) on CUDA. Steady state is every sweep from
 frame 10 on (no compile, no bootstrap): prints the median and mean wall time per sweep and its stages, then
 profiles ``--profiled`` steady sweeps with ``torch.profiler`` (CUPTI sees Warp's kernels too) and prints per sweep
 the kernels launched, their summed GPU time, the host-device synchronisations and copies, and the kernels and
-runtime calls that take most.
+runtime calls that take most. ``--drives K``: a ``BatchOdometry`` of K drives on the same sweeps, figures per step.
 """
 
 from __future__ import annotations
@@ -37,37 +38,47 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=60)
     parser.add_argument("--azimuth", type=int, default=2000)
     parser.add_argument("--profiled", type=int, default=20)
+    parser.add_argument("--drives", type=int, default=0, help="K > 0: a BatchOdometry of K drives, per step")
     args = parser.parse_args()
-    from kdd_warp import KDDOdometry, OdometryConfig
+    from kdd_warp import BatchOdometry, KDDOdometry, OdometryConfig
 
     sweeps = sequence(args.frames, args.azimuth)
-    odometry = KDDOdometry(OdometryConfig(mode=args.mode, front_end_schedule=args.schedule), device="cuda")
+    config = OdometryConfig(mode=args.mode, front_end_schedule=args.schedule)
+    if args.drives:
+        odometry = BatchOdometry(config, args.drives, device="cuda")
+        frames = odometry.drives[0].frames
+        register = lambda sweep: odometry.register_frames([sweep] * args.drives)  # noqa: E731
+    else:
+        odometry = KDDOdometry(config, device="cuda")
+        frames, register = odometry.frames, odometry.register_frame
     wall = []
     for sweep in sweeps:
         torch.cuda.synchronize()
         start = time.perf_counter()
-        odometry.register_frame(sweep)
+        register(sweep)
         torch.cuda.synchronize()
         wall.append(time.perf_counter() - start)
     steady = wall[10:]
-    stages = {k: 1e3 * statistics.median(f.timings[k] for f in odometry.frames[10:])
+    stages = {k: 1e3 * statistics.median(f.timings[k] for f in frames[10:])
               for k in ("preprocess", "front_end", "icp", "update")}
-    print(f"mode {args.mode} ({args.schedule}), {sweeps[10].shape[0]} points a sweep, frames 10-{args.frames - 1}: "
+    drives = f", {args.drives} drives a step" if args.drives else ""
+    print(f"mode {args.mode} ({args.schedule}){drives}, {sweeps[10].shape[0]} points a sweep, "
+          f"frames 10-{args.frames - 1}: "
           f"median {1e3 * statistics.median(steady):.2f} ms ({1 / statistics.median(steady):.0f} frames/s), "
           f"mean {1e3 * statistics.mean(steady):.2f} ms; median stage ms "
           + ", ".join(f"{k} {v:.2f}" for k, v in stages.items())
-          + f"; {statistics.mean(f.iterations for f in odometry.frames[10:]):.1f} GN iterations")
+          + f"; {statistics.mean(f.iterations for f in frames[10:]):.1f} GN iterations")
 
     odometry.reset()
     for sweep in sweeps[:10]:
-        odometry.register_frame(sweep)
+        register(sweep)
     profiled = sweeps[10:10 + args.profiled]
     activities = [torch.profiler.ProfilerActivity.CPU, torch.profiler.ProfilerActivity.CUDA]
     torch.cuda.synchronize()
     with torch.profiler.profile(activities=activities) as prof:
         start = time.perf_counter()
         for sweep in profiled:
-            odometry.register_frame(sweep)
+            register(sweep)
         torch.cuda.synchronize()
         seconds = time.perf_counter() - start
     n = len(profiled)
