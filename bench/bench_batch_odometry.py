@@ -14,6 +14,11 @@ ends) and the static groups of ``kdd-warp odometry --ray --per-gpu K`` (K sequen
 task lasts as long as its longest sequence), beside one single ``KDDOdometry`` per card (today's Ray batch).
 Conservative: a card with fewer than K drives left steps them at the K-drive rate.
 
+With ``--processes P,…`` (CUDA): P processes share the card, each stepping its own batch of K drives (the K of
+``--drives``), as ``kdd-warp odometry --ray --per-gpu K --tasks-per-gpu P`` packs them. Each process makes its sweeps
+and warms up, then all time their steady steps together (a barrier); the aggregate is every process's frames over
+the span from the first start to the last end.
+
 Run: ``python bench/bench_batch_odometry.py --device cuda --modes icp,auto --json OUT.json`` (no Ray, no Open3D;
 ``auto``: the default mode).
 """
@@ -24,6 +29,7 @@ import argparse
 import datetime
 import heapq
 import json
+import multiprocessing
 import platform
 import time
 
@@ -91,6 +97,38 @@ def run_batch(config: OdometryConfig, sweeps: list, warmup: int, device: str) ->
     return row
 
 
+def process_steps(mode: str, k: int, frames: int, warmup: int, azimuth: int, device: str, barrier, results) -> None:
+    """One of several processes on the card: its batch of ``k`` drives, timed after the barrier; puts
+    ``(frames timed, start, end)`` (``time.perf_counter``: one monotonic clock for every process) on ``results``."""
+    torch.set_num_threads(1)
+    sweeps = drives(k, frames, azimuth, device)
+    batch = BatchOdometry(OdometryConfig(mode=mode), k, device=device)
+    for step in range(frames):
+        if step == warmup:
+            sync(device)
+            barrier.wait()
+            start = time.perf_counter()
+        batch.register_frames([s[step][0] for s in sweeps], [s[step][1] for s in sweeps])
+    sync(device)
+    results.put((k * (frames - warmup), start, time.perf_counter()))
+
+
+def run_processes(mode: str, processes: int, k: int, frames: int, warmup: int, azimuth: int, device: str) -> dict:
+    """``processes`` processes of ``k`` drives each on ``device``: their aggregate frames/s."""
+    context = multiprocessing.get_context("spawn")
+    barrier, results = context.Barrier(processes), context.Queue()
+    workers = [context.Process(target=process_steps, args=(mode, k, frames, warmup, azimuth, device, barrier, results))
+               for _ in range(processes)]
+    for w in workers:
+        w.start()
+    timed = [results.get(timeout=600) for _ in workers]
+    for w in workers:
+        w.join()
+    span = max(end for _, _, end in timed) - min(start for _, start, _ in timed)
+    return {"processes": processes, "drives": k, "fps": sum(n for n, _, _ in timed) / span,
+            "per_process_fps": [n / (end - start) for n, start, end in timed]}
+
+
 def run_single(config: OdometryConfig, sweeps: list, warmup: int, device: str) -> float:
     odometry = KDDOdometry(config, device)
     for step, (points, stamps) in enumerate(sweeps):
@@ -141,6 +179,18 @@ def cpu_name() -> str:
         return platform.processor()
 
 
+def measure_processes(mode: str, processes: list[int], counts: list[int], args) -> list[dict]:
+    """Each P processes × K drives on the card (printed as they come)."""
+    rows = []
+    for p in processes:
+        for k in counts:
+            row = run_processes(mode, p, k, args.frames, args.warmup, args.azimuth, args.device)
+            rows.append(row)
+            print(f"P={p:2d} processes x K={k:3d}: {row['fps']:8.1f} frames/s aggregate (per process "
+                  + ", ".join(f"{f:.0f}" for f in row["per_process_fps"]) + ")")
+    return rows
+
+
 def measure(mode: str, sweeps: list, counts: list[int], warmup: int, rounds: int, device: str) -> dict:
     """One mode's figures: the single path, each K's best round, the projection (printed as they come)."""
     config = OdometryConfig(mode=mode)
@@ -171,6 +221,7 @@ def main() -> None:
     parser.add_argument("--azimuth", type=int, default=2000, help="azimuth columns per sweep (2000: ~125 k points)")
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--json", help="write the results here")
+    parser.add_argument("--processes", help="P,… processes sharing the card, K drives each (instead of the K table)")
     parser.add_argument("--rows-per-thread", type=int, help="the batched system's rows per CUDA thread (default: "
                         "kdd_warp.structures.batch_voxel_map.ROWS_PER_THREAD)")
     args = parser.parse_args()
@@ -178,6 +229,15 @@ def main() -> None:
         batch_voxel_map.ROWS_PER_THREAD = args.rows_per_thread
     torch.set_num_threads(1)
     counts = [int(k) for k in args.drives.split(",")]
+    if args.processes:
+        result = {"date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+                  "device": args.device, "frames": args.frames, "warmup": args.warmup, "modes": {}}
+        for mode in args.modes.split(","):
+            result["modes"][mode] = measure_processes(mode, [int(p) for p in args.processes.split(",")], counts, args)
+            if args.json:
+                with open(args.json, "w") as f:
+                    json.dump(result, f, indent=2)
+        return
     sweeps = drives(max(counts), args.frames, args.azimuth, args.device)
     points = float(np.mean([p.shape[0] for s in sweeps for p, _ in s]))
     print(f"{args.device}: {points:.0f} points per sweep, {args.frames} steps ({args.warmup} not timed)")

@@ -1,12 +1,13 @@
 """Batch odometry: many sequences, one :func:`~kdd_warp.runner.run_sequence` each, as Ray tasks (or in this process).
 
 :func:`run_batch` runs every :class:`SequenceSource` with the same :class:`OdometryConfig`: one Ray task per sequence
-(``num_gpus=1`` on CUDA, ``num_cpus=1`` otherwise; a task whose worker dies is retried once), on a local Ray
-started with ``workers`` CPUs, on the cluster at ``address``, on the Ray this process is already connected to, or,
-with none of these, one after the other here (Ray not needed). Sequence ``s`` writes exactly what a single run
-writes into ``out/<s.name>/``; the batch adds ``batch.csv``/``batch.json`` (one row per sequence, rewritten as each
-one ends) and ``batch.png``. A failing sequence becomes a ``"failed"`` row with its error and the others go on;
-Ctrl-C cancels what is still running, writes the table of what finished and re-raises ``KeyboardInterrupt``.
+(``num_gpus=1`` on CUDA, or a share of one with ``tasks_per_gpu``; ``num_cpus=1`` otherwise; a task whose worker
+dies is retried once), on a local Ray started with ``workers`` CPUs, on the cluster at ``address``, on the Ray this
+process is already connected to, or, with none of these, one after the other here (Ray not needed). Sequence ``s``
+writes exactly what a single run writes into ``out/<s.name>/``; the batch adds ``batch.csv``/``batch.json`` (one row
+per sequence, rewritten as each one ends) and ``batch.png``. A failing sequence becomes a ``"failed"`` row with its
+error and the others go on; Ctrl-C cancels what is still running, writes the table of what finished and re-raises
+``KeyboardInterrupt``.
 """
 
 from __future__ import annotations
@@ -147,7 +148,7 @@ def run_batch(sources: Iterable[SequenceSource | Path | str], out: Path | str, c
               device: str = "cpu", workers: int | None = None, address: str | None = None,
               max_frames: int | None = None, save_map: str | None = None, progress: bool = True,
               on_result: Callable[[SequenceResult], None] | None = None,
-              per_gpu: int | None = None) -> list[SequenceResult]:
+              per_gpu: int | None = None, tasks_per_gpu: int | None = None) -> list[SequenceResult]:
     """Run odometry on every source with one config; returns one :class:`SequenceResult` per source, in order.
 
     ``workers``: start a local Ray with that many CPUs; ``address``: join that Ray cluster (``"auto"``, a GCS
@@ -159,12 +160,13 @@ def run_batch(sources: Iterable[SequenceSource | Path | str], out: Path | str, c
     sequences (``progress=False``: none). ``per_gpu``: each task (each run here without Ray) steps that many
     sequences together in one :class:`~kdd_warp.odometry.batch.BatchOdometry` on its device
     (:func:`~kdd_warp.batch_runner.run_sequences`), grouped longest first (:func:`group_sequences`: this process
-    opens each sequence to count its frames).
+    opens each sequence to count its frames). ``tasks_per_gpu``: on Ray with CUDA, that many tasks share a GPU
+    (``num_gpus=1/P``): one task's host work leaves its card mostly idle (``bench/RESULTS.md``).
     """
     if isinstance(sources, (str, os.PathLike, SequenceSource)):
         raise TypeError("sources must be a list of paths or SequenceSources, not one of them")
     sources = [s if isinstance(s, SequenceSource) else SequenceSource(s) for s in sources]
-    _check_batch(sources, out, config, device, workers, address, max_frames, save_map, per_gpu)
+    _check_batch(sources, out, config, device, workers, address, max_frames, save_map, per_gpu, tasks_per_gpu)
     out = Path(out).expanduser().resolve()
     out.mkdir(parents=True, exist_ok=True)
     config = config if config is not None else OdometryConfig()
@@ -172,6 +174,9 @@ def run_batch(sources: Iterable[SequenceSource | Path | str], out: Path | str, c
     groups = [[s] for s in sources] if per_gpu is None else [
         [sources[i] for i in group] for group in group_sequences(_lengths(sources, max_frames), per_gpu)]
     ray = _ray() if workers is not None or address is not None or _ray_initialised() else None
+    if tasks_per_gpu is not None and (ray is None or not device.startswith("cuda")):
+        raise ValueError("tasks_per_gpu shares a GPU between Ray tasks: it needs Ray (workers, address or an "
+                         "initialised Ray) and device='cuda'")
     if ray is None:
         return _Batch(sources, out, progress, on_result, {"device": device, "per_gpu": per_gpu}).serial(groups, task)
     started = _connect(ray, workers, address)
@@ -179,11 +184,19 @@ def run_batch(sources: Iterable[SequenceSource | Path | str], out: Path | str, c
         if device.startswith("cuda") and ray.cluster_resources().get("GPU", 0) < 1:
             raise ValueError("--device cuda: the Ray cluster has no GPU")
         info = {"device": device, "workers": workers, "address": address,
-                "cluster_cpus": ray.cluster_resources().get("CPU", 0), "per_gpu": per_gpu}
+                "cluster_cpus": ray.cluster_resources().get("CPU", 0), "per_gpu": per_gpu,
+                "tasks_per_gpu": tasks_per_gpu}
         return _Batch(sources, out, progress, on_result, info).on_ray(ray, groups, task)
     finally:
         if started:
             ray.shutdown()
+
+
+def task_resources(device: str, tasks_per_gpu: int | None = None) -> dict[str, float]:
+    """A Ray task's resources: one CPU, and on CUDA one GPU, or ``1 / tasks_per_gpu`` of one."""
+    if not device.startswith("cuda"):
+        return {"num_cpus": 1}
+    return {"num_cpus": 1, "num_gpus": 1 if tasks_per_gpu is None else 1 / tasks_per_gpu}
 
 
 def _lengths(sources: list[SequenceSource], max_frames: int | None) -> list[int]:
@@ -198,7 +211,8 @@ def _lengths(sources: list[SequenceSource], max_frames: int | None) -> list[int]
     return lengths
 
 
-def _check_batch(sources, out, config, device, workers, address, max_frames, save_map, per_gpu) -> None:
+def _check_batch(sources, out, config, device, workers, address, max_frames, save_map, per_gpu,
+                 tasks_per_gpu) -> None:
     if not sources:
         raise ValueError("the batch has no sequences")
     names = [s.name for s in sources]
@@ -218,7 +232,8 @@ def _check_batch(sources, out, config, device, workers, address, max_frames, sav
         raise ValueError("on Ray each task gets one GPU as 'cuda': pass device='cuda', not an index")
     if workers is not None and address is not None:
         raise ValueError("give workers (a local Ray) or address (a Ray cluster), not both")
-    for name, value in (("workers", workers), ("max_frames", max_frames), ("per_gpu", per_gpu)):
+    for name, value in (("workers", workers), ("max_frames", max_frames), ("per_gpu", per_gpu),
+                        ("tasks_per_gpu", tasks_per_gpu)):
         if value is not None and (isinstance(value, bool) or not isinstance(value, int)):
             raise TypeError(f"{name} must be an int, got {type(value).__name__}")
         if value is not None and value < 1:
@@ -392,7 +407,7 @@ class _Batch:
         return self._close()
 
     def on_ray(self, ray, groups: list[list[SequenceSource]], task: dict) -> list[SequenceResult]:
-        resources = {"num_cpus": 1, "num_gpus": 1} if task["device"].startswith("cuda") else {"num_cpus": 1}
+        resources = task_resources(task["device"], self.info.get("tasks_per_gpu"))
         remote = ray.remote(max_retries=1, **resources)(_ray_task)
         progress = ray.remote(num_cpus=0)(_Progress).remote()
         grouped = self.info.get("per_gpu") is not None

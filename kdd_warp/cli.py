@@ -75,6 +75,8 @@ def _parser() -> argparse.ArgumentParser:
     odo.add_argument("--ray", metavar="ADDRESS", help="batch on the Ray cluster at ADDRESS (e.g. auto, host:6379)")
     odo.add_argument("--per-gpu", type=_count(1), metavar="K",
                      help="batch: each task (each device) steps K sequences together in one BatchOdometry")
+    odo.add_argument("--tasks-per-gpu", type=_count(1), metavar="P",
+                     help="batch on Ray with --device cuda: P tasks share each GPU (num_gpus=1/P)")
     odo.add_argument("--columns", type=_count(3), default=4, help="float32 values per point in .bin scans (default 4)")
     odo.add_argument("--frames", type=_count(1), help="process at most N frames (synthetic: generate N, default 30)")
     odo.add_argument("--seed", type=int, default=0, help="synthetic scene seed")
@@ -292,7 +294,7 @@ def cmd_batch(args) -> int:
     try:
         results = run_batch(sources, out, config, device, workers=args.workers, address=args.ray,
                             max_frames=args.frames, save_map=save_map, progress=not args.no_progress,
-                            per_gpu=args.per_gpu)
+                            per_gpu=args.per_gpu, tasks_per_gpu=args.tasks_per_gpu)
     except KeyboardInterrupt:
         print(f"kdd-warp odometry: interrupted; what finished is in {out / 'batch.csv'}", file=sys.stderr)
         return 130

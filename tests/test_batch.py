@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from kdd_warp.batch import SequenceSource, group_sequences, run_batch, sources_from
+from kdd_warp.batch import SequenceSource, group_sequences, run_batch, sources_from, task_resources
 from kdd_warp.batch_runner import run_sequences
 from kdd_warp.cli import main
 from kdd_warp.datasets import open_sequence
@@ -217,6 +217,10 @@ def test_bad_arguments(sequences, tmp_path):
         run_batch(sequences, tmp_path, ICP, per_gpu=0)
     with pytest.raises(TypeError, match="per_gpu"):
         run_batch(sequences, tmp_path, ICP, per_gpu=2.0)
+    with pytest.raises(ValueError, match="tasks_per_gpu"):
+        run_batch(sequences, tmp_path, ICP, tasks_per_gpu=0)
+    with pytest.raises(ValueError, match="needs Ray"):  # no Ray here, and no GPU to share on the CPU
+        run_batch(sequences, tmp_path, ICP, tasks_per_gpu=2)
     with pytest.raises(ValueError, match="device"):
         run_batch(sequences, tmp_path, ICP, device="tpu")
     for save_map in ("maps/map.ply", "map.pcd"):
@@ -325,6 +329,41 @@ print(json.dumps([[r.status, r.error, r.attempts, r.drives] for r in results]))
     assert len(rows) == 3 and all(attempts == 1 for _, _, attempts, _ in rows)
     for status, error, _, drives in rows:
         assert (status, drives) in (("ok", 2), ("ok", 1)) or "cuda" in error.lower()
+
+
+def test_task_resources():
+    assert task_resources("cpu") == {"num_cpus": 1}
+    assert task_resources("cpu", 4) == {"num_cpus": 1}
+    assert task_resources("cuda") == {"num_cpus": 1, "num_gpus": 1}
+    assert task_resources("cuda", 4) == {"num_cpus": 1, "num_gpus": 0.25}
+
+
+def test_ray_tasks_share_a_gpu(sequences, tmp_path):
+    """On a Ray cluster of one declared GPU (another process), ``tasks_per_gpu=3`` runs the three tasks on it at
+    once (their bodies here record when they held it)."""
+    pytest.importorskip("ray")
+    script = f"""
+import json, time, ray
+import kdd_warp.batch as batch
+from kdd_warp.odometry.config import OdometryConfig
+ray.init(num_cpus=3, num_gpus=1, include_dashboard=False, log_to_driver=False, object_store_memory=100 * 2**20)
+def holding(sources, *args, **kwargs):
+    start = time.time()
+    time.sleep(3.0)
+    gpus = ray.get_runtime_context().get_accelerator_ids()["GPU"]
+    return [batch.SequenceResult(s.name, str(s.path), "", status="failed", error=json.dumps([gpus, start, time.time()]))
+            for s in sources]
+batch._ray_task = holding
+results = batch.run_batch({[str(p) for p in sequences]!r}, {str(tmp_path / "out")!r}, OdometryConfig(mode="icp"),
+                          device="cuda", progress=False, tasks_per_gpu=3)
+print(json.dumps([json.loads(r.error) for r in results]))
+"""
+    run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-2000:]
+    held = json.loads(run.stdout.strip().splitlines()[-1])
+    assert [gpus for gpus, _, _ in held] == [["0"]] * 3
+    assert max(start for _, start, _ in held) < min(end for _, _, end in held)  # all three at once
+    assert json.loads((tmp_path / "out" / "batch.json").read_text())["tasks_per_gpu"] == 3
 
 
 def test_ray_killed_worker_is_retried_once(ray_session, sequences, singles, tmp_path):

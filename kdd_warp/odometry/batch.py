@@ -145,12 +145,20 @@ class BatchOdometry:
         return checked
 
     def _finite(self, sweeps: list[Checked]) -> list[bool]:
-        """Whether each sweep's points and timestamps are finite: one host read."""
+        """Whether each sweep's points and timestamps are finite: one host read. Their L1 norms come in one fused
+        launch (``torch._foreach_norm``) and are finite when every value is; a drive whose norm is not (a NaN or an
+        inf, or finite values whose norm overflows) is checked value by value."""
         if not sweeps:
             return []
-        flags = [torch.isfinite(p).all() if s is None else torch.isfinite(p).all() & torch.isfinite(s).all()
-                 for p, s in sweeps]
-        return torch.stack(flags).tolist()
+        tensors = [t for p, s in sweeps for t in (p, s) if t is not None]
+        finite = torch.isfinite(torch.stack(torch._foreach_norm(tensors, 1))).tolist()
+        flags, row = [], 0
+        for p, s in sweeps:
+            parts = (p,) if s is None else (p, s)
+            ok = all(finite[row:row + len(parts)])
+            flags.append(ok or all(bool(torch.isfinite(t).all()) for t in parts))
+            row += len(parts)
+        return flags
 
     def _fail(self, k: int, error: Exception) -> None:
         self.errors[k] = f"{type(error).__name__}: {error}" if str(error) else type(error).__name__

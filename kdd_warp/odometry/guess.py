@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import statistics
 
 import numpy as np
 
@@ -39,7 +40,7 @@ class GuessValidation:
     @property
     def median(self) -> float:
         """The median support share of the recent registered sweeps (1 before any)."""
-        return float(np.median(self._supports)) if self._supports else 1.0
+        return statistics.median(self._supports) if self._supports else 1.0  # (numpy's is slow on a short list)
 
     def prefers(self, guess_support: int, prediction_support: int, first_motion: bool) -> bool:
         """Whether the front-end guess, with ``guess_support`` points near the map, beats the prediction's
