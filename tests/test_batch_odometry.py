@@ -16,7 +16,7 @@ from kdd_warp.datasets.synthetic import SyntheticScene, simulate_scan
 from kdd_warp.se3 import se3_exp
 from kdd_warp.structures.batch_gauss_newton import BatchGaussNewton
 from kdd_warp.structures.batch_sweep import BatchPreprocessor
-from kdd_warp.structures.batch_voxel_map import BatchScanInputs, VoxelMaps
+from kdd_warp.structures.batch_voxel_map import BatchScanInputs, VoxelMaps, stacked_rows
 from kdd_warp.structures.gauss_newton import DeviceGaussNewton
 from kdd_warp.structures.sweep import ScanPreprocessor
 from kdd_warp.structures.voxel_map import ScanInputs, VoxelHashMap
@@ -349,3 +349,12 @@ def test_batched_gauss_newton_equals_single_runs(device):
             sources[-1], runs[-1].transform, 0.5) > 0
     assert runs[0].degenerate and runs[0].support == 0
     assert keys[0] == keys[1] != keys[2]  # the same buffers: replayed; another subset: its own graph
+
+
+@pytest.mark.parametrize("counts", [[3, 0, 5, 1], [0, 0, 4], [7], [0], [2, 0, 0]])
+def test_stacked_rows(device, counts):
+    """Each stacked row's drive (drives without rows included) and the first rows, against a loop."""
+    drive, starts = stacked_rows(counts, torch.device(device))
+    want = [k for k, n in enumerate(counts) for _ in range(n)]
+    assert drive.dtype == starts.dtype == torch.int32 and drive.device.type == torch.device(device).type
+    assert drive.tolist() == want and starts.tolist() == [sum(counts[:k]) for k in range(len(counts) + 1)]
