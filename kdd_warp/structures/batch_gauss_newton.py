@@ -41,7 +41,7 @@ class BatchGaussNewton:
         self._active = torch.zeros(1, dtype=torch.int32, device=self.device)
         self._views = [[self._run_view(d, support) for d in range(n)] for support in (0, 1)]
         self._arrays: dict[tuple, wp.array] = {}
-        self._graphs: dict[Hashable, tuple[wp.Graph, wp.array, wp.array]] = {}  # with the run arrays it reads
+        self._graphs: dict[Hashable, tuple] = {}  # each graph with what it reads (kept alive while it is kept)
 
     def _run_view(self, d: int, support: int) -> K.GaussNewtonRun:
         """Drive ``d``'s run (``support`` 0) or support run (1) as the single run's
@@ -111,9 +111,10 @@ class BatchGaussNewton:
         return iterations, status == int(K.CONVERGED), status == int(K.DEGENERATE), pairs
 
     def _capture(self, device: str, launch_system: Callable[[], None], drives: Sequence[int], max_iterations: int,
-                 tolerance: float, support: Callable[[], None] | None) -> tuple[wp.Graph, wp.array, wp.array]:
+                 tolerance: float, support: Callable[[], None] | None) -> tuple:
         """The starts, ``while any runs: launch_system(); steps(); any_running()``, then ``support()``, as a graph
-        on Warp ``device``; with the run arrays it reads (kept alive with it)."""
+        on Warp ``device``; with the run arrays and the recorded launches it reads, so that the arrays they hold
+        (the maps' tables, the inputs) live as long as the graph is kept."""
         rule = K.StopRule()
         rule.min_pairs, rule.rank_tol = MIN_PAIRS, wp.float64(RANK_TOL)
         rule.tolerance, rule.max_iterations = wp.float64(tolerance), max_iterations
@@ -137,4 +138,4 @@ class BatchGaussNewton:
             if support is not None:
                 support()
 
-        return _warp.capture(device, body), runs, supports
+        return _warp.capture(device, body), runs, supports, launch_system, support
