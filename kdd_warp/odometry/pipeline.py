@@ -234,11 +234,13 @@ class KDDOdometry:
                 candidate.clouds, candidate.first_sweep = found.clouds, found.first_sweep
                 candidate.iterations, candidate.inliers = found.iterations, found.inliers
                 candidate.degenerate = found.degenerate
-            elif not self.map.empty:  # its support counted in the same captured run
+            else:  # its support counted in the same captured run
+                summary = candidate.support, candidate.iterations, candidate.inliers, candidate.degenerate
                 candidate.pose = self._scan_to_map(candidate)
-                return candidate
-            else:
-                candidate.pose = candidate.start
+                if candidate.pose is None and self.map.empty:  # no pairs on an empty map (frame 0): the start
+                    # stands, as if no run had been made (the emptiness is read only when a run finds nothing)
+                    candidate.support, candidate.iterations, candidate.inliers, candidate.degenerate = summary
+                    candidate.pose = candidate.start
                 return candidate
             candidate.support = self._share(candidate)
         return candidate
