@@ -102,6 +102,8 @@ def test_drift_at_10_m_s_from_standing_start(device, distorted):
                             - (np.linalg.inv(odo.poses[i]) @ odo.poses[i + 1])[:3, 3]) for i in range(N_FRAMES - 1)]
     assert max(steps) < step, steps  # every step, the first (0.87 m, no motion prior) included
     assert not any(r.lost for r in odo.frames)
+    first = odo.frames[0]  # an empty map: the start stands, no registration recorded
+    assert (first.iterations, first.inliers, first.degenerate, first.support) == (0, 0, False, 0.0)
     assert odo.frames[-1].inliers > 100 and odo.frames[-1].keypoints.shape[0] > 100
     assert odo.frames[0].scan is None and odo.frames[-1].scan is not None  # only the latest frame keeps clouds
     assert odo.map.num_voxels > 0 and odo.map.num_surfels > 0
