@@ -43,8 +43,10 @@ def rotation_angles(R: np.ndarray) -> np.ndarray:
 
 
 def rotation_angle(R: np.ndarray) -> float:
-    """The angle (radians, in [0, π]) of one rotation matrix."""
-    return float(rotation_angles(R))
+    """The angle (radians, in [0, π]) of one rotation matrix: :func:`rotation_angles`' arithmetic on scalars (the
+    trace summed in the same order, the clip as ``min``/``max``), without its array calls' overhead."""
+    c = 0.5 * ((R[0, 0] + R[1, 1] + R[2, 2]) - 1.0)
+    return float(np.arccos(min(max(c, -1.0), 1.0)))
 
 
 def se3_log(T: np.ndarray) -> np.ndarray:

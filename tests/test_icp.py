@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from kdd_warp.ops.icp import icp, icp_normal_equations
-from kdd_warp.se3 import se3_exp, se3_log
+from kdd_warp.se3 import rotation_angle, rotation_angles, se3_exp, se3_log
 
 
 def reference_normal_equations(src, tgt, normals, T, kernel):
@@ -166,6 +166,18 @@ def test_normal_equations_bad_input():
         icp_normal_equations(p, p, 2 * np.eye(4), 1.0)
     with pytest.raises(ValueError, match="tgt_normals"):
         icp_normal_equations(p, p, np.eye(4), 1.0, tgt_normals=p[:3])
+
+
+def test_rotation_angle_equals_the_array_formula():
+    """The scalar fast path gives :func:`rotation_angles`' value bitwise (near 0 and π, and off rotations where the
+    clip acts), and the angle of a known rotation."""
+    rng = np.random.default_rng(5)
+    for _ in range(2000):
+        R = se3_exp(np.r_[0.0, 0.0, 0.0, rng.normal(size=3) * 10.0 ** rng.uniform(-9, 0.5)])[:3, :3]
+        for M in (R, R + rng.normal(size=(3, 3)) * 1e-3, -np.eye(3) + rng.normal(size=(3, 3)) * 1e-9):
+            assert rotation_angle(M) == float(rotation_angles(M))
+    assert rotation_angle(se3_exp(np.r_[0.0, 0.0, 0.0, 0.0, 0.0, 0.7])[:3, :3]) == pytest.approx(0.7, abs=1e-12)
+    assert np.isnan(rotation_angle(np.full((3, 3), np.nan)))
 
 
 def test_se3_exp_log_roundtrip():
