@@ -21,12 +21,18 @@ COORDINATE_LIMIT = 1e9  # metres: beyond any georeferenced frame (the Earth's ra
 def bounds(points: torch.Tensor, name: str) -> tuple[list[float], list[float]]:
     """Per-axis ``(lower, upper)`` of a non-empty ``[N, 3]`` cloud (one host read), checked finite (NaN and inf
     propagate to the bounds, so this is also the finiteness check) and against ``COORDINATE_LIMIT``."""
-    values = torch.cat(torch.aminmax(points, dim=0)).tolist()
-    if not all(map(math.isfinite, values)):
-        raise ValueError(f"{name} contains NaN or inf")
-    if max(map(abs, values)) > COORDINATE_LIMIT:
-        raise ValueError(f"{name} has coordinates beyond ±{COORDINATE_LIMIT:g} m")
-    return values[:3], values[3:]
+    return many_bounds([points], name)[0]
+
+
+def many_bounds(clouds: list[torch.Tensor], name: str) -> list[tuple[list[float], list[float]]]:
+    """:func:`bounds` of each non-empty cloud of ``clouds``, in one host read for all."""
+    rows = torch.stack([torch.cat(torch.aminmax(points, dim=0)) for points in clouds]).tolist() if clouds else []
+    for values in rows:
+        if not all(map(math.isfinite, values)):
+            raise ValueError(f"{name} contains NaN or inf")
+        if max(map(abs, values)) > COORDINATE_LIMIT:
+            raise ValueError(f"{name} has coordinates beyond ±{COORDINATE_LIMIT:g} m")
+    return [(values[:3], values[3:]) for values in rows]
 
 
 def centre(lo: list[float], hi: list[float]) -> list[float]:

@@ -248,3 +248,26 @@ def test_rows_sorted_after_the_kernel_match_rows_sorted_in_it(device, monkeypatc
     after = run()
     for a, b in zip(in_kernel if op != "radius" else [in_kernel], after if op != "radius" else [after], strict=True):
         assert torch.equal(a, b)
+
+
+def test_support_bounds_read_once_equal_the_searchs_own(device):
+    """:func:`support_bounds` of several stacks (an empty cloud among them) in one read: each box the search would
+    read itself, at 5e6 m, and a search given them returns the same table; NaN supports are refused."""
+    from kdd_warp import _frame
+    from kdd_warp.ops.neighbors import radius_search, support_bounds
+
+    rng = np.random.default_rng(8)
+    pts = torch.as_tensor(rng.uniform(-5, 5, (120, 3)) + 5e6, device=device)
+    lengths = [50, 0, 70]
+    coarse = pts[::4].contiguous()
+    boxes = support_bounds([(pts, lengths), (coarse, [30])])
+    assert boxes[0][1] is None and len(boxes[1]) == 1
+    assert boxes[0][0] == _frame.bounds(pts[:50], "p") and boxes[0][2] == _frame.bounds(pts[50:], "p")
+    assert boxes[1][0] == _frame.bounds(coarse, "p")
+    own = radius_search(pts, pts, 1.5, 16, lengths, lengths)
+    given_boxes = radius_search(pts, pts, 1.5, 16, lengths, lengths, bounds=boxes[0])
+    assert torch.equal(own.indices, given_boxes.indices) and torch.equal(own.counts, given_boxes.counts)
+    bad = pts.clone()
+    bad[60, 1] = math.nan
+    with pytest.raises(ValueError, match="NaN"):
+        support_bounds([(bad, lengths)])

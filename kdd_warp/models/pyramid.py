@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import torch
 
-from ..ops.neighbors import radius_search
+from ..ops.neighbors import radius_search, support_bounds
 from ..ops.subsample import subsample
 
 LEVELS = 5
@@ -93,12 +93,13 @@ def build_pyramid(points: torch.Tensor, lengths: list[int], preset: Preset, leve
         pts.append(current.contiguous())
         lens.append(current_lengths)
     limits = preset.neighbor_limits
-    neighbors = [radius_search(pts[l], pts[l], preset.radius_at(l), limits[l], lens[l], lens[l])[0]
+    boxes = support_bounds(list(zip(pts, lens, strict=True)), "points")  # every level's, in one host read
+    neighbors = [radius_search(pts[l], pts[l], preset.radius_at(l), limits[l], lens[l], lens[l], bounds=boxes[l])[0]
                  for l in range(levels)]
-    pools = [radius_search(pts[l + 1], pts[l], preset.radius_at(l + 1), limits[l + 1], lens[l + 1], lens[l])[0]
-             for l in range(levels - 1)]
+    pools = [radius_search(pts[l + 1], pts[l], preset.radius_at(l + 1), limits[l + 1], lens[l + 1], lens[l],
+                           bounds=boxes[l])[0] for l in range(levels - 1)]
     # the nearest coarse point is within the coarse voxel's diagonal: its own voxel's barycentre is (a radius search
     # of one neighbour finds it, no kNN radius guess and retries)
     upsamples = [radius_search(pts[l], pts[l + 1], UPSAMPLE_REACH * preset.voxel_size * 2 ** (l + 1), 1, lens[l],
-                               lens[l + 1])[0] for l in range(levels - 1)]
+                               lens[l + 1], bounds=boxes[l + 1])[0] for l in range(levels - 1)]
     return Pyramid(pts, lens, neighbors, pools, upsamples)

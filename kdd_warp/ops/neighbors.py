@@ -71,20 +71,33 @@ def _pow2(v: float) -> int:
     return 1 << max(0, math.ceil(math.log2(max(v, 1.0))))
 
 
+def support_bounds(supports: list[tuple[torch.Tensor, list[int]]], name: str = "supports") -> list[list]:
+    """For each ``(points, lengths)`` of ``supports``, each cloud's :func:`~kdd_warp._frame.bounds` (None for an
+    empty cloud), in one host read for all: what :func:`radius_search` reads, for a caller that searches several
+    stacks of supports (e.g. every level of a pyramid)."""
+    clouds = [[points[a:b] for a, b in zip(offsets(lengths), offsets(lengths)[1:], strict=False)]
+              for points, lengths in supports]
+    found = iter(_frame.many_bounds([c for stack in clouds for c in stack if c.shape[0]], name))
+    return [[next(found) if c.shape[0] else None for c in stack] for stack in clouds]
+
+
 def _local_clouds(queries: torch.Tensor, supports: torch.Tensor, query_lengths: list[int],
-                  support_lengths: list[int], same: bool) -> tuple[torch.Tensor, torch.Tensor, list[list[float]]]:
+                  support_lengths: list[int], same: bool,
+                  bounds: list | None = None) -> tuple[torch.Tensor, torch.Tensor, list[list[float]]]:
     """float32 ``(queries, supports)``, each cloud minus its support cloud's box centre (in float64), and each
-    support cloud's box size (one host read per cloud, which also checks the supports finite). Query rows of a cloud
-    without supports are left unset (never queried)."""
+    support cloud's box size (:func:`support_bounds`: one host read, which also checks the supports finite, unless
+    the caller gives them). Query rows of a cloud without supports are left unset (never queried)."""
     s32 = torch.empty(supports.shape, dtype=torch.float32, device=supports.device)
     q32 = s32 if same else torch.empty(queries.shape, dtype=torch.float32, device=queries.device)
+    if bounds is None:
+        bounds = support_bounds([(supports, support_lengths)], "queries" if same else "supports")[0]
     extents = []
-    for q0, q1, s0, s1 in zip(offsets(query_lengths), offsets(query_lengths)[1:],
-                              offsets(support_lengths), offsets(support_lengths)[1:], strict=False):
+    for q0, q1, s0, s1, box in zip(offsets(query_lengths), offsets(query_lengths)[1:],
+                                   offsets(support_lengths), offsets(support_lengths)[1:], bounds, strict=False):
         if s1 == s0:
             extents.append([0.0, 0.0, 0.0])
             continue
-        lo, hi = _frame.bounds(supports[s0:s1], "queries" if same else "supports")
+        lo, hi = box
         origin = _frame.centre(lo, hi)
         s32[s0:s1] = _frame.local(supports[s0:s1], origin)
         if not same:
@@ -203,11 +216,13 @@ def radius_search(
     query_lengths: list[int],
     support_lengths: list[int],
     exact_counts: bool = False,
+    bounds: list | None = None,
 ) -> RadiusRows:
     """Unchecked core of :func:`radius_neighbors`: :class:`RadiusRows` ``(indices, sq_distances, counts)``.
 
     Counts are exact with ``exact_counts``; otherwise a count ``>= max_neighbors`` may be a lower bound
-    (dense neighbourhoods stop at half the radius once they hold ``max_neighbors`` points)."""
+    (dense neighbourhoods stop at half the radius once they hold ``max_neighbors`` points). ``bounds``: the
+    supports' :func:`support_bounds`, when the caller has read them (else read here)."""
     n = supports.shape[0]
     if n == 0 or queries.shape[0] == 0:
         return _outputs(queries.shape[0], max_neighbors, n, queries.device)
@@ -215,7 +230,7 @@ def radius_search(
                      filled=not _every_row_queried(query_lengths, support_lengths))
     same = supports is queries and query_lengths == support_lengths
     in_kernel = _sorts_in_kernel(queries.device)
-    q32, s32, extents = _local_clouds(queries, supports, query_lengths, support_lengths, same)
+    q32, s32, extents = _local_clouds(queries, supports, query_lengths, support_lengths, same, bounds)
     with _warp.scoped(q32) as device:
         wq, ws, rows = _warp.to_warp(q32, wp.vec3), _warp.to_warp(s32, wp.vec3), _warp_rows(table, n, in_kernel)
         for q0, q1, s0, s1, box in zip(
