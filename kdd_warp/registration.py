@@ -19,7 +19,7 @@ from .ops.icp import icp
 from .ops.matching import match_descriptors
 from .ops.normals import DEFAULT_NEIGHBORS, normals_within
 from .ops.ransac import SEED_LIMIT, check_hypotheses, ransac_register
-from .ops.subsample import subsample
+from .ops.subsample import subsample, subsample_counts
 from .result import Features, RegistrationResult
 
 Descriptor = Literal["auto", "fpfh", "tckdd"]
@@ -41,7 +41,7 @@ def auto_voxel_size(points: torch.Tensor, target_points: int = TARGET_POINTS) ->
     lo, hi = math.log(extent * 1e-5), math.log(extent)
     for _ in range(40):
         mid = 0.5 * (lo + hi)
-        count = int(subsample(points, math.exp(mid), [n], "first")[1][0])
+        count = subsample_counts(points, math.exp(mid), [n], "first")[1][0]
         if abs(count - target_points) <= 0.05 * target_points:
             break
         lo, hi = (mid, hi) if count > target_points else (lo, mid)

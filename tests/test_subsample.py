@@ -165,3 +165,19 @@ def test_batch_clouds_have_their_own_bounds(device, mode):
     bad[-1, 2] = float("nan")
     with pytest.raises(ValueError, match="NaN"):
         grid_subsample(bad, 0.5, torch.tensor([400, 0, 300], device=device), mode=mode)
+
+
+@pytest.mark.parametrize("mode", ["first", "barycenter", "center_nearest"])
+def test_subsample_counts_are_the_lengths_on_the_host(device, mode):
+    """:func:`subsample_counts` returns the subsample and its voxels per cloud as host ints equal to the lengths
+    tensor (empty clouds included), from the same read."""
+    from kdd_warp.ops.subsample import subsample, subsample_counts
+
+    rng = np.random.default_rng(4)
+    pts = torch.as_tensor(rng.uniform(-3, 3, (90, 3)) + 5e6, device=device)
+    lengths = [40, 0, 50]
+    got, counts = subsample_counts(pts, 0.7, lengths, mode)
+    assert counts == got.lengths.tolist() and all(isinstance(c, int) for c in counts) and counts[1] == 0
+    want = subsample(pts, 0.7, lengths, mode)
+    assert torch.equal(got.points, want.points) and torch.equal(got.inverse, want.inverse)
+    assert subsample_counts(pts[:0], 0.7, [0], mode)[1] == [0]

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import torch
 
 from ..ops.neighbors import radius_search, support_bounds
-from ..ops.subsample import subsample
+from ..ops.subsample import subsample_counts
 
 LEVELS = 5
 UPSAMPLE_REACH = math.sqrt(3.0) * (1.0 + 1e-3)  # voxel diagonals, with a margin over float32 rounding
@@ -88,8 +88,8 @@ def build_pyramid(points: torch.Tensor, lengths: list[int], preset: Preset, leve
     pts, lens = [], []
     current, current_lengths = points.float().contiguous(), lengths
     for level in range(levels):
-        current, sub_lengths, _ = subsample(current, preset.voxel_size * 2**level, current_lengths, "barycenter")
-        current_lengths = [int(v) for v in sub_lengths.tolist()]
+        (current, _, _), current_lengths = subsample_counts(current, preset.voxel_size * 2**level, current_lengths,
+                                                            "barycenter")
         pts.append(current.contiguous())
         lens.append(current_lengths)
     limits = preset.neighbor_limits

@@ -147,30 +147,38 @@ def _output_rows(first_of: torch.Tensor, flags: torch.Tensor):
     return rank, inverse, first_points
 
 
-def _read_sizes(rank: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, voxel_size: float, lengths: list[int]):
-    """The call's one host read: the voxels per cloud (int64 ``[B]`` on the device, and their total), with the
-    bounds checked (:func:`_check_extent`)."""
+def _read_sizes(rank: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, voxel_size: float,
+                lengths: list[int]) -> tuple[torch.Tensor, int, list[int]]:
+    """The call's one host read: the voxels per cloud (int64 ``[B]`` on the device, their total, and the same per
+    cloud on the host), with the bounds checked (:func:`_check_extent`)."""
     ends = torch.tensor(offsets(lengths)[1:], dtype=torch.int64).to(rank.device, non_blocking=True)
     summary = torch.cat([rank[ends].double(), lo.flatten().double(), hi.flatten().double()]).tolist()
     _check_extent(summary[len(lengths):], voxel_size, len(lengths))
-    totals = torch.tensor([int(v) for v in summary[: len(lengths)]], dtype=torch.int64)
-    return totals.diff(prepend=totals.new_zeros(1)).to(rank.device), int(totals[-1])
+    totals = [int(v) for v in summary[: len(lengths)]]
+    counts = [b - a for a, b in zip([0, *totals[:-1]], totals, strict=True)]
+    return torch.tensor(counts, dtype=torch.int64).to(rank.device), totals[-1], counts
 
 
 def subsample(points: torch.Tensor, voxel_size: float, lengths: list[int], mode: str) -> Subsampled:
     """Unchecked core of :func:`grid_subsample`; it checks the points finite and in range from the bounds it reads
     anyway (one host read in all, after every launch that does not need the output size)."""
+    return subsample_counts(points, voxel_size, lengths, mode)[0]
+
+
+def subsample_counts(points: torch.Tensor, voxel_size: float, lengths: list[int],
+                     mode: str) -> tuple[Subsampled, list[int]]:
+    """:func:`subsample`, and its voxels per cloud on the host (read with the rest: no second read)."""
     n, device = points.shape[0], points.device
     if n == 0:
         return Subsampled(points[:0], torch.zeros(len(lengths), dtype=torch.int64, device=device),
-                          torch.empty(0, dtype=torch.int64, device=device))
+                          torch.empty(0, dtype=torch.int64, device=device)), [0] * len(lengths)
     points = points.contiguous()
     lo, hi = _cloud_bounds(points, lengths)
     cells, local, first_of, flags = _first_points(points, lo, voxel_size, lengths, mode != "first")
     rank, inverse, first_points = _output_rows(first_of, flags)
     if mode == "first":
-        sub_lengths, s = _read_sizes(rank, lo, hi, voxel_size, lengths)
-        return Subsampled(points[first_points[:s]], sub_lengths, inverse)
+        sub_lengths, s, counts = _read_sizes(rank, lo, hi, voxel_size, lengths)
+        return Subsampled(points[first_points[:s]], sub_lengths, inverse), counts
     with _warp.scoped(points) as wdevice:
         members = _members(local, cells, inverse, voxel_size)
         if mode == "center_nearest":
@@ -179,13 +187,13 @@ def subsample(points: torch.Tensor, voxel_size: float, lengths: list[int], mode:
             w_best_d2 = _warp.to_arg(best_d2)
             wp.launch(K.nearest_center_distance, n, device=wdevice, inputs=[members, w_best_d2])
             wp.launch(K.nearest_center_index, n, device=wdevice, inputs=[members, w_best_d2, _warp.to_arg(best_idx)])
-            sub_lengths, s = _read_sizes(rank, lo, hi, voxel_size, lengths)
-            return Subsampled(points[best_idx[:s].long()], sub_lengths, inverse)
+            sub_lengths, s, counts = _read_sizes(rank, lo, hi, voxel_size, lengths)
+            return Subsampled(points[best_idx[:s].long()], sub_lengths, inverse), counts
         w_first_of = _warp.to_arg(first_of)
         sums, counts = torch.zeros((n, 3), dtype=torch.float32, device=device), torch.zeros(n, device=device)
         w_sums, w_counts = _warp.to_arg(sums, wp.vec3), _warp.to_arg(counts)
         wp.launch(K.accumulate_offsets, n, device=wdevice, inputs=[members, w_first_of, w_sums, w_counts])
-        sub_lengths, s = _read_sizes(rank, lo, hi, voxel_size, lengths)
+        sub_lengths, s, counts = _read_sizes(rank, lo, hi, voxel_size, lengths)
         vec = _warp.vec3_type(points.dtype)
         out = torch.empty((s, 3), dtype=points.dtype, device=device)
         w_out, w_lo = _warp.to_arg(out, vec), _warp.to_arg(lo, vec)
@@ -193,4 +201,4 @@ def subsample(points: torch.Tensor, voxel_size: float, lengths: list[int], mode:
             if s1 > s0:
                 wp.launch(K.OVERLOADS[vec].finish_barycenter, s1 - s0, device=wdevice,
                           inputs=[members, s0, w_lo, b, w_first_of, w_sums, w_counts, w_out])
-    return Subsampled(out, sub_lengths, inverse)
+    return Subsampled(out, sub_lengths, inverse), counts
