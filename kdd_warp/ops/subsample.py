@@ -155,8 +155,8 @@ def _read_sizes(rank: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, voxel_si
     summary = torch.cat([rank[ends].double(), lo.flatten().double(), hi.flatten().double()]).tolist()
     _check_extent(summary[len(lengths):], voxel_size, len(lengths))
     totals = [int(v) for v in summary[: len(lengths)]]
-    counts = [b - a for a, b in zip([0, *totals[:-1]], totals, strict=True)]
-    return torch.tensor(counts, dtype=torch.int64).to(rank.device), totals[-1], counts
+    voxels = [b - a for a, b in zip([0, *totals[:-1]], totals, strict=True)]
+    return torch.tensor(voxels, dtype=torch.int64).to(rank.device), totals[-1], voxels
 
 
 def subsample(points: torch.Tensor, voxel_size: float, lengths: list[int], mode: str) -> Subsampled:
@@ -177,8 +177,8 @@ def subsample_counts(points: torch.Tensor, voxel_size: float, lengths: list[int]
     cells, local, first_of, flags = _first_points(points, lo, voxel_size, lengths, mode != "first")
     rank, inverse, first_points = _output_rows(first_of, flags)
     if mode == "first":
-        sub_lengths, s, counts = _read_sizes(rank, lo, hi, voxel_size, lengths)
-        return Subsampled(points[first_points[:s]], sub_lengths, inverse), counts
+        sub_lengths, s, voxels = _read_sizes(rank, lo, hi, voxel_size, lengths)
+        return Subsampled(points[first_points[:s]], sub_lengths, inverse), voxels
     with _warp.scoped(points) as wdevice:
         members = _members(local, cells, inverse, voxel_size)
         if mode == "center_nearest":
@@ -187,13 +187,13 @@ def subsample_counts(points: torch.Tensor, voxel_size: float, lengths: list[int]
             w_best_d2 = _warp.to_arg(best_d2)
             wp.launch(K.nearest_center_distance, n, device=wdevice, inputs=[members, w_best_d2])
             wp.launch(K.nearest_center_index, n, device=wdevice, inputs=[members, w_best_d2, _warp.to_arg(best_idx)])
-            sub_lengths, s, counts = _read_sizes(rank, lo, hi, voxel_size, lengths)
-            return Subsampled(points[best_idx[:s].long()], sub_lengths, inverse), counts
+            sub_lengths, s, voxels = _read_sizes(rank, lo, hi, voxel_size, lengths)
+            return Subsampled(points[best_idx[:s].long()], sub_lengths, inverse), voxels
         w_first_of = _warp.to_arg(first_of)
         sums, counts = torch.zeros((n, 3), dtype=torch.float32, device=device), torch.zeros(n, device=device)
         w_sums, w_counts = _warp.to_arg(sums, wp.vec3), _warp.to_arg(counts)
         wp.launch(K.accumulate_offsets, n, device=wdevice, inputs=[members, w_first_of, w_sums, w_counts])
-        sub_lengths, s, counts = _read_sizes(rank, lo, hi, voxel_size, lengths)
+        sub_lengths, s, voxels = _read_sizes(rank, lo, hi, voxel_size, lengths)  # counts stays held for w_counts
         vec = _warp.vec3_type(points.dtype)
         out = torch.empty((s, 3), dtype=points.dtype, device=device)
         w_out, w_lo = _warp.to_arg(out, vec), _warp.to_arg(lo, vec)
@@ -201,4 +201,4 @@ def subsample_counts(points: torch.Tensor, voxel_size: float, lengths: list[int]
             if s1 > s0:
                 wp.launch(K.OVERLOADS[vec].finish_barycenter, s1 - s0, device=wdevice,
                           inputs=[members, s0, w_lo, b, w_first_of, w_sums, w_counts, w_out])
-    return Subsampled(out, sub_lengths, inverse), counts
+    return Subsampled(out, sub_lengths, inverse), voxels
