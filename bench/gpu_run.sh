@@ -10,9 +10,9 @@
 #                                            timeout that survives a hang
 #   GPU_TRAIN_MINUTES=8 bash bench/gpu_run.sh train         TCKDD training on CUDA, weights to $OUT
 # Switches: STEPS (which steps, in which order: see below), PROFILE_RUNS="icp:doubt tckdd:always" (mode:schedule),
-# PROFILE_FRAMES, BATCH_MODES=icp,auto (the BatchOdometry benchmark, K = 1…16; BATCH_ARGS, BATCH_ROWS), FRONT_END=1 (the TCKDD front-end
-# piece by piece), REGISTER=1 (register() per pair), SKIP_BASE=1, SKIP_SUITE=1, the TEST_/SUITE_/PROFILE_/BATCH_
-# TIMEOUTs.
+# PROFILE_FRAMES, BATCH_MODES=icp,auto (the BatchOdometry benchmark, K = 1…16; BATCH_ARGS, BATCH_ROWS), FRONT_END=1
+# (the TCKDD front-end piece by piece), REGISTER=1 (register() per pair), SKIP_BASE=1, SKIP_SUITE=1, the
+# TEST_/SUITE_/PROFILE_/BATCH_ TIMEOUTs.
 # Everything is written to $OUT as it goes (at most 8 files come back): install.txt (card and versions last),
 # failures.txt (each failing test and its first error line, as it fails; counts last), tests.log, cache.txt,
 # gpu_suite.json, gpu_suite.log, profile.txt (bench/gpu/profile_sweep.py, bench/sweep_syncs.py and the batch
