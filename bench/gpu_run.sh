@@ -11,8 +11,8 @@
 #   GPU_TRAIN_MINUTES=8 bash bench/gpu_run.sh train         TCKDD training on CUDA, weights to $OUT
 # Switches: STEPS (which steps, in which order: see below), PROFILE_RUNS="icp:doubt tckdd:always" (mode:schedule),
 # PROFILE_FRAMES, BATCH_MODES=icp,auto (the BatchOdometry benchmark, K = 1…16; BATCH_ARGS, BATCH_ROWS), FRONT_END=1
-# (the TCKDD front-end piece by piece), REGISTER=1 (register() per pair), SKIP_BASE=1, SKIP_SUITE=1, the
-# TEST_/SUITE_/PROFILE_/BATCH_ TIMEOUTs.
+# (the TCKDD front-end piece by piece; FRONT_END_ARGS="--top 16"), REGISTER=1 (register() per pair; REGISTER_ARGS=
+# "--profile"), SKIP_BASE=1, SKIP_SUITE=1, the TEST_/SUITE_/PROFILE_/BATCH_ TIMEOUTs.
 # Everything is written to $OUT as it goes (at most 8 files come back): install.txt (card and versions last),
 # failures.txt (each failing test and its first error line, as it fails; counts last), tests.log, cache.txt,
 # gpu_suite.json, gpu_suite.log, profile.txt (bench/gpu/profile_sweep.py, bench/sweep_syncs.py and the batch
@@ -70,11 +70,12 @@ profiles() {
 }
 front_end() {  # FRONT_END=1: the TCKDD front-end piece by piece (rotations 1, then 8 as register())
   [ -n "${FRONT_END:-}" ] || return 0
-  for r in 1 8; do timeout 60 python3 bench/gpu/profile_front_end.py --rotations $r 2>&1 | tee -a "$OUT/profile.txt"; done
+  for r in 1 8; do timeout 60 python3 bench/gpu/profile_front_end.py --rotations $r ${FRONT_END_ARGS:-} 2>&1 \
+    | tee -a "$OUT/profile.txt"; done
 }
 register() {  # REGISTER=1: register() per pair and stage, TCKDD and FPFH, on the packed real pairs and generated ones
   [ -n "${REGISTER:-}" ] || return 0
-  timeout 90 python3 bench/gpu/profile_register.py 2>&1 | tee -a "$OUT/profile.txt"
+  timeout 90 python3 bench/gpu/profile_register.py ${REGISTER_ARGS:-} 2>&1 | tee -a "$OUT/profile.txt"
 }
 syncs() {
   (cd /tmp && timeout 60 python3 "$OLDPWD/bench/sweep_syncs.py" --device cuda --azimuth 2000 --frames 14 2>&1 \

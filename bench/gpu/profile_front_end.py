@@ -20,6 +20,7 @@ from collections import Counter, defaultdict
 
 import torch
 from profile_sweep import sequence
+from profiling import print_tables
 
 
 def clusters(n: int, device: str) -> list[torch.Tensor]:
@@ -65,6 +66,7 @@ def main() -> None:
     parser.add_argument("--azimuth", type=int, default=2000)
     parser.add_argument("--rotations", type=int, default=1)
     parser.add_argument("--floor", action="store_true", help="tiny clustered clouds: the host's cost alone")
+    parser.add_argument("--top", type=int, default=0, help="CUDA: each piece's N costliest kernels and calls")
     args = parser.parse_args()
     from kdd_warp import OdometryConfig
     from kdd_warp.odometry.frontend import TCKDDFrontEnd
@@ -92,6 +94,9 @@ def main() -> None:
                         launches[name]["gpu_us"] += event.device_time_total
                     elif "Synchronize" in event.name:
                         launches[name]["syncs"] += 1
+                if args.top:
+                    print(f"== {name}")
+                    print_tables(prof, 1, name, kernels=args.top, calls=args.top // 2)
                 continue
             start = time.perf_counter()
             step()

@@ -1,11 +1,12 @@
 """``register()`` per pair, stage by stage, and its recall: the real pairs of ``../shared/data`` (or their pack in
 ``.device``) and generated KITTI-like pairs 3-15 m apart.
 
-    python bench/gpu/profile_register.py [--device cuda] [--descriptors tckdd,fpfh] [--generated 6]
+    python bench/gpu/profile_register.py [--device cuda] [--descriptors tckdd,fpfh] [--generated 6] [--profile]
 
 Each descriptor is warmed up on the first pair, then every pair is registered once, synchronised: prints per pair
 the milliseconds and whether it is recalled (within 10 cm and 1° of the reference), then per descriptor the median
-total and stage times and the recall.
+total and stage times and the recall. ``--profile`` (CUDA) then registers the first pair once more with
+synchronised timers around the stages' parts, and once under ``torch.profiler``: the kernels and runtime calls.
 """
 
 from __future__ import annotations
@@ -59,11 +60,37 @@ def recalled(estimate: np.ndarray, reference: np.ndarray) -> bool:
     return bool(np.linalg.norm(error[:3, 3]) < 0.1 and angle < 1.0)
 
 
+def profile(source: torch.Tensor, target: torch.Tensor, descriptor: str) -> None:
+    """One ``register()`` of the pair with synchronised timers around its parts, then one under the profiler."""
+    from profiling import SyncedTimers, print_tables, profiled
+
+    import kdd_warp
+    from kdd_warp import registration
+    from kdd_warp.ops import icp
+    from kdd_warp.structures.gauss_newton import DeviceGaussNewton
+
+    timers = SyncedTimers()
+    for owner, name in ((registration, "_describe_tckdd"), (registration, "_describe_fpfh"),
+                        (registration, "match_descriptors"), (registration, "ransac_register"),
+                        (registration, "_first_rows"), (registration, "normals_within"), (icp, "nearest_system"),
+                        (DeviceGaussNewton, "run"), (icp, "_nearest")):
+        timers.patch(owner, name)
+    try:
+        kdd_warp.register(source, target, descriptor=descriptor)
+    finally:
+        timers.restore()
+    print(f"  {descriptor} parts (synchronised): {timers.summary()}")
+    prof, seconds = profiled(lambda: kdd_warp.register(source, target, descriptor=descriptor))
+    print(f"  {descriptor} under the profiler: {1e3 * seconds:.1f} ms")
+    print_tables(prof, 1, "pair", kernels=25, calls=10)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--descriptors", default="tckdd,fpfh")
     parser.add_argument("--generated", type=int, default=6)
+    parser.add_argument("--profile", action="store_true", help="CUDA: the first pair's parts and kernels")
     args = parser.parse_args()
     import kdd_warp
 
@@ -88,6 +115,8 @@ def main() -> None:
         print(f"{args.device} register {descriptor}: median {statistics.median(totals):.1f} ms a pair over "
               f"{len(pairs)} pairs, recall {hits}/{len(pairs)}; median stage ms "
               + ", ".join(f"{k} {statistics.median(v):.1f}" for k, v in stages.items() if k != "total"))
+        if args.profile:
+            profile(pairs[0][1], pairs[0][2], descriptor)
 
 
 if __name__ == "__main__":

@@ -15,10 +15,10 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
-from collections import Counter, defaultdict
 
 import numpy as np
 import torch
+from profiling import print_tables, profiled
 
 
 def sequence(frames: int, azimuth: int, device: str = "cuda") -> list[torch.Tensor]:
@@ -72,39 +72,11 @@ def main() -> None:
     odometry.reset()
     for sweep in sweeps[:10]:
         register(sweep)
-    profiled = sweeps[10:10 + args.profiled]
-    activities = [torch.profiler.ProfilerActivity.CPU, torch.profiler.ProfilerActivity.CUDA]
-    torch.cuda.synchronize()
-    with torch.profiler.profile(activities=activities) as prof:
-        start = time.perf_counter()
-        for sweep in profiled:
-            register(sweep)
-        torch.cuda.synchronize()
-        seconds = time.perf_counter() - start
-    n = len(profiled)
-    kernels, kernel_us, runtime = Counter(), defaultdict(float), Counter()
-    runtime_us = defaultdict(float)
-    for event in prof.events():
-        device_type = str(getattr(event, "device_type", ""))
-        if "CUDA" in device_type and event.device_time_total > 0:
-            kernels[event.name] += 1
-            kernel_us[event.name] += event.device_time_total
-        elif event.name.startswith(("cuda", "cu")):
-            runtime[event.name] += 1
-            runtime_us[event.name] += event.cpu_time_total
-    busy = sum(kernel_us.values()) / n
-    print(f"profiled {n} sweeps: wall {1e3 * seconds / n:.2f} ms a sweep (under the profiler), GPU busy "
-          f"{busy / 1e3:.3f} ms a sweep in {sum(kernels.values()) / n:.1f} kernels/copies")
-    syncs = sum(v for k, v in runtime.items() if "Synchronize" in k)
-    copies = sum(v for k, v in runtime.items() if "Memcpy" in k)
-    print(f"per sweep: {syncs / n:.1f} synchronise calls, {copies / n:.1f} memcpy calls, "
-          f"{runtime.get('cudaLaunchKernel', 0) / n + runtime.get('cuLaunchKernel', 0) / n:.1f} kernel launches")
-    print("GPU time by kernel, per sweep (us, count):")
-    for name, us in sorted(kernel_us.items(), key=lambda kv: -kv[1])[:20]:
-        print(f"  {us / n:8.1f} us  {kernels[name] / n:5.1f}x  {name[:90]}")
-    print("runtime calls, per sweep (host us, count):")
-    for name, us in sorted(runtime_us.items(), key=lambda kv: -kv[1])[:12]:
-        print(f"  {us / n:8.1f} us  {runtime[name] / n:5.1f}x  {name}")
+    profiled_sweeps = sweeps[10:10 + args.profiled]
+    prof, seconds = profiled(lambda: [register(sweep) for sweep in profiled_sweeps])
+    n = len(profiled_sweeps)
+    print(f"profiled {n} sweeps: wall {1e3 * seconds / n:.2f} ms a sweep (under the profiler)")
+    print_tables(prof, n, "sweep")
 
 
 if __name__ == "__main__":
