@@ -27,6 +27,12 @@ bash .device/on-gpu.sh $CACHE 2>&1 | tee "$OUT/install.txt" | tail -3
 # pybind11: `pip download` + `pip wheel` here); it compiles its kernels there with the image's CUDA
 [ -d .device/keops ] && python3 -m pip install -q --no-index --no-deps --target /tmp/site .device/keops/*.whl \
   2>&1 | tail -2 | tee -a "$OUT/install.txt"
+# KISS-ICP, the odometry anchor, when staged: its cp312 wheel and pydantic's in .device/kiss (`pip download --no-deps
+# --only-binary=:all: --python-version 3.12 kiss-icp==1.3.0 pydantic pydantic-core pydantic-settings …`); the first
+# profile then runs it over the same sweeps (profile_sweep.py --kiss)
+KISS=
+[ -d .device/kiss ] && python3 -m pip install -q --no-index --no-deps --target /tmp/site .device/kiss/*.whl \
+  2>&1 | tail -2 | tee -a "$OUT/install.txt" && KISS=--kiss
 export PYTHONPATH=/tmp/site:$PWD/bench/gpu:${PYTHONPATH:-} PYTHONUNBUFFERED=1 KDD_WARP_TEST_DEVICES=cuda
 export WARP_CACHE_PATH=/tmp/warp-cache NCCL_NVLS_ENABLE=0 FAILURE_LOG="$OUT/failures.txt"
 compiled() {  # which modules Warp had to build on this machine (none, when the archive matches the tree)
@@ -65,7 +71,8 @@ base() {
 profiles() {
   for run in ${PROFILE_RUNS:-icp:doubt}; do  # mode:schedule
     timeout "${PROFILE_TIMEOUT:-90}" python3 bench/gpu/profile_sweep.py --mode "${run%%:*}" --schedule "${run#*:}" \
-      --frames "${PROFILE_FRAMES:-60}" 2>&1 | tee -a "$OUT/profile.txt"
+      --frames "${PROFILE_FRAMES:-60}" $KISS 2>&1 | tee -a "$OUT/profile.txt"
+    KISS=
   done
 }
 front_end() {  # FRONT_END=1: the TCKDD front-end piece by piece (rotations 1, then 8 as register())

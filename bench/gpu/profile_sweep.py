@@ -1,13 +1,15 @@
 """Where an odometry sweep's time goes on CUDA: wall time per sweep against the GPU's busy time, kernels and syncs.
 
     python bench/gpu/profile_sweep.py [--mode icp] [--schedule doubt] [--frames 60] [--azimuth 2000] [--profiled 20]
-                                      [--drives K]
+                                      [--drives K] [--kiss]
 
 Runs ``KDDOdometry`` over a generated 64-beam sequence (10 m/s, 10 Hz) on CUDA. Steady state is every sweep from
 frame 10 on (no compile, no bootstrap): prints the median and mean wall time per sweep and its stages, then
 profiles ``--profiled`` steady sweeps with ``torch.profiler`` (CUPTI sees Warp's kernels too) and prints per sweep
 the kernels launched, their summed GPU time, the host-device synchronisations and copies, and the kernels and
 runtime calls that take most. ``--drives K``: a ``BatchOdometry`` of K drives on the same sweeps, figures per step.
+``--kiss``: first KISS-ICP (its Python API, default config, every core) over the same sweeps, steady median and
+mean alike: the anchor.
 """
 
 from __future__ import annotations
@@ -31,6 +33,26 @@ def sequence(frames: int, azimuth: int, device: str = "cuda") -> list[torch.Tens
             for i in range(frames)]
 
 
+def kiss_icp_wall(sweeps: list[torch.Tensor]) -> list[float]:
+    """KISS-ICP's seconds per sweep (default config, no deskew, every core) over ``sweeps``."""
+    from kiss_icp.config import load_config
+    from kiss_icp.kiss_icp import KissICP
+
+    kiss, wall = KissICP(load_config(None)), []
+    for points in (s.double().cpu().numpy() for s in sweeps):
+        start = time.perf_counter()
+        kiss.register_frame(points, np.zeros(0))
+        wall.append(time.perf_counter() - start)
+    return wall
+
+
+def steady_line(wall: list[float]) -> str:
+    """Median and mean of the steady sweeps (frame 10 on)."""
+    steady = wall[10:]
+    return (f"median {1e3 * statistics.median(steady):.2f} ms ({1 / statistics.median(steady):.0f} frames/s), "
+            f"mean {1e3 * statistics.mean(steady):.2f} ms")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--mode", default="icp")
@@ -39,10 +61,14 @@ def main() -> None:
     parser.add_argument("--azimuth", type=int, default=2000)
     parser.add_argument("--profiled", type=int, default=20)
     parser.add_argument("--drives", type=int, default=0, help="K > 0: a BatchOdometry of K drives, per step")
+    parser.add_argument("--kiss", action="store_true", help="KISS-ICP over the same sweeps first")
     args = parser.parse_args()
     from kdd_warp import BatchOdometry, KDDOdometry, OdometryConfig
 
     sweeps = sequence(args.frames, args.azimuth)
+    if args.kiss:
+        print(f"KISS-ICP, {sweeps[10].shape[0]} points a sweep, frames 10-{args.frames - 1}: "
+              f"{steady_line(kiss_icp_wall(sweeps))}")
     config = OdometryConfig(mode=args.mode, front_end_schedule=args.schedule)
     if args.drives:
         odometry = BatchOdometry(config, args.drives, device="cuda")
@@ -58,14 +84,11 @@ def main() -> None:
         register(sweep)
         torch.cuda.synchronize()
         wall.append(time.perf_counter() - start)
-    steady = wall[10:]
     stages = {k: 1e3 * statistics.median(f.timings[k] for f in frames[10:])
               for k in ("preprocess", "front_end", "icp", "update")}
     drives = f", {args.drives} drives a step" if args.drives else ""
     print(f"mode {args.mode} ({args.schedule}){drives}, {sweeps[10].shape[0]} points a sweep, "
-          f"frames 10-{args.frames - 1}: "
-          f"median {1e3 * statistics.median(steady):.2f} ms ({1 / statistics.median(steady):.0f} frames/s), "
-          f"mean {1e3 * statistics.mean(steady):.2f} ms; median stage ms "
+          f"frames 10-{args.frames - 1}: {steady_line(wall)}; median stage ms "
           + ", ".join(f"{k} {v:.2f}" for k, v in stages.items())
           + f"; {statistics.mean(f.iterations for f in frames[10:]):.1f} GN iterations")
 

@@ -1,8 +1,9 @@
 """What the GPU profiles share: a ``torch.profiler`` run's kernels and runtime calls as tables, and synchronised
 wall timers patched around named library calls.
 
-``torch.profiler`` sees Warp's kernels too (CUPTI). Timers synchronise the device (when there is one) before and after each call, so a
-call's milliseconds include the GPU work it queued (and what was queued before it is not charged to it).
+``torch.profiler`` sees Warp's kernels too (CUPTI). Timers synchronise the device (when there is one) before and
+after each call, so a call's milliseconds include the GPU work it queued (and what was queued before it is not
+charged to it).
 """
 
 from __future__ import annotations
