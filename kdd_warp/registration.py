@@ -19,7 +19,7 @@ from .ops.icp import icp
 from .ops.matching import match_descriptors
 from .ops.normals import DEFAULT_NEIGHBORS, normals_within
 from .ops.ransac import SEED_LIMIT, check_hypotheses, ransac_register
-from .ops.subsample import subsample, subsample_counts
+from .ops.subsample import first_rows, subsample, subsample_counts
 from .result import Features, RegistrationResult
 
 Descriptor = Literal["auto", "fpfh", "tckdd"]
@@ -78,16 +78,8 @@ def _describe_tckdd(points: torch.Tensor, weights: Path) -> Features:
     return Features(level0[rows], descriptors[rows])
 
 
-def _first_rows(points: torch.Tensor, voxel: float) -> torch.Tensor:
-    """Rows of the first point of every voxel (the ``"first"`` subsample, as indices)."""
-    n = points.shape[0]
-    _, _, inverse = subsample(points, voxel, [n], "first")
-    rows = torch.full((int(inverse.max()) + 1 if n else 0,), n, dtype=torch.int64, device=points.device)
-    return rows.scatter_reduce_(0, inverse, torch.arange(n, device=points.device), "amin")
-
-
 def _refine(source, target, init: np.ndarray, voxel: float, distance: float) -> RegistrationResult:
-    src_rows, tgt_rows = _first_rows(source, voxel), _first_rows(target, voxel)
+    src_rows, tgt_rows = (first_rows(cloud, voxel, [cloud.shape[0]])[0] for cloud in (source, target))
     tgt = target[tgt_rows]
     normals = normals_within(tgt, NORMAL_RADIUS * voxel, DEFAULT_NEIGHBORS)
     result = icp(source[src_rows], tgt, init=init, max_correspondence_distance=distance, target_normals=normals)

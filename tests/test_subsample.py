@@ -181,3 +181,19 @@ def test_subsample_counts_are_the_lengths_on_the_host(device, mode):
     want = subsample(pts, 0.7, lengths, mode)
     assert torch.equal(got.points, want.points) and torch.equal(got.inverse, want.inverse)
     assert subsample_counts(pts[:0], 0.7, [0], mode)[1] == [0]
+
+
+@pytest.mark.parametrize("offset", [0.0, 5e6])
+def test_first_rows(device, offset):
+    """``first_rows``: each voxel's lowest row, cloud by cloud in output order, also 5e6 m from the origin (an
+    offset of whole voxels, so the reference's voxels are the same)."""
+    from kdd_warp.ops.subsample import first_rows
+
+    pts = np.concatenate([uniform(2000, 3, extent=6.0), with_duplicates(1000, 4)]) + offset
+    lengths = [0, 2000, 1000]
+    rows, voxels = first_rows(torch.from_numpy(pts).to(device), 0.25, lengths)
+    _, ref_first, ref_lengths = subsample_reference(pts - offset, 0.25, lengths)
+    np.testing.assert_array_equal(rows.cpu().numpy(), ref_first)
+    assert voxels == ref_lengths.tolist() and rows.dtype == torch.int64
+    empty, none = first_rows(torch.zeros((0, 3), device=device), 0.25, [0])
+    assert empty.shape == (0,) and none == [0]

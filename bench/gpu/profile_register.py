@@ -72,7 +72,7 @@ def profile(source: torch.Tensor, target: torch.Tensor, descriptor: str) -> None
     timers = SyncedTimers()
     for owner, name in ((registration, "_describe_tckdd"), (registration, "_describe_fpfh"),
                         (registration, "match_descriptors"), (registration, "ransac_register"),
-                        (registration, "_first_rows"), (registration, "normals_within"), (icp, "nearest_system"),
+                        (registration, "first_rows"), (registration, "normals_within"), (icp, "nearest_system"),
                         (DeviceGaussNewton, "run"), (icp, "_nearest")):
         timers.patch(owner, name)
     try:

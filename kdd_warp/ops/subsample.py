@@ -159,6 +159,19 @@ def _read_sizes(rank: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, voxel_si
     return torch.tensor(voxels, dtype=torch.int64).to(rank.device), totals[-1], voxels
 
 
+def first_rows(points: torch.Tensor, voxel_size: float, lengths: list[int]) -> tuple[torch.Tensor, list[int]]:
+    """Unchecked: the row of every voxel's first point (int64 ``[S]``, in the ``"first"`` subsample's order, so
+    ``points[rows]`` is that subsample) and the voxels per cloud on the host, in one host read."""
+    if points.shape[0] == 0:
+        return torch.empty(0, dtype=torch.int64, device=points.device), [0] * len(lengths)
+    points = points.contiguous()
+    lo, hi = _cloud_bounds(points, lengths)
+    _, _, first_of, flags = _first_points(points, lo, voxel_size, lengths, False)
+    rank, _, first_points = _output_rows(first_of, flags)
+    _, s, voxels = _read_sizes(rank, lo, hi, voxel_size, lengths)
+    return first_points[:s], voxels
+
+
 def subsample(points: torch.Tensor, voxel_size: float, lengths: list[int], mode: str) -> Subsampled:
     """Unchecked core of :func:`grid_subsample`; it checks the points finite and in range from the bounds it reads
     anyway (one host read in all, after every launch that does not need the output size)."""
