@@ -9,7 +9,7 @@
 #                                            test taking the `device` fixture (slow ones too) on CUDA, each under a
 #                                            timeout that survives a hang
 #   GPU_TRAIN_MINUTES=8 bash bench/gpu_run.sh train         TCKDD training on CUDA, weights to $OUT
-# Switches: STEPS (which steps, in which order: see below), PROFILE_RUNS="icp:doubt tckdd:always" (mode:schedule),
+# Switches: STEPS (which steps, in which order: see below; `heaps` runs bench/gpu/neighbor_heaps.py), PROFILE_RUNS="icp:doubt tckdd:always" (mode:schedule),
 # PROFILE_FRAMES, BATCH_MODES=icp,auto (the BatchOdometry benchmark, K = 1…16; BATCH_ARGS, BATCH_ROWS), FRONT_END=1
 # (the TCKDD front-end piece by piece; FRONT_END_ARGS="--top 16"), REGISTER=1 (register() per pair; REGISTER_ARGS=
 # "--profile"), SKIP_BASE=1, SKIP_SUITE=1, the TEST_/SUITE_/PROFILE_/BATCH_ TIMEOUTs.
@@ -98,6 +98,9 @@ batch() {  # BATCH_MODES=icp,auto: bench/bench_batch_odometry.py for K = 1…16 
     timeout "${BATCH_TIMEOUT:-150}" python3 bench/bench_batch_odometry.py --device cuda --modes "$BATCH_MODES" \
       --json "$OUT/$name.json" ${BATCH_ARGS:-} $extra 2>&1 | tee -a "$OUT/profile.txt" | tail -30
   done
+}
+heaps() {  # the neighbour searches with their heaps in the thread against in the output rows
+  timeout 120 python3 bench/gpu/neighbor_heaps.py 2>&1 | tee -a "$OUT/profile.txt"
 }
 suite() {
   [ -z "${SKIP_SUITE:-}" ] || return 0

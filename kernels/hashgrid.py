@@ -183,3 +183,123 @@ def extend_rows(
     if rows.sort != 0:
         heap_sort(row, wp.min(n, H), rows.idx, rows.d2)
     rows.counts[row] = wp.int64(n)
+
+
+LOCAL_CAPACITIES = (8, 16, 32, 64, 128)  # rows of at most this many neighbours keep their heap in the thread
+
+
+def local_heap_kernels(capacity: int):
+    """``(radius_query, radius_query_self, extend_rows)`` for rows of at most ``capacity`` neighbours: the same
+    answers as the kernels above, from a max-heap held in thread-local vectors (on CUDA, local memory that a warp
+    reads in whole lines, where a heap in the output rows costs a line per thread and step). Rows leave the
+    thread sorted and are written once."""
+    Dists = wp.types.vector(length=capacity, dtype=float)
+    Ids = wp.types.vector(length=capacity, dtype=wp.int64)
+
+    @wp.func
+    def fill_row(q: wp.vec3, row: int, supports: Supports, inner2: float, split: float, radius: float, n0: int,
+                 rows: Rows):
+        """Offer the supports with ``inner2 < d² <= split²`` and, while the row holds fewer than ``H``, those with
+        ``split < d <= radius`` to row ``row``, which holds its first ``n0`` (sorted) already; write it sorted and
+        its count."""
+        H = rows.idx.shape[1]
+        d = Dists()
+        ix = Ids()
+        n = int(n0)
+        m = wp.min(n, H)
+        for h in range(m):  # a sorted row reversed is a max-heap
+            d[h] = rows.d2[row, m - 1 - h]
+            ix[h] = rows.idx[row, m - 1 - h]
+        lo2 = inner2
+        hi = split
+        for shell in range(2):
+            if shell == 1:
+                if n >= H or split >= radius:
+                    break
+                lo2 = split * split
+                hi = radius
+            hi2 = hi * hi
+            for j in wp.hash_grid_query(supports.grid, q, hi):
+                d2 = wp.length_sq(supports.points[supports.offset + j] - q)
+                if d2 <= hi2 and d2 > lo2:
+                    k = wp.int64(supports.offset + j)
+                    if n < H:  # sift up from the new leaf
+                        i = int(n)
+                        while i > 0:
+                            parent = (i - 1) // 2
+                            if not before(d[parent], ix[parent], d2, k):
+                                break
+                            d[i] = d[parent]
+                            ix[i] = ix[parent]
+                            i = parent
+                        d[i] = d2
+                        ix[i] = k
+                    elif before(d2, k, d[0], ix[0]):  # replace the root, sift down
+                        i = int(0)
+                        while 2 * i + 1 < H:
+                            c = 2 * i + 1
+                            if c + 1 < H and before(d[c], ix[c], d[c + 1], ix[c + 1]):
+                                c = c + 1
+                            if not before(d2, k, d[c], ix[c]):
+                                break
+                            d[i] = d[c]
+                            ix[i] = ix[c]
+                            i = c
+                        d[i] = d2
+                        ix[i] = k
+                    n += 1
+        m = wp.min(n, H)
+        end = m - 1
+        while end > 0:  # heap sort: the root goes to the end, the end's entry sifts down from the root
+            vd = d[end]
+            vk = ix[end]
+            d[end] = d[0]
+            ix[end] = ix[0]
+            i = int(0)
+            while 2 * i + 1 < end:
+                c = 2 * i + 1
+                if c + 1 < end and before(d[c], ix[c], d[c + 1], ix[c + 1]):
+                    c = c + 1
+                if not before(vd, vk, d[c], ix[c]):
+                    break
+                d[i] = d[c]
+                ix[i] = ix[c]
+                i = c
+            d[i] = vd
+            ix[i] = vk
+            end -= 1
+        for h in range(H):
+            if h < m:
+                rows.d2[row, h] = d[h]
+                rows.idx[row, h] = ix[h]
+            else:
+                rows.d2[row, h] = wp.inf
+                rows.idx[row, h] = rows.pad
+        rows.counts[row] = wp.int64(n)
+
+    @wp.func
+    def first_split(radius: float, exact_counts: int) -> float:
+        """Exact counts: one pass over the ball; else the half ball first (see :func:`query_row`)."""
+        return wp.where(exact_counts != 0, radius, 0.5 * radius)
+
+    @wp.kernel
+    def local_radius_query(queries: wp.array(dtype=wp.vec3), query_offset: int, supports: Supports, radius: float,
+                           exact_counts: int, rows: Rows):
+        row = query_offset + wp.tid()
+        fill_row(queries[row], row, supports, -1.0, first_split(radius, exact_counts), radius, 0, rows)
+
+    @wp.kernel
+    def local_radius_query_self(supports: Supports, radius: float, exact_counts: int, rows: Rows):
+        row = supports.offset + wp.hash_grid_point_id(supports.grid, wp.tid())
+        fill_row(supports.points[row], row, supports, -1.0, first_split(radius, exact_counts), radius, 0, rows)
+
+    @wp.kernel
+    def local_extend_rows(queries: wp.array(dtype=wp.vec3), listed: wp.array(dtype=wp.int64), supports: Supports,
+                          inner: float, radius: float, rows: Rows):
+        row = int(listed[wp.tid()])
+        fill_row(queries[row], row, supports, inner * inner, radius, radius, int(rows.counts[row]), rows)
+
+    return local_radius_query, local_radius_query_self, local_extend_rows
+
+
+LOCAL_KERNELS = {c: local_heap_kernels(c) for c in LOCAL_CAPACITIES}

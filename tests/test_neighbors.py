@@ -226,9 +226,13 @@ def test_rows_of_a_cloud_without_supports_are_padded_and_bounds_are_checked(devi
 
 
 @pytest.mark.parametrize("op", ["radius", "radius_exact", "knn"])
-def test_rows_sorted_after_the_kernel_match_rows_sorted_in_it(device, monkeypatch, op):
-    """Where the kernels leave max-heaps (CUDA) the op sorts them by packed (distance, index) keys: the same rows
-    as the kernel's own heap sort, on ties (a dyadic grid), sparse outliers (kNN retries), batches, chunked sorts."""
+def test_heaps_in_the_thread_in_the_rows_and_sorted_after_agree(device, monkeypatch, op):
+    """The three ways a row gets its heap and its order give the same rows, on ties (a dyadic grid), sparse
+    outliers (kNN retries), batches and chunked sorts: the thread-local heap (rows of at most
+    ``max(LOCAL_CAPACITIES)``), the heap in the output row sorted in the kernel, and that heap sorted afterwards by
+    packed (distance, index) keys (CUDA's way for wide rows)."""
+    from kdd_warp.kernels import hashgrid
+
     from kdd_warp.ops import neighbors as nb
 
     grid = np.stack(np.meshgrid(*[np.arange(6) * 0.25] * 3, indexing="ij"), -1).reshape(-1, 3)
@@ -241,13 +245,29 @@ def test_rows_sorted_after_the_kernel_match_rows_sorted_in_it(device, monkeypatc
             return knn(pts, pts, 12, lengths, lengths)
         return radius_neighbors(pts, pts, 0.6, 16, lengths, lengths, return_counts=op == "radius_exact")
 
+    local = run()
+    monkeypatch.setattr(hashgrid, "LOCAL_CAPACITIES", ())
     monkeypatch.setattr(nb, "KERNEL_SORT_DEVICES", ("cpu", "cuda"))
     in_kernel = run()
     monkeypatch.setattr(nb, "KERNEL_SORT_DEVICES", ())
     monkeypatch.setattr(nb, "SORT_CHUNK_ENTRIES", 16 * 37)  # several sort chunks, a ragged last one
     after = run()
-    for a, b in zip(in_kernel if op != "radius" else [in_kernel], after if op != "radius" else [after], strict=True):
-        assert torch.equal(a, b)
+    for other in (in_kernel, after):
+        for a, b in zip(local if op != "radius" else [local], other if op != "radius" else [other], strict=True):
+            assert torch.equal(a, b)
+
+
+def test_every_local_capacity_matches_brute_force(device):
+    """Each thread-local heap capacity, at a width that just fits it (the heap full, sift-downs at every depth), and
+    a row wider than any: the nearest ``H`` within the radius of a brute-force float64 search."""
+    from kdd_warp.kernels import hashgrid
+
+    pts = uniform(900, 12, extent=2.0)
+    t = torch.from_numpy(pts).to(device)
+    for width in (*hashgrid.LOCAL_CAPACITIES, 150):
+        idx = radius_neighbors(t, t, 1.5, width)
+        ref_idx, ref_dist, _ = radius_reference(pts, pts, 1.5, width)
+        assert_neighbors_match(idx.cpu().numpy(), ref_idx, ref_dist, pts, pts, radius=1.5)
 
 
 def test_support_bounds_read_once_equal_the_searchs_own(device):

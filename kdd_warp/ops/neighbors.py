@@ -163,6 +163,25 @@ def _sorts_in_kernel(device: torch.device) -> bool:
     return device.type in KERNEL_SORT_DEVICES
 
 
+class QueryKernels(NamedTuple):
+    """The query kernels for a table width and whether they leave its rows sorted."""
+
+    radius_query: wp.Kernel
+    radius_query_self: wp.Kernel
+    extend_rows: wp.Kernel
+    sorted: bool
+
+
+def query_kernels(width: int, device: torch.device) -> QueryKernels:
+    """Rows of at most ``max(LOCAL_CAPACITIES)`` neighbours: the thread-local heap kernels of the smallest capacity
+    that holds ``width`` (always sorted); wider rows: the heap in the rows, sorted in the kernel on
+    ``KERNEL_SORT_DEVICES``."""
+    capacity = next((c for c in K.LOCAL_CAPACITIES if c >= width), None)
+    if capacity is not None:
+        return QueryKernels(*K.LOCAL_KERNELS[capacity], True)
+    return QueryKernels(K.radius_query, K.radius_query_self, K.extend_rows, _sorts_in_kernel(device))
+
+
 def sort_rows(table: RadiusRows) -> None:
     """Sort each row of a table of max-heaps ascending by (squared distance, index), in place: a row sort of
     int64 keys ``bits(d²) << 32 | index`` (non-negative float32 bits order as integers; indices are < 2³¹), by
@@ -229,10 +248,10 @@ def radius_search(
     table = _outputs(queries.shape[0], max_neighbors, n, queries.device,
                      filled=not _every_row_queried(query_lengths, support_lengths))
     same = supports is queries and query_lengths == support_lengths
-    in_kernel = _sorts_in_kernel(queries.device)
+    kernels = query_kernels(max_neighbors, queries.device)
     q32, s32, extents = _local_clouds(queries, supports, query_lengths, support_lengths, same, bounds)
     with _warp.scoped(q32) as device:
-        wq, ws, rows = _warp.to_warp(q32, wp.vec3), _warp.to_warp(s32, wp.vec3), _warp_rows(table, n, in_kernel)
+        wq, ws, rows = _warp.to_warp(q32, wp.vec3), _warp.to_warp(s32, wp.vec3), _warp_rows(table, n, kernels.sorted)
         for q0, q1, s0, s1, box in zip(
             offsets(query_lengths), offsets(query_lengths)[1:],
             offsets(support_lengths), offsets(support_lengths)[1:], extents, strict=False,
@@ -243,11 +262,12 @@ def radius_search(
             grid.build(ws[s0:s1], radius)
             cloud = _support_cloud(grid, ws, s0)
             if same:
-                wp.launch(K.radius_query_self, q1 - q0, device=device, inputs=[cloud, radius, int(exact_counts), rows])
+                wp.launch(kernels.radius_query_self, q1 - q0, device=device,
+                          inputs=[cloud, radius, int(exact_counts), rows])
             else:
-                wp.launch(K.radius_query, q1 - q0, device=device,
+                wp.launch(kernels.radius_query, q1 - q0, device=device,
                           inputs=[wq, q0, cloud, radius, int(exact_counts), rows])
-    if not in_kernel:
+    if not kernels.sorted:
         sort_rows(table)
     return table
 
@@ -321,10 +341,10 @@ def knn_search(
                      filled=n == 0 or not _every_row_queried(query_lengths, support_lengths))
     counts = table.counts
     same = supports is queries and query_lengths == support_lengths
-    in_kernel = _sorts_in_kernel(queries.device)
+    kernels = query_kernels(k, queries.device)
     q32, s32, extents = _local_clouds(queries, supports, query_lengths, support_lengths, same)
     with _warp.scoped(q32) as device:
-        wq, ws, rows = _warp.to_warp(q32, wp.vec3), _warp.to_warp(s32, wp.vec3), _warp_rows(table, n, in_kernel)
+        wq, ws, rows = _warp.to_warp(q32, wp.vec3), _warp.to_warp(s32, wp.vec3), _warp_rows(table, n, kernels.sorted)
         bounds = zip(offsets(query_lengths), offsets(query_lengths)[1:],
                      offsets(support_lengths), offsets(support_lengths)[1:], extents, strict=False)
         for q0, q1, s0, s1, box in bounds:
@@ -337,9 +357,9 @@ def knn_search(
             grid.build(ws[s0:s1], radius)
             cloud = _support_cloud(grid, ws, s0)
             if same:  # threads in the grid's cell order: neighbouring threads share cells
-                wp.launch(K.radius_query_self, q1 - q0, device=device, inputs=[cloud, radius, 1, rows])
+                wp.launch(kernels.radius_query_self, q1 - q0, device=device, inputs=[cloud, radius, 1, rows])
             else:
-                wp.launch(K.radius_query, q1 - q0, device=device, inputs=[wq, q0, cloud, radius, 1, rows])
+                wp.launch(kernels.radius_query, q1 - q0, device=device, inputs=[wq, q0, cloud, radius, 1, rows])
             short = q0 + torch.nonzero(counts[q0:q1] < need).flatten()
             if short.numel():  # a margin over float32 rounding of the local coordinates and distances
                 farthest = 0.5 * diagonal if same else float(q32[short].norm(dim=1).max())  # self-queries: in the box
@@ -348,10 +368,10 @@ def knn_search(
                 inner, radius = radius, 2.0 * radius
                 grid = _grid(device, box, s1 - s0, radius)
                 grid.build(ws[s0:s1], radius)
-                wp.launch(K.extend_rows, short.numel(), device=device,
+                wp.launch(kernels.extend_rows, short.numel(), device=device,
                           inputs=[wq, _warp.to_warp(short), _support_cloud(grid, ws, s0), inner, radius, rows])
                 short = short[counts[short] < need]
-    if not in_kernel and n:
+    if not kernels.sorted and n:
         sort_rows(table)
     return KNNRows(table.indices, table.sq_distances)
 
@@ -417,6 +437,6 @@ class SupportIndex:
             return table
         q32 = _frame.local(queries, self.origin)
         with _warp.scoped(q32):
-            wp.launch(K.radius_query, q32.shape[0], device=self._device,
+            wp.launch(query_kernels(max_neighbors, queries.device).radius_query, q32.shape[0], device=self._device,
                       inputs=[_warp.to_warp(q32, wp.vec3), 0, self._cloud, self.radius, 0, _warp_rows(table, self.n)])
         return table
