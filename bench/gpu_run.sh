@@ -9,10 +9,11 @@
 #                                            test taking the `device` fixture (slow ones too) on CUDA, each under a
 #                                            timeout that survives a hang
 #   GPU_TRAIN_MINUTES=8 bash bench/gpu_run.sh train         TCKDD training on CUDA, weights to $OUT
-# Switches: STEPS (which steps, in which order: see below; `heaps` runs bench/gpu/neighbor_heaps.py), PROFILE_RUNS="icp:doubt tckdd:always" (mode:schedule),
-# PROFILE_FRAMES, BATCH_MODES=icp,auto (the BatchOdometry benchmark, K = 1…16; BATCH_ARGS, BATCH_ROWS), FRONT_END=1
-# (the TCKDD front-end piece by piece; FRONT_END_ARGS="--top 16"), REGISTER=1 (register() per pair; REGISTER_ARGS=
-# "--profile"), SKIP_BASE=1, SKIP_SUITE=1, the TEST_/SUITE_/PROFILE_/BATCH_ TIMEOUTs.
+# Switches: STEPS (which steps, in which order: see below; `heaps` runs bench/gpu/neighbor_heaps.py), PROFILE_RUNS=
+# "icp:doubt tckdd:always" (mode:schedule), PROFILE_FRAMES, BATCH_MODES=icp,auto (the BatchOdometry benchmark,
+# K = 1…16; BATCH_ARGS, BATCH_ROWS), FRONT_END=1 (the TCKDD front-end piece by piece; FRONT_END_ARGS="--top 16"),
+# REGISTER=1 (register() per pair; REGISTER_ARGS="--profile"), SKIP_BASE=1, SKIP_SUITE=1, the TEST_/SUITE_/PROFILE_/
+# BATCH_ TIMEOUTs.
 # Everything is written to $OUT as it goes (at most 8 files come back): install.txt (card and versions last),
 # failures.txt (each failing test and its first error line, as it fails; counts last), tests.log, cache.txt,
 # gpu_suite.json, gpu_suite.log, profile.txt (bench/gpu/profile_sweep.py, bench/sweep_syncs.py and the batch
