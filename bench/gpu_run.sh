@@ -9,7 +9,8 @@
 #                                            test taking the `device` fixture (slow ones too) on CUDA, each under a
 #                                            timeout that survives a hang
 #   GPU_TRAIN_MINUTES=8 bash bench/gpu_run.sh train         TCKDD training on CUDA, weights to $OUT
-# Switches: STEPS (which steps, in which order: see below; `heaps` runs bench/gpu/neighbor_heaps.py), PROFILE_RUNS=
+# Switches: STEPS (which steps, in which order: see below; `heaps` runs bench/gpu/neighbor_heaps.py, `blocks` the
+# sweep per BLOCK_DIMS="64 32" threads a system block), PROFILE_RUNS=
 # "icp:doubt tckdd:always" (mode:schedule), PROFILE_FRAMES, BATCH_MODES=icp,auto (the BatchOdometry benchmark,
 # K = 1…16; BATCH_ARGS, BATCH_ROWS), FRONT_END=1 (the TCKDD front-end piece by piece; FRONT_END_ARGS="--top 16"),
 # REGISTER=1 (register() per pair; REGISTER_ARGS="--profile"), SKIP_BASE=1, SKIP_SUITE=1, the TEST_/SUITE_/PROFILE_/
@@ -98,6 +99,12 @@ batch() {  # BATCH_MODES=icp,auto: bench/bench_batch_odometry.py for K = 1…16 
     echo "== batch benchmark ${extra:-(default rows per thread)}" | tee -a "$OUT/profile.txt"
     timeout "${BATCH_TIMEOUT:-150}" python3 bench/bench_batch_odometry.py --device cuda --modes "$BATCH_MODES" \
       --json "$OUT/$name.json" ${BATCH_ARGS:-} $extra 2>&1 | tee -a "$OUT/profile.txt" | tail -30
+  done
+}
+blocks() {  # BLOCK_DIMS="64 32": the ICP-mode sweep with its system launches in blocks of that many threads
+  for b in ${BLOCK_DIMS:-}; do
+    timeout 60 python3 bench/gpu/profile_sweep.py --block-dim "$b" --profiled 10 2>&1 \
+      | grep -E "^mode|GPU busy|icp_system|gauss_newton_step|fold_partials" | tee -a "$OUT/profile.txt"
   done
 }
 heaps() {  # the neighbour searches with their heaps in the thread against in the output rows

@@ -1,7 +1,7 @@
 """Where an odometry sweep's time goes on CUDA: wall time per sweep against the GPU's busy time, kernels and syncs.
 
     python bench/gpu/profile_sweep.py [--mode icp] [--schedule doubt] [--frames 60] [--azimuth 2000] [--profiled 20]
-                                      [--drives K] [--kiss]
+                                      [--drives K] [--kiss] [--block-dim N]
 
 Runs ``KDDOdometry`` over a generated 64-beam sequence (10 m/s, 10 Hz) on CUDA. Steady state is every sweep from
 frame 10 on (no compile, no bootstrap): prints the median and mean wall time per sweep and its stages, then
@@ -62,7 +62,12 @@ def main() -> None:
     parser.add_argument("--profiled", type=int, default=20)
     parser.add_argument("--drives", type=int, default=0, help="K > 0: a BatchOdometry of K drives, per step")
     parser.add_argument("--kiss", action="store_true", help="KISS-ICP over the same sweeps first")
+    parser.add_argument("--block-dim", type=int, default=0, help="threads per block of the system launches")
     args = parser.parse_args()
+    if args.block_dim:
+        from kdd_warp.structures import gauss_newton
+
+        gauss_newton.SYSTEM_BLOCK_DIM = args.block_dim
     from kdd_warp import BatchOdometry, KDDOdometry, OdometryConfig
 
     sweeps = sequence(args.frames, args.azimuth)
@@ -87,7 +92,8 @@ def main() -> None:
     stages = {k: 1e3 * statistics.median(f.timings[k] for f in frames[10:])
               for k in ("preprocess", "front_end", "icp", "update")}
     drives = f", {args.drives} drives a step" if args.drives else ""
-    print(f"mode {args.mode} ({args.schedule}){drives}, {sweeps[10].shape[0]} points a sweep, "
+    blocks = f", system blocks of {args.block_dim}" if args.block_dim else ""
+    print(f"mode {args.mode} ({args.schedule}){drives}{blocks}, {sweeps[10].shape[0]} points a sweep, "
           f"frames 10-{args.frames - 1}: {steady_line(wall)}; median stage ms "
           + ", ".join(f"{k} {v:.2f}" for k, v in stages.items())
           + f"; {statistics.mean(f.iterations for f in frames[10:]):.1f} GN iterations")

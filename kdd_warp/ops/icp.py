@@ -20,6 +20,7 @@ from .. import _frame, _warp
 from .._checks import check_points, check_positive, check_same_device, check_transform
 from ..kernels import icp as K
 from ..result import RegistrationResult
+from ..structures import gauss_newton
 from ..structures.gauss_newton import DeviceGaussNewton, NormalEquations, SystemSums, system_threads
 from ..structures.nearest import NearestCache, NearestIndex
 
@@ -116,7 +117,8 @@ def nearest_system(src: torch.Tensor, tgt: torch.Tensor, normals: torch.Tensor |
         launch = wp.launch(
             K.nearest_normal_equations, threads, device=wdevice, record_cmd=True,
             inputs=[index.view, cache.view, _warp.to_warp(src, wp.vec3d), _warp.to_warp(tgt, wp.vec3d),
-                    _normals(normals, src.device), wp.float64(kernel), threads, gn.buffers])
+                    _normals(normals, src.device), wp.float64(kernel), threads, gn.buffers],
+            block_dim=gauss_newton.SYSTEM_BLOCK_DIM)
     return NearestSystem(index, cache, launch.launch)
 
 

@@ -29,6 +29,7 @@ RANK_TOL = 1e-10  # smallest / largest eigenvalue of JᵀWJ below this: degenera
 CUDA_THREADS = 16384  # a system kernel's threads on CUDA at most (each reduces a strided subset of the pairs)
 CUDA_PARTIAL_ROWS = 128  # the rows they add into on CUDA (128 atomics per address at most), folded 4 per thread
 ROWS_PER_FOLD = 4
+SYSTEM_BLOCK_DIM = 256  # threads per block of a system launch on CUDA (a sweep's ~10 k threads: 40 blocks)
 
 
 def system_threads(n: int, device: str) -> int:

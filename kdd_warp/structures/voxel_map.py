@@ -46,6 +46,7 @@ from .._checks import (
 )
 from .._limits import MAX_POINTS_PER_VOXEL
 from ..kernels import voxel_map as K
+from . import gauss_newton
 from .gauss_newton import DeviceGaussNewton, System, system_threads
 
 LOAD_LIMIT = 0.5  # claimed slots (live + tombstones) per capacity before a rehash
@@ -512,7 +513,8 @@ class VoxelHashMap:
         with _warp.scoped(inputs._count) as device:
             threads = system_threads(max(inputs.capacity, 1), device)
             launch, support = (wp.launch(K.icp_system, threads, device=device, record_cmd=True,
-                                         inputs=[source, wp.float64(self.voxel_size), self._table, cache, threads, run])
+                                         inputs=[source, wp.float64(self.voxel_size), self._table, cache, threads, run],
+                                         block_dim=gauss_newton.SYSTEM_BLOCK_DIM)
                                for source, cache, run in ((inputs.source, inputs.cache, gn.buffers),
                                                           (inputs.support, inputs.no_cache, gn.support_buffers)))
         system = SystemLaunch(launch.launch, (self._generation, inputs.generation, id(gn)), support.launch)
