@@ -97,7 +97,10 @@ def add_pair(
 
 @wp.func
 def flush(H: wp.spatial_matrixd, g: wp.spatial_vectord, chi2: wp.float64, pairs: int, out: NormalEquations, t: int):
-    """Add thread ``t``'s partial system into its row of the outputs (row 0 where there are no partial rows)."""
+    """Add thread ``t``'s partial system into its row of the outputs (row 0 where there are no partial rows); a
+    thread without pairs holds zeros and adds nothing (no atomics for idle threads)."""
+    if pairs == 0:
+        return
     partials = out.H.shape[0] - 1
     row = int(0)
     if partials > 0:
