@@ -192,7 +192,7 @@ def local_heap_kernels(capacity: int):
     """``(radius_query, radius_query_self, extend_rows)`` for rows of at most ``capacity`` neighbours: the same
     answers as the kernels above, from a max-heap held in thread-local vectors (on CUDA, local memory that a warp
     reads in whole lines, where a heap in the output rows costs a line per thread and step). Rows leave the
-    thread sorted and are written once."""
+    thread sorted (an insertion sort of the heap, which is nearly in descending order) and are written once."""
     Dists = wp.types.vector(length=capacity, dtype=float)
     Ids = wp.types.vector(length=capacity, dtype=wp.int64)
 
@@ -223,21 +223,17 @@ def local_heap_kernels(capacity: int):
                 d2 = wp.length_sq(supports.points[supports.offset + j] - q)
                 if d2 <= hi2 and d2 > lo2:
                     k = wp.int64(supports.offset + j)
+                    i = int(-1)  # the slot (d2, k) goes to, after the entries on its path move
                     if n < H:  # sift up from the new leaf
                         i = int(n)
-                        while i > 0:
-                            parent = (i - 1) // 2
-                            if not before(d[parent], ix[parent], d2, k):
-                                break
-                            d[i] = d[parent]
-                            ix[i] = ix[parent]
-                            i = parent
-                        d[i] = d2
-                        ix[i] = k
+                        while i > 0 and before(d[(i - 1) // 2], ix[(i - 1) // 2], d2, k):
+                            d[i] = d[(i - 1) // 2]
+                            ix[i] = ix[(i - 1) // 2]
+                            i = (i - 1) // 2
                     elif before(d2, k, d[0], ix[0]):  # replace the root, sift down
                         i = int(0)
-                        while 2 * i + 1 < H:
-                            c = 2 * i + 1
+                        c = int(1)
+                        while c < H:
                             if c + 1 < H and before(d[c], ix[c], d[c + 1], ix[c + 1]):
                                 c = c + 1
                             if not before(d2, k, d[c], ix[c]):
@@ -245,33 +241,26 @@ def local_heap_kernels(capacity: int):
                             d[i] = d[c]
                             ix[i] = ix[c]
                             i = c
+                            c = 2 * c + 1
+                    if i >= 0:
                         d[i] = d2
                         ix[i] = k
                     n += 1
         m = wp.min(n, H)
-        end = m - 1
-        while end > 0:  # heap sort: the root goes to the end, the end's entry sifts down from the root
-            vd = d[end]
-            vk = ix[end]
-            d[end] = d[0]
-            ix[end] = ix[0]
-            i = int(0)
-            while 2 * i + 1 < end:
-                c = 2 * i + 1
-                if c + 1 < end and before(d[c], ix[c], d[c + 1], ix[c + 1]):
-                    c = c + 1
-                if not before(vd, vk, d[c], ix[c]):
-                    break
-                d[i] = d[c]
-                ix[i] = ix[c]
-                i = c
-            d[i] = vd
-            ix[i] = vk
-            end -= 1
-        for h in range(H):
+        for a in range(1, m):  # insertion sort, descending: a max-heap is nearly so already
+            vd = d[a]
+            vk = ix[a]
+            b = a - 1
+            while b >= 0 and before(d[b], ix[b], vd, vk):
+                d[b + 1] = d[b]
+                ix[b + 1] = ix[b]
+                b -= 1
+            d[b + 1] = vd
+            ix[b + 1] = vk
+        for h in range(H):  # written ascending
             if h < m:
-                rows.d2[row, h] = d[h]
-                rows.idx[row, h] = ix[h]
+                rows.d2[row, h] = d[m - 1 - h]
+                rows.idx[row, h] = ix[m - 1 - h]
             else:
                 rows.d2[row, h] = wp.inf
                 rows.idx[row, h] = rows.pad
