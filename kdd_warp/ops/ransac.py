@@ -157,15 +157,17 @@ def refine(
     is unchanged."""
     threshold2 = inlier_threshold**2
     mask = _residuals2(transform, src, tgt) < threshold2
+    count = int(mask.sum()) if iterations else 0
     for _ in range(iterations):
-        if int(mask.sum()) < 3:
+        if count < 3:
             break
         candidate = kabsch(src[mask], tgt[mask])
         new_mask = _residuals2(candidate, src, tgt) < threshold2
-        if int(new_mask.sum()) < int(mask.sum()):
+        new_count, changed = torch.stack([new_mask.sum(), (new_mask != mask).sum()]).tolist()  # one host read
+        if new_count < count:
             break
-        transform, unchanged, mask = candidate, bool(torch.equal(new_mask, mask)), new_mask
-        if unchanged:
+        transform, mask, count = candidate, new_mask, new_count
+        if not changed:
             break
     return Refit(transform, mask)
 
@@ -188,9 +190,10 @@ def ransac(
     t1 = time.perf_counter()
     counts = score_hypotheses(rotations, translations, valid, src.float().contiguous(), tgt.float().contiguous(),
                               inlier_threshold)
-    best = int(torch.argmax(counts))  # the first maximum: ties go to the lowest hypothesis index
+    best = torch.argmax(counts)  # the first maximum: ties go to the lowest hypothesis index
+    best, best_count, valid_count = torch.stack([best, counts[best].long(), valid.sum()]).tolist()  # one host read
     t2 = time.perf_counter()
-    info.update(best_hypothesis=best, best_count=int(counts[best]), valid_hypotheses=int(valid.sum()))
+    info.update(best_hypothesis=best, best_count=best_count, valid_hypotheses=valid_count)
     info["timings"].update(hypothesize=t1 - t0, score=t2 - t1)
     if info["best_count"] == 0:
         return RansacFit(None, torch.zeros(src.shape[0], dtype=torch.bool, device=src.device), info)
