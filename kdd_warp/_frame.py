@@ -24,10 +24,13 @@ def bounds(points: torch.Tensor, name: str) -> tuple[list[float], list[float]]:
     return many_bounds([points], name)[0]
 
 
-def many_bounds(clouds: list[torch.Tensor], name: str) -> list[tuple[list[float], list[float]]]:
-    """:func:`bounds` of each non-empty cloud of ``clouds``, in one host read for all."""
-    rows = torch.stack([torch.cat(torch.aminmax(points, dim=0)) for points in clouds]).tolist() if clouds else []
-    for values in rows:
+def many_bounds(clouds: list[torch.Tensor], name: str | list[str]) -> list[tuple[list[float], list[float]]]:
+    """:func:`bounds` of each non-empty cloud of ``clouds``, in one host read for all; ``name`` is every cloud's
+    name in the errors, or a list of one per cloud."""
+    rows = torch.stack([torch.cat(torch.aminmax(points, dim=0)).double() for points in clouds]).tolist() \
+        if clouds else []
+    names = [name] * len(rows) if isinstance(name, str) else name
+    for values, name in zip(rows, names, strict=True):
         if not all(map(math.isfinite, values)):
             raise ValueError(f"{name} contains NaN or inf")
         if max(map(abs, values)) > COORDINATE_LIMIT:

@@ -166,8 +166,8 @@ def _register(source, target, descriptor: Descriptor, voxel_size: float | None, 
     if min(src.shape[0], tgt.shape[0]) < 3:
         return RegistrationResult()
     voxel = auto_voxel_size(src) if voxel_size is None else check_positive("voxel_size", voxel_size)
-    _frame.bounds(src, "source")  # every stage runs in a local frame at the target's box centre
-    origin = _frame.centre(*_frame.bounds(tgt, "target"))
+    # every stage runs in a local frame at the target's box centre (both clouds checked in one read)
+    origin = _frame.centre(*_frame.many_bounds([src, tgt], ["source", "target"])[1])
     src, tgt = _frame.local(src, origin, src.dtype), _frame.local(tgt, origin, tgt.dtype)
     sensor = tuple(-v for v in origin)  # normals still face the input frame's origin (the sensor)
     use_tckdd = descriptor == "tckdd" or (descriptor == "auto" and weights.is_file()

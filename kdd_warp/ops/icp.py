@@ -175,8 +175,7 @@ def icp(
     if source.shape[0] == 0 or target.shape[0] == 0:
         return RegistrationResult(transformation=T0, info={"iterations": 0, "degenerate": True})
     start = time.perf_counter()
-    _frame.bounds(source, "source")
-    origin = _frame.centre(*_frame.bounds(target, "target"))  # the local frame: the target's box centre
+    origin = _frame.centre(*_frame.many_bounds([source, target], ["source", "target"])[1])  # the target's centre
     src, tgt = _frame.local(source, origin, torch.float64), _frame.local(target, origin, torch.float64)
     nrm = None if target_normals is None else target_normals.double().contiguous()
     solver = DeviceGaussNewton(src.device)

@@ -214,7 +214,7 @@ def ransac_matches(
     :func:`ransac`; at least 3 inliers make a transform."""
     src, tgt = src_points[matches[:, 0]], tgt_points[matches[:, 1]]
     o_src, o_tgt = ([0.0] * 3, [0.0] * 3) if not matches.shape[0] else (
-        _frame.centre(*_frame.bounds(src, "src_points")), _frame.centre(*_frame.bounds(tgt, "tgt_points")))
+        _frame.centre(*box) for box in _frame.many_bounds([src, tgt], ["src_points", "tgt_points"]))
     src, tgt = _frame.local(src, o_src, torch.float64), _frame.local(tgt, o_tgt, torch.float64)
     fit = ransac(src, tgt, n_hypotheses, sample_size, inlier_threshold, edge_ratio, seed, refine_iterations)
     if fit.transform is None or int(fit.inliers.sum()) < 3:
