@@ -19,7 +19,7 @@ from .ops.icp import icp
 from .ops.matching import match_descriptors
 from .ops.normals import DEFAULT_NEIGHBORS, normals_within
 from .ops.ransac import SEED_LIMIT, check_hypotheses, ransac_register
-from .ops.subsample import first_rows, subsample, subsample_counts
+from .ops.subsample import first_rows, subsample, table_capacity, voxel_counts
 from .result import Features, RegistrationResult
 
 Descriptor = Literal["auto", "fpfh", "tckdd"]
@@ -30,22 +30,49 @@ FEATURE_NEIGHBORS = 100  # Open3D's recipe; normals take normals.DEFAULT_NEIGHBO
 ICP_STAGES = ((0.5, 1.5), (0.25, 0.5))  # (ICP subsampling voxel, correspondence distance) in voxels
 LIDAR_EXTENT = 20.0  # metres: wider clouds use TCKDD's "kitti" preset, smaller ones "3dmatch"
 TCKDD_KEYPOINTS = 5000  # most salient level-0 points matched per cloud (recall 1.00 at 5000, bench/RESULTS.md)
+BISECTION_STEPS = 40  # auto_voxel_size's bisection steps at most
+# auto_voxel_size's steps counted a host read: on CUDA 4 (15 sizes; launches and reads cost most there), on the CPU's
+# one Warp thread 1 (the work does); within BISECTION_BYTES of tables (fewer steps a read for big clouds)
+BISECTION_DEPTH = {"cpu": 1, "cuda": 4}
+BISECTION_BYTES = 1 << 28
+
+
+def _bisection_mids(lo: float, hi: float, depth: int) -> list[float]:
+    """The log-sizes a bisection of ``[lo, hi]`` may try in its next ``depth`` steps, as a binary heap: node ``i``'s
+    mid, then ``2i + 1`` (the step that keeps ``[lo, mid]``) and ``2i + 2`` (keeps ``[mid, hi]``)."""
+    mids, spans = [], [(lo, hi)]
+    for _ in range(2**depth - 1):
+        a, b = spans.pop(0)
+        mid = 0.5 * (a + b)
+        mids.append(mid)
+        spans += [(a, mid), (mid, b)]
+    return mids
 
 
 def auto_voxel_size(points: torch.Tensor, target_points: int = TARGET_POINTS) -> float:
-    """The voxel size (bisected in log scale, ±5 %) that leaves about ``target_points`` points."""
+    """The voxel size (bisected in log scale, ±5 %) that leaves about ``target_points`` points. The next
+    ``BISECTION_DEPTH[device type]`` steps' candidate sizes are counted at once
+    (:func:`~kdd_warp.ops.subsample.voxel_counts`, one host read), and the bisection walks them: the same steps
+    and answer as counting one size a step."""
     n = points.shape[0]
     extent = float((points.max(0).values - points.min(0).values).norm())
     if n <= target_points or extent == 0.0:
         return max(extent, 1e-6) / math.sqrt(max(n, 1))
     lo, hi = math.log(extent * 1e-5), math.log(extent)
-    for _ in range(40):
-        mid = 0.5 * (lo + hi)
-        count = subsample_counts(points, math.exp(mid), [n], "first")[1][0]
-        if abs(count - target_points) <= 0.05 * target_points:
-            break
-        lo, hi = (mid, hi) if count > target_points else (lo, mid)
-    return math.exp(mid)
+    fits = int(math.log2(BISECTION_BYTES / (8 * table_capacity(n)) + 1))
+    depth = max(1, min(BISECTION_DEPTH[points.device.type], fits))
+    steps = 0
+    while True:
+        mids = _bisection_mids(lo, hi, depth)
+        counts = voxel_counts(points, [math.exp(m) for m in mids])
+        node = 0
+        for _ in range(depth):
+            mid, count = mids[node], counts[node]
+            steps += 1
+            if abs(count - target_points) <= 0.05 * target_points or steps == BISECTION_STEPS:
+                return math.exp(mid)
+            lo, hi = (mid, hi) if count > target_points else (lo, mid)
+            node = 2 * node + (2 if count > target_points else 1)
 
 
 def tckdd_weights(points: torch.Tensor, weights: str | Path | None = None) -> Path:

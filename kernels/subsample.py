@@ -11,7 +11,7 @@ from typing import Any, NamedTuple
 
 import warp as wp
 
-from .voxel_hash import FirstPoints, keep_first, pack_key, voxel_coord
+from .voxel_hash import FirstPoints, keep_first, pack_key, probe, voxel_coord
 
 wp.set_module_options({"enable_backward": False})
 
@@ -140,11 +140,27 @@ def nearest_center_index(members: Members, best_d2: wp.array(dtype=float), best_
         wp.atomic_min(best_idx, row, i)
 
 
+@wp.kernel
+def count_voxels(
+    points: wp.array(dtype=Any), lower: wp.array(dtype=Any), voxels: wp.array(dtype=wp.float64),
+    keys: wp.array2d(dtype=wp.int64), counts: wp.array(dtype=wp.int32)
+):
+    """Thread ``(k, i)``: point ``i``'s voxel at edge ``voxels[k]`` (relative to the cloud's lowest voxel there)
+    claimed in table ``keys[k]``; the claim that takes a voxel's slot counts it into ``counts[k]``."""
+    k, i = wp.tid()
+    voxel = voxels[k]
+    c = voxel_coord(wp.vec3d(points[i]), voxel) - voxel_coord(wp.vec3d(lower[0]), voxel)
+    _, claimed = probe(keys[k], pack_key(c, wp.vec3l()), True)
+    if claimed:
+        wp.atomic_add(counts, k, 1)
+
+
 class Overloads(NamedTuple):
     """The generic kernels for one point type, concrete: a launch of one skips the type inference."""
 
     insert_points: wp.Kernel
     finish_barycenter: wp.Kernel
+    count_voxels: wp.Kernel
 
 
 def _declare_overloads() -> dict:
@@ -157,7 +173,9 @@ def _declare_overloads() -> dict:
                                         "local": wp.array(dtype=wp.vec3d)}),
             wp.overload(finish_barycenter, {"members": Members, "offset": int, "lower": points, "cloud": int,
                                             "first_of": wp.array(dtype=wp.int32), "sums": wp.array(dtype=wp.vec3),
-                                            "counts": wp.array(dtype=wp.float32), "out": points}))
+                                            "counts": wp.array(dtype=wp.float32), "out": points}),
+            wp.overload(count_voxels, {"points": points, "lower": points, "voxels": wp.array(dtype=wp.float64),
+                                       "keys": wp.array2d(dtype=wp.int64), "counts": wp.array(dtype=wp.int32)}))
     return overloads
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import real_pairs
@@ -78,6 +80,27 @@ def test_auto_voxel_size_targets_a_point_count():
     voxel = registration_module.auto_voxel_size(pts, 4000)
     count = int(registration_module.subsample(pts, voxel, [len(pts)], "first")[1][0])
     assert abs(count - 4000) <= 0.05 * 4000
+
+
+@pytest.mark.parametrize(("target", "depth", "offset"), [(4000, 4, 0.0), (1500, 1, 0.0), (900, 3, 5e6)])
+def test_auto_voxel_size_is_the_one_size_a_step_bisection(device, monkeypatch, target, depth, offset):
+    """The speculative bisection (``BISECTION_DEPTH`` steps counted a read) takes the same steps as one subsample
+    a step: the same size, bitwise, whatever the depth, also 5e6 m from the origin; each count is the subsample's."""
+    from kdd_warp.ops.subsample import voxel_counts
+
+    pts = torch.from_numpy(_scene(30000, 5) + offset).to(device)
+    monkeypatch.setitem(registration_module.BISECTION_DEPTH, pts.device.type, depth)
+    n = pts.shape[0]
+    extent = float((pts.max(0).values - pts.min(0).values).norm())
+    lo, hi = math.log(extent * 1e-5), math.log(extent)
+    for _ in range(registration_module.BISECTION_STEPS):  # the reference: one grid_subsample a step
+        mid = 0.5 * (lo + hi)
+        count = int(registration_module.subsample(pts, math.exp(mid), [n], "first")[1][0])
+        assert voxel_counts(pts, [math.exp(mid)]) == [count]
+        if abs(count - target) <= 0.05 * target:
+            break
+        lo, hi = (mid, hi) if count > target else (lo, mid)
+    assert registration_module.auto_voxel_size(pts, target) == math.exp(mid)
 
 
 def test_too_few_points_or_no_structure_give_identity(device):

@@ -159,6 +159,23 @@ def _read_sizes(rank: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, voxel_si
     return torch.tensor(voxels, dtype=torch.int64).to(rank.device), totals[-1], voxels
 
 
+def voxel_counts(points: torch.Tensor, voxel_sizes: list[float]) -> list[int]:
+    """Unchecked: the occupied voxels of one non-empty cloud at each of ``voxel_sizes`` (the ``"first"``
+    subsample's sizes; one launch and one host read for all). The caller bounds the sizes so that keys do not
+    alias (:func:`_check_extent`'s rule) and the tables' memory (``voxel_sizes`` × twice the points × 8 bytes)."""
+    points, device = points.contiguous(), points.device
+    lo, _ = _cloud_bounds(points, [points.shape[0]])
+    keys = torch.full((len(voxel_sizes), table_capacity(points.shape[0])), -1, dtype=torch.int64, device=device)
+    counts = torch.zeros(len(voxel_sizes), dtype=torch.int32, device=device)
+    sizes = torch.tensor(voxel_sizes, dtype=torch.float64).to(device, non_blocking=True)
+    vec = _warp.vec3_type(points.dtype)
+    with _warp.scoped(points) as wdevice:
+        wp.launch(K.OVERLOADS[vec].count_voxels, (len(voxel_sizes), points.shape[0]), device=wdevice,
+                  inputs=[_warp.to_arg(points, vec), _warp.to_arg(lo, vec), _warp.to_arg(sizes),
+                          _warp.to_arg(keys), _warp.to_arg(counts)])
+    return counts.tolist()
+
+
 def first_rows(points: torch.Tensor, voxel_size: float, lengths: list[int]) -> tuple[torch.Tensor, list[int]]:
     """Unchecked: the row of every voxel's first point (int64 ``[S]``, in the ``"first"`` subsample's order, so
     ``points[rows]`` is that subsample) and the voxels per cloud on the host, in one host read."""
