@@ -183,11 +183,13 @@ def icp(
     gn = solver.run(system, _frame.to_local(T0, origin), max_iterations, tolerance)
     rows, cols, d2 = _nearest(src, index, gn.transform, cache)
     n_in = rows.numel()
+    pairs, rmse = _warp.to_host(torch.stack([rows, cols], 1), d2.double().mean().sqrt().reshape(1) if n_in
+                                else torch.zeros(1, dtype=torch.float64, device=src.device))  # one read for both
     return RegistrationResult(
         transformation=_frame.to_world(gn.transform, origin),
-        inliers=torch.stack([rows, cols], 1).cpu().numpy(),
+        inliers=pairs.numpy(),
         fitness=n_in / source.shape[0],
-        inlier_rmse=float(d2.double().mean().sqrt()) if n_in else 0.0,
+        inlier_rmse=float(rmse[0]),
         converged=gn.converged,
         timings={"icp": time.perf_counter() - start},
         info={"iterations": gn.iterations, "degenerate": gn.degenerate},
