@@ -176,17 +176,23 @@ def voxel_counts(points: torch.Tensor, voxel_sizes: list[float]) -> list[int]:
     return counts.tolist()
 
 
+def _first_subsample(points: torch.Tensor, voxel_size: float, lengths: list[int]):
+    """The ``"first"`` subsample of non-empty contiguous ``points`` as rows: ``(rows [S], sub_lengths [B] on the
+    device, inverse [N], voxels per cloud on the host)``, in one host read."""
+    lo, hi = _cloud_bounds(points, lengths)
+    _, _, first_of, flags = _first_points(points, lo, voxel_size, lengths, False)
+    rank, inverse, first_points = _output_rows(first_of, flags)
+    sub_lengths, s, voxels = _read_sizes(rank, lo, hi, voxel_size, lengths)
+    return first_points[:s], sub_lengths, inverse, voxels
+
+
 def first_rows(points: torch.Tensor, voxel_size: float, lengths: list[int]) -> tuple[torch.Tensor, list[int]]:
     """Unchecked: the row of every voxel's first point (int64 ``[S]``, in the ``"first"`` subsample's order, so
     ``points[rows]`` is that subsample) and the voxels per cloud on the host, in one host read."""
     if points.shape[0] == 0:
         return torch.empty(0, dtype=torch.int64, device=points.device), [0] * len(lengths)
-    points = points.contiguous()
-    lo, hi = _cloud_bounds(points, lengths)
-    _, _, first_of, flags = _first_points(points, lo, voxel_size, lengths, False)
-    rank, _, first_points = _output_rows(first_of, flags)
-    _, s, voxels = _read_sizes(rank, lo, hi, voxel_size, lengths)
-    return first_points[:s], voxels
+    rows, _, _, voxels = _first_subsample(points.contiguous(), voxel_size, lengths)
+    return rows, voxels
 
 
 def subsample(points: torch.Tensor, voxel_size: float, lengths: list[int], mode: str) -> Subsampled:
@@ -203,12 +209,12 @@ def subsample_counts(points: torch.Tensor, voxel_size: float, lengths: list[int]
         return Subsampled(points[:0], torch.zeros(len(lengths), dtype=torch.int64, device=device),
                           torch.empty(0, dtype=torch.int64, device=device)), [0] * len(lengths)
     points = points.contiguous()
-    lo, hi = _cloud_bounds(points, lengths)
-    cells, local, first_of, flags = _first_points(points, lo, voxel_size, lengths, mode != "first")
-    rank, inverse, first_points = _output_rows(first_of, flags)
     if mode == "first":
-        sub_lengths, s, voxels = _read_sizes(rank, lo, hi, voxel_size, lengths)
-        return Subsampled(points[first_points[:s]], sub_lengths, inverse), voxels
+        rows, sub_lengths, inverse, voxels = _first_subsample(points, voxel_size, lengths)
+        return Subsampled(points[rows], sub_lengths, inverse), voxels
+    lo, hi = _cloud_bounds(points, lengths)
+    cells, local, first_of, flags = _first_points(points, lo, voxel_size, lengths, True)
+    rank, inverse, _ = _output_rows(first_of, flags)
     with _warp.scoped(points) as wdevice:
         members = _members(local, cells, inverse, voxel_size)
         if mode == "center_nearest":
