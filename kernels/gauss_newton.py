@@ -2,7 +2,8 @@
 
 A run's buffers travel as one :class:`GaussNewtonRun` (the :class:`~.normal_equations.NormalEquations` a system
 kernel reduces into, the transform and the state). The normal equations stay where a system kernel reduced them;
-one thread checks the rank (cyclic Jacobi eigenvalues of the 6×6 matrix), solves by Cholesky in float64 and
+one thread checks the rank (a shifted Cholesky factor where it proves full rank, else cyclic Jacobi eigenvalues of
+the 6×6 matrix), solves by Cholesky in float64 and
 left-multiplies ``exp(ξ)`` onto the transform, and clears ``active[0]`` when the run stops: the condition of a
 captured loop (``wp.capture_while``), so the iterations need no host read. A system kernel returns at once when the
 run has stopped (:func:`running`); the step zeroes the sums after reading them, so an iteration is the system
@@ -97,6 +98,41 @@ def eigenvalue_range(A: wp.spatial_matrixd):
 
 
 @wp.func
+def positive_definite(A: wp.spatial_matrixd, shift: wp.float64) -> bool:
+    """Whether ``A − shift·I`` (symmetric) has a Cholesky factor: every pivot positive."""
+    for j in range(6):
+        d = A[j, j] - shift
+        for k in range(j):
+            d -= A[j, k] * A[j, k]
+        if not d > wp.float64(0.0):
+            return False
+        d = wp.sqrt(d)
+        A[j, j] = d
+        for i in range(j + 1, 6):
+            v = A[i, j]
+            for k in range(j):
+                v -= A[i, k] * A[j, k]
+            A[i, j] = v / d
+    return True
+
+
+@wp.func
+def degenerate(A: wp.spatial_matrixd, rank_tol: wp.float64) -> bool:
+    """``λ_min ≤ rank_tol·λ_max`` (or no positive eigenvalue) for the symmetric positive semi-definite ``A``.
+
+    A factor of ``A − 2·rank_tol·tr(A)·I`` proves ``λ_min > 2·rank_tol·tr(A) ≥ 2·rank_tol·λ_max``: full rank, with a
+    margin of twice the tolerance that float64 rounding (~1e-16·tr) cannot cross at ``rank_tol ≫ 1e-16``, so the
+    answer is the eigenvalues' (a few flops instead of the Jacobi sweeps, which decide the systems it cannot)."""
+    trace = wp.float64(0.0)
+    for p in range(6):
+        trace += A[p, p]
+    if trace > wp.float64(0.0) and positive_definite(A, wp.float64(2.0) * rank_tol * trace):
+        return False
+    lo, hi = eigenvalue_range(A)
+    return not hi > wp.float64(0.0) or lo <= rank_tol * hi
+
+
+@wp.func
 def cholesky_solve(A: wp.spatial_matrixd, b: wp.spatial_vectord):
     """``A⁻¹b`` for a symmetric positive definite ``A`` (``L Lᵀ`` in place of ``A``'s lower triangle)."""
     for j in range(6):
@@ -140,8 +176,7 @@ def step_run(run: GaussNewtonRun, rule: StopRule):
     A = system.H[0]
     b = system.g[0]
     clear(system)
-    lo, hi = eigenvalue_range(A)
-    if n < rule.min_pairs or not hi > wp.float64(0.0) or lo <= rule.rank_tol * hi:
+    if n < rule.min_pairs or degenerate(A, rule.rank_tol):
         state[1] = DEGENERATE
         return
     xi = cholesky_solve(A, -b)

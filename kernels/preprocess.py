@@ -63,6 +63,8 @@ def deskew_interpolated(p: wp.vec3, s: wp.float64, deskew: Deskew) -> wp.vec3:
     """``p`` moved to the end-of-sweep frame by the table pose at fraction ``s`` (clamped to ``[0, 1]``)."""
     last = deskew.rotations.shape[0] - 1
     f = wp.clamp(s, wp.float64(0.0), wp.float64(1.0)) * wp.float64(last)
+    if not (f >= wp.float64(0.0)):  # NaN (stamps whose span overflows): the end of the sweep, inside the table
+        f = wp.float64(last)
     k = wp.min(int(wp.floor(f)), last - 1)
     w = f - wp.float64(k)
     R = deskew.rotations[k] * (wp.float64(1.0) - w) + deskew.rotations[k + 1] * w
@@ -72,9 +74,9 @@ def deskew_interpolated(p: wp.vec3, s: wp.float64, deskew: Deskew) -> wp.vec3:
 
 @wp.kernel
 def stamp_range(deskew: Deskew, count: wp.array(dtype=wp.int32)):
-    """``bounds = (min, max)`` of the first ``count[0]`` stamps (``bounds`` starts at ``(+inf, −inf)``)."""
+    """``bounds = (min, max)`` of the first ``count[0]`` finite stamps (``bounds`` starts at ``(+inf, −inf)``)."""
     i = wp.tid()
-    if i >= count[0]:
+    if i >= count[0] or not wp.isfinite(deskew.stamps[i]):
         return
     wp.atomic_min(deskew.bounds, 0, deskew.stamps[i])
     wp.atomic_max(deskew.bounds, 1, deskew.stamps[i])
@@ -128,11 +130,21 @@ def crop_deskew_voxelize(
     voxel: wp.float64,
     stage_a: FirstPoints,
     out: wp.array(dtype=wp.vec3),
+    nonfinite: wp.array(dtype=wp.int32),
 ):
     """Crop to ``[min_range, max_range]`` (sensor frame), deskew when stamps are given, write the point to ``out``
-    and hash each kept point into its stage-A voxel (``stage_a.slot``: -1 where cropped, and past the count)."""
+    and hash each kept point into its stage-A voxel (``stage_a.slot``: -1 where cropped, and past the count). A
+    point with a NaN or inf coordinate (or stamp) is counted in ``nonfinite[0]`` (``[1]``) and cropped."""
     i = wp.tid()
     if i >= count[0]:
+        stage_a.slot[i] = -1
+        return
+    bad = wp.where(wp.isfinite(points[i]), -1, 0)  # the counter to add to
+    if bad < 0 and deskew.stamps.shape[0] > 0:
+        if not wp.isfinite(deskew.stamps[i]):
+            bad = 1
+    if bad >= 0:
+        wp.atomic_add(nonfinite, bad, 1)
         stage_a.slot[i] = -1
         return
     crop_deskew_point(i, points, min_range, max_range, deskew, voxel, stage_a, out)

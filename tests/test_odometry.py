@@ -368,6 +368,30 @@ def test_bad_frames_keep_prediction_and_never_crash():
     assert odo.poses == [] and odo.map.empty
 
 
+def test_one_nan_point_or_stamp_is_refused_and_changes_nothing():
+    """A sweep with a single NaN or inf coordinate or timestamp among its points raises ``ValueError`` (the
+    preprocess pass counts them) and leaves the odometry as it was: the next sweeps give the poses of a run that
+    never saw it."""
+    frames, _, _, _ = sequence(True, n_azimuth=500)
+    clean, hit = KDDOdometry(ICP), KDDOdometry(ICP)
+    for f in frames[:2]:
+        clean.register_frame(f.points, f.timestamps)
+        hit.register_frame(f.points, f.timestamps)
+    bad = frames[2].points.copy()
+    bad[len(bad) // 2, 1] = np.nan
+    with pytest.raises(ValueError, match="points contains NaN or inf"):
+        hit.register_frame(bad, frames[2].timestamps)
+    stamps = frames[2].timestamps.astype(np.float64)
+    stamps[-1] = -np.inf
+    with pytest.raises(ValueError, match="timestamps contains NaN or inf"):
+        hit.register_frame(frames[2].points, stamps)
+    for f in frames[2:4]:
+        clean.register_frame(f.points, f.timestamps)
+        hit.register_frame(f.points, f.timestamps)
+    assert len(hit.poses) == len(clean.poses) == 4
+    np.testing.assert_array_equal(np.stack(hit.poses), np.stack(clean.poses))
+
+
 def test_timestamps_in_seconds_equal_fractions():
     """Seconds are rescaled by their own range: the same as the equivalent sweep fractions."""
     frames, _, _, _ = sequence(True)

@@ -5,11 +5,26 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+import warp as wp
 
+from kdd_warp import _warp
 from kdd_warp.datasets.io import write_map_ply
+from kdd_warp.kernels import gauss_newton as GN
 from kdd_warp.ops.icp import icp_normal_equations
 from kdd_warp.se3 import se3_exp
+from kdd_warp.structures.gauss_newton import RANK_TOL
 from kdd_warp.structures.voxel_map import VoxelHashMap
+
+wp.set_module_options({"enable_backward": False})
+
+
+@wp.kernel
+def _rank_checks(A: wp.array(dtype=wp.spatial_matrixd), rank_tol: wp.float64, out: wp.array2d(dtype=wp.int32)):
+    """Per matrix: ``[GN.degenerate, the Jacobi eigenvalue test]`` (0/1)."""
+    i = wp.tid()
+    out[i, 0] = wp.where(GN.degenerate(A[i], rank_tol), 1, 0)
+    lo, hi = GN.eigenvalue_range(A[i])
+    out[i, 1] = wp.where(not hi > wp.float64(0.0) or lo <= rank_tol * hi, 1, 0)
 
 
 class ReferenceMap:
@@ -92,6 +107,29 @@ def test_insert_matches_sequential_reference(device):
     np.testing.assert_array_equal(sorted_rows(m.points().cpu().numpy()), sorted_rows(ref.all_points()))
     assert m.num_voxels == len(ref.points) + len(ref.surfels)
     assert m.capacity >= 2 * m.num_voxels
+
+
+def test_inserts_without_reads_match_the_reference(device):
+    """Small inserts read the table's claims back only when the host's bound on them (the last count read plus a slot
+    per point since) may pass the load limit: the map grows when it did before and stores what the sequential
+    reference stores after every insert, and the bound never undercounts the claimed slots."""
+    rng = np.random.default_rng(7)
+    m = VoxelHashMap(voxel_size=0.5, max_points_per_voxel=5, plane_tolerance=0.01, initial_capacity=1024,
+                     device=device)
+    ref = ReferenceMap(0.5, 5, m.min_point_distance, 0.01)
+    skipped, capacities = 0, set()
+    for step in range(24):
+        pts = rng.uniform(-6, 6, (60, 3)) + [0.4 * step, 0.0, 0.0]
+        m.insert(torch.tensor(pts, device=device))
+        ref.insert(pts)
+        used = int(m._t["used"][0])
+        assert used <= m._used_bound <= m.capacity
+        skipped += m._used_bound > used  # this insert did not read its claims back
+        capacities.add(m.capacity)
+        np.testing.assert_array_equal(sorted_rows(m.points().cpu().numpy()), sorted_rows(ref.all_points()))
+        assert m.num_voxels == len(ref.points) + len(ref.surfels)
+        assert used <= 0.5 * m.capacity
+    assert skipped >= 8 and len(capacities) >= 2  # both paths ran: inserts without a read, and growth
 
 
 def test_insert_keeps_every_point_when_voxels_have_room(device):
@@ -315,6 +353,38 @@ def test_device_gauss_newton_equals_host_loop(device, case):
     assert dev.converged == (case == "converges") and dev.degenerate == (case in ("degenerate", "no_pairs"))
     if case == "converges":
         np.testing.assert_allclose(dev.transform, T_true, atol=1e-3)
+
+
+def test_rank_check_is_the_eigenvalue_test(device):
+    """The step's rank check (a shifted Cholesky factor, the Jacobi eigenvalues where it cannot decide) gives the
+    Jacobi eigenvalue test's answer on every system, and numpy's float64 ``λ_min ≤ 1e-10·λ_max`` away from the
+    threshold: PSD matrices of spectra from rank-deficient to well conditioned, ratios just around 1e-10, scales
+    1e-6…1e6, and the near-degenerate plane's brute-force system."""
+    rng = np.random.default_rng(41)
+    ratios = [0.0, 1e-16, 1e-12, 5e-11, 9e-11, 1.1e-10, 2e-10, 3e-10, 1e-9, 1e-6, 1e-3, 0.5, 1.0]
+    matrices, expected = [], []
+    for ratio in ratios:
+        for scale in (1e-6, 1.0, 1e6):
+            Q, _ = np.linalg.qr(rng.normal(size=(6, 6)))
+            spectrum = np.sort(np.r_[ratio, rng.uniform(ratio, 1.0, 4), 1.0]) * scale
+            A = (Q * spectrum) @ Q.T
+            A = (A + A.T) / 2
+            eig = np.linalg.eigvalsh(A)
+            far = not 0.5e-10 < eig[0] / eig[-1] < 2e-10
+            matrices.append(A)
+            expected.append(bool(eig[0] <= RANK_TOL * eig[-1]) if far else None)
+    matrices += [np.zeros((6, 6)), np.diag([1.0, 1.0, 1.0, 0.0, 0.0, 0.0])]
+    expected += [True, True]
+    A = torch.tensor(np.stack(matrices), dtype=torch.float64, device=device)
+    out = torch.zeros((A.shape[0], 2), dtype=torch.int32, device=device)
+    with _warp.scoped(A) as wdevice:
+        wp.launch(_rank_checks, A.shape[0], device=wdevice,
+                  inputs=[_warp.to_warp(A, wp.spatial_matrixd), wp.float64(RANK_TOL), _warp.to_warp(out)])
+    answers = out.cpu().numpy()
+    np.testing.assert_array_equal(answers[:, 0], answers[:, 1])  # the Jacobi test's answer on every system
+    known = [i for i, e in enumerate(expected) if e is not None]
+    assert len(known) > 30
+    np.testing.assert_array_equal(answers[known, 0], np.array(expected)[known])
 
 
 def test_replayed_gauss_newton_graph_equals_fresh_runs(device):

@@ -200,10 +200,11 @@ class KDDOdometry:
     def _begin(self, points, timestamps) -> Sweep:
         """The sweep's points and timestamps as tensors on the device (timestamps None without deskew), its
         :class:`~.context.Phase`, the last pose and the constant-velocity prediction."""
-        points = as_points("points", points, self.device)
+        points = as_points("points", points, self.device, finite=False)  # the preprocessor counts NaN and inf
         stamps = None
-        if timestamps is not None:
-            stamps = check_tensor("timestamps", as_tensor("timestamps", timestamps, self.device), ndim=1)
+        if timestamps is not None:  # also the stamps it deskews with, in the same read
+            stamps = check_tensor("timestamps", as_tensor("timestamps", timestamps, self.device), ndim=1,
+                                  finite=not self.config.preprocessing.deskew)
             if stamps.shape[0] != points.shape[0]:
                 raise ValueError(f"timestamps has {stamps.shape[0]} rows but points has {points.shape[0]}")
         return self._start(points, stamps)

@@ -184,6 +184,7 @@ class VoxelMaps:
         ready = [d for d in drives if d not in failed]
         for d, (live, used) in zip(ready, self.stats(ready), strict=True):
             m, n = self.maps[d], rows[d][1]
+            m._used_bound = used
             try:  # room for every point to open a voxel: no claim is refused
                 if used + n > int(HARD_LIMIT * m.capacity):
                     m._grow_for(live + n)
@@ -203,8 +204,9 @@ class VoxelMaps:
     def _integrate(self, drives: Sequence[int], points: torch.Tensor, counts: Sequence[int],
                    poses: Sequence[np.ndarray]) -> None:
         maps = [self.maps[d] for d in drives]
-        for d in drives:
+        for d, m, n in zip(drives, maps, counts, strict=True):
             self._stats.pop(d, None)
+            m._used_bound += n  # each point claims at most one slot (VoxelHashMap._insert's bound)
         first = maps[0]
         tables = self.tables(drives)
         n = points.shape[0]

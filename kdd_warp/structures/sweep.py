@@ -3,7 +3,8 @@
 Buffers (input, hash tables, flags, outputs) live on the device and are reused across frames, growing (by at least a
 quarter) only when a larger sweep arrives. The pass (five launches, three scans) is captured once per buffer size and
 deskew setting and replayed: a frame costs the input copies, one graph launch and one host read (the three output
-sizes). The outputs are fresh tensors.
+sizes and the count of NaN/inf points and stamps, which the pass crops and then refuses: the finiteness check costs
+no read of its own). The outputs are fresh tensors.
 """
 
 from __future__ import annotations
@@ -60,14 +61,15 @@ class ScanPreprocessor:
         ints = torch.empty(8 * n, dtype=torch.int32, device=d).view(8, n)  # slots [2, n], flags [3, n], ranks [3, n]
         slots, flags, ranks = ints.split([2, 3, 3])
         self._moved = torch.empty((n, 3), dtype=torch.float32, device=d)
-        self._counts = torch.zeros(3, dtype=torch.int32, device=d)
+        self._counts = torch.zeros(5, dtype=torch.int32, device=d)  # the three sizes, then the non-finite counts
         self._out = torch.empty((3, n, 3), dtype=torch.float32, device=d)
         self._stages = [first_point_table(self._keys[s], self._first[s], slots[s]) for s in range(2)]
         self._flags, self._ranks = [w(f) for f in flags], [w(r) for r in ranks]
         self._views = {"keys": w(self._keys), "first": w(self._first), "points": w(self._points, wp.vec3),
-                       "count": w(self._count), "moved": w(self._moved, wp.vec3), "out": w(self._out, wp.vec3)}
+                       "count": w(self._count), "moved": w(self._moved, wp.vec3), "out": w(self._out, wp.vec3),
+                       "nonfinite": w(self._counts[3:])}
         self._levels = K.Levels()
-        self._levels.flags, self._levels.ranks, self._levels.counts = w(flags), w(ranks), w(self._counts)
+        self._levels.flags, self._levels.ranks, self._levels.counts = w(flags), w(ranks), w(self._counts[:3])
         table = (w(torch.empty(2, dtype=torch.float64, device=d)),
                  w(torch.empty((K.TABLE, 3, 3), dtype=torch.float64, device=d), wp.mat33d),
                  w(torch.empty((K.TABLE, 3), dtype=torch.float64, device=d), wp.vec3d), w(self._motion.tensor))
@@ -83,7 +85,8 @@ class ScanPreprocessor:
     def __call__(self, points: torch.Tensor, stamps: torch.Tensor | None, motion: np.ndarray) -> SweepClouds:
         """``points`` ``[N, 3]`` float32/float64 and optional per-point ``stamps`` ``[N]`` (sweep fractions in
         ``[0, 1]`` or seconds; None: no deskew) on the preprocessor's device; ``motion`` the 4×4 sweep motion.
-        Returns the :class:`SweepClouds`. Unchecked (the pipeline validates)."""
+        Returns the :class:`SweepClouds`; raises ``ValueError`` for NaN or inf points or stamps (the pipeline
+        checks the rest)."""
         n = points.shape[0]
         if n == 0:
             empty = torch.zeros((0, 3), dtype=torch.float32, device=self.device)
@@ -100,7 +103,10 @@ class ScanPreprocessor:
             if deskewed not in self._graphs:
                 self._graphs[deskewed] = _warp.capture(device, lambda: self._pass(device, deskewed), (K,))
             wp.capture_launch(self._graphs[deskewed])
-        scan, frame, source = self._counts.tolist()
+        scan, frame, source, bad_points, bad_stamps = self._counts.tolist()
+        for name, bad in (("points", bad_points), ("timestamps", bad_stamps)):
+            if bad:
+                raise ValueError(f"{name} contains NaN or inf")
         out = self._out
         return SweepClouds(out[0, :scan].clone(), out[1, :frame].clone(), out[2, :source].clone())
 
@@ -109,13 +115,14 @@ class ScanPreprocessor:
         v, n, deskew = self._views, self._n, self._deskew[deskewed]
         v["keys"].fill_(-1)
         v["first"].fill_(INT32_MAX)
+        v["nonfinite"].zero_()
         stage_a, stage_b = self._stages
         if deskewed:
             wp.launch(K.sweep_table, K.TABLE, device=device, inputs=[deskew])
             wp.launch(K.stamp_range, n, device=device, inputs=[deskew, v["count"]])
         wp.launch(K.crop_deskew_voxelize, n, device=device,
                   inputs=[v["points"], v["count"], self.min_range, self.max_range, deskew, wp.float64(self.voxel_a),
-                          stage_a, v["moved"]])
+                          stage_a, v["moved"], v["nonfinite"]])
         flags = self._levels.flags
         wp.launch(K.voxelize_firsts, n, device=device,
                   inputs=[stage_a, v["moved"], wp.float64(self.voxel_b), stage_b, flags])

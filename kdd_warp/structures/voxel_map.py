@@ -273,6 +273,7 @@ class VoxelHashMap:
         """Drop every voxel; the origin returns to the world origin."""
         self.origin = np.zeros(3)
         self._set_table(self._allocate(self._initial_capacity))
+        self._used_bound = 0  # at least the table's claimed slots, known without a read (see _insert)
 
     def local_pose(self, pose: np.ndarray) -> np.ndarray:
         """``T_world_sensor`` as the pose in the map's local frame (``origin`` subtracted)."""
@@ -364,17 +365,24 @@ class VoxelHashMap:
     def _insert(self, p32: torch.Tensor, uncertainty: torch.Tensor | None, transform: np.ndarray) -> None:
         """Insert float32 ``p32`` moved by ``transform`` into the local frame: keys per point, a stable sort by key,
         then one thread per voxel adds its points in point order (the contents do not depend on the schedule). The
-        first pass is a replayed graph with one host read (refusals and claimed slots); points refused for lack of
-        space retry in a table at least twice as large."""
+        first pass is a replayed graph; points refused for lack of space retry in a table at least twice as large.
+
+        The pass reads its refusals and the claimed slots back only when the host's bound on the claims (the last
+        count read, plus a slot per point inserted since) may pass the load limit: below it no claim is refused and
+        no rehash is due, so most sweeps insert with no host read and the table is the same."""
         n = p32.shape[0]
         if n:
-            refusals, used = self._first_pass(p32, uncertainty, transform)
-            buffers = self._insert_buffers
-            if refusals:
-                order = torch.nonzero(buffers.refused[:n], as_tuple=True)[0]  # in point order
-                used = self._retry(order, buffers.keys[:n], buffers.moved[:n], uncertainty)
-            if used > LOAD_LIMIT * self.capacity:
-                self._grow_for(self.num_voxels)
+            self._launch_first_pass(p32, uncertainty, transform)
+            self._used_bound += n
+            if self._used_bound > LOAD_LIMIT * self.capacity:
+                buffers = self._insert_buffers
+                refusals, used = _warp.to_host(torch.cat([buffers.refusals, self._t["used"]]))[0].tolist()
+                if refusals:
+                    order = torch.nonzero(buffers.refused[:n], as_tuple=True)[0]  # in point order
+                    used = self._retry(order, buffers.keys[:n], buffers.moved[:n], uncertainty)
+                self._used_bound = used
+                if used > LOAD_LIMIT * self.capacity:
+                    self._grow_for(self.num_voxels)  # the live voxels: fewer than the claims, the bound holds
         self._fit_surfels()
 
     def _rule(self) -> K.InsertRule:
@@ -384,8 +392,8 @@ class VoxelHashMap:
         rule.max_used = int(HARD_LIMIT * self.capacity)
         return rule
 
-    def _first_pass(self, p32: torch.Tensor, uncertainty: torch.Tensor | None, transform: np.ndarray) -> list[int]:
-        """The captured first pass over ``n`` points; ``[refusals, claimed slots]``."""
+    def _launch_first_pass(self, p32: torch.Tensor, uncertainty: torch.Tensor | None, transform: np.ndarray) -> None:
+        """The captured first pass over ``n`` points (its refusals in the insert buffers)."""
         n = p32.shape[0]
         capacity = 0 if self._insert_buffers is None else self._insert_buffers.capacity
         if capacity < n:
@@ -400,7 +408,6 @@ class VoxelHashMap:
                 buffers.graphs = {(self._generation, gated): graph,
                                   **{k: g for k, g in buffers.graphs.items() if k[0] == self._generation}}
             wp.capture_launch(graph)
-        return _warp.to_host(torch.cat([buffers.refusals, self._t["used"]]))[0].tolist()
 
     def _record_first_pass(self, device: str, gated: bool) -> None:
         b = self._insert_buffers
