@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import torch
 import warp as wp
+from kdd_warp.kernels import gauss_newton as GN
 
 from kdd_warp import _warp
 from kdd_warp.datasets.io import write_map_ply
-from kdd_warp.kernels import gauss_newton as GN
 from kdd_warp.ops.icp import icp_normal_equations
 from kdd_warp.se3 import se3_exp
 from kdd_warp.structures.gauss_newton import RANK_TOL
