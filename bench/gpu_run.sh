@@ -77,10 +77,10 @@ profiles() {
     KISS=
   done
 }
-front_end() {  # FRONT_END=1: the TCKDD front-end piece by piece (rotations 1, then 8 as register())
+front_end() {  # FRONT_END=1: the TCKDD front-end piece by piece (rotations 1 graphed and eager, 8 as register())
   [ -n "${FRONT_END:-}" ] || return 0
-  for r in 1 8; do timeout 60 python3 bench/gpu/profile_front_end.py --rotations $r ${FRONT_END_ARGS:-} 2>&1 \
-    | tee -a "$OUT/profile.txt"; done
+  for run in "1" "1 --eager" "8"; do timeout 60 python3 bench/gpu/profile_front_end.py --rotations $run \
+    ${FRONT_END_ARGS:-} 2>&1 | tee -a "$OUT/profile.txt"; done
 }
 register() {  # REGISTER=1: register() per pair and stage, TCKDD and FPFH, on the packed real pairs and generated ones
   [ -n "${REGISTER:-}" ] || return 0

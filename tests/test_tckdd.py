@@ -164,6 +164,68 @@ def test_stacked_turns_equal_separate_passes(device):
     torch.testing.assert_close(s_stacked, s_separate, atol=tolerance, rtol=tolerance)
 
 
+@pytest.mark.parametrize("rotations", [1, 3])
+def test_padded_pyramid_gives_the_unpadded_outputs(device, rotations):
+    """A pyramid padded to larger level sizes (padding rows without neighbours, GroupNorm over the real rows) gives
+    its real rows the unpadded pass's descriptors and saliency, one turn or several stacked; the padding rows stay
+    finite."""
+    model = TCKDD("kitti", width=0.0625, seed=4).eval().to(device)
+    pyramid = model.pyramid((scene(2500, 11) - torch.tensor([6.0, 6.0, 1.0])).to(device))
+    sizes = [p.shape[0] for p in pyramid.points]
+    padded = pyramid.padded([n + 7 * (level + 1) + 40 for level, n in enumerate(sizes)])
+    assert padded.real.tolist() == sizes and [p.shape[0] for p in padded.points] == [
+        n + 7 * (level + 1) + 40 for level, n in enumerate(sizes)]
+    for level, n in enumerate(sizes):  # padding rows: no neighbours; real rows: the same ones, padded apart
+        capacity = padded.points[level].shape[0]
+        assert (padded.neighbors[level][n:] == capacity).all()
+        assert torch.equal(padded.neighbors[level][:n], torch.where(pyramid.neighbors[level] == n, capacity,
+                                                                    pyramid.neighbors[level]))
+    with torch.no_grad():
+        expected = model.forward_averaged(pyramid, rotations) if rotations > 1 else model.forward_pyramid(pyramid)
+        got = model.forward_averaged(padded, rotations) if rotations > 1 else model.forward_pyramid(padded)
+    assert all(torch.isfinite(t).all() for t in got)
+    for a, b in zip(got, expected, strict=True):
+        torch.testing.assert_close(a[:sizes[0]], b, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("rotations", [1, 3])
+def test_graphed_network_follows_changing_sweeps(device, rotations):
+    """GraphedNetwork over clouds of changing size: capacities grow only when a level outgrows them (a capture each
+    time on CUDA, the replay otherwise) and every cloud gets the eager pass's outputs; ``describe`` takes it on
+    CUDA."""
+    from kdd_warp.models import tckdd
+    from kdd_warp.models.graphed import GraphedNetwork
+
+    model = TCKDD("kitti", width=0.0625, seed=5).eval().to(device)
+    graphed = GraphedNetwork(model, rotations)
+    growths, previous = 0, None
+    for n, seed in ((2500, 1), (2000, 2), (4000, 3), (2600, 4), (4100, 5)):
+        pyramid = model.pyramid((scene(n, seed, (16.0, 16.0, 2.0)) - torch.tensor([8.0, 8.0, 1.0])).to(device))
+        with torch.no_grad():
+            expected = (model.forward_averaged(pyramid, rotations) if rotations > 1
+                        else model.forward_pyramid(pyramid))
+            got = graphed(pyramid)
+        growths += graphed.capacities != previous
+        previous = list(graphed.capacities)
+        assert all(c >= p.shape[0] for c, p in zip(graphed.capacities, pyramid.points, strict=True))
+        for a, b in zip(got, expected, strict=True):
+            assert a.shape == b.shape
+            torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+    assert 2 <= growths <= 3
+    assert graphed.captures == (growths if device != "cpu" else 0)
+    cloud = (scene(3000, 6) - torch.tensor([6.0, 6.0, 1.0])).to(device)
+    replayed = model.describe(cloud, rotations)
+    saved = tckdd.CUDA_GRAPHS
+    tckdd.CUDA_GRAPHS = False
+    try:
+        eager = model.describe(cloud, rotations)
+    finally:
+        tckdd.CUDA_GRAPHS = saved
+    for a, b in zip(replayed, eager, strict=True):
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+    assert (rotations in model.__dict__.get("_graphs", {})) == (device != "cpu")
+
+
 def test_save_load(tmp_path):
     torch.manual_seed(0)  # the learned weights' initial values come from torch's global generator
     model = TCKDD("3dmatch", width=0.0625, seed=2, rotations=3)

@@ -2,13 +2,15 @@
 RANSAC and the map's saliency lookup, each synchronised, with its kernel launches and host syncs on CUDA.
 
     python bench/gpu/profile_front_end.py [--device cuda] [--sweeps 12] [--azimuth 2000] [--rotations 1] [--floor]
+                                          [--top N] [--eager]
 
 Runs the odometry's front-end pieces (``TCKDDFrontEnd`` with the shipped weights, ``OdometryConfig()``'s settings)
 on consecutive generated 64-beam sweeps (10 m/s, 10 Hz), the first two untimed; prints per piece the median
 milliseconds and, on CUDA, the launches and synchronisations per sweep (``torch.profiler``; CUPTI sees Warp's
 kernels too). ``--floor`` runs the same pieces on clouds of 320 points in eight clusters 100 m apart, whose kernels
 cost next to nothing: what is left is the host's cost (Python, views, launches, syncs), the floor that a GPU run of
-the real sweeps cannot go below while it is host-bound.
+the real sweeps cannot go below while it is host-bound. On CUDA the network runs as ``describe`` runs it, a replayed
+graph at padded level sizes (``kdd_warp.models.graphed``); ``--eager`` runs it launch by launch instead.
 """
 
 from __future__ import annotations
@@ -33,8 +35,9 @@ def clusters(n: int, device: str) -> list[torch.Tensor]:
     return clouds
 
 
-def pieces(front_end, previous, points: torch.Tensor, rotations: int) -> dict:
-    """The front-end's work on one sweep against the ``previous`` features, as named closures run in order."""
+def pieces(front_end, previous, points: torch.Tensor, rotations: int, graphed: bool) -> dict:
+    """The front-end's work on one sweep against the ``previous`` features, as named closures run in order; the
+    network as ``describe`` runs it on CUDA (a replayed graph) with ``graphed``, else eagerly."""
     from kdd_warp.ops.matching import mutual_pairs
 
     model, state = front_end.model, {}
@@ -45,7 +48,10 @@ def pieces(front_end, previous, points: torch.Tensor, rotations: int) -> dict:
     def network():
         p = state["pyramid"]
         with torch.no_grad():
-            state["out"] = model.forward_averaged(p, rotations) if rotations > 1 else model.forward_pyramid(p)
+            if graphed:
+                state["out"] = model.graphed(rotations)(p)
+            else:
+                state["out"] = model.forward_averaged(p, rotations) if rotations > 1 else model.forward_pyramid(p)
 
     def keypoints():
         state["features"] = front_end.select(state["pyramid"].points[0], *state["out"])
@@ -67,6 +73,7 @@ def main() -> None:
     parser.add_argument("--rotations", type=int, default=1)
     parser.add_argument("--floor", action="store_true", help="tiny clustered clouds: the host's cost alone")
     parser.add_argument("--top", type=int, default=0, help="CUDA: each piece's N costliest kernels and calls")
+    parser.add_argument("--eager", action="store_true", help="CUDA: the network eagerly, not as a replayed graph")
     args = parser.parse_args()
     from kdd_warp import OdometryConfig
     from kdd_warp.odometry.frontend import TCKDDFrontEnd
@@ -80,7 +87,7 @@ def main() -> None:
     ms: dict[str, list[float]] = defaultdict(list)
     launches: dict[str, Counter] = defaultdict(Counter)
     for i, points in enumerate(clouds[1:], 1):
-        steps = pieces(front_end, previous, points, args.rotations)
+        steps = pieces(front_end, previous, points, args.rotations, cuda and not args.eager)
         for name, step in steps.items():
             sync()
             if cuda and i == len(clouds) - 1:  # the last sweep under the profiler, piece by piece
@@ -106,7 +113,7 @@ def main() -> None:
         previous = front_end.features(points)
     total = sum(statistics.median(v) for v in ms.values())
     print(f"{args.device}: TCKDD front-end{' host floor' if args.floor else ''}, {clouds[1].shape[0]} points a sweep, "
-          f"rotations {args.rotations}, "
+          f"rotations {args.rotations}{', eager network' if args.eager or not cuda else ''}, "
           f"median of {len(ms['pyramid'])} sweeps: {total:.2f} ms")
     for name, values in ms.items():
         extra = ""

@@ -6,12 +6,16 @@ Every block maps ``(features [N_s, C_in], q_points [M, 3], s_points [N_s, 3], ne
 ``norm`` selects the feature normalisation of a block (:data:`NORMS`): ``"group"`` (GroupNorm over all rows of the
 stacked batch as one sample, the GeoTransformer convention), ``"batch"`` (BatchNorm1d over the rows), ``"layer"``
 (LayerNorm of each row) or ``None``. ``samples = S > 1`` (every block's last argument) splits the rows into ``S``
-equal consecutive samples that a GroupNorm normalises apart: ``S`` copies of one cloud in one pass.
+equal consecutive samples that a GroupNorm normalises apart: ``S`` copies of one cloud in one pass. A
+:class:`PaddedRows` there says each sample is padded after its real rows (a pyramid at fixed capacities, as a
+replayed graph needs): a GroupNorm then takes its statistics over the real rows only, so they get what an unpadded
+pass gives them.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
 from torch import nn
@@ -42,20 +46,48 @@ def make_norm(kind: str | None, channels: int) -> nn.Module:
     return nn.Identity()
 
 
-def apply_norm(norm: nn.Module, x: torch.Tensor, samples: int = 1) -> torch.Tensor:
+@dataclass(frozen=True)
+class PaddedRows:
+    """``samples`` equal consecutive samples of padded rows: in each, the rows where ``real`` (``[rows]`` bool) is
+    set, ``count`` of them (a float 0-d tensor, on the rows' device: a replayed graph reads it there)."""
+
+    samples: int
+    real: torch.Tensor
+    count: torch.Tensor
+
+
+def apply_norm(norm: nn.Module, x: torch.Tensor, samples: int | PaddedRows = 1) -> torch.Tensor:
     """``norm`` applied to ``[N, C]`` rows; a GroupNorm sees them as ``samples`` samples ``[samples, C, N /
-    samples]`` of consecutive rows (one by default)."""
+    samples]`` of consecutive rows (one by default), over their real rows only for :class:`PaddedRows` (padding
+    rows come out finite, and unused). The other norms act row by row."""
     if not isinstance(norm, nn.GroupNorm):
         return norm(x)
+    if isinstance(samples, PaddedRows):
+        return masked_group_norm(norm, x, samples)
     n, c = x.shape
     y = norm(x.t().reshape(c, samples, n // samples).transpose(0, 1))  # [samples, C, n / samples]
     return y.transpose(0, 1).reshape(c, n).t()  # column-major rows, as one sample's transposed view
 
 
+def masked_group_norm(norm: nn.GroupNorm, x: torch.Tensor, rows: PaddedRows) -> torch.Tensor:
+    """``norm`` (a GroupNorm) of each sample of ``x [S·R, C]`` with its mean and biased variance over the real rows
+    of the sample (``rows.real [R]``), as ``nn.GroupNorm`` computes them over an unpadded sample."""
+    n, c = x.shape
+    groups = norm.num_groups
+    xs = x.reshape(rows.samples, n // rows.samples, groups, c // groups)
+    real = rows.real.view(1, -1, 1, 1)
+    count = rows.count * (c // groups)
+    mean = torch.where(real, xs, 0.0).sum((1, 3), keepdim=True) / count
+    centred = xs - mean
+    variance = torch.where(real, centred.square(), 0.0).sum((1, 3), keepdim=True) / count
+    y = (centred * torch.rsqrt(variance + norm.eps)).view(n, c)
+    return y * norm.weight + norm.bias if norm.affine else y
+
+
 class Same(nn.Identity):
     """A block's missing unary (the channels already match): its input, whatever ``samples``."""
 
-    def forward(self, x: torch.Tensor, samples: int = 1) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, samples: int | PaddedRows = 1) -> torch.Tensor:
         return x
 
 
@@ -68,7 +100,7 @@ class UnaryBlock(nn.Module):
         self.norm = make_norm(norm, out_channels)
         self.activation = activation
 
-    def forward(self, x: torch.Tensor, samples: int = 1) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, samples: int | PaddedRows = 1) -> torch.Tensor:
         x = apply_norm(self.norm, self.linear(x), samples)
         return nn.functional.leaky_relu(x, NEGATIVE_SLOPE) if self.activation else x
 
@@ -101,7 +133,7 @@ class KPConvBlock(nn.Module):
         self.conv = KPConv(in_channels, out_channels, unit_kernel, radius, sigma, normalize)
         self.norm = make_norm(norm, out_channels)
 
-    def forward(self, x, q_points, s_points, neighbors, samples: int = 1):
+    def forward(self, x, q_points, s_points, neighbors, samples: int | PaddedRows = 1):
         x = apply_norm(self.norm, self.conv(x, q_points, s_points, neighbors), samples)
         return nn.functional.leaky_relu(x, NEGATIVE_SLOPE)
 
@@ -133,7 +165,11 @@ class ResidualBlock(nn.Module):
         self.shortcut = UnaryBlock(in_channels, out_channels, activation=False, norm=norm) \
             if in_channels != out_channels else Same()
 
-    def forward(self, x, q_points, s_points, neighbors, samples: int = 1):
-        y = self.unary2(self.conv(self.unary1(x, samples), q_points, s_points, neighbors, samples), samples)
+    def forward(self, x, q_points, s_points, neighbors, samples: int | PaddedRows = 1,
+                support_samples: int | PaddedRows | None = None):
+        """``support_samples``: the support rows' (the input's), when they differ from the queries' (strided and
+        padded)."""
+        x_samples = samples if support_samples is None else support_samples
+        y = self.unary2(self.conv(self.unary1(x, x_samples), q_points, s_points, neighbors, samples), samples)
         shortcut = self.shortcut(max_pool(x, neighbors) if self.strided else x, samples)
         return nn.functional.leaky_relu(y + shortcut, NEGATIVE_SLOPE)

@@ -46,13 +46,39 @@ PRESETS = {
 class Pyramid:
     """Per level: ``points [N_l, 3]`` float32, ``lengths`` (host ints per cloud), ``neighbors [N_l, H_l]``;
     between levels: ``pools[l] [N_{l+1}, H_{l+1}]`` into level ``l`` and ``upsamples[l] [N_l, 1]`` into
-    level ``l+1``. All index tensors are int64 on the points' device, padded with the support count."""
+    level ``l+1``. All index tensors are int64 on the points' device, padded with the support count. ``real``
+    (``[LEVELS]`` int64 on the device, or None): a pyramid :meth:`padded` to fixed level sizes, whose level ``l``
+    holds ``real[l]`` points and then padding rows (at the origin, no neighbours, never a neighbour)."""
 
     points: list[torch.Tensor]
     lengths: list[list[int]]
     neighbors: list[torch.Tensor]
     pools: list[torch.Tensor]
     upsamples: list[torch.Tensor]
+    real: torch.Tensor | None = None
+
+    def padded(self, capacities: list[int]) -> Pyramid:
+        """This one-cloud pyramid with level ``l`` padded to ``capacities[l]`` rows (at least its size), the index
+        tables' padding value moved to the new sizes (see ``real``)."""
+        sizes = [p.shape[0] for p in self.points]
+        device = self.points[0].device
+
+        def table(index: torch.Tensor, rows: int, supports: int, capacity: int) -> torch.Tensor:
+            out = index.new_full((rows, index.shape[1]), capacity)
+            out[:index.shape[0]] = torch.where(index == supports, capacity, index)
+            return out
+
+        points = []
+        for p, capacity in zip(self.points, capacities, strict=True):
+            out = p.new_zeros((capacity, 3))
+            out[:p.shape[0]] = p
+            points.append(out)
+        c = capacities
+        return Pyramid(points, [[size] for size in c],
+                       [table(n, c[l], sizes[l], c[l]) for l, n in enumerate(self.neighbors)],
+                       [table(n, c[l + 1], sizes[l], c[l]) for l, n in enumerate(self.pools)],
+                       [table(n, c[l], sizes[l + 1], c[l + 1]) for l, n in enumerate(self.upsamples)],
+                       torch.tensor(sizes, dtype=torch.int64).to(device, non_blocking=True))
 
     def turned(self, rotations: int) -> Pyramid:
         """``rotations`` copies of this one-cloud pyramid stacked, copy ``r`` turned about z by ``2·pi·r /
@@ -71,7 +97,7 @@ class Pyramid:
                        [lengths * rotations for lengths in self.lengths],
                        [stacked(n, sizes[l]) for l, n in enumerate(self.neighbors)],
                        [stacked(n, sizes[l]) for l, n in enumerate(self.pools)],
-                       [stacked(n, sizes[l + 1]) for l, n in enumerate(self.upsamples)])
+                       [stacked(n, sizes[l + 1]) for l, n in enumerate(self.upsamples)], self.real)
 
 
 def get_preset(preset: str | Preset) -> Preset:

@@ -25,12 +25,14 @@ import torch
 from torch import nn
 
 from .._checks import check_device, check_int, check_lengths, check_memory, check_points, check_positive
-from .blocks import KPConvBlock, ResidualBlock, UnaryBlock, nearest_upsample
+from .blocks import KPConvBlock, PaddedRows, ResidualBlock, UnaryBlock, nearest_upsample
+from .graphed import GraphedNetwork
 from .kernel_points import MAX_KERNEL_SIZE, kernel_points
 from .pyramid import LEVELS, PRESETS, Pyramid, build_pyramid, get_preset
 
 WEIGHTS = Path(__file__).parent / "weights"  # the checkpoints the package ships
 SIGMA_FLOOR = 1e-3
+CUDA_GRAPHS = True  # describe() on CUDA replays the network as a graph (models/graphed.py)
 FORMAT = "kdd_warp.tckdd/1"
 
 
@@ -129,23 +131,28 @@ class TCKDD(nn.Module):
 
     def forward_pyramid(self, pyramid: Pyramid, samples: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
         """``(descriptors [N0, D], saliency [N0])`` on the pyramid's level-0 points; ``samples`` equal copies of one
-        cloud stacked (:meth:`~.pyramid.Pyramid.turned`) are normalised apart."""
+        cloud stacked (:meth:`~.pyramid.Pyramid.turned`) are normalised apart, over their real rows in a
+        :meth:`~.pyramid.Pyramid.padded` pyramid (no host read: a replayed graph runs it)."""
         p = pyramid.points
+        rows = [samples] * LEVELS
+        if pyramid.real is not None:
+            rows = [PaddedRows(samples, torch.arange(p[level].shape[0] // samples, device=p[level].device)
+                               < pyramid.real[level], pyramid.real[level].float()) for level in range(LEVELS)]
         x = torch.ones(p[0].shape[0], 1, device=p[0].device)
         skips = []
         for level, blocks in enumerate(self.encoder):
             for i, block in enumerate(blocks):
                 if level > 0 and i == 0:
-                    x = block(x, p[level], p[level - 1], pyramid.pools[level - 1], samples)
+                    x = block(x, p[level], p[level - 1], pyramid.pools[level - 1], rows[level], rows[level - 1])
                 else:
-                    x = block(x, p[level], p[level], pyramid.neighbors[level], samples)
+                    x = block(x, p[level], p[level], pyramid.neighbors[level], rows[level])
             skips.append(x)
         for level in range(LEVELS - 2, -1, -1):
             x = self.decoder[level](torch.cat([nearest_upsample(x, pyramid.upsamples[level]), skips[level]], 1),
-                                    samples)
+                                    rows[level])
         descriptors = nn.functional.normalize(self.descriptor_head(x), dim=1)
         unary, linear = self.saliency_head
-        saliency = nn.functional.softplus(linear(unary(x, samples))[:, 0]) + SIGMA_FLOOR
+        saliency = nn.functional.softplus(linear(unary(x, rows[0]))[:, 0]) + SIGMA_FLOOR
         return descriptors, saliency
 
     @property
@@ -159,8 +166,12 @@ class TCKDD(nn.Module):
     def forward_averaged(self, pyramid: Pyramid, rotations: int) -> tuple[torch.Tensor, torch.Tensor]:
         """:meth:`forward_pyramid` averaged over ``rotations`` evenly spaced turns of the pyramid about z, the turns
         stacked into one pass."""
-        n = pyramid.points[0].shape[0]
-        descriptors, saliency = self.forward_pyramid(pyramid.turned(rotations), samples=rotations)
+        return self.forward_turned(pyramid.turned(rotations), rotations)
+
+    def forward_turned(self, turned: Pyramid, rotations: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`forward_averaged` of a pyramid already :meth:`~.pyramid.Pyramid.turned` ``rotations`` times."""
+        descriptors, saliency = self.forward_pyramid(turned, samples=rotations)
+        n = turned.points[0].shape[0] // rotations
         descriptors, saliency = descriptors.view(rotations, n, -1), saliency.view(rotations, n)
         mean_descriptor, mean_saliency = descriptors[0], saliency[0]
         for r in range(1, rotations):  # turn by turn, in order: the sum of separate passes
@@ -211,14 +222,24 @@ class TCKDD(nn.Module):
     def describe(self, points: torch.Tensor, rotations: int | None = None):
         """Evaluation-mode :meth:`forward` of one cloud averaged over ``rotations`` turns (default: the model's),
         without gradients and without changing the model (safe on a shared :func:`load_cached` model): a
-        :class:`Description`."""
+        :class:`Description`. On CUDA (with :data:`CUDA_GRAPHS`) the network runs as a replayed graph at padded
+        level sizes (:mod:`.graphed`), the same outputs up to float32 rounding."""
         pyramid = self.pyramid(points)
         rotations = self.rotations if rotations is None else rotations
-        if rotations == 1:
+        if CUDA_GRAPHS and pyramid.points[0].is_cuda and pyramid.points[0].shape[0]:
+            descriptors, saliency = self.graphed(rotations)(pyramid)
+        elif rotations == 1:
             descriptors, saliency = self.forward_pyramid(pyramid)
         else:
             descriptors, saliency = self.forward_averaged(pyramid, rotations)
         return Description(pyramid.points[0], descriptors, saliency)
+
+    def graphed(self, rotations: int) -> GraphedNetwork:
+        """This model's :class:`~.graphed.GraphedNetwork` of ``rotations`` turns (made once, kept with the model)."""
+        graphs = self.__dict__.setdefault("_graphs", {})
+        if rotations not in graphs:
+            graphs[rotations] = GraphedNetwork(self, rotations)
+        return graphs[rotations]
 
     def save(self, path: str | Path, half: bool = False) -> None:
         """``torch.save`` of the config and state (learned float tensors as fp16 with ``half``)."""
