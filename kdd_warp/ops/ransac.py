@@ -149,19 +149,28 @@ def _residuals2(transform: torch.Tensor, src: torch.Tensor, tgt: torch.Tensor) -
     return (src @ transform[:3, :3].T + transform[:3, 3] - tgt).square().sum(1)
 
 
+def inlier_mask(transform: torch.Tensor, src: torch.Tensor, tgt: torch.Tensor, inlier_threshold: float) -> torch.Tensor:
+    """``[N]`` bool: the rows whose float64 residual under ``transform`` is below ``inlier_threshold``."""
+    return _residuals2(transform, src, tgt) < inlier_threshold**2
+
+
 def refine(
-    transform: torch.Tensor, src: torch.Tensor, tgt: torch.Tensor, inlier_threshold: float, iterations: int
+    transform: torch.Tensor, src: torch.Tensor, tgt: torch.Tensor, inlier_threshold: float, iterations: int,
+    start: tuple[torch.Tensor, int] | None = None,
 ) -> Refit:
     """Refit (Kabsch) on the inliers, up to ``iterations`` times: a refit is accepted only when its inlier set is
     at least as large (a refit that loses inliers is discarded and the loop stops), and the loop stops when the set
-    is unchanged."""
+    is unchanged. ``start``: ``transform``'s :func:`inlier_mask` and its count, when the caller has read it."""
     threshold2 = inlier_threshold**2
-    mask = _residuals2(transform, src, tgt) < threshold2
-    count = int(mask.sum()) if iterations else 0
+    if start is None:
+        mask = inlier_mask(transform, src, tgt, inlier_threshold)
+        start = mask, int(mask.sum()) if iterations else 0
+    mask, count = start
     for _ in range(iterations):
         if count < 3:
             break
-        candidate = kabsch(src[mask], tgt[mask])
+        rows = torch.nonzero_static(mask, size=count)[:, 0]  # the count is known: no host read for the size
+        candidate = kabsch(src[rows], tgt[rows])
         new_mask = _residuals2(candidate, src, tgt) < threshold2
         new_count, changed = torch.stack([new_mask.sum(), (new_mask != mask).sum()]).tolist()  # one host read
         if new_count < count:
@@ -191,15 +200,17 @@ def ransac(
     counts = score_hypotheses(rotations, translations, valid, src.float().contiguous(), tgt.float().contiguous(),
                               inlier_threshold)
     best = torch.argmax(counts)  # the first maximum: ties go to the lowest hypothesis index
-    best, best_count, valid_count = torch.stack([best, counts[best].long(), valid.sum()]).tolist()  # one host read
+    start = torch.eye(4, dtype=torch.float64, device=src.device)
+    start[:3, :3], start[:3, 3] = rotations[best], translations[best]
+    mask = inlier_mask(start, src, tgt, inlier_threshold)  # the refinement's start, read with the best
+    best, best_count, valid_count, count = torch.stack([best, counts[best].long(), valid.sum(),
+                                                        mask.sum()]).tolist()  # one host read
     t2 = time.perf_counter()
     info.update(best_hypothesis=best, best_count=best_count, valid_hypotheses=valid_count)
     info["timings"].update(hypothesize=t1 - t0, score=t2 - t1)
     if info["best_count"] == 0:
         return RansacFit(None, torch.zeros(src.shape[0], dtype=torch.bool, device=src.device), info)
-    start = torch.eye(4, dtype=torch.float64, device=src.device)
-    start[:3, :3], start[:3, 3] = rotations[best], translations[best]
-    refit = refine(start, src, tgt, inlier_threshold, refine_iterations)
+    refit = refine(start, src, tgt, inlier_threshold, refine_iterations, (mask, count if refine_iterations else 0))
     info["timings"]["refine"] = time.perf_counter() - t2
     return RansacFit(refit.transform, refit.inliers, info)
 
@@ -217,11 +228,15 @@ def ransac_matches(
         _frame.centre(*box) for box in _frame.many_bounds([src, tgt], ["src_points", "tgt_points"]))
     src, tgt = _frame.local(src, o_src, torch.float64), _frame.local(tgt, o_tgt, torch.float64)
     fit = ransac(src, tgt, n_hypotheses, sample_size, inlier_threshold, edge_ratio, seed, refine_iterations)
-    if fit.transform is None or int(fit.inliers.sum()) < 3:
+    if fit.transform is None:
         return MatchFit(None, fit.inliers, 0.0, fit.info)
-    rmse = float(_residuals2(fit.transform, src[fit.inliers], tgt[fit.inliers]).mean().sqrt())
-    T = _frame.translation(o_tgt) @ fit.transform.cpu().numpy() @ _frame.translation(-np.asarray(o_src))
-    return MatchFit(T, fit.inliers, rmse, fit.info)
+    count = fit.inliers.sum()
+    rmse = (torch.where(fit.inliers, _residuals2(fit.transform, src, tgt), 0.0).sum() / count).sqrt()
+    found = torch.cat([count[None].double(), rmse[None], fit.transform.flatten()]).cpu().numpy()
+    if found[0] < 3:  # one host read: the inliers, their RMSE and the transform
+        return MatchFit(None, fit.inliers, 0.0, fit.info)
+    T = _frame.translation(o_tgt) @ found[2:].reshape(4, 4) @ _frame.translation(-np.asarray(o_src))
+    return MatchFit(T, fit.inliers, float(found[1]), fit.info)
 
 
 def ransac_register(
