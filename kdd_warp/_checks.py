@@ -45,6 +45,22 @@ def check_tensor(name: str, t, dtypes=FLOAT_DTYPES, ndim: int | None = None, fin
     return t
 
 
+def check_values(finite: dict[str, torch.Tensor], conditions: tuple[tuple[torch.Tensor, str], ...] = ()) -> None:
+    """Value checks of an op's inputs (on one device) in one host read: each tensor of ``finite`` free of NaN and inf
+    (``ValueError`` naming the first that is not), then each ``(flag, message)`` of ``conditions`` (a 0-d bool
+    tensor) true (``ValueError(message)`` for the first that is not)."""
+    flags = [torch.isfinite(t).all() for t in finite.values()] + [flag for flag, _ in conditions]
+    if not flags:
+        return
+    ok = torch.stack(flags).tolist()
+    for name, good in zip(finite, ok, strict=False):
+        if not good:
+            raise ValueError(f"{name} contains NaN or inf")
+    for (_, message), good in zip(conditions, ok[len(finite):], strict=True):
+        if not good:
+            raise ValueError(message)
+
+
 def check_points(name: str, t, finite: bool = True) -> torch.Tensor:
     """A float32/float64 ``[N, 3]`` tensor, finite unless ``finite`` is off (see :func:`check_tensor`)."""
     check_tensor(name, t, FLOAT_DTYPES, ndim=2, finite=finite)

@@ -17,7 +17,7 @@ import torch
 import warp as wp
 
 from .. import _frame, _warp
-from .._checks import check_points, check_positive, check_same_device, check_transform
+from .._checks import check_points, check_positive, check_same_device, check_transform, check_values
 from ..kernels import icp as K
 from ..result import RegistrationResult
 from ..structures import gauss_newton
@@ -156,8 +156,8 @@ def icp(
         empty cloud gives ``converged=False`` with the last finite estimate. ``info`` holds ``iterations`` and
         ``degenerate``.
     """
-    check_points("source", source)
-    check_points("target", target)
+    check_points("source", source, finite=False)  # the bounds read below checks them
+    check_points("target", target, finite=False)
     if target_normals is not None:
         check_points("target_normals", target_normals)
     check_same_device(source=source, target=target, target_normals=target_normals)
@@ -173,6 +173,7 @@ def icp(
         "max_iterations", check_positive("max_iterations", max_iterations, integer=True))
     tolerance = check_positive("tolerance", tolerance)
     if source.shape[0] == 0 or target.shape[0] == 0:
+        check_values({"source": source, "target": target})  # no bounds to read
         return RegistrationResult(transformation=T0, info={"iterations": 0, "degenerate": True})
     start = time.perf_counter()
     origin = _frame.centre(*_frame.many_bounds([source, target], ["source", "target"])[1])  # the target's centre

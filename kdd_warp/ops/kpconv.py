@@ -22,6 +22,7 @@ from .._checks import (
     check_same_device,
     check_same_dtype,
     check_tensor,
+    check_values,
 )
 from ..kernels import kpconv as K
 
@@ -162,19 +163,6 @@ def convolve(
                          features.contiguous(), kernel_points.contiguous(), weights.contiguous(), sigma, scale)
 
 
-def _check_values(named: dict[str, torch.Tensor], neighbors: torch.Tensor, n: int) -> None:
-    """The value checks in one host read: the float tensors finite, the neighbour rows in ``[0, n]``."""
-    flags = [torch.isfinite(t).all() for t in named.values()]
-    if neighbors.numel():
-        flags += [neighbors.min() >= 0, neighbors.max() <= n]
-    ok = torch.stack(flags).tolist()
-    for name, finite in zip(named, ok, strict=False):
-        if not finite:
-            raise ValueError(f"{name} contains NaN or inf")
-    if not all(ok[len(named):]):
-        raise ValueError(f"neighbors must index s_points in [0, {n}] ({n} = padding)")
-
-
 def _check_inputs(q_points, s_points, neighbors, features, kernel_points, weights, normalize) -> None:
     check_points("q_points", q_points, finite=False)
     check_points("s_points", s_points, finite=False)
@@ -202,8 +190,11 @@ def _check_inputs(q_points, s_points, neighbors, features, kernel_points, weight
         )
     if normalize not in NORMALIZE:
         raise ValueError(f"normalize must be one of {NORMALIZE}, got {normalize!r}")
-    _check_values({"q_points": q_points, "s_points": s_points, "kernel_points": kernel_points, "features": features,
-                   "weights": weights}, neighbors, n)
+    in_range = () if not neighbors.numel() else (
+        ((neighbors.min() >= 0) & (neighbors.max() <= n), f"neighbors must index s_points in [0, {n}] ({n} = padding)"),
+    )
+    check_values({"q_points": q_points, "s_points": s_points, "kernel_points": kernel_points, "features": features,
+                  "weights": weights}, in_range)
 
 
 def kpconv(

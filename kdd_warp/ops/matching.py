@@ -21,7 +21,14 @@ from typing import NamedTuple
 
 import torch
 
-from .._checks import check_bool, check_positive, check_same_device, check_same_dtype, check_tensor
+from .._checks import (
+    check_bool,
+    check_positive,
+    check_same_device,
+    check_same_dtype,
+    check_tensor,
+    check_values,
+)
 
 METRICS = ("l2", "cosine")
 TILE_ELEMENTS = 1 << 20  # 4 MB of float32 scores: 3x faster than 2^24 at 5000 x 5000 (bench/RESULTS.md)
@@ -39,9 +46,10 @@ class NearestPairs(NamedTuple):
 
 
 def _check_inputs(desc_src, desc_tgt, metric, max_distance) -> float | None:
-    check_tensor("desc_src", desc_src, ndim=2)
-    check_tensor("desc_tgt", desc_tgt, ndim=2)
+    check_tensor("desc_src", desc_src, ndim=2, finite=False)
+    check_tensor("desc_tgt", desc_tgt, ndim=2, finite=False)
     check_same_device(desc_src=desc_src, desc_tgt=desc_tgt)
+    check_values({"desc_src": desc_src, "desc_tgt": desc_tgt})  # one host read for both
     check_same_dtype(desc_src=desc_src, desc_tgt=desc_tgt)
     if desc_src.shape[1] != desc_tgt.shape[1]:
         raise ValueError(

@@ -19,6 +19,7 @@ from .._checks import (
     check_positive,
     check_same_device,
     check_tensor,
+    check_values,
 )
 from ..kernels import ransac as K
 from ..result import RegistrationResult
@@ -70,20 +71,20 @@ def _sync(t: torch.Tensor) -> None:
 
 
 def _check_inputs(src_points, tgt_points, correspondences) -> None:
-    check_points("src_points", src_points)
-    check_points("tgt_points", tgt_points)
+    """Shapes, dtypes and devices, then the values (finite points, indices in range) in one host read."""
+    check_points("src_points", src_points, finite=False)
+    check_points("tgt_points", tgt_points, finite=False)
     check_tensor("correspondences", correspondences, (torch.int32, torch.int64), ndim=2)
     check_same_device(src_points=src_points, tgt_points=tgt_points, correspondences=correspondences)
     if correspondences.shape[1] != 2:
         raise ValueError(f"correspondences must have shape [C, 2], got {tuple(correspondences.shape)}")
-    if correspondences.shape[0] == 0:
-        return
-    if int(correspondences.min()) < 0:
-        raise ValueError("correspondences holds negative indices")
-    if int(correspondences[:, 0].max()) >= src_points.shape[0]:
-        raise ValueError(f"correspondences[:, 0] indexes past src_points ({src_points.shape[0]} rows)")
-    if int(correspondences[:, 1].max()) >= tgt_points.shape[0]:
-        raise ValueError(f"correspondences[:, 1] indexes past tgt_points ({tgt_points.shape[0]} rows)")
+    in_range = () if correspondences.shape[0] == 0 else (
+        (correspondences.min() >= 0, "correspondences holds negative indices"),
+        (correspondences[:, 0].max() < src_points.shape[0],
+         f"correspondences[:, 0] indexes past src_points ({src_points.shape[0]} rows)"),
+        (correspondences[:, 1].max() < tgt_points.shape[0],
+         f"correspondences[:, 1] indexes past tgt_points ({tgt_points.shape[0]} rows)"))
+    check_values({"src_points": src_points, "tgt_points": tgt_points}, in_range)
 
 
 def hypothesis_bytes(sample_size: int) -> int:
