@@ -16,6 +16,7 @@ import math
 import warnings
 
 import torch
+import warp as wp
 
 from .pyramid import LEVELS, Pyramid
 
@@ -75,15 +76,18 @@ class GraphedNetwork:
         capture fails."""
         stream = torch.cuda.Stream(self._inputs.points[0].device)
         stream.wait_stream(torch.cuda.current_stream())
-        with torch.cuda.stream(stream):
-            self._forward()
-        torch.cuda.current_stream().wait_stream(stream)
         graph = torch.cuda.CUDAGraph()
-        try:
-            with torch.cuda.graph(graph, stream=stream, capture_error_mode="thread_local"):
-                self._outputs = self._forward()
-        except RuntimeError as err:
-            warnings.warn(f"TCKDD's CUDA graph capture failed ({err}); its forward runs eagerly", stacklevel=3)
-            return None
+        # Warp's current stream is the capture stream before the capture starts, so the Warp launches inside switch
+        # no stream (a switch makes the new stream wait on an event of the old one: not in a capture)
+        with wp.ScopedStream(wp.stream_from_torch(stream)):
+            with torch.cuda.stream(stream):
+                self._forward()
+            torch.cuda.current_stream().wait_stream(stream)
+            try:
+                with torch.cuda.graph(graph, stream=stream, capture_error_mode="thread_local"):
+                    self._outputs = self._forward()
+            except RuntimeError as err:
+                warnings.warn(f"TCKDD's CUDA graph capture failed ({err}); its forward runs eagerly", stacklevel=3)
+                return None
         self.captures += 1
         return graph
