@@ -98,14 +98,16 @@ def eigenvalue_range(A: wp.spatial_matrixd):
 
 
 @wp.func
-def positive_definite(A: wp.spatial_matrixd, shift: wp.float64) -> bool:
-    """Whether ``A − shift·I`` (symmetric) has a Cholesky factor: every pivot positive."""
+def cholesky_factor(A: wp.spatial_matrixd, shift: wp.float64):
+    """``(L, ok)``: the Cholesky factor of the symmetric ``A − shift·I`` in the lower triangle of ``L`` (the upper
+    one is ``A``'s), and whether every pivot was positive (a failed pivot's ``sqrt`` is NaN)."""
+    ok = bool(True)
     for j in range(6):
         d = A[j, j] - shift
         for k in range(j):
             d -= A[j, k] * A[j, k]
         if not d > wp.float64(0.0):
-            return False
+            ok = False
         d = wp.sqrt(d)
         A[j, j] = d
         for i in range(j + 1, 6):
@@ -113,7 +115,7 @@ def positive_definite(A: wp.spatial_matrixd, shift: wp.float64) -> bool:
             for k in range(j):
                 v -= A[i, k] * A[j, k]
             A[i, j] = v / d
-    return True
+    return A, ok
 
 
 @wp.func
@@ -126,26 +128,18 @@ def degenerate(A: wp.spatial_matrixd, rank_tol: wp.float64) -> bool:
     trace = wp.float64(0.0)
     for p in range(6):
         trace += A[p, p]
-    if trace > wp.float64(0.0) and positive_definite(A, wp.float64(2.0) * rank_tol * trace):
-        return False
+    if trace > wp.float64(0.0):
+        _, full_rank = cholesky_factor(A, wp.float64(2.0) * rank_tol * trace)
+        if full_rank:
+            return False
     lo, hi = eigenvalue_range(A)
     return not hi > wp.float64(0.0) or lo <= rank_tol * hi
 
 
 @wp.func
 def cholesky_solve(A: wp.spatial_matrixd, b: wp.spatial_vectord):
-    """``A⁻¹b`` for a symmetric positive definite ``A`` (``L Lᵀ`` in place of ``A``'s lower triangle)."""
-    for j in range(6):
-        d = A[j, j]
-        for k in range(j):
-            d -= A[j, k] * A[j, k]
-        d = wp.sqrt(d)
-        A[j, j] = d
-        for i in range(j + 1, 6):
-            v = A[i, j]
-            for k in range(j):
-                v -= A[i, k] * A[j, k]
-            A[i, j] = v / d
+    """``A⁻¹b`` for a symmetric positive definite ``A`` (its :func:`cholesky_factor` ``L Lᵀ``)."""
+    A, _ = cholesky_factor(A, wp.float64(0.0))
     x = b
     for i in range(6):  # L y = b
         v = x[i]
