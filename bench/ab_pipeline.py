@@ -10,7 +10,8 @@ a ``.npz``. Generate the sequence once, run the script under each checkout's int
 
 ``record`` runs the odometry once per scenario (every mode and schedule, with and without timestamps, a sensor
 dropout, a 10 m jump, a degraded start, a non-default config) on the same generated sequence and writes every pose,
-every ``FrameRecord`` field and the final map; ``same`` compares two recordings array by array (no timings)::
+every ``FrameRecord`` field and the final map; ``same`` compares two recordings array by array (no timings; the map
+as its set of points, whatever the table's slot order)::
 
     python bench/ab_pipeline.py record A.npz
     python bench/ab_pipeline.py same A.npz B.npz     # arrays compared, largest difference, names that differ
@@ -142,6 +143,8 @@ def same(a: Path, b: Path) -> None:
     worst, differ = 0.0, []
     for name in before.files:
         x, y = before[name], after[name]
+        if name.endswith("/map") and x.ndim == 2:  # the map's contents: its points in any slot order
+            x, y = (v[np.lexsort(v.T[::-1])] for v in (x, y))
         if x.shape != y.shape or x.dtype != y.dtype:
             differ.append(f"{name} (shape/dtype)")
             continue

@@ -132,6 +132,27 @@ def test_inserts_without_reads_match_the_reference(device):
     assert skipped >= 8 and len(capacities) >= 2  # both paths ran: inserts without a read, and growth
 
 
+def test_load_check_later_stores_the_same_map(device):
+    """The odometry's integrate leaves the load check for the claims it reads with its next Gauss-Newton result
+    (``later``, then ``note_claims``): the map stores what checking at once stores, room for every point keeps each
+    claim below the hard limit (none refused), and the load is back under 0.5 after each count."""
+    rng = np.random.default_rng(8)
+    now, later = (VoxelHashMap(voxel_size=0.5, max_points_per_voxel=5, initial_capacity=256, device=device)
+                  for _ in range(2))
+    for step in range(16):
+        pts = torch.tensor(rng.uniform(-5, 5, (150, 3)) + [0.3 * step, 0.0, 0.0], device=device)
+        pose = se3_exp(np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.02 * step]))
+        now.integrate(pts, pose)
+        later.integrate(pts, pose, later=True)
+        assert int(later.claims[0]) <= 0.75 * later.capacity
+        later.note_claims(int(later.claims[0]))
+        assert int(later.claims[0]) <= 0.5 * later.capacity and int(now.claims[0]) <= 0.5 * now.capacity
+        np.testing.assert_array_equal(sorted_rows(later.points().cpu().numpy()),
+                                      sorted_rows(now.points().cpu().numpy()))
+        assert later.num_voxels == now.num_voxels and later.num_surfels == now.num_surfels
+    assert later.capacity > 256
+
+
 def test_insert_keeps_every_point_when_voxels_have_room(device):
     rng = np.random.default_rng(1)
     pts = rng.uniform(-50, 50, (5000, 3)).astype(np.float32)

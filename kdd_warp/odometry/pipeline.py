@@ -180,7 +180,7 @@ class KDDOdometry:
                 with stage(sweep.timings, "update"):  # the bootstrap's target, threshold and motion model, the map
                     frame = self._update(sweep, best, pose, keep=not lost and not unexplained)
                     if frame is not None:
-                        self.map.integrate(frame, pose, self._uncertainty(frame))
+                        self.map.integrate(frame, pose, self._uncertainty(frame), later=True)
             return self._record(sweep, best, pose, lost, unexplained)
 
     # -- steps ---------------------------------------------------------------------------------------------
@@ -255,7 +255,9 @@ class KDDOdometry:
                         self.config.validation.guess_support_radius)
         system = self.map.icp_launcher(self._scan, self._gauss_newton)  # the same buffers sweep after sweep:
         gn = self._gauss_newton.run(system.launch, self.map.local_pose(candidate.start), c.max_iterations,
-                                    c.tolerance, key=system.key, support=system.support)  # the captured run replayed
+                                    c.tolerance, key=system.key, support=system.support,
+                                    also_read=self.map.claims)  # the captured run replayed, the map's claims read
+        self.map.note_claims(gn.also_read[0])  # with it: its load check (the last insert left it for this read)
         return self._icp_pose(candidate, gn)
 
     def _icp_pose(self, candidate: Candidate, gn: GaussNewtonResult) -> np.ndarray | None:

@@ -102,7 +102,8 @@ class SystemSums:
 @dataclass
 class GaussNewtonResult:
     """A run's end: its transform, steps, how it stopped, its pairs at the last system launch and, when the run
-    counted it (``support``), the pairs at the end transform by the support rule (else 0)."""
+    counted it (``support``), the pairs at the end transform by the support rule (else 0); ``also_read`` the values
+    of the caller's tensor read with it (None when none was given)."""
 
     transform: np.ndarray
     iterations: int
@@ -110,6 +111,7 @@ class GaussNewtonResult:
     degenerate: bool
     pairs: int
     support: int = 0
+    also_read: list | None = None
 
 
 class DeviceGaussNewton:
@@ -154,12 +156,14 @@ class DeviceGaussNewton:
         return self._sums.read()
 
     def run(self, launch_system: Callable[[], None], init: np.ndarray, max_iterations: int, tolerance: float,
-            key: Hashable | None = None, support: Callable[[], None] | None = None) -> GaussNewtonResult:
+            key: Hashable | None = None, support: Callable[[], None] | None = None,
+            also_read: torch.Tensor | None = None) -> GaussNewtonResult:
         """Iterate ``launch_system()`` (one system launch on these buffers) and the step kernel from ``init``
         until convergence, degeneracy or ``max_iterations`` (< 2³¹: the step kernel takes an int32), then launch
         ``support()`` (a system launch on ``support_buffers``) once if given, as one captured graph and one read.
         ``key``: equal to the last run's when the launches read the same buffers (whose contents may change), so
-        that run's graph is replayed; None captures anew."""
+        that run's graph is replayed; None captures anew. ``also_read``: a small device tensor of the caller's
+        (e.g. the map's claimed slots) read in the same host read, after the run."""
         _frame.check_iterations("max_iterations", max_iterations)
         graph_key = None if key is None else (key, int(max_iterations), float(tolerance), support is not None)
         self._reset(init, support is not None)
@@ -169,10 +173,13 @@ class DeviceGaussNewton:
                 self._graph = self._capture(device, launch_system, int(max_iterations), float(tolerance), support)
                 self._graph_key = graph_key
             wp.capture_launch(self._graph)
-        state, transform, supported = _warp.to_host(self._state, self._transform.tensor[0], self._support.pairs)
+        extra = () if also_read is None else (also_read,)
+        state, transform, supported, *read = _warp.to_host(self._state, self._transform.tensor[0],
+                                                           self._support.pairs, *extra)
         iterations, status, pairs = state.tolist()
         return GaussNewtonResult(transform.numpy().copy(), iterations, status == int(K.CONVERGED),
-                                 status == int(K.DEGENERATE), pairs, int(supported) if support is not None else 0)
+                                 status == int(K.DEGENERATE), pairs, int(supported) if support is not None else 0,
+                                 read[0].tolist() if read else None)
 
     def _capture(self, device: str, launch_system: Callable[[], None], max_iterations: int, tolerance: float,
                  support: Callable[[], None] | None) -> wp.Graph:

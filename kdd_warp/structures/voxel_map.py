@@ -356,34 +356,76 @@ class VoxelHashMap:
                      / self.voxel_size)
 
     def insert_moved(self, points: torch.Tensor, uncertainty: torch.Tensor | None = None,
-                         transform: np.ndarray | None = None) -> None:
+                     transform: np.ndarray | None = None, later: bool = False) -> None:
         """Unchecked core of :meth:`insert` (the pipeline's hot path): float32-safe ``points`` (e.g. sensor frame)
-        moved by ``transform`` (4×4 ``T_world_sensor``, default identity)."""
+        moved by ``transform`` (4×4 ``T_world_sensor``, default identity); ``later``: see :meth:`_insert`."""
         T = np.eye(4) if transform is None else np.asarray(transform, dtype=np.float64)
-        self._insert(points.float().contiguous(), uncertainty, self.local_pose(T))
+        self._insert(points.float().contiguous(), uncertainty, self.local_pose(T), later)
 
-    def _insert(self, p32: torch.Tensor, uncertainty: torch.Tensor | None, transform: np.ndarray) -> None:
+    def _insert(self, p32: torch.Tensor, uncertainty: torch.Tensor | None, transform: np.ndarray,
+                later: bool = False) -> None:
         """Insert float32 ``p32`` moved by ``transform`` into the local frame: keys per point, a stable sort by key,
         then one thread per voxel adds its points in point order (the contents do not depend on the schedule). The
-        first pass is a replayed graph; points refused for lack of space retry in a table at least twice as large.
+        first pass is a replayed graph.
 
-        The pass reads its refusals and the claimed slots back only when the host's bound on the claims (the last
-        count read, plus a slot per point inserted since) may pass the load limit: below it no claim is refused and
-        no rehash is due, so most sweeps insert with no host read and the table is the same."""
+        The host keeps a bound on the claimed slots (the last count it learnt, plus a slot per point inserted since).
+        An insert no larger than the table first makes room for each of its points to open a voxel below the hard
+        limit (growing for the live voxels and the points when the exact count leaves too little: BatchVoxelMap's
+        rule), so no claim can be refused and the pass reads nothing back. A larger one reads its refusals and
+        retries them in a table at least twice as large. The load check (:meth:`_check_load`) follows at once, or
+        with ``later`` (the odometry, which reads the count with its next Gauss-Newton result, :meth:`note_claims`)
+        at that read or the next insert. The contents are the same whichever way: only the table's layout differs."""
         n = p32.shape[0]
         if n:
-            self._launch_first_pass(p32, uncertainty, transform)
-            self._used_bound += n
-            if self._used_bound > LOAD_LIMIT * self.capacity:
+            self._check_load()
+            if self._room_for(n):
+                self._launch_first_pass(p32, uncertainty, transform)
+                self._used_bound += n
+                if not later:
+                    self._check_load()
+            else:  # claims may be refused: read them, retry those points in a grown table
+                self._launch_first_pass(p32, uncertainty, transform)
                 buffers = self._insert_buffers
                 refusals, used = _warp.to_host(torch.cat([buffers.refusals, self._t["used"]]))[0].tolist()
                 if refusals:
                     order = torch.nonzero(buffers.refused[:n], as_tuple=True)[0]  # in point order
                     used = self._retry(order, buffers.keys[:n], buffers.moved[:n], uncertainty)
-                self._used_bound = used
-                if used > LOAD_LIMIT * self.capacity:
-                    self._grow_for(self.num_voxels)  # the live voxels: fewer than the claims, the bound holds
+                self.note_claims(used)
         self._fit_surfels()
+
+    def _room_for(self, n: int) -> bool:
+        """Whether each of ``n`` more points can open a voxel below the hard limit, after growing the table for them
+        where ``n`` is no larger than it (a read of the count where the bound is not enough, and at a growth)."""
+        room = int(HARD_LIMIT * self.capacity)
+        if self._used_bound + n <= room:
+            return True
+        self._used_bound = int(self._t["used"][0])
+        if self._used_bound + n > room and n <= self.capacity:
+            live = self.num_voxels
+            self._grow_for(live + n)
+            self._used_bound = live  # a rehash claims a slot per live voxel
+        return self._used_bound + n <= int(HARD_LIMIT * self.capacity)
+
+    @property
+    def claims(self) -> torch.Tensor:
+        """The table's claimed slots (live voxels and tombstones), a 1-element int32 tensor on the device: for a
+        caller to read along with its own values and pass to :meth:`note_claims`."""
+        return self._t["used"]
+
+    def note_claims(self, claims: int) -> None:
+        """The claimed slots of the current table, read by the caller since the last change (:attr:`claims`): the
+        host's bound becomes exact, and a table past the load limit grows."""
+        self._used_bound = int(claims)
+        self._check_load()
+
+    def _check_load(self) -> None:
+        """Grow a table whose claims may be past the load limit (read when the bound alone cannot tell)."""
+        if self._used_bound > LOAD_LIMIT * self.capacity:
+            self._used_bound = int(self._t["used"][0])
+            if self._used_bound > LOAD_LIMIT * self.capacity:
+                live = self.num_voxels
+                self._grow_for(live)
+                self._used_bound = live  # a rehash claims a slot per live voxel
 
     def _rule(self) -> K.InsertRule:
         rule = K.InsertRule()
@@ -464,12 +506,14 @@ class VoxelHashMap:
         self._check_insert(points, uncertainty)
         self.integrate(points, check_transform("pose", pose), uncertainty)
 
-    def integrate(self, points: torch.Tensor, pose: np.ndarray, uncertainty: torch.Tensor | None = None) -> None:
-        """Unchecked core of :meth:`update` (the pipeline's hot path): integrate a sweep into the map."""
+    def integrate(self, points: torch.Tensor, pose: np.ndarray, uncertainty: torch.Tensor | None = None,
+                  later: bool = False) -> None:
+        """Unchecked core of :meth:`update` (the pipeline's hot path): integrate a sweep into the map; ``later``:
+        the load check waits for :meth:`note_claims` (see :meth:`_insert`)."""
         if np.linalg.norm(pose[:3, 3] - self.origin) > self.recenter_distance:
             self.recenter(pose[:3, 3])
         if points.shape[0]:
-            self.insert_moved(points, uncertainty, pose)
+            self.insert_moved(points, uncertainty, pose, later)
         self.remove_far(pose[:3, 3])
 
     # -- queries -------------------------------------------------------------------------------------------
