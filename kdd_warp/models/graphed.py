@@ -1,7 +1,7 @@
 """TCKDD's evaluation forward replayed as one CUDA graph: the network's ~600 launches a sweep become one.
 
 A graph's shapes are fixed and the pyramid's level sizes change from sweep to sweep, so the pyramid is padded
-(:meth:`~.pyramid.Pyramid.padded`) to per-level capacities that only grow (a quarter over the level that outgrew
+(:meth:`~.pyramid.Pyramid.padded`) to per-level capacities that only grow (an eighth over the level that outgrew
 them), copied into the graph's static inputs and the graph replayed. GroupNorm takes its statistics over the real
 rows (:class:`~.blocks.PaddedRows`), padding rows have no neighbours and are nobody's neighbour, so the real rows
 get what an unpadded pass gives them, up to float32 summation order. A sweep that outgrows a capacity captures
@@ -20,7 +20,7 @@ import warp as wp
 
 from .pyramid import LEVELS, Pyramid
 
-HEADROOM = 1.25  # a grown capacity: this much over the level that outgrew it
+HEADROOM = 1.125  # a grown capacity: this much over the level that outgrew it
 ALIGN = 256  # capacities are multiples of this
 
 
