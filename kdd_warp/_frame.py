@@ -13,6 +13,7 @@ import math
 import numpy as np
 import torch
 
+from . import _warp
 from ._limits import INDEX_LIMIT
 
 COORDINATE_LIMIT = 1e9  # metres: beyond any georeferenced frame (the Earth's radius is 6.4e6 m)
@@ -45,7 +46,7 @@ def centre(lo: list[float], hi: list[float]) -> list[float]:
 
 def local(points: torch.Tensor, origin: list[float] | torch.Tensor, dtype: torch.dtype = torch.float32):
     """``points − origin`` computed in float64, returned contiguous in ``dtype``."""
-    o = torch.as_tensor(origin, dtype=torch.float64, device=points.device)
+    o = _warp.to_device(origin, torch.float64, points.device)
     return (points.double() - o).to(dtype).contiguous()
 
 

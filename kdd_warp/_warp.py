@@ -144,6 +144,13 @@ def capture(device: str, body: Callable[[], None], modules: tuple = ()) -> wp.Gr
     return recording.graph
 
 
+def to_device(values, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """Host values (array-like or a tensor) as a tensor of ``dtype`` on ``device``, queued on the stream: torch's
+    blocking host-to-device copy (``torch.tensor(..., device=...)``, ``.to(device)``) synchronises the stream, while
+    a queued copy from pageable memory is staged before the call returns."""
+    return torch.as_tensor(values, dtype=dtype).to(device, non_blocking=True)
+
+
 def to_host(*tensors: torch.Tensor) -> list[torch.Tensor]:
     """CPU copies of device tensors with one stream synchronisation in all (pinned, asynchronous copies)."""
     if not tensors or tensors[0].device.type != "cuda":

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import torch
 
+from . import _warp
 from ._checks import check_bool, check_int, check_lengths, check_points, check_positive, check_tensor, offsets
 from .models import blocks
 from .models.blocks import NORMS
@@ -54,7 +55,7 @@ def _layer_config(in_channels, out_channels, radius, sigma, kernel_size, max_nei
 
 def _local(points: torch.Tensor, lengths: list[int], origins: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
     """``points`` minus their cloud's origin (``origins [B, 3]``), in ``dtype``; differentiable."""
-    counts = torch.tensor(lengths, device=points.device)
+    counts = _warp.to_device(lengths, torch.int64, points.device)
     return (points - origins.to(points.dtype).repeat_interleave(counts, dim=0)).to(dtype)
 
 
@@ -118,7 +119,7 @@ class _PointLayer:
             neighbors = self.neighbors(points, s_len, None if queries is points else queries, q_len)
         else:
             self._check_neighbors(neighbors, queries.shape[0], n, points.device)
-        starts = torch.tensor(offsets(s_len)[:-1], device=points.device).clamp(max=max(n - 1, 0))
+        starts = _warp.to_device(offsets(s_len)[:-1], torch.int64, points.device).clamp(max=max(n - 1, 0))
         origins = points.detach()[starts] if n else points.new_zeros(len(s_len), 3)
         supports = _local(points, s_len, origins, parameter.dtype)
         local_queries = supports if queries is points else _local(queries, q_len, origins, parameter.dtype)

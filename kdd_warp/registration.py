@@ -10,7 +10,7 @@ from typing import Literal, get_args
 import numpy as np
 import torch
 
-from . import _frame
+from . import _frame, _warp
 from ._checks import as_points, check_bool, check_device, check_int, check_positive, check_same_device
 from ._timing import stage
 from .models.tckdd import checkpoint_path, shipped_weights
@@ -110,7 +110,7 @@ def _refine(source, target, init: np.ndarray, voxel: float, distance: float) -> 
     tgt = target[tgt_rows]
     normals = normals_within(tgt, NORMAL_RADIUS * voxel, DEFAULT_NEIGHBORS)
     result = icp(source[src_rows], tgt, init=init, max_correspondence_distance=distance, target_normals=normals)
-    pairs = torch.from_numpy(result.inliers).to(source.device)
+    pairs = _warp.to_device(result.inliers, torch.int64, source.device)
     result.inliers = torch.stack([src_rows[pairs[:, 0]], tgt_rows[pairs[:, 1]]], 1).cpu().numpy()
     return result
 

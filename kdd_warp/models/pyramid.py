@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import torch
 
+from .. import _warp
 from ..ops.neighbors import radius_search, support_bounds
 from ..ops.subsample import subsample_counts
 
@@ -78,14 +79,14 @@ class Pyramid:
                        [table(n, c[l], sizes[l], c[l]) for l, n in enumerate(self.neighbors)],
                        [table(n, c[l + 1], sizes[l], c[l]) for l, n in enumerate(self.pools)],
                        [table(n, c[l], sizes[l + 1], c[l + 1]) for l, n in enumerate(self.upsamples)],
-                       torch.tensor(sizes, dtype=torch.int64).to(device, non_blocking=True))
+                       _warp.to_device(sizes, torch.int64, device))
 
     def turned(self, rotations: int) -> Pyramid:
         """``rotations`` copies of this one-cloud pyramid stacked, copy ``r`` turned about z by ``2·pi·r /
         rotations`` (the same neighbourhoods, each copy's indices into its own rows)."""
         angles = [2 * math.pi * r / rotations for r in range(rotations)]
-        turns_t = torch.tensor([[[math.cos(a), math.sin(a), 0.0], [-math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]]
-                                for a in angles], device=self.points[0].device)  # [R, 3, 3], turns of rows
+        turns_t = _warp.to_device([[[math.cos(a), math.sin(a), 0.0], [-math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]]
+                                   for a in angles], torch.float32, self.points[0].device)  # [R, 3, 3], turns of rows
         sizes = [p.shape[0] for p in self.points]
 
         def stacked(index: torch.Tensor, supports: int) -> torch.Tensor:

@@ -24,6 +24,7 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
+from .. import _warp
 from .._checks import check_device, check_int, check_lengths, check_memory, check_points, check_positive
 from .blocks import KPConvBlock, PaddedRows, ResidualBlock, UnaryBlock, nearest_upsample
 from .graphed import GraphedNetwork
@@ -215,7 +216,7 @@ class TCKDD(nn.Module):
             descriptors, saliency = self.forward_averaged(pyramid, self.rotations)
         if lengths is None:
             return Description(pyramid.points[0], descriptors, saliency)
-        lengths_l0 = torch.tensor(pyramid.lengths[0], dtype=torch.int64, device=points.device)
+        lengths_l0 = _warp.to_device(pyramid.lengths[0], torch.int64, points.device)
         return BatchDescription(pyramid.points[0], descriptors, saliency, lengths_l0)
 
     @torch.no_grad()

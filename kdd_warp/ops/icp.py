@@ -98,7 +98,7 @@ def icp_normal_equations(
 
 def _nearest(src: torch.Tensor, index: NearestIndex, T: np.ndarray, cache: NearestCache):
     """Source rows with a target within the index radius after ``T``, their nearest targets and the distances."""
-    Tt = torch.as_tensor(T, dtype=torch.float64, device=src.device)
+    Tt = _warp.to_device(T, torch.float64, src.device)
     idx, d2 = index.query(src @ Tt[:3, :3].T + Tt[:3, 3], cache)
     rows = torch.nonzero(idx >= 0, as_tuple=True)[0]
     return rows, idx[rows], d2[rows]

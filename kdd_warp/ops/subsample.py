@@ -151,12 +151,12 @@ def _read_sizes(rank: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, voxel_si
                 lengths: list[int]) -> tuple[torch.Tensor, int, list[int]]:
     """The call's one host read: the voxels per cloud (int64 ``[B]`` on the device, their total, and the same per
     cloud on the host), with the bounds checked (:func:`_check_extent`)."""
-    ends = torch.tensor(offsets(lengths)[1:], dtype=torch.int64).to(rank.device, non_blocking=True)
+    ends = _warp.to_device(offsets(lengths)[1:], torch.int64, rank.device)
     summary = torch.cat([rank[ends].double(), lo.flatten().double(), hi.flatten().double()]).tolist()
     _check_extent(summary[len(lengths):], voxel_size, len(lengths))
     totals = [int(v) for v in summary[: len(lengths)]]
     voxels = [b - a for a, b in zip([0, *totals[:-1]], totals, strict=True)]
-    return torch.tensor(voxels, dtype=torch.int64).to(rank.device), totals[-1], voxels
+    return _warp.to_device(voxels, torch.int64, rank.device), totals[-1], voxels
 
 
 def voxel_counts(points: torch.Tensor, voxel_sizes: list[float]) -> list[int]:
@@ -167,7 +167,7 @@ def voxel_counts(points: torch.Tensor, voxel_sizes: list[float]) -> list[int]:
     lo, _ = _cloud_bounds(points, [points.shape[0]])
     keys = torch.full((len(voxel_sizes), table_capacity(points.shape[0])), -1, dtype=torch.int64, device=device)
     counts = torch.zeros(len(voxel_sizes), dtype=torch.int32, device=device)
-    sizes = torch.tensor(voxel_sizes, dtype=torch.float64).to(device, non_blocking=True)
+    sizes = _warp.to_device(voxel_sizes, torch.float64, device)
     vec = _warp.vec3_type(points.dtype)
     with _warp.scoped(points) as wdevice:
         wp.launch(K.OVERLOADS[vec].count_voxels, (len(voxel_sizes), points.shape[0]), device=wdevice,

@@ -36,7 +36,7 @@ def system_threads(capacity: int, drives: int) -> int:
 
 def row_starts(counts: Sequence[int], device: torch.device) -> torch.Tensor:
     """Of clouds of ``counts`` rows stacked: each cloud's first row (int32 ``[len(counts) + 1]``, the total last)."""
-    return torch.as_tensor(np.cumsum([0, *counts]), dtype=torch.int32).to(device)
+    return _warp.to_device(np.cumsum([0, *counts]), torch.int32, device)
 
 
 def stacked_rows(counts: Sequence[int], device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
@@ -214,8 +214,8 @@ class VoxelMaps:
             if n:
                 w = _warp.to_warp
                 drive, starts = stacked_rows(counts, self.device)
-                transforms = torch.as_tensor(np.stack([m.local_pose(p) for m, p in zip(maps, poses, strict=True)]),
-                                             dtype=torch.float64).to(self.device)
+                transforms = _warp.to_device(np.stack([m.local_pose(p) for m, p in zip(maps, poses, strict=True)]),
+                                             torch.float64, self.device)
                 moved = torch.empty((n, 3), dtype=torch.float32, device=self.device)
                 keys = torch.empty(n, dtype=torch.int64, device=self.device)
                 wp.launch(B.insert_keys, n, device=device,

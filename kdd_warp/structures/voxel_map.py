@@ -547,7 +547,7 @@ class VoxelHashMap:
 
     def _world(self, local: torch.Tensor) -> torch.Tensor:
         """Local float32 coordinates as float64 world coordinates."""
-        return local.double() + torch.as_tensor(self.origin, device=local.device)
+        return local.double() + _warp.to_device(self.origin, torch.float64, local.device)
 
     def icp_launcher(self, inputs: ScanInputs, gn: DeviceGaussNewton) -> SystemLaunch:
         """A recorded scan-to-map system launch (see :func:`kdd_warp.kernels.voxel_map.icp_system`) over ``inputs``
