@@ -183,7 +183,7 @@ class TCKDD(nn.Module):
         """Checked pyramid construction for ``points [N, 3]`` (a stacked batch with ``lengths``). A non-empty input
         whose pyramid has a level of fewer than 2 points (a cloud smaller than the coarsest voxel) is a
         ``ValueError``: the network's GroupNorm cannot normalise one point."""
-        check_points("points", points)
+        check_points("points", points, finite=False)  # the level-0 subsample reads the bounds: it checks them
         device = self.descriptor_head.weight.device
         if points.device != device:
             raise ValueError(f"points is on {points.device} but the model is on {device}: move one of them")
