@@ -378,13 +378,13 @@ class VoxelHashMap:
         n = p32.shape[0]
         if n:
             self._check_load()
-            if self._room_for(n):
-                self._launch_first_pass(p32, uncertainty, transform)
+            room = self._room_for(n)
+            self._launch_first_pass(p32, uncertainty, transform)
+            if room:
                 self._used_bound += n
                 if not later:
                     self._check_load()
             else:  # claims may be refused: read them, retry those points in a grown table
-                self._launch_first_pass(p32, uncertainty, transform)
                 buffers = self._insert_buffers
                 refusals, used = _warp.to_host(torch.cat([buffers.refusals, self._t["used"]]))[0].tolist()
                 if refusals:
