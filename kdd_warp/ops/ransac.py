@@ -162,7 +162,6 @@ def refine(
     """Refit (Kabsch) on the inliers, up to ``iterations`` times: a refit is accepted only when its inlier set is
     at least as large (a refit that loses inliers is discarded and the loop stops), and the loop stops when the set
     is unchanged. ``start``: ``transform``'s :func:`inlier_mask` and its count, when the caller has read it."""
-    threshold2 = inlier_threshold**2
     if start is None:
         mask = inlier_mask(transform, src, tgt, inlier_threshold)
         start = mask, int(mask.sum()) if iterations else 0
@@ -172,7 +171,7 @@ def refine(
             break
         rows = torch.nonzero_static(mask, size=count)[:, 0]  # the count is known: no host read for the size
         candidate = kabsch(src[rows], tgt[rows])
-        new_mask = _residuals2(candidate, src, tgt) < threshold2
+        new_mask = inlier_mask(candidate, src, tgt, inlier_threshold)
         new_count, changed = torch.stack([new_mask.sum(), (new_mask != mask).sum()]).tolist()  # one host read
         if new_count < count:
             break
