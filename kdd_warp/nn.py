@@ -56,7 +56,7 @@ def _layer_config(in_channels, out_channels, radius, sigma, kernel_size, max_nei
 def _local(points: torch.Tensor, lengths: list[int], origins: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
     """``points`` minus their cloud's origin (``origins [B, 3]``), in ``dtype``; differentiable."""
     counts = _warp.to_device(lengths, torch.int64, points.device)
-    return (points - origins.to(points.dtype).repeat_interleave(counts, dim=0)).to(dtype)
+    return (points - origins.to(points.dtype).repeat_interleave(counts, dim=0, output_size=points.shape[0])).to(dtype)
 
 
 class _PointLayer:

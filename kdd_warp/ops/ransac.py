@@ -210,7 +210,7 @@ def ransac(
     info["timings"].update(hypothesize=t1 - t0, score=t2 - t1)
     if info["best_count"] == 0:
         return RansacFit(None, torch.zeros(src.shape[0], dtype=torch.bool, device=src.device), info)
-    refit = refine(start, src, tgt, inlier_threshold, refine_iterations, (mask, count if refine_iterations else 0))
+    refit = refine(start, src, tgt, inlier_threshold, refine_iterations, (mask, count))
     info["timings"]["refine"] = time.perf_counter() - t2
     return RansacFit(refit.transform, refit.inliers, info)
 
