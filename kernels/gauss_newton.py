@@ -6,8 +6,8 @@ one thread checks the rank (a shifted Cholesky factor where it proves full rank,
 the 6×6 matrix), solves by Cholesky in float64 and
 left-multiplies ``exp(ξ)`` onto the transform, and clears ``active[0]`` when the run stops: the condition of a
 captured loop (``wp.capture_while``), so the iterations need no host read. A system kernel returns at once when the
-run has stopped (:func:`running`); the step zeroes the sums after reading them, so an iteration is the system
-launch, the fold of its partial rows on CUDA (``normal_equations.fold_partials``) and the step.
+run has stopped (:func:`running`); the step folds the system's partial rows on CUDA (a block of threads, one
+row each) and zeroes the sums after reading them, so an iteration is the system launch and the step.
 
 ``state`` (int32): ``[iterations, status, pairs of the last system]``; status RUNNING, CONVERGED (``‖ξ‖ <
 tolerance``), DEGENERATE (too few pairs or ``λ_min ≤ rank_tol·λ_max``: the transform is left as it was) or
@@ -17,7 +17,7 @@ EXHAUSTED (``max_iterations`` reached).
 import warp as wp
 
 from .linalg import se3_exp
-from .normal_equations import NormalEquations, clear
+from .normal_equations import NormalEquations, clear, no_pairs
 
 wp.set_module_options({"enable_backward": False})
 
@@ -189,8 +189,39 @@ def step_run(run: GaussNewtonRun, rule: StopRule):
         state[1] = EXHAUSTED
 
 
+@wp.func
+def fold_rows(system: NormalEquations, lane: int):
+    """Add ``system``'s partial rows into row 0 and zero them, one row a thread of the block (rows ``lane + 1,
+    lane + 1 + block_dim, …``), summed over the block with tiles (a block of one thread where there are none)."""
+    H, g, chi2, pairs = no_pairs()
+    for r in range(lane + 1, system.H.shape[0], wp.block_dim()):
+        H += system.H[r]
+        g += system.g[r]
+        chi2 += system.chi2[r]
+        pairs += system.pairs[r]
+        system.H[r] = wp.spatial_matrixd()
+        system.g[r] = wp.spatial_vectord()
+        system.chi2[r] = wp.float64(0.0)
+        system.pairs[r] = 0
+    H_sum = wp.tile_sum(wp.tile(H, preserve_type=True))
+    g_sum = wp.tile_sum(wp.tile(g, preserve_type=True))
+    chi2_sum = wp.tile_sum(wp.tile(chi2))
+    pairs_sum = wp.tile_sum(wp.tile(pairs))
+    if lane == 0:
+        system.H[0] = system.H[0] + H_sum[0]
+        system.g[0] = system.g[0] + g_sum[0]
+        system.chi2[0] = system.chi2[0] + chi2_sum[0]
+        system.pairs[0] = system.pairs[0] + pairs_sum[0]
+
+
 @wp.kernel
 def gauss_newton_step(run: GaussNewtonRun, rule: StopRule):
-    """One thread: :func:`step_run`, and ``active`` (the condition of a captured loop) cleared once it stops."""
-    step_run(run, rule)
-    run.active[0] = wp.where(running(run), 1, 0)
+    """One block (a tiled launch of one block): the system's partial rows folded into row 0 (:func:`fold_rows`),
+    then, in thread 0, :func:`step_run` and ``active`` (the condition of a captured loop) cleared once it stops."""
+    _, lane = wp.tid()
+    if running(run):  # the same in every thread: they read it before thread 0 steps
+        fold_rows(run.system, lane)
+        if lane == 0:
+            step_run(run, rule)
+    if lane == 0:
+        run.active[0] = wp.where(running(run), 1, 0)

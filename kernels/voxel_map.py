@@ -269,11 +269,61 @@ def rehash(table: VoxelTable, target: VoxelTable, shift: wp.vec3l, voxel: wp.flo
         target.slots[t, j] = table.slots[s, j] - d
 
 
+NEIGHBOURS = wp.constant(27)  # the voxels a search visits: the query's and the 26 around it
+
+
+@wp.func
+def neighbour(c: wp.vec3l, k: int) -> wp.vec3l:
+    """Voxel ``k`` of the 27 around ``c``, x fastest: ``k = 9·(dz + 1) + 3·(dy + 1) + dx + 1``."""
+    return c + wp.vec3l(wp.int64(k % 3 - 1), wp.int64((k // 3) % 3 - 1), wp.int64(k // 9 - 1))
+
+
+@wp.func
+def nearer_point(best_p: wp.vec3, best_d2: float, second_d2: float, p: wp.vec3, d2: float, next_d2: float):
+    """The nearest point and the two smallest squared distances of the candidates so far ``(best_p, best_d2,
+    second_d2)`` and of a group whose nearest is ``p`` at ``d2`` and next nearest at ``next_d2``, the group met
+    after them: on equal distances the first met wins."""
+    if d2 < best_d2:
+        return p, d2, wp.min(best_d2, next_d2)
+    return best_p, best_d2, wp.min(second_d2, d2)
+
+
+@wp.func
+def nearer_surfel(best: int, best_d2: float, second_d2: float, s: int, d2: float):
+    """:func:`nearer_point` for surfel slots, a group of one surfel ``s`` at ``d2``."""
+    if d2 < best_d2:
+        return s, d2, best_d2
+    return best, best_d2, wp.min(second_d2, d2)
+
+
+@wp.func
+def voxel_candidates(q: wp.vec3, cell: wp.vec3l, table: VoxelTable):
+    """Voxel ``cell``'s part of :func:`search` for ``q``: its nearest point, that squared distance and the next
+    point's, its surfel's slot and squared distance (``inf`` / -1 where none; a voxel holds points or a surfel)."""
+    p = q
+    d2 = float(wp.inf)
+    next_d2 = float(wp.inf)
+    surfel = int(-1)
+    surfel_d2 = float(wp.inf)
+    s = int(-1)
+    if in_key_range(cell):
+        s = find(table.keys, pack_key(cell, ORIGIN))
+    if s >= 0:
+        if (table.flags[s] & SURFEL) != 0:
+            surfel = s
+            surfel_d2 = wp.length_sq(table.surfel_points[s] - q)
+        else:
+            for j in range(table.counts[s]):
+                point = table.slots[s, j]
+                p, d2, next_d2 = nearer_point(p, d2, next_d2, point, wp.length_sq(point - q), float(wp.inf))
+    return p, d2, next_d2, surfel, surfel_d2
+
+
 @wp.func
 def search(q: wp.vec3, voxel: wp.float64, table: VoxelTable):
-    """Among the 27 voxels around ``q``: the nearest point and its squared distance, the squared distance of the
-    next nearest point, the slot of the surfel whose point is nearest, that squared distance and the next
-    surfel's (``inf`` / -1 when there is none). On equal distances the first met wins."""
+    """Among the 27 voxels around ``q`` (in :func:`neighbour`'s order): the nearest point and its squared distance,
+    the squared distance of the next nearest point, the slot of the surfel whose point is nearest, that squared
+    distance and the next surfel's (``inf`` / -1 when there is none). On equal distances the first met wins."""
     c = voxel_coord(wp.vec3d(q), voxel)
     best_p = q
     best_d2 = float(wp.inf)
@@ -281,32 +331,10 @@ def search(q: wp.vec3, voxel: wp.float64, table: VoxelTable):
     surfel = int(-1)
     surfel_d2 = float(wp.inf)
     surfel_second_d2 = float(wp.inf)
-    for dz in range(-1, 2):
-        for dy in range(-1, 2):
-            for dx in range(-1, 2):
-                cell = c + wp.vec3l(wp.int64(dx), wp.int64(dy), wp.int64(dz))
-                s = int(-1)
-                if in_key_range(cell):
-                    s = find(table.keys, pack_key(cell, ORIGIN))
-                if s >= 0:
-                    if (table.flags[s] & SURFEL) != 0:
-                        d2 = wp.length_sq(table.surfel_points[s] - q)
-                        if d2 < surfel_d2:
-                            surfel_second_d2 = surfel_d2
-                            surfel_d2 = d2
-                            surfel = s
-                        elif d2 < surfel_second_d2:
-                            surfel_second_d2 = d2
-                    else:
-                        for j in range(table.counts[s]):
-                            p = table.slots[s, j]
-                            d2 = wp.length_sq(p - q)
-                            if d2 < best_d2:
-                                second_d2 = best_d2
-                                best_d2 = d2
-                                best_p = p
-                            elif d2 < second_d2:
-                                second_d2 = d2
+    for k in range(NEIGHBOURS):
+        p, d2, next_d2, s, sd2 = voxel_candidates(q, neighbour(c, k), table)
+        best_p, best_d2, second_d2 = nearer_point(best_p, best_d2, second_d2, p, d2, next_d2)
+        surfel, surfel_d2, surfel_second_d2 = nearer_surfel(surfel, surfel_d2, surfel_second_d2, s, sd2)
     return best_p, best_d2, second_d2, surfel, surfel_d2, surfel_second_d2
 
 
@@ -326,34 +354,93 @@ class SearchCache:
 
 
 @wp.func
-def cached_search(q: wp.vec3, voxel: wp.float64, table: VoxelTable, cache: SearchCache, i: int):
-    """:func:`search` for source point ``i`` (nearest point, its squared distance, surfel slot, its squared
-    distance), skipped when ``cache`` proves the answer unchanged: ``q`` is in the voxel last searched around (so
-    the 27 voxels are the same) and the cached nearest point and surfel are each nearer than their bound minus
-    ``‖q − anchor‖``, which no other candidate can undercut (triangle inequality). The answer is the same."""
+def cached_answer(q: wp.vec3, voxel: wp.float64, table: VoxelTable, cache: SearchCache, i: int):
+    """Source point ``i``'s cached answer at ``q`` (nearest point, its squared distance, surfel slot, its squared
+    distance) and whether it stands: ``q`` is in the voxel last searched around (so the 27 voxels are the same) and
+    the cached nearest point and surfel are each nearer than their bound minus ``‖q − anchor‖``, which no other
+    candidate can undercut (triangle inequality), so a search would give the same answer."""
+    p = q
+    d2 = float(wp.inf)
+    s = int(-1)
+    sd2 = float(wp.inf)
     key = local_key(q, voxel)
-    if key != EMPTY and cache.key[i] == key:
-        drift = wp.length(q - cache.anchor[i])
-        bound = cache.point_bound[i]  # < 0: the neighbourhood has no point, and still has none
-        p = q
-        d2 = float(wp.inf)
-        if bound >= 0.0:
-            p = cache.point[i]
-            d2 = wp.length_sq(p - q)
-        s = cache.surfel[i]
-        sd2 = float(wp.inf)
-        if s >= 0:
-            sd2 = wp.length_sq(table.surfel_points[s] - q)
-        if (bound < 0.0 or wp.sqrt(d2) < bound - drift) and (s < 0 or wp.sqrt(sd2) < cache.surfel_bound[i] - drift):
-            return p, d2, s, sd2
-    p, d2, second_d2, s, sd2, surfel_second_d2 = search(q, voxel, table)
-    cache.key[i] = key
+    if key == EMPTY or cache.key[i] != key:
+        return False, p, d2, s, sd2
+    drift = wp.length(q - cache.anchor[i])
+    bound = cache.point_bound[i]  # < 0: the neighbourhood has no point, and still has none
+    if bound >= 0.0:
+        p = cache.point[i]
+        d2 = wp.length_sq(p - q)
+    s = cache.surfel[i]
+    if s >= 0:
+        sd2 = wp.length_sq(table.surfel_points[s] - q)
+    stands = (bound < 0.0 or wp.sqrt(d2) < bound - drift) and (s < 0 or wp.sqrt(sd2) < cache.surfel_bound[i] - drift)
+    return stands, p, d2, s, sd2
+
+
+@wp.func
+def remember(cache: SearchCache, i: int, q: wp.vec3, voxel: wp.float64, p: wp.vec3, d2: float, second_d2: float,
+             s: int, surfel_second_d2: float):
+    """Keep a search's answer for source point ``i`` at ``q`` in ``cache``, with the bounds :func:`cached_answer`
+    tests."""
+    cache.key[i] = local_key(q, voxel)
     cache.anchor[i] = q
     cache.point[i] = p
     cache.point_bound[i] = wp.where(d2 < wp.inf, wp.sqrt(second_d2), -1.0)
     cache.surfel[i] = s
     cache.surfel_bound[i] = wp.sqrt(surfel_second_d2)
+
+
+@wp.func
+def cached_search(q: wp.vec3, voxel: wp.float64, table: VoxelTable, cache: SearchCache, i: int):
+    """:func:`search` for source point ``i`` (nearest point, its squared distance, surfel slot, its squared
+    distance), skipped when :func:`cached_answer` stands: the answer is the same."""
+    stands, p, d2, s, sd2 = cached_answer(q, voxel, table, cache, i)
+    if stands:
+        return p, d2, s, sd2
+    p, d2, second_d2, s, sd2, surfel_second_d2 = search(q, voxel, table)
+    remember(cache, i, q, voxel, p, d2, second_d2, s, surfel_second_d2)
     return p, d2, s, sd2
+
+
+@wp.struct
+class VoxelParts:
+    """A search split over threads (:func:`search_voxels`): row ``27·i + k`` holds voxel ``k``'s
+    :func:`voxel_candidates` for source point ``i``; ``searched[i]`` says whether point ``i`` was searched (0: its
+    cached answer stood)."""
+
+    point: wp.array(dtype=wp.vec3)
+    d2: wp.array(dtype=float)
+    next_d2: wp.array(dtype=float)
+    surfel: wp.array(dtype=wp.int32)
+    surfel_d2: wp.array(dtype=float)
+    searched: wp.array(dtype=wp.int32)
+
+
+@wp.func
+def parted_search(q: wp.vec3, voxel: wp.float64, table: VoxelTable, cache: SearchCache, parts: VoxelParts, i: int,
+                  use_cache: bool):
+    """:func:`cached_search` (``use_cache``) or :func:`search` of source point ``i`` from the parts
+    :func:`search_voxels` left: the cached answer where it stood, else the 27 voxels' parts merged in
+    :func:`search`'s order (the same answer) and, with ``use_cache``, remembered."""
+    if parts.searched[i] == 0:
+        stands, p, d2, s, sd2 = cached_answer(q, voxel, table, cache, i)
+        return p, d2, s, sd2
+    best_p = q
+    best_d2 = float(wp.inf)
+    second_d2 = float(wp.inf)
+    surfel = int(-1)
+    surfel_d2 = float(wp.inf)
+    surfel_second_d2 = float(wp.inf)
+    for k in range(NEIGHBOURS):
+        r = NEIGHBOURS * i + k
+        best_p, best_d2, second_d2 = nearer_point(best_p, best_d2, second_d2, parts.point[r], parts.d2[r],
+                                                  parts.next_d2[r])
+        surfel, surfel_d2, surfel_second_d2 = nearer_surfel(surfel, surfel_d2, surfel_second_d2, parts.surfel[r],
+                                                            parts.surfel_d2[r])
+    if use_cache:
+        remember(cache, i, q, voxel, best_p, best_d2, second_d2, surfel, surfel_second_d2)
+    return best_p, best_d2, surfel, surfel_d2
 
 
 @wp.kernel
@@ -395,12 +482,16 @@ class PairRule:
 
 
 @wp.func
-def map_pair(x: wp.vec3d, voxel: wp.float64, table: VoxelTable, cache: SearchCache, i: int, use_cache: bool,
+def map_pair(x: wp.vec3d, voxel: wp.float64, table: VoxelTable, cache: SearchCache, parts: VoxelParts, i: int,
              rule: PairRule):
     """Source point ``i`` at ``x`` paired by ``rule``: ``(paired, q, n)``, the target point and the plane normal
-    (zero for a point pair); the search goes through :func:`cached_search` with ``use_cache``."""
+    (zero for a point pair). The search goes through ``cache`` when it is not empty (:func:`cached_search`) and
+    reads ``parts`` when they are not empty (:func:`parted_search`)."""
     q32 = wp.vec3(x)
-    if use_cache:
+    use_cache = cache.key.shape[0] > 0
+    if parts.searched.shape[0] > 0:
+        p, d2, k, sd2 = parted_search(q32, voxel, table, cache, parts, i, use_cache)
+    elif use_cache:
         p, d2, k, sd2 = cached_search(q32, voxel, table, cache, i)
     else:
         p, d2, _, k, sd2, _ = search(q32, voxel, table)
@@ -419,15 +510,14 @@ def map_pair(x: wp.vec3d, voxel: wp.float64, table: VoxelTable, cache: SearchCac
 
 @wp.func
 def map_sums(source: wp.array(dtype=wp.vec3), first: int, end: int, stride: int, T: wp.mat44d, voxel: wp.float64,
-             table: VoxelTable, cache: SearchCache, rule: PairRule):
+             table: VoxelTable, cache: SearchCache, parts: VoxelParts, rule: PairRule):
     """The partial system ``(H, g, χ², pairs)`` of source points ``first, first + stride, …`` below ``end`` at
-    ``x = T·p``, each paired by :func:`map_pair` (through ``cache`` when it is not empty)."""
+    ``x = T·p``, each paired by :func:`map_pair`."""
     H, g, chi2, pairs = no_pairs()
-    use_cache = cache.key.shape[0] > 0
     i = first
     while i < end:
         x = wp.transform_point(T, wp.vec3d(source[i]))
-        paired, q, n = map_pair(x, voxel, table, cache, i, use_cache, rule)
+        paired, q, n = map_pair(x, voxel, table, cache, parts, i, rule)
         if paired:
             H, g, chi2 = add_pair(H, g, chi2, x, q, n, rule.kernel)
             pairs += 1
@@ -447,18 +537,49 @@ class ScanSource:
 
 
 @wp.kernel
+def search_voxels(source: ScanSource, voxel: wp.float64, table: VoxelTable, cache: SearchCache, run: GaussNewtonRun,
+                  parts: VoxelParts):
+    """The searches of :func:`icp_system` split over 27 threads a source point (thread ``27·i + k`` searches voxel
+    ``k`` around ``x = T·p_i`` into ``parts``), so a search takes one voxel's latency instead of 27: source points
+    whose cached answer stands (a non-empty ``cache``) are not searched. ``T = run.transform[0]``; nothing is done
+    once the run has stopped."""
+    t = wp.tid()
+    i = t // NEIGHBOURS
+    if i >= source.count[0] or not running(run):
+        return
+    q = wp.vec3(wp.transform_point(run.transform[0], wp.vec3d(source.points[i])))
+    searched = int(1)
+    if cache.key.shape[0] > 0:
+        stands, cached_p, cached_d2, cached_s, cached_sd2 = cached_answer(q, voxel, table, cache, i)
+        if stands:
+            searched = 0
+    k = t - NEIGHBOURS * i
+    if k == 0:
+        parts.searched[i] = searched
+    if searched == 1:
+        p, d2, next_d2, s, sd2 = voxel_candidates(q, neighbour(voxel_coord(wp.vec3d(q), voxel), k), table)
+        parts.point[t] = p
+        parts.d2[t] = d2
+        parts.next_d2[t] = next_d2
+        parts.surfel[t] = s
+        parts.surfel_d2[t] = sd2
+
+
+@wp.kernel
 def icp_system(
     source: ScanSource,
     voxel: wp.float64,
     table: VoxelTable,
     cache: SearchCache,
+    parts: VoxelParts,
     stride: int,
     run: GaussNewtonRun,
 ):
     """Scan-to-map normal equations into ``run.system``: each source point ``x = T·p`` pairs by the source's rule
     (:class:`ScanSource`, :func:`map_pair`); thread ``t`` takes points ``t, t + stride, …``. With a non-empty
-    ``cache`` (an entry per source point) the searches go through :func:`cached_search`. ``T = run.transform[0]``;
-    nothing is done once the run has stopped (``kernels.gauss_newton``)."""
+    ``cache`` (an entry per source point) the searches go through :func:`cached_search`; with non-empty ``parts``
+    they were split over threads by :func:`search_voxels` just before. ``T = run.transform[0]``; nothing is done
+    once the run has stopped (``kernels.gauss_newton``)."""
     if not running(run):
         return
     rule = PairRule()
@@ -466,5 +587,5 @@ def icp_system(
     rule.surfel_range2 = float(source.rule[1])
     rule.kernel = source.rule[2]
     H, g, chi2, pairs = map_sums(source.points, wp.tid(), source.count[0], stride, run.transform[0], voxel, table,
-                                 cache, rule)
+                                 cache, parts, rule)
     flush(H, g, chi2, pairs, run.system, wp.tid())

@@ -285,10 +285,13 @@ def test_icp_system_equals_normal_equations_of_its_pairs(device):
     assert abs(float(chi2) - float(chi2r)) <= 1e-9 * float(chi2r)
 
 
+@pytest.mark.parametrize("split", [False, True], ids=["in_thread", "split"])
 @pytest.mark.parametrize("motion", ["converging", "jumps"])
-def test_cached_icp_system_equals_uncached(device, motion):
+def test_cached_icp_system_equals_uncached(device, motion, split):
     """A search cache carried across Gauss-Newton iterations never changes the system: equal to the uncached one
-    at every step (it only skips searches it proves unchanged), with duplicates, surfels and empty voxels."""
+    at every step (it only skips searches it proves unchanged), with duplicates, surfels and empty voxels; and so
+    do searches split over 27 threads a point (``split``, CUDA's default), against the uncached search in one
+    thread on the same device."""
     rng = np.random.default_rng(17)
     pts = np.concatenate([rng.uniform(-4, 4, (1500, 3)), planar_voxels(rng, noise=0.0)])
     pts = np.concatenate([pts, pts[:200]])  # duplicate points: ties
@@ -299,17 +302,19 @@ def test_cached_icp_system_equals_uncached(device, motion):
     from kdd_warp.structures.gauss_newton import DeviceGaussNewton
     from kdd_warp.structures.voxel_map import ScanInputs
 
-    gn, inputs = DeviceGaussNewton(device), ScanInputs(device)
-    inputs.load(source, 0.4, 0.1, 1.0)  # once: the cache carries over the steps
+    gn, inputs = DeviceGaussNewton(device), ScanInputs(device, split=split)
+    inputs.load(source, 0.9, 0.1, 1.0)  # once: the cache carries over the steps
     cached_launch = m.icp_launcher(inputs, gn).launch
+    fresh_gn, fresh_inputs = DeviceGaussNewton(device), ScanInputs(device, cached=False, split=False)
+    fresh_inputs.load(source, 0.9, 0.1, 1.0)
+    fresh_launch = m.icp_launcher(fresh_inputs, fresh_gn).launch
     for step in range(8):
         if motion == "converging":
             xi = np.array([0.3, -0.2, 0.1, 0.02, 0.03, -0.02]) * 0.3**step
         else:
             xi = rng.normal(0, 0.4, 6) * np.array([1, 1, 1, 0.1, 0.1, 0.1])
-        T = se3_exp(xi)
-        cached = gn.evaluate(cached_launch, m.local_pose(T))
-        fresh = m.icp_system(source, T, 0.4, 0.1, 1.0)
+        T = m.local_pose(se3_exp(xi))
+        cached, fresh = gn.evaluate(cached_launch, T), fresh_gn.evaluate(fresh_launch, T)
         assert cached[3] == fresh[3] > 0
         for a, b in zip(cached[:3], fresh[:3], strict=True):
             torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12 * float(b.abs().max()))

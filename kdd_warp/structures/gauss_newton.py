@@ -2,11 +2,11 @@
 
 :class:`DeviceGaussNewton` owns the buffers a run needs (normal-equation sums, pair count, transform, state),
 allocated once and reused run after run. A system kernel reads the transform and the state from them and
-writes the sums; the step kernel solves, updates and decides whether to go on. The loop over the two launches is one
-captured graph (``wp.capture_while`` on the step's ``active`` flag, on the CPU as on CUDA), so a run costs one graph
-launch and one read of its result (a single device synchronisation); a launch whose ``key`` says it reads the same
-buffers replays the graph it captured last. Same iterates as the host loop ``T ← exp(−H⁻¹g)·T``
-(``tests/test_voxel_map.py`` keeps one as the reference) up to float64 rounding.
+writes the sums; the step kernel folds them (on CUDA), solves, updates and decides whether to go on. The loop over
+the two launches is one captured graph (``wp.capture_while`` on the step's ``active`` flag, on the CPU as on CUDA),
+so a run costs one graph launch and one read of its result (a single device synchronisation); a launch whose
+``key`` says it reads the same buffers replays the graph it captured last. Same iterates as the host loop
+``T ← exp(−H⁻¹g)·T`` (``tests/test_voxel_map.py`` keeps one as the reference) up to float64 rounding.
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ CUDA_THREADS = 16384  # a system kernel's threads on CUDA at most (each reduces 
 CUDA_PARTIAL_ROWS = 128  # the rows they add into on CUDA (128 atomics per address at most), folded 4 per thread
 ROWS_PER_FOLD = 4
 SYSTEM_BLOCK_DIM = 256  # threads per block of a system launch on CUDA (a sweep's ~10 k threads: 40 blocks)
+STEP_BLOCK_DIM = 256  # the step's threads on CUDA (Warp's default block: the kernel cache holds it), >= the rows
 
 
 def system_threads(n: int, device: str) -> int:
@@ -187,11 +188,11 @@ class DeviceGaussNewton:
         rule = K.StopRule()
         rule.min_pairs, rule.rank_tol = MIN_PAIRS, wp.float64(RANK_TOL)
         rule.tolerance, rule.max_iterations = wp.float64(tolerance), max_iterations
-        step = wp.launch(K.gauss_newton_step, 1, device=device, record_cmd=True, inputs=[self.buffers, rule])
+        step = wp.launch_tiled(K.gauss_newton_step, dim=[1], device=device, record_cmd=True,
+                               inputs=[self.buffers, rule], block_dim=STEP_BLOCK_DIM)  # it folds: a row a thread
 
         def iteration() -> None:
             launch_system()
-            self._sums.fold()
             step.launch()
 
         def body() -> None:

@@ -86,6 +86,20 @@ def search_cache(m: int, device: torch.device) -> tuple[K.SearchCache, torch.Ten
     return cache, key
 
 
+def voxel_parts(m: int, device: torch.device) -> K.VoxelParts:
+    """The split searches' parts (:func:`kdd_warp.kernels.voxel_map.search_voxels`) of up to ``m`` source points on
+    ``device``, 27 rows each (``m = 0``: empty, every search runs in its thread); the Warp views keep their tensors
+    alive."""
+    rows, f32 = K.NEIGHBOURS * m, torch.float32
+    parts = K.VoxelParts()
+    parts.point = _warp.to_warp(torch.empty((rows, 3), dtype=f32, device=device), wp.vec3)
+    parts.d2, parts.next_d2, parts.surfel_d2 = (_warp.to_warp(torch.empty(rows, dtype=f32, device=device))
+                                                for _ in range(3))
+    parts.surfel = _warp.to_warp(torch.empty(rows, dtype=torch.int32, device=device))
+    parts.searched = _warp.to_warp(torch.empty(m, dtype=torch.int32, device=device))
+    return parts
+
+
 class InsertBuffers:
     """Device buffers of an insert's first pass (keys, a stable sort, one thread per voxel run), captured once per
     buffer size and table and replayed: the points, their count and uncertainties, the transform, and the pass's
@@ -122,11 +136,14 @@ class InsertBuffers:
 
 class ScanInputs:
     """The device buffers a scan-to-map system launch reads when it runs (the kernels' :class:`ScanSource` and, with
-    ``cached``, its search cache): a Gauss-Newton loop captured over a launch replays on whatever :meth:`load` put
-    there. They grow with the largest source loaded (new buffers, a new ``generation``)."""
+    ``cached``, its search cache; with ``split``, the parts of searches split over 27 threads a point, by default
+    on CUDA, where a search's 27 voxels in one thread take 27 memory latencies): a Gauss-Newton loop captured over
+    a launch replays on whatever :meth:`load` put there. They grow with the largest source loaded (new buffers, a
+    new ``generation``)."""
 
-    def __init__(self, device: torch.device, cached: bool = True):
+    def __init__(self, device: torch.device, cached: bool = True, split: bool | None = None):
         self.device, self.cached = torch.device(device), cached
+        self.split = self.device.type == "cuda" if split is None else split
         self._rule = _warp.Staged((3,), torch.float64, self.device)
         self._support_rule = _warp.Staged((3,), torch.float64, self.device)
         self._count = torch.zeros(1, dtype=torch.int32, device=self.device)
@@ -143,6 +160,7 @@ class ScanInputs:
         self.support.points, self.support.count = self.source.points, self.source.count
         self.support.rule = _warp.to_warp(self._support_rule.tensor)
         self.cache, self._cache_keys = search_cache(m, d)
+        self.parts = voxel_parts(capacity if self.split else 0, d)
         self.generation = next(_generations)
 
     @property
@@ -563,14 +581,31 @@ class VoxelHashMap:
             return known[1]
         with _warp.scoped(inputs._count) as device:
             threads = system_threads(max(inputs.capacity, 1), device)
-            launch, support = (wp.launch(K.icp_system, threads, device=device, record_cmd=True,
-                                         inputs=[source, wp.float64(self.voxel_size), self._table, cache, threads, run],
-                                         block_dim=gauss_newton.SYSTEM_BLOCK_DIM)
+            launch, support = (self._system_launch(device, threads, source, cache, inputs.parts, run)
                                for source, cache, run in ((inputs.source, inputs.cache, gn.buffers),
                                                           (inputs.support, inputs.no_cache, gn.support_buffers)))
-        system = SystemLaunch(launch.launch, (self._generation, inputs.generation, id(gn)), support.launch)
+        system = SystemLaunch(launch, (self._generation, inputs.generation, id(gn)), support)
         self._launches[inputs.generation] = gn, system
         return system
+
+    def _system_launch(self, device: str, threads: int, source: K.ScanSource, cache: K.SearchCache,
+                       parts: K.VoxelParts, run) -> Callable[[], None]:
+        """The recorded launches of one scan-to-map system on ``run``: the split searches first when ``parts`` are
+        not empty."""
+        voxel = wp.float64(self.voxel_size)
+        system = wp.launch(K.icp_system, threads, device=device, record_cmd=True,
+                           inputs=[source, voxel, self._table, cache, parts, threads, run],
+                           block_dim=gauss_newton.SYSTEM_BLOCK_DIM)
+        if parts.searched.shape[0] == 0:
+            return system.launch
+        search = wp.launch(K.search_voxels, parts.d2.shape[0], device=device, record_cmd=True,
+                           inputs=[source, voxel, self._table, cache, run, parts])
+
+        def launch() -> None:
+            search.launch()
+            system.launch()
+
+        return launch
 
     def icp_system(self, source: torch.Tensor, transform: np.ndarray, max_distance: float, kernel_scale: float,
                    surfel_range: float) -> System:
