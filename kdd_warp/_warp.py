@@ -12,6 +12,7 @@ import os
 import sys
 from collections.abc import Callable, Iterator
 
+import numpy as np
 import torch
 import warp as wp
 
@@ -127,6 +128,23 @@ class Staged:
             self.tensor.copy_(self._host, non_blocking=True)
             self._copied.record()
         return self.tensor
+
+
+class Readback:
+    """A device tensor the host reads in one copy: on CUDA into a pinned twin, then one stream synchronisation."""
+
+    def __init__(self, shape: tuple[int, ...], dtype: torch.dtype, device: torch.device):
+        self.device = torch.device(device)
+        self.tensor = torch.zeros(shape, dtype=dtype, device=self.device)
+        cuda = self.device.type == "cuda"
+        self._host = torch.zeros(shape, dtype=dtype, pin_memory=True) if cuda else self.tensor
+
+    def read(self) -> np.ndarray:
+        """The tensor's values (a numpy copy), once the work queued before on the current stream is done."""
+        if self._host is not self.tensor:
+            self._host.copy_(self.tensor, non_blocking=True)
+            torch.cuda.current_stream(self.device).synchronize()
+        return self._host.numpy().copy()
 
 
 def capture(device: str, body: Callable[[], None], modules: tuple = ()) -> wp.Graph:

@@ -196,7 +196,7 @@ def start_run(run: GaussNewtonRun, start: wp.mat44d):
     run.transform[0] = start
     for i in range(3):
         run.state[i] = 0
-    clear(run.system)
+    clear(run.system, 0)
 
 
 @wp.kernel

@@ -169,7 +169,7 @@ def step_run(run: GaussNewtonRun, rule: StopRule):
     state[2] = n
     A = system.H[0]
     b = system.g[0]
-    clear(system)
+    clear(system, 0)
     if n < rule.min_pairs or degenerate(A, rule.rank_tol):
         state[1] = DEGENERATE
         return
@@ -199,10 +199,7 @@ def fold_rows(system: NormalEquations, lane: int):
         g += system.g[r]
         chi2 += system.chi2[r]
         pairs += system.pairs[r]
-        system.H[r] = wp.spatial_matrixd()
-        system.g[r] = wp.spatial_vectord()
-        system.chi2[r] = wp.float64(0.0)
-        system.pairs[r] = 0
+        clear(system, r)
     H_sum = wp.tile_sum(wp.tile(H, preserve_type=True))
     g_sum = wp.tile_sum(wp.tile(g, preserve_type=True))
     chi2_sum = wp.tile_sum(wp.tile(chi2))
@@ -225,3 +222,35 @@ def gauss_newton_step(run: GaussNewtonRun, rule: StopRule):
             step_run(run, rule)
     if lane == 0:
         run.active[0] = wp.where(running(run), 1, 0)
+
+
+@wp.kernel
+def start(run: GaussNewtonRun, support: GaussNewtonRun):
+    """Thread ``r`` zeroes row ``r`` of the run's and the support's sums; thread 0 also their states (RUNNING, no
+    steps) and sets ``active``: a run starts (the host writes its transform)."""
+    r = wp.tid()
+    if r < run.system.H.shape[0]:
+        clear(run.system, r)
+    if r < support.system.H.shape[0]:
+        clear(support.system, r)
+    if r == 0:
+        for i in range(3):
+            run.state[i] = 0
+            support.state[i] = 0
+        run.active[0] = 1
+
+
+@wp.kernel
+def read_out(run: GaussNewtonRun, support: GaussNewtonRun, extra: wp.array(dtype=wp.int32),
+             out: wp.array(dtype=wp.float64)):
+    """One thread: what the host reads after a run, in one array it copies at once: the state, the transform (row
+    major), the support's pairs (row 0: folded), then ``extra`` (the caller's values)."""
+    for i in range(3):
+        out[i] = wp.float64(run.state[i])
+    T = run.transform[0]
+    for i in range(4):
+        for j in range(4):
+            out[3 + 4 * i + j] = T[i, j]
+    out[19] = wp.float64(support.system.pairs[0])
+    for i in range(extra.shape[0]):
+        out[20 + i] = wp.float64(extra[i])

@@ -34,12 +34,12 @@ class NormalEquations:
 
 
 @wp.func
-def clear(system: NormalEquations):
-    """Zero row 0 of ``system``: the sums a system launch adds into."""
-    system.H[0] = wp.spatial_matrixd()
-    system.g[0] = wp.spatial_vectord()
-    system.chi2[0] = wp.float64(0.0)
-    system.pairs[0] = 0
+def clear(system: NormalEquations, row: int):
+    """Zero row ``row`` of ``system`` (row 0: the sums a system launch adds into)."""
+    system.H[row] = wp.spatial_matrixd()
+    system.g[row] = wp.spatial_vectord()
+    system.chi2[row] = wp.float64(0.0)
+    system.pairs[row] = 0
 
 
 @wp.func

@@ -75,13 +75,17 @@ def main() -> None:
     system = vmap.icp_launcher(scan, gn)
     start = vmap.local_pose(odometry.poses[-1])
 
+    def restart() -> None:  # RUNNING at the last pose, so the launches do their work
+        gn._transform.write(start[None])
+        gn._start.launch()
+
     def in_graph(launch) -> float:  # GPU ms of one launch, as a graph of args.reps of them replays it
         graph = _warp.capture("cuda:0", lambda: [launch() for _ in range(args.reps)])
-        gn._reset(start, support=True)  # RUNNING, so the launches do their work
+        restart()
         return event_ms(lambda: wp.capture_launch(graph), 5) / args.reps
 
-    gn._reset(start, support=True)
     with wp.ScopedStream(wp.stream_from_torch(torch.cuda.current_stream())):
+        restart()
         system.launch()  # the cache full
         rows = {
             "system, cache full (searches skipped)": in_graph(system.launch),

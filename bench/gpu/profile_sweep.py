@@ -1,15 +1,15 @@
 """Where an odometry sweep's time goes on CUDA: wall time per sweep against the GPU's busy time, kernels and syncs.
 
     python bench/gpu/profile_sweep.py [--mode icp] [--schedule doubt] [--frames 60] [--azimuth 2000] [--profiled 20]
-                                      [--drives K] [--kiss] [--block-dim N]
+                                      [--drives K] [--kiss] [--block-dim N] [--host N]
 
 Runs ``KDDOdometry`` over a generated 64-beam sequence (10 m/s, 10 Hz) on CUDA. Steady state is every sweep from
 frame 10 on (no compile, no bootstrap): prints the median and mean wall time per sweep and its stages, then
 profiles ``--profiled`` steady sweeps with ``torch.profiler`` (CUPTI sees Warp's kernels too) and prints per sweep
 the kernels launched, their summed GPU time, the host-device synchronisations and copies, and the kernels and
 runtime calls that take most. ``--drives K``: a ``BatchOdometry`` of K drives on the same sweeps, figures per step.
-``--kiss``: first KISS-ICP (its Python API, default config, every core) over the same sweeps, steady median and
-mean alike: the anchor.
+``--host N``: then N steady sweeps under cProfile, the host's functions by own time. ``--kiss``: first KISS-ICP
+(its Python API, default config, every core) over the same sweeps, steady median and mean alike: the anchor.
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -63,6 +64,7 @@ def main() -> None:
     parser.add_argument("--drives", type=int, default=0, help="K > 0: a BatchOdometry of K drives, per step")
     parser.add_argument("--kiss", action="store_true", help="KISS-ICP over the same sweeps first")
     parser.add_argument("--block-dim", type=int, default=0, help="threads per block of the system launches")
+    parser.add_argument("--host", type=int, default=0, help="N > 0: the host's Python, N steady sweeps under cProfile")
     args = parser.parse_args()
     if args.block_dim:
         from kdd_warp.structures import gauss_newton
@@ -106,6 +108,23 @@ def main() -> None:
     n = len(profiled_sweeps)
     print(f"profiled {n} sweeps: wall {1e3 * seconds / n:.2f} ms a sweep (under the profiler)")
     print_tables(prof, n, "sweep")
+    if args.host:
+        host_profile(lambda: [register(sweep) for sweep in sweeps[10:10 + args.host]], args.host)
+
+
+def host_profile(work, n: int, rows: int = 30) -> None:
+    """The functions that take the host's time in ``work()`` (``n`` sweeps) under cProfile, by own time."""
+    import cProfile
+    import pstats
+
+    profiler = cProfile.Profile()
+    profiler.runcall(work)
+    stats = pstats.Stats(profiler)
+    print(f"host, {n} sweeps under cProfile: {1e3 * stats.total_tt / n:.2f} ms a sweep; by own time, per sweep:")
+    top = sorted(stats.stats.items(), key=lambda kv: -kv[1][2])[:rows]
+    for (file, line, name), (_, calls, own, cumulative, _) in top:
+        print(f"  {1e3 * own / n:7.3f} ms own {1e3 * cumulative / n:7.3f} ms with callees {calls / n:6.1f}x  "
+              f"{name} ({Path(file).name}:{line})")
 
 
 if __name__ == "__main__":

@@ -79,10 +79,6 @@ class SystemSums:
                 self._fold = wp.launch(normal_equations.fold_partials, math.ceil((rows - 1) / ROWS_PER_FOLD),
                                        device=wdevice, record_cmd=True, inputs=[self.view, ROWS_PER_FOLD])
 
-    def zero_(self) -> None:
-        for t in (self._H, self._g, self._chi2, self._pairs):
-            t.zero_()
-
     def fold(self) -> None:
         """Add the partial rows into row 0 (nothing on the CPU, which has none); inside a Warp device scope."""
         if self._fold is not None:
@@ -136,23 +132,22 @@ class DeviceGaussNewton:
         support = self.support_buffers = K.GaussNewtonRun()
         support.system, support.transform = self._support.view, self.buffers.transform
         support.state, support.active = _warp.to_warp(self._support_state), self.buffers.active
+        with _warp.scoped(self._state) as device:  # state RUNNING, sums zero: one launch, in a run's graph too
+            self._start = wp.launch(K.start, self._H_rows, device=device, record_cmd=True,
+                                    inputs=[self.buffers, self.support_buffers])
         self._graph: wp.Graph | None = None
         self._graph_key: Hashable | None = None
+        self._result: _warp.Readback | None = None  # what a run's graph leaves for the host (K.read_out)
 
-    def _reset(self, transform: np.ndarray, support: bool = False) -> None:
-        """Start a run at ``transform``: state RUNNING, active, sums and pair count zero (the support's too)."""
-        self._transform.write(np.asarray(transform, dtype=np.float64)[None])
-        self._state.zero_()
-        self._active.fill_(1)
-        self._sums.zero_()
-        if support:
-            self._support_state.zero_()
-            self._support.zero_()
+    @property
+    def _H_rows(self) -> int:
+        return self._sums.view.H.shape[0]
 
     def evaluate(self, launch_system: Callable[[], None], transform: np.ndarray) -> System:
         """One system launch at ``transform``, no step: its :class:`System` (copies)."""
-        self._reset(transform)
-        with _warp.scoped(self._state):  # on CUDA: torch's stream, ordered after the fills above
+        self._transform.write(np.asarray(transform, dtype=np.float64)[None])
+        with _warp.scoped(self._state):  # on CUDA: torch's stream, ordered after the transform's copy
+            self._start.launch()
             launch_system()
         return self._sums.read()
 
@@ -166,39 +161,48 @@ class DeviceGaussNewton:
         that run's graph is replayed; None captures anew. ``also_read``: a small device tensor of the caller's
         (e.g. the map's claimed slots) read in the same host read, after the run."""
         _frame.check_iterations("max_iterations", max_iterations)
-        graph_key = None if key is None else (key, int(max_iterations), float(tolerance), support is not None)
-        self._reset(init, support is not None)
+        extra = None if also_read is None else (also_read.data_ptr(), also_read.numel())
+        graph_key = None if key is None else (key, int(max_iterations), float(tolerance), support is not None, extra)
+        self._transform.write(np.asarray(init, dtype=np.float64)[None])
         with _warp.scoped(self._state) as device:
             if graph_key is None or graph_key != self._graph_key:
                 self._graph_key = None
-                self._graph = self._capture(device, launch_system, int(max_iterations), float(tolerance), support)
+                self._graph = self._capture(device, launch_system, int(max_iterations), float(tolerance), support,
+                                            also_read)
                 self._graph_key = graph_key
             wp.capture_launch(self._graph)
-        extra = () if also_read is None else (also_read,)
-        state, transform, supported, *read = _warp.to_host(self._state, self._transform.tensor[0],
-                                                           self._support.pairs, *extra)
-        iterations, status, pairs = state.tolist()
-        return GaussNewtonResult(transform.numpy().copy(), iterations, status == int(K.CONVERGED),
-                                 status == int(K.DEGENERATE), pairs, int(supported) if support is not None else 0,
-                                 read[0].tolist() if read else None)
+        out = self._result.read()
+        iterations, status, pairs = (int(v) for v in out[:3])
+        return GaussNewtonResult(out[3:19].reshape(4, 4), iterations, status == int(K.CONVERGED),
+                                 status == int(K.DEGENERATE), pairs, int(out[19]),
+                                 None if also_read is None else out[20:].astype(np.int64).tolist())
 
     def _capture(self, device: str, launch_system: Callable[[], None], max_iterations: int, tolerance: float,
-                 support: Callable[[], None] | None) -> wp.Graph:
-        """The loop ``while active: launch_system(); step()``, then ``support()``, as a graph on Warp ``device``."""
+                 support: Callable[[], None] | None, also_read: torch.Tensor | None) -> wp.Graph:
+        """The run's start, the loop ``while active: launch_system(); step()``, then ``support()`` and the values
+        the host reads (with those of ``also_read``, int32) as a graph on Warp ``device``."""
         rule = K.StopRule()
         rule.min_pairs, rule.rank_tol = MIN_PAIRS, wp.float64(RANK_TOL)
         rule.tolerance, rule.max_iterations = wp.float64(tolerance), max_iterations
         step = wp.launch_tiled(K.gauss_newton_step, dim=[1], device=device, record_cmd=True,
                                inputs=[self.buffers, rule], block_dim=STEP_BLOCK_DIM)  # it folds: a row a thread
 
+        extra = torch.zeros(0, dtype=torch.int32, device=self.device) if also_read is None else also_read
+        self._result = _warp.Readback((20 + extra.numel(),), torch.float64, self.device)
+        read_out = wp.launch(K.read_out, 1, device=device, record_cmd=True,
+                             inputs=[self.buffers, self.support_buffers, _warp.to_warp(extra.reshape(-1)),
+                                     _warp.to_warp(self._result.tensor)])
+
         def iteration() -> None:
             launch_system()
             step.launch()
 
         def body() -> None:
+            self._start.launch()
             wp.capture_while(self.buffers.active, iteration)
             if support is not None:
                 support()
                 self._support.fold()
+            read_out.launch()
 
         return _warp.capture(device, body)
