@@ -95,16 +95,29 @@ def to_arg(t: torch.Tensor, dtype=None):
                          return_ctype=True)
 
 
+_streams: dict[tuple[int, int], wp.Stream] = {}  # torch's CUDA streams as Warp streams (~10 scopes a sweep)
+
+
+def current_stream(device_index: int) -> wp.Stream:
+    """The Warp stream over torch's current CUDA stream on device ``device_index``, made once per device and handle
+    (``torch.cuda.current_stream`` and ``wp.stream_from_torch`` cost ~15 µs a call): a wrapper that neither owns
+    the stream nor keeps it alive (a handle torch hands out again belongs to a live stream)."""
+    key = (device_index, torch._C._cuda_getCurrentRawStream(device_index))
+    known = _streams.get(key)
+    if known is None:
+        known = _streams[key] = wp.Stream(wp.get_device(f"cuda:{device_index}"), cuda_stream=key[1])
+    return known
+
+
 @contextlib.contextmanager
 def scoped(t: torch.Tensor) -> Iterator[str]:
     """Run Warp launches on ``t``'s device and, on CUDA, on torch's current stream. Yields the device."""
     init()
-    device = device_of(t)
-    if device == "cpu":
-        yield device
+    if t.device.type == "cpu":
+        yield "cpu"
         return
-    with wp.ScopedDevice(device), wp.ScopedStream(wp.stream_from_torch(t.device)):
-        yield device
+    with wp.ScopedStream(current_stream(t.get_device())) as stream:
+        yield stream.device.alias
 
 
 class Staged:
@@ -143,7 +156,7 @@ class Readback:
         """The tensor's values (a numpy copy), once the work queued before on the current stream is done."""
         if self._host is not self.tensor:
             self._host.copy_(self.tensor, non_blocking=True)
-            torch.cuda.current_stream(self.device).synchronize()
+            wp.synchronize_stream(current_stream(self.tensor.get_device()))
         return self._host.numpy().copy()
 
 
@@ -176,7 +189,7 @@ def to_host(*tensors: torch.Tensor) -> list[torch.Tensor]:
     host = [torch.empty(t.shape, dtype=t.dtype, pin_memory=True) for t in tensors]
     for h, t in zip(host, tensors, strict=True):
         h.copy_(t, non_blocking=True)
-    torch.cuda.current_stream(tensors[0].device).synchronize()
+    wp.synchronize_stream(current_stream(tensors[0].get_device()))
     return host
 
 

@@ -238,9 +238,10 @@ def remove_if_far(table: VoxelTable, s: int, voxel: wp.float64, position: wp.vec
 
 
 @wp.kernel
-def remove_far(table: VoxelTable, voxel: wp.float64, position: wp.vec3d, max_range: wp.float64):
-    """Tombstone every voxel whose centre is farther than ``max_range`` from ``position``."""
-    remove_if_far(table, wp.tid(), voxel, position, max_range)
+def remove_far(table: VoxelTable, voxel: wp.float64, position: wp.array(dtype=wp.vec3d), max_range: wp.float64):
+    """Tombstone every voxel whose centre is farther than ``max_range`` from ``position[0]`` (a device value, so a
+    captured launch replays with a new one)."""
+    remove_if_far(table, wp.tid(), voxel, position[0], max_range)
 
 
 @wp.kernel

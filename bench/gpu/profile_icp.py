@@ -6,8 +6,9 @@ its launches one at a time on a steady sweep's buffers.
 ``torch.profiler`` lists a kernel of a conditional graph body once per graph launch, however many times the loop
 runs it, so its GPU busy time leaves out most of the loop; events around the launches do not. Runs ``KDDOdometry``
 (mode icp) over a generated 64-beam sequence, timing every graph launch (``wp.capture_launch``) of the steady sweeps
-(frame 10 on), then replays on the last sweep's buffers, each in a graph of ``--reps`` of it: the system launch
-with its search cache full (every search skipped) and the support launch (no cache: every search runs).
+(frame 10 on), with loop bodies of one step and of ``STEPS_PER_TEST``, then replays on the last sweep's buffers,
+each in a graph of ``--reps`` of them: the run's start, with the system launch (its search cache full: every search
+skipped), with the step too, and the support launch (no cache: every search runs).
 """
 
 from __future__ import annotations
@@ -36,19 +37,12 @@ def event_ms(work, reps: int, before=None) -> float:
     return statistics.median(times)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--frames", type=int, default=30)
-    parser.add_argument("--azimuth", type=int, default=2000)
-    parser.add_argument("--reps", type=int, default=50)
-    args = parser.parse_args()
-    from kdd_warp import KDDOdometry, OdometryConfig, _warp
-
-    sweeps = sequence(args.frames, args.azimuth)
-    odometry = KDDOdometry(OdometryConfig(mode="icp"), device="cuda")
+def graph_times(odometry, sweeps, steps_per_test):
+    """Run ``odometry`` over ``sweeps``, timing every graph launch (``wp.capture_launch``) of the steady sweeps in
+    stream order; print the medians and return the odometry."""
     launch_graph, graph_ms, frame = wp.capture_launch, defaultdict(list), [0]
 
-    def timed_launch(graph, *rest, **kw):  # every graph launch of a steady sweep, in stream order
+    def timed_launch(graph, *rest, **kw):
         if frame[0] < 10:
             return launch_graph(graph, *rest, **kw)
         start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
@@ -58,38 +52,67 @@ def main() -> None:
         graph_ms[id(graph)].append((start, end))
 
     wp.capture_launch = timed_launch
-    for frame[0], sweep in enumerate(sweeps):
-        odometry.register_frame(sweep)
-    torch.cuda.synchronize()
-    wp.capture_launch = launch_graph
+    try:
+        for frame[0], sweep in enumerate(sweeps):
+            odometry.register_frame(sweep)
+        torch.cuda.synchronize()
+    finally:
+        wp.capture_launch = launch_graph
     gn_graph = id(odometry._gauss_newton._graph)
+    iterations = statistics.mean(f.iterations for f in odometry.frames[10:])
+    print(f"steps a loop test: {steps_per_test}; {iterations:.1f} Gauss-Newton iterations a steady sweep")
     for key, pairs in graph_ms.items():
         ms = [s.elapsed_time(e) for s, e in pairs]
         name = "Gauss-Newton run" if key == gn_graph else "other graph"
-        print(f"{name}: {len(ms)} launches, median {statistics.median(ms):.3f} ms GPU, mean {statistics.mean(ms):.3f}")
-    iterations = [f.iterations for f in odometry.frames[10:]]
-    print(f"steady sweeps: {statistics.mean(iterations):.1f} Gauss-Newton iterations a sweep")
+        print(f"  {name}: {len(ms)} launches, median {statistics.median(ms):.3f} ms GPU, "
+              f"mean {statistics.mean(ms):.3f}")
+    return odometry
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--frames", type=int, default=30)
+    parser.add_argument("--azimuth", type=int, default=2000)
+    parser.add_argument("--reps", type=int, default=50)
+    args = parser.parse_args()
+    from kdd_warp.kernels import gauss_newton as steps
+
+    from kdd_warp import KDDOdometry, OdometryConfig, _warp
+    from kdd_warp.structures import gauss_newton
+
+    sweeps = sequence(args.frames, args.azimuth)
+    per_test = getattr(gauss_newton, "STEPS_PER_TEST", None)  # an earlier tree (the baseline) may have none
+    for steps_per_test in sorted({1, per_test} - {None}) or [None]:
+        if steps_per_test is not None:
+            gauss_newton.STEPS_PER_TEST = steps_per_test
+        odometry = graph_times(KDDOdometry(OdometryConfig(mode="icp"), device="cuda"), sweeps, steps_per_test)
 
     gn, scan, vmap = odometry._gauss_newton, odometry._scan, odometry.map
     m = int(scan._count.item())
     system = vmap.icp_launcher(scan, gn)
     start = vmap.local_pose(odometry.poses[-1])
 
-    def restart() -> None:  # RUNNING at the last pose, so the launches do their work
-        gn._transform.write(start[None])
+    def restart() -> None:  # RUNNING, sums zero (the transform as the steps leave it)
         gn._start.launch()
 
-    def in_graph(launch) -> float:  # GPU ms of one launch, as a graph of args.reps of them replays it
-        graph = _warp.capture("cuda:0", lambda: [launch() for _ in range(args.reps)])
-        restart()
+    rule = steps.StopRule()  # never converges: every step solves
+    rule.min_pairs, rule.rank_tol, rule.tolerance, rule.max_iterations = 6, wp.float64(1e-10), wp.float64(0.0), 1 << 30
+    step = wp.launch_tiled(steps.gauss_newton_step, dim=[1], device="cuda:0", record_cmd=True,
+                           inputs=[gn.buffers, rule], block_dim=256)
+
+    def in_graph(*launches) -> float:  # GPU ms of the launches, as a graph of args.reps of them replays them
+        graph = _warp.capture("cuda:0", lambda: [[f() for f in launches] for _ in range(args.reps)])
         return event_ms(lambda: wp.capture_launch(graph), 5) / args.reps
 
     with wp.ScopedStream(wp.stream_from_torch(torch.cuda.current_stream())):
+        gn._transform.write(start[None])
         restart()
         system.launch()  # the cache full
         rows = {
-            "system, cache full (searches skipped)": in_graph(system.launch),
-            "support (no cache: every search)": in_graph(system.support),
+            "start": in_graph(restart),
+            "start, system (cache full: searches skipped)": in_graph(restart, system.launch),
+            "start, system, step": in_graph(restart, system.launch, step.launch),
+            "start, support (no cache: every search)": in_graph(restart, system.support),
         }
     split = getattr(scan, "split", False)  # an earlier tree profiled as the baseline has no split searches
     print(f"launches on the last sweep's buffers ({m} source points, {vmap.num_voxels} voxels, "

@@ -30,6 +30,8 @@ CUDA_THREADS = 16384  # a system kernel's threads on CUDA at most (each reduces 
 CUDA_PARTIAL_ROWS = 128  # the rows they add into on CUDA (128 atomics per address at most), folded 4 per thread
 ROWS_PER_FOLD = 4
 SYSTEM_BLOCK_DIM = 256  # threads per block of a system launch on CUDA (a sweep's ~10 k threads: 40 blocks)
+STEPS_PER_TEST = 4  # iterations a captured loop body holds: the loop tests its flag (a node of its own) once a body;
+# the launches of a stopped run return at once
 STEP_BLOCK_DIM = 256  # the step's threads on CUDA (Warp's default block: the kernel cache holds it), >= the rows
 
 
@@ -179,8 +181,8 @@ class DeviceGaussNewton:
 
     def _capture(self, device: str, launch_system: Callable[[], None], max_iterations: int, tolerance: float,
                  support: Callable[[], None] | None, also_read: torch.Tensor | None) -> wp.Graph:
-        """The run's start, the loop ``while active: launch_system(); step()``, then ``support()`` and the values
-        the host reads (with those of ``also_read``, int32) as a graph on Warp ``device``."""
+        """The run's start, the loop ``while active: (launch_system(); step()) × STEPS_PER_TEST``, then ``support()``
+        and the values the host reads (with those of ``also_read``, int32) as a graph on Warp ``device``."""
         rule = K.StopRule()
         rule.min_pairs, rule.rank_tol = MIN_PAIRS, wp.float64(RANK_TOL)
         rule.tolerance, rule.max_iterations = wp.float64(tolerance), max_iterations
@@ -194,8 +196,9 @@ class DeviceGaussNewton:
                                      _warp.to_warp(self._result.tensor)])
 
         def iteration() -> None:
-            launch_system()
-            step.launch()
+            for _ in range(STEPS_PER_TEST):
+                launch_system()
+                step.launch()
 
         def body() -> None:
             self._start.launch()

@@ -111,7 +111,9 @@ class InsertBuffers:
         self.points = torch.zeros((n, 3), dtype=torch.float32, device=d)
         self.uncertainty = torch.zeros(n, dtype=torch.float32, device=d)
         self.count = torch.zeros(1, dtype=torch.int32, device=d)
-        self.transform = _warp.Staged((1, 4, 4), torch.float64, d)
+        self._placement = _warp.Staged((19,), torch.float64, d)  # one copy: the transform, the sensor's position
+        placement = self._placement.tensor
+        self.transform, self.position = placement[:16].view(1, 4, 4), placement[16:].view(1, 3)
         self.moved = torch.zeros((n, 3), dtype=torch.float32, device=d)
         self.keys = torch.zeros(n, dtype=torch.int64, device=d)
         self.sorted_keys = torch.zeros(2 * n, dtype=torch.int64, device=d)  # the radix sort's scratch: 2n
@@ -121,17 +123,19 @@ class InsertBuffers:
         self.view = {name: w(getattr(self, name)) for name in ("uncertainty", "count", "keys", "sorted_keys", "rows",
                                                                 "refused", "refusals")}
         self.view.update(points=w(self.points, wp.vec3), moved=w(self.moved, wp.vec3),
-                         transform=w(self.transform.tensor, wp.mat44d), no_uncertainty=w(torch.empty(0, device=d)),
+                         transform=w(self.transform, wp.mat44d), no_uncertainty=w(torch.empty(0, device=d)),
+                         position=w(self.position, wp.vec3d),
                          run_keys=w(self.sorted_keys[:n]), run_rows=w(self.rows[:n]))
-        self.graphs: dict[tuple[int, bool], wp.Graph] = {}  # by table generation and gating
+        self.graphs: dict[tuple, wp.Graph] = {}  # by table generation, gating and what follows the insert
 
-    def load(self, p32: torch.Tensor, uncertainty: torch.Tensor | None, transform: np.ndarray) -> None:
+    def load(self, p32: torch.Tensor, uncertainty: torch.Tensor | None, transform: np.ndarray,
+             position: np.ndarray | None) -> None:
         n = p32.shape[0]
         self.points[:n].copy_(p32)
         if uncertainty is not None:
             self.uncertainty[:n].copy_(uncertainty)
         self.count.fill_(n)
-        self.transform.write(transform[None])
+        self._placement.write(np.concatenate([np.ravel(transform), np.zeros(3) if position is None else position]))
 
 
 class ScanInputs:
@@ -144,8 +148,7 @@ class ScanInputs:
     def __init__(self, device: torch.device, cached: bool = True, split: bool | None = None):
         self.device, self.cached = torch.device(device), cached
         self.split = self.device.type == "cuda" if split is None else split
-        self._rule = _warp.Staged((3,), torch.float64, self.device)
-        self._support_rule = _warp.Staged((3,), torch.float64, self.device)
+        self._rules = _warp.Staged((2, 3), torch.float64, self.device)  # the pair rule, the support rule: one copy
         self._count = torch.zeros(1, dtype=torch.int32, device=self.device)
         self.no_cache = search_cache(0, self.device)[0]
         self._allocate(0)
@@ -155,10 +158,10 @@ class ScanInputs:
         self._points = torch.zeros((capacity, 3), dtype=torch.float32, device=d)
         self.source = K.ScanSource()
         self.source.points = _warp.to_warp(self._points, wp.vec3)
-        self.source.count, self.source.rule = _warp.to_warp(self._count), _warp.to_warp(self._rule.tensor)
+        self.source.count, self.source.rule = _warp.to_warp(self._count), _warp.to_warp(self._rules.tensor[0])
         self.support = K.ScanSource()  # the same points by the support rule
         self.support.points, self.support.count = self.source.points, self.source.count
-        self.support.rule = _warp.to_warp(self._support_rule.tensor)
+        self.support.rule = _warp.to_warp(self._rules.tensor[1])
         self.cache, self._cache_keys = search_cache(m, d)
         self.parts = voxel_parts(capacity if self.split else 0, d)
         self.generation = next(_generations)
@@ -176,9 +179,8 @@ class ScanInputs:
             self._allocate(max(m, self.capacity + self.capacity // 4))
         self._points[:m].copy_(source)
         self._count.fill_(m)
-        self._rule.write([max_distance, surfel_range**2, kernel_scale])
-        if support_radius is not None:
-            self._support_rule.write([support_radius, support_radius**2, support_radius])
+        support = [0.0] * 3 if support_radius is None else [support_radius, support_radius**2, support_radius]
+        self._rules.write([[max_distance, surfel_range**2, kernel_scale], support])
         if self.cached:
             self._cache_keys[:m].fill_(-1)  # no search yet (voxel keys are >= 0)
 
@@ -374,17 +376,21 @@ class VoxelHashMap:
                      / self.voxel_size)
 
     def insert_moved(self, points: torch.Tensor, uncertainty: torch.Tensor | None = None,
-                     transform: np.ndarray | None = None, later: bool = False) -> None:
+                     transform: np.ndarray | None = None, later: bool = False,
+                     remove_far_from: np.ndarray | None = None) -> None:
         """Unchecked core of :meth:`insert` (the pipeline's hot path): float32-safe ``points`` (e.g. sensor frame)
-        moved by ``transform`` (4×4 ``T_world_sensor``, default identity); ``later``: see :meth:`_insert`."""
+        moved by ``transform`` (4×4 ``T_world_sensor``, default identity); ``later`` and ``remove_far_from`` (a
+        world position: :meth:`remove_far` after the insert): see :meth:`_insert`."""
         T = np.eye(4) if transform is None else np.asarray(transform, dtype=np.float64)
-        self._insert(points.float().contiguous(), uncertainty, self.local_pose(T), later)
+        far = None if remove_far_from is None else np.asarray(remove_far_from, dtype=np.float64) - self.origin
+        self._insert(points.float().contiguous(), uncertainty, self.local_pose(T), later, far)
 
     def _insert(self, p32: torch.Tensor, uncertainty: torch.Tensor | None, transform: np.ndarray,
-                later: bool = False) -> None:
+                later: bool = False, far: np.ndarray | None = None) -> None:
         """Insert float32 ``p32`` moved by ``transform`` into the local frame: keys per point, a stable sort by key,
         then one thread per voxel adds its points in point order (the contents do not depend on the schedule). The
-        first pass is a replayed graph.
+        surfel fit follows, then, with ``far`` (a local position), the removal of voxels beyond range of it. The
+        first pass, and where no claim can be refused the fit and the removal too, is a replayed graph.
 
         The host keeps a bound on the claimed slots (the last count it learnt, plus a slot per point inserted since).
         An insert no larger than the table first makes room for each of its points to open a voxel below the hard
@@ -397,19 +403,21 @@ class VoxelHashMap:
         if n:
             self._check_load()
             room = self._room_for(n)
-            self._launch_first_pass(p32, uncertainty, transform)
+            self._launch_first_pass(p32, uncertainty, transform, far if room else None, room)
             if room:
                 self._used_bound += n
                 if not later:
                     self._check_load()
-            else:  # claims may be refused: read them, retry those points in a grown table
-                buffers = self._insert_buffers
-                refusals, used = _warp.to_host(torch.cat([buffers.refusals, self._t["used"]]))[0].tolist()
-                if refusals:
-                    order = torch.nonzero(buffers.refused[:n], as_tuple=True)[0]  # in point order
-                    used = self._retry(order, buffers.keys[:n], buffers.moved[:n], uncertainty)
-                self.note_claims(used)
+                return
+            buffers = self._insert_buffers  # claims may be refused: read them, retry those points in a grown table
+            refusals, used = _warp.to_host(torch.cat([buffers.refusals, self._t["used"]]))[0].tolist()
+            if refusals:
+                order = torch.nonzero(buffers.refused[:n], as_tuple=True)[0]  # in point order
+                used = self._retry(order, buffers.keys[:n], buffers.moved[:n], uncertainty)
+            self.note_claims(used)
         self._fit_surfels()
+        if far is not None:
+            self._remove_far(far)
 
     def _room_for(self, n: int) -> bool:
         """Whether each of ``n`` more points can open a voxel below the hard limit, after growing the table for them
@@ -452,24 +460,26 @@ class VoxelHashMap:
         rule.max_used = int(HARD_LIMIT * self.capacity)
         return rule
 
-    def _launch_first_pass(self, p32: torch.Tensor, uncertainty: torch.Tensor | None, transform: np.ndarray) -> None:
-        """The captured first pass over ``n`` points (its refusals in the insert buffers)."""
+    def _launch_first_pass(self, p32: torch.Tensor, uncertainty: torch.Tensor | None, transform: np.ndarray,
+                           far: np.ndarray | None, fit: bool) -> None:
+        """The captured first pass over ``n`` points (its refusals in the insert buffers), then with ``fit`` the
+        surfel fit and with ``far`` the removal of voxels beyond range of it (a local position)."""
         n = p32.shape[0]
         capacity = 0 if self._insert_buffers is None else self._insert_buffers.capacity
         if capacity < n:
             self._insert_buffers = InsertBuffers(self.device, max(n, 2 * capacity))
         buffers = self._insert_buffers
-        buffers.load(p32, uncertainty, transform)
-        gated = uncertainty is not None
+        buffers.load(p32, uncertainty, transform, far)
+        variant = (uncertainty is not None, fit, far is not None)
         with _warp.scoped(buffers.count) as device:
-            graph = buffers.graphs.get((self._generation, gated))
+            graph = buffers.graphs.get((self._generation, *variant))
             if graph is None:
-                graph = _warp.capture(device, lambda: self._record_first_pass(device, gated), (K,))
-                buffers.graphs = {(self._generation, gated): graph,
+                graph = _warp.capture(device, lambda: self._record_first_pass(device, *variant), (K,))
+                buffers.graphs = {(self._generation, *variant): graph,
                                   **{k: g for k, g in buffers.graphs.items() if k[0] == self._generation}}
             wp.capture_launch(graph)
 
-    def _record_first_pass(self, device: str, gated: bool) -> None:
+    def _record_first_pass(self, device: str, gated: bool, fit: bool, remove: bool) -> None:
         b = self._insert_buffers
         v, m = b.view, b.capacity
         u = v["uncertainty"] if gated else v["no_uncertainty"]
@@ -483,6 +493,10 @@ class VoxelHashMap:
         wp.utils.radix_sort_pairs(v["sorted_keys"], v["rows"], m)
         wp.launch(K.insert_runs, m, device=device, inputs=[v["run_keys"], v["run_rows"], v["moved"], u, self._table,
                                                            rule, v["refused"], v["refusals"]])
+        if fit:
+            self._launch_fit_surfels(device)
+        if remove:
+            self._launch_remove_far(device, v["position"])
 
     def _retry(self, order: torch.Tensor, keys: torch.Tensor, moved: torch.Tensor,
                uncertainty: torch.Tensor | None) -> int:
@@ -505,17 +519,25 @@ class VoxelHashMap:
 
     def _fit_surfels(self) -> None:
         with _warp.scoped(self._t["keys"]) as device:
-            wp.launch(K.fit_surfels, self.capacity, device=device,
-                      inputs=[self._table, self.surfel_min_points, wp.float64(self.plane_tolerance),
-                              wp.float64((0.1 * self.voxel_size) ** 2)])
+            self._launch_fit_surfels(device)
+
+    def _launch_fit_surfels(self, device: str) -> None:
+        wp.launch(K.fit_surfels, self.capacity, device=device,
+                  inputs=[self._table, self.surfel_min_points, wp.float64(self.plane_tolerance),
+                          wp.float64((0.1 * self.voxel_size) ** 2)])
 
     def remove_far(self, position) -> None:
         """Drop every voxel whose centre is farther than ``max_range`` from ``position`` (3 world floats)."""
-        pos = _position(position) - self.origin
+        self._remove_far(_position(position) - self.origin)
+
+    def _remove_far(self, local: np.ndarray) -> None:
         with _warp.scoped(self._t["keys"]) as device:
-            wp.launch(K.remove_far, self.capacity, device=device,
-                      inputs=[self._table, wp.float64(self.voxel_size), wp.vec3d(*pos.tolist()),
-                              wp.float64(self.max_range)])
+            self._launch_remove_far(device, _warp.to_warp(_warp.to_device(local[None], torch.float64, self.device),
+                                                          wp.vec3d))
+
+    def _launch_remove_far(self, device: str, position: wp.array) -> None:
+        wp.launch(K.remove_far, self.capacity, device=device,
+                  inputs=[self._table, wp.float64(self.voxel_size), position, wp.float64(self.max_range)])
 
     def update(self, points: torch.Tensor, pose: np.ndarray, uncertainty: torch.Tensor | None = None) -> None:
         """KISS-ICP's map update: :meth:`recenter` on the sensor when it is more than ``recenter_distance`` from the
@@ -531,8 +553,9 @@ class VoxelHashMap:
         if np.linalg.norm(pose[:3, 3] - self.origin) > self.recenter_distance:
             self.recenter(pose[:3, 3])
         if points.shape[0]:
-            self.insert_moved(points, uncertainty, pose, later)
-        self.remove_far(pose[:3, 3])
+            self.insert_moved(points, uncertainty, pose, later, remove_far_from=pose[:3, 3])
+        else:
+            self.remove_far(pose[:3, 3])
 
     # -- queries -------------------------------------------------------------------------------------------
     def nearest(self, queries: torch.Tensor) -> MapNearest:
