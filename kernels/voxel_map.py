@@ -321,17 +321,19 @@ def voxel_candidates(q: wp.vec3, cell: wp.vec3l, table: VoxelTable):
 
 
 @wp.func
+def nothing_found(q: wp.vec3):
+    """Where a search's merge starts: no point (``q`` at ``inf``, the next at ``inf``), no surfel (-1, ``inf``,
+    ``inf``)."""
+    return q, float(wp.inf), float(wp.inf), int(-1), float(wp.inf), float(wp.inf)
+
+
+@wp.func
 def search(q: wp.vec3, voxel: wp.float64, table: VoxelTable):
     """Among the 27 voxels around ``q`` (in :func:`neighbour`'s order): the nearest point and its squared distance,
     the squared distance of the next nearest point, the slot of the surfel whose point is nearest, that squared
     distance and the next surfel's (``inf`` / -1 when there is none). On equal distances the first met wins."""
     c = voxel_coord(wp.vec3d(q), voxel)
-    best_p = q
-    best_d2 = float(wp.inf)
-    second_d2 = float(wp.inf)
-    surfel = int(-1)
-    surfel_d2 = float(wp.inf)
-    surfel_second_d2 = float(wp.inf)
+    best_p, best_d2, second_d2, surfel, surfel_d2, surfel_second_d2 = nothing_found(q)
     for k in range(NEIGHBOURS):
         p, d2, next_d2, s, sd2 = voxel_candidates(q, neighbour(c, k), table)
         best_p, best_d2, second_d2 = nearer_point(best_p, best_d2, second_d2, p, d2, next_d2)
@@ -427,12 +429,7 @@ def parted_search(q: wp.vec3, voxel: wp.float64, table: VoxelTable, cache: Searc
     if parts.searched[i] == 0:
         stands, p, d2, s, sd2 = cached_answer(q, voxel, table, cache, i)
         return p, d2, s, sd2
-    best_p = q
-    best_d2 = float(wp.inf)
-    second_d2 = float(wp.inf)
-    surfel = int(-1)
-    surfel_d2 = float(wp.inf)
-    surfel_second_d2 = float(wp.inf)
+    best_p, best_d2, second_d2, surfel, surfel_d2, surfel_second_d2 = nothing_found(q)
     for k in range(NEIGHBOURS):
         r = NEIGHBOURS * i + k
         best_p, best_d2, second_d2 = nearer_point(best_p, best_d2, second_d2, parts.point[r], parts.d2[r],
