@@ -320,6 +320,18 @@ def test_cached_icp_system_equals_uncached(device, motion, split):
             torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12 * float(b.abs().max()))
 
 
+def test_split_searches_only_for_sources_up_to_their_limit(device):
+    """A source of up to ``SPLIT_POINTS`` points gets 27 parts a point; a larger one searches in the thread (its
+    parts would take 24 B × 27 a point, and a thread a point fills the GPU already)."""
+    from kdd_warp.structures.voxel_map import SPLIT_POINTS, ScanInputs
+
+    inputs = ScanInputs(device, split=True)
+    inputs.load(torch.zeros((1000, 3), device=device), 0.5, 0.1, 1.0)
+    assert inputs.parts.searched.shape[0] == inputs.capacity and inputs.parts.d2.shape[0] == 27 * inputs.capacity
+    inputs.load(torch.zeros((SPLIT_POINTS + 1, 3), device=device), 0.5, 0.1, 1.0)
+    assert inputs.parts.searched.shape[0] == 0
+
+
 def host_gauss_newton(system, T, max_iterations: int, tolerance: float):
     """The reference loop: ``T ← exp(−H⁻¹g)·T`` from ``system(T) = (H, g, χ², pairs)`` in numpy, stopping at
     ``‖ξ‖ < tolerance``; fewer than 6 pairs or ``λ_min ≤ 1e-10·λ_max`` stops it as degenerate (T unchanged)."""

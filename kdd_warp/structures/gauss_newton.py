@@ -135,15 +135,11 @@ class DeviceGaussNewton:
         support.system, support.transform = self._support.view, self.buffers.transform
         support.state, support.active = _warp.to_warp(self._support_state), self.buffers.active
         with _warp.scoped(self._state) as device:  # state RUNNING, sums zero: one launch, in a run's graph too
-            self._start = wp.launch(K.start, self._H_rows, device=device, record_cmd=True,
+            self._start = wp.launch(K.start, self._sums.view.H.shape[0], device=device, record_cmd=True,
                                     inputs=[self.buffers, self.support_buffers])
         self._graph: wp.Graph | None = None
         self._graph_key: Hashable | None = None
         self._result: _warp.Readback | None = None  # what a run's graph leaves for the host (K.read_out)
-
-    @property
-    def _H_rows(self) -> int:
-        return self._sums.view.H.shape[0]
 
     def evaluate(self, launch_system: Callable[[], None], transform: np.ndarray) -> System:
         """One system launch at ``transform``, no step: its :class:`System` (copies)."""
@@ -160,7 +156,7 @@ class DeviceGaussNewton:
         until convergence, degeneracy or ``max_iterations`` (< 2³¹: the step kernel takes an int32), then launch
         ``support()`` (a system launch on ``support_buffers``) once if given, as one captured graph and one read.
         ``key``: equal to the last run's when the launches read the same buffers (whose contents may change), so
-        that run's graph is replayed; None captures anew. ``also_read``: a small device tensor of the caller's
+        that run's graph is replayed; None captures anew. ``also_read``: a small int32 device tensor of the caller's
         (e.g. the map's claimed slots) read in the same host read, after the run."""
         _frame.check_iterations("max_iterations", max_iterations)
         extra = None if also_read is None else (also_read.data_ptr(), also_read.numel())

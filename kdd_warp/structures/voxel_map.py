@@ -53,6 +53,8 @@ LOAD_LIMIT = 0.5  # claimed slots (live + tombstones) per capacity before a reha
 HARD_LIMIT = 0.75  # claims are refused beyond this (the insert then grows the table and retries)
 KEY_REACH = K.KEY_RANGE // 2 - 1  # voxels from the origin that inserted points may reach along an axis
 VOXEL_BYTES = 40  # per table slot besides its points: key, count, flags, surfel point and normal
+SPLIT_POINTS = 1 << 16  # sources up to this many points split their searches (24 B × 27 a point); a larger one
+# fills the GPU with a thread a point
 _generations = itertools.count()  # buffer generations, unique in the process: the keys of captured launches
 
 
@@ -102,8 +104,8 @@ def voxel_parts(m: int, device: torch.device) -> K.VoxelParts:
 
 class InsertBuffers:
     """Device buffers of an insert's first pass (keys, a stable sort, one thread per voxel run), captured once per
-    buffer size and table and replayed: the points, their count and uncertainties, the transform, and the pass's
-    outputs (moved points, keys, sorted keys and rows, refusals)."""
+    buffer size and table and replayed: the points, their count and uncertainties, the transform and the sensor's
+    position (one staged copy), and the pass's outputs (moved points, keys, sorted keys and rows, refusals)."""
 
     def __init__(self, device: torch.device, n: int):
         d, w = torch.device(device), _warp.to_warp
@@ -141,9 +143,9 @@ class InsertBuffers:
 class ScanInputs:
     """The device buffers a scan-to-map system launch reads when it runs (the kernels' :class:`ScanSource` and, with
     ``cached``, its search cache; with ``split``, the parts of searches split over 27 threads a point, by default
-    on CUDA, where a search's 27 voxels in one thread take 27 memory latencies): a Gauss-Newton loop captured over
-    a launch replays on whatever :meth:`load` put there. They grow with the largest source loaded (new buffers, a
-    new ``generation``)."""
+    on CUDA, where a search's 27 voxels in one thread take 27 memory latencies, for sources of up to
+    ``SPLIT_POINTS``): a Gauss-Newton loop captured over a launch replays on whatever :meth:`load` put there. They
+    grow with the largest source loaded (new buffers, a new ``generation``)."""
 
     def __init__(self, device: torch.device, cached: bool = True, split: bool | None = None):
         self.device, self.cached = torch.device(device), cached
@@ -163,7 +165,7 @@ class ScanInputs:
         self.support.points, self.support.count = self.source.points, self.source.count
         self.support.rule = _warp.to_warp(self._rules.tensor[1])
         self.cache, self._cache_keys = search_cache(m, d)
-        self.parts = voxel_parts(capacity if self.split else 0, d)
+        self.parts = voxel_parts(capacity if self.split and capacity <= SPLIT_POINTS else 0, d)
         self.generation = next(_generations)
 
     @property
