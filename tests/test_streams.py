@@ -28,6 +28,7 @@ def test_ops_queue_on_a_side_stream():
     m = VoxelHashMap(voxel_size=1.0, device="cuda")
     m.insert(points)
     want_near = m.nearest(moved).distance
+    torch.cuda.synchronize()  # the side stream starts after all of that
     side = torch.cuda.Stream()
     for _ in range(2):  # the second time with the stream's Warp wrapper made already
         late = behind_a_sleep(side, moved)
