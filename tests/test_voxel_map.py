@@ -320,6 +320,31 @@ def test_cached_icp_system_equals_uncached(device, motion, split):
             torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12 * float(b.abs().max()))
 
 
+def test_split_searches_equal_in_thread_ones_at_the_edges(device):
+    """Split searches = in-thread ones on an empty map, for points beyond the keys' range, and after a larger
+    source left its rows behind (a smaller one reuses the buffers: the rows past its count are not read)."""
+    from kdd_warp.structures.gauss_newton import DeviceGaussNewton
+    from kdd_warp.structures.voxel_map import KEY_REACH, ScanInputs
+
+    rng = np.random.default_rng(5)
+    m = VoxelHashMap(voxel_size=1.0, min_point_distance=0.0, plane_tolerance=0.01, device=device)
+    pts = np.concatenate([rng.uniform(-4, 4, (1500, 3)), planar_voxels(rng, noise=0.0)])
+    far = np.full((50, 3), 2.0 * KEY_REACH)  # beyond the keys' range: never matched
+    runs = {split: (DeviceGaussNewton(device), ScanInputs(device, split=split)) for split in (False, True)}
+    for case, source in (("empty map", pts[:400]), ("larger source", np.concatenate([pts[:900], far])),
+                         ("smaller source", pts[100:400] + 0.1)):
+        if case == "larger source":
+            m.insert(torch.tensor(pts, device=device))
+        systems = []
+        for gn, inputs in runs.values():
+            inputs.load(torch.tensor(source, dtype=torch.float32, device=device), 0.9, 0.1, 1.0)
+            systems.append(gn.evaluate(m.icp_launcher(inputs, gn).launch, m.local_pose(np.eye(4))))
+        (H, g, chi2, pairs), (Hs, gs, chi2s, pairs_s) = systems
+        assert pairs_s == pairs and (pairs == 0) == (case == "empty map"), case
+        for a, b in ((Hs, H), (gs, g), (chi2s, chi2)):
+            torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12 * float(b.abs().max()))
+
+
 def test_split_searches_only_for_sources_up_to_their_limit(device):
     """A source of up to ``SPLIT_POINTS`` points gets 27 parts a point; a larger one searches in the thread (its
     parts would take 24 B × 27 a point, and a thread a point fills the GPU already)."""

@@ -98,7 +98,7 @@ def main() -> None:
     rule = steps.StopRule()  # never converges: every step solves
     rule.min_pairs, rule.rank_tol, rule.tolerance, rule.max_iterations = 6, wp.float64(1e-10), wp.float64(0.0), 1 << 30
     step = wp.launch_tiled(steps.gauss_newton_step, dim=[1], device="cuda:0", record_cmd=True,
-                           inputs=[gn.buffers, rule], block_dim=256)
+                           inputs=[gn.buffers, rule], block_dim=gauss_newton.STEP_BLOCK_DIM)
 
     def in_graph(*launches) -> float:  # GPU ms of the launches, as a graph of args.reps of them replays them
         graph = _warp.capture("cuda:0", lambda: [[f() for f in launches] for _ in range(args.reps)])
