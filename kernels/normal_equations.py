@@ -122,10 +122,7 @@ def fold_partials(out: NormalEquations, rows_per_thread: int):
         g += out.g[r]
         chi2 += out.chi2[r]
         pairs += out.pairs[r]
-        out.H[r] = wp.spatial_matrixd()
-        out.g[r] = wp.spatial_vectord()
-        out.chi2[r] = wp.float64(0.0)
-        out.pairs[r] = 0
+        clear(out, r)
     wp.atomic_add(out.H, 0, H)
     wp.atomic_add(out.g, 0, g)
     wp.atomic_add(out.chi2, 0, chi2)

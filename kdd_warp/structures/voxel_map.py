@@ -429,9 +429,7 @@ class VoxelHashMap:
             return True
         self._used_bound = int(self._t["used"][0])
         if self._used_bound + n > room and n <= self.capacity:
-            live = self.num_voxels
-            self._grow_for(live + n)
-            self._used_bound = live  # a rehash claims a slot per live voxel
+            self._grow_for_live(n)
         return self._used_bound + n <= int(HARD_LIMIT * self.capacity)
 
     @property
@@ -451,9 +449,14 @@ class VoxelHashMap:
         if self._used_bound > LOAD_LIMIT * self.capacity:
             self._used_bound = int(self._t["used"][0])
             if self._used_bound > LOAD_LIMIT * self.capacity:
-                live = self.num_voxels
-                self._grow_for(live)
-                self._used_bound = live  # a rehash claims a slot per live voxel
+                self._grow_for_live()
+
+    def _grow_for_live(self, more: int = 0) -> None:
+        """:meth:`_grow_for` the live voxels (a read) and ``more``; the bound becomes exact: a rehash claims a slot
+        per live voxel."""
+        live = self.num_voxels
+        self._grow_for(live + more)
+        self._used_bound = live
 
     def _rule(self) -> K.InsertRule:
         rule = K.InsertRule()
