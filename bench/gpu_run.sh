@@ -10,8 +10,8 @@
 #                                            timeout that survives a hang
 #   GPU_TRAIN_MINUTES=8 bash bench/gpu_run.sh train         TCKDD training on CUDA, weights to $OUT
 # Switches: STEPS (which steps, in which order: see below; `heaps` runs bench/gpu/neighbor_heaps.py, `blocks` the
-# sweep per BLOCK_DIMS="64 32" threads a system block, `ab` the staged baseline and the tree alternately AB_ROUNDS
-# times, `icp` bench/gpu/profile_icp.py), PROFILE_RUNS=
+# sweep per BLOCK_DIMS="64 32" threads a system block, `ab` / `front_ab` the staged baseline and the tree alternately
+# AB_ROUNDS times (the ICP-mode sweep / the TCKDD front-end), `icp` bench/gpu/profile_icp.py), PROFILE_RUNS=
 # "icp:doubt tckdd:always" (mode:schedule), PROFILE_FRAMES, BATCH_MODES=icp,auto (the BatchOdometry benchmark,
 # K = 1…16; BATCH_ARGS, BATCH_ROWS), FRONT_END=1 (the TCKDD front-end piece by piece; FRONT_END_ARGS="--top 16"),
 # REGISTER=1 (register() per pair; REGISTER_ARGS="--profile"), SKIP_BASE=1, SKIP_SUITE=1, the TEST_/SUITE_/PROFILE_/
@@ -108,17 +108,25 @@ blocks() {  # BLOCK_DIMS="64 32": the ICP-mode sweep with its system launches in
       | grep -E "^mode|GPU busy|icp_system|gauss_newton_step|fold_partials" | tee -a "$OUT/profile.txt"
   done
 }
-ab() {  # the staged baseline and this tree alternately, AB_ROUNDS times (hosts differ 2x between calls: compare here)
+alternate() {  # $1: the lines to keep (grep -E); the rest: a bench script and its arguments, run by the staged
+  # baseline and this tree alternately, AB_ROUNDS times (hosts differ 2x between calls: compare within one)
   [ -f .device/base_pkg.tar.gz ] || { echo "ab: no staged baseline" | tee -a "$OUT/profile.txt"; return 0; }
   mkdir -p /tmp/base && tar -xzf .device/base_pkg.tar.gz -C /tmp/base
+  cp -n kdd_warp/models/weights/*.pt /tmp/base/kdd_warp/models/weights/  # the package is staged without them
   [ -f .device/base_cache.tar.xz ] && python3 bench/gpu/cache.py unpack .device/base_cache.tar.xz "$WARP_CACHE_PATH"
-  local keep="^mode|GPU busy|Synchronize|GraphLaunch|MemcpyAsync|cudaLaunchKernel|cuLaunchKernel"
+  local keep=$1 script=$2; shift 2
   for _ in $(seq "${AB_ROUNDS:-2}"); do
-    (cd /tmp && PYTHONPATH=/tmp/base:$PYTHONPATH timeout 60 python3 "$OLDPWD/bench/gpu/profile_sweep.py" --profiled 5 \
-      2>&1 | grep -E "$keep" | sed "s/^/base $(cat /tmp/base/kdd_warp/BASE_COMMIT) /" | tee -a "$OUT/profile.txt")
-    timeout 60 python3 bench/gpu/profile_sweep.py --profiled 5 2>&1 | grep -E "$keep" | sed 's/^/tree /' \
-      | tee -a "$OUT/profile.txt"
+    (cd /tmp && PYTHONPATH=/tmp/base:$PYTHONPATH timeout 60 python3 "$OLDPWD/$script" "$@" 2>&1 | grep -E "$keep" \
+      | sed "s/^/base $(cat /tmp/base/kdd_warp/BASE_COMMIT) /" | tee -a "$OUT/profile.txt")
+    timeout 60 python3 "$script" "$@" 2>&1 | grep -E "$keep" | sed 's/^/tree /' | tee -a "$OUT/profile.txt"
   done
+}
+ab() {  # the ICP-mode sweep (profile_sweep.py), the baseline and this tree alternately
+  alternate "^mode|GPU busy|Synchronize|GraphLaunch|MemcpyAsync|cudaLaunchKernel|cuLaunchKernel" \
+    bench/gpu/profile_sweep.py --profiled 5
+}
+front_ab() {  # the TCKDD front-end (profile_front_end.py, rotations 1), the baseline and this tree alternately
+  alternate "front-end|^  [a-z]" bench/gpu/profile_front_end.py --rotations 1
 }
 icp() {  # bench/gpu/profile_icp.py: the Gauss-Newton run's GPU time by events, its launches in graphs
   timeout 90 python3 bench/gpu/profile_icp.py 2>&1 | tee -a "$OUT/profile.txt"

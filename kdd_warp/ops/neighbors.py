@@ -25,8 +25,9 @@ from .._checks import (
 )
 from ..kernels import hashgrid as K
 
-_GRIDS: dict[tuple[str, int, int, int], wp.HashGrid] = {}
-_GRID_CACHE_SIZE = 8
+_GRIDS: dict[tuple[str, int, int, int], wp.HashGrid] = {}  # least recently used first
+GRID_CACHE_SIZE = 32  # grids kept for reuse (a TCKDD pyramid's 14 searches use 10 shapes each sweep) ...
+GRID_CACHE_BUCKETS = 1 << 25  # ... within this many buckets in all (8 bytes each)
 _INDEX_BUCKETS = 2**22
 _PILOT_QUERIES = 32
 _PILOT_SUPPORTS = 8192
@@ -126,11 +127,13 @@ def _grid(device: str, extent: list[float], n_points: int, cell: float) -> wp.Ha
     budget (``4N``, clamped to [2¹², 2²²]) allows, the largest axis halved first otherwise.
     """
     key = (device, *_grid_dims(extent, n_points, cell))
-    grid = _GRIDS.get(key)
+    grid = _GRIDS.pop(key, None)
     if grid is None:
-        if len(_GRIDS) >= _GRID_CACHE_SIZE:
+        grid = wp.HashGrid(*key[1:], device=device)
+        while _GRIDS and (len(_GRIDS) >= GRID_CACHE_SIZE
+                          or sum(math.prod(k[1:]) for k in _GRIDS) + math.prod(key[1:]) > GRID_CACHE_BUCKETS):
             _GRIDS.pop(next(iter(_GRIDS)))
-        grid = _GRIDS[key] = wp.HashGrid(*key[1:], device=device)
+    _GRIDS[key] = grid
     return grid
 
 
