@@ -30,13 +30,15 @@ JACOBI_SWEEPS = wp.constant(16)
 
 @wp.struct
 class GaussNewtonRun:
-    """A run's device buffers: the system's sums, ``transform[0]`` (the estimate), ``state`` (see above) and
-    ``active[0]`` (1 while RUNNING, then 0)."""
+    """A run's device buffers: the system's sums, ``transform[0]`` (the estimate), ``state`` (see above),
+    ``active[0]`` (1 while RUNNING, then 0) and ``arrived[0]``, the blocks of a stepping system launch that have
+    added their sums (:func:`step_after_last_block`; may be empty where no launch steps)."""
 
     system: NormalEquations
     transform: wp.array(dtype=wp.mat44d)
     state: wp.array(dtype=wp.int32)
     active: wp.array(dtype=wp.int32)
+    arrived: wp.array(dtype=wp.int32)
 
 
 @wp.struct
@@ -211,6 +213,38 @@ def fold_rows(system: NormalEquations, lane: int):
         system.pairs[0] = system.pairs[0] + pairs_sum[0]
 
 
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+__threadfence();
+#endif
+""")
+def memory_fence():
+    """CUDA's ``__threadfence()``: the whole device sees this thread's earlier writes and atomics before its later
+    ones; nothing on the CPU (one process)."""
+    ...
+
+
+@wp.func
+def step_after_last_block(run: GaussNewtonRun, rule: StopRule, lane: int, blocks: int):
+    """The end of a system launch that also steps (every thread of a tiled launch of ``blocks`` blocks, after it added
+    its sums): each block, once all its threads have added theirs, counts itself in ``run.arrived``; the block that
+    arrives last folds the partial rows and steps, as :func:`gauss_newton_step` does, and resets the count. So an
+    iteration is one launch (a graph node costs microseconds: the step's own launch was a third of an iteration)."""
+    memory_fence()  # this thread's atomics, seen before the block is counted
+    barrier = wp.tile_sum(wp.tile(int(1)))  # every thread of the block is past its fence
+    last = int(0)
+    if lane == 0 and barrier[0] > 0:
+        if wp.atomic_add(run.arrived, 0, 1) == blocks - 1:
+            last = 1
+    if wp.tile_max(wp.tile(last))[0] == 1:  # the same in every thread of the block
+        memory_fence()
+        fold_rows(run.system, lane)
+        if lane == 0:
+            step_run(run, rule)
+            run.arrived[0] = 0
+            run.active[0] = wp.where(running(run), 1, 0)
+
+
 @wp.kernel
 def gauss_newton_step(run: GaussNewtonRun, rule: StopRule):
     """One block (a tiled launch of one block): the system's partial rows folded into row 0 (:func:`fold_rows`),
@@ -227,7 +261,7 @@ def gauss_newton_step(run: GaussNewtonRun, rule: StopRule):
 @wp.kernel
 def start(run: GaussNewtonRun, support: GaussNewtonRun):
     """Thread ``r`` zeroes row ``r`` of the run's and the support's sums; thread 0 also their states (RUNNING, no
-    steps) and sets ``active``: a run starts (the host writes its transform)."""
+    steps) and the run's block count, and sets ``active``: a run starts (the host writes its transform)."""
     r = wp.tid()
     if r < run.system.H.shape[0]:
         clear(run.system, r)
@@ -238,6 +272,8 @@ def start(run: GaussNewtonRun, support: GaussNewtonRun):
             run.state[i] = 0
             support.state[i] = 0
         run.active[0] = 1
+        if run.arrived.shape[0] > 0:
+            run.arrived[0] = 0
 
 
 @wp.kernel

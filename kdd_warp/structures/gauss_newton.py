@@ -35,6 +35,11 @@ STEPS_PER_TEST = 4  # iterations a captured loop body holds: the loop tests its 
 STEP_BLOCK_DIM = 256  # the step's threads on CUDA (Warp's default block: the kernel cache holds it), >= the rows
 
 
+Stepping = Callable[[K.StopRule], Callable[[], None]]
+"""A system launch that also takes the Gauss-Newton step: recorded for a stop rule (the kernels' ``StopRule``) on its
+run's buffers, it returns the launches of one iteration."""
+
+
 def system_threads(n: int, device: str) -> int:
     """Threads of a system kernel over ``n`` pairs on Warp ``device``: one on the CPU (Warp runs one anyway),
     ``min(n, CUDA_THREADS)`` on CUDA."""
@@ -124,16 +129,19 @@ class DeviceGaussNewton:
         self._transform = _warp.Staged((1, 4, 4), torch.float64, self.device)
         self._state = torch.zeros(3, dtype=torch.int32, device=self.device)
         self._active = torch.zeros(1, dtype=torch.int32, device=self.device)
+        self._arrived = torch.zeros(1, dtype=torch.int32, device=self.device)
         self.buffers = K.GaussNewtonRun()
         self.buffers.system = self._sums.view
         self.buffers.transform = _warp.to_warp(self._transform.tensor, wp.mat44d)
         self.buffers.state = _warp.to_warp(self._state)
         self.buffers.active = _warp.to_warp(self._active)
+        self.buffers.arrived = _warp.to_warp(self._arrived)
         self._support = SystemSums(self.device)
         self._support_state = torch.zeros(3, dtype=torch.int32, device=self.device)
         support = self.support_buffers = K.GaussNewtonRun()
         support.system, support.transform = self._support.view, self.buffers.transform
         support.state, support.active = _warp.to_warp(self._support_state), self.buffers.active
+        support.arrived = _warp.to_warp(torch.zeros(0, dtype=torch.int32, device=self.device))  # it never steps
         with _warp.scoped(self._state) as device:  # state RUNNING, sums zero: one launch, in a run's graph too
             self._start = wp.launch(K.start, self._sums.view.H.shape[0], device=device, record_cmd=True,
                                     inputs=[self.buffers, self.support_buffers])
@@ -151,22 +159,25 @@ class DeviceGaussNewton:
 
     def run(self, launch_system: Callable[[], None], init: np.ndarray, max_iterations: int, tolerance: float,
             key: Hashable | None = None, support: Callable[[], None] | None = None,
-            also_read: torch.Tensor | None = None) -> GaussNewtonResult:
+            also_read: torch.Tensor | None = None, stepping: Stepping | None = None) -> GaussNewtonResult:
         """Iterate ``launch_system()`` (one system launch on these buffers) and the step kernel from ``init``
         until convergence, degeneracy or ``max_iterations`` (< 2³¹: the step kernel takes an int32), then launch
         ``support()`` (a system launch on ``support_buffers``) once if given, as one captured graph and one read.
         ``key``: equal to the last run's when the launches read the same buffers (whose contents may change), so
         that run's graph is replayed; None captures anew. ``also_read``: a small int32 device tensor of the caller's
-        (e.g. the map's claimed slots) read in the same host read, after the run."""
+        (e.g. the map's claimed slots) read in the same host read, after the run. ``stepping``: the same system
+        launch that also steps, recorded for a stop rule (:data:`Stepping`): it replaces ``launch_system()`` and the
+        step kernel, an iteration one launch."""
         _frame.check_iterations("max_iterations", max_iterations)
         extra = None if also_read is None else (also_read.data_ptr(), also_read.numel())
-        graph_key = None if key is None else (key, int(max_iterations), float(tolerance), support is not None, extra)
+        graph_key = None if key is None else (key, int(max_iterations), float(tolerance), support is not None, extra,
+                                              stepping is not None)
         self._transform.write(np.asarray(init, dtype=np.float64)[None])
         with _warp.scoped(self._state) as device:
             if graph_key is None or graph_key != self._graph_key:
                 self._graph_key = None
                 self._graph = self._capture(device, launch_system, int(max_iterations), float(tolerance), support,
-                                            also_read)
+                                            also_read, stepping)
                 self._graph_key = graph_key
             wp.capture_launch(self._graph)
         out = self._result.read()
@@ -176,14 +187,23 @@ class DeviceGaussNewton:
                                  None if also_read is None else out[20:].astype(np.int64).tolist())
 
     def _capture(self, device: str, launch_system: Callable[[], None], max_iterations: int, tolerance: float,
-                 support: Callable[[], None] | None, also_read: torch.Tensor | None) -> wp.Graph:
-        """The run's start, the loop ``while active: (launch_system(); step()) × STEPS_PER_TEST``, then ``support()``
-        and the values the host reads (with those of ``also_read``, int32) as a graph on Warp ``device``."""
+                 support: Callable[[], None] | None, also_read: torch.Tensor | None,
+                 stepping: Stepping | None) -> wp.Graph:
+        """The run's start, the loop ``while active: (launch_system(); step()) × STEPS_PER_TEST`` (or ``stepping``'s
+        launch × STEPS_PER_TEST), then ``support()`` and the values the host reads (with those of ``also_read``,
+        int32) as a graph on Warp ``device``."""
         rule = K.StopRule()
         rule.min_pairs, rule.rank_tol = MIN_PAIRS, wp.float64(RANK_TOL)
         rule.tolerance, rule.max_iterations = wp.float64(tolerance), max_iterations
-        step = wp.launch_tiled(K.gauss_newton_step, dim=[1], device=device, record_cmd=True,
-                               inputs=[self.buffers, rule], block_dim=STEP_BLOCK_DIM)  # it folds: a row a thread
+        if stepping is None:
+            step = wp.launch_tiled(K.gauss_newton_step, dim=[1], device=device, record_cmd=True,
+                                   inputs=[self.buffers, rule], block_dim=STEP_BLOCK_DIM)  # it folds: a row a thread
+
+            def one_iteration() -> None:
+                launch_system()
+                step.launch()
+        else:
+            one_iteration = stepping(rule)
 
         extra = torch.zeros(0, dtype=torch.int32, device=self.device) if also_read is None else also_read
         self._result = _warp.Readback((20 + extra.numel(),), torch.float64, self.device)
@@ -193,8 +213,7 @@ class DeviceGaussNewton:
 
         def iteration() -> None:
             for _ in range(STEPS_PER_TEST):
-                launch_system()
-                step.launch()
+                one_iteration()
 
         def body() -> None:
             self._start.launch()

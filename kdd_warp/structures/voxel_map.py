@@ -47,7 +47,7 @@ from .._checks import (
 from .._limits import MAX_POINTS_PER_VOXEL
 from ..kernels import voxel_map as K
 from . import gauss_newton
-from .gauss_newton import DeviceGaussNewton, System, system_threads
+from .gauss_newton import DeviceGaussNewton, Stepping, System, system_threads
 
 LOAD_LIMIT = 0.5  # claimed slots (live + tombstones) per capacity before a rehash
 HARD_LIMIT = 0.75  # claims are refused beyond this (the insert then grows the table and retries)
@@ -145,11 +145,15 @@ class ScanInputs:
     ``cached``, its search cache; with ``split``, the parts of searches split over 27 threads a point, by default
     on CUDA, where a search's 27 voxels in one thread take 27 memory latencies, for sources of up to
     ``SPLIT_POINTS``): a Gauss-Newton loop captured over a launch replays on whatever :meth:`load` put there. They
-    grow with the largest source loaded (new buffers, a new ``generation``)."""
+    grow with the largest source loaded (new buffers, a new ``generation``). With ``stepping`` (by default on CUDA,
+    where each launch of a graph costs microseconds) the system launch also takes the Gauss-Newton step
+    (:class:`SystemLaunch`'s ``stepping``); on the CPU that tiled launch would only add its block's idle threads."""
 
-    def __init__(self, device: torch.device, cached: bool = True, split: bool | None = None):
+    def __init__(self, device: torch.device, cached: bool = True, split: bool | None = None,
+                 stepping: bool | None = None):
         self.device, self.cached = torch.device(device), cached
         self.split = self.device.type == "cuda" if split is None else split
+        self.stepping = self.device.type == "cuda" if stepping is None else stepping
         self._rules = _warp.Staged((2, 3), torch.float64, self.device)  # the pair rule, the support rule: one copy
         self._count = torch.zeros(1, dtype=torch.int32, device=self.device)
         self.no_cache = search_cache(0, self.device)[0]
@@ -190,11 +194,14 @@ class ScanInputs:
 class SystemLaunch(NamedTuple):
     """A recorded system launch on a :class:`~.gauss_newton.DeviceGaussNewton`'s buffers, the ``key`` of the buffers
     it reads (equal keys: a captured loop over it can be replayed, see :meth:`~.gauss_newton.DeviceGaussNewton.run`)
-    and the ``support`` launch: the same source by its support rule on the run's ``support_buffers``."""
+    and the ``support`` launch: the same source by its support rule on the run's ``support_buffers``; ``stepping``
+    (None where the inputs do not step) records the launch that also steps, for
+    :meth:`~.gauss_newton.DeviceGaussNewton.run`."""
 
     launch: Callable[[], None]
     key: Hashable
     support: Callable[[], None]
+    stepping: Stepping | None = None
 
 
 class MapNearest(NamedTuple):
@@ -612,7 +619,8 @@ class VoxelHashMap:
             launch, support = (self._system_launch(device, threads, source, cache, inputs.parts, run)
                                for source, cache, run in ((inputs.source, inputs.cache, gn.buffers),
                                                           (inputs.support, inputs.no_cache, gn.support_buffers)))
-        system = SystemLaunch(launch, (self._generation, inputs.generation, id(gn)), support)
+        stepping = self._stepping(threads, inputs, gn) if inputs.stepping else None
+        system = SystemLaunch(launch, (self._generation, inputs.generation, id(gn)), support, stepping)
         self._launches[inputs.generation] = gn, system
         return system
 
@@ -620,20 +628,41 @@ class VoxelHashMap:
                        parts: K.VoxelParts, run) -> Callable[[], None]:
         """The recorded launches of one scan-to-map system on ``run``: the split searches first when ``parts`` are
         not empty."""
-        voxel = wp.float64(self.voxel_size)
         system = wp.launch(K.icp_system, threads, device=device, record_cmd=True,
-                           inputs=[source, voxel, self._table, cache, parts, threads, run],
+                           inputs=[source, wp.float64(self.voxel_size), self._table, cache, parts, threads, run],
                            block_dim=gauss_newton.SYSTEM_BLOCK_DIM)
+        return self._after_searches(device, source, cache, parts, run, system.launch)
+
+    def _after_searches(self, device: str, source: K.ScanSource, cache: K.SearchCache, parts: K.VoxelParts, run,
+                        launch: Callable[[], None]) -> Callable[[], None]:
+        """``launch`` (a recorded system launch on ``run``), after the split searches when ``parts`` are not empty."""
         if parts.searched.shape[0] == 0:
-            return system.launch
+            return launch
         search = wp.launch(K.search_voxels, parts.d2.shape[0], device=device, record_cmd=True,
-                           inputs=[source, voxel, self._table, cache, run, parts])
+                           inputs=[source, wp.float64(self.voxel_size), self._table, cache, run, parts])
 
-        def launch() -> None:
+        def searched() -> None:
             search.launch()
-            system.launch()
+            launch()
 
-        return launch
+        return searched
+
+    def _stepping(self, threads: int, inputs: ScanInputs, gn: DeviceGaussNewton) -> Stepping:
+        """:class:`SystemLaunch`'s ``stepping``: :func:`~kdd_warp.kernels.voxel_map.icp_system_step` in the blocks of
+        ``SYSTEM_BLOCK_DIM`` that ``threads`` threads fill (the CPU runs a block as one thread) on ``gn``'s buffers,
+        after the split searches when ``inputs`` split them (recorded inside a Warp device scope, like the
+        launches)."""
+        blocks = math.ceil(threads / gauss_newton.SYSTEM_BLOCK_DIM)
+
+        def record(rule) -> Callable[[], None]:
+            device = _warp.device_name(self.device)
+            step = wp.launch_tiled(K.icp_system_step, dim=[blocks], device=device, record_cmd=True,
+                                   inputs=[inputs.source, wp.float64(self.voxel_size), self._table, inputs.cache,
+                                           inputs.parts, blocks, gn.buffers, rule],
+                                   block_dim=gauss_newton.SYSTEM_BLOCK_DIM)
+            return self._after_searches(device, inputs.source, inputs.cache, inputs.parts, gn.buffers, step.launch)
+
+        return record
 
     def icp_system(self, source: torch.Tensor, transform: np.ndarray, max_distance: float, kernel_scale: float,
                    surfel_range: float) -> System:
