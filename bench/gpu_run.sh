@@ -10,9 +10,9 @@
 #                                            timeout that survives a hang
 #   GPU_TRAIN_MINUTES=8 bash bench/gpu_run.sh train         TCKDD training on CUDA, weights to $OUT
 # Switches: STEPS (which steps, in which order: see below; `heaps` runs bench/gpu/neighbor_heaps.py, `blocks` the
-# sweep per BLOCK_DIMS="64 32" threads a system block, `ab` / `front_ab` the staged baseline and the tree alternately
-# AB_ROUNDS times (the ICP-mode sweep / the TCKDD front-end), `icp` bench/gpu/profile_icp.py, `stepping` the
-# sweep with the ICP's system launch stepping and apart), PROFILE_RUNS=
+# sweep per BLOCK_DIMS="64 32" threads a system block, `ab` / `front_ab` / `register_ab` the staged baseline and the
+# tree alternately AB_ROUNDS times (the ICP-mode sweep / the TCKDD front-end / register()), `icp`
+# bench/gpu/profile_icp.py, `stepping` the sweep with the ICP's system launch stepping and apart), PROFILE_RUNS=
 # "icp:doubt tckdd:always" (mode:schedule), PROFILE_FRAMES, BATCH_MODES=icp,auto (the BatchOdometry benchmark,
 # K = 1…16; BATCH_ARGS, BATCH_ROWS), FRONT_END=1 (the TCKDD front-end piece by piece; FRONT_END_ARGS="--top 16"),
 # REGISTER=1 (register() per pair; REGISTER_ARGS="--profile"), SKIP_BASE=1, SKIP_SUITE=1, the TEST_/SUITE_/PROFILE_/
@@ -40,7 +40,9 @@ KISS=
 export PYTHONPATH=/tmp/site:$PWD/bench/gpu:${PYTHONPATH:-} PYTHONUNBUFFERED=1 KDD_WARP_TEST_DEVICES=cuda
 export WARP_CACHE_PATH=/tmp/warp-cache NCCL_NVLS_ENABLE=0 FAILURE_LOG="$OUT/failures.txt"
 compiled() {  # which modules Warp had to build on this machine (none, when the archive matches the tree)
-  [ -n "$CACHE" ] && python3 bench/gpu/cache.py compiled "$CACHE" "$WARP_CACHE_PATH" | tee -a "$OUT/cache.txt"
+  local base=(); [ -f .device/base_cache.tar.xz ] && base=(--also .device/base_cache.tar.xz)
+  [ -n "$CACHE" ] && python3 bench/gpu/cache.py compiled "$CACHE" "$WARP_CACHE_PATH" "${base[@]}" \
+    | tee -a "$OUT/cache.txt"
 }
 if [ "${1:-}" = train ]; then
   name=tckdd_kitti_gpu.pt
@@ -125,6 +127,9 @@ alternate() {  # $1: the lines to keep (grep -E); the rest: a bench script and i
 ab() {  # the ICP-mode sweep (profile_sweep.py), the baseline and this tree alternately
   alternate "^mode|GPU busy|Synchronize|GraphLaunch|MemcpyAsync|cudaLaunchKernel|cuLaunchKernel" \
     bench/gpu/profile_sweep.py --profiled 5
+}
+register_ab() {  # register() per pair (profile_register.py, FPFH then TCKDD), the baseline and this tree alternately
+  alternate "^cuda register" bench/gpu/profile_register.py
 }
 stepping() {  # the ICP-mode sweep with the system launch stepping (the default) and apart, alternately
   for _ in $(seq "${AB_ROUNDS:-2}"); do

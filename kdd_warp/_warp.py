@@ -8,6 +8,7 @@ torch's current stream so no extra synchronisation is needed.
 from __future__ import annotations
 
 import contextlib
+import gc
 import os
 import sys
 from collections.abc import Callable, Iterator
@@ -167,11 +168,17 @@ def capture(device: str, body: Callable[[], None], modules: tuple = ()) -> wp.Gr
     for module in modules:
         wp.load_module(module, device=device)
     stream = None if device == "cpu" else wp.Stream(device)
-    with contextlib.ExitStack() as scope:
-        if stream is not None:
-            scope.enter_context(wp.ScopedStream(stream))
-        recording = scope.enter_context(wp.ScopedCapture(device=device, stream=stream, force_module_load=False))
-        body()
+    collecting = gc.isenabled()
+    gc.disable()  # a collection during a capture may free CUDA memory or graphs, which aborts the capture
+    try:
+        with contextlib.ExitStack() as scope:
+            if stream is not None:
+                scope.enter_context(wp.ScopedStream(stream))
+            recording = scope.enter_context(wp.ScopedCapture(device=device, stream=stream, force_module_load=False))
+            body()
+    finally:
+        if collecting:
+            gc.enable()
     return recording.graph
 
 

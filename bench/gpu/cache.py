@@ -2,7 +2,7 @@
 
     python bench/gpu/cache.py build .device/kernel_cache.tar.xz     # here: cubins + .meta of every kernel module
     python bench/gpu/cache.py unpack .device/kernel_cache.tar.xz DIR  # there: into DIR/<warp version>/ (no xz binary)
-    python bench/gpu/cache.py compiled ARCHIVE DIR                   # there, after a run: modules Warp still built
+    python bench/gpu/cache.py compiled ARCHIVE DIR [--also BASE]     # there, after a run: modules Warp still built
 
 Warp looks for ``$WARP_CACHE_PATH/<version>/wp_<module>_<hash>/wp_<module>_<hash>.sm90.cubin`` and its ``.meta``;
 the hash covers the kernel sources and module options, not the device, so an archive built from exactly the tree
@@ -57,9 +57,10 @@ def modules(archive: Path) -> set[str]:
         return {Path(name).parts[1] for name in tar.getnames() if len(Path(name).parts) == 3}
 
 
-def compiled(archive: Path, cache: Path) -> None:
-    """Print the module folders in ``cache`` that the archive did not hold: Warp compiled those on this machine."""
-    shipped = modules(archive)
+def compiled(archive: Path, cache: Path, also: list[Path]) -> None:
+    """Print the module folders in ``cache`` that the archive (nor those ``also`` unpacked there, e.g. a baseline's)
+    did not hold: Warp compiled those on this machine."""
+    shipped = set().union(*(modules(a) for a in [archive, *also]))
     built = sorted(p.name for p in cache.glob("*/wp_*") if p.is_dir() and p.name not in shipped)
     print("compiled on this machine:", ", ".join(built) if built else "none")
 
@@ -72,13 +73,14 @@ def main() -> None:
         p = sub.add_parser(name)
         p.add_argument("archive", type=Path)
         p.add_argument("cache", type=Path)
+    p.add_argument("--also", type=Path, nargs="*", default=[], help="more archives unpacked into the cache")
     args = parser.parse_args()
     if args.command == "build":
         build(args.archive)
     elif args.command == "unpack":
         unpack(args.archive, args.cache)
     else:
-        compiled(args.archive, args.cache)
+        compiled(args.archive, args.cache, args.also)
 
 
 if __name__ == "__main__":

@@ -2,11 +2,13 @@
 
 :class:`DeviceGaussNewton` owns the buffers a run needs (normal-equation sums, pair count, transform, state),
 allocated once and reused run after run. A system kernel reads the transform and the state from them and
-writes the sums; the step kernel folds them (on CUDA), solves, updates and decides whether to go on. The loop over
-the two launches is one captured graph (``wp.capture_while`` on the step's ``active`` flag, on the CPU as on CUDA),
-so a run costs one graph launch and one read of its result (a single device synchronisation); a launch whose
-``key`` says it reads the same buffers replays the graph it captured last. Same iterates as the host loop
-``T ← exp(−H⁻¹g)·T`` (``tests/test_voxel_map.py`` keeps one as the reference) up to float64 rounding.
+writes the sums; the step kernel folds them (on CUDA), solves, updates and decides whether to go on (on CUDA the
+odometry's system launch takes the step itself, :data:`Stepping`). A run with a ``key`` (the odometry's, sweep after
+sweep) is one captured graph (``wp.capture_while`` on the step's ``active`` flag, on the CPU as on CUDA), so it costs
+one graph launch and one read of its result (a single device synchronisation), replayed while the key says it reads
+the same buffers; a one-off run (``icp()``) launches as it goes, reading the flag every few iterations. Same
+iterates as the host loop ``T ← exp(−H⁻¹g)·T`` (``tests/test_voxel_map.py`` keeps one as the reference) up to
+float64 rounding.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ ROWS_PER_FOLD = 4
 SYSTEM_BLOCK_DIM = 256  # threads per block of a system launch on CUDA (a sweep's ~10 k threads: 40 blocks)
 STEPS_PER_TEST = 4  # iterations a captured loop body holds: the loop tests its flag (a node of its own) once a body;
 # the launches of a stopped run return at once
+EAGER_STEPS = 8  # iterations a one-off run launches between reads of its loop's flag (a multiple of STEPS_PER_TEST)
 STEP_BLOCK_DIM = 256  # the step's threads on CUDA (Warp's default block: the kernel cache holds it), >= the rows
 
 
@@ -128,7 +131,8 @@ class DeviceGaussNewton:
         self._sums = SystemSums(self.device)
         self._transform = _warp.Staged((1, 4, 4), torch.float64, self.device)
         self._state = torch.zeros(3, dtype=torch.int32, device=self.device)
-        self._active = torch.zeros(1, dtype=torch.int32, device=self.device)
+        self._active_flag = _warp.Readback((1,), torch.int32, self.device)  # read by one-off runs
+        self._active = self._active_flag.tensor
         self._arrived = torch.zeros(1, dtype=torch.int32, device=self.device)
         self.buffers = K.GaussNewtonRun()
         self.buffers.system = self._sums.view
@@ -147,7 +151,7 @@ class DeviceGaussNewton:
                                     inputs=[self.buffers, self.support_buffers])
         self._graph: wp.Graph | None = None
         self._graph_key: Hashable | None = None
-        self._result: _warp.Readback | None = None  # what a run's graph leaves for the host (K.read_out)
+        self._result: _warp.Readback | None = None  # what the graph's run leaves for the host (K.read_out)
 
     def evaluate(self, launch_system: Callable[[], None], transform: np.ndarray) -> System:
         """One system launch at ``transform``, no step: its :class:`System` (copies)."""
@@ -162,36 +166,51 @@ class DeviceGaussNewton:
             also_read: torch.Tensor | None = None, stepping: Stepping | None = None) -> GaussNewtonResult:
         """Iterate ``launch_system()`` (one system launch on these buffers) and the step kernel from ``init``
         until convergence, degeneracy or ``max_iterations`` (< 2³¹: the step kernel takes an int32), then launch
-        ``support()`` (a system launch on ``support_buffers``) once if given, as one captured graph and one read.
-        ``key``: equal to the last run's when the launches read the same buffers (whose contents may change), so
-        that run's graph is replayed; None captures anew. ``also_read``: a small int32 device tensor of the caller's
-        (e.g. the map's claimed slots) read in the same host read, after the run. ``stepping``: the same system
-        launch that also steps, recorded for a stop rule (:data:`Stepping`): it replaces ``launch_system()`` and the
-        step kernel, an iteration one launch."""
+        ``support()`` (a system launch on ``support_buffers``) once if given. ``key``: equal to the last run's when
+        the launches read the same buffers (whose contents may change): the run is a captured graph, replayed while
+        the key stays, and one read; None: a one-off run, launched as it goes (a graph's instantiation costs
+        milliseconds on CUDA), reading the loop's flag every ``EAGER_STEPS`` iterations. ``also_read``: a small int32
+        device tensor of the caller's (e.g. the map's claimed slots) read with the result, after the run.
+        ``stepping``: the same system launch that also steps, recorded for a stop rule (:data:`Stepping`): it
+        replaces ``launch_system()`` and the step kernel, an iteration one launch. Either way the same launches in
+        the same order: the same answers."""
         _frame.check_iterations("max_iterations", max_iterations)
         extra = None if also_read is None else (also_read.data_ptr(), also_read.numel())
         graph_key = None if key is None else (key, int(max_iterations), float(tolerance), support is not None, extra,
                                               stepping is not None)
         self._transform.write(np.asarray(init, dtype=np.float64)[None])
         with _warp.scoped(self._state) as device:
-            if graph_key is None or graph_key != self._graph_key:
-                self._graph_key = None
-                self._graph = self._capture(device, launch_system, int(max_iterations), float(tolerance), support,
-                                            also_read, stepping)
-                self._graph_key = graph_key
-            wp.capture_launch(self._graph)
-        out = self._result.read()
+            if graph_key is None:
+                iteration, finish, result = self._launches(device, launch_system, int(max_iterations),
+                                                           float(tolerance), support, also_read, stepping)
+                self._start.launch()
+                for _ in range(0, max_iterations, EAGER_STEPS):
+                    for _ in range(EAGER_STEPS // STEPS_PER_TEST):
+                        iteration()
+                    if not self._active_flag.read()[0]:
+                        break
+                finish()
+            else:
+                if graph_key != self._graph_key:
+                    self._graph_key = None
+                    iteration, finish, self._result = self._launches(device, launch_system, int(max_iterations),
+                                                                     float(tolerance), support, also_read, stepping)
+                    self._graph = self._capture(device, iteration, finish)
+                    self._graph_key = graph_key
+                wp.capture_launch(self._graph)
+                result = self._result
+        out = result.read()
         iterations, status, pairs = (int(v) for v in out[:3])
         return GaussNewtonResult(out[3:19].reshape(4, 4), iterations, status == int(K.CONVERGED),
                                  status == int(K.DEGENERATE), pairs, int(out[19]),
                                  None if also_read is None else out[20:].astype(np.int64).tolist())
 
-    def _capture(self, device: str, launch_system: Callable[[], None], max_iterations: int, tolerance: float,
-                 support: Callable[[], None] | None, also_read: torch.Tensor | None,
-                 stepping: Stepping | None) -> wp.Graph:
-        """The run's start, the loop ``while active: (launch_system(); step()) × STEPS_PER_TEST`` (or ``stepping``'s
-        launch × STEPS_PER_TEST), then ``support()`` and the values the host reads (with those of ``also_read``,
-        int32) as a graph on Warp ``device``."""
+    def _launches(self, device: str, launch_system: Callable[[], None], max_iterations: int, tolerance: float,
+                  support: Callable[[], None] | None, also_read: torch.Tensor | None,
+                  stepping: Stepping | None) -> tuple[Callable[[], None], Callable[[], None], _warp.Readback]:
+        """A run's launches on Warp ``device`` after its start: ``STEPS_PER_TEST`` iterations (``launch_system()``
+        and the step, or ``stepping``'s launch), and its end: ``support()`` and the values the host reads (with those
+        of ``also_read``, int32) into the returned buffer."""
         rule = K.StopRule()
         rule.min_pairs, rule.rank_tol = MIN_PAIRS, wp.float64(RANK_TOL)
         rule.tolerance, rule.max_iterations = wp.float64(tolerance), max_iterations
@@ -206,21 +225,30 @@ class DeviceGaussNewton:
             one_iteration = stepping(rule)
 
         extra = torch.zeros(0, dtype=torch.int32, device=self.device) if also_read is None else also_read
-        self._result = _warp.Readback((20 + extra.numel(),), torch.float64, self.device)
+        result = _warp.Readback((20 + extra.numel(),), torch.float64, self.device)
         read_out = wp.launch(K.read_out, 1, device=device, record_cmd=True,
                              inputs=[self.buffers, self.support_buffers, _warp.to_warp(extra.reshape(-1)),
-                                     _warp.to_warp(self._result.tensor)])
+                                     _warp.to_warp(result.tensor)])
 
         def iteration() -> None:
             for _ in range(STEPS_PER_TEST):
                 one_iteration()
 
-        def body() -> None:
-            self._start.launch()
-            wp.capture_while(self.buffers.active, iteration)
+        def finish() -> None:
             if support is not None:
                 support()
                 self._support.fold()
             read_out.launch()
+
+        return iteration, finish, result
+
+    def _capture(self, device: str, iteration: Callable[[], None], finish: Callable[[], None]) -> wp.Graph:
+        """The run's start, the loop ``while active: iteration()``, then ``finish()``, as a graph on Warp
+        ``device``."""
+
+        def body() -> None:
+            self._start.launch()
+            wp.capture_while(self.buffers.active, iteration)
+            finish()
 
         return _warp.capture(device, body)

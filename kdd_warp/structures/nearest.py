@@ -40,10 +40,11 @@ def cell_grid(points: torch.Tensor, cell: float) -> K.CellGrid:
             wp.launch(K.point_buckets, n, device=wdevice,
                       inputs=[_warp.to_warp(points, wp.vec3), 1.0 / cell, buckets - 1, _warp.to_warp(bucket)])
     order = torch.argsort(bucket, stable=True)
-    starts = torch.zeros(buckets + 1, dtype=torch.int32, device=device)
-    starts[1:] = torch.cumsum(torch.bincount(bucket.long(), minlength=buckets), 0)
+    sorted_buckets = bucket.long()[order]
+    # bucket b's rows start after the points of lower buckets (bincount would read its size back: a sync on CUDA)
+    starts = torch.searchsorted(sorted_buckets, torch.arange(buckets + 1, device=device), out_int32=True)
     sorted_points = points[order].contiguous()
-    rows = bucket.long()[order].unsqueeze(1).expand(-1, 3)
+    rows = sorted_buckets.unsqueeze(1).expand(-1, 3)
     lower = torch.full((buckets, 3), float("inf"), device=device).scatter_reduce_(0, rows, sorted_points, "amin")
     upper = torch.full((buckets, 3), -float("inf"), device=device).scatter_reduce_(0, rows, sorted_points, "amax")
     grid = K.CellGrid()
