@@ -65,11 +65,6 @@ class MatchFit(NamedTuple):
     info: dict
 
 
-def _sync(t: torch.Tensor) -> None:
-    if t.device.type == "cuda":
-        torch.cuda.synchronize(t.device)
-
-
 def _check_inputs(src_points, tgt_points, correspondences) -> None:
     """Shapes, dtypes and devices, then the values (finite points, indices in range) in one host read."""
     check_points("src_points", src_points, finite=False)
@@ -195,8 +190,6 @@ def ransac(
         return RansacFit(None, torch.zeros(src.shape[0], dtype=torch.bool, device=src.device), info)
     t0 = time.perf_counter()
     _, rotations, translations, valid = hypothesize(src, tgt, n_hypotheses, sample_size, edge_ratio, seed)
-    _sync(src)
-    t1 = time.perf_counter()
     counts = score_hypotheses(rotations, translations, valid, src.float().contiguous(), tgt.float().contiguous(),
                               inlier_threshold)
     best = torch.argmax(counts)  # the first maximum: ties go to the lowest hypothesis index
@@ -207,7 +200,7 @@ def ransac(
                                                         mask.sum()]).tolist()  # one host read
     t2 = time.perf_counter()
     info.update(best_hypothesis=best, best_count=best_count, valid_hypotheses=valid_count)
-    info["timings"].update(hypothesize=t1 - t0, score=t2 - t1)
+    info["timings"]["hypotheses"] = t2 - t0  # drawn and scored: timed to the read (a sync between costs CUDA time)
     if info["best_count"] == 0:
         return RansacFit(None, torch.zeros(src.shape[0], dtype=torch.bool, device=src.device), info)
     refit = refine(start, src, tgt, inlier_threshold, refine_iterations, (mask, count))
