@@ -16,7 +16,7 @@ import torch
 
 from ..ops.fpfh import describe_fpfh
 from ..ops.matching import mutual_pairs
-from ..ops.neighbors import SupportIndex
+from ..ops.neighbors import radius_search
 from ..ops.ransac import ransac_matches
 from ..ops.subsample import subsample
 from ..result import Features
@@ -160,8 +160,7 @@ class TCKDDFrontEnd(FrontEnd):
         """``[N]`` float32 saliency uncertainty of each point (sensor frame of the current sweep): that of its
         nearest level-0 point within ``saliency_radius`` (the odometry's: 2·β·v), ``inf`` where there is none (an
         unseen region is not salient)."""
-        level0, saliency = self.saliency()
-        index = SupportIndex(level0, self.saliency_radius)
-        nearest = index.query(points, 1)[0][:, 0]
+        level0, saliency = self.saliency()  # a one-off search: the cached grids (an index would allocate its own)
+        nearest = radius_search(points, level0, self.saliency_radius, 1, [points.shape[0]], [level0.shape[0]])[0][:, 0]
         padded = torch.cat([saliency.float(), saliency.new_full((1,), torch.inf, dtype=torch.float32)])
         return padded[nearest]
