@@ -30,15 +30,13 @@ JACOBI_SWEEPS = wp.constant(16)
 
 @wp.struct
 class GaussNewtonRun:
-    """A run's device buffers: the system's sums, ``transform[0]`` (the estimate), ``state`` (see above),
-    ``active[0]`` (1 while RUNNING, then 0) and ``arrived[0]``, the blocks of a stepping system launch that have
-    added their sums (:func:`step_after_last_block`; may be empty where no launch steps)."""
+    """A run's device buffers: the system's sums, ``transform[0]`` (the estimate), ``state`` (see above) and
+    ``active[0]`` (1 while RUNNING, then 0)."""
 
     system: NormalEquations
     transform: wp.array(dtype=wp.mat44d)
     state: wp.array(dtype=wp.int32)
     active: wp.array(dtype=wp.int32)
-    arrived: wp.array(dtype=wp.int32)
 
 
 @wp.struct
@@ -104,7 +102,7 @@ def cholesky_factor(A: wp.spatial_matrixd, shift: wp.float64):
     """``(L, ok)``: the Cholesky factor of the symmetric ``A − shift·I`` in the lower triangle of ``L`` (the upper
     one is ``A``'s), and whether every pivot was positive (a failed pivot's ``sqrt`` is NaN)."""
     ok = bool(True)
-    for j in range(6):
+    for j in range(6):  # constant ranges (predicated, not range(j + 1, 6)): Warp unrolls them, A stays in registers
         d = A[j, j] - shift
         for k in range(j):
             d -= A[j, k] * A[j, k]
@@ -112,11 +110,12 @@ def cholesky_factor(A: wp.spatial_matrixd, shift: wp.float64):
             ok = False
         d = wp.sqrt(d)
         A[j, j] = d
-        for i in range(j + 1, 6):
-            v = A[i, j]
-            for k in range(j):
-                v -= A[i, k] * A[j, k]
-            A[i, j] = v / d
+        for i in range(6):
+            if i > j:
+                v = A[i, j]
+                for k in range(j):
+                    v -= A[i, k] * A[j, k]
+                A[i, j] = v / d
     return A, ok
 
 
@@ -148,11 +147,11 @@ def cholesky_solve(A: wp.spatial_matrixd, b: wp.spatial_vectord):
         for k in range(i):
             v -= A[i, k] * x[k]
         x[i] = v / A[i, i]
-    for ii in range(6):  # Lᵀ x = y
-        i = 5 - ii
+    for i in range(5, -1, -1):  # Lᵀ x = y
         v = x[i]
-        for k in range(i + 1, 6):
-            v -= A[k, i] * x[k]
+        for k in range(6):
+            if k > i:
+                v -= A[k, i] * x[k]
         x[i] = v / A[i, i]
     return x
 
@@ -213,38 +212,6 @@ def fold_rows(system: NormalEquations, lane: int):
         system.pairs[0] = system.pairs[0] + pairs_sum[0]
 
 
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-__threadfence();
-#endif
-""")
-def memory_fence():
-    """CUDA's ``__threadfence()``: the whole device sees this thread's earlier writes and atomics before its later
-    ones; nothing on the CPU (one process)."""
-    ...
-
-
-@wp.func
-def step_after_last_block(run: GaussNewtonRun, rule: StopRule, lane: int, blocks: int):
-    """The end of a system launch that also steps (every thread of a tiled launch of ``blocks`` blocks, after it added
-    its sums): each block, once all its threads have added theirs, counts itself in ``run.arrived``; the block that
-    arrives last folds the partial rows and steps, as :func:`gauss_newton_step` does, and resets the count. So an
-    iteration is one launch (a graph node costs microseconds: the step's own launch was a third of an iteration)."""
-    memory_fence()  # this thread's atomics, seen before the block is counted
-    barrier = wp.tile_sum(wp.tile(int(1)))  # every thread of the block is past its fence
-    last = int(0)
-    if lane == 0 and barrier[0] > 0:
-        if wp.atomic_add(run.arrived, 0, 1) == blocks - 1:
-            last = 1
-    if wp.tile_max(wp.tile(last))[0] == 1:  # the same in every thread of the block
-        memory_fence()
-        fold_rows(run.system, lane)
-        if lane == 0:
-            step_run(run, rule)
-            run.arrived[0] = 0
-            run.active[0] = wp.where(running(run), 1, 0)
-
-
 @wp.kernel
 def gauss_newton_step(run: GaussNewtonRun, rule: StopRule):
     """One block (a tiled launch of one block): the system's partial rows folded into row 0 (:func:`fold_rows`),
@@ -261,7 +228,7 @@ def gauss_newton_step(run: GaussNewtonRun, rule: StopRule):
 @wp.kernel
 def start(run: GaussNewtonRun, support: GaussNewtonRun):
     """Thread ``r`` zeroes row ``r`` of the run's and the support's sums; thread 0 also their states (RUNNING, no
-    steps) and the run's block count, and sets ``active``: a run starts (the host writes its transform)."""
+    steps) and sets ``active``: a run starts (the host writes its transform)."""
     r = wp.tid()
     if r < run.system.H.shape[0]:
         clear(run.system, r)
@@ -272,8 +239,6 @@ def start(run: GaussNewtonRun, support: GaussNewtonRun):
             run.state[i] = 0
             support.state[i] = 0
         run.active[0] = 1
-        if run.arrived.shape[0] > 0:
-            run.arrived[0] = 0
 
 
 @wp.kernel

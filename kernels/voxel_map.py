@@ -12,7 +12,7 @@ enough points and they are planar, one surfel (a point and its unit normal) and 
 
 import warp as wp
 
-from .gauss_newton import GaussNewtonRun, StopRule, running, step_after_last_block
+from .gauss_newton import GaussNewtonRun, running
 from .linalg import smallest_eigenvector
 from .normal_equations import add_pair, flush, no_pairs
 from .voxel_hash import (
@@ -587,31 +587,3 @@ def icp_system(
     H, g, chi2, pairs = map_sums(source.points, wp.tid(), source.count[0], stride, run.transform[0], voxel, table,
                                  cache, parts, rule)
     flush(H, g, chi2, pairs, run.system, wp.tid())
-
-
-@wp.kernel
-def icp_system_step(
-    source: ScanSource,
-    voxel: wp.float64,
-    table: VoxelTable,
-    cache: SearchCache,
-    parts: VoxelParts,
-    blocks: int,
-    run: GaussNewtonRun,
-    stop: StopRule,
-):
-    """:func:`icp_system` in a tiled launch of ``blocks`` blocks (thread ``t`` of ``blocks · block_dim`` takes
-    points ``t, t + blocks · block_dim, …``), then the Gauss-Newton step by the block that adds its sums last
-    (:func:`~.gauss_newton.step_after_last_block`): a whole iteration in one launch."""
-    block, lane = wp.tid()
-    if not running(run):  # the same in every thread: the step runs after every block has read it
-        return
-    rule = PairRule()
-    rule.max_distance = source.rule[0]
-    rule.surfel_range2 = float(source.rule[1])
-    rule.kernel = source.rule[2]
-    t = block * wp.block_dim() + lane
-    H, g, chi2, pairs = map_sums(source.points, t, source.count[0], blocks * wp.block_dim(), run.transform[0], voxel,
-                                 table, cache, parts, rule)
-    flush(H, g, chi2, pairs, run.system, t)
-    step_after_last_block(run, stop, lane, blocks)

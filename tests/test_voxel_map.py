@@ -418,52 +418,6 @@ def test_device_gauss_newton_equals_host_loop(device, case):
         np.testing.assert_allclose(dev.transform, T_true, atol=1e-3)
 
 
-@pytest.mark.parametrize("split", [False, True], ids=["in_thread", "split"])
-@pytest.mark.parametrize("case", ["converges", "exhausted", "degenerate", "no_pairs"])
-def test_stepping_system_launch_equals_launch_then_step(device, case, split):
-    """A system launch that also steps (CUDA's default: the block that adds its sums last folds them and steps) runs
-    as the system launch and then the step kernel: the same iterations, stop, pairs and support, the same transform
-    (bit for bit where the sums add in the same order: the CPU's one thread), over one block of threads and over
-    four (1 000 threads: the last block to arrive steps, whichever it is)."""
-    from kdd_warp.structures.gauss_newton import DeviceGaussNewton
-    from kdd_warp.structures.voxel_map import ScanInputs
-
-    rng = np.random.default_rng(29)
-    if case == "degenerate":  # one plane: point-to-plane pairs only constrain three of six directions
-        xy = rng.uniform(-4, 4, (2000, 2))
-        pts = np.concatenate([xy, np.full((2000, 1), 0.5)], 1)
-    else:
-        pts = np.concatenate([rng.uniform(-4, 4, (2000, 3)), planar_voxels(rng)])
-    m = VoxelHashMap(voxel_size=1.0, min_point_distance=0.0, plane_tolerance=0.01, device=device)
-    m.insert(torch.tensor(pts, device=device))
-    T_true = se3_exp(np.array([0.08, -0.05, 0.03, 0.01, -0.02, 0.015]))
-    source = torch.tensor((pts[:1000] - T_true[:3, 3]) @ T_true[:3, :3], dtype=torch.float32, device=device)
-    if case == "no_pairs":
-        source = source + 100.0
-    iterations = 3 if case == "exhausted" else 50
-    runs = {}
-    for stepping in (False, True):
-        gn, inputs = DeviceGaussNewton(device), ScanInputs(device, split=split, stepping=stepping)
-        inputs.load(source, 0.5, 0.2, 1.0, support_radius=0.3)
-        system = m.icp_launcher(inputs, gn)
-        assert (system.stepping is not None) == stepping
-        runs[stepping] = gn.run(system.launch, np.eye(4), iterations, 1e-8, key=system.key, support=system.support,
-                                stepping=system.stepping)
-        if stepping:  # the same buffers in 1 000 threads: four blocks
-            runs["blocks"] = gn.run(system.launch, np.eye(4), iterations, 1e-8, support=system.support,
-                                    stepping=m._stepping(1000, inputs, gn))
-    for other in (runs[True], runs["blocks"]):
-        assert (other.iterations, other.converged, other.degenerate, other.pairs, other.support) == (
-            runs[False].iterations, runs[False].converged, runs[False].degenerate, runs[False].pairs,
-            runs[False].support)
-    if device == "cpu":
-        np.testing.assert_array_equal(runs[True].transform, runs[False].transform)
-    for other in (runs[True], runs["blocks"]):  # CUDA's float64 atomics add in any order; threads split the sums
-        np.testing.assert_allclose(other.transform, runs[False].transform, rtol=0, atol=1e-12)
-    assert runs[False].iterations == (3 if case == "exhausted" else runs[False].iterations) > 0
-    assert runs[False].converged == (case == "converges")
-
-
 def test_rank_check_is_the_eigenvalue_test(device):
     """The step's rank check (a shifted Cholesky factor, the Jacobi eigenvalues where it cannot decide) gives the
     Jacobi eigenvalue test's answer on every system, and numpy's float64 ``λ_min ≤ 1e-10·λ_max`` away from the

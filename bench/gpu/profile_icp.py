@@ -6,10 +6,9 @@ its launches one at a time on a steady sweep's buffers.
 ``torch.profiler`` lists a kernel of a conditional graph body once per graph launch, however many times the loop
 runs it, so its GPU busy time leaves out most of the loop; events around the launches do not. Runs ``KDDOdometry``
 (mode icp) over a generated 64-beam sequence, timing every graph launch (``wp.capture_launch``) of the steady sweeps
-(frame 10 on), with the system launch and the step apart and then with the system launch stepping (the default),
-then replays on the last sweep's buffers, each in a graph of ``--reps`` of them: the run's start, with the system
-launch (its search cache full: every search skipped), with the step too, the support launch (no cache: every search
-runs) and the system launch that steps.
+(frame 10 on), with loop bodies of one step and of ``STEPS_PER_TEST``, then replays on the last sweep's buffers,
+each in a graph of ``--reps`` of them: the run's start, with the system launch (its search cache full: every search
+skipped), with the step too, and the support launch (no cache: every search runs).
 """
 
 from __future__ import annotations
@@ -38,7 +37,7 @@ def event_ms(work, reps: int, before=None) -> float:
     return statistics.median(times)
 
 
-def graph_times(odometry, sweeps, steps_per_test, stepping):
+def graph_times(odometry, sweeps, steps_per_test):
     """Run ``odometry`` over ``sweeps``, timing every graph launch (``wp.capture_launch``) of the steady sweeps in
     stream order; print the medians and return the odometry."""
     launch_graph, graph_ms, frame = wp.capture_launch, defaultdict(list), [0]
@@ -61,8 +60,7 @@ def graph_times(odometry, sweeps, steps_per_test, stepping):
         wp.capture_launch = launch_graph
     gn_graph = id(odometry._gauss_newton._graph)
     iterations = statistics.mean(f.iterations for f in odometry.frames[10:])
-    how = {None: "", True: ", the system launch stepping", False: ", the system launch and the step apart"}[stepping]
-    print(f"steps a loop test: {steps_per_test}{how}; {iterations:.1f} Gauss-Newton iterations a steady sweep")
+    print(f"steps a loop test: {steps_per_test}; {iterations:.1f} Gauss-Newton iterations a steady sweep")
     for key, pairs in graph_ms.items():
         ms = [s.elapsed_time(e) for s, e in pairs]
         name = "Gauss-Newton run" if key == gn_graph else "other graph"
@@ -80,15 +78,14 @@ def main() -> None:
     from kdd_warp.kernels import gauss_newton as steps
 
     from kdd_warp import KDDOdometry, OdometryConfig, _warp
-    from kdd_warp.structures import gauss_newton, voxel_map
+    from kdd_warp.structures import gauss_newton
 
     sweeps = sequence(args.frames, args.azimuth)
     per_test = getattr(gauss_newton, "STEPS_PER_TEST", None)  # an earlier tree (the baseline) may have none
-    # the system launch and the step apart, then stepping (the default), where the tree has it
-    for stepping in (False, True) if hasattr(voxel_map, "STEPPING_DEVICES") else (None,):
-        if stepping is not None:
-            voxel_map.STEPPING_DEVICES = ("cuda",) if stepping else ()
-        odometry = graph_times(KDDOdometry(OdometryConfig(mode="icp"), device="cuda"), sweeps, per_test, stepping)
+    for steps_per_test in sorted({1, per_test} - {None}) or [None]:
+        if steps_per_test is not None:
+            gauss_newton.STEPS_PER_TEST = steps_per_test
+        odometry = graph_times(KDDOdometry(OdometryConfig(mode="icp"), device="cuda"), sweeps, steps_per_test)
 
     gn, scan, vmap = odometry._gauss_newton, odometry._scan, odometry.map
     m = int(scan._count.item())
@@ -117,8 +114,6 @@ def main() -> None:
             "start, system, step": in_graph(restart, system.launch, step.launch),
             "start, support (no cache: every search)": in_graph(restart, system.support),
         }
-        if getattr(system, "stepping", None) is not None:
-            rows["start, system that steps"] = in_graph(restart, system.stepping(rule))
     split = getattr(scan, "split", False)  # an earlier tree profiled as the baseline has no split searches
     print(f"launches on the last sweep's buffers ({m} source points, {vmap.num_voxels} voxels, "
           f"{vmap.num_surfels} surfels, split searches: {split}), each in a graph of {args.reps}:")

@@ -65,15 +65,7 @@ def main() -> None:
     parser.add_argument("--kiss", action="store_true", help="KISS-ICP over the same sweeps first")
     parser.add_argument("--block-dim", type=int, default=0, help="threads per block of the system launches")
     parser.add_argument("--host", type=int, default=0, help="N > 0: the host's Python, N steady sweeps under cProfile")
-    parser.add_argument("--stepping", choices=("on", "off"), default="on",
-                        help="off: the ICP's system launch and step kernel apart (ScanInputs(stepping=False))")
     args = parser.parse_args()
-    if args.stepping == "off":
-        from kdd_warp.structures.voxel_map import ScanInputs
-
-        init = ScanInputs.__init__
-        ScanInputs.__init__ = lambda self, device, cached=True, split=None, stepping=None: init(  # noqa: E731
-            self, device, cached, split, False)
     if args.block_dim:
         from kdd_warp.structures import gauss_newton
 
@@ -103,7 +95,6 @@ def main() -> None:
               for k in ("preprocess", "front_end", "icp", "update")}
     drives = f", {args.drives} drives a step" if args.drives else ""
     blocks = f", system blocks of {args.block_dim}" if args.block_dim else ""
-    blocks += ", system and step apart" if args.stepping == "off" else ""
     print(f"mode {args.mode} ({args.schedule}){drives}{blocks}, {sweeps[10].shape[0]} points a sweep, "
           f"frames 10-{args.frames - 1}: {steady_line(wall)}; median stage ms "
           + ", ".join(f"{k} {v:.2f}" for k, v in stages.items())

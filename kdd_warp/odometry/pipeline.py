@@ -256,8 +256,7 @@ class KDDOdometry:
         system = self.map.icp_launcher(self._scan, self._gauss_newton)  # the same buffers sweep after sweep:
         gn = self._gauss_newton.run(system.launch, self.map.local_pose(candidate.start), c.max_iterations,
                                     c.tolerance, key=system.key, support=system.support,
-                                    also_read=self.map.claims,  # the captured run replayed, the map's claims read
-                                    stepping=system.stepping)
+                                    also_read=self.map.claims)  # the captured run replayed, the map's claims read
         self.map.note_claims(gn.also_read[0])  # with it: its load check (the last insert left it for this read)
         return self._icp_pose(candidate, gn)
 

@@ -2,13 +2,12 @@
 
 :class:`DeviceGaussNewton` owns the buffers a run needs (normal-equation sums, pair count, transform, state),
 allocated once and reused run after run. A system kernel reads the transform and the state from them and
-writes the sums; the step kernel folds them (on CUDA), solves, updates and decides whether to go on (on CUDA the
-odometry's system launch takes the step itself, :data:`Stepping`). A run with a ``key`` (the odometry's, sweep after
-sweep) is one captured graph (``wp.capture_while`` on the step's ``active`` flag, on the CPU as on CUDA), so it costs
-one graph launch and one read of its result (a single device synchronisation), replayed while the key says it reads
-the same buffers; a one-off run (``icp()``) launches as it goes, reading the flag every few iterations. Same
-iterates as the host loop ``T ← exp(−H⁻¹g)·T`` (``tests/test_voxel_map.py`` keeps one as the reference) up to
-float64 rounding.
+writes the sums; the step kernel folds them (on CUDA), solves, updates and decides whether to go on. A run with a
+``key`` (the odometry's, sweep after sweep) is one captured graph (``wp.capture_while`` on the step's ``active``
+flag, on the CPU as on CUDA), so it costs one graph launch and one read of its result (a single device
+synchronisation), replayed while the key says it reads the same buffers; a one-off run (``icp()``) launches as it
+goes, reading the flag every few iterations. Same iterates as the host loop ``T ← exp(−H⁻¹g)·T``
+(``tests/test_voxel_map.py`` keeps one as the reference) up to float64 rounding.
 """
 
 from __future__ import annotations
@@ -36,11 +35,6 @@ STEPS_PER_TEST = 4  # iterations a captured loop body holds: the loop tests its 
 # the launches of a stopped run return at once
 EAGER_STEPS = 8  # iterations a one-off run launches between reads of its loop's flag (a multiple of STEPS_PER_TEST)
 STEP_BLOCK_DIM = 256  # the step's threads on CUDA (Warp's default block: the kernel cache holds it), >= the rows
-
-
-Stepping = Callable[[K.StopRule], Callable[[], None]]
-"""A system launch that also takes the Gauss-Newton step: recorded for a stop rule (the kernels' ``StopRule``) on its
-run's buffers, it returns the launches of one iteration."""
 
 
 def system_threads(n: int, device: str) -> int:
@@ -133,19 +127,16 @@ class DeviceGaussNewton:
         self._state = torch.zeros(3, dtype=torch.int32, device=self.device)
         self._active_flag = _warp.Readback((1,), torch.int32, self.device)  # read by one-off runs
         self._active = self._active_flag.tensor
-        self._arrived = torch.zeros(1, dtype=torch.int32, device=self.device)
         self.buffers = K.GaussNewtonRun()
         self.buffers.system = self._sums.view
         self.buffers.transform = _warp.to_warp(self._transform.tensor, wp.mat44d)
         self.buffers.state = _warp.to_warp(self._state)
         self.buffers.active = _warp.to_warp(self._active)
-        self.buffers.arrived = _warp.to_warp(self._arrived)
         self._support = SystemSums(self.device)
         self._support_state = torch.zeros(3, dtype=torch.int32, device=self.device)
         support = self.support_buffers = K.GaussNewtonRun()
         support.system, support.transform = self._support.view, self.buffers.transform
         support.state, support.active = _warp.to_warp(self._support_state), self.buffers.active
-        support.arrived = _warp.to_warp(torch.zeros(0, dtype=torch.int32, device=self.device))  # it never steps
         with _warp.scoped(self._state) as device:  # state RUNNING, sums zero: one launch, in a run's graph too
             self._start = wp.launch(K.start, self._sums.view.H.shape[0], device=device, record_cmd=True,
                                     inputs=[self.buffers, self.support_buffers])
@@ -163,26 +154,23 @@ class DeviceGaussNewton:
 
     def run(self, launch_system: Callable[[], None], init: np.ndarray, max_iterations: int, tolerance: float,
             key: Hashable | None = None, support: Callable[[], None] | None = None,
-            also_read: torch.Tensor | None = None, stepping: Stepping | None = None) -> GaussNewtonResult:
+            also_read: torch.Tensor | None = None) -> GaussNewtonResult:
         """Iterate ``launch_system()`` (one system launch on these buffers) and the step kernel from ``init``
         until convergence, degeneracy or ``max_iterations`` (< 2³¹: the step kernel takes an int32), then launch
         ``support()`` (a system launch on ``support_buffers``) once if given. ``key``: equal to the last run's when
         the launches read the same buffers (whose contents may change): the run is a captured graph, replayed while
         the key stays, and one read; None: a one-off run, launched as it goes (a graph's instantiation costs
         milliseconds on CUDA), reading the loop's flag every ``EAGER_STEPS`` iterations. ``also_read``: a small int32
-        device tensor of the caller's (e.g. the map's claimed slots) read with the result, after the run.
-        ``stepping``: the same system launch that also steps, recorded for a stop rule (:data:`Stepping`): it
-        replaces ``launch_system()`` and the step kernel, an iteration one launch. Either way the same launches in
-        the same order: the same answers."""
+        device tensor of the caller's (e.g. the map's claimed slots) read with the result, after the run. Either
+        way the same launches in the same order: the same answers."""
         _frame.check_iterations("max_iterations", max_iterations)
         extra = None if also_read is None else (also_read.data_ptr(), also_read.numel())
-        graph_key = None if key is None else (key, int(max_iterations), float(tolerance), support is not None, extra,
-                                              stepping is not None)
+        graph_key = None if key is None else (key, int(max_iterations), float(tolerance), support is not None, extra)
         self._transform.write(np.asarray(init, dtype=np.float64)[None])
         with _warp.scoped(self._state) as device:
             if graph_key is None:
                 iteration, finish, result = self._launches(device, launch_system, int(max_iterations),
-                                                           float(tolerance), support, also_read, stepping)
+                                                           float(tolerance), support, also_read)
                 self._start.launch()
                 for _ in range(0, max_iterations, EAGER_STEPS):
                     for _ in range(EAGER_STEPS // STEPS_PER_TEST):
@@ -194,7 +182,7 @@ class DeviceGaussNewton:
                 if graph_key != self._graph_key:
                     self._graph_key = None
                     iteration, finish, self._result = self._launches(device, launch_system, int(max_iterations),
-                                                                     float(tolerance), support, also_read, stepping)
+                                                                     float(tolerance), support, also_read)
                     self._graph = self._capture(device, iteration, finish)
                     self._graph_key = graph_key
                 wp.capture_launch(self._graph)
@@ -206,23 +194,16 @@ class DeviceGaussNewton:
                                  None if also_read is None else out[20:].astype(np.int64).tolist())
 
     def _launches(self, device: str, launch_system: Callable[[], None], max_iterations: int, tolerance: float,
-                  support: Callable[[], None] | None, also_read: torch.Tensor | None,
-                  stepping: Stepping | None) -> tuple[Callable[[], None], Callable[[], None], _warp.Readback]:
+                  support: Callable[[], None] | None,
+                  also_read: torch.Tensor | None) -> tuple[Callable[[], None], Callable[[], None], _warp.Readback]:
         """A run's launches on Warp ``device`` after its start: ``STEPS_PER_TEST`` iterations (``launch_system()``
-        and the step, or ``stepping``'s launch), and its end: ``support()`` and the values the host reads (with those
-        of ``also_read``, int32) into the returned buffer."""
+        and the step), and its end: ``support()`` and the values the host reads (with those of ``also_read``, int32)
+        into the returned buffer."""
         rule = K.StopRule()
         rule.min_pairs, rule.rank_tol = MIN_PAIRS, wp.float64(RANK_TOL)
         rule.tolerance, rule.max_iterations = wp.float64(tolerance), max_iterations
-        if stepping is None:
-            step = wp.launch_tiled(K.gauss_newton_step, dim=[1], device=device, record_cmd=True,
-                                   inputs=[self.buffers, rule], block_dim=STEP_BLOCK_DIM)  # it folds: a row a thread
-
-            def one_iteration() -> None:
-                launch_system()
-                step.launch()
-        else:
-            one_iteration = stepping(rule)
+        step = wp.launch_tiled(K.gauss_newton_step, dim=[1], device=device, record_cmd=True,
+                               inputs=[self.buffers, rule], block_dim=STEP_BLOCK_DIM)  # it folds: a row a thread
 
         extra = torch.zeros(0, dtype=torch.int32, device=self.device) if also_read is None else also_read
         result = _warp.Readback((20 + extra.numel(),), torch.float64, self.device)
@@ -232,7 +213,8 @@ class DeviceGaussNewton:
 
         def iteration() -> None:
             for _ in range(STEPS_PER_TEST):
-                one_iteration()
+                launch_system()
+                step.launch()
 
         def finish() -> None:
             if support is not None:

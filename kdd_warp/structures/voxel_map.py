@@ -47,13 +47,12 @@ from .._checks import (
 from .._limits import MAX_POINTS_PER_VOXEL
 from ..kernels import voxel_map as K
 from . import gauss_newton
-from .gauss_newton import DeviceGaussNewton, Stepping, System, system_threads
+from .gauss_newton import DeviceGaussNewton, System, system_threads
 
 LOAD_LIMIT = 0.5  # claimed slots (live + tombstones) per capacity before a rehash
 HARD_LIMIT = 0.75  # claims are refused beyond this (the insert then grows the table and retries)
 KEY_REACH = K.KEY_RANGE // 2 - 1  # voxels from the origin that inserted points may reach along an axis
 VOXEL_BYTES = 40  # per table slot besides its points: key, count, flags, surfel point and normal
-STEPPING_DEVICES = ("cuda",)  # where a scan's system launch takes the Gauss-Newton step itself by default
 SPLIT_POINTS = 1 << 16  # sources up to this many points split their searches (24 B × 27 a point); a larger one
 # fills the GPU with a thread a point
 _generations = itertools.count()  # buffer generations, unique in the process: the keys of captured launches
@@ -146,16 +145,11 @@ class ScanInputs:
     ``cached``, its search cache; with ``split``, the parts of searches split over 27 threads a point, by default
     on CUDA, where a search's 27 voxels in one thread take 27 memory latencies, for sources of up to
     ``SPLIT_POINTS``): a Gauss-Newton loop captured over a launch replays on whatever :meth:`load` put there. They
-    grow with the largest source loaded (new buffers, a new ``generation``). With ``stepping`` (by default on
-    ``STEPPING_DEVICES``: CUDA, where each launch of a graph costs microseconds) the system launch also takes the
-    Gauss-Newton step
-    (:class:`SystemLaunch`'s ``stepping``); on the CPU that tiled launch would only add its block's idle threads."""
+    grow with the largest source loaded (new buffers, a new ``generation``)."""
 
-    def __init__(self, device: torch.device, cached: bool = True, split: bool | None = None,
-                 stepping: bool | None = None):
+    def __init__(self, device: torch.device, cached: bool = True, split: bool | None = None):
         self.device, self.cached = torch.device(device), cached
         self.split = self.device.type == "cuda" if split is None else split
-        self.stepping = self.device.type in STEPPING_DEVICES if stepping is None else stepping
         self._rules = _warp.Staged((2, 3), torch.float64, self.device)  # the pair rule, the support rule: one copy
         self._count = torch.zeros(1, dtype=torch.int32, device=self.device)
         self.no_cache = search_cache(0, self.device)[0]
@@ -196,14 +190,11 @@ class ScanInputs:
 class SystemLaunch(NamedTuple):
     """A recorded system launch on a :class:`~.gauss_newton.DeviceGaussNewton`'s buffers, the ``key`` of the buffers
     it reads (equal keys: a captured loop over it can be replayed, see :meth:`~.gauss_newton.DeviceGaussNewton.run`)
-    and the ``support`` launch: the same source by its support rule on the run's ``support_buffers``; ``stepping``
-    (None where the inputs do not step) records the launch that also steps, for
-    :meth:`~.gauss_newton.DeviceGaussNewton.run`."""
+    and the ``support`` launch: the same source by its support rule on the run's ``support_buffers``."""
 
     launch: Callable[[], None]
     key: Hashable
     support: Callable[[], None]
-    stepping: Stepping | None = None
 
 
 class MapNearest(NamedTuple):
@@ -217,21 +208,6 @@ class MapNearest(NamedTuple):
     surfel_point: torch.Tensor
     surfel_normal: torch.Tensor
     surfel_distance: torch.Tensor
-
-
-def _after_searches(device: str, source: K.ScanSource, voxel: wp.float64, table: K.VoxelTable, cache: K.SearchCache,
-                    parts: K.VoxelParts, run, launch: Callable[[], None]) -> Callable[[], None]:
-    """``launch`` (a recorded system launch on ``run``), after the split searches when ``parts`` are not empty."""
-    if parts.searched.shape[0] == 0:
-        return launch
-    search = wp.launch(K.search_voxels, parts.d2.shape[0], device=device, record_cmd=True,
-                       inputs=[source, voxel, table, cache, run, parts])
-
-    def searched() -> None:
-        search.launch()
-        launch()
-
-    return searched
 
 
 class VoxelHashMap:
@@ -636,8 +612,7 @@ class VoxelHashMap:
             launch, support = (self._system_launch(device, threads, source, cache, inputs.parts, run)
                                for source, cache, run in ((inputs.source, inputs.cache, gn.buffers),
                                                           (inputs.support, inputs.no_cache, gn.support_buffers)))
-        stepping = self._stepping(threads, inputs, gn) if inputs.stepping else None
-        system = SystemLaunch(launch, (self._generation, inputs.generation, id(gn)), support, stepping)
+        system = SystemLaunch(launch, (self._generation, inputs.generation, id(gn)), support)
         self._launches[inputs.generation] = gn, system
         return system
 
@@ -649,25 +624,16 @@ class VoxelHashMap:
         system = wp.launch(K.icp_system, threads, device=device, record_cmd=True,
                            inputs=[source, voxel, self._table, cache, parts, threads, run],
                            block_dim=gauss_newton.SYSTEM_BLOCK_DIM)
-        return _after_searches(device, source, voxel, self._table, cache, parts, run, system.launch)
+        if parts.searched.shape[0] == 0:
+            return system.launch
+        search = wp.launch(K.search_voxels, parts.d2.shape[0], device=device, record_cmd=True,
+                           inputs=[source, voxel, self._table, cache, run, parts])
 
-    def _stepping(self, threads: int, inputs: ScanInputs, gn: DeviceGaussNewton) -> Stepping:
-        """:class:`SystemLaunch`'s ``stepping``: :func:`~kdd_warp.kernels.voxel_map.icp_system_step` in the blocks of
-        ``SYSTEM_BLOCK_DIM`` that ``threads`` threads fill (the CPU runs a block as one thread) on ``gn``'s buffers,
-        after the split searches when ``inputs`` split them (recorded inside a Warp device scope, like the
-        launches). It holds the table, not the map (which holds it: no reference cycle)."""
-        blocks, voxel = math.ceil(threads / gauss_newton.SYSTEM_BLOCK_DIM), wp.float64(self.voxel_size)
-        table, device, run = self._table, self.device, gn.buffers
-        source, cache, parts = inputs.source, inputs.cache, inputs.parts
+        def launch() -> None:
+            search.launch()
+            system.launch()
 
-        def record(rule) -> Callable[[], None]:
-            wdevice = _warp.device_name(device)
-            step = wp.launch_tiled(K.icp_system_step, dim=[blocks], device=wdevice, record_cmd=True,
-                                   inputs=[source, voxel, table, cache, parts, blocks, run, rule],
-                                   block_dim=gauss_newton.SYSTEM_BLOCK_DIM)
-            return _after_searches(wdevice, source, voxel, table, cache, parts, run, step.launch)
-
-        return record
+        return launch
 
     def icp_system(self, source: torch.Tensor, transform: np.ndarray, max_distance: float, kernel_scale: float,
                    surfel_range: float) -> System:
