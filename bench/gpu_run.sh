@@ -12,7 +12,7 @@
 # Switches: STEPS (which steps, in which order: see below; `heaps` runs bench/gpu/neighbor_heaps.py, `blocks` the
 # sweep per BLOCK_DIMS="64 32" threads a system block, `ab` / `front_ab` / `register_ab` the staged baseline and the
 # tree alternately AB_ROUNDS times (the ICP-mode sweep / the TCKDD front-end / register()), `icp`
-# bench/gpu/profile_icp.py), PROFILE_RUNS=
+# bench/gpu/profile_icp.py (`icp_ab` alternately)), PROFILE_RUNS=
 # "icp:doubt tckdd:always" (mode:schedule), PROFILE_FRAMES, BATCH_MODES=icp,auto (the BatchOdometry benchmark,
 # K = 1…16; BATCH_ARGS, BATCH_ROWS), FRONT_END=1 (the TCKDD front-end piece by piece; FRONT_END_ARGS="--top 16"),
 # REGISTER=1 (register() per pair; REGISTER_ARGS="--profile"), SKIP_BASE=1, SKIP_SUITE=1, the TEST_/SUITE_/PROFILE_/
@@ -130,6 +130,9 @@ ab() {  # the ICP-mode sweep (profile_sweep.py), the baseline and this tree alte
 }
 register_ab() {  # register() per pair (profile_register.py, FPFH then TCKDD), the baseline and this tree alternately
   alternate "^cuda register" bench/gpu/profile_register.py
+}
+icp_ab() {  # the Gauss-Newton run's GPU time (profile_icp.py, events), the baseline and this tree alternately
+  alternate "Gauss-Newton|us  start" bench/gpu/profile_icp.py
 }
 front_ab() {  # the TCKDD front-end (profile_front_end.py, rotations 1), the baseline and this tree alternately
   alternate "front-end|^  [a-z]" bench/gpu/profile_front_end.py --rotations 1
