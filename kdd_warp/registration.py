@@ -106,7 +106,12 @@ def _describe_tckdd(points: torch.Tensor, weights: Path) -> Features:
 
 
 def _refine(source, target, init: np.ndarray, voxel: float, distance: float) -> RegistrationResult:
-    src_rows, tgt_rows = (first_rows(cloud, voxel, [cloud.shape[0]])[0] for cloud in (source, target))
+    """One point-to-plane ICP stage on both clouds' first-point subsamples at ``voxel`` (taken as one stacked batch:
+    one host read for both; the exact common dtype, so the voxels are each cloud's own)."""
+    dtype = torch.promote_types(source.dtype, target.dtype)
+    rows, (src_voxels, _) = first_rows(torch.cat([source.to(dtype), target.to(dtype)]), voxel,
+                                       [source.shape[0], target.shape[0]])
+    src_rows, tgt_rows = rows[:src_voxels], rows[src_voxels:] - source.shape[0]
     tgt = target[tgt_rows]
     normals = normals_within(tgt, NORMAL_RADIUS * voxel, DEFAULT_NEIGHBORS)
     result = icp(source[src_rows], tgt, init=init, max_correspondence_distance=distance, target_normals=normals)

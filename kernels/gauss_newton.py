@@ -102,7 +102,7 @@ def cholesky_factor(A: wp.spatial_matrixd, shift: wp.float64):
     """``(L, ok)``: the Cholesky factor of the symmetric ``A − shift·I`` in the lower triangle of ``L`` (the upper
     one is ``A``'s), and whether every pivot was positive (a failed pivot's ``sqrt`` is NaN)."""
     ok = bool(True)
-    for j in range(6):  # constant ranges (predicated, not range(j + 1, 6)): Warp unrolls them, A stays in registers
+    for j in range(6):
         d = A[j, j] - shift
         for k in range(j):
             d -= A[j, k] * A[j, k]
@@ -110,12 +110,11 @@ def cholesky_factor(A: wp.spatial_matrixd, shift: wp.float64):
             ok = False
         d = wp.sqrt(d)
         A[j, j] = d
-        for i in range(6):
-            if i > j:
-                v = A[i, j]
-                for k in range(j):
-                    v -= A[i, k] * A[j, k]
-                A[i, j] = v / d
+        for i in range(j + 1, 6):
+            v = A[i, j]
+            for k in range(j):
+                v -= A[i, k] * A[j, k]
+            A[i, j] = v / d
     return A, ok
 
 
@@ -147,11 +146,11 @@ def cholesky_solve(A: wp.spatial_matrixd, b: wp.spatial_vectord):
         for k in range(i):
             v -= A[i, k] * x[k]
         x[i] = v / A[i, i]
-    for i in range(5, -1, -1):  # Lᵀ x = y
+    for ii in range(6):  # Lᵀ x = y
+        i = 5 - ii
         v = x[i]
-        for k in range(6):
-            if k > i:
-                v -= A[k, i] * x[k]
+        for k in range(i + 1, 6):
+            v -= A[k, i] * x[k]
         x[i] = v / A[i, i]
     return x
 
