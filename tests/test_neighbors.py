@@ -291,3 +291,41 @@ def test_support_bounds_read_once_equal_the_searchs_own(device):
     bad[60, 1] = math.nan
     with pytest.raises(ValueError, match="NaN"):
         support_bounds([(bad, lengths)])
+
+
+def test_grid_cache_keeps_the_recently_used_shapes(device, monkeypatch):
+    """Searches at shapes the cache holds make no hash grid anew (a TCKDD pyramid's 10 shapes a sweep, every sweep,
+    while the cache held 8 first in first out), it evicts the least recently used shape first, and the answers do
+    not depend on which grid object served them."""
+    import warp as wp
+
+    from kdd_warp.ops import neighbors
+
+    rng = np.random.default_rng(3)
+    cloud = torch.tensor(rng.uniform(-20, 20, (20000, 3)) * [1.0, 1.0, 0.1], dtype=torch.float32, device=device)
+    n = [cloud.shape[0]]
+    extent = (cloud.max(0).values - cloud.min(0).values).tolist()
+    shapes = {}
+    for r in (0.3, 0.6, 1.2, 2.4, 4.8, 9.6):  # one radius per grid shape
+        shapes.setdefault(tuple(neighbors._grid_dims(extent, n[0], r)), r)
+    radii = list(shapes.values())
+    assert len(radii) >= 4
+    made = []
+    build = wp.HashGrid.__init__
+    monkeypatch.setattr(wp.HashGrid, "__init__", lambda self, *a, **k: (made.append(a), build(self, *a, **k))[1])
+    monkeypatch.setattr(neighbors, "_GRIDS", {})
+    first = [neighbors.radius_search(cloud, cloud, r, 8, n, n).indices for r in radii]
+    assert made == list(shapes)  # one grid a shape
+    again = [neighbors.radius_search(cloud, cloud, r, 8, n, n).indices for r in radii]
+    assert len(made) == len(radii)  # every shape reused
+    for a, b in zip(first, again, strict=True):
+        assert torch.equal(a, b)
+    monkeypatch.setattr(neighbors, "GRID_CACHE_SIZE", 3)
+    monkeypatch.setattr(neighbors, "_GRIDS", {})
+    made.clear()
+    a, b, c, d = radii[:4]
+    for r in (a, b, c, a, d, a, b):
+        neighbors.radius_search(cloud, cloud, r, 8, n, n)
+    # a stays (used again before d came); b was the least recent when d came: made anew at the end
+    assert made == [tuple(neighbors._grid_dims(extent, n[0], r)) for r in (a, b, c, d, b)]
+    assert len(neighbors._GRIDS) == 3

@@ -487,6 +487,50 @@ def test_replayed_gauss_newton_graph_equals_fresh_runs(device):
     assert m.icp_launcher(inputs, replaying).key != keys[3]
 
 
+@pytest.mark.parametrize("max_iterations", [3, 13, 50])
+def test_one_off_run_equals_the_captured_run(device, max_iterations):
+    """A run without a key (``icp()``'s one-off runs) launches its iterations as it goes, reading the loop's flag
+    every ``EAGER_STEPS``: the captured run's iterations, stop, pairs and support, and its transform (bit for bit on
+    the CPU), whether the run converges or is cut at ``max_iterations`` (3 and 13 are no multiple of the steps
+    between reads); and a capture runs with the cycle collector off (a collection freeing CUDA memory or a graph
+    mid-capture aborts it), which it restores."""
+    import gc
+
+    from kdd_warp.structures.gauss_newton import DeviceGaussNewton
+    from kdd_warp.structures.voxel_map import ScanInputs
+
+    rng = np.random.default_rng(31)
+    pts = np.concatenate([rng.uniform(-4, 4, (2000, 3)), planar_voxels(rng)])
+    m = VoxelHashMap(voxel_size=1.0, min_point_distance=0.0, plane_tolerance=0.01, device=device)
+    m.insert(torch.tensor(pts, device=device))
+    T_true = se3_exp(np.array([0.2, -0.1, 0.05, 0.02, -0.03, 0.01]))
+    source = torch.tensor((pts[::3] - T_true[:3, 3]) @ T_true[:3, :3], dtype=torch.float32, device=device)
+    gn, inputs = DeviceGaussNewton(device), ScanInputs(device)
+    inputs.load(source, 0.8, 0.3, 1.0, support_radius=0.5)
+    system = m.icp_launcher(inputs, gn)
+    seen = []
+    capture = _warp.capture
+
+    def watched(wdevice, body, modules=()):
+        return capture(wdevice, lambda: (seen.append(gc.isenabled()), body()), modules)
+
+    _warp.capture = watched
+    try:
+        captured = gn.run(system.launch, np.eye(4), max_iterations, 1e-10, key=system.key, support=system.support)
+    finally:
+        _warp.capture = capture
+    assert seen == [False] and gc.isenabled()
+    one_off = gn.run(system.launch, np.eye(4), max_iterations, 1e-10, support=system.support)
+    assert (one_off.iterations, one_off.converged, one_off.degenerate, one_off.pairs, one_off.support) == (
+        captured.iterations, captured.converged, captured.degenerate, captured.pairs, captured.support)
+    assert captured.iterations == min(max_iterations, captured.iterations) and captured.pairs > 100
+    assert captured.converged == (captured.iterations < max_iterations)
+    if device == "cpu":
+        np.testing.assert_array_equal(one_off.transform, captured.transform)
+    else:  # CUDA's float64 atomics add in any order
+        np.testing.assert_allclose(one_off.transform, captured.transform, rtol=0, atol=1e-12)
+
+
 def test_memory_and_export(tmp_path, device):
     rng = np.random.default_rng(8)
     pts = np.concatenate([rng.uniform(-4, 4, (500, 3)), planar_voxels(rng, noise=0.0) + [0, 10.0, 0]])
