@@ -192,7 +192,8 @@ def _register(source, target, descriptor: Descriptor, voxel_size: float | None, 
         raise ValueError(f"descriptor must be one of {DESCRIPTORS}, got {descriptor!r}")
     if weights is not None and descriptor == "fpfh":
         raise ValueError("weights is a TCKDD checkpoint: it needs descriptor='tckdd' or 'auto'")
-    chosen_weights, weights = weights, tckdd_weights(src, weights)
+    wants_tckdd = descriptor == "tckdd" or (descriptor == "auto" and (weights is not None or src.device.type == "cuda"))
+    weights = tckdd_weights(src, weights) if wants_tckdd else None  # the shipped one's choice reads the extent
     if descriptor == "tckdd" and not weights.is_file():
         raise ValueError(f"descriptor='tckdd' needs shipped weights at {weights}, which do not exist")
     if min(src.shape[0], tgt.shape[0]) < 3:
@@ -202,8 +203,7 @@ def _register(source, target, descriptor: Descriptor, voxel_size: float | None, 
     origin = _frame.centre(*_frame.many_bounds([src, tgt], ["source", "target"])[1])
     src, tgt = _frame.local(src, origin, src.dtype), _frame.local(tgt, origin, tgt.dtype)
     sensor = tuple(-v for v in origin)  # normals still face the input frame's origin (the sensor)
-    use_tckdd = descriptor == "tckdd" or (descriptor == "auto" and weights.is_file()
-                                          and (chosen_weights is not None or src.device.type == "cuda"))
+    use_tckdd = wants_tckdd and (descriptor == "tckdd" or weights.is_file())
 
     if use_tckdd:  # the network subsamples the whole (local-frame) cloud to its own level-0 grid
         with stage(timings, "describe"):
