@@ -54,8 +54,18 @@ def auto_voxel_size(points: torch.Tensor, target_points: int = TARGET_POINTS) ->
     ``BISECTION_DEPTH[device type]`` steps' candidate sizes are counted at once
     (:func:`~kdd_warp.ops.subsample.voxel_counts`, one host read), and the bisection walks them: the same steps
     and answer as counting one size a step."""
+    return _auto_voxel_size(points, float((points.max(0).values - points.min(0).values).norm()), target_points)
+
+
+def _box_extent(lo: list[float], hi: list[float], dtype: torch.dtype) -> float:
+    """The diagonal of the box ``[lo, hi]`` (bounds read from a cloud of ``dtype``) as :func:`auto_voxel_size`
+    computes it from the cloud: the difference and its norm in ``dtype``."""
+    return float((torch.tensor(hi, dtype=dtype) - torch.tensor(lo, dtype=dtype)).norm())
+
+
+def _auto_voxel_size(points: torch.Tensor, extent: float, target_points: int = TARGET_POINTS) -> float:
+    """:func:`auto_voxel_size` of ``points`` whose bounding-box diagonal ``extent`` the caller has read."""
     n = points.shape[0]
-    extent = float((points.max(0).values - points.min(0).values).norm())
     if n <= target_points or extent == 0.0:
         return max(extent, 1e-6) / math.sqrt(max(n, 1))
     lo, hi = math.log(extent * 1e-5), math.log(extent)
@@ -198,9 +208,12 @@ def _register(source, target, descriptor: Descriptor, voxel_size: float | None, 
         raise ValueError(f"descriptor='tckdd' needs shipped weights at {weights}, which do not exist")
     if min(src.shape[0], tgt.shape[0]) < 3:
         return RegistrationResult()
-    voxel = auto_voxel_size(src) if voxel_size is None else check_positive("voxel_size", voxel_size)
-    # every stage runs in a local frame at the target's box centre (both clouds checked in one read)
-    origin = _frame.centre(*_frame.many_bounds([src, tgt], ["source", "target"])[1])
+    voxel_size = None if voxel_size is None else check_positive("voxel_size", voxel_size)
+    # both clouds checked in one read: the source's extent sizes the voxel, every stage runs in a local frame at the
+    # target's box centre
+    source_box, target_box = _frame.many_bounds([src, tgt], ["source", "target"])
+    voxel = _auto_voxel_size(src, _box_extent(*source_box, src.dtype)) if voxel_size is None else voxel_size
+    origin = _frame.centre(*target_box)
     src, tgt = _frame.local(src, origin, src.dtype), _frame.local(tgt, origin, tgt.dtype)
     sensor = tuple(-v for v in origin)  # normals still face the input frame's origin (the sensor)
     use_tckdd = wants_tckdd and (descriptor == "tckdd" or weights.is_file())

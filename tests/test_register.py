@@ -82,6 +82,25 @@ def test_auto_voxel_size_targets_a_point_count():
     assert abs(count - 4000) <= 0.05 * 4000
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("offset", [0.0, 5e6])
+def test_box_extent_is_the_clouds_extent_bitwise(device, dtype, offset):
+    """``register()`` sizes its voxel from the bounds it reads anyway (one host read less): the box diagonal from
+    those bounds is the one ``auto_voxel_size`` computes from the cloud, near and far from the origin: bit for bit
+    on the CPU (the same norm), to the dtype's rounding against CUDA's reduction."""
+    from kdd_warp import _frame
+
+    rng = np.random.default_rng(7)
+    for n in (3, 500, 20000):
+        pts = torch.tensor(rng.normal(0, 30, (n, 3)) * [1.0, 2.0, 0.1] + offset, dtype=dtype, device=device)
+        extent = float((pts.max(0).values - pts.min(0).values).norm())
+        box = registration_module._box_extent(*_frame.bounds(pts, "points"), dtype)
+        if device == "cpu":
+            assert box == extent
+        else:
+            assert box == pytest.approx(extent, rel=4 * torch.finfo(dtype).eps)
+
+
 @pytest.mark.parametrize(("target", "depth", "offset"), [(4000, 4, 0.0), (1500, 1, 0.0), (900, 3, 5e6)])
 def test_auto_voxel_size_is_the_one_size_a_step_bisection(device, monkeypatch, target, depth, offset):
     """The speculative bisection (``BISECTION_DEPTH`` steps counted a read) takes the same steps as one subsample
