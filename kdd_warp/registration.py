@@ -54,12 +54,17 @@ def auto_voxel_size(points: torch.Tensor, target_points: int = TARGET_POINTS) ->
     ``BISECTION_DEPTH[device type]`` steps' candidate sizes are counted at once
     (:func:`~kdd_warp.ops.subsample.voxel_counts`, one host read), and the bisection walks them: the same steps
     and answer as counting one size a step."""
-    return _auto_voxel_size(points, float((points.max(0).values - points.min(0).values).norm()), target_points)
+    return _auto_voxel_size(points, _extent(points), target_points)
+
+
+def _extent(points: torch.Tensor) -> float:
+    """The diagonal of a non-empty cloud's bounding box (one host read), in the cloud's dtype."""
+    return float((points.max(0).values - points.min(0).values).norm())
 
 
 def _box_extent(lo: list[float], hi: list[float], dtype: torch.dtype) -> float:
-    """The diagonal of the box ``[lo, hi]`` (bounds read from a cloud of ``dtype``) as :func:`auto_voxel_size`
-    computes it from the cloud: the difference and its norm in ``dtype``."""
+    """:func:`_extent` of a cloud of ``dtype`` from its bounds ``[lo, hi]`` (read already): the difference and its
+    norm in ``dtype``."""
     return float((torch.tensor(hi, dtype=dtype) - torch.tensor(lo, dtype=dtype)).norm())
 
 
@@ -93,7 +98,7 @@ def tckdd_weights(points: torch.Tensor, weights: str | Path | None = None) -> Pa
         if not path.is_file():
             raise FileNotFoundError(f"weights: TCKDD checkpoint {path} does not exist")
         return path
-    extent = float((points.max(0).values - points.min(0).values).norm()) if points.shape[0] else 0.0
+    extent = _extent(points) if points.shape[0] else 0.0
     return shipped_weights("kitti" if extent > LIDAR_EXTENT else "3dmatch")
 
 

@@ -93,7 +93,7 @@ def test_box_extent_is_the_clouds_extent_bitwise(device, dtype, offset):
     rng = np.random.default_rng(7)
     for n in (3, 500, 20000):
         pts = torch.tensor(rng.normal(0, 30, (n, 3)) * [1.0, 2.0, 0.1] + offset, dtype=dtype, device=device)
-        extent = float((pts.max(0).values - pts.min(0).values).norm())
+        extent = float((pts.max(0).values - pts.min(0).values).norm())  # auto_voxel_size's own
         box = registration_module._box_extent(*_frame.bounds(pts, "points"), dtype)
         if device == "cpu":
             assert box == extent

@@ -523,7 +523,7 @@ def test_one_off_run_equals_the_captured_run(device, max_iterations):
     one_off = gn.run(system.launch, np.eye(4), max_iterations, 1e-10, support=system.support)
     assert (one_off.iterations, one_off.converged, one_off.degenerate, one_off.pairs, one_off.support) == (
         captured.iterations, captured.converged, captured.degenerate, captured.pairs, captured.support)
-    assert captured.iterations == min(max_iterations, captured.iterations) and captured.pairs > 100
+    assert captured.iterations <= max_iterations and captured.pairs > 100
     assert captured.converged == (captured.iterations < max_iterations)
     if device == "cpu":
         np.testing.assert_array_equal(one_off.transform, captured.transform)
