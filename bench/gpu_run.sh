@@ -12,7 +12,8 @@
 # Switches: STEPS (which steps, in which order: see below; `heaps` runs bench/gpu/neighbor_heaps.py, `blocks` the
 # sweep per BLOCK_DIMS="64 32" threads a system block, `ab` / `front_ab` / `register_ab` the staged baseline and the
 # tree alternately AB_ROUNDS times (the ICP-mode sweep / the TCKDD front-end / register()), `icp`
-# bench/gpu/profile_icp.py (`icp_ab` alternately)), PROFILE_RUNS=
+# bench/gpu/profile_icp.py (`icp_ab` alternately), `ops` bench/gpu/profile_ops.py, `suite_ab` the
+# suite's ops alternately), PROFILE_RUNS=
 # "icp:doubt tckdd:always" (mode:schedule), PROFILE_FRAMES, BATCH_MODES=icp,auto (the BatchOdometry benchmark,
 # K = 1…16; BATCH_ARGS, BATCH_ROWS), FRONT_END=1 (the TCKDD front-end piece by piece; FRONT_END_ARGS="--top 16"),
 # REGISTER=1 (register() per pair; REGISTER_ARGS="--profile"), SKIP_BASE=1, SKIP_SUITE=1, the TEST_/SUITE_/PROFILE_/
@@ -131,6 +132,10 @@ ab() {  # the ICP-mode sweep (profile_sweep.py), the baseline and this tree alte
 register_ab() {  # register() per pair (profile_register.py, FPFH then TCKDD), the baseline and this tree alternately
   alternate "^cuda register" bench/gpu/profile_register.py
 }
+suite_ab() {  # bench/gpu_suite.py's op cases (SUITE_AB_ONLY names them), the baseline and this tree alternately
+  alternate "^(radius|knn|grid|kpconv|estimate|fpfh|match|ransac|icp)" bench/gpu_suite.py --no-odometry \
+    --only ${SUITE_AB_ONLY:-kpconv knn estimate_normals fpfh match}
+}
 icp_ab() {  # the Gauss-Newton run's GPU time (profile_icp.py, events), the baseline and this tree alternately
   alternate "Gauss-Newton|us  start" bench/gpu/profile_icp.py
 }
@@ -139,6 +144,9 @@ front_ab() {  # the TCKDD front-end (profile_front_end.py, rotations 1), the bas
 }
 icp() {  # bench/gpu/profile_icp.py: the Gauss-Newton run's GPU time by events, its launches in graphs
   timeout 90 python3 bench/gpu/profile_icp.py 2>&1 | tee -a "$OUT/profile.txt"
+}
+ops() {  # bench/gpu/profile_ops.py: each suite op's kernels, syncs and launches per call (OPS="knn fpfh": some)
+  timeout 150 python3 bench/gpu/profile_ops.py ${OPS:+--only $OPS} 2>&1 | tee -a "$OUT/ops.txt"
 }
 heaps() {  # the neighbour searches with their heaps in the thread against in the output rows
   timeout 120 python3 bench/gpu/neighbor_heaps.py 2>&1 | tee -a "$OUT/profile.txt"

@@ -2,8 +2,9 @@
 
 ``spfh``: per point, the histogram (3 × 11 bins, each block summing to 100) of the Darboux-frame pair
 features ``(α, φ, θ)`` to its neighbours. ``fpfh``: the point's SPFH plus the neighbours' SPFHs weighted by
-``1 / squared distance``, each 11-bin block normalised to 100. Neighbour rows are sorted by distance and
-padded with ``len(points)``; their first entry is taken to be the point itself and skipped (as Open3D).
+``1 / squared distance``, each 11-bin block normalised to 100 (a thread a point and block). Neighbour rows are
+sorted by distance and padded with ``len(points)``; their first entry is taken to be the point itself and skipped
+(as Open3D).
 """
 
 import warp as wp
@@ -11,7 +12,9 @@ import warp as wp
 wp.set_module_options({"enable_backward": False})
 
 BINS = 11
-FEATURES = 3 * BINS
+BLOCKS = 3  # features (α, φ, θ), a block of BINS each
+FEATURES = BLOCKS * BINS
+Block = wp.types.vector(length=BINS, dtype=wp.float64)  # one feature's bins
 
 
 @wp.func
@@ -94,25 +97,32 @@ def fpfh(
     spfh: wp.array2d(dtype=wp.float64),
     out: wp.array2d(dtype=wp.float64),
 ):
-    i = wp.tid()
+    """Thread ``(i, c)``: block ``c`` (``BINS`` bins) of point ``i``'s FPFH, summed in registers and written once
+    (a thread a point would add into its row in memory, ``FEATURES`` scattered writes a neighbour)."""
+    i, c = wp.tid()
     n_points = wp.int64(points.shape[0])
-    count = clear_and_count(i, neighbors, n_points, out)
-    if count < 2:
-        return
-    for h in range(1, neighbors.shape[1]):
-        j = neighbors[i, h]
-        if j < n_points:
-            d2 = wp.length_sq(points[j] - points[i])
-            if d2 > wp.float64(0.0):
-                w = wp.float64(1.0) / d2
-                for b in range(FEATURES):
-                    out[i, b] = out[i, b] + spfh[j, b] * w
-    for c in range(3):
-        total = wp.float64(0.0)
+    zero = wp.float64(0.0)
+    count = int(0)
+    for h in range(neighbors.shape[1]):
+        if neighbors[i, h] < n_points:
+            count += 1
+    block = Block()
+    if count >= 2:
+        for h in range(1, neighbors.shape[1]):
+            j = neighbors[i, h]
+            if j < n_points:
+                d2 = wp.length_sq(points[j] - points[i])
+                if d2 > zero:
+                    w = wp.float64(1.0) / d2
+                    for k in range(BINS):
+                        block[k] = block[k] + spfh[j, c * BINS + k] * w
+        total = zero
         for k in range(BINS):
-            total += out[i, c * BINS + k]
-        scale = wp.float64(0.0)
-        if total != wp.float64(0.0):
+            total += block[k]
+        scale = zero
+        if total != zero:
             scale = wp.float64(100.0) / total
         for k in range(BINS):
-            out[i, c * BINS + k] = out[i, c * BINS + k] * scale + spfh[i, c * BINS + k]
+            block[k] = block[k] * scale + spfh[i, c * BINS + k]
+    for k in range(BINS):
+        out[i, c * BINS + k] = block[k]

@@ -15,11 +15,28 @@ wp.set_module_options({"enable_backward": False})
 @wp.struct
 class Supports:
     """One cloud's supports: the hash grid over them, the points (every cloud of the batch) and the cloud's first
-    row (``wp.hash_grid_query`` yields indices relative to it)."""
+    row (``wp.hash_grid_query`` yields indices relative to it); for a kNN search, ``levels`` are grids of doubling
+    cells over the same points (``levels[l - 1]``: cells of ``radius·2^l``; empty for a radius search)."""
 
     grid: wp.uint64
     points: wp.array(dtype=wp.vec3)
     offset: int
+    levels: wp.array(dtype=wp.uint64)
+
+
+@wp.func
+def level_grid(supports: Supports, level: int) -> wp.uint64:
+    """The grid of growth level ``level`` (0: ``supports.grid``; past the last level, the coarsest)."""
+    if level == 0 or supports.levels.shape[0] == 0:
+        return supports.grid
+    return supports.levels[wp.min(level, supports.levels.shape[0]) - 1]
+
+
+@wp.func
+def reach_of(q: wp.vec3, half_diagonal: float) -> float:
+    """A radius past every support of a cloud from ``q`` (local frame: the origin is the support box's centre), with
+    a margin over float32 rounding of the local coordinates and distances."""
+    return (wp.length(q) + half_diagonal) * 1.0001 + 1.0e-6
 
 
 @wp.struct
@@ -104,23 +121,13 @@ def heap_sort(row: int, m: int, out_idx: wp.array2d(dtype=wp.int64), out_d2: wp.
 
 
 @wp.func
-def reverse(row: int, m: int, out_idx: wp.array2d(dtype=wp.int64), out_d2: wp.array2d(dtype=float)):
-    """An ascending row reversed is a valid max-heap."""
-    lo = int(0)
-    hi = int(m) - 1
-    while lo < hi:
-        swap(row, lo, hi, out_idx, out_d2)
-        lo += 1
-        hi -= 1
-
-
-@wp.func
-def gather_shell(q: wp.vec3, row: int, supports: Supports, inner2: float, outer: float, rows: Rows, n: int) -> int:
-    """Insert the supports with ``inner2 < d² <= outer²``; returns the running count."""
+def gather_shell(q: wp.vec3, row: int, grid: wp.uint64, supports: Supports, inner2: float, outer: float, rows: Rows,
+                 n: int) -> int:
+    """Insert the supports with ``inner2 < d² <= outer²`` (found on ``grid``); returns the running count."""
     H = rows.idx.shape[1]
     outer2 = outer * outer
     count = int(n)
-    for j in wp.hash_grid_query(supports.grid, q, outer):
+    for j in wp.hash_grid_query(grid, q, outer):
         d2 = wp.length_sq(supports.points[supports.offset + j] - q)
         if d2 <= outer2 and d2 > inner2:
             heap_push(row, wp.min(count, H), d2, wp.int64(supports.offset + j), rows.idx, rows.d2)
@@ -129,22 +136,33 @@ def gather_shell(q: wp.vec3, row: int, supports: Supports, inner2: float, outer:
 
 
 @wp.func
-def query_row(q: wp.vec3, row: int, supports: Supports, radius: float, exact_counts: int, rows: Rows):
+def query_row(q: wp.vec3, row: int, supports: Supports, radius: float, exact_counts: int, need: int,
+              half_diagonal: float, rows: Rows):
     """The nearest ``H`` within ``radius`` on a grid of cell ``radius``. With ``exact_counts``, one pass over
     the ball (exact counts). Without, two shells: the inner ball ``d <= r/2`` (at most 8 cells) and, only
     when it holds fewer than ``H`` points, the outer shell — in dense clouds with ``H`` far below the count
-    the inner ball is the answer, and ``counts[row]`` is then only known to be ``>= H``."""
+    the inner ball is the answer, and ``counts[row]`` is then only known to be ``>= H``. A kNN search
+    (``need > 0``) then adds the shells ``R < d <= 2R`` of doubling ``R`` (on ``supports.levels``) while the row
+    holds fewer than ``need`` and ``R`` is short of :func:`reach_of`: the row is then the exact ``need`` nearest."""
     H = rows.idx.shape[1]
     for h in range(H):
         rows.idx[row, h] = rows.pad
         rows.d2[row, h] = wp.inf
     if exact_counts != 0:
-        n = gather_shell(q, row, supports, -1.0, radius, rows, 0)
+        n = gather_shell(q, row, supports.grid, supports, -1.0, radius, rows, 0)
     else:
         half = 0.5 * radius
-        n = gather_shell(q, row, supports, -1.0, half, rows, 0)
+        n = gather_shell(q, row, supports.grid, supports, -1.0, half, rows, 0)
         if n < H:
-            n = gather_shell(q, row, supports, half * half, radius, rows, n)
+            n = gather_shell(q, row, supports.grid, supports, half * half, radius, rows, n)
+    if need > 0:
+        reach = reach_of(q, half_diagonal)
+        outer = radius
+        level = int(0)
+        while n < need and outer <= reach:
+            level += 1
+            n = gather_shell(q, row, level_grid(supports, level), supports, outer * outer, 2.0 * outer, rows, n)
+            outer = 2.0 * outer
     if rows.sort != 0:
         heap_sort(row, wp.min(n, H), rows.idx, rows.d2)
     rows.counts[row] = wp.int64(n)
@@ -153,43 +171,26 @@ def query_row(q: wp.vec3, row: int, supports: Supports, radius: float, exact_cou
 @wp.kernel
 def radius_query(
     queries: wp.array(dtype=wp.vec3), query_offset: int, supports: Supports, radius: float, exact_counts: int,
-    rows: Rows
+    need: int, half_diagonal: float, rows: Rows
 ):
-    """One thread per query row ``query_offset + tid``."""
+    """One thread per query row ``query_offset + tid`` (:func:`query_row`)."""
     row = query_offset + wp.tid()
-    query_row(queries[row], row, supports, radius, exact_counts, rows)
+    query_row(queries[row], row, supports, radius, exact_counts, need, half_diagonal, rows)
 
 
 @wp.kernel
-def radius_query_self(supports: Supports, radius: float, exact_counts: int, rows: Rows):
+def radius_query_self(supports: Supports, radius: float, exact_counts: int, need: int, half_diagonal: float,
+                      rows: Rows):
     """Queries are the supports: threads walk the grid's cell order, so neighbouring threads share cells."""
     row = supports.offset + wp.hash_grid_point_id(supports.grid, wp.tid())
-    query_row(supports.points[row], row, supports, radius, exact_counts, rows)
-
-
-@wp.kernel
-def extend_rows(
-    queries: wp.array(dtype=wp.vec3), listed: wp.array(dtype=wp.int64), supports: Supports, inner: float,
-    radius: float, rows: Rows
-):
-    """Grow listed rows that hold every support within ``inner`` by the shell ``inner < d <= radius``
-    (the retries of a growing-radius kNN)."""
-    row = int(listed[wp.tid()])
-    H = rows.idx.shape[1]
-    n = int(rows.counts[row])
-    if rows.sort != 0:
-        reverse(row, wp.min(n, H), rows.idx, rows.d2)
-    n = gather_shell(queries[row], row, supports, inner * inner, radius, rows, n)
-    if rows.sort != 0:
-        heap_sort(row, wp.min(n, H), rows.idx, rows.d2)
-    rows.counts[row] = wp.int64(n)
+    query_row(supports.points[row], row, supports, radius, exact_counts, need, half_diagonal, rows)
 
 
 LOCAL_CAPACITIES = (8, 16, 32, 64, 128)  # rows of at most this many neighbours keep their heap in the thread
 
 
 def local_heap_kernels(capacity: int):
-    """``(radius_query, radius_query_self, extend_rows)`` for rows of at most ``capacity`` neighbours: the same
+    """``(radius_query, radius_query_self)`` for rows of at most ``capacity`` neighbours: the same
     answers as the kernels above, from a max-heap held in thread-local vectors (on CUDA, local memory that a warp
     reads in whole lines, where a heap in the output rows costs a line per thread and step). Rows leave the
     thread sorted (an insertion sort of the heap, which is nearly in descending order) and are written once."""
@@ -197,29 +198,23 @@ def local_heap_kernels(capacity: int):
     Ids = wp.types.vector(length=capacity, dtype=wp.int64)
 
     @wp.func
-    def fill_row(q: wp.vec3, row: int, supports: Supports, inner2: float, split: float, radius: float, n0: int,
-                 rows: Rows):
-        """Offer the supports with ``inner2 < d² <= split²`` and, while the row holds fewer than ``H``, those with
-        ``split < d <= radius`` to row ``row``, which holds its first ``n0`` (sorted) already; write it sorted and
-        its count."""
+    def fill_row(q: wp.vec3, row: int, supports: Supports, split: float, radius: float, need: int,
+                 half_diagonal: float, rows: Rows):
+        """Offer the supports with ``d <= split`` and, while the row holds fewer than ``H``, those with ``split < d
+        <= radius`` to row ``row``; for a kNN search (``need > 0``) then the shells of doubling radius as
+        :func:`query_row` does; write the row sorted and its count."""
         H = rows.idx.shape[1]
         d = Dists()
         ix = Ids()
-        n = int(n0)
-        m = wp.min(n, H)
-        for h in range(m):  # a sorted row reversed is a max-heap
-            d[h] = rows.d2[row, m - 1 - h]
-            ix[h] = rows.idx[row, m - 1 - h]
-        lo2 = inner2
+        n = int(0)
+        lo2 = float(-1.0)
         hi = split
-        for shell in range(2):
-            if shell == 1:
-                if n >= H or split >= radius:
-                    break
-                lo2 = split * split
-                hi = radius
+        grid = supports.grid
+        level = int(0)
+        reach = reach_of(q, half_diagonal)
+        while True:
             hi2 = hi * hi
-            for j in wp.hash_grid_query(supports.grid, q, hi):
+            for j in wp.hash_grid_query(grid, q, hi):
                 d2 = wp.length_sq(supports.points[supports.offset + j] - q)
                 if d2 <= hi2 and d2 > lo2:
                     k = wp.int64(supports.offset + j)
@@ -246,6 +241,18 @@ def local_heap_kernels(capacity: int):
                         d[i] = d2
                         ix[i] = k
                     n += 1
+            if hi < radius:  # the outer shell of a radius search
+                if n >= H:
+                    break
+                lo2 = hi2
+                hi = radius
+            elif n < need and hi <= reach:  # a kNN search's next shell, on the next coarser grid
+                level += 1
+                grid = level_grid(supports, level)
+                lo2 = hi2
+                hi = 2.0 * hi
+            else:
+                break
         m = wp.min(n, H)
         for a in range(1, m):  # insertion sort, descending: a max-heap is nearly so already
             vd = d[a]
@@ -273,22 +280,18 @@ def local_heap_kernels(capacity: int):
 
     @wp.kernel
     def local_radius_query(queries: wp.array(dtype=wp.vec3), query_offset: int, supports: Supports, radius: float,
-                           exact_counts: int, rows: Rows):
+                           exact_counts: int, need: int, half_diagonal: float, rows: Rows):
         row = query_offset + wp.tid()
-        fill_row(queries[row], row, supports, -1.0, first_split(radius, exact_counts), radius, 0, rows)
+        fill_row(queries[row], row, supports, first_split(radius, exact_counts), radius, need, half_diagonal, rows)
 
     @wp.kernel
-    def local_radius_query_self(supports: Supports, radius: float, exact_counts: int, rows: Rows):
+    def local_radius_query_self(supports: Supports, radius: float, exact_counts: int, need: int,
+                                half_diagonal: float, rows: Rows):
         row = supports.offset + wp.hash_grid_point_id(supports.grid, wp.tid())
-        fill_row(supports.points[row], row, supports, -1.0, first_split(radius, exact_counts), radius, 0, rows)
+        fill_row(supports.points[row], row, supports, first_split(radius, exact_counts), radius, need, half_diagonal,
+                 rows)
 
-    @wp.kernel
-    def local_extend_rows(queries: wp.array(dtype=wp.vec3), listed: wp.array(dtype=wp.int64), supports: Supports,
-                          inner: float, radius: float, rows: Rows):
-        row = int(listed[wp.tid()])
-        fill_row(queries[row], row, supports, inner * inner, radius, radius, int(rows.counts[row]), rows)
-
-    return local_radius_query, local_radius_query_self, local_extend_rows
+    return local_radius_query, local_radius_query_self
 
 
 LOCAL_KERNELS = {c: local_heap_kernels(c) for c in LOCAL_CAPACITIES}

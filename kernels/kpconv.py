@@ -9,7 +9,9 @@ neighbour rows and features: no ``[M, H, K, 3]`` or ``[M, H, C]`` intermediates.
 Launch dims of the channel kernels are ``(rows, channel_blocks)``: a thread handles one query row of a
 chunk and ``c_block`` consecutive channels. On CUDA ``c_block = 1`` (coalesced channel reads, the
 influence row shared by the warp); on the CPU back-end, which runs one thread at a time, ``c_block = C``.
-Neighbour entries ``>= N`` are padding: zero influence, skipped.
+With one channel a thread and at most ``POINT_CAPACITY`` kernel points, :func:`channel_kernels` keep a row's
+``K`` sums in registers: a neighbour's feature is read once, not once per kernel point (the same sums in the same
+order). Neighbour entries ``>= N`` are padding: zero influence, skipped.
 """
 
 from typing import Any, NamedTuple
@@ -154,6 +156,72 @@ def scatter_points(
                 wp.atomic_add(grad_supports, j, gd)
                 gq = gq - gd
     grad_queries[row] = gq
+
+
+POINT_CAPACITY = 16  # kernel points a thread of :func:`channel_kernels` keeps in registers (KPConv's 15 fit)
+
+
+class ChannelKernels(NamedTuple):
+    """One channel a thread, ``K <= POINT_CAPACITY`` sums in registers: ``aggregate`` and ``scatter_features``
+    with :func:`aggregate`'s and :func:`scatter_features`'s results (``c_block = 1``), launched over
+    ``(rows, C)``."""
+
+    aggregate: wp.Kernel
+    scatter_features: wp.Kernel
+
+
+def channel_kernels(scalar) -> ChannelKernels:
+    """The :class:`ChannelKernels` of ``scalar`` (``wp.float32`` or ``wp.float64``)."""
+    Sums = wp.types.vector(length=POINT_CAPACITY, dtype=scalar)
+
+    @wp.kernel
+    def aggregate_channel(neighbors: wp.array2d(dtype=wp.int64), features: wp.array2d(dtype=scalar),
+                          weights: wp.array3d(dtype=scalar), row0: int, out: wp.array3d(dtype=scalar)):
+        """``out[i, m, c] = sum_h weights[i, h, m] f[j_h, c]``, every kernel point's sum in a register."""
+        i, c = wp.tid()
+        row = row0 + i
+        k = weights.shape[2]
+        zero = scalar(0.0)
+        acc = Sums()
+        for h in range(weights.shape[1]):
+            j = int(neighbors[row, h])
+            if j < features.shape[0]:
+                f = features[j, c]
+                for m in range(POINT_CAPACITY):
+                    if m < k:
+                        w = weights[i, h, m]
+                        if w > zero:
+                            acc[m] = acc[m] + w * f
+        for m in range(POINT_CAPACITY):
+            if m < k:
+                out[i, m, c] = acc[m]
+
+    @wp.kernel
+    def scatter_channel(neighbors: wp.array2d(dtype=wp.int64), grad_agg: wp.array3d(dtype=scalar),
+                        weights: wp.array3d(dtype=scalar), row0: int, grad_features: wp.array2d(dtype=scalar)):
+        """``dF[j_h, c] += sum_m weights[i, h, m] dA[i, m, c]``, the row's ``dA[i, :, c]`` read once."""
+        i, c = wp.tid()
+        row = row0 + i
+        k = weights.shape[2]
+        zero = scalar(0.0)
+        g = Sums()
+        for m in range(POINT_CAPACITY):
+            if m < k:
+                g[m] = grad_agg[i, m, c]
+        for h in range(weights.shape[1]):
+            j = int(neighbors[row, h])
+            if j < grad_features.shape[0]:
+                acc = zero
+                for m in range(POINT_CAPACITY):
+                    if m < k:
+                        acc += weights[i, h, m] * g[m]
+                if acc != zero:
+                    wp.atomic_add(grad_features, j, c, acc)
+
+    return ChannelKernels(aggregate_channel, scatter_channel)
+
+
+CHANNEL_KERNELS = {scalar: channel_kernels(scalar) for scalar in (wp.float32, wp.float64)}
 
 
 class Overloads(NamedTuple):

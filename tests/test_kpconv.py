@@ -31,13 +31,23 @@ def make_case(device, m=40, n=60, h=24, c_in=5, c_out=4, k=15, dtype=torch.float
     return q.to(**to), s.to(**to), neighbors.to(device), f.to(**to), kp.to(**to), w.to(**to)
 
 
+@pytest.fixture(params=["one channel a thread", "all channels a thread"])
+def layout(request, monkeypatch):
+    """Both kernel layouts on every device: one channel a thread (CUDA's, the sums in registers for K <= 16) and a
+    thread's block of channels (the CPU's)."""
+    import kdd_warp.ops.kpconv as op
+
+    monkeypatch.setattr(op, "CHANNEL_DEVICES", ("cpu", "cuda") if request.param == "one channel a thread" else ())
+    return request.param
+
+
 def reference64(case, sigma, normalize):
     return kpconv_reference(*[t.double() if t.is_floating_point() else t for t in case], sigma, normalize)
 
 
 @pytest.mark.parametrize("normalize", [None, "valid", "positive"])
-@pytest.mark.parametrize("shape", [dict(), dict(c_in=1), dict(h=40, c_in=7, c_out=3), dict(k=1, m=5)])
-def test_forward_matches_reference(device, normalize, shape):
+@pytest.mark.parametrize("shape", [dict(), dict(c_in=1), dict(h=40, c_in=7, c_out=3), dict(k=1, m=5), dict(k=17)])
+def test_forward_matches_reference(device, normalize, shape, layout):
     case = make_case(device, **shape)
     assert int((case[2] < case[1].shape[0]).sum(1).max()) < case[2].shape[1] or shape.get("k") == 1
     out = kpconv(*case, 0.2, normalize)
@@ -48,7 +58,7 @@ def test_forward_matches_reference(device, normalize, shape):
     assert torch.all(out[0] == 0)  # the isolated query
 
 
-def test_forward_float64_and_large_c_chunks(device, monkeypatch):
+def test_forward_float64_and_large_c_chunks(device, monkeypatch, layout):
     import kdd_warp.ops.kpconv as op
 
     for budget in ("CHUNK_ELEMENTS", "CUDA_CHUNK_ELEMENTS"):
@@ -58,7 +68,7 @@ def test_forward_float64_and_large_c_chunks(device, monkeypatch):
 
 
 @pytest.mark.parametrize("normalize", [None, "positive"])
-def test_gradients_match_reference(device, normalize, monkeypatch):
+def test_gradients_match_reference(device, normalize, monkeypatch, layout):
     import kdd_warp.ops.kpconv as op
 
     for budget in ("CHUNK_ELEMENTS", "CUDA_CHUNK_ELEMENTS"):
@@ -74,7 +84,7 @@ def test_gradients_match_reference(device, normalize, monkeypatch):
     assert case[4].grad is None  # kernel points are constants
 
 
-def test_gradcheck(device):
+def test_gradcheck(device, layout):
     q, s, nb, f, kp, w = make_case(device, m=8, n=12, h=10, c_in=2, c_out=2, k=4, dtype=torch.float64, seed=3)
     for t in (q, s, f, w):
         t.requires_grad_()
@@ -92,7 +102,7 @@ def test_grad_only_features_and_non_contiguous_grad(device):
     torch.testing.assert_close(f.grad, f_ref.grad)
 
 
-def test_adversarial_duplicates_and_coincident_points(device):
+def test_adversarial_duplicates_and_coincident_points(device, layout):
     q, s, nb, f, kp, w = make_case(device, dtype=torch.float64, isolated=False)
     kp[0] = 0.0
     s[5] = q[3]  # a support exactly on the centre kernel point of query 3

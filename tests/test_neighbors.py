@@ -110,6 +110,18 @@ def test_knn_sparse_outliers_need_growing_radius(device):
     assert_neighbors_match(idx.cpu().numpy(), ref_idx, ref_dist, pts, pts)
 
 
+@pytest.mark.parametrize("k", [5, 140])  # a thread-local heap and one in the rows
+def test_knn_queries_far_outside_the_supports(device, k):
+    """Queries hundreds of metres outside a small cloud of supports: each grows its radius past its own reach (its
+    distance from the support box) and ends with the exact nearest, however far."""
+    supports = clustered(400, 21, clusters=3, spread=0.2)
+    queries = np.concatenate([uniform(30, 22, extent=600.0) + 300.0, supports[:10] + 0.01])
+    idx, dist = knn(torch.from_numpy(queries).to(device), torch.from_numpy(supports).to(device), k)
+    ref_idx, ref_dist = knn_reference(queries, supports, k)
+    assert_neighbors_match(idx.cpu().numpy(), ref_idx, ref_dist, queries, supports)
+    np.testing.assert_allclose(dist.cpu().numpy(), ref_dist, rtol=1e-5, atol=1e-4)
+
+
 def test_knn_pads_small_clouds(device):
     pts = torch.tensor([[0.0, 0, 0], [1, 0, 0], [5, 5, 5], [5, 5, 6], [5, 5, 8]], device=device)
     lengths = torch.tensor([2, 3], device=device)

@@ -24,7 +24,8 @@ def fpfh_from_neighbors(points: torch.Tensor, normals: torch.Tensor, neighbors: 
             wp_points, wp_neighbors = _warp.to_warp(p64, wp.vec3d), _warp.to_warp(neighbors.contiguous())
             wp_spfh = _warp.to_warp(spfh)
             wp.launch(K.spfh, n, device=device, inputs=[wp_points, _warp.to_warp(n64, wp.vec3d), wp_neighbors, wp_spfh])
-            wp.launch(K.fpfh, n, device=device, inputs=[wp_points, wp_neighbors, wp_spfh, _warp.to_warp(out)])
+            wp.launch(K.fpfh, (n, K.BLOCKS), device=device,
+                      inputs=[wp_points, wp_neighbors, wp_spfh, _warp.to_warp(out)])
     return out.to(points.dtype)
 
 

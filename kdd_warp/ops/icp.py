@@ -55,7 +55,7 @@ def normal_equations(
             wp.launch(K.normal_equations, threads, device=wdevice,
                       inputs=[_warp.to_warp(src, wp.vec3d), _warp.to_warp(tgt, wp.vec3d), _normals(normals, src.device),
                               wp.mat44d(*transform.ravel().tolist()), wp.float64(kernel_scale), threads, sums.view])
-    return NormalEquations(*sums.read()[:3])
+    return sums.totals()
 
 
 def icp_normal_equations(
@@ -79,10 +79,10 @@ def icp_normal_equations(
         float64 tensors on the input device, accumulated in float64; twists are ``(ρ, φ)`` of a left
         perturbation, so the step is ``ξ = −H⁻¹g``.
     """
-    check_points("src_points", src_points)
-    check_points("tgt_points", tgt_points)
+    check_points("src_points", src_points, finite=False)
+    check_points("tgt_points", tgt_points, finite=False)
     if tgt_normals is not None:
-        check_points("tgt_normals", tgt_normals)
+        check_points("tgt_normals", tgt_normals, finite=False)
     check_same_device(src_points=src_points, tgt_points=tgt_points, tgt_normals=tgt_normals)
     if tgt_points.shape[0] != src_points.shape[0]:
         raise ValueError(f"tgt_points has {tgt_points.shape[0]} rows but src_points has {src_points.shape[0]}")
@@ -92,6 +92,8 @@ def icp_normal_equations(
         tgt_normals = tgt_normals.double().contiguous()
     T = check_transform("transform", transform)
     kernel_scale = check_positive("kernel_scale", kernel_scale)
+    finite = {"src_points": src_points, "tgt_points": tgt_points}
+    check_values(finite if tgt_normals is None else {**finite, "tgt_normals": tgt_normals})  # one host read
     return normal_equations(src_points.double().contiguous(), tgt_points.double().contiguous(), tgt_normals, T,
                             kernel_scale)
 

@@ -29,6 +29,7 @@ from ..kernels import kpconv as K
 NORMALIZE = (None, "valid", "positive")
 CHUNK_ELEMENTS = 1 << 21  # aggregate entries per chunk on the CPU: 8 MiB in float32
 CUDA_CHUNK_ELEMENTS = 1 << 24  # on CUDA: 64 MiB in float32, so a layer takes one or a few chunks (launches)
+CHANNEL_DEVICES = ("cuda",)  # where a thread takes one channel (coalesced reads); the CPU's one thread takes all
 
 
 def _chunks(m: int, k: int, c: int, h: int, device: torch.device) -> list[tuple[int, int]]:
@@ -50,10 +51,11 @@ class _Views:
         self.neighbors = _warp.to_arg(neighbors)
         self.kernel_points = _warp.to_arg(kernel_points, vec)
         self.inv_sigma = scalar(1.0 / sigma)
-        self.c_block = max(1, channels) if q.device.type == "cpu" else 1
+        self.c_block = 1 if q.device.type in CHANNEL_DEVICES else max(1, channels)
         self.blocks = -(-channels // self.c_block)
         self.empty = s.shape[0] == 0 or neighbors.shape[1] == 0
         self.device, self.k, self.h = device, kernel_points.shape[0], neighbors.shape[1]
+        self.channel = K.CHANNEL_KERNELS[scalar] if self.c_block == 1 and self.k <= K.POINT_CAPACITY else None
 
     def influence(self, r0: int, r1: int, like: torch.Tensor) -> tuple[torch.Tensor, object]:
         """The chunk's influences ``[rows, H, K]`` and their launch argument."""
@@ -64,11 +66,28 @@ class _Views:
         return out, arg
 
     def aggregate(self, w_features, influence, r0: int, r1: int, like: torch.Tensor) -> torch.Tensor:
-        agg = torch.zeros((r1 - r0, self.k, like.shape[1]), dtype=like.dtype, device=like.device)
-        if not self.empty:
+        shape = (r1 - r0, self.k, like.shape[1])
+        if self.empty:
+            return torch.zeros(shape, dtype=like.dtype, device=like.device)
+        if self.channel is not None:  # it writes every entry
+            agg = torch.empty(shape, dtype=like.dtype, device=like.device)
+            wp.launch(self.channel.aggregate, (r1 - r0, self.blocks), device=self.device,
+                      inputs=[self.neighbors, w_features, influence[1], r0, _warp.to_arg(agg)])
+        else:
+            agg = torch.zeros(shape, dtype=like.dtype, device=like.device)
             wp.launch(self.kernels.aggregate, (r1 - r0, self.blocks), device=self.device,
                       inputs=[self.neighbors, w_features, influence[1], r0, self.c_block, _warp.to_arg(agg)])
         return agg
+
+    def scatter_features(self, w_grad_agg, influence, r0: int, r1: int, grad_features: torch.Tensor) -> None:
+        """``grad_features`` += the chunk's adjoint of :meth:`aggregate`."""
+        if self.channel is not None:
+            wp.launch(self.channel.scatter_features, (r1 - r0, self.blocks), device=self.device,
+                      inputs=[self.neighbors, w_grad_agg, influence[1], r0, _warp.to_arg(grad_features)])
+        else:
+            wp.launch(self.kernels.scatter_features, (r1 - r0, self.blocks), device=self.device,
+                      inputs=[self.neighbors, w_grad_agg, influence[1], r0, self.c_block,
+                              _warp.to_arg(grad_features)])
 
 
 class _KPConv(torch.autograd.Function):
@@ -120,9 +139,7 @@ class _KPConv(torch.autograd.Function):
                     grad_agg = torch.mm(g, flat_w.t()).view(r1 - r0, k, c_in)  # held: its launch argument is not
                     w_grad_agg = _warp.to_arg(grad_agg)
                     if need_f:
-                        wp.launch(views.kernels.scatter_features, (r1 - r0, views.blocks), device=device,
-                                  inputs=[views.neighbors, w_grad_agg, influence[1], r0, views.c_block,
-                                          _warp.to_arg(grad_f)])
+                        views.scatter_features(w_grad_agg, influence, r0, r1, grad_f)
                     if need_points:
                         wp.launch(views.kernels.scatter_points, r1 - r0, device=device,
                                   inputs=[views.q, views.s, views.neighbors, w_features, w_grad_agg,

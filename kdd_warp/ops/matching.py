@@ -34,6 +34,8 @@ METRICS = ("l2", "cosine")
 TILE_ELEMENTS = 1 << 20  # 4 MB of float32 scores: 3x faster than 2^24 at 5000 x 5000 (bench/RESULTS.md)
 CUDA_TILE_ELEMENTS = 1 << 24  # 64 MiB of float32 scores per CUDA tile: 7 launches per tile, ~150 tiles at 50k x 50k
 _TF32_MASK = -(1 << 13)  # clears the 13 low mantissa bits of a float32: what is left is exact in TF32
+GEMM_ALIGN = 8  # the split operands' columns padded to a multiple of this, zeros (3·32 + 2 = 98 columns ran
+# cuBLAS's unaligned `align1` tensor-core kernel)
 
 
 class NearestPairs(NamedTuple):
@@ -105,6 +107,10 @@ def _split_operands(a: torch.Tensor, b: torch.Tensor, l2: bool):
         lhs.extend(_split(a.square().sum(1, keepdim=True)))
         rhs.append(ones)
         bias = b.square().sum(1)
+    pad = -sum(part.shape[1] for part in lhs) % GEMM_ALIGN  # zero columns: the same products, aligned rows
+    if pad:
+        lhs.append(a.new_zeros((a.shape[0], pad)))
+        rhs.append(b.new_zeros((b.shape[0], pad)))
     return torch.cat(lhs, 1), torch.cat(rhs, 1).T, bias
 
 

@@ -25,9 +25,10 @@ from .._checks import (
 )
 from ..kernels import hashgrid as K
 
-_GRIDS: dict[tuple[str, int, int, int], wp.HashGrid] = {}  # least recently used first
+_GRIDS: dict[tuple[str, int, int, int, int], wp.HashGrid] = {}  # (device, level, dims): least recently used first
 GRID_CACHE_SIZE = 32  # grids kept for reuse (a TCKDD pyramid's 14 searches use 10 shapes each sweep) ...
 GRID_CACHE_BUCKETS = 1 << 25  # ... within this many buckets in all (8 bytes each)
+GROWTH_LEVELS = 3  # coarser grids a kNN search builds for its growing shells (cells 2r, 4r, 8r; then 8r's)
 _INDEX_BUCKETS = 2**22
 _PILOT_QUERIES = 32
 _PILOT_SUPPORTS = 8192
@@ -118,20 +119,21 @@ def _grid_dims(extent: list[float], n_points: int, cell: float, budget: int | No
     return dims
 
 
-def _grid(device: str, extent: list[float], n_points: int, cell: float) -> wp.HashGrid:
+def _grid(device: str, extent: list[float], n_points: int, cell: float, level: int = 0) -> wp.HashGrid:
     """A cached hash grid whose dimensions follow the cloud's extent in cells.
 
     Warp hashes a cell by its coordinates modulo the grid dimensions, so a grid much smaller than the
     cloud (in cells) folds distant cells onto one bucket; a flat LiDAR scan with few z-cells would fold
     badly into a cubic grid. Dimensions are powers of two, ``≥`` the extent in cells where the bucket
-    budget (``4N``, clamped to [2¹², 2²²]) allows, the largest axis halved first otherwise.
+    budget (``4N``, clamped to [2¹², 2²²]) allows, the largest axis halved first otherwise. The grids of one kNN
+    search's growth ``level`` s are kept apart (their dimensions may coincide).
     """
-    key = (device, *_grid_dims(extent, n_points, cell))
+    key = (device, level, *_grid_dims(extent, n_points, cell))
     grid = _GRIDS.pop(key, None)
     if grid is None:
-        grid = wp.HashGrid(*key[1:], device=device)
+        grid = wp.HashGrid(*key[2:], device=device)
         while _GRIDS and (len(_GRIDS) >= GRID_CACHE_SIZE
-                          or sum(math.prod(k[1:]) for k in _GRIDS) + math.prod(key[1:]) > GRID_CACHE_BUCKETS):
+                          or sum(math.prod(k[2:]) for k in _GRIDS) + math.prod(key[2:]) > GRID_CACHE_BUCKETS):
             _GRIDS.pop(next(iter(_GRIDS)))
     _GRIDS[key] = grid
     return grid
@@ -171,7 +173,6 @@ class QueryKernels(NamedTuple):
 
     radius_query: wp.Kernel
     radius_query_self: wp.Kernel
-    extend_rows: wp.Kernel
     sorted: bool
 
 
@@ -182,7 +183,7 @@ def query_kernels(width: int, device: torch.device) -> QueryKernels:
     capacity = next((c for c in K.LOCAL_CAPACITIES if c >= width), None)
     if capacity is not None:
         return QueryKernels(*K.LOCAL_KERNELS[capacity], True)
-    return QueryKernels(K.radius_query, K.radius_query_self, K.extend_rows, _sorts_in_kernel(device))
+    return QueryKernels(K.radius_query, K.radius_query_self, _sorts_in_kernel(device))
 
 
 def sort_rows(table: RadiusRows) -> None:
@@ -198,9 +199,18 @@ def sort_rows(table: RadiusRows) -> None:
         d2.copy_((keys >> 32).to(torch.int32).view(torch.float32))
 
 
-def _support_cloud(grid: wp.HashGrid, points: wp.array, offset: int) -> K.Supports:
+_NO_LEVELS: dict[str, wp.array] = {}  # per device, the empty growth levels of a radius search
+
+
+def _support_cloud(grid: wp.HashGrid, points: wp.array, offset: int, levels: wp.array | None = None) -> K.Supports:
     supports = K.Supports()
     supports.grid, supports.points, supports.offset = grid.id, points, offset
+    if levels is None:
+        device = str(grid.device)
+        levels = _NO_LEVELS.get(device)
+        if levels is None:
+            levels = _NO_LEVELS[device] = wp.empty(0, dtype=wp.uint64, device=device)
+    supports.levels = levels
     return supports
 
 
@@ -266,10 +276,10 @@ def radius_search(
             cloud = _support_cloud(grid, ws, s0)
             if same:
                 wp.launch(kernels.radius_query_self, q1 - q0, device=device,
-                          inputs=[cloud, radius, int(exact_counts), rows])
+                          inputs=[cloud, radius, int(exact_counts), 0, 0.0, rows])
             else:
                 wp.launch(kernels.radius_query, q1 - q0, device=device,
-                          inputs=[wq, q0, cloud, radius, int(exact_counts), rows])
+                          inputs=[wq, q0, cloud, radius, int(exact_counts), 0, 0.0, rows])
     if not kernels.sorted:
         sort_rows(table)
     return table
@@ -320,8 +330,18 @@ def _pilot_radius(queries: torch.Tensor, supports: torch.Tensor, k: int, floor: 
     si = torch.linspace(0, supports.shape[0] - 1, n, device=supports.device).long()
     kk = min(n, max(1, round(k * n / supports.shape[0])))
     d = torch.cdist(queries[qi].float(), supports[si].float())
-    kth = d.kthvalue(kk, dim=1).values.median().item()
+    kth = d.topk(kk, dim=1, largest=False).values[:, -1].median().item()  # kthvalue took 0.77 ms at 1 M points (H200)
     return max(_PILOT_FACTOR * kth, floor)
+
+
+def _levels(device: str, box: list[float], n: int, radius: float, points: wp.array) -> tuple[wp.HashGrid, wp.array]:
+    """A kNN search's grids over ``points``: cells of ``radius`` and, for its growing shells, ``GROWTH_LEVELS``
+    coarser ones (cells of ``radius·2^l``; each its own cached grid), with the coarser ones' ids."""
+    grids = [_grid(device, box, n, radius * 2**level, level) for level in range(GROWTH_LEVELS + 1)]
+    for level, grid in enumerate(grids):
+        grid.build(points, radius * 2**level)
+    ids = wp.array([grid.id for grid in grids[1:]], dtype=wp.uint64, device=device)
+    return grids[0], ids
 
 
 def knn_search(
@@ -333,16 +353,15 @@ def knn_search(
 ) -> KNNRows:
     """Unchecked core of :func:`knn`: :class:`KNNRows` ``(indices, sq_distances)``.
 
-    Radius search with a growing radius: a query that finds ``k`` supports within ``r`` holds its exact
-    ``k`` nearest; the others add the shell ``r < d <= 2r`` and repeat. Every support of a cloud lies within
-    ``reach = max ‖q‖ + diagonal / 2`` of each remaining query (local frame: the support box's centre is the
-    origin), so the radius stops growing only once it passes ``reach``, where each row holds ``min(k, cloud size)``
-    supports: rows are complete for any query position.
+    Radius search with a growing radius, in one launch a cloud: a query that finds ``k`` supports within ``r``
+    holds its exact ``k`` nearest; the others add the shell ``r < d <= 2r`` (on a grid of cells ``2r``) and repeat.
+    Every support of a cloud lies within ``reach = ‖q‖ + diagonal / 2`` of the query (local frame: the support
+    box's centre is the origin), so the radius stops growing only once it passes ``reach``, where each row holds
+    ``min(k, cloud size)`` supports: rows are complete for any query position.
     """
     n = supports.shape[0]
     table = _outputs(queries.shape[0], k, n, queries.device,
                      filled=n == 0 or not _every_row_queried(query_lengths, support_lengths))
-    counts = table.counts
     same = supports is queries and query_lengths == support_lengths
     kernels = query_kernels(k, queries.device)
     q32, s32, extents = _local_clouds(queries, supports, query_lengths, support_lengths, same)
@@ -355,25 +374,15 @@ def knn_search(
                 continue
             diagonal = math.sqrt(sum(e * e for e in box))
             radius = _pilot_radius(q32[q0:q1], s32[s0:s1], k, floor=1e-6 * (1.0 + diagonal))
+            grid, levels = _levels(device, box, s1 - s0, radius, ws[s0:s1])
+            cloud = _support_cloud(grid, ws, s0, levels)
             need = min(k, s1 - s0)
-            grid = _grid(device, box, s1 - s0, radius)
-            grid.build(ws[s0:s1], radius)
-            cloud = _support_cloud(grid, ws, s0)
             if same:  # threads in the grid's cell order: neighbouring threads share cells
-                wp.launch(kernels.radius_query_self, q1 - q0, device=device, inputs=[cloud, radius, 1, rows])
+                wp.launch(kernels.radius_query_self, q1 - q0, device=device,
+                          inputs=[cloud, radius, 1, need, 0.5 * diagonal, rows])
             else:
-                wp.launch(kernels.radius_query, q1 - q0, device=device, inputs=[wq, q0, cloud, radius, 1, rows])
-            short = q0 + torch.nonzero(counts[q0:q1] < need).flatten()
-            if short.numel():  # a margin over float32 rounding of the local coordinates and distances
-                farthest = 0.5 * diagonal if same else float(q32[short].norm(dim=1).max())  # self-queries: in the box
-                reach = (farthest + 0.5 * diagonal) * (1.0 + 1e-4) + 1e-6
-            while short.numel() and radius <= reach:
-                inner, radius = radius, 2.0 * radius
-                grid = _grid(device, box, s1 - s0, radius)
-                grid.build(ws[s0:s1], radius)
-                wp.launch(kernels.extend_rows, short.numel(), device=device,
-                          inputs=[wq, _warp.to_warp(short), _support_cloud(grid, ws, s0), inner, radius, rows])
-                short = short[counts[short] < need]
+                wp.launch(kernels.radius_query, q1 - q0, device=device,
+                          inputs=[wq, q0, cloud, radius, 1, need, 0.5 * diagonal, rows])
     if not kernels.sorted and n:
         sort_rows(table)
     return KNNRows(table.indices, table.sq_distances)
@@ -441,5 +450,6 @@ class SupportIndex:
         q32 = _frame.local(queries, self.origin)
         with _warp.scoped(q32):
             wp.launch(query_kernels(max_neighbors, queries.device).radius_query, q32.shape[0], device=self._device,
-                      inputs=[_warp.to_warp(q32, wp.vec3), 0, self._cloud, self.radius, 0, _warp_rows(table, self.n)])
+                      inputs=[_warp.to_warp(q32, wp.vec3), 0, self._cloud, self.radius, 0, 0, 0.0,
+                              _warp_rows(table, self.n)])
         return table

@@ -93,11 +93,15 @@ class SystemSums:
         """The pair count (row 0, 0-d int32; folded only after :meth:`fold`)."""
         return self._pairs[0]
 
-    def read(self) -> System:
-        """The sums (folded) as fresh tensors, and the pair count."""
+    def totals(self) -> NormalEquations:
+        """The sums (folded) as fresh device tensors, with no host read."""
         with _warp.scoped(self._H):
             self.fold()
-        return System(self._H[0].clone(), self._g[0].clone(), self._chi2[0].clone(), int(self._pairs[0].item()))
+        return NormalEquations(self._H[0].clone(), self._g[0].clone(), self._chi2[0].clone())
+
+    def read(self) -> System:
+        """The sums (folded) as fresh tensors, and the pair count (a host read)."""
+        return System(*self.totals(), int(self._pairs[0].item()))
 
 
 @dataclass
