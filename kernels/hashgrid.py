@@ -59,6 +59,12 @@ def before(da: float, ia: wp.int64, db: float, ib: wp.int64) -> bool:
 
 
 @wp.func
+def before32(da: float, ia: wp.int32, db: float, ib: wp.int32) -> bool:
+    """:func:`before` of int32 rows (a thread-local heap's: rows are below 2³¹)."""
+    return da < db or (da == db and ia < ib)
+
+
+@wp.func
 def swap(row: int, a: int, b: int, out_idx: wp.array2d(dtype=wp.int64), out_d2: wp.array2d(dtype=float)):
     d = out_d2[row, a]
     j = out_idx[row, a]
@@ -195,7 +201,7 @@ def local_heap_kernels(capacity: int):
     reads in whole lines, where a heap in the output rows costs a line per thread and step). Rows leave the
     thread sorted (an insertion sort of the heap, which is nearly in descending order) and are written once."""
     Dists = wp.types.vector(length=capacity, dtype=float)
-    Ids = wp.types.vector(length=capacity, dtype=wp.int64)
+    Ids = wp.types.vector(length=capacity, dtype=wp.int32)  # 8 bytes an entry with its distance
 
     @wp.func
     def fill_row(q: wp.vec3, row: int, supports: Supports, split: float, radius: float, need: int,
@@ -217,21 +223,21 @@ def local_heap_kernels(capacity: int):
             for j in wp.hash_grid_query(grid, q, hi):
                 d2 = wp.length_sq(supports.points[supports.offset + j] - q)
                 if d2 <= hi2 and d2 > lo2:
-                    k = wp.int64(supports.offset + j)
+                    k = wp.int32(supports.offset + j)
                     i = int(-1)  # the slot (d2, k) goes to, after the entries on its path move
                     if n < H:  # sift up from the new leaf
                         i = int(n)
-                        while i > 0 and before(d[(i - 1) // 2], ix[(i - 1) // 2], d2, k):
+                        while i > 0 and before32(d[(i - 1) // 2], ix[(i - 1) // 2], d2, k):
                             d[i] = d[(i - 1) // 2]
                             ix[i] = ix[(i - 1) // 2]
                             i = (i - 1) // 2
-                    elif before(d2, k, d[0], ix[0]):  # replace the root, sift down
+                    elif before32(d2, k, d[0], ix[0]):  # replace the root, sift down
                         i = int(0)
                         c = int(1)
                         while c < H:
-                            if c + 1 < H and before(d[c], ix[c], d[c + 1], ix[c + 1]):
+                            if c + 1 < H and before32(d[c], ix[c], d[c + 1], ix[c + 1]):
                                 c = c + 1
-                            if not before(d2, k, d[c], ix[c]):
+                            if not before32(d2, k, d[c], ix[c]):
                                 break
                             d[i] = d[c]
                             ix[i] = ix[c]
@@ -258,7 +264,7 @@ def local_heap_kernels(capacity: int):
             vd = d[a]
             vk = ix[a]
             b = a - 1
-            while b >= 0 and before(d[b], ix[b], vd, vk):
+            while b >= 0 and before32(d[b], ix[b], vd, vk):
                 d[b + 1] = d[b]
                 ix[b + 1] = ix[b]
                 b -= 1
@@ -267,7 +273,7 @@ def local_heap_kernels(capacity: int):
         for h in range(H):  # written ascending
             if h < m:
                 rows.d2[row, h] = d[m - 1 - h]
-                rows.idx[row, h] = ix[m - 1 - h]
+                rows.idx[row, h] = wp.int64(ix[m - 1 - h])
             else:
                 rows.d2[row, h] = wp.inf
                 rows.idx[row, h] = rows.pad
