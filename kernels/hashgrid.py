@@ -12,24 +12,30 @@ import warp as wp
 wp.set_module_options({"enable_backward": False})
 
 
+GROWTH_LEVELS = 3  # coarser grids a kNN search builds for its growing shells (cells 2r, 4r, 8r; then 8r's)
+GrowthGrids = wp.types.vector(length=GROWTH_LEVELS, dtype=wp.uint64)
+
+
 @wp.struct
 class Supports:
     """One cloud's supports: the hash grid over them, the points (every cloud of the batch) and the cloud's first
-    row (``wp.hash_grid_query`` yields indices relative to it); for a kNN search, ``levels`` are grids of doubling
-    cells over the same points (``levels[l - 1]``: cells of ``radius·2^l``; empty for a radius search)."""
+    row (``wp.hash_grid_query`` yields indices relative to it); for a kNN search (``growth = GROWTH_LEVELS``; 0 for
+    a radius search) ``levels`` are grids of doubling cells over the same points (``levels[l - 1]``: cells of
+    ``radius·2^l``)."""
 
     grid: wp.uint64
     points: wp.array(dtype=wp.vec3)
     offset: int
-    levels: wp.array(dtype=wp.uint64)
+    levels: GrowthGrids
+    growth: int
 
 
 @wp.func
 def level_grid(supports: Supports, level: int) -> wp.uint64:
     """The grid of growth level ``level`` (0: ``supports.grid``; past the last level, the coarsest)."""
-    if level == 0 or supports.levels.shape[0] == 0:
+    if level == 0 or supports.growth == 0:
         return supports.grid
-    return supports.levels[wp.min(level, supports.levels.shape[0]) - 1]
+    return supports.levels[wp.min(level, supports.growth) - 1]
 
 
 @wp.func

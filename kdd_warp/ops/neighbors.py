@@ -28,7 +28,6 @@ from ..kernels import hashgrid as K
 _GRIDS: dict[tuple[str, int, int, int, int], wp.HashGrid] = {}  # (device, level, dims): least recently used first
 GRID_CACHE_SIZE = 32  # grids kept for reuse (a TCKDD pyramid's 14 searches use 10 shapes each sweep) ...
 GRID_CACHE_BUCKETS = 1 << 25  # ... within this many buckets in all (8 bytes each)
-GROWTH_LEVELS = 3  # coarser grids a kNN search builds for its growing shells (cells 2r, 4r, 8r; then 8r's)
 _INDEX_BUCKETS = 2**22
 _PILOT_QUERIES = 32
 _PILOT_SUPPORTS = 8192
@@ -199,18 +198,13 @@ def sort_rows(table: RadiusRows) -> None:
         d2.copy_((keys >> 32).to(torch.int32).view(torch.float32))
 
 
-_NO_LEVELS: dict[str, wp.array] = {}  # per device, the empty growth levels of a radius search
-
-
-def _support_cloud(grid: wp.HashGrid, points: wp.array, offset: int, levels: wp.array | None = None) -> K.Supports:
+def _support_cloud(grid: wp.HashGrid, points: wp.array, offset: int,
+                   levels: list[wp.HashGrid] | None = None) -> K.Supports:
+    """The kernels' view of one cloud's supports; a kNN search's coarser ``levels`` too."""
     supports = K.Supports()
     supports.grid, supports.points, supports.offset = grid.id, points, offset
-    if levels is None:
-        device = str(grid.device)
-        levels = _NO_LEVELS.get(device)
-        if levels is None:
-            levels = _NO_LEVELS[device] = wp.empty(0, dtype=wp.uint64, device=device)
-    supports.levels = levels
+    if levels is not None:
+        supports.levels, supports.growth = K.GrowthGrids(*(level.id for level in levels)), len(levels)
     return supports
 
 
@@ -334,14 +328,13 @@ def _pilot_radius(queries: torch.Tensor, supports: torch.Tensor, k: int, floor: 
     return max(_PILOT_FACTOR * kth, floor)
 
 
-def _levels(device: str, box: list[float], n: int, radius: float, points: wp.array) -> tuple[wp.HashGrid, wp.array]:
-    """A kNN search's grids over ``points``: cells of ``radius`` and, for its growing shells, ``GROWTH_LEVELS``
-    coarser ones (cells of ``radius·2^l``; each its own cached grid), with the coarser ones' ids."""
-    grids = [_grid(device, box, n, radius * 2**level, level) for level in range(GROWTH_LEVELS + 1)]
+def _levels(device: str, box: list[float], n: int, radius: float, points: wp.array) -> list[wp.HashGrid]:
+    """A kNN search's grids over ``points``: cells of ``radius`` and, for its growing shells,
+    ``kernels.hashgrid.GROWTH_LEVELS`` coarser ones (cells of ``radius·2^l``; each its own cached grid)."""
+    grids = [_grid(device, box, n, radius * 2**level, level) for level in range(K.GROWTH_LEVELS + 1)]
     for level, grid in enumerate(grids):
         grid.build(points, radius * 2**level)
-    ids = wp.array([grid.id for grid in grids[1:]], dtype=wp.uint64, device=device)
-    return grids[0], ids
+    return grids
 
 
 def knn_search(
@@ -374,7 +367,7 @@ def knn_search(
                 continue
             diagonal = math.sqrt(sum(e * e for e in box))
             radius = _pilot_radius(q32[q0:q1], s32[s0:s1], k, floor=1e-6 * (1.0 + diagonal))
-            grid, levels = _levels(device, box, s1 - s0, radius, ws[s0:s1])
+            grid, *levels = _levels(device, box, s1 - s0, radius, ws[s0:s1])
             cloud = _support_cloud(grid, ws, s0, levels)
             need = min(k, s1 - s0)
             if same:  # threads in the grid's cell order: neighbouring threads share cells
