@@ -315,8 +315,8 @@ def radius_neighbors(
 
 def _pilot_radius(queries: torch.Tensor, supports: torch.Tensor, k: int, floor: float) -> float:
     """A first kNN radius: 1.25× the median k-th neighbour distance of a few queries, from a subsample; the
-    queries short of ``k`` retry with a doubled radius (a larger first radius costs every query more candidates
-    than the retries cost the few: measured on a LiDAR scan and a uniform slab). The subsample keeps at least 4
+    queries short of ``k`` grow it by doubling shells (a larger first radius costs every query more candidates
+    than the shells cost the few: measured on a LiDAR scan and a uniform slab). The subsample keeps at least 4
     points per k nearest (so the k-th distance is not a 1st-of-a-sparser-cloud overestimate on big clouds)."""
     m = min(_PILOT_QUERIES, queries.shape[0])
     n = min(supports.shape[0], max(_PILOT_SUPPORTS, min(_PILOT_SUPPORTS_MAX, math.ceil(4 * supports.shape[0] / k))))
