@@ -12,30 +12,34 @@ import warp as wp
 wp.set_module_options({"enable_backward": False})
 
 
-GROWTH_LEVELS = 3  # coarser grids a kNN search builds for its growing shells (cells 2r, 4r, 8r; then 8r's)
-GrowthGrids = wp.types.vector(length=GROWTH_LEVELS, dtype=wp.uint64)
+MAX_LEVELS = 8  # coarser grids a kNN search may build for its growing shells (see ``Supports``)
+GrowthGrids = wp.types.vector(length=MAX_LEVELS, dtype=wp.uint64)
+LevelCells = wp.types.vector(length=MAX_LEVELS, dtype=float)
 
 
 @wp.struct
 class Supports:
     """One cloud's supports: the hash grid over them, the points (every cloud of the batch) and the cloud's first
-    row (``wp.hash_grid_query`` yields indices relative to it); for a kNN search (``growth = GROWTH_LEVELS``; 0 for
-    a radius search) ``levels`` are grids of doubling cells over the same points (``levels[l - 1]``: cells of
-    ``radius·2^l``)."""
+    row (``wp.hash_grid_query`` yields indices relative to it); for a kNN search, ``growth`` (0 for a radius search)
+    coarser grids over the same points, ``levels[l]`` of cells ``level_cells[l]`` (ascending)."""
 
     grid: wp.uint64
     points: wp.array(dtype=wp.vec3)
     offset: int
     levels: GrowthGrids
+    level_cells: LevelCells
     growth: int
 
 
 @wp.func
-def level_grid(supports: Supports, level: int) -> wp.uint64:
-    """The grid of growth level ``level`` (0: ``supports.grid``; past the last level, the coarsest)."""
-    if level == 0 or supports.growth == 0:
-        return supports.grid
-    return supports.levels[wp.min(level, supports.growth) - 1]
+def shell_grid(supports: Supports, radius: float) -> wp.uint64:
+    """The grid a shell of outer radius ``radius`` scans: the coarsest whose cells are no larger (``supports.grid``
+    when none is), so the shell covers few cells of few points."""
+    grid = supports.grid
+    for level in range(MAX_LEVELS):
+        if level < supports.growth and supports.level_cells[level] <= radius:
+            grid = supports.levels[level]
+    return grid
 
 
 @wp.func
@@ -170,10 +174,8 @@ def query_row(q: wp.vec3, row: int, supports: Supports, radius: float, exact_cou
     if need > 0:
         reach = reach_of(q, half_diagonal)
         outer = radius
-        level = int(0)
         while n < need and outer <= reach:
-            level += 1
-            n = gather_shell(q, row, level_grid(supports, level), supports, outer * outer, 2.0 * outer, rows, n)
+            n = gather_shell(q, row, shell_grid(supports, 2.0 * outer), supports, outer * outer, 2.0 * outer, rows, n)
             outer = 2.0 * outer
     if rows.sort != 0:
         heap_sort(row, wp.min(n, H), rows.idx, rows.d2)
@@ -222,7 +224,6 @@ def local_heap_kernels(capacity: int):
         lo2 = float(-1.0)
         hi = split
         grid = supports.grid
-        level = int(0)
         reach = reach_of(q, half_diagonal)
         while True:
             hi2 = hi * hi
@@ -258,11 +259,10 @@ def local_heap_kernels(capacity: int):
                     break
                 lo2 = hi2
                 hi = radius
-            elif n < need and hi <= reach:  # a kNN search's next shell, on the next coarser grid
-                level += 1
-                grid = level_grid(supports, level)
+            elif n < need and hi <= reach:  # a kNN search's next shell, on a coarser grid
                 lo2 = hi2
                 hi = 2.0 * hi
+                grid = shell_grid(supports, hi)
             else:
                 break
         m = wp.min(n, H)

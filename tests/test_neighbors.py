@@ -122,6 +122,20 @@ def test_knn_queries_far_outside_the_supports(device, k):
     np.testing.assert_allclose(dist.cpu().numpy(), ref_dist, rtol=1e-5, atol=1e-4)
 
 
+def test_growth_cells_reach_the_cloud():
+    """kNN's coarser grids: 2r, 4r, 8r, then 8x coarser until one spans the diagonal (an isolated query's far shells
+    scan few cells), never more than the kernels hold."""
+    from kdd_warp.kernels import hashgrid
+
+    from kdd_warp.ops.neighbors import growth_cells
+
+    assert growth_cells(0.5, 2.0) == [1.0, 2.0, 4.0]
+    cells = growth_cells(0.1, 300.0)
+    assert cells[:3] == [0.2, 0.4, 0.8] and cells[-1] >= 300.0 > cells[-2]
+    assert all(b == 8.0 * a for a, b in zip(cells[2:], cells[3:], strict=False))
+    assert len(growth_cells(1e-6, 1e9)) == hashgrid.MAX_LEVELS
+
+
 def test_knn_pads_small_clouds(device):
     pts = torch.tensor([[0.0, 0, 0], [1, 0, 0], [5, 5, 5], [5, 5, 6], [5, 5, 8]], device=device)
     lengths = torch.tensor([2, 3], device=device)

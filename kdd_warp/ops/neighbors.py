@@ -199,12 +199,15 @@ def sort_rows(table: RadiusRows) -> None:
 
 
 def _support_cloud(grid: wp.HashGrid, points: wp.array, offset: int,
-                   levels: list[wp.HashGrid] | None = None) -> K.Supports:
-    """The kernels' view of one cloud's supports; a kNN search's coarser ``levels`` too."""
+                   levels: list[tuple[wp.HashGrid, float]] = ()) -> K.Supports:
+    """The kernels' view of one cloud's supports; a kNN search's coarser ``levels`` (grid, cell) too."""
     supports = K.Supports()
     supports.grid, supports.points, supports.offset = grid.id, points, offset
-    if levels is not None:
-        supports.levels, supports.growth = K.GrowthGrids(*(level.id for level in levels)), len(levels)
+    if levels:
+        pad = K.MAX_LEVELS - len(levels)
+        supports.levels = K.GrowthGrids(*(level.id for level, _ in levels), *[0] * pad)
+        supports.level_cells = K.LevelCells(*(cell for _, cell in levels), *[0.0] * pad)
+        supports.growth = len(levels)
     return supports
 
 
@@ -328,13 +331,25 @@ def _pilot_radius(queries: torch.Tensor, supports: torch.Tensor, k: int, floor: 
     return max(_PILOT_FACTOR * kth, floor)
 
 
-def _levels(device: str, box: list[float], n: int, radius: float, points: wp.array) -> list[wp.HashGrid]:
-    """A kNN search's grids over ``points``: cells of ``radius`` and, for its growing shells,
-    ``kernels.hashgrid.GROWTH_LEVELS`` coarser ones (cells of ``radius·2^l``; each its own cached grid)."""
-    grids = [_grid(device, box, n, radius * 2**level, level) for level in range(K.GROWTH_LEVELS + 1)]
-    for level, grid in enumerate(grids):
-        grid.build(points, radius * 2**level)
-    return grids
+def growth_cells(radius: float, diagonal: float) -> list[float]:
+    """The cells of a kNN search's coarser grids: ``2r, 4r, 8r`` (the shells most rows need), then 8× coarser
+    until one spans the cloud's ``diagonal`` (an isolated query's shells then scan few cells of few points; at most
+    ``kernels.hashgrid.MAX_LEVELS``)."""
+    cells = [2.0 * radius, 4.0 * radius, 8.0 * radius]
+    while cells[-1] < diagonal and len(cells) < K.MAX_LEVELS:
+        cells.append(8.0 * cells[-1])
+    return cells
+
+
+def _levels(device: str, box: list[float], n: int, radius: float, points: wp.array,
+            diagonal: float) -> tuple[wp.HashGrid, list[tuple[wp.HashGrid, float]]]:
+    """A kNN search's grids over ``points`` (each its own cached grid): cells of ``radius``, and its growing
+    shells' coarser ones with their cells (:func:`growth_cells`)."""
+    cells = [radius, *growth_cells(radius, diagonal)]
+    grids = [_grid(device, box, n, cell, level) for level, cell in enumerate(cells)]
+    for grid, cell in zip(grids, cells, strict=True):
+        grid.build(points, cell)
+    return grids[0], list(zip(grids[1:], cells[1:], strict=True))
 
 
 def knn_search(
@@ -347,7 +362,8 @@ def knn_search(
     """Unchecked core of :func:`knn`: :class:`KNNRows` ``(indices, sq_distances)``.
 
     Radius search with a growing radius, in one launch a cloud: a query that finds ``k`` supports within ``r``
-    holds its exact ``k`` nearest; the others add the shell ``r < d <= 2r`` (on a grid of cells ``2r``) and repeat.
+    holds its exact ``k`` nearest; the others add the shell ``r < d <= 2r`` (on a grid of cells ``2r``, coarser
+    ones for far shells: :func:`growth_cells`) and repeat.
     Every support of a cloud lies within ``reach = ‖q‖ + diagonal / 2`` of the query (local frame: the support
     box's centre is the origin), so the radius stops growing only once it passes ``reach``, where each row holds
     ``min(k, cloud size)`` supports: rows are complete for any query position.
@@ -367,7 +383,7 @@ def knn_search(
                 continue
             diagonal = math.sqrt(sum(e * e for e in box))
             radius = _pilot_radius(q32[q0:q1], s32[s0:s1], k, floor=1e-6 * (1.0 + diagonal))
-            grid, *levels = _levels(device, box, s1 - s0, radius, ws[s0:s1])
+            grid, levels = _levels(device, box, s1 - s0, radius, ws[s0:s1], diagonal)
             cloud = _support_cloud(grid, ws, s0, levels)
             need = min(k, s1 - s0)
             if same:  # threads in the grid's cell order: neighbouring threads share cells
