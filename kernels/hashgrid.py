@@ -4,7 +4,9 @@
 apply the radius test and keep the nearest ``H`` (ties broken by the lower index) in a max-heap held in
 the output row itself, sorted ascending once at the end (by the kernel where ``Rows.sort`` is set, else by the op
 afterwards); unused slots hold ``inf`` and the pad index. Grids are built
-with cells of the query radius (see ``query_row``).
+with cells of the query radius (see ``query_row``); a kNN search grows a short row's radius in the same thread, shell
+by shell, on coarser grids built ahead (``Supports.levels``). Rows of at most ``max(LOCAL_CAPACITIES)`` keep their
+heap in the thread instead (:func:`local_heap_kernels`).
 """
 
 import warp as wp
@@ -158,7 +160,7 @@ def query_row(q: wp.vec3, row: int, supports: Supports, radius: float, exact_cou
     the ball (exact counts). Without, two shells: the inner ball ``d <= r/2`` (at most 8 cells) and, only
     when it holds fewer than ``H`` points, the outer shell — in dense clouds with ``H`` far below the count
     the inner ball is the answer, and ``counts[row]`` is then only known to be ``>= H``. A kNN search
-    (``need > 0``) then adds the shells ``R < d <= 2R`` of doubling ``R`` (on ``supports.levels``) while the row
+    (``need > 0``) then adds the shells ``R < d <= 2R`` of doubling ``R`` (each on :func:`shell_grid`) while the row
     holds fewer than ``need`` and ``R`` is short of :func:`reach_of`: the row is then the exact ``need`` nearest."""
     H = rows.idx.shape[1]
     for h in range(H):
