@@ -51,12 +51,8 @@ def bin_of(value: wp.float64, low: wp.float64, width: wp.float64) -> int:
 
 
 @wp.func
-def clear_and_count(
-    i: int, neighbors: wp.array2d(dtype=wp.int64), n_points: wp.int64, out: wp.array2d(dtype=wp.float64)
-) -> int:
-    """Zero row ``i`` of the histograms; return its number of real (non-padding) neighbours."""
-    for b in range(FEATURES):
-        out[i, b] = wp.float64(0.0)
+def real_neighbors(i: int, neighbors: wp.array2d(dtype=wp.int64), n_points: wp.int64) -> int:
+    """Row ``i``'s number of real (non-padding) neighbours."""
     count = int(0)
     for h in range(neighbors.shape[1]):
         if neighbors[i, h] < n_points:
@@ -73,7 +69,9 @@ def spfh(
 ):
     i = wp.tid()
     n_points = wp.int64(points.shape[0])
-    count = clear_and_count(i, neighbors, n_points, out)
+    for b in range(FEATURES):
+        out[i, b] = wp.float64(0.0)
+    count = real_neighbors(i, neighbors, n_points)
     if count < 2:
         return
     increment = wp.float64(100.0) / wp.float64(count - 1)
@@ -102,12 +100,8 @@ def fpfh(
     i, c = wp.tid()
     n_points = wp.int64(points.shape[0])
     zero = wp.float64(0.0)
-    count = int(0)
-    for h in range(neighbors.shape[1]):
-        if neighbors[i, h] < n_points:
-            count += 1
     block = Block()
-    if count >= 2:
+    if real_neighbors(i, neighbors, n_points) >= 2:
         for h in range(1, neighbors.shape[1]):
             j = neighbors[i, h]
             if j < n_points:
