@@ -9,6 +9,8 @@ neighbour rows and features: no ``[M, H, K, 3]`` or ``[M, H, C]`` intermediates.
 Launch dims of the channel kernels are ``(rows, channel_blocks)``: a thread handles one query row of a
 chunk and ``c_block`` consecutive channels. On CUDA ``c_block = 1`` (coalesced channel reads, the
 influence row shared by the warp); on the CPU back-end, which runs one thread at a time, ``c_block = C``.
+:func:`influence` is blocked the same way over kernel points: a thread per entry on CUDA (coalesced stores), a
+thread per neighbour slot on the CPU.
 With one channel a thread and at most ``POINT_CAPACITY`` kernel points, :func:`channel_kernels` keep a row's
 ``K`` sums in registers: a neighbour's feature is read once, not once per kernel point (the same sums in the same
 order). Neighbour entries ``>= N`` are padding: zero influence, skipped.
@@ -36,20 +38,22 @@ def influence(
     kernel_points: wp.array(dtype=Any),
     inv_sigma: Any,
     row0: int,
+    m_block: int,
     out: wp.array3d(dtype=Any),
 ):
-    """``out[i, h, m] = h_ijm`` for chunk row ``i`` (global row ``row0 + i``) and its neighbour slot ``h``;
-    0 for padding."""
-    i, h = wp.tid()
+    """``out[i, h, m] = h_ijm`` for chunk row ``i`` (global row ``row0 + i``), its neighbour slot ``h`` and the
+    kernel points of block ``b``; 0 for padding."""
+    i, h, b = wp.tid()
     row = row0 + i
     j = int(neighbors[row, h])
+    m0, m1 = channel_block(b, m_block, kernel_points.shape[0])
     zero = type(inv_sigma)(0.0)
     if j >= supports.shape[0]:
-        for m in range(kernel_points.shape[0]):
+        for m in range(m0, m1):
             out[i, h, m] = zero
         return
     d = supports[j] - queries[row]
-    for m in range(kernel_points.shape[0]):
+    for m in range(m0, m1):
         out[i, h, m] = wp.max(zero, type(inv_sigma)(1.0) - wp.length(d - kernel_points[m]) * inv_sigma)
 
 
@@ -240,7 +244,7 @@ def _declare_overloads() -> dict:
         feats, agg = wp.array2d(dtype=scalar), wp.array3d(dtype=scalar)
         overloads[scalar] = Overloads(
             wp.overload(influence, {"queries": points, "supports": points, "neighbors": rows, "kernel_points": points,
-                                    "inv_sigma": scalar, "row0": int, "out": agg}),
+                                    "inv_sigma": scalar, "row0": int, "m_block": int, "out": agg}),
             wp.overload(aggregate, {"neighbors": rows, "features": feats, "weights": agg, "row0": int, "c_block": int,
                                     "out": agg}),
             wp.overload(scatter_features, {"neighbors": rows, "grad_agg": agg, "weights": agg, "row0": int,

@@ -53,6 +53,7 @@ class _Views:
         self.inv_sigma = scalar(1.0 / sigma)
         self.c_block = 1 if q.device.type in CHANNEL_DEVICES else max(1, channels)
         self.blocks = -(-channels // self.c_block)
+        self.m_block = 1 if self.c_block == 1 else max(1, kernel_points.shape[0])  # kernel points a thread
         self.empty = s.shape[0] == 0 or neighbors.shape[1] == 0
         self.device, self.k, self.h = device, kernel_points.shape[0], neighbors.shape[1]
         self.channel = K.CHANNEL_KERNELS[scalar] if self.c_block == 1 and self.k <= K.POINT_CAPACITY else None
@@ -61,8 +62,9 @@ class _Views:
         """The chunk's influences ``[rows, H, K]`` and their launch argument."""
         out = torch.empty((r1 - r0, self.h, self.k), dtype=like.dtype, device=like.device)
         arg = _warp.to_arg(out)
-        wp.launch(self.kernels.influence, (r1 - r0, self.h), device=self.device,
-                  inputs=[self.q, self.s, self.neighbors, self.kernel_points, self.inv_sigma, r0, arg])
+        m_blocks = -(-self.k // self.m_block)
+        wp.launch(self.kernels.influence, (r1 - r0, self.h, m_blocks), device=self.device,
+                  inputs=[self.q, self.s, self.neighbors, self.kernel_points, self.inv_sigma, r0, self.m_block, arg])
         return out, arg
 
     def aggregate(self, w_features, influence, r0: int, r1: int, like: torch.Tensor) -> torch.Tensor:
