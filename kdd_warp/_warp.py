@@ -73,16 +73,37 @@ def device_of(t: torch.Tensor) -> str:
     return device_name(t.device)
 
 
+_devices: dict[torch.device, wp.Device] = {}  # torch devices as Warp's (``wp.get_device`` costs a lookup a call)
+
+
+def _warp_device(d: torch.device) -> wp.Device:
+    known = _devices.get(d)
+    if known is None:
+        known = _devices[d] = wp.get_device(device_name(d))
+    return known
+
+
 def to_warp(t: torch.Tensor, dtype=None) -> wp.array:
-    """Zero-copy Warp view of a contiguous tensor; ``dtype`` may be a vector type (e.g. ``wp.vec3``)."""
+    """Zero-copy Warp view of a tensor (made contiguous first); ``dtype`` may be a vector type (e.g. ``wp.vec3``),
+    which takes the tensor's trailing dimensions. The view keeps the tensor alive. Made with ``wp.array(ptr=...)``
+    straight away: ``wp.from_torch``'s general path (strides, gradients, storage capacity) costs ~2.4× more host
+    time, and a view is made for every launch argument of a struct."""
     init()
     if t.numel() == 0:  # torch may give empty tensors strides Warp rejects
         t = torch.empty(t.shape, dtype=t.dtype, device=t.device)
-    elif not t.is_contiguous():
+        return wp.from_torch(t, dtype=dtype, requires_grad=False)
+    if not t.is_contiguous():
         t = t.contiguous()
+    scalar = _TORCH_TO_WARP[t.dtype]
+    inner = () if dtype is None else getattr(dtype, "_shape_", ())
     if dtype is None:
-        dtype = _TORCH_TO_WARP[t.dtype]
-    return wp.from_torch(t, dtype=dtype, requires_grad=False)
+        dtype = scalar
+    elif getattr(dtype, "_wp_scalar_type_", dtype) is not scalar or tuple(t.shape[t.ndim - len(inner):]) != inner:
+        raise TypeError(f"a {tuple(t.shape)} {t.dtype} tensor is not an array of {wp.types.type_repr(dtype)}")
+    view = wp.array(ptr=t.data_ptr(), dtype=dtype, shape=tuple(t.shape[:t.ndim - len(inner)]) or (1,),
+                    device=_warp_device(t.device), copy=False)
+    view._tensor = t  # as wp.from_torch keeps it: the view does not own the memory
+    return view
 
 
 def to_arg(t: torch.Tensor, dtype=None):
