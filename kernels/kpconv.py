@@ -42,13 +42,8 @@ def influence(
     out: wp.array3d(dtype=Any),
 ):
     """``out[i, h, m] = h_ijm`` for chunk row ``i`` (global row ``row0 + i``), its neighbour slot ``h`` and the
-    kernel points of block ``b``; 0 for padding. A 1-D launch over ``(i, h, b)``, ``b`` fastest, unravelled here in
-    int32 (a 3-D launch unravels its index in 64 bits, a cost next to this kernel's few operations per entry)."""
-    t = wp.tid()
-    blocks = (kernel_points.shape[0] + m_block - 1) / m_block
-    b = t % blocks
-    h = (t / blocks) % out.shape[1]
-    i = t / (blocks * out.shape[1])
+    kernel points of block ``b``; 0 for padding."""
+    i, h, b = wp.tid()
     row = row0 + i
     j = int(neighbors[row, h])
     m0, m1 = channel_block(b, m_block, kernel_points.shape[0])

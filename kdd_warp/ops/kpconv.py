@@ -62,7 +62,8 @@ class _Views:
         """The chunk's influences ``[rows, H, K]`` and their launch argument."""
         out = torch.empty((r1 - r0, self.h, self.k), dtype=like.dtype, device=like.device)
         arg = _warp.to_arg(out)
-        wp.launch(self.kernels.influence, (r1 - r0) * self.h * -(-self.k // self.m_block), device=self.device,
+        m_blocks = -(-self.k // self.m_block)
+        wp.launch(self.kernels.influence, (r1 - r0, self.h, m_blocks), device=self.device,
                   inputs=[self.q, self.s, self.neighbors, self.kernel_points, self.inv_sigma, r0, self.m_block, arg])
         return out, arg
 
