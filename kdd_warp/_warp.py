@@ -1,7 +1,7 @@
 """Warp set-up and the torch <-> Warp bridge.
 
 Warp is configured to stay quiet and is initialised on first use. Every op hands its torch tensors to
-Warp zero-copy (``wp.from_torch``) and launches on the tensor's own device; on CUDA the launch runs on
+Warp zero-copy (:func:`to_warp`, :func:`to_arg`) and launches on the tensor's own device; on CUDA the launch runs on
 torch's current stream so no extra synchronisation is needed.
 """
 
