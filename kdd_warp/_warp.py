@@ -94,7 +94,9 @@ def to_warp(t: torch.Tensor, dtype=None) -> wp.array:
         return wp.from_torch(t, dtype=dtype, requires_grad=False)
     if not t.is_contiguous():
         t = t.contiguous()
-    scalar = _TORCH_TO_WARP[t.dtype]
+    scalar = _TORCH_TO_WARP.get(t.dtype)
+    if scalar is None:
+        raise TypeError(f"a {t.dtype} tensor has no Warp view here (dtypes: {', '.join(map(str, _TORCH_TO_WARP))})")
     inner = () if dtype is None else getattr(dtype, "_shape_", ())
     if dtype is None:
         dtype = scalar

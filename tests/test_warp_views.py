@@ -57,3 +57,8 @@ def test_empty_and_single_vector(device):
 def test_wrong_dtype_is_a_clear_error(shape, dtype, warp_dtype):
     with pytest.raises(TypeError, match="is not an array of"):
         _warp.to_warp(torch.zeros(shape, dtype=dtype), warp_dtype)
+
+
+def test_unsupported_tensor_dtype_is_a_clear_error():
+    with pytest.raises(TypeError, match="has no Warp view"):
+        _warp.to_warp(torch.zeros((4, 3), dtype=torch.float16))
