@@ -97,10 +97,9 @@ def to_warp(t: torch.Tensor, dtype=None) -> wp.array:
     scalar = _TORCH_TO_WARP.get(t.dtype)
     if scalar is None:
         raise TypeError(f"a {t.dtype} tensor has no Warp view here (dtypes: {', '.join(map(str, _TORCH_TO_WARP))})")
-    inner = () if dtype is None else getattr(dtype, "_shape_", ())
-    if dtype is None:
-        dtype = scalar
-    elif getattr(dtype, "_wp_scalar_type_", dtype) is not scalar or tuple(t.shape[t.ndim - len(inner):]) != inner:
+    dtype = scalar if dtype is None else dtype
+    inner = getattr(dtype, "_shape_", ())  # a vector or matrix type's trailing dimensions
+    if getattr(dtype, "_wp_scalar_type_", dtype) is not scalar or tuple(t.shape[t.ndim - len(inner):]) != inner:
         raise TypeError(f"a {tuple(t.shape)} {t.dtype} tensor is not an array of {wp.types.type_repr(dtype)}")
     view = wp.array(ptr=t.data_ptr(), dtype=dtype, shape=tuple(t.shape[:t.ndim - len(inner)]) or (1,),
                     device=_warp_device(t.device), copy=False)

@@ -23,7 +23,7 @@ def _double_vec3(points: wp.array(dtype=wp.vec3)):
 ])
 def test_view_matches_from_torch(device, dtype, warp_dtype, trailing):
     t = (torch.arange(5 * 7 * max(1, int(np.prod(trailing))), device=device) % 97).to(dtype)
-    t = t.reshape(5, 7, *trailing) if not trailing else t.reshape(35, *trailing)
+    t = t.reshape(35, *trailing) if trailing else t.reshape(5, 7)
     view, reference = _warp.to_warp(t, warp_dtype), wp.from_torch(t, dtype=warp_dtype)
     assert (view.ptr, view.shape, view.strides, view.dtype, view.device) == (
         reference.ptr, reference.shape, reference.strides, reference.dtype, reference.device)
