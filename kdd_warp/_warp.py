@@ -177,8 +177,18 @@ class Readback:
 
     def read(self) -> np.ndarray:
         """The tensor's values (a numpy copy), once the work queued before on the current stream is done."""
+        self.queue()
+        return self.values()
+
+    def queue(self) -> None:
+        """Queue the copy to the host behind the work queued so far on the current stream; no wait."""
         if self._host is not self.tensor:
             self._host.copy_(self.tensor, non_blocking=True)
+
+    def values(self) -> np.ndarray:
+        """The values the last :meth:`queue` copied (a numpy copy), once the stream's work is done: one
+        synchronisation (none on the CPU, where the tensor is read as it is)."""
+        if self._host is not self.tensor:
             wp.synchronize_stream(current_stream(self.tensor.get_device()))
         return self._host.numpy().copy()
 

@@ -535,6 +535,21 @@ class ScanSource:
 
 
 @wp.kernel
+def load_source(rows: wp.array(dtype=wp.vec3), count: wp.array(dtype=wp.int32), source: ScanSource,
+                cache: SearchCache):
+    """A source loaded on the device: thread ``i`` copies ``rows[i]`` for ``i < count[0]`` (at most the source's
+    capacity, the count it keeps) and clears its search cache entry (no search yet)."""
+    i = wp.tid()
+    n = wp.min(count[0], source.points.shape[0])
+    if i == 0:
+        source.count[0] = n
+    if i < n:
+        source.points[i] = rows[i]
+    if i < cache.key.shape[0]:
+        cache.key[i] = EMPTY
+
+
+@wp.kernel
 def search_voxels(source: ScanSource, voxel: wp.float64, table: VoxelTable, cache: SearchCache, run: GaussNewtonRun,
                   parts: VoxelParts):
     """The searches of :func:`icp_system` split over 27 threads a source point (thread ``27·i + k`` searches voxel

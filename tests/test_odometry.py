@@ -109,6 +109,26 @@ def test_drift_at_10_m_s_from_standing_start(device, distorted):
     assert odo.map.num_voxels > 0 and odo.map.num_surfels > 0
 
 
+def test_queued_registration_changes_nothing():
+    """The scan-to-map run that a sweep surely starts from the prediction, launched before the sweep's sizes are
+    read, gives exactly the poses and records of the run made after them; it is taken on most sweeps, and a sweep
+    whose registration points outgrow the loaded buffers (frame 0's first) is registered again from a host load."""
+    frames, _, _, _ = sequence(True)
+    queued, plain = KDDOdometry(ICP), KDDOdometry(ICP)
+    plain._queued_scan_to_map = lambda sweep: None
+    host_loads, load = [], queued._scan.load
+    queued._scan.load = lambda *args: host_loads.append(len(queued.poses)) or load(*args)
+    for f in frames:
+        for odo in (queued, plain):
+            odo.register_frame(f.points, f.timestamps)
+    np.testing.assert_array_equal(np.stack(queued.poses), np.stack(plain.poses))
+    fields = ("iterations", "inliers", "support", "sigma", "degenerate", "lost")
+    assert [[getattr(r, k) for k in fields] for r in queued.frames] == [[getattr(r, k) for k in fields]
+                                                                        for r in plain.frames]
+    scan_to_map = [i for i, r in enumerate(queued.frames) if i == 0 or i > queued.config.bootstrap.bootstrap_frames]
+    assert 0 in host_loads and len(host_loads) <= len(scan_to_map) // 2, (host_loads, scan_to_map)
+
+
 def test_deskew_moves_points_to_end_of_sweep():
     """Each deskewed scan, placed at its ground-truth end-of-sweep pose, matches where the simulator's per-column
     poses put the points (the raw scan is off by the sweep's motion, ~1 m), and so does the last scan placed at

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+import warp as wp
 from scipy.linalg import expm
 
 from kdd_warp.se3 import hat
@@ -90,3 +91,22 @@ def test_deskew_is_exact_at_the_sweep_ends(device):
         pts = torch.tensor(np.concatenate([p, [[50.0, 0, 0], [0, 50.0, 0]]]), dtype=torch.float32, device=device)
         scan = pre(pts, stamps, motion)[0][:2].double().cpu().numpy()
         np.testing.assert_allclose(scan, p @ T[:3, :3].T + T[:3, 3], atol=2e-5)
+
+
+def test_queued_pass_equals_a_call_and_exposes_its_source_rows(device):
+    """``queue`` then ``collect`` is a call: the same clouds; between them ``source_rows`` holds the registration
+    points and their count on the device; an empty sweep queues nothing and collects empty clouds."""
+    rng = np.random.default_rng(3)
+    pre = ScanPreprocessor(0.5, 60.0, 0.5, 1.5, torch.device(device))
+    points = torch.tensor(rng.normal(size=(4000, 3)) * [20.0, 20.0, 2.0], dtype=torch.float32, device=device)
+    stamps = torch.tensor(rng.random(4000), device=device)
+    motion = expm(np.block([[hat(np.array([0.0, 0.0, 0.1])), np.array([[0.5], [0.0], [0.0]])], [np.zeros((1, 4))]]))
+    expected = pre(points, stamps, motion)
+    pre.queue(points, stamps, motion)
+    rows, count = pre.source_rows
+    n = int(wp.to_torch(count)[0].item())
+    torch.testing.assert_close(wp.to_torch(rows)[:n], expected.source, rtol=0, atol=0)
+    for a, b in zip(pre.collect(), expected, strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    pre.queue(points[:0], None, motion)
+    assert all(t.shape == (0, 3) for t in pre.collect())

@@ -357,6 +357,43 @@ def test_split_searches_only_for_sources_up_to_their_limit(device):
     assert inputs.parts.searched.shape[0] == 0
 
 
+def test_source_loaded_from_device_rows_equals_a_host_load(device):
+    """``ScanInputs.load_rows`` (rows and a count on the device, unread) gives the same systems as ``load``, cached
+    or not, also after a larger source left rows behind; past the capacity only the first ``capacity`` rows load."""
+    from kdd_warp.structures.gauss_newton import DeviceGaussNewton
+    from kdd_warp.structures.voxel_map import ScanInputs
+
+    rng = np.random.default_rng(8)
+    pts = np.concatenate([rng.uniform(-4, 4, (1500, 3)), planar_voxels(rng, noise=0.0)])
+    m = VoxelHashMap(voxel_size=1.0, min_point_distance=0.0, plane_tolerance=0.01, device=device)
+    m.insert(torch.tensor(pts, device=device))
+    buffer = torch.tensor(rng.uniform(-4, 6, (900, 3)), dtype=torch.float32, device=device)
+    count = torch.zeros(1, dtype=torch.int32, device=device)
+    rows, rows_count = _warp.to_warp(buffer, wp.vec3), _warp.to_warp(count)
+    T = m.local_pose(se3_exp(np.array([0.2, -0.1, 0.05, 0.01, 0.02, -0.01])))
+    runs = [(DeviceGaussNewton(device), ScanInputs(device, cached=cached)) for cached in (True, False) for _ in "ab"]
+    for _, inputs in runs[1::2]:  # sized by a first load, as the odometry's first sweep sizes them
+        inputs.load(buffer[100:900], 0.5, 0.2, 2.0)
+    for n in (800, 300):
+        count.fill_(n)
+        systems = []
+        for i, (gn, inputs) in enumerate(runs):
+            if i % 2:
+                inputs.load_rows(rows, rows_count, 0.9, 0.1, 1.0)
+            else:
+                inputs.load(buffer[:n], 0.9, 0.1, 1.0)
+            systems.append(gn.evaluate(m.icp_launcher(inputs, gn).launch, T))
+        for a, b in zip(systems[1::2], systems[::2], strict=True):
+            assert a.pairs == b.pairs > 0
+            for x, y in zip(a[:3], b[:3], strict=True):
+                torch.testing.assert_close(x, y, rtol=0, atol=0)
+    gn, inputs = runs[1]
+    count.fill_(900)  # beyond the capacity (800): the first 800 rows
+    inputs.load_rows(rows, rows_count, 0.9, 0.1, 1.0)
+    assert inputs.capacity == 800 and int(inputs._count.item()) == 800
+    torch.testing.assert_close(inputs._points, buffer[:800], rtol=0, atol=0)
+
+
 def host_gauss_newton(system, T, max_iterations: int, tolerance: float):
     """The reference loop: ``T ← exp(−H⁻¹g)·T`` from ``system(T) = (H, g, χ², pairs)`` in numpy, stopping at
     ``‖ξ‖ < tolerance``; fewer than 6 pairs or ``λ_min ≤ 1e-10·λ_max`` stops it as degenerate (T unchanged)."""

@@ -114,6 +114,21 @@ def main() -> None:
             "start, system, step": in_graph(restart, system.launch, step.launch),
             "start, support (no cache: every search)": in_graph(restart, system.support),
         }
+        if gn._sums._fold is not None and hasattr(steps, "step_run"):  # where the step's time goes (step_probe.py)
+            import step_probe
+
+            fold = gn._sums._fold.launch
+            one = wp.launch(step_probe.step_one_thread, 1, device="cuda:0", record_cmd=True,
+                            inputs=[gn.buffers, rule])
+            empty = wp.launch(step_probe.nothing, 1, device="cuda:0", record_cmd=True, inputs=[gn.buffers])
+            rows["start, system, an empty kernel"] = in_graph(restart, system.launch, empty.launch)
+            rows["start, system, fold_partials"] = in_graph(restart, system.launch, fold)
+            rows["start, system, fold_partials, step in one thread"] = in_graph(restart, system.launch, fold,
+                                                                               one.launch)
+            for block in (32, 128):
+                tiled = wp.launch_tiled(steps.gauss_newton_step, dim=[1], device="cuda:0", record_cmd=True,
+                                        inputs=[gn.buffers, rule], block_dim=block)
+                rows[f"start, system, step (block of {block})"] = in_graph(restart, system.launch, tiled.launch)
     split = getattr(scan, "split", False)  # an earlier tree profiled as the baseline has no split searches
     print(f"launches on the last sweep's buffers ({m} source points, {vmap.num_voxels} voxels, "
           f"{vmap.num_surfels} surfels, split searches: {split}), each in a graph of {args.reps}:")

@@ -32,6 +32,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -87,6 +88,14 @@ class FrameRecord:
     scan: torch.Tensor | None = None
     keypoints: torch.Tensor | None = None
     timings: dict[str, float] = field(default_factory=dict)
+
+
+class QueuedRun(NamedTuple):
+    """A scan-to-map run launched before its sweep's sizes were read: its ``result`` and the source ``capacity``
+    it loaded (a sweep of more registration points is registered again)."""
+
+    result: GaussNewtonResult
+    capacity: int
 
 
 class KDDOdometry:
@@ -172,10 +181,13 @@ class KDDOdometry:
             sweep = self._begin(points, timestamps)  # the sweep on the device, its phase, the last pose
             with stage(sweep.timings, "total"):
                 with stage(sweep.timings, "preprocess"):  # crop, deskew with the last motion, subsample at α·v, β·v
-                    sweep.clouds = self.preprocess(sweep.points, sweep.stamps, self.motion.delta)
+                    self.preprocess.queue(sweep.points, sweep.stamps, self.motion.delta)
+                queued = self._queued_scan_to_map(sweep)  # the prediction's registration queued behind it, if sure
+                with stage(sweep.timings, "preprocess"):
+                    sweep.clouds = self.preprocess.collect()  # its sizes, read with that registration's result
                 best = self._guess(sweep)  # the prediction, or a front-end's motion where preferred
                 if best is not None:
-                    best = self._register(sweep, best)  # scan-to-scan while bootstrapping, else scan-to-map
+                    best = self._register(sweep, best, queued)  # scan-to-scan while bootstrapping, else scan-to-map
                 best, pose, lost, unexplained = self._settle(sweep, best)  # second opinion, judge
                 with stage(sweep.timings, "update"):  # the bootstrap's target, threshold and motion model, the map
                     frame = self._update(sweep, best, pose, keep=not lost and not unexplained)
@@ -224,11 +236,26 @@ class KDDOdometry:
         self.policy.observe(sweep)
         return self.policy.guess(sweep)
 
-    def _register(self, sweep: Sweep, candidate: Candidate) -> Candidate:
-        """Register ``candidate`` from its start: the bootstrap (frames 1 to ``bootstrap_frames``), else scan-to-map
-        ICP; frame 0 (empty map) keeps the start. Its support share is measured on the map as it is."""
+    def _queued_scan_to_map(self, sweep: Sweep) -> QueuedRun | None:
+        """The scan-to-map run from the prediction on the queued sweep's registration points, where the sweep will
+        surely start from it (scan-to-map, no early front-end, enough points to be usable): launched before the
+        sweep's sizes are read, so one read serves both. None for another sweep."""
+        if (sweep.points.shape[0] < self.config.preprocessing.min_points or self._bootstraps(sweep)
+                or self.policy.early(sweep) is not None):
+            return None
         with stage(sweep.timings, "icp"):
-            if sweep.phase.bootstrap and self.bootstrap.ready:
+            return QueuedRun(self._scan_to_map(sweep.prediction, None), self._scan.capacity)
+
+    def _bootstraps(self, sweep: Sweep) -> bool:
+        """Whether the sweep registers scan-to-scan (frames 1 to ``bootstrap_frames``), not scan-to-map."""
+        return sweep.phase.bootstrap and self.bootstrap.ready
+
+    def _register(self, sweep: Sweep, candidate: Candidate, queued: QueuedRun | None = None) -> Candidate:
+        """Register ``candidate`` from its start: the bootstrap (frames 1 to ``bootstrap_frames``), else scan-to-map
+        ICP (the ``queued`` run where it is the prediction's on all of its points); frame 0 (empty map) keeps the
+        start. Its support share is measured on the map as it is."""
+        with stage(sweep.timings, "icp"):
+            if self._bootstraps(sweep):
                 found = self.bootstrap.register(sweep.points, sweep.stamps, np.linalg.inv(sweep.last) @ candidate.start,
                                                 candidate.clouds, sweep.phase.first_motion)
                 candidate.pose = None if found.motion is None else sweep.last @ found.motion
@@ -237,7 +264,11 @@ class KDDOdometry:
                 candidate.degenerate = found.degenerate
             else:  # its support counted in the same captured run
                 summary = candidate.support, candidate.iterations, candidate.inliers, candidate.degenerate
-                candidate.pose = self._scan_to_map(candidate)
+                source = candidate.clouds.source
+                taken = (queued is not None and candidate.start is sweep.prediction
+                         and candidate.clouds is sweep.clouds and source.shape[0] <= queued.capacity)
+                gn = queued.result if taken else self._scan_to_map(candidate.start, source)
+                candidate.pose = self._icp_pose(candidate, gn)
                 if candidate.pose is None and self.map.empty:  # no pairs on an empty map (frame 0): the start
                     # stands, as if no run had been made (the emptiness is read only when a run finds nothing)
                     candidate.support, candidate.iterations, candidate.inliers, candidate.degenerate = summary
@@ -246,19 +277,23 @@ class KDDOdometry:
             candidate.support = self._share(candidate)
         return candidate
 
-    def _scan_to_map(self, candidate: Candidate) -> np.ndarray | None:
-        """Scan-to-map ICP from the candidate's start at the adaptive threshold's distance and kernel scale, and
-        the candidate's support at its end; None when degenerate or with fewer than ``MIN_PAIRS`` pairs."""
-        c, source = self.config.icp, candidate.clouds.source
-        surfel_range = self.config.map.voxel_size if c.surfel_range is None else c.surfel_range
-        self._scan.load(source, self.threshold.max_distance, self.threshold.kernel_scale, surfel_range,
-                        self.config.validation.guess_support_radius)
+    def _scan_to_map(self, start: np.ndarray, source: torch.Tensor | None) -> GaussNewtonResult:
+        """Scan-to-map ICP of sensor-frame ``source`` (None: the queued sweep's registration points, on the device)
+        from ``start`` at the adaptive threshold's distance and kernel scale, its support counted at the end."""
+        c = self.config.icp
+        rules = (self.threshold.max_distance, self.threshold.kernel_scale,
+                 self.config.map.voxel_size if c.surfel_range is None else c.surfel_range,
+                 self.config.validation.guess_support_radius)
+        if source is None:
+            self._scan.load_rows(*self.preprocess.source_rows, *rules)
+        else:
+            self._scan.load(source, *rules)
         system = self.map.icp_launcher(self._scan, self._gauss_newton)  # the same buffers sweep after sweep:
-        gn = self._gauss_newton.run(system.launch, self.map.local_pose(candidate.start), c.max_iterations,
-                                    c.tolerance, key=system.key, support=system.support,
+        gn = self._gauss_newton.run(system.launch, self.map.local_pose(start), c.max_iterations, c.tolerance,
+                                    key=system.key, support=system.support,
                                     also_read=self.map.claims)  # the captured run replayed, the map's claims read
         self.map.note_claims(gn.also_read[0])  # with it: its load check (the last insert left it for this read)
-        return self._icp_pose(candidate, gn)
+        return gn
 
     def _icp_pose(self, candidate: Candidate, gn: GaussNewtonResult) -> np.ndarray | None:
         """The scan-to-map run ``gn``'s summary and support share (of a found pose) into ``candidate``, and its world

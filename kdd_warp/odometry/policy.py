@@ -52,7 +52,7 @@ class FrontEndPolicy:
         if taken.clouds is not sweep.clouds and self.front_end is not None:
             self.front_end.replace(taken.clouds)
 
-    def _early(self, sweep: Sweep) -> FrontEnd | None:
+    def early(self, sweep: Sweep) -> FrontEnd | None:
         """The front-end that guesses before the registration: the first motion's at frame 1, the mode's on every
         sweep with the ``"always"`` schedule; None otherwise."""
         if sweep.phase.first_motion:
@@ -64,13 +64,13 @@ class FrontEndPolicy:
     def guess(self, sweep: Sweep) -> Candidate:
         """The first registration's start: the early front-end's guess where it is preferred, else the
         prediction."""
-        early = self._early(sweep)
+        early = self.early(sweep)
         return self._prediction(sweep) if early is None else self._front_end_guess(early, sweep)
 
     def second_opinion(self, sweep: Sweep, best: Candidate, register: Register) -> Candidate:
         """``best`` in doubt (not judged at frame 0, in ``"icp"`` mode or when the mode's front-end guessed
         already): the front-end's guess, if preferred, is registered too; the better-supported one is kept."""
-        judged = self.front_end is not None and not sweep.phase.start and self._early(sweep) is not self.front_end
+        judged = self.front_end is not None and not sweep.phase.start and self.early(sweep) is not self.front_end
         if not judged or not self.validation.in_doubt(best.start, best.pose, best.support,
                                                       first_guess_taken=best.guess == "ransac"):
             return best

@@ -4,7 +4,9 @@ Buffers (input, hash tables, flags, outputs) live on the device and are reused a
 quarter) only when a larger sweep arrives. The pass (five launches, three scans) is captured once per buffer size and
 deskew setting and replayed: a frame costs the input copies, one graph launch and one host read (the three output
 sizes and the count of NaN/inf points and stamps, which the pass crops and then refuses: the finiteness check costs
-no read of its own). The outputs are fresh tensors.
+no read of its own). The outputs are fresh tensors. :meth:`ScanPreprocessor.queue` and :meth:`~ScanPreprocessor.collect`
+split a call in two, so that work queued between them (the odometry's scan-to-map run, reading
+:attr:`~ScanPreprocessor.source_rows`) shares the read.
 """
 
 from __future__ import annotations
@@ -47,6 +49,7 @@ class ScanPreprocessor:
                              f"{min(self.voxel_a, self.voxel_b)} m: the voxel keys would alias")
         self.device = device
         self._n = -1
+        self._queued = 0  # the queued sweep's points
 
     def _allocate(self, n: int) -> None:
         """Buffers for sweeps of up to ``n`` points and their Warp views (the graphs captured over them)."""
@@ -61,13 +64,15 @@ class ScanPreprocessor:
         ints = torch.empty(8 * n, dtype=torch.int32, device=d).view(8, n)  # slots [2, n], flags [3, n], ranks [3, n]
         slots, flags, ranks = ints.split([2, 3, 3])
         self._moved = torch.empty((n, 3), dtype=torch.float32, device=d)
-        self._counts = torch.zeros(5, dtype=torch.int32, device=d)  # the three sizes, then the non-finite counts
+        self._sizes = _warp.Readback((5,), torch.int32, d)  # the three sizes, then the non-finite counts
+        self._counts = self._sizes.tensor
         self._out = torch.empty((3, n, 3), dtype=torch.float32, device=d)
         self._stages = [first_point_table(self._keys[s], self._first[s], slots[s]) for s in range(2)]
         self._flags, self._ranks = [w(f) for f in flags], [w(r) for r in ranks]
         self._views = {"keys": w(self._keys), "first": w(self._first), "points": w(self._points, wp.vec3),
                        "count": w(self._count), "moved": w(self._moved, wp.vec3), "out": w(self._out, wp.vec3),
-                       "nonfinite": w(self._counts[3:])}
+                       "nonfinite": w(self._counts[3:]), "source": w(self._out[2], wp.vec3),
+                       "source_count": w(self._counts[2:3])}
         self._levels = K.Levels()
         self._levels.flags, self._levels.ranks, self._levels.counts = w(flags), w(ranks), w(self._counts[:3])
         table = (w(torch.empty(2, dtype=torch.float64, device=d)),
@@ -87,10 +92,15 @@ class ScanPreprocessor:
         ``[0, 1]`` or seconds; None: no deskew) on the preprocessor's device; ``motion`` the 4×4 sweep motion.
         Returns the :class:`SweepClouds`; raises ``ValueError`` for NaN or inf points or stamps (the pipeline
         checks the rest)."""
-        n = points.shape[0]
+        self.queue(points, stamps, motion)
+        return self.collect()
+
+    def queue(self, points: torch.Tensor, stamps: torch.Tensor | None, motion: np.ndarray) -> None:
+        """Queue the pass over a sweep (the arguments of :meth:`__call__`) and the copy of its sizes; no wait.
+        Until :meth:`collect`, :attr:`source_rows` holds its registration points."""
+        n = self._queued = points.shape[0]
         if n == 0:
-            empty = torch.zeros((0, 3), dtype=torch.float32, device=self.device)
-            return SweepClouds(empty, empty, empty)
+            return
         if n > self._n:  # with headroom: a slightly larger sweep does not rebuild the buffers and their graphs
             self._allocate(max(n, self._n + self._n // 4))
         self._points[:n].copy_(points)  # float32, as the pass reads it
@@ -103,7 +113,21 @@ class ScanPreprocessor:
             if deskewed not in self._graphs:
                 self._graphs[deskewed] = _warp.capture(device, lambda: self._pass(device, deskewed), (K,))
             wp.capture_launch(self._graphs[deskewed])
-        scan, frame, source, bad_points, bad_stamps = self._counts.tolist()
+        self._sizes.queue()
+
+    @property
+    def source_rows(self) -> tuple[wp.array, wp.array]:
+        """The queued sweep's registration points on the device, ``(rows, count)``: a ``wp.vec3`` array of the
+        buffers' capacity and the 1-element int32 count of its valid rows (the pass writes both)."""
+        return self._views["source"], self._views["source_count"]
+
+    def collect(self) -> SweepClouds:
+        """The :class:`SweepClouds` of the sweep :meth:`queue` queued (its sizes: one read, after the work queued
+        since); ``ValueError`` for NaN or inf points or stamps."""
+        if self._queued == 0:
+            empty = torch.zeros((0, 3), dtype=torch.float32, device=self.device)
+            return SweepClouds(empty, empty, empty)
+        scan, frame, source, bad_points, bad_stamps = self._sizes.values().tolist()
         for name, bad in (("points", bad_points), ("timestamps", bad_stamps)):
             if bad:
                 raise ValueError(f"{name} contains NaN or inf")

@@ -167,6 +167,7 @@ class ScanInputs:
         self.cache, self._cache_keys = search_cache(m, d)
         self.parts = voxel_parts(capacity if self.split and capacity <= SPLIT_POINTS else 0, d)
         self.generation = next(_generations)
+        self._load: tuple[wp.array, wp.array, wp.Launch] | None = None  # load_rows' recorded launch, its rows
 
     @property
     def capacity(self) -> int:
@@ -181,10 +182,26 @@ class ScanInputs:
             self._allocate(max(m, self.capacity + self.capacity // 4))
         self._points[:m].copy_(source)
         self._count.fill_(m)
-        support = [0.0] * 3 if support_radius is None else [support_radius, support_radius**2, support_radius]
-        self._rules.write([[max_distance, surfel_range**2, kernel_scale], support])
+        self._set_rules(max_distance, kernel_scale, surfel_range, support_radius)
         if self.cached:
             self._cache_keys[:m].fill_(-1)  # no search yet (voxel keys are >= 0)
+
+    def load_rows(self, rows: wp.array, count: wp.array, max_distance: float, kernel_scale: float,
+                  surfel_range: float, support_radius: float | None = None) -> None:
+        """As :meth:`load`, from device rows whose count the host has not read (``rows[:count[0]]``, ``wp.vec3``
+        and a 1-element int32 ``wp.array``, e.g. :attr:`ScanPreprocessor.source_rows`): one launch, no read. Only
+        the first :attr:`capacity` rows load: a larger source must be loaded again with :meth:`load`."""
+        self._set_rules(max_distance, kernel_scale, surfel_range, support_radius)
+        with _warp.scoped(self._count) as device:
+            if self._load is None or self._load[0] is not rows or self._load[1] is not count:
+                self._load = rows, count, wp.launch(K.load_source, max(self.capacity, 1), device=device,
+                                                    record_cmd=True, inputs=[rows, count, self.source, self.cache])
+            self._load[2].launch()
+
+    def _set_rules(self, max_distance: float, kernel_scale: float, surfel_range: float,
+                   support_radius: float | None) -> None:
+        support = [0.0] * 3 if support_radius is None else [support_radius, support_radius**2, support_radius]
+        self._rules.write([[max_distance, surfel_range**2, kernel_scale], support])
 
 
 class SystemLaunch(NamedTuple):
