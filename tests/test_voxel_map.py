@@ -385,8 +385,8 @@ def test_source_loaded_from_device_rows_equals_a_host_load(device):
             systems.append(gn.evaluate(m.icp_launcher(inputs, gn).launch, T))
         for a, b in zip(systems[1::2], systems[::2], strict=True):
             assert a.pairs == b.pairs > 0
-            for x, y in zip(a[:3], b[:3], strict=True):
-                torch.testing.assert_close(x, y, rtol=0, atol=0)
+            for x, y in zip(a[:3], b[:3], strict=True):  # CUDA's float atomics add in any order
+                torch.testing.assert_close(x, y, rtol=1e-12, atol=1e-12 * float(y.abs().max()))
     gn, inputs = runs[1]
     count.fill_(900)  # beyond the capacity (800): the first 800 rows
     inputs.load_rows(rows, rows_count, 0.9, 0.1, 1.0)

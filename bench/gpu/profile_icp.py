@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import statistics
+import time
 from collections import defaultdict
 
 import torch
@@ -40,14 +41,16 @@ def event_ms(work, reps: int, before=None) -> float:
 def graph_times(odometry, sweeps, steps_per_test):
     """Run ``odometry`` over ``sweeps``, timing every graph launch (``wp.capture_launch``) of the steady sweeps in
     stream order; print the medians and return the odometry."""
-    launch_graph, graph_ms, frame = wp.capture_launch, defaultdict(list), [0]
+    launch_graph, graph_ms, host_us, frame = wp.capture_launch, defaultdict(list), defaultdict(list), [0]
 
     def timed_launch(graph, *rest, **kw):
         if frame[0] < 10:
             return launch_graph(graph, *rest, **kw)
         start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
         start.record()
+        begin = time.perf_counter()
         launch_graph(graph, *rest, **kw)
+        host_us[id(graph)].append(1e6 * (time.perf_counter() - begin))
         end.record()
         graph_ms[id(graph)].append((start, end))
 
@@ -65,7 +68,7 @@ def graph_times(odometry, sweeps, steps_per_test):
         ms = [s.elapsed_time(e) for s, e in pairs]
         name = "Gauss-Newton run" if key == gn_graph else "other graph"
         print(f"  {name}: {len(ms)} launches, median {statistics.median(ms):.3f} ms GPU, "
-              f"mean {statistics.mean(ms):.3f}")
+              f"mean {statistics.mean(ms):.3f}; the host's launch call {statistics.median(host_us[key]):.1f} us")
     return odometry
 
 
@@ -125,6 +128,17 @@ def main() -> None:
             rows["start, system, fold_partials"] = in_graph(restart, system.launch, fold)
             rows["start, system, fold_partials, step in one thread"] = in_graph(restart, system.launch, fold,
                                                                                one.launch)
+            sums = gn._sums  # the same rows as flat float64 views, for the probe's column-wise kernels
+            rows_n = sums._H.shape[0]
+            flat = [_warp.to_warp(sums._H.view(rows_n, 36)), _warp.to_warp(sums._g),
+                    _warp.to_warp(sums._chi2), _warp.to_warp(sums._pairs)]
+            zero = wp.launch(step_probe.zero_rows, (rows_n, 36), device="cuda:0", record_cmd=True, inputs=flat)
+            columns = wp.launch(step_probe.fold_columns, 44, device="cuda:0", record_cmd=True, inputs=flat)
+            rows["the run's rows zeroed a thread an element (start: both runs' rows, a thread a row)"] = in_graph(
+                zero.launch)
+            rows["start, system, fold_columns"] = in_graph(restart, system.launch, columns.launch)
+            rows["start, system, fold_columns, step in one thread"] = in_graph(restart, system.launch,
+                                                                              columns.launch, one.launch)
             for block in (32, 128):
                 tiled = wp.launch_tiled(steps.gauss_newton_step, dim=[1], device="cuda:0", record_cmd=True,
                                         inputs=[gn.buffers, rule], block_dim=block)
