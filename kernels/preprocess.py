@@ -201,13 +201,18 @@ class Levels:
 
 
 @wp.kernel
-def compact(points: wp.array(dtype=wp.vec3), levels: Levels, out: wp.array2d(dtype=wp.vec3)):
-    """Row ``l`` of ``out`` gathers the points flagged at level ``l`` in index order; the last thread writes the
-    three counts."""
+def compact(points: wp.array(dtype=wp.vec3), levels: Levels, out: wp.array(dtype=wp.vec3)):
+    """``out`` gathers the points flagged at each level in index order, the levels one after another from the
+    last (stage B's rows first, at row 0; then stage A's, then the scan's); the last thread writes the three
+    counts."""
     i = wp.tid()
-    for level in range(3):
+    last = points.shape[0] - 1
+    start = int(0)
+    for lv in range(3):
+        level = 2 - lv
         if levels.flags[level, i] != 0:
-            out[level, levels.ranks[level, i]] = points[i]
-    if i == points.shape[0] - 1:
+            out[start + levels.ranks[level, i]] = points[i]
+        start += levels.ranks[level, last] + levels.flags[level, last]
+    if i == last:
         for level in range(3):
             levels.counts[level] = levels.ranks[level, i] + levels.flags[level, i]

@@ -101,7 +101,8 @@ def main() -> None:
     rule = steps.StopRule()  # never converges: every step solves
     rule.min_pairs, rule.rank_tol, rule.tolerance, rule.max_iterations = 6, wp.float64(1e-10), wp.float64(0.0), 1 << 30
     step = wp.launch_tiled(steps.gauss_newton_step, dim=[1], device="cuda:0", record_cmd=True,
-                           inputs=[gn.buffers, rule], block_dim=gauss_newton.STEP_BLOCK_DIM)
+                           inputs=[gn.buffers, rule],
+                           block_dim=getattr(steps, "BLOCK_DIM", getattr(gauss_newton, "STEP_BLOCK_DIM", 256)))
 
     def in_graph(*launches) -> float:  # GPU ms of the launches, as a graph of args.reps of them replays them
         graph = _warp.capture("cuda:0", lambda: [[f() for f in launches] for _ in range(args.reps)])
@@ -139,7 +140,7 @@ def main() -> None:
             rows["start, system, fold_columns"] = in_graph(restart, system.launch, columns.launch)
             rows["start, system, fold_columns, step in one thread"] = in_graph(restart, system.launch,
                                                                               columns.launch, one.launch)
-            for block in (32, 128):
+            for block in (128, 256):
                 tiled = wp.launch_tiled(steps.gauss_newton_step, dim=[1], device="cuda:0", record_cmd=True,
                                         inputs=[gn.buffers, rule], block_dim=block)
                 rows[f"start, system, step (block of {block})"] = in_graph(restart, system.launch, tiled.launch)

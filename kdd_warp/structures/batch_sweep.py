@@ -124,11 +124,12 @@ class BatchPreprocessor:
             wp.launch(B.mark_stage_b, total, device=device, inputs=[drive_w, stage_b, w(flags)])
             for level in range(3):
                 wp.utils.array_scan(w(flags[level]), w(ranks[level]), inclusive=False)
-            out = torch.empty((3, total, 3), dtype=torch.float32, device=self.device)  # the caller keeps the outputs
+            out = torch.empty((3 * total, 3), dtype=torch.float32, device=self.device)  # the caller keeps them
             levels = K.Levels()
             levels.flags, levels.ranks, levels.counts = w(flags), w(ranks), w(self._counts)
             wp.launch(K.compact, total, device=device, inputs=[moved, levels, w(out, wp.vec3)])
         rows = torch.cat([ranks, ranks[:, -1:] + flags[:, -1:]], 1)  # each point's output row, and the total
         ends = rows[:, starts.long()].tolist()  # the one host read: each drive's first row per level, the total
-        return [SweepClouds(*(out[level, ends[level][d]:ends[level][d + 1]] for level in range(3)))
-                for d in range(drives)]
+        first = {2: 0, 1: ends[2][-1], 0: ends[2][-1] + ends[1][-1]}  # the levels' rows in turn, stage B's first
+        return [SweepClouds(*(out[first[level] + ends[level][d]:first[level] + ends[level][d + 1]]
+                              for level in range(3))) for d in range(drives)]

@@ -34,7 +34,6 @@ SYSTEM_BLOCK_DIM = 256  # threads per block of a system launch on CUDA (a sweep'
 STEPS_PER_TEST = 4  # iterations a captured loop body holds: the loop tests its flag (a node of its own) once a body;
 # the launches of a stopped run return at once
 EAGER_STEPS = 8  # iterations a one-off run launches between reads of its loop's flag (a multiple of STEPS_PER_TEST)
-STEP_BLOCK_DIM = 256  # the step's threads on CUDA (Warp's default block: the kernel cache holds it), >= the rows
 
 
 def system_threads(n: int, device: str) -> int:
@@ -207,7 +206,7 @@ class DeviceGaussNewton:
         rule.min_pairs, rule.rank_tol = MIN_PAIRS, wp.float64(RANK_TOL)
         rule.tolerance, rule.max_iterations = wp.float64(tolerance), max_iterations
         step = wp.launch_tiled(K.gauss_newton_step, dim=[1], device=device, record_cmd=True,
-                               inputs=[self.buffers, rule], block_dim=STEP_BLOCK_DIM)  # it folds: a row a thread
+                               inputs=[self.buffers, rule], block_dim=K.BLOCK_DIM)  # one warp folds the rows
 
         extra = torch.zeros(0, dtype=torch.int32, device=self.device) if also_read is None else also_read
         result = _warp.Readback((20 + extra.numel(),), torch.float64, self.device)

@@ -66,12 +66,12 @@ class ScanPreprocessor:
         self._moved = torch.empty((n, 3), dtype=torch.float32, device=d)
         self._sizes = _warp.Readback((5,), torch.int32, d)  # the three sizes, then the non-finite counts
         self._counts = self._sizes.tensor
-        self._out = torch.empty((3, n, 3), dtype=torch.float32, device=d)
+        self._out = torch.empty((3 * n, 3), dtype=torch.float32, device=d)  # source, frame, scan rows in turn
         self._stages = [first_point_table(self._keys[s], self._first[s], slots[s]) for s in range(2)]
         self._flags, self._ranks = [w(f) for f in flags], [w(r) for r in ranks]
         self._views = {"keys": w(self._keys), "first": w(self._first), "points": w(self._points, wp.vec3),
                        "count": w(self._count), "moved": w(self._moved, wp.vec3), "out": w(self._out, wp.vec3),
-                       "nonfinite": w(self._counts[3:]), "source": w(self._out[2], wp.vec3),
+                       "nonfinite": w(self._counts[3:]), "source": w(self._out[:n], wp.vec3),
                        "source_count": w(self._counts[2:3])}
         self._levels = K.Levels()
         self._levels.flags, self._levels.ranks, self._levels.counts = w(flags), w(ranks), w(self._counts[:3])
@@ -131,8 +131,8 @@ class ScanPreprocessor:
         for name, bad in (("points", bad_points), ("timestamps", bad_stamps)):
             if bad:
                 raise ValueError(f"{name} contains NaN or inf")
-        out = self._out
-        return SweepClouds(out[0, :scan].clone(), out[1, :frame].clone(), out[2, :source].clone())
+        rows = self._out[:source + frame + scan].clone()  # one copy: the three clouds are views of it
+        return SweepClouds(rows[source + frame:], rows[source:source + frame], rows[:source])
 
     def _pass(self, device: str, deskewed: bool) -> None:
         """The pass over the buffers' capacity (the kernels read the sweep's size from ``count``)."""
