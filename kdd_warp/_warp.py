@@ -11,7 +11,7 @@ import contextlib
 import gc
 import os
 import sys
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -132,15 +132,26 @@ def current_stream(device_index: int) -> wp.Stream:
     return known
 
 
-@contextlib.contextmanager
-def scoped(t: torch.Tensor) -> Iterator[str]:
-    """Run Warp launches on ``t``'s device and, on CUDA, on torch's current stream. Yields the device."""
-    init()
-    if t.device.type == "cpu":
-        yield "cpu"
-        return
-    with wp.ScopedStream(current_stream(t.get_device())) as stream:
-        yield stream.device.alias
+class scoped:  # used as a function: ``with scoped(t) as device:``
+    """Run Warp launches on ``t``'s device and, on CUDA, on torch's current stream; ``as`` gives the Warp device.
+    A class, not a generator: the odometry's hot path enters ~10 a sweep."""
+
+    __slots__ = ("device", "_stream")
+
+    def __init__(self, t: torch.Tensor):
+        init()
+        cpu = t.device.type == "cpu"
+        self._stream = None if cpu else wp.ScopedStream(current_stream(t.get_device()))
+        self.device = "cpu" if cpu else self._stream.stream.device.alias
+
+    def __enter__(self) -> str:
+        if self._stream is not None:
+            self._stream.__enter__()
+        return self.device
+
+    def __exit__(self, *exc) -> None:
+        if self._stream is not None:
+            self._stream.__exit__(*exc)
 
 
 class Staged:
@@ -153,13 +164,14 @@ class Staged:
         self.tensor = torch.zeros(shape, dtype=dtype, device=self.device)
         cuda = self.device.type == "cuda"
         self._host = torch.zeros(shape, dtype=dtype, pin_memory=cuda) if cuda else self.tensor
+        self._values = self._host.numpy()  # the host values, written through numpy (no torch op)
         self._copied = torch.cuda.Event() if cuda else None
 
     def write(self, values) -> torch.Tensor:
         """Set the tensor to ``values`` (array-like of its shape, or a scalar) and return it."""
         if self._copied is not None:
             self._copied.synchronize()
-        self._host.copy_(torch.as_tensor(values, dtype=self.tensor.dtype))
+        self._values[...] = values
         if self._copied is not None:
             self.tensor.copy_(self._host, non_blocking=True)
             self._copied.record()
