@@ -57,8 +57,9 @@ class ScanPreprocessor:
         capacity = table_capacity(n)
         self._points = torch.zeros((n, 3), dtype=torch.float32, device=d)
         self._stamps = torch.zeros(n, dtype=torch.float64, device=d)
-        self._count = torch.zeros(1, dtype=torch.int32, device=d)
-        self._motion = _warp.Staged((6,), torch.float64, d)
+        self._staged = _warp.Staged((7,), torch.float64, d)  # one copy: the sweep motion's twist, the point count
+        self._motion, self._count = self._staged.tensor[:6], self._staged.tensor[6:].view(torch.int32)[:1]
+        self._values = np.zeros(7)
         self._keys = torch.empty((2, capacity), dtype=torch.int64, device=d)
         self._first = torch.empty((2, capacity), dtype=torch.int32, device=d)
         ints = torch.empty(8 * n, dtype=torch.int32, device=d).view(8, n)  # slots [2, n], flags [3, n], ranks [3, n]
@@ -77,7 +78,7 @@ class ScanPreprocessor:
         self._levels.flags, self._levels.ranks, self._levels.counts = w(flags), w(ranks), w(self._counts[:3])
         table = (w(torch.empty(2, dtype=torch.float64, device=d)),
                  w(torch.empty((K.TABLE, 3, 3), dtype=torch.float64, device=d), wp.mat33d),
-                 w(torch.empty((K.TABLE, 3), dtype=torch.float64, device=d), wp.vec3d), w(self._motion.tensor))
+                 w(torch.empty((K.TABLE, 3), dtype=torch.float64, device=d), wp.vec3d), w(self._motion))
         self._deskew = {}  # by deskewing: the same table, the stamps or none
         for deskewed, stamps in ((False, torch.empty(0, dtype=torch.float64, device=d)), (True, self._stamps)):
             deskew = K.Deskew()
@@ -104,11 +105,12 @@ class ScanPreprocessor:
         if n > self._n:  # with headroom: a slightly larger sweep does not rebuild the buffers and their graphs
             self._allocate(max(n, self._n + self._n // 4))
         self._points[:n].copy_(points)  # float32, as the pass reads it
-        self._count.fill_(n)
         deskewed = stamps is not None
         if deskewed:  # the motion only moves stamped points
             self._stamps[:n].copy_(stamps)
-            self._motion.write(se3_log(motion))
+            self._values[:6] = se3_log(motion)
+        self._values[6:].view(np.int32)[:] = n, 0
+        self._staged.write(self._values)
         with _warp.scoped(self._count) as device:
             if deskewed not in self._graphs:
                 self._graphs[deskewed] = _warp.capture(device, lambda: self._pass(device, deskewed), (K,))

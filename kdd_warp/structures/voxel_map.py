@@ -112,10 +112,11 @@ class InsertBuffers:
         self.capacity = n
         self.points = torch.zeros((n, 3), dtype=torch.float32, device=d)
         self.uncertainty = torch.zeros(n, dtype=torch.float32, device=d)
-        self.count = torch.zeros(1, dtype=torch.int32, device=d)
-        self._placement = _warp.Staged((19,), torch.float64, d)  # one copy: the transform, the sensor's position
+        self._placement = _warp.Staged((20,), torch.float64, d)  # one copy: the transform, the position, the count
         placement = self._placement.tensor
-        self.transform, self.position = placement[:16].view(1, 4, 4), placement[16:].view(1, 3)
+        self.transform, self.position = placement[:16].view(1, 4, 4), placement[16:19].view(1, 3)
+        self.count = placement[19:].view(torch.int32)[:1]  # the last slot's first four bytes
+        self._values = np.zeros(20)
         self.moved = torch.zeros((n, 3), dtype=torch.float32, device=d)
         self.keys = torch.zeros(n, dtype=torch.int64, device=d)
         self.sorted_keys = torch.zeros(2 * n, dtype=torch.int64, device=d)  # the radix sort's scratch: 2n
@@ -136,8 +137,10 @@ class InsertBuffers:
         self.points[:n].copy_(p32)
         if uncertainty is not None:
             self.uncertainty[:n].copy_(uncertainty)
-        self.count.fill_(n)
-        self._placement.write(np.concatenate([np.ravel(transform), np.zeros(3) if position is None else position]))
+        values = self._values
+        values[:16], values[16:19] = np.ravel(transform), 0.0 if position is None else position
+        values[19:].view(np.int32)[:] = n, 0
+        self._placement.write(values)
 
 
 class ScanInputs:
