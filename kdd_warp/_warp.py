@@ -179,13 +179,15 @@ class Staged:
 
 
 class Readback:
-    """A device tensor the host reads in one copy: on CUDA into a pinned twin, then one stream synchronisation."""
+    """A device tensor the host reads in one copy: on CUDA into a pinned twin, then a wait for that copy alone (an
+    event after it), so work queued behind the copy may still run."""
 
     def __init__(self, shape: tuple[int, ...], dtype: torch.dtype, device: torch.device):
         self.device = torch.device(device)
         self.tensor = torch.zeros(shape, dtype=dtype, device=self.device)
         cuda = self.device.type == "cuda"
         self._host = torch.zeros(shape, dtype=dtype, pin_memory=True) if cuda else self.tensor
+        self._copied = torch.cuda.Event() if cuda else None
 
     def read(self) -> np.ndarray:
         """The tensor's values (a numpy copy), once the work queued before on the current stream is done."""
@@ -194,14 +196,15 @@ class Readback:
 
     def queue(self) -> None:
         """Queue the copy to the host behind the work queued so far on the current stream; no wait."""
-        if self._host is not self.tensor:
+        if self._copied is not None:
             self._host.copy_(self.tensor, non_blocking=True)
+            self._copied.record()
 
     def values(self) -> np.ndarray:
-        """The values the last :meth:`queue` copied (a numpy copy), once the stream's work is done: one
-        synchronisation (none on the CPU, where the tensor is read as it is)."""
-        if self._host is not self.tensor:
-            wp.synchronize_stream(current_stream(self.tensor.get_device()))
+        """The values the last :meth:`queue` copied (a numpy copy), once that copy is done (on the CPU, where there
+        is none, the tensor as it is)."""
+        if self._copied is not None:
+            self._copied.synchronize()
         return self._host.numpy().copy()
 
 

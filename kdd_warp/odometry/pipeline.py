@@ -12,7 +12,9 @@ constant-velocity prediction does not explain.
 4. register: frames 1 to ``bootstrap_frames`` scan-to-scan onto the previous sweep (:class:`~.bootstrap.Bootstrap`),
    later scan-to-map ICP on the voxel map (plane pairs on surfels, point pairs elsewhere) at the adaptive
    threshold's correspondence distance ``3σ`` and kernel scale ``σ`` (:mod:`.threshold`); a registration in doubt
-   gets the front-end's second opinion, registered too, and the better-supported one is kept;
+   gets the front-end's second opinion, registered too, and the better-supported one is kept. A sweep sure to
+   start scan-to-map from the prediction has that run launched right behind the preprocess pass, before the sweep's
+   sizes are read: the host reads them and guesses while the run goes on (the same run, the same answers);
 5. judge: lost (no registration: the prediction stands) or an unexplained jump (too little support);
 6. update the map (:class:`~kdd_warp.structures.voxel_map.VoxelHashMap`), the threshold and the motion model, for
    registered, explained sweeps;
@@ -39,7 +41,7 @@ import torch
 
 from .._checks import as_points, as_tensor, check_device, check_tensor, check_transform
 from .._timing import stage
-from ..structures.gauss_newton import MIN_PAIRS, DeviceGaussNewton, GaussNewtonResult
+from ..structures.gauss_newton import MIN_PAIRS, DeviceGaussNewton, GaussNewtonResult, PendingRun
 from ..structures.sweep import ScanPreprocessor
 from ..structures.voxel_map import ScanInputs, VoxelHashMap
 from ..summary import FrontEndSummary
@@ -91,10 +93,10 @@ class FrameRecord:
 
 
 class QueuedRun(NamedTuple):
-    """A scan-to-map run launched before its sweep's sizes were read: its ``result`` and the source ``capacity``
-    it loaded (a sweep of more registration points is registered again)."""
+    """A scan-to-map run launched before its sweep's sizes were read: the ``run`` (its result not read yet) and the
+    source ``capacity`` it loaded (a sweep of more registration points is registered again)."""
 
-    result: GaussNewtonResult
+    run: PendingRun
     capacity: int
 
 
@@ -184,7 +186,7 @@ class KDDOdometry:
                     self.preprocess.queue(sweep.points, sweep.stamps, self.motion.delta)
                 queued = self._queued_scan_to_map(sweep)  # the prediction's registration queued behind it, if sure
                 with stage(sweep.timings, "preprocess"):
-                    sweep.clouds = self.preprocess.collect()  # its sizes, read with that registration's result
+                    sweep.clouds = self.preprocess.collect()  # its sizes: the registration runs on meanwhile
                 best = self._guess(sweep)  # the prediction, or a front-end's motion where preferred
                 if best is not None:
                     best = self._register(sweep, best, queued)  # scan-to-scan while bootstrapping, else scan-to-map
@@ -239,12 +241,12 @@ class KDDOdometry:
     def _queued_scan_to_map(self, sweep: Sweep) -> QueuedRun | None:
         """The scan-to-map run from the prediction on the queued sweep's registration points, where the sweep will
         surely start from it (scan-to-map, no early front-end, enough points to be usable): launched before the
-        sweep's sizes are read, so one read serves both. None for another sweep."""
+        sweep's sizes are read, which it then runs behind while the host goes on. None for another sweep."""
         if (sweep.points.shape[0] < self.config.preprocessing.min_points or self._bootstraps(sweep)
                 or self.policy.early(sweep) is not None):
             return None
         with stage(sweep.timings, "icp"):
-            return QueuedRun(self._scan_to_map(sweep.prediction, None), self._scan.capacity)
+            return QueuedRun(self._launch_scan_to_map(sweep.prediction, None), self._scan.capacity)
 
     def _bootstraps(self, sweep: Sweep) -> bool:
         """Whether the sweep registers scan-to-scan (frames 1 to ``bootstrap_frames``), not scan-to-map."""
@@ -267,8 +269,8 @@ class KDDOdometry:
                 source = candidate.clouds.source
                 taken = (queued is not None and candidate.start is sweep.prediction
                          and candidate.clouds is sweep.clouds and source.shape[0] <= queued.capacity)
-                gn = queued.result if taken else self._scan_to_map(candidate.start, source)
-                candidate.pose = self._icp_pose(candidate, gn)
+                run = queued.run if taken else self._launch_scan_to_map(candidate.start, source)
+                candidate.pose = self._icp_pose(candidate, self._finish(run))
                 if candidate.pose is None and self.map.empty:  # no pairs on an empty map (frame 0): the start
                     # stands, as if no run had been made (the emptiness is read only when a run finds nothing)
                     candidate.support, candidate.iterations, candidate.inliers, candidate.degenerate = summary
@@ -277,9 +279,10 @@ class KDDOdometry:
             candidate.support = self._share(candidate)
         return candidate
 
-    def _scan_to_map(self, start: np.ndarray, source: torch.Tensor | None) -> GaussNewtonResult:
-        """Scan-to-map ICP of sensor-frame ``source`` (None: the queued sweep's registration points, on the device)
-        from ``start`` at the adaptive threshold's distance and kernel scale, its support counted at the end."""
+    def _launch_scan_to_map(self, start: np.ndarray, source: torch.Tensor | None) -> PendingRun:
+        """Launch scan-to-map ICP of sensor-frame ``source`` (None: the queued sweep's registration points, on the
+        device) from ``start`` at the adaptive threshold's distance and kernel scale, its support counted at the
+        end; :meth:`_finish` reads it."""
         c = self.config.icp
         rules = (self.threshold.max_distance, self.threshold.kernel_scale,
                  self.config.map.voxel_size if c.surfel_range is None else c.surfel_range,
@@ -289,10 +292,15 @@ class KDDOdometry:
         else:
             self._scan.load(source, *rules)
         system = self.map.icp_launcher(self._scan, self._gauss_newton)  # the same buffers sweep after sweep:
-        gn = self._gauss_newton.run(system.launch, self.map.local_pose(start), c.max_iterations, c.tolerance,
-                                    key=system.key, support=system.support,
-                                    also_read=self.map.claims)  # the captured run replayed, the map's claims read
-        self.map.note_claims(gn.also_read[0])  # with it: its load check (the last insert left it for this read)
+        return self._gauss_newton.launch(system.launch, self.map.local_pose(start), c.max_iterations, c.tolerance,
+                                         key=system.key, support=system.support,
+                                         also_read=self.map.claims)  # the captured run replayed, the claims read
+
+    def _finish(self, run: PendingRun) -> GaussNewtonResult:
+        """A launched scan-to-map run's result (a wait), and with it the map's claims: its load check (the last
+        insert left it for this read)."""
+        gn = run.result()
+        self.map.note_claims(gn.also_read[0])
         return gn
 
     def _icp_pose(self, candidate: Candidate, gn: GaussNewtonResult) -> np.ndarray | None:

@@ -118,6 +118,22 @@ class GaussNewtonResult:
     also_read: list | None = None
 
 
+class PendingRun(NamedTuple):
+    """A launched run whose result the host has not read: ``readback`` (:func:`K.read_out`'s values, copy
+    queued) and whether the caller's ``also_read`` values follow them."""
+
+    readback: _warp.Readback
+    also_read: bool
+
+    def result(self) -> GaussNewtonResult:
+        """The run's :class:`GaussNewtonResult`, once its copy is done (a wait)."""
+        out = self.readback.values()
+        iterations, status, pairs = (int(v) for v in out[:3])
+        return GaussNewtonResult(out[3:19].reshape(4, 4), iterations, status == int(K.CONVERGED),
+                                 status == int(K.DEGENERATE), pairs, int(out[19]),
+                                 out[20:].astype(np.int64).tolist() if self.also_read else None)
+
+
 class DeviceGaussNewton:
     """Buffers and driver of device-side Gauss-Newton runs on ``device``. ``buffers`` is the
     :class:`~kdd_warp.kernels.gauss_newton.GaussNewtonRun` a system kernel takes (its sums are zero when it runs);
@@ -166,6 +182,13 @@ class DeviceGaussNewton:
         milliseconds on CUDA), reading the loop's flag every ``EAGER_STEPS`` iterations. ``also_read``: a small int32
         device tensor of the caller's (e.g. the map's claimed slots) read with the result, after the run. Either
         way the same launches in the same order: the same answers."""
+        return self.launch(launch_system, init, max_iterations, tolerance, key, support, also_read).result()
+
+    def launch(self, launch_system: Callable[[], None], init: np.ndarray, max_iterations: int, tolerance: float,
+               key: Hashable | None = None, support: Callable[[], None] | None = None,
+               also_read: torch.Tensor | None = None) -> PendingRun:
+        """:meth:`run`, its result read later: the run and the copy of its result are queued (a graph run waits for
+        nothing), :meth:`PendingRun.result` waits for that copy. The buffers hold this run's until the next."""
         _frame.check_iterations("max_iterations", max_iterations)
         extra = None if also_read is None else (also_read.data_ptr(), also_read.numel())
         graph_key = None if key is None else (key, int(max_iterations), float(tolerance), support is not None, extra)
@@ -190,11 +213,8 @@ class DeviceGaussNewton:
                     self._graph_key = graph_key
                 wp.capture_launch(self._graph)
                 result = self._result
-        out = result.read()
-        iterations, status, pairs = (int(v) for v in out[:3])
-        return GaussNewtonResult(out[3:19].reshape(4, 4), iterations, status == int(K.CONVERGED),
-                                 status == int(K.DEGENERATE), pairs, int(out[19]),
-                                 None if also_read is None else out[20:].astype(np.int64).tolist())
+            result.queue()
+        return PendingRun(result, also_read is not None)
 
     def _launches(self, device: str, launch_system: Callable[[], None], max_iterations: int, tolerance: float,
                   support: Callable[[], None] | None,
