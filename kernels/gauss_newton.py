@@ -227,6 +227,20 @@ def gauss_newton_step(run: GaussNewtonRun, rule: StopRule):
 
 
 @wp.kernel
+def fold_pairs(system: NormalEquations):
+    """One block (a tiled launch): the partial rows' pair counts added into row 0 and zeroed, a row a lane at a time;
+    their sums stay (the support's count is all a run reads of its system, and a run's start zeroes every row)."""
+    _, lane = wp.tid()
+    pairs = int(0)
+    for r in range(lane + 1, system.pairs.shape[0], wp.block_dim()):
+        pairs += system.pairs[r]
+        system.pairs[r] = 0
+    total = wp.tile_sum(wp.tile(pairs))
+    if lane == 0:
+        system.pairs[0] = system.pairs[0] + total[0]
+
+
+@wp.kernel
 def start(run: GaussNewtonRun, support: GaussNewtonRun):
     """Thread ``r`` zeroes row ``r`` of the run's and the support's sums; thread 0 also their states (RUNNING, no
     steps) and sets ``active``: a run starts (the host writes its transform)."""

@@ -140,6 +140,9 @@ def main() -> None:
             rows["start, system, fold_columns"] = in_graph(restart, system.launch, columns.launch)
             rows["start, system, fold_columns, step in one thread"] = in_graph(restart, system.launch,
                                                                               columns.launch, one.launch)
+            if hasattr(gn._support, "fold_pairs"):  # the support's fold: all sums (atomics) against the count alone
+                rows["start, support, fold_partials"] = in_graph(restart, system.support, gn._support.fold)
+                rows["start, support, fold_pairs"] = in_graph(restart, system.support, gn._support.fold_pairs)
             for block in (128, 256):
                 tiled = wp.launch_tiled(steps.gauss_newton_step, dim=[1], device="cuda:0", record_cmd=True,
                                         inputs=[gn.buffers, rule], block_dim=block)

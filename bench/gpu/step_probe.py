@@ -7,7 +7,7 @@ difference to ``fold_partials`` alone is the serial solve; ``nothing`` is the fl
 import warp as wp
 from kdd_warp.kernels.gauss_newton import GaussNewtonRun, StopRule, running, step_run
 
-wp.set_module_options({"enable_backward": False})
+wp.set_module_options({"enable_backward": False, "block_dim": 32})
 
 
 @wp.kernel
@@ -68,3 +68,4 @@ def fold_columns(H: wp.array2d(dtype=wp.float64), g: wp.array2d(dtype=wp.float64
             n += pairs[r]
             pairs[r] = 0
         pairs[0] = pairs[0] + n
+

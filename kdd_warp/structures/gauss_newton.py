@@ -76,16 +76,23 @@ class SystemSums:
         self.view.H = _warp.to_warp(self._H, wp.spatial_matrixd)
         self.view.g = _warp.to_warp(self._g, wp.spatial_vectord)
         self.view.chi2, self.view.pairs = _warp.to_warp(self._chi2), _warp.to_warp(self._pairs)
-        self._fold = None
+        self._fold = self._fold_pairs = None
         if rows > 1:
             with _warp.scoped(self._H) as wdevice:
                 self._fold = wp.launch(normal_equations.fold_partials, math.ceil((rows - 1) / ROWS_PER_FOLD),
                                        device=wdevice, record_cmd=True, inputs=[self.view, ROWS_PER_FOLD])
+                self._fold_pairs = wp.launch_tiled(K.fold_pairs, dim=[1], device=wdevice, record_cmd=True,
+                                                   inputs=[self.view], block_dim=K.BLOCK_DIM)
 
     def fold(self) -> None:
         """Add the partial rows into row 0 (nothing on the CPU, which has none); inside a Warp device scope."""
         if self._fold is not None:
             self._fold.launch()
+
+    def fold_pairs(self) -> None:
+        """:meth:`fold` of the pair count alone (the partial sums stay until the next run's start zeroes them)."""
+        if self._fold_pairs is not None:
+            self._fold_pairs.launch()
 
     @property
     def pairs(self) -> torch.Tensor:
@@ -242,7 +249,7 @@ class DeviceGaussNewton:
         def finish() -> None:
             if support is not None:
                 support()
-                self._support.fold()
+                self._support.fold_pairs()  # its pair count is all the host reads of it
             read_out.launch()
 
         return iteration, finish, result
