@@ -134,15 +134,21 @@ def current_stream(device_index: int) -> wp.Stream:
 
 class scoped:  # used as a function: ``with scoped(t) as device:``
     """Run Warp launches on ``t``'s device and, on CUDA, on torch's current stream; ``as`` gives the Warp device.
-    A class, not a generator: the odometry's hot path enters ~10 a sweep."""
+    A class, not a generator, and a scope inside one on the same stream switches nothing (two API calls fewer): the
+    odometry's sweep enters one and ~10 within it."""
 
     __slots__ = ("device", "_stream")
 
     def __init__(self, t: torch.Tensor):
         init()
-        cpu = t.device.type == "cpu"
-        self._stream = None if cpu else wp.ScopedStream(current_stream(t.get_device()))
-        self.device = "cpu" if cpu else self._stream.stream.device.alias
+        self._stream = None
+        if t.device.type == "cpu":
+            self.device = "cpu"
+            return
+        stream = current_stream(t.get_device())
+        self.device = stream.device.alias
+        if stream.device.stream is not stream:  # inside a scope on that stream already: nothing to switch
+            self._stream = wp.ScopedStream(stream)
 
     def __enter__(self) -> str:
         if self._stream is not None:

@@ -39,6 +39,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
+from .. import _warp
 from .._checks import as_points, as_tensor, check_device, check_tensor, check_transform
 from .._timing import stage
 from ..structures.gauss_newton import MIN_PAIRS, DeviceGaussNewton, GaussNewtonResult, PendingRun
@@ -181,7 +182,7 @@ class KDDOdometry:
         """
         with self._torch_threads():
             sweep = self._begin(points, timestamps)  # the sweep on the device, its phase, the last pose
-            with stage(sweep.timings, "total"):
+            with stage(sweep.timings, "total"), _warp.scoped(sweep.points):  # one stream switch for the sweep
                 with stage(sweep.timings, "preprocess"):  # crop, deskew with the last motion, subsample at α·v, β·v
                     self.preprocess.queue(sweep.points, sweep.stamps, self.motion.delta)
                 queued = self._queued_scan_to_map(sweep)  # the prediction's registration queued behind it, if sure
