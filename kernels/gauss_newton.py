@@ -20,7 +20,8 @@ from .linalg import se3_exp
 from .normal_equations import NormalEquations, clear, no_pairs
 
 BLOCK_DIM = 32  # the module's block: the step folds the partial rows in one warp, 4 rows a lane (on the H100 a step
-# took 13.6 µs so against 16.2 µs in a block of 256 and 14.7 in one of 128, a row a thread: bench/gpu/profile_icp.py)
+# took 13.6 µs so against 16.2 µs in a block of 256 and 14.7 in one of 128, a row a thread: bench/gpu/profile_icp.py).
+# Every launch of the module names it (wp.launch's own default is 256, a second compiled variant)
 wp.set_module_options({"enable_backward": False, "block_dim": BLOCK_DIM})
 
 RUNNING = wp.constant(0)

@@ -165,7 +165,7 @@ class DeviceGaussNewton:
         support.state, support.active = _warp.to_warp(self._support_state), self.buffers.active
         with _warp.scoped(self._state) as device:  # state RUNNING, sums zero: one launch, in a run's graph too
             self._start = wp.launch(K.start, self._sums.view.H.shape[0], device=device, record_cmd=True,
-                                    inputs=[self.buffers, self.support_buffers])
+                                    inputs=[self.buffers, self.support_buffers], block_dim=K.BLOCK_DIM)
         self._graph: wp.Graph | None = None
         self._graph_key: Hashable | None = None
         self._result: _warp.Readback | None = None  # what the graph's run leaves for the host (K.read_out)
@@ -237,7 +237,7 @@ class DeviceGaussNewton:
 
         extra = torch.zeros(0, dtype=torch.int32, device=self.device) if also_read is None else also_read
         result = _warp.Readback((20 + extra.numel(),), torch.float64, self.device)
-        read_out = wp.launch(K.read_out, 1, device=device, record_cmd=True,
+        read_out = wp.launch(K.read_out, 1, device=device, record_cmd=True, block_dim=K.BLOCK_DIM,
                              inputs=[self.buffers, self.support_buffers, _warp.to_warp(extra.reshape(-1)),
                                      _warp.to_warp(result.tensor)])
 
