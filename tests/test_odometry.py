@@ -111,16 +111,23 @@ def test_drift_at_10_m_s_from_standing_start(device, distorted):
 
 def test_queued_registration_changes_nothing():
     """The scan-to-map run that a sweep surely starts from the prediction, launched before the sweep's sizes are
-    read, gives exactly the poses and records of the run made after them; it is taken on most sweeps, and a sweep
-    whose registration points outgrow the loaded buffers (frame 0's first) is registered again from a host load."""
+    read, gives exactly the poses and records of the run made after them, also after a sweep refused for a NaN once
+    its run was queued; it is taken on most sweeps, and a sweep whose registration points outgrow the loaded buffers
+    (frame 0's first) is registered again from a host load."""
     frames, _, _, _ = sequence(True)
     queued, plain = KDDOdometry(ICP), KDDOdometry(ICP)
     plain._queued_scan_to_map = lambda sweep: None
     host_loads, load = [], queued._scan.load
     queued._scan.load = lambda *args: host_loads.append(len(queued.poses)) or load(*args)
-    for f in frames:
+    bad = frames[-1].points.copy()
+    bad[7] = np.nan  # refused after the queued run was launched: it leaves nothing behind
+    for f in [*frames, None, frames[-1]]:
         for odo in (queued, plain):
-            odo.register_frame(f.points, f.timestamps)
+            if f is None:
+                with pytest.raises(ValueError, match="NaN"):
+                    odo.register_frame(bad, frames[-1].timestamps)
+            else:
+                odo.register_frame(f.points, f.timestamps)
     np.testing.assert_array_equal(np.stack(queued.poses), np.stack(plain.poses))
     fields = ("iterations", "inliers", "support", "sigma", "degenerate", "lost")
     assert [[getattr(r, k) for k in fields] for r in queued.frames] == [[getattr(r, k) for k in fields]
