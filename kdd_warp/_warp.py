@@ -184,6 +184,17 @@ class Staged:
         return self.tensor
 
 
+def count_slot(slot: torch.Tensor) -> torch.Tensor:
+    """A 1-element float64 ``slot`` of a :class:`Staged` tensor as the 1-element int32 count its first four bytes
+    hold, so a count travels in the same staged copy as the float64 values beside it (:func:`pack_count`)."""
+    return slot.view(torch.int32)[:1]
+
+
+def pack_count(slot: np.ndarray, n: int) -> None:
+    """Write ``n`` into the host values' 1-element float64 ``slot`` as :func:`count_slot` reads it."""
+    slot.view(np.int32)[:] = n, 0
+
+
 class Readback:
     """A device tensor the host reads in one copy: on CUDA into a pinned twin, then a wait for that copy alone (an
     event after it), so work queued behind the copy may still run."""

@@ -34,7 +34,6 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -91,14 +90,6 @@ class FrameRecord:
     scan: torch.Tensor | None = None
     keypoints: torch.Tensor | None = None
     timings: dict[str, float] = field(default_factory=dict)
-
-
-class QueuedRun(NamedTuple):
-    """A scan-to-map run launched before its sweep's sizes were read: the ``run`` (its result not read yet) and the
-    source ``capacity`` it loaded (a sweep of more registration points is registered again)."""
-
-    run: PendingRun
-    capacity: int
 
 
 class KDDOdometry:
@@ -239,7 +230,7 @@ class KDDOdometry:
         self.policy.observe(sweep)
         return self.policy.guess(sweep)
 
-    def _queued_scan_to_map(self, sweep: Sweep) -> QueuedRun | None:
+    def _queued_scan_to_map(self, sweep: Sweep) -> PendingRun | None:
         """The scan-to-map run from the prediction on the queued sweep's registration points, where the sweep will
         surely start from it (scan-to-map, no early front-end, enough points to be usable): launched before the
         sweep's sizes are read, which it then runs behind while the host goes on. None for another sweep."""
@@ -247,13 +238,13 @@ class KDDOdometry:
                 or self.policy.early(sweep) is not None):
             return None
         with stage(sweep.timings, "icp"):
-            return QueuedRun(self._launch_scan_to_map(sweep.prediction, None), self._scan.capacity)
+            return self._launch_scan_to_map(sweep.prediction, None)
 
     def _bootstraps(self, sweep: Sweep) -> bool:
         """Whether the sweep registers scan-to-scan (frames 1 to ``bootstrap_frames``), not scan-to-map."""
         return sweep.phase.bootstrap and self.bootstrap.ready
 
-    def _register(self, sweep: Sweep, candidate: Candidate, queued: QueuedRun | None = None) -> Candidate:
+    def _register(self, sweep: Sweep, candidate: Candidate, queued: PendingRun | None = None) -> Candidate:
         """Register ``candidate`` from its start: the bootstrap (frames 1 to ``bootstrap_frames``), else scan-to-map
         ICP (the ``queued`` run where it is the prediction's on all of its points); frame 0 (empty map) keeps the
         start. Its support share is measured on the map as it is."""
@@ -268,9 +259,9 @@ class KDDOdometry:
             else:  # its support counted in the same captured run
                 summary = candidate.support, candidate.iterations, candidate.inliers, candidate.degenerate
                 source = candidate.clouds.source
-                taken = (queued is not None and candidate.start is sweep.prediction
-                         and candidate.clouds is sweep.clouds and source.shape[0] <= queued.capacity)
-                run = queued.run if taken else self._launch_scan_to_map(candidate.start, source)
+                taken = (queued is not None and candidate.start is sweep.prediction and candidate.clouds is sweep.clouds
+                         and source.shape[0] <= self._scan.capacity)  # it loaded every point (capped at capacity)
+                run = queued if taken else self._launch_scan_to_map(candidate.start, source)
                 candidate.pose = self._icp_pose(candidate, self._finish(run))
                 if candidate.pose is None and self.map.empty:  # no pairs on an empty map (frame 0): the start
                     # stands, as if no run had been made (the emptiness is read only when a run finds nothing)

@@ -6,7 +6,7 @@ deskew setting and replayed: a frame costs the input copies, one graph launch an
 sizes and the count of NaN/inf points and stamps, which the pass crops and then refuses: the finiteness check costs
 no read of its own). The outputs are fresh tensors. :meth:`ScanPreprocessor.queue` and :meth:`~ScanPreprocessor.collect`
 split a call in two, so that work queued between them (the odometry's scan-to-map run, reading
-:attr:`~ScanPreprocessor.source_rows`) shares the read.
+:attr:`~ScanPreprocessor.source_rows`) runs on while the host waits for the sizes' copy alone.
 """
 
 from __future__ import annotations
@@ -58,7 +58,7 @@ class ScanPreprocessor:
         self._points = torch.zeros((n, 3), dtype=torch.float32, device=d)
         self._stamps = torch.zeros(n, dtype=torch.float64, device=d)
         self._staged = _warp.Staged((7,), torch.float64, d)  # one copy: the sweep motion's twist, the point count
-        self._motion, self._count = self._staged.tensor[:6], self._staged.tensor[6:].view(torch.int32)[:1]
+        self._motion, self._count = self._staged.tensor[:6], _warp.count_slot(self._staged.tensor[6:])
         self._values = np.zeros(7)
         self._keys = torch.empty((2, capacity), dtype=torch.int64, device=d)
         self._first = torch.empty((2, capacity), dtype=torch.int32, device=d)
@@ -109,7 +109,7 @@ class ScanPreprocessor:
         if deskewed:  # the motion only moves stamped points
             self._stamps[:n].copy_(stamps)
             self._values[:6] = se3_log(motion)
-        self._values[6:].view(np.int32)[:] = n, 0
+        _warp.pack_count(self._values[6:], n)
         self._staged.write(self._values)
         with _warp.scoped(self._count) as device:
             if deskewed not in self._graphs:

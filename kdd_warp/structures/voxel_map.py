@@ -115,7 +115,7 @@ class InsertBuffers:
         self._placement = _warp.Staged((20,), torch.float64, d)  # one copy: the transform, the position, the count
         placement = self._placement.tensor
         self.transform, self.position = placement[:16].view(1, 4, 4), placement[16:19].view(1, 3)
-        self.count = placement[19:].view(torch.int32)[:1]  # the last slot's first four bytes
+        self.count = _warp.count_slot(placement[19:])
         self._values = np.zeros(20)
         self.moved = torch.zeros((n, 3), dtype=torch.float32, device=d)
         self.keys = torch.zeros(n, dtype=torch.int64, device=d)
@@ -139,7 +139,7 @@ class InsertBuffers:
             self.uncertainty[:n].copy_(uncertainty)
         values = self._values
         values[:16], values[16:19] = np.ravel(transform), 0.0 if position is None else position
-        values[19:].view(np.int32)[:] = n, 0
+        _warp.pack_count(values[19:], n)
         self._placement.write(values)
 
 
