@@ -18,7 +18,6 @@ from .voxel_map import (
     InsertRule,
     PairRule,
     SearchCache,
-    VoxelParts,
     VoxelTable,
     fit_surfel,
     insert_run,
@@ -166,21 +165,19 @@ def icp_systems(
     voxel: wp.float64,
     tables: wp.array(dtype=VoxelTable),
     cache: SearchCache,
-    parts: VoxelParts,
     rules: wp.array(dtype=PairRule),
     stride: int,
     runs: wp.array(dtype=GaussNewtonRun),
 ):
     """Drive ``d``'s scan-to-map normal equations into ``runs[d]``, as the single ``icp_system``: thread ``t`` of
     the drive takes its rows ``starts[d] + t, + stride, …``; the stacked ``cache`` (empty: none) is indexed by
-    stacked row, and so are the split searches' ``parts`` (empty: every search in the thread). Nothing is done for a
-    drive whose run has stopped."""
+    stacked row. Nothing is done for a drive whose run has stopped."""
     d, t = wp.tid()
     run = runs[d]
     if not running(run):
         return
     H, g, chi2, pairs = map_sums(source, starts[d] + t, starts[d + 1], stride, run.transform[0], voxel, tables[d],
-                                 cache, parts, rules[d])
+                                 cache, rules[d])
     flush(H, g, chi2, pairs, run.system, wp.tid())
 
 

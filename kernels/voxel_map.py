@@ -406,41 +406,6 @@ def cached_search(q: wp.vec3, voxel: wp.float64, table: VoxelTable, cache: Searc
     return p, d2, s, sd2
 
 
-@wp.struct
-class VoxelParts:
-    """A search split over threads (:func:`search_voxels`): row ``27·i + k`` holds voxel ``k``'s
-    :func:`voxel_candidates` for source point ``i``; ``searched[i]`` says whether point ``i`` was searched (0: its
-    cached answer stood)."""
-
-    point: wp.array(dtype=wp.vec3)
-    d2: wp.array(dtype=float)
-    next_d2: wp.array(dtype=float)
-    surfel: wp.array(dtype=wp.int32)
-    surfel_d2: wp.array(dtype=float)
-    searched: wp.array(dtype=wp.int32)
-
-
-@wp.func
-def parted_search(q: wp.vec3, voxel: wp.float64, table: VoxelTable, cache: SearchCache, parts: VoxelParts, i: int,
-                  use_cache: bool):
-    """:func:`cached_search` (``use_cache``) or :func:`search` of source point ``i`` from the parts
-    :func:`search_voxels` left: the cached answer where it stood, else the 27 voxels' parts merged in
-    :func:`search`'s order (the same answer) and, with ``use_cache``, remembered."""
-    if parts.searched[i] == 0:
-        stands, p, d2, s, sd2 = cached_answer(q, voxel, table, cache, i)
-        return p, d2, s, sd2
-    best_p, best_d2, second_d2, surfel, surfel_d2, surfel_second_d2 = nothing_found(q)
-    for k in range(NEIGHBOURS):
-        r = NEIGHBOURS * i + k
-        best_p, best_d2, second_d2 = nearer_point(best_p, best_d2, second_d2, parts.point[r], parts.d2[r],
-                                                  parts.next_d2[r])
-        surfel, surfel_d2, surfel_second_d2 = nearer_surfel(surfel, surfel_d2, surfel_second_d2, parts.surfel[r],
-                                                            parts.surfel_d2[r])
-    if use_cache:
-        remember(cache, i, q, voxel, best_p, best_d2, second_d2, surfel, surfel_second_d2)
-    return best_p, best_d2, surfel, surfel_d2
-
-
 @wp.kernel
 def nearest(
     queries: wp.array(dtype=wp.vec3),
@@ -480,19 +445,9 @@ class PairRule:
 
 
 @wp.func
-def map_pair(x: wp.vec3d, voxel: wp.float64, table: VoxelTable, cache: SearchCache, parts: VoxelParts, i: int,
-             rule: PairRule):
-    """Source point ``i`` at ``x`` paired by ``rule``: ``(paired, q, n)``, the target point and the plane normal
-    (zero for a point pair). The search goes through ``cache`` when it is not empty (:func:`cached_search`) and
-    reads ``parts`` when they are not empty (:func:`parted_search`)."""
-    q32 = wp.vec3(x)
-    use_cache = cache.key.shape[0] > 0
-    if parts.searched.shape[0] > 0:
-        p, d2, k, sd2 = parted_search(q32, voxel, table, cache, parts, i, use_cache)
-    elif use_cache:
-        p, d2, k, sd2 = cached_search(q32, voxel, table, cache, i)
-    else:
-        p, d2, _, k, sd2, _ = search(q32, voxel, table)
+def pair_on(x: wp.vec3d, p: wp.vec3, d2: float, k: int, sd2: float, table: VoxelTable, rule: PairRule):
+    """A source point at ``x`` paired by ``rule`` from its search's answer (nearest point ``p`` at ``d2``, surfel
+    slot ``k`` at ``sd2``): ``(paired, q, n)``, the target point and the plane normal (zero for a point pair)."""
     q = wp.vec3d(p)
     n = wp.vec3d()
     paired = wp.float64(d2) <= rule.max_distance * rule.max_distance
@@ -507,15 +462,27 @@ def map_pair(x: wp.vec3d, voxel: wp.float64, table: VoxelTable, cache: SearchCac
 
 
 @wp.func
+def map_pair(x: wp.vec3d, voxel: wp.float64, table: VoxelTable, cache: SearchCache, i: int, rule: PairRule):
+    """Source point ``i`` at ``x`` paired by ``rule`` (:func:`pair_on`), its search through ``cache`` when it is not
+    empty (:func:`cached_search`)."""
+    q32 = wp.vec3(x)
+    if cache.key.shape[0] > 0:
+        p, d2, k, sd2 = cached_search(q32, voxel, table, cache, i)
+    else:
+        p, d2, _, k, sd2, _ = search(q32, voxel, table)
+    return pair_on(x, p, d2, k, sd2, table, rule)
+
+
+@wp.func
 def map_sums(source: wp.array(dtype=wp.vec3), first: int, end: int, stride: int, T: wp.mat44d, voxel: wp.float64,
-             table: VoxelTable, cache: SearchCache, parts: VoxelParts, rule: PairRule):
+             table: VoxelTable, cache: SearchCache, rule: PairRule):
     """The partial system ``(H, g, χ², pairs)`` of source points ``first, first + stride, …`` below ``end`` at
     ``x = T·p``, each paired by :func:`map_pair`."""
     H, g, chi2, pairs = no_pairs()
     i = first
     while i < end:
         x = wp.transform_point(T, wp.vec3d(source[i]))
-        paired, q, n = map_pair(x, voxel, table, cache, parts, i, rule)
+        paired, q, n = map_pair(x, voxel, table, cache, i, rule)
         if paired:
             H, g, chi2 = add_pair(H, g, chi2, x, q, n, rule.kernel)
             pairs += 1
@@ -549,33 +516,14 @@ def load_source(rows: wp.array(dtype=wp.vec3), count: wp.array(dtype=wp.int32), 
         cache.key[i] = EMPTY
 
 
-@wp.kernel
-def search_voxels(source: ScanSource, voxel: wp.float64, table: VoxelTable, cache: SearchCache, run: GaussNewtonRun,
-                  parts: VoxelParts):
-    """The searches of :func:`icp_system` split over 27 threads a source point (thread ``27·i + k`` searches voxel
-    ``k`` around ``x = T·p_i`` into ``parts``), so a search takes one voxel's latency instead of 27: source points
-    whose cached answer stands (a non-empty ``cache``) are not searched. ``T = run.transform[0]``; nothing is done
-    once the run has stopped."""
-    t = wp.tid()
-    i = t // NEIGHBOURS
-    if i >= source.count[0] or not running(run):
-        return
-    q = wp.vec3(wp.transform_point(run.transform[0], wp.vec3d(source.points[i])))
-    searched = int(1)
-    if cache.key.shape[0] > 0:
-        stands, cached_p, cached_d2, cached_s, cached_sd2 = cached_answer(q, voxel, table, cache, i)
-        if stands:
-            searched = 0
-    k = t - NEIGHBOURS * i
-    if k == 0:
-        parts.searched[i] = searched
-    if searched == 1:
-        p, d2, next_d2, s, sd2 = voxel_candidates(q, neighbour(voxel_coord(wp.vec3d(q), voxel), k), table)
-        parts.point[t] = p
-        parts.d2[t] = d2
-        parts.next_d2[t] = next_d2
-        parts.surfel[t] = s
-        parts.surfel_d2[t] = sd2
+@wp.func
+def source_rule(source: ScanSource) -> PairRule:
+    """The :class:`PairRule` that ``source.rule`` holds."""
+    rule = PairRule()
+    rule.max_distance = source.rule[0]
+    rule.surfel_range2 = float(source.rule[1])
+    rule.kernel = source.rule[2]
+    return rule
 
 
 @wp.kernel
@@ -584,21 +532,15 @@ def icp_system(
     voxel: wp.float64,
     table: VoxelTable,
     cache: SearchCache,
-    parts: VoxelParts,
     stride: int,
     run: GaussNewtonRun,
 ):
     """Scan-to-map normal equations into ``run.system``: each source point ``x = T·p`` pairs by the source's rule
     (:class:`ScanSource`, :func:`map_pair`); thread ``t`` takes points ``t, t + stride, …``. With a non-empty
-    ``cache`` (an entry per source point) the searches go through :func:`cached_search`; with non-empty ``parts``
-    they were split over threads by :func:`search_voxels` just before. ``T = run.transform[0]``; nothing is done
-    once the run has stopped (``kernels.gauss_newton``)."""
+    ``cache`` (an entry per source point) the searches go through :func:`cached_search`. ``T = run.transform[0]``;
+    nothing is done once the run has stopped (``kernels.gauss_newton``)."""
     if not running(run):
         return
-    rule = PairRule()
-    rule.max_distance = source.rule[0]
-    rule.surfel_range2 = float(source.rule[1])
-    rule.kernel = source.rule[2]
     H, g, chi2, pairs = map_sums(source.points, wp.tid(), source.count[0], stride, run.transform[0], voxel, table,
-                                 cache, parts, rule)
+                                 cache, source_rule(source))
     flush(H, g, chi2, pairs, run.system, wp.tid())

@@ -346,15 +346,16 @@ def test_split_searches_equal_in_thread_ones_at_the_edges(device):
 
 
 def test_split_searches_only_for_sources_up_to_their_limit(device):
-    """A source of up to ``SPLIT_POINTS`` points gets 27 parts a point; a larger one searches in the thread (its
-    parts would take 24 B × 27 a point, and a thread a point fills the GPU already)."""
+    """A source of up to ``SPLIT_POINTS`` points splits its searches over a block a point; a larger one searches in
+    the thread (a thread a point fills the GPU already)."""
     from kdd_warp.structures.voxel_map import SPLIT_POINTS, ScanInputs
 
     inputs = ScanInputs(device, split=True)
     inputs.load(torch.zeros((1000, 3), device=device), 0.5, 0.1, 1.0)
-    assert inputs.parts.searched.shape[0] == inputs.capacity and inputs.parts.d2.shape[0] == 27 * inputs.capacity
+    assert inputs.split_searches
     inputs.load(torch.zeros((SPLIT_POINTS + 1, 3), device=device), 0.5, 0.1, 1.0)
-    assert inputs.parts.searched.shape[0] == 0
+    assert not inputs.split_searches
+    assert not ScanInputs(device, split=False).split_searches
 
 
 def test_source_loaded_from_device_rows_equals_a_host_load(device):

@@ -30,7 +30,6 @@ from .voxel_map import (
     _generations,
     _position,
     search_cache,
-    voxel_parts,
 )
 
 ROWS_PER_THREAD = 1  # a batched system thread's rows of a mean-sized drive on CUDA (see system_threads)
@@ -121,7 +120,6 @@ class VoxelMaps:
         self._tables: dict[tuple[int, ...], tuple[list[K.VoxelTable], wp.array]] = {}
         self._stats: dict[int, tuple[K.VoxelTable, int, int]] = {}  # drive -> (its table, live voxels, claimed)
         self._no_cache = search_cache(0, first.device)[0]  # an empty cache: every search runs
-        self._no_parts = voxel_parts(0, first.device)  # every search in its thread
         self._launches: dict[tuple, SystemLaunch] = {}
 
     def tables(self, drives: Sequence[int]) -> wp.array:
@@ -167,7 +165,7 @@ class VoxelMaps:
         with _warp.scoped(inputs.starts.tensor) as device:
             launch, support = (wp.launch(B.icp_systems, (len(drives), threads), device=device, record_cmd=True,
                                          inputs=[inputs.points, inputs.starts_view, wp.float64(self.voxel_size),
-                                                 tables, cache, self._no_parts, rules, threads, runs])
+                                                 tables, cache, rules, threads, runs])
                                for cache, rules, runs in ((inputs.cache, inputs.rules, gn.runs(drives)),
                                                           (self._no_cache, inputs.support_rules,
                                                            gn.support_runs(drives))))

@@ -46,6 +46,7 @@ from .._checks import (
 )
 from .._limits import MAX_POINTS_PER_VOXEL
 from ..kernels import voxel_map as K
+from ..kernels import voxel_search
 from . import gauss_newton
 from .gauss_newton import DeviceGaussNewton, System, system_threads
 
@@ -53,7 +54,7 @@ LOAD_LIMIT = 0.5  # claimed slots (live + tombstones) per capacity before a reha
 HARD_LIMIT = 0.75  # claims are refused beyond this (the insert then grows the table and retries)
 KEY_REACH = K.KEY_RANGE // 2 - 1  # voxels from the origin that inserted points may reach along an axis
 VOXEL_BYTES = 40  # per table slot besides its points: key, count, flags, surfel point and normal
-SPLIT_POINTS = 1 << 16  # sources up to this many points split their searches (24 B × 27 a point); a larger one
+SPLIT_POINTS = 1 << 16  # sources up to this many points split their searches over a block a point; a larger one
 # fills the GPU with a thread a point
 _generations = itertools.count()  # buffer generations, unique in the process: the keys of captured launches
 
@@ -86,20 +87,6 @@ def search_cache(m: int, device: torch.device) -> tuple[K.SearchCache, torch.Ten
         _warp.to_warp(t) for t in (key, point_bound, surfel, surfel_bound))
     cache.anchor, cache.point = _warp.to_warp(anchor, wp.vec3), _warp.to_warp(point, wp.vec3)
     return cache, key
-
-
-def voxel_parts(m: int, device: torch.device) -> K.VoxelParts:
-    """The split searches' parts (:func:`kdd_warp.kernels.voxel_map.search_voxels`) of up to ``m`` source points on
-    ``device``, 27 rows each (``m = 0``: empty, every search runs in its thread); the Warp views keep their tensors
-    alive."""
-    rows, f32 = K.NEIGHBOURS * m, torch.float32
-    parts = K.VoxelParts()
-    parts.point = _warp.to_warp(torch.empty((rows, 3), dtype=f32, device=device), wp.vec3)
-    parts.d2, parts.next_d2, parts.surfel_d2 = (_warp.to_warp(torch.empty(rows, dtype=f32, device=device))
-                                                for _ in range(3))
-    parts.surfel = _warp.to_warp(torch.empty(rows, dtype=torch.int32, device=device))
-    parts.searched = _warp.to_warp(torch.empty(m, dtype=torch.int32, device=device))
-    return parts
 
 
 class InsertBuffers:
@@ -145,9 +132,9 @@ class InsertBuffers:
 
 class ScanInputs:
     """The device buffers a scan-to-map system launch reads when it runs (the kernels' :class:`ScanSource` and, with
-    ``cached``, its search cache; with ``split``, the parts of searches split over 27 threads a point, by default
-    on CUDA, where a search's 27 voxels in one thread take 27 memory latencies, for sources of up to
-    ``SPLIT_POINTS``): a Gauss-Newton loop captured over a launch replays on whatever :meth:`load` put there. They
+    ``cached``, its search cache; with ``split``, by default on CUDA, where a search's 27 voxels in one thread take
+    27 memory latencies, each point's search is split over a block for sources of up to ``SPLIT_POINTS``): a
+    Gauss-Newton loop captured over a launch replays on whatever :meth:`load` put there. They
     grow with the largest source loaded (new buffers, a new ``generation``)."""
 
     def __init__(self, device: torch.device, cached: bool = True, split: bool | None = None):
@@ -168,13 +155,17 @@ class ScanInputs:
         self.support.points, self.support.count = self.source.points, self.source.count
         self.support.rule = _warp.to_warp(self._rules.tensor[1])
         self.cache, self._cache_keys = search_cache(m, d)
-        self.parts = voxel_parts(capacity if self.split and capacity <= SPLIT_POINTS else 0, d)
         self.generation = next(_generations)
         self._load: tuple[wp.array, wp.array, wp.Launch] | None = None  # load_rows' recorded launch, its rows
 
     @property
     def capacity(self) -> int:
         return self._points.shape[0]
+
+    @property
+    def split_searches(self) -> bool:
+        """Whether a system launch splits each point's search over a block (``split``, up to ``SPLIT_POINTS``)."""
+        return self.split and self.capacity <= SPLIT_POINTS
 
     def load(self, source: torch.Tensor, max_distance: float, kernel_scale: float, surfel_range: float,
              support_radius: float | None = None) -> None:
@@ -628,32 +619,27 @@ class VoxelHashMap:
         if known is not None and known[0] is gn:
             return known[1]
         with _warp.scoped(inputs._count) as device:
-            threads = system_threads(max(inputs.capacity, 1), device)
-            launch, support = (self._system_launch(device, threads, source, cache, inputs.parts, run)
+            launch, support = (self._system_launch(device, inputs, source, cache, run).launch
                                for source, cache, run in ((inputs.source, inputs.cache, gn.buffers),
                                                           (inputs.support, inputs.no_cache, gn.support_buffers)))
         system = SystemLaunch(launch, (self._generation, inputs.generation, id(gn)), support)
         self._launches[inputs.generation] = gn, system
         return system
 
-    def _system_launch(self, device: str, threads: int, source: K.ScanSource, cache: K.SearchCache,
-                       parts: K.VoxelParts, run) -> Callable[[], None]:
-        """The recorded launches of one scan-to-map system on ``run``: the split searches first when ``parts`` are
-        not empty."""
+    def _system_launch(self, device: str, inputs: ScanInputs, source: K.ScanSource, cache: K.SearchCache,
+                       run) -> wp.Launch:
+        """The recorded launch of one scan-to-map system of ``source`` (one of ``inputs``' rules) on ``run``: a block
+        a point where ``inputs`` split their searches (``voxel_search.split_system``), else a thread a point
+        (``icp_system``)."""
         voxel = wp.float64(self.voxel_size)
-        system = wp.launch(K.icp_system, threads, device=device, record_cmd=True,
-                           inputs=[source, voxel, self._table, cache, parts, threads, run],
-                           block_dim=gauss_newton.SYSTEM_BLOCK_DIM)
-        if parts.searched.shape[0] == 0:
-            return system.launch
-        search = wp.launch(K.search_voxels, parts.d2.shape[0], device=device, record_cmd=True,
-                           inputs=[source, voxel, self._table, cache, run, parts])
-
-        def launch() -> None:
-            search.launch()
-            system.launch()
-
-        return launch
+        if inputs.split_searches:
+            return wp.launch_tiled(voxel_search.split_system, dim=[max(inputs.capacity, 1)], device=device,
+                                   record_cmd=True, inputs=[source, voxel, self._table, cache, run],
+                                   block_dim=voxel_search.BLOCK_DIM)
+        threads = system_threads(max(inputs.capacity, 1), device)
+        return wp.launch(K.icp_system, threads, device=device, record_cmd=True,
+                         inputs=[source, voxel, self._table, cache, threads, run],
+                         block_dim=gauss_newton.SYSTEM_BLOCK_DIM)
 
     def icp_system(self, source: torch.Tensor, transform: np.ndarray, max_distance: float, kernel_scale: float,
                    surfel_range: float) -> System:
