@@ -122,61 +122,79 @@ def cholesky_factor(A: wp.spatial_matrixd, shift: wp.float64):
 
 
 @wp.func
+def rank_shift(A: wp.spatial_matrixd, rank_tol: wp.float64) -> wp.float64:
+    """``2·rank_tol·tr(A)``: a Cholesky factor of ``A`` less this shift proves ``A`` full rank (:func:`degenerate`)."""
+    trace = wp.float64(0.0)
+    for p in range(6):
+        trace += A[p, p]
+    return wp.float64(2.0) * rank_tol * trace
+
+
+@wp.func
+def degenerate_unless(A: wp.spatial_matrixd, rank_tol: wp.float64, shift: wp.float64, proven: bool) -> bool:
+    """:func:`degenerate` once the factor of ``A − shift·I`` (``shift`` = :func:`rank_shift`) was tried: ``proven``
+    says it succeeded with ``shift > 0``, else the Jacobi eigenvalues decide."""
+    if shift > wp.float64(0.0) and proven:
+        return False
+    lo, hi = eigenvalue_range(A)
+    return not hi > wp.float64(0.0) or lo <= rank_tol * hi
+
+
+@wp.func
 def degenerate(A: wp.spatial_matrixd, rank_tol: wp.float64) -> bool:
     """``λ_min ≤ rank_tol·λ_max`` (or no positive eigenvalue) for the symmetric positive semi-definite ``A``.
 
     A factor of ``A − 2·rank_tol·tr(A)·I`` proves ``λ_min > 2·rank_tol·tr(A) ≥ 2·rank_tol·λ_max``: full rank, with a
     margin of twice the tolerance that float64 rounding (~1e-16·tr) cannot cross at ``rank_tol ≫ 1e-16``, so the
     answer is the eigenvalues' (a few flops instead of the Jacobi sweeps, which decide the systems it cannot)."""
-    trace = wp.float64(0.0)
-    for p in range(6):
-        trace += A[p, p]
-    if trace > wp.float64(0.0):
-        _, full_rank = cholesky_factor(A, wp.float64(2.0) * rank_tol * trace)
-        if full_rank:
-            return False
-    lo, hi = eigenvalue_range(A)
-    return not hi > wp.float64(0.0) or lo <= rank_tol * hi
+    shift = rank_shift(A, rank_tol)
+    proven = False
+    if shift > wp.float64(0.0):
+        _, proven = cholesky_factor(A, shift)
+    return degenerate_unless(A, rank_tol, shift, proven)
+
+
+@wp.func
+def triangular_solves(L: wp.spatial_matrixd, b: wp.spatial_vectord):
+    """``A⁻¹b`` from the lower-triangular Cholesky factor ``L`` of ``A`` (:func:`cholesky_factor`): ``L y = b``, then
+    ``Lᵀ x = y``."""
+    x = b
+    for i in range(6):  # L y = b
+        v = x[i]
+        for k in range(i):
+            v -= L[i, k] * x[k]
+        x[i] = v / L[i, i]
+    for ii in range(6):  # Lᵀ x = y
+        i = 5 - ii
+        v = x[i]
+        for k in range(i + 1, 6):
+            v -= L[k, i] * x[k]
+        x[i] = v / L[i, i]
+    return x
 
 
 @wp.func
 def cholesky_solve(A: wp.spatial_matrixd, b: wp.spatial_vectord):
     """``A⁻¹b`` for a symmetric positive definite ``A`` (its :func:`cholesky_factor` ``L Lᵀ``)."""
-    A, _ = cholesky_factor(A, wp.float64(0.0))
-    x = b
-    for i in range(6):  # L y = b
-        v = x[i]
-        for k in range(i):
-            v -= A[i, k] * x[k]
-        x[i] = v / A[i, i]
-    for ii in range(6):  # Lᵀ x = y
-        i = 5 - ii
-        v = x[i]
-        for k in range(i + 1, 6):
-            v -= A[k, i] * x[k]
-        x[i] = v / A[i, i]
-    return x
+    L, _ = cholesky_factor(A, wp.float64(0.0))
+    return triangular_solves(L, b)
 
 
 @wp.func
-def step_run(run: GaussNewtonRun, rule: StopRule):
-    """``ξ = −H⁻¹g``, ``T ← exp(ξ)·T``, and the run's status (see the module docstring); the sums are zeroed for
-    the next system launch."""
-    if not running(run):
-        return
+def take_sums(run: GaussNewtonRun) -> int:
+    """Count the step and note the system's pairs in the state, and zero the sums for the next system launch (their
+    values already read); returns the pairs."""
     state = run.state
-    system = run.system
-    iteration = state[0] + 1
-    state[0] = iteration
-    n = system.pairs[0]
+    state[0] = state[0] + 1
+    n = run.system.pairs[0]
     state[2] = n
-    A = system.H[0]
-    b = system.g[0]
-    clear(system, 0)
-    if n < rule.min_pairs or degenerate(A, rule.rank_tol):
-        state[1] = DEGENERATE
-        return
-    xi = cholesky_solve(A, -b)
+    clear(run.system, 0)
+    return n
+
+
+@wp.func
+def apply_step(run: GaussNewtonRun, rule: StopRule, xi: wp.spatial_vectord):
+    """``T ← exp(ξ)·T`` and the run's status after the step (CONVERGED, EXHAUSTED or still RUNNING)."""
     R, t = se3_exp(wp.vec3d(xi[0], xi[1], xi[2]), wp.vec3d(xi[3], xi[4], xi[5]))
     zero = wp.float64(0.0)
     step = wp.mat44d(
@@ -187,15 +205,33 @@ def step_run(run: GaussNewtonRun, rule: StopRule):
     )  # fmt: skip
     run.transform[0] = step * run.transform[0]
     if wp.length(xi) < rule.tolerance:
-        state[1] = CONVERGED
-    elif iteration >= rule.max_iterations:
-        state[1] = EXHAUSTED
+        run.state[1] = CONVERGED
+    elif run.state[0] >= rule.max_iterations:
+        run.state[1] = EXHAUSTED
+
+
+@wp.func
+def step_run(run: GaussNewtonRun, rule: StopRule):
+    """``ξ = −H⁻¹g``, ``T ← exp(ξ)·T``, and the run's status (see the module docstring), in one thread; the sums are
+    zeroed for the next system launch."""
+    if not running(run):
+        return
+    A = run.system.H[0]
+    b = run.system.g[0]
+    n = take_sums(run)
+    if n < rule.min_pairs or degenerate(A, rule.rank_tol):
+        run.state[1] = DEGENERATE
+        return
+    apply_step(run, rule, cholesky_solve(A, -b))
 
 
 @wp.func
 def fold_rows(system: NormalEquations, lane: int):
     """Add ``system``'s partial rows into row 0 and zero them, one row a thread of the block (rows ``lane + 1,
-    lane + 1 + block_dim, …``), summed over the block with tiles (a block of one thread where there are none)."""
+    lane + 1 + block_dim, …``), summed over the block with tiles (a block of one thread where there are none);
+    returns row 0's new ``JᵀWJ`` and ``JᵀWr`` to every thread."""
+    H0 = system.H[0]  # read by every thread before the block's sums (a barrier) and thread 0's write
+    g0 = system.g[0]
     H, g, chi2, pairs = no_pairs()
     for r in range(lane + 1, system.H.shape[0], wp.block_dim()):
         H += system.H[r]
@@ -203,26 +239,49 @@ def fold_rows(system: NormalEquations, lane: int):
         chi2 += system.chi2[r]
         pairs += system.pairs[r]
         clear(system, r)
-    H_sum = wp.tile_sum(wp.tile(H, preserve_type=True))
-    g_sum = wp.tile_sum(wp.tile(g, preserve_type=True))
+    H_sum = wp.tile_sum(wp.tile(H, preserve_type=True))[0]
+    g_sum = wp.tile_sum(wp.tile(g, preserve_type=True))[0]
     chi2_sum = wp.tile_sum(wp.tile(chi2))
     pairs_sum = wp.tile_sum(wp.tile(pairs))
     if lane == 0:
-        system.H[0] = system.H[0] + H_sum[0]
-        system.g[0] = system.g[0] + g_sum[0]
+        system.H[0] = H0 + H_sum
+        system.g[0] = g0 + g_sum
         system.chi2[0] = system.chi2[0] + chi2_sum[0]
         system.pairs[0] = system.pairs[0] + pairs_sum[0]
+    return H0 + H_sum, g0 + g_sum
+
+
+@wp.func
+def factor_in_lanes(A: wp.spatial_matrixd, shift: wp.float64, lane: int):
+    """The two Cholesky factors a step needs, side by side in lanes 0 and 1 of the block (one after the other in a
+    block of one thread): ``A``'s own factor (lane 0's) and whether ``A − shift·I`` factors (every lane told)."""
+    L = A
+    ok = int(0)
+    for f in range(lane, 2, wp.block_dim()):
+        factor, success = cholesky_factor(A, wp.where(f == 0, wp.float64(0.0), shift))
+        if f == 0:
+            L = factor
+        elif success:
+            ok = 1
+    return L, wp.tile_max(wp.tile(ok))[0] == 1
 
 
 @wp.kernel
 def gauss_newton_step(run: GaussNewtonRun, rule: StopRule):
     """One block (a tiled launch of one block): the system's partial rows folded into row 0 (:func:`fold_rows`),
-    then, in thread 0, :func:`step_run` and ``active`` (the condition of a captured loop) cleared once it stops."""
+    ``A``'s factor and the rank proof's in two lanes at once (:func:`factor_in_lanes`), then, in thread 0, the rest of
+    :func:`step_run` (the same step) and ``active`` (the condition of a captured loop) cleared once it stops."""
     _, lane = wp.tid()
     if running(run):  # the same in every thread: they read it before thread 0 steps
-        fold_rows(run.system, lane)
+        A, b = fold_rows(run.system, lane)
+        shift = rank_shift(A, rule.rank_tol)
+        L, proven = factor_in_lanes(A, shift, lane)
         if lane == 0:
-            step_run(run, rule)
+            n = take_sums(run)
+            if n < rule.min_pairs or degenerate_unless(A, rule.rank_tol, shift, proven):
+                run.state[1] = DEGENERATE
+            else:
+                apply_step(run, rule, triangular_solves(L, -b))
     if lane == 0:
         run.active[0] = wp.where(running(run), 1, 0)
 
