@@ -147,6 +147,17 @@ def main() -> None:
                 tiled = wp.launch_tiled(steps.gauss_newton_step, dim=[1], device="cuda:0", record_cmd=True,
                                         inputs=[gn.buffers, rule], block_dim=block)
                 rows[f"start, system, step (block of {block})"] = in_graph(restart, system.launch, tiled.launch)
+            saved = gauss_newton.CUDA_PARTIAL_ROWS
+            for partial_rows in (32, 64):  # fewer partial rows: fewer to fold, more atomics at each address
+                gauss_newton.CUDA_PARTIAL_ROWS = partial_rows
+                other = gauss_newton.DeviceGaussNewton("cuda:0")
+                other_system = vmap.icp_launcher(scan, other)
+                other._transform.write(start[None])
+                other_step = wp.launch_tiled(steps.gauss_newton_step, dim=[1], device="cuda:0", record_cmd=True,
+                                             inputs=[other.buffers, rule], block_dim=steps.BLOCK_DIM)
+                rows[f"start, system, step ({partial_rows} partial rows)"] = in_graph(
+                    other._start.launch, other_system.launch, other_step.launch)
+            gauss_newton.CUDA_PARTIAL_ROWS = saved
     split = getattr(scan, "split", False)  # an earlier tree profiled as the baseline has no split searches
     print(f"launches on the last sweep's buffers ({m} source points, {vmap.num_voxels} voxels, "
           f"{vmap.num_surfels} surfels, split searches: {split}), each in a graph of {args.reps}:")
