@@ -12,9 +12,11 @@ import math
 
 import numpy as np
 import torch
+import warp as wp
 
 from . import _warp
 from ._limits import INDEX_LIMIT
+from .kernels import local_frame as K
 
 COORDINATE_LIMIT = 1e9  # metres: beyond any georeferenced frame (the Earth's radius is 6.4e6 m)
 
@@ -44,10 +46,20 @@ def centre(lo: list[float], hi: list[float]) -> list[float]:
     return [0.5 * (a + b) for a, b in zip(lo, hi, strict=True)]
 
 
-def local(points: torch.Tensor, origin: list[float] | torch.Tensor, dtype: torch.dtype = torch.float32):
-    """``points − origin`` computed in float64, returned contiguous in ``dtype``."""
-    o = _warp.to_device(origin, torch.float64, points.device)
-    return (points.double() - o).to(dtype).contiguous()
+def local(points: torch.Tensor, origin, dtype: torch.dtype = torch.float32,
+          out: torch.Tensor | None = None) -> torch.Tensor:
+    """``points [N, 3]`` (float32/float64) ``− origin`` (3 host values) computed in float64, in ``dtype`` (float32 or
+    float64), contiguous: a new tensor, or ``out`` (contiguous, ``[N, 3]`` of that dtype) written and returned."""
+    if out is None:
+        out = torch.empty(points.shape, dtype=dtype, device=points.device)
+    if points.shape[0]:
+        kernel = K.OVERLOADS[_warp.vec3_type(points.dtype), _warp.vec3_type(out.dtype)]
+        o = wp.vec3d(*(float(v) for v in np.ravel(origin)))
+        with _warp.scoped(points) as device:
+            wp.launch(kernel, points.shape[0], device=device,
+                      inputs=[_warp.to_arg(points, _warp.vec3_type(points.dtype)), o,
+                              _warp.to_arg(out, _warp.vec3_type(out.dtype))])
+    return out
 
 
 def translation(origin) -> np.ndarray:

@@ -9,7 +9,7 @@ import os
 import pytest
 import torch
 
-from kdd_warp.models.blocks import ResidualBlock, group_count, max_pool, nearest_upsample
+from kdd_warp.models.blocks import PaddedRows, ResidualBlock, group_count, masked_group_norm, max_pool, nearest_upsample
 from kdd_warp.models.kernel_points import kernel_points
 from kdd_warp.models.pyramid import PRESETS, build_pyramid
 from kdd_warp.models.tckdd import TCKDD
@@ -23,6 +23,33 @@ def scene(n=1500, seed=0, extent=(12.0, 12.0, 2.0)) -> torch.Tensor:
 @pytest.mark.parametrize(("channels", "groups"), [(64, 32), (2048, 32), (48, 24), (12, 12), (34, 17), (7, 7), (1, 1)])
 def test_group_count(channels, groups):
     assert group_count(channels) == groups
+
+
+@pytest.mark.parametrize("affine", [True, False])
+def test_masked_group_norm_equals_group_norm_of_the_real_rows(device, affine):
+    """The padded GroupNorm gives each sample's real rows what ``nn.GroupNorm`` (float64) gives the unpadded sample,
+    whatever the padding holds (large values, a far offset); padding rows come out finite; it refuses gradients."""
+    gen = torch.Generator().manual_seed(3)
+    samples, rows, real, channels = 3, 700, 517, 48
+    x = torch.randn(samples * rows, channels, generator=gen) * 2.0 + 5.0
+    x.view(samples, rows, channels)[:, real:] = 1e4 * torch.randn(samples, rows - real, channels, generator=gen)
+    norm = torch.nn.GroupNorm(group_count(channels), channels, affine=affine)
+    if affine:
+        with torch.no_grad():
+            norm.weight.copy_(torch.rand(channels, generator=gen) + 0.5)
+            norm.bias.copy_(torch.randn(channels, generator=gen))
+    reference = norm.double()
+    expected = [reference(x.view(samples, rows, channels)[s, :real].double().t()[None])[0].t() for s in range(samples)]
+    norm = norm.float().to(device)
+    with torch.no_grad():
+        got = masked_group_norm(norm, x.to(device), PaddedRows(samples, torch.tensor([real], device=device)[0]))
+    assert got.shape == x.shape and got.dtype == torch.float32 and torch.isfinite(got).all()
+    for s in range(samples):
+        torch.testing.assert_close(got.view(samples, rows, channels)[s, :real].cpu().double(), expected[s],
+                                   atol=2e-5, rtol=1e-5)
+    if affine:
+        with pytest.raises(ValueError, match="inference"):
+            masked_group_norm(norm, x.to(device), PaddedRows(samples, torch.tensor(real, device=device)))
 
 
 def test_max_pool_and_upsample():

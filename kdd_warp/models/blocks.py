@@ -18,8 +18,11 @@ import math
 from dataclasses import dataclass
 
 import torch
+import warp as wp
 from torch import nn
 
+from .. import _warp
+from ..kernels import group_norm as K
 from ..ops.kpconv import convolve
 
 NEGATIVE_SLOPE = 0.1
@@ -48,11 +51,10 @@ def make_norm(kind: str | None, channels: int) -> nn.Module:
 
 @dataclass(frozen=True)
 class PaddedRows:
-    """``samples`` equal consecutive samples of padded rows: in each, the rows where ``real`` (``[rows]`` bool) is
-    set, ``count`` of them (a float 0-d tensor, on the rows' device: a replayed graph reads it there)."""
+    """``samples`` equal consecutive samples of padded rows, the first ``count`` of each real (a 1-element int64
+    tensor on the rows' device: a replayed graph reads it there)."""
 
     samples: int
-    real: torch.Tensor
     count: torch.Tensor
 
 
@@ -70,18 +72,29 @@ def apply_norm(norm: nn.Module, x: torch.Tensor, samples: int | PaddedRows = 1) 
 
 
 def masked_group_norm(norm: nn.GroupNorm, x: torch.Tensor, rows: PaddedRows) -> torch.Tensor:
-    """``norm`` (a GroupNorm) of each sample of ``x [S·R, C]`` with its mean and biased variance over the real rows
-    of the sample (``rows.real [R]``), as ``nn.GroupNorm`` computes them over an unpadded sample."""
+    """``norm`` (a GroupNorm) of each sample of float32 ``x [S·R, C]`` with its mean and biased variance over the
+    sample's real rows, as ``nn.GroupNorm`` computes them over an unpadded sample (``kernels/group_norm.py``: four
+    launches). Inference only: no gradient flows through it (``ValueError`` where one is asked for)."""
+    if torch.is_grad_enabled() and (x.requires_grad or (norm.affine and norm.weight.requires_grad)):
+        raise ValueError("the padded GroupNorm is for inference: run the padded pass under torch.no_grad()")
     n, c = x.shape
-    groups = norm.num_groups
-    xs = x.reshape(rows.samples, n // rows.samples, groups, c // groups)
-    real = rows.real.view(1, -1, 1, 1)
-    count = rows.count * (c // groups)
-    mean = torch.where(real, xs, 0.0).sum((1, 3), keepdim=True) / count
-    centred = xs - mean
-    variance = torch.where(real, centred.square(), 0.0).sum((1, 3), keepdim=True) / count
-    y = (centred * torch.rsqrt(variance + norm.eps)).view(n, c)
-    return y * norm.weight + norm.bias if norm.affine else y
+    groups, per_sample = norm.num_groups, n // rows.samples
+    size = c // groups
+    y = torch.empty((n, c), dtype=torch.float32, device=x.device)
+    sums = torch.zeros((rows.samples, groups, 2), dtype=torch.float64, device=x.device)
+    stats = torch.empty((rows.samples, groups, 2), dtype=torch.float32, device=x.device)
+    affine = [norm.weight, norm.bias] if norm.affine else [x.new_empty(0)] * 2
+    count = rows.count.reshape(1)
+    with _warp.scoped(x) as device:
+        w_x, w_count, w_sums, w_stats = (_warp.to_warp(t) for t in (x.float(), count, sums, stats))
+        wp.launch(K.group_sums, (rows.samples, -(-per_sample // K.CHUNK), c), device=device,
+                  inputs=[w_x, w_count, per_sample, size, w_sums])
+        wp.launch(K.group_stats, (rows.samples, groups), device=device,
+                  inputs=[w_sums, w_count, size, float(norm.eps), w_stats])
+        wp.launch(K.normalize, (n, c), device=device,
+                  inputs=[w_x, w_stats, per_sample, size, *(_warp.to_warp(t.detach()) for t in affine),
+                          _warp.to_warp(y)])
+    return y
 
 
 class Same(nn.Identity):

@@ -137,8 +137,7 @@ class TCKDD(nn.Module):
         p = pyramid.points
         rows = [samples] * LEVELS
         if pyramid.real is not None:
-            rows = [PaddedRows(samples, torch.arange(p[level].shape[0] // samples, device=p[level].device)
-                               < pyramid.real[level], pyramid.real[level].float()) for level in range(LEVELS)]
+            rows = [PaddedRows(samples, pyramid.real[level]) for level in range(LEVELS)]
         x = torch.ones(p[0].shape[0], 1, device=p[0].device)
         skips = []
         for level, blocks in enumerate(self.encoder):

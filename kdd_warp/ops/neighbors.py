@@ -100,9 +100,9 @@ def _local_clouds(queries: torch.Tensor, supports: torch.Tensor, query_lengths: 
             continue
         lo, hi = box
         origin = _frame.centre(lo, hi)
-        s32[s0:s1] = _frame.local(supports[s0:s1], origin)
+        _frame.local(supports[s0:s1], origin, out=s32[s0:s1])
         if not same:
-            q32[q0:q1] = _frame.local(queries[q0:q1], origin)
+            _frame.local(queries[q0:q1], origin, out=q32[q0:q1])
         extents.append([b - a for a, b in zip(lo, hi, strict=True)])
     return q32, s32, extents
 

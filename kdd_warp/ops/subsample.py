@@ -151,12 +151,13 @@ def _read_sizes(rank: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, voxel_si
                 lengths: list[int]) -> tuple[torch.Tensor, int, list[int]]:
     """The call's one host read: the voxels per cloud (int64 ``[B]`` on the device, their total, and the same per
     cloud on the host), with the bounds checked (:func:`_check_extent`)."""
-    ends = _warp.to_device(offsets(lengths)[1:], torch.int64, rank.device)
-    summary = torch.cat([rank[ends].double(), lo.flatten().double(), hi.flatten().double()]).tolist()
+    one = len(lengths) == 1  # one cloud: its total is rank's last entry, on the device already (no copies)
+    ends = rank[-1:] if one else rank[_warp.to_device(offsets(lengths)[1:], torch.int64, rank.device)]
+    summary = torch.cat([ends.double(), lo.flatten().double(), hi.flatten().double()]).tolist()
     _check_extent(summary[len(lengths):], voxel_size, len(lengths))
     totals = [int(v) for v in summary[: len(lengths)]]
     voxels = [b - a for a, b in zip([0, *totals[:-1]], totals, strict=True)]
-    return _warp.to_device(voxels, torch.int64, rank.device), totals[-1], voxels
+    return ends if one else _warp.to_device(voxels, torch.int64, rank.device), totals[-1], voxels
 
 
 def voxel_counts(points: torch.Tensor, voxel_sizes: list[float]) -> list[int]:

@@ -28,7 +28,8 @@ from ..kernels import normal_equations
 MIN_PAIRS = 6  # fewer correspondences than unknowns: degenerate
 RANK_TOL = 1e-10  # smallest / largest eigenvalue of JᵀWJ below this: degenerate (e.g. one plane)
 CUDA_THREADS = 16384  # a system kernel's threads on CUDA at most (each reduces a strided subset of the pairs)
-CUDA_PARTIAL_ROWS = 128  # the rows they add into on CUDA (128 atomics per address at most), folded 4 per thread
+CUDA_PARTIAL_ROWS = 64  # the rows they add into on CUDA (256 atomics per address at most): a step folds 2 a lane
+# (128 rows took 2.2 µs more a step on the H100, 32 as long as 64: bench/gpu/profile_icp.py); fold_partials 4 a thread
 ROWS_PER_FOLD = 4
 SYSTEM_BLOCK_DIM = 256  # threads per block of a system launch on CUDA (a sweep's ~10 k threads: 40 blocks)
 STEPS_PER_TEST = 4  # iterations a captured loop body holds: the loop tests its flag (a node of its own) once a body;
