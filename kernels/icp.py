@@ -5,13 +5,17 @@ Rows, weights and the float64 reduction are :mod:`.normal_equations`'s; threads 
 arguments of their own, not struct fields: Warp specialises the strides of contiguous top-level arrays only.
 """
 
+from typing import Any
+
 import warp as wp
 
 from .cellgrid import NearestCache, NearestIndex, nearest_cached
 from .gauss_newton import GaussNewtonRun, running
-from .normal_equations import NormalEquations, add_pair, flush, no_pairs
+from .normal_equations import NormalEquations, add_pair, clear, flush, no_pairs
 
 wp.set_module_options({"enable_backward": False})
+
+FOLD_BLOCK_DIM = 256  # take_sums' block: the module's (a launch in another block size compiles the module again)
 
 
 @wp.func
@@ -24,25 +28,68 @@ def normal_of(normals: wp.array(dtype=wp.vec3d), has_normals: bool, j: int) -> w
 
 @wp.kernel
 def normal_equations(
-    src: wp.array(dtype=wp.vec3d),
-    tgt: wp.array(dtype=wp.vec3d),
-    normals: wp.array(dtype=wp.vec3d),
+    src: wp.array(dtype=Any),
+    tgt: wp.array(dtype=Any),
+    normals: wp.array(dtype=Any),
     transform: wp.mat44d,
     kernel: wp.float64,
     stride: int,
     out: NormalEquations,
+    bad: wp.array(dtype=wp.int32),
 ):
-    """Pairs ``(src[i], tgt[i])`` with normals per pair (an empty array: all point-to-point), Geman-McClure scale
-    ``kernel`` (m²)."""
+    """Pairs ``(src[i], tgt[i])`` (float32 or float64, taken to float64) with normals per pair (an empty array: all
+    point-to-point), Geman-McClure scale ``kernel`` (m²); ``bad[0]``, ``bad[1]``, ``bad[2]`` set where a source,
+    target or normal row holds NaN or inf (the op raises then, its sums unused)."""
     H, g, chi2, pairs = no_pairs()
     has_normals = normals.shape[0] > 0
     i = wp.tid()
     while i < src.shape[0]:
-        x = wp.transform_point(transform, src[i])
-        H, g, chi2 = add_pair(H, g, chi2, x, tgt[i], normal_of(normals, has_normals, i), kernel)
+        p = wp.vec3d(src[i])
+        q = wp.vec3d(tgt[i])
+        n = wp.vec3d()
+        if has_normals:
+            n = wp.vec3d(normals[i])
+        if not wp.isfinite(p):
+            bad[0] = 1
+        if not wp.isfinite(q):
+            bad[1] = 1
+        if not wp.isfinite(n):
+            bad[2] = 1
+        H, g, chi2 = add_pair(H, g, chi2, wp.transform_point(transform, p), q, n, kernel)
         pairs += 1
         i += stride
     flush(H, g, chi2, pairs, out, wp.tid())
+
+
+OVERLOADS = {vec: wp.overload(normal_equations, {
+    "src": wp.array(dtype=vec), "tgt": wp.array(dtype=vec), "normals": wp.array(dtype=vec), "transform": wp.mat44d,
+    "kernel": wp.float64, "stride": int, "out": NormalEquations, "bad": wp.array(dtype=wp.int32)})
+    for vec in (wp.vec3f, wp.vec3d)}  # by the pairs' type
+
+
+@wp.kernel
+def take_sums(system: NormalEquations, bad: wp.array(dtype=wp.int32), out: wp.array(dtype=wp.float64)):
+    """One block (a tiled launch): every row of ``system`` folded into ``out = [JᵀWJ (36, row major), JᵀWr (6), χ²,
+    bad (3)]``, then the rows and ``bad`` zeroed for the next system."""
+    _, lane = wp.tid()
+    H, g, chi2, _ = no_pairs()
+    for r in range(lane, system.H.shape[0], wp.block_dim()):
+        H += system.H[r]
+        g += system.g[r]
+        chi2 += system.chi2[r]
+        clear(system, r)
+    H_sum = wp.tile_sum(wp.tile(H, preserve_type=True))[0]
+    g_sum = wp.tile_sum(wp.tile(g, preserve_type=True))[0]
+    chi2_sum = wp.tile_sum(wp.tile(chi2))[0]
+    if lane == 0:
+        for j in range(6):
+            for k in range(6):
+                out[6 * j + k] = H_sum[j, k]
+            out[36 + j] = g_sum[j]
+        out[42] = chi2_sum
+        for j in range(3):
+            out[43 + j] = wp.float64(bad[j])
+            bad[j] = 0
 
 
 @wp.kernel

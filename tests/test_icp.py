@@ -88,6 +88,25 @@ def test_normal_equations_match_numpy(device, dtype):
             np.testing.assert_allclose(float(chi2), ref[2], rtol=1e-9)
 
 
+def test_normal_equations_name_non_finite_inputs_and_recover(device):
+    """NaN or inf in any input raises naming it (checked in the call's one host read, after the launches), and the
+    next call, on the buffers the failed one left, gives the reference's system; mixed float dtypes run in float64."""
+    src, T, tgt, normals = noisy_pairs(np.random.default_rng(8), 500, 10.0, 0.2, 1.0, 0.2)
+    s, t, nm = (torch.tensor(a, dtype=torch.float32, device=device) for a in (src, tgt, normals))
+    for name, bad in (("src_points", (s, t, nm)), ("tgt_points", (s, t, nm)), ("tgt_normals", (s, t, nm))):
+        inputs = [x.clone() for x in bad]
+        inputs[("src_points", "tgt_points", "tgt_normals").index(name)][7, 1] = float("nan" if name != "tgt_points"
+                                                                                      else "inf")
+        with pytest.raises(ValueError, match=f"{name} contains NaN or inf"):
+            icp_normal_equations(inputs[0], inputs[1], T, 0.5, inputs[2])
+        H, g, chi2 = icp_normal_equations(s, t, T, 0.5, nm.double())  # float32 points, float64 normals
+        ref = reference_normal_equations(s.double().cpu().numpy(), t.double().cpu().numpy(),
+                                         nm.double().cpu().numpy(), T, 0.5)
+        np.testing.assert_allclose(H.cpu().numpy(), ref[0], rtol=1e-9, atol=1e-9 * np.abs(ref[0]).max())
+        np.testing.assert_allclose(g.cpu().numpy(), ref[1], rtol=1e-9, atol=1e-9 * np.abs(ref[1]).max())
+        np.testing.assert_allclose(float(chi2), ref[2], rtol=1e-9)
+
+
 @pytest.mark.parametrize("threads, partial_rows", [(1, 0), (37, 5), (300, 128)])
 def test_partial_rows_fold_into_the_total(device, threads, partial_rows):
     """Threads adding into partial rows (CUDA's layout, here on any device and any thread count) then folded give
@@ -112,9 +131,11 @@ def test_partial_rows_fold_into_the_total(device, threads, partial_rows):
     out.H, out.g = _warp.to_warp(H, wp.spatial_matrixd), _warp.to_warp(g, wp.spatial_vectord)
     out.chi2, out.pairs = _warp.to_warp(chi2), _warp.to_warp(pairs)
     with _warp.scoped(s) as wdevice:
-        wp.launch(K.normal_equations, threads, device=wdevice,
+        bad = torch.zeros(3, dtype=torch.int32, device=device)
+        wp.launch(K.OVERLOADS[wp.vec3d], threads, device=wdevice,
                   inputs=[_warp.to_warp(s, wp.vec3d), _warp.to_warp(t, wp.vec3d), _warp.to_warp(nm, wp.vec3d),
-                          wp.mat44d(*T.ravel().tolist()), wp.float64(0.5), threads, out])
+                          wp.mat44d(*T.ravel().tolist()), wp.float64(0.5), threads, out, _warp.to_warp(bad)])
+        assert not bad.any()
         if partial_rows:
             assert int(pairs[0]) == 0 and int(pairs.sum()) == n
             wp.launch(NE.fold_partials, math.ceil(partial_rows / 4), device=wdevice, inputs=[out, 4])

@@ -8,6 +8,7 @@ residual (m²), so the kernel scale ``κ`` is a squared distance (m²): a pair's
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Callable
 from typing import NamedTuple
@@ -39,23 +40,55 @@ def _normals(normals: torch.Tensor | None, device: torch.device) -> wp.array:
                          wp.vec3d)
 
 
-def normal_equations(
-    src: torch.Tensor,
-    tgt: torch.Tensor,
-    normals: torch.Tensor | None,
-    transform: np.ndarray,
-    kernel_scale: float,
-) -> NormalEquations:
-    """Unchecked core of :func:`icp_normal_equations` (float64 ``[N, 3]`` contiguous inputs)."""
-    sums = SystemSums(src.device)
-    n = src.shape[0]
-    if n:
-        with _warp.scoped(src) as wdevice:
-            threads = system_threads(n, wdevice)
-            wp.launch(K.normal_equations, threads, device=wdevice,
-                      inputs=[_warp.to_warp(src, wp.vec3d), _warp.to_warp(tgt, wp.vec3d), _normals(normals, src.device),
-                              wp.mat44d(*transform.ravel().tolist()), wp.float64(kernel_scale), threads, sums.view])
-    return sums.totals()
+class _Workspace:
+    """A thread's zeroed sums and non-finite flags for :func:`normal_equations` on one device and stream (each call
+    leaves them zeroed: ``take_sums`` folds and clears them), with their kernel views."""
+
+    def __init__(self, device: torch.device):
+        self.sums = SystemSums(device)
+        self.bad = torch.zeros(3, dtype=torch.int32, device=device)
+        self.bad_view = _warp.to_warp(self.bad)
+
+
+_workspaces = threading.local()
+
+
+def _workspace(device: torch.device) -> _Workspace:
+    """This thread's :class:`_Workspace` for ``device`` and its current stream (a call on another stream, or from
+    another thread, never shares one with a call still in flight)."""
+    key = (device, torch._C._cuda_getCurrentRawStream(device.index) if device.type == "cuda" else 0)
+    known = getattr(_workspaces, "by_key", None)
+    if known is None:
+        known = _workspaces.by_key = {}
+    if key not in known:
+        known[key] = _Workspace(device)
+    return known[key]
+
+
+def normal_equations(src: torch.Tensor, tgt: torch.Tensor, normals: torch.Tensor | None, transform: np.ndarray,
+                     kernel_scale: float) -> tuple[NormalEquations, list[str]]:
+    """Unchecked core of :func:`icp_normal_equations` (contiguous ``[N, 3]`` inputs of one float dtype): the system,
+    and the names of the inputs holding NaN or inf (one host read, after the launches; none when ``N = 0``)."""
+    n, device = src.shape[0], src.device
+    if n == 0:
+        out = torch.zeros(43, dtype=torch.float64, device=device)
+        return NormalEquations(out[:36].view(6, 6), out[36:42], out[42]), []
+    out = torch.empty(46, dtype=torch.float64, device=device)
+    space = _workspace(device)
+    vec = _warp.vec3_type(src.dtype)
+    no_normals = torch.empty((0, 3), dtype=src.dtype, device=device)
+    with _warp.scoped(src) as wdevice:
+        threads = system_threads(n, wdevice)
+        wp.launch(K.OVERLOADS[vec], threads, device=wdevice,
+                  inputs=[_warp.to_arg(src, vec), _warp.to_arg(tgt, vec),
+                          _warp.to_arg(no_normals if normals is None else normals, vec),
+                          wp.mat44d(*transform.ravel().tolist()), wp.float64(kernel_scale), threads,
+                          space.sums.view, space.bad_view])
+        wp.launch_tiled(K.take_sums, dim=[1], device=wdevice, block_dim=K.FOLD_BLOCK_DIM,
+                        inputs=[space.sums.view, space.bad_view, _warp.to_arg(out)])
+    flags = out[43:].tolist()  # the one host read
+    bad = [name for name, flag in zip(("src_points", "tgt_points", "tgt_normals"), flags, strict=True) if flag]
+    return NormalEquations(out[:36].view(6, 6), out[36:42], out[42]), bad
 
 
 def icp_normal_equations(
@@ -89,13 +122,15 @@ def icp_normal_equations(
     if tgt_normals is not None:
         if tgt_normals.shape[0] != src_points.shape[0]:
             raise ValueError(f"tgt_normals has {tgt_normals.shape[0]} rows but src_points has {src_points.shape[0]}")
-        tgt_normals = tgt_normals.double().contiguous()
     T = check_transform("transform", transform)
     kernel_scale = check_positive("kernel_scale", kernel_scale)
-    finite = {"src_points": src_points, "tgt_points": tgt_points}
-    check_values(finite if tgt_normals is None else {**finite, "tgt_normals": tgt_normals})  # one host read
-    return normal_equations(src_points.double().contiguous(), tgt_points.double().contiguous(), tgt_normals, T,
-                            kernel_scale)
+    inputs = [src_points, tgt_points] + ([] if tgt_normals is None else [tgt_normals])
+    dtype = src_points.dtype if all(t.dtype == src_points.dtype for t in inputs) else torch.float64
+    src, tgt, normals = (None if t is None else t.to(dtype).contiguous() for t in (src_points, tgt_points, tgt_normals))
+    system, bad = normal_equations(src, tgt, normals, T, kernel_scale)  # the values checked in its one host read
+    if bad:
+        raise ValueError(f"{bad[0]} contains NaN or inf")
+    return system
 
 
 def _nearest(src: torch.Tensor, index: NearestIndex, T: np.ndarray, cache: NearestCache):
