@@ -4,7 +4,7 @@
 (``wp.rand_init(seed, hypothesis)``, so a hypothesis is the same on every device), rejects samples whose
 edge lengths disagree between the clouds, and fits a rigid transform by Kabsch in float64.
 ``score`` counts, per hypothesis, the correspondences within the inlier threshold (float32).
-``fit_moments`` turns the moments of a refined inlier set into a transform (one thread).
+``refine`` refits the best hypothesis on its inliers, every round in one block (no host read between).
 """
 
 import warp as wp
@@ -116,19 +116,101 @@ def score(
     counts[h] = n
 
 
-@wp.kernel
-def fit_moments(
-    src_mean: wp.array(dtype=wp.vec3d),
-    tgt_mean: wp.array(dtype=wp.vec3d),
-    cross_covariance: wp.array(dtype=wp.mat33d),
-    transform: wp.array(dtype=wp.mat44d),
-):
-    """The Kabsch transform of centred moments (one thread)."""
-    R = kabsch_rotation(cross_covariance[0])
-    t = tgt_mean[0] - R * src_mean[0]
-    transform[0] = wp.mat44d(
+REFINE_BLOCK_DIM = 256  # the refinement's one block: the module's block (another size compiles the module again)
+
+
+@wp.func
+def residual2(T: wp.mat44d, p: wp.vec3d, q: wp.vec3d) -> wp.float64:
+    """``|T·p − q|²`` in float64."""
+    return wp.length_sq(wp.transform_point(T, p) - q)
+
+
+@wp.func
+def inlier_count(src: wp.array(dtype=wp.vec3d), tgt: wp.array(dtype=wp.vec3d), T: wp.mat44d, threshold2: wp.float64,
+                 lane: int) -> int:
+    """Over the block (every lane calls it and gets the total): the rows with ``|T·p − q|² < threshold²``."""
+    n = int(0)
+    for i in range(lane, src.shape[0], wp.block_dim()):
+        if residual2(T, src[i], tgt[i]) < threshold2:
+            n += 1
+    return wp.tile_sum(wp.tile(n))[0]
+
+
+@wp.func
+def changed_rows(src: wp.array(dtype=wp.vec3d), tgt: wp.array(dtype=wp.vec3d), T: wp.mat44d, candidate: wp.mat44d,
+                 threshold2: wp.float64, lane: int) -> int:
+    """Over the block: the rows that are inliers of exactly one of ``T`` and ``candidate``."""
+    n = int(0)
+    for i in range(lane, src.shape[0], wp.block_dim()):
+        if (residual2(T, src[i], tgt[i]) < threshold2) != (residual2(candidate, src[i], tgt[i]) < threshold2):
+            n += 1
+    return wp.tile_sum(wp.tile(n))[0]
+
+
+@wp.func
+def kabsch_fit(src: wp.array(dtype=wp.vec3d), tgt: wp.array(dtype=wp.vec3d), T: wp.mat44d, threshold2: wp.float64,
+               lane: int) -> wp.mat44d:
+    """Over the block: the least-squares rigid transform of the rows that are inliers of ``T`` (every row where
+    ``threshold2`` is infinite), from their means and centred cross-covariance (Kabsch with Umeyama's sign)."""
+    zero = wp.float64(0.0)
+    s_sum = wp.vec3d()
+    t_sum = wp.vec3d()
+    n = int(0)
+    for i in range(lane, src.shape[0], wp.block_dim()):
+        if residual2(T, src[i], tgt[i]) < threshold2:
+            s_sum += src[i]
+            t_sum += tgt[i]
+            n += 1
+    count = wp.float64(wp.tile_sum(wp.tile(n))[0])
+    s_mean = wp.tile_sum(wp.tile(s_sum, preserve_type=True))[0] / count
+    t_mean = wp.tile_sum(wp.tile(t_sum, preserve_type=True))[0] / count
+    cross = wp.mat33d()
+    for i in range(lane, src.shape[0], wp.block_dim()):
+        if residual2(T, src[i], tgt[i]) < threshold2:
+            cross += wp.outer(src[i] - s_mean, tgt[i] - t_mean)
+    R = kabsch_rotation(wp.tile_sum(wp.tile(cross, preserve_type=True))[0])
+    t = t_mean - R * s_mean
+    return wp.mat44d(
         R[0, 0], R[0, 1], R[0, 2], t[0],
         R[1, 0], R[1, 1], R[1, 2], t[1],
         R[2, 0], R[2, 1], R[2, 2], t[2],
-        wp.float64(0.0), wp.float64(0.0), wp.float64(0.0), wp.float64(1.0),
-    )
+        zero, zero, zero, wp.float64(1.0),
+    )  # fmt: skip
+
+
+@wp.kernel
+def kabsch(src: wp.array(dtype=wp.vec3d), tgt: wp.array(dtype=wp.vec3d), transform: wp.array(dtype=wp.mat44d)):
+    """One block: the Kabsch transform of every row (``transform[0]``)."""
+    _, lane = wp.tid()
+    T = kabsch_fit(src, tgt, wp.identity(4, dtype=wp.float64), wp.float64(wp.inf), lane)
+    if lane == 0:
+        transform[0] = T
+
+
+@wp.kernel
+def refine(src: wp.array(dtype=wp.vec3d), tgt: wp.array(dtype=wp.vec3d), start: wp.array(dtype=wp.mat44d),
+           threshold2: wp.float64, iterations: int, transform: wp.array(dtype=wp.mat44d),
+           inliers: wp.array(dtype=wp.bool), count: wp.array(dtype=wp.int32)):
+    """One block: from ``start[0]``, up to ``iterations`` Kabsch refits on the inliers (at least 3), each accepted
+    only when its inlier set is at least as large (else the loop stops), the loop stopping once the set is unchanged;
+    the transform, its inlier mask and count out. Every lane computes the same totals, so the loop's tests agree."""
+    _, lane = wp.tid()
+    T = start[0]
+    n = inlier_count(src, tgt, T, threshold2, lane)
+    for _ in range(iterations):
+        if n < 3:
+            break
+        candidate = kabsch_fit(src, tgt, T, threshold2, lane)
+        candidate_n = inlier_count(src, tgt, candidate, threshold2, lane)
+        if candidate_n < n:
+            break
+        changed = changed_rows(src, tgt, T, candidate, threshold2, lane)
+        T = candidate
+        n = candidate_n
+        if changed == 0:
+            break
+    for i in range(lane, src.shape[0], wp.block_dim()):
+        inliers[i] = residual2(T, src[i], tgt[i]) < threshold2
+    if lane == 0:
+        transform[0] = T
+        count[0] = n

@@ -342,9 +342,10 @@ def test_refinement_never_accepts_a_shrinking_inlier_set(device):
     assert _inliers(start, src, tgt, threshold).sum() == 35
     assert _inliers(_numpy_kabsch(src, tgt), src, tgt, threshold).sum() == 30  # the refit a greedy loop would take
     s, t = _tensors(device, src, tgt)
-    transform, mask = ops_ransac.refine(torch.eye(4, dtype=torch.float64, device=device), s, t, threshold, 10)
+    transform, mask, count = ops_ransac.refine(torch.eye(4, dtype=torch.float64, device=device), s, t, threshold, 10)
     np.testing.assert_array_equal(transform.cpu().numpy(), start)
     np.testing.assert_array_equal(mask.cpu().numpy(), _inliers(start, src, tgt, threshold))
+    assert int(count) == 35
     corr = torch.arange(35, device=device)[:, None].repeat(1, 2)
     res = ransac_register(s, t, corr, n_hypotheses=2000, inlier_threshold=threshold, edge_length_ratio=0.0)
     assert res.converged and len(res.inliers) == 35

@@ -39,19 +39,24 @@ class Hypotheses(NamedTuple):
 
 
 class Refit(NamedTuple):
-    """``transform [4, 4]`` float64 and its ``inliers [C]`` bool mask over the correspondences."""
+    """``transform [4, 4]`` float64, its ``inliers [C]`` bool mask over the correspondences and their ``count``
+    (0-d int32), on the device."""
 
     transform: torch.Tensor
     inliers: torch.Tensor
+    count: torch.Tensor
 
 
 class RansacFit(NamedTuple):
-    """The outcome of :func:`ransac`: ``transform [4, 4]`` float64 (``None`` when nothing survived), ``inliers [C]``
-    bool mask over the correspondences, ``info`` (best hypothesis, its count, timings)."""
+    """The outcome of :func:`ransac`: ``transform`` 4×4 float64 numpy in the rows' frame (``None`` when nothing
+    survived), ``inliers [C]`` bool mask over the correspondences (device), their ``inlier_rmse``, ``info`` (best
+    hypothesis, its count, timings) and the inliers' ``count``."""
 
-    transform: torch.Tensor | None
+    transform: np.ndarray | None
     inliers: torch.Tensor
+    inlier_rmse: float
     info: dict
+    count: int = 0
 
 
 class MatchFit(NamedTuple):
@@ -129,15 +134,12 @@ def score_hypotheses(
 
 
 def kabsch(src: torch.Tensor, tgt: torch.Tensor) -> torch.Tensor:
-    """``[4, 4]`` float64 least-squares rigid transform mapping ``src`` rows onto ``tgt`` rows (float64)."""
-    src_mean, tgt_mean = src.mean(0, keepdim=True), tgt.mean(0, keepdim=True)
-    cross = ((src - src_mean).T @ (tgt - tgt_mean)).contiguous()
+    """``[4, 4]`` float64 least-squares rigid transform mapping ``src`` rows onto ``tgt`` rows (float64, contiguous):
+    one launch of one block."""
     transform = torch.empty((1, 4, 4), dtype=torch.float64, device=src.device)
     with _warp.scoped(src) as wdevice:
-        wp.launch(K.fit_moments, 1, device=wdevice, inputs=[
-            _warp.to_warp(src_mean.contiguous(), wp.vec3d), _warp.to_warp(tgt_mean.contiguous(), wp.vec3d),
-            _warp.to_warp(cross[None], wp.mat33d), _warp.to_warp(transform, wp.mat44d),
-        ])
+        wp.launch_tiled(K.kabsch, dim=[1], device=wdevice, block_dim=K.REFINE_BLOCK_DIM, inputs=[
+            _warp.to_warp(src, wp.vec3d), _warp.to_warp(tgt, wp.vec3d), _warp.to_warp(transform, wp.mat44d)])
     return transform[0]
 
 
@@ -145,49 +147,36 @@ def _residuals2(transform: torch.Tensor, src: torch.Tensor, tgt: torch.Tensor) -
     return (src @ transform[:3, :3].T + transform[:3, 3] - tgt).square().sum(1)
 
 
-def inlier_mask(transform: torch.Tensor, src: torch.Tensor, tgt: torch.Tensor, inlier_threshold: float) -> torch.Tensor:
-    """``[N]`` bool: the rows whose float64 residual under ``transform`` is below ``inlier_threshold``."""
-    return _residuals2(transform, src, tgt) < inlier_threshold**2
-
-
-def refine(
-    transform: torch.Tensor, src: torch.Tensor, tgt: torch.Tensor, inlier_threshold: float, iterations: int,
-    start: tuple[torch.Tensor, int] | None = None,
-) -> Refit:
-    """Refit (Kabsch) on the inliers, up to ``iterations`` times: a refit is accepted only when its inlier set is
-    at least as large (a refit that loses inliers is discarded and the loop stops), and the loop stops when the set
-    is unchanged. ``start``: ``transform``'s :func:`inlier_mask` and its count, when the caller has read it."""
-    if start is None:
-        mask = inlier_mask(transform, src, tgt, inlier_threshold)
-        start = mask, int(mask.sum()) if iterations else 0
-    mask, count = start
-    for _ in range(iterations):
-        if count < 3:
-            break
-        rows = torch.nonzero_static(mask, size=count)[:, 0]  # the count is known: no host read for the size
-        candidate = kabsch(src[rows], tgt[rows])
-        new_mask = inlier_mask(candidate, src, tgt, inlier_threshold)
-        new_count, changed = torch.stack([new_mask.sum(), (new_mask != mask).sum()]).tolist()  # one host read
-        if new_count < count:
-            break
-        transform, mask, count = candidate, new_mask, new_count
-        if not changed:
-            break
-    return Refit(transform, mask)
+def refine(transform: torch.Tensor, src: torch.Tensor, tgt: torch.Tensor, inlier_threshold: float,
+           iterations: int) -> Refit:
+    """Refit (Kabsch) on the inliers of the ``[4, 4]`` float64 device ``transform``, up to ``iterations`` times: a refit
+    is accepted only when its inlier set is at least as large (a refit that loses inliers is discarded and the loop
+    stops), and the loop stops when the set is unchanged. One launch of one block (``kernels/ransac.py``), no host
+    read: :class:`Refit` of device tensors."""
+    out = torch.empty((1, 4, 4), dtype=torch.float64, device=src.device)
+    inliers = torch.empty(src.shape[0], dtype=torch.bool, device=src.device)
+    count = torch.empty(1, dtype=torch.int32, device=src.device)
+    with _warp.scoped(src) as wdevice:
+        wp.launch_tiled(K.refine, dim=[1], device=wdevice, block_dim=K.REFINE_BLOCK_DIM, inputs=[
+            _warp.to_warp(src, wp.vec3d), _warp.to_warp(tgt, wp.vec3d),
+            _warp.to_warp(transform.reshape(1, 4, 4), wp.mat44d), wp.float64(inlier_threshold**2), int(iterations),
+            _warp.to_warp(out, wp.mat44d), _warp.to_warp(inliers), _warp.to_warp(count)])
+    return Refit(out[0], inliers, count[0])
 
 
 def ransac(
     src: torch.Tensor, tgt: torch.Tensor, n_hypotheses: int, sample_size: int, inlier_threshold: float,
     edge_ratio: float, seed: int, refine_iterations: int,
 ) -> RansacFit:
-    """RANSAC on matched point rows ``src[i] <-> tgt[i]`` (float64, already in a local frame).
+    """RANSAC on matched point rows ``src[i] <-> tgt[i]`` (float64, already in a local frame): the hypotheses drawn
+    and scored, the best refined on its inliers, and what the caller needs read in one host read.
 
     Returns a :class:`RansacFit`; its transform is ``None`` when no hypothesis survived or fewer than
     ``max(3, sample_size)`` correspondences were given.
     """
     info: dict = {"timings": {}}
     if src.shape[0] < max(3, sample_size):
-        return RansacFit(None, torch.zeros(src.shape[0], dtype=torch.bool, device=src.device), info)
+        return RansacFit(None, torch.zeros(src.shape[0], dtype=torch.bool, device=src.device), 0.0, info)
     t0 = time.perf_counter()
     _, rotations, translations, valid = hypothesize(src, tgt, n_hypotheses, sample_size, edge_ratio, seed)
     counts = score_hypotheses(rotations, translations, valid, src.float().contiguous(), tgt.float().contiguous(),
@@ -195,17 +184,18 @@ def ransac(
     best = torch.argmax(counts)  # the first maximum: ties go to the lowest hypothesis index
     start = torch.eye(4, dtype=torch.float64, device=src.device)
     start[:3, :3], start[:3, 3] = rotations[best], translations[best]
-    mask = inlier_mask(start, src, tgt, inlier_threshold)  # the refinement's start, read with the best
-    best, best_count, valid_count, count = torch.stack([best, counts[best].long(), valid.sum(),
-                                                        mask.sum()]).tolist()  # one host read
-    t2 = time.perf_counter()
-    info.update(best_hypothesis=best, best_count=best_count, valid_hypotheses=valid_count)
-    info["timings"]["hypotheses"] = t2 - t0  # drawn and scored: timed to the read (a sync between costs CUDA time)
-    if info["best_count"] == 0:
-        return RansacFit(None, torch.zeros(src.shape[0], dtype=torch.bool, device=src.device), info)
-    refit = refine(start, src, tgt, inlier_threshold, refine_iterations, (mask, count))
-    info["timings"]["refine"] = time.perf_counter() - t2
-    return RansacFit(refit.transform, refit.inliers, info)
+    t1 = time.perf_counter()
+    refit = refine(start, src, tgt, inlier_threshold, refine_iterations)
+    rmse = (torch.where(refit.inliers, _residuals2(refit.transform, src, tgt), 0.0).sum()
+            / refit.count.clamp(min=1)).sqrt()
+    found = torch.cat([torch.stack([best, counts[best].long(), valid.sum(), refit.count.long()]).double(), rmse[None],
+                       refit.transform.flatten()]).cpu().numpy()  # the one host read
+    best_count = int(found[1])
+    info.update(best_hypothesis=int(found[0]), best_count=best_count, valid_hypotheses=int(found[2]))
+    info["timings"].update(hypotheses=t1 - t0, refine=time.perf_counter() - t1)  # queued; refine: to the read
+    if best_count == 0:
+        return RansacFit(None, torch.zeros(src.shape[0], dtype=torch.bool, device=src.device), 0.0, info)
+    return RansacFit(found[5:].reshape(4, 4), refit.inliers, float(found[4]), info, int(found[3]))
 
 
 def ransac_matches(
@@ -221,15 +211,10 @@ def ransac_matches(
         _frame.centre(*box) for box in _frame.many_bounds([src, tgt], ["src_points", "tgt_points"]))
     src, tgt = _frame.local(src, o_src, torch.float64), _frame.local(tgt, o_tgt, torch.float64)
     fit = ransac(src, tgt, n_hypotheses, sample_size, inlier_threshold, edge_ratio, seed, refine_iterations)
-    if fit.transform is None:
+    if fit.transform is None or fit.count < 3:
         return MatchFit(None, fit.inliers, 0.0, fit.info)
-    count = fit.inliers.sum()
-    rmse = (torch.where(fit.inliers, _residuals2(fit.transform, src, tgt), 0.0).sum() / count).sqrt()
-    found = torch.cat([count[None].double(), rmse[None], fit.transform.flatten()]).cpu().numpy()
-    if found[0] < 3:  # one host read: the inliers, their RMSE and the transform
-        return MatchFit(None, fit.inliers, 0.0, fit.info)
-    T = _frame.translation(o_tgt) @ found[2:].reshape(4, 4) @ _frame.translation(-np.asarray(o_src))
-    return MatchFit(T, fit.inliers, float(found[1]), fit.info)
+    T = _frame.translation(o_tgt) @ fit.transform @ _frame.translation(-np.asarray(o_src))
+    return MatchFit(T, fit.inliers, fit.inlier_rmse, fit.info)
 
 
 def ransac_register(
