@@ -112,11 +112,11 @@ def _describe_fpfh(points: torch.Tensor, voxel: float, viewpoint: tuple[float, f
 def _describe_tckdd(points: torch.Tensor, weights: Path) -> Features:
     """The ``TCKDD_KEYPOINTS`` most salient points of the network's own level-0 grid of ``points`` and their
     descriptors (the checkpoint loaded once per process and device, averaged over its own rotations)."""
-    from .models.keypoints import select_keypoints
+    from .models.keypoints import keypoint_rows
     from .models.tckdd import load_cached
 
     level0, descriptors, saliency = load_cached(weights, points.device).describe(points)
-    rows = select_keypoints(level0, saliency, min(TCKDD_KEYPOINTS, level0.shape[0]))
+    rows = keypoint_rows(level0, saliency, min(TCKDD_KEYPOINTS, level0.shape[0]))  # the network's outputs: no read
     return Features(level0[rows], descriptors[rows])
 
 

@@ -85,11 +85,18 @@ def select_keypoints(
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     seed = check_int("seed", seed, 0, 2**63 - 1)
     radius = None if nms_radius is None else check_positive("nms_radius", nms_radius)
+    if method.startswith("nms") and radius is None:
+        raise ValueError(f"method {method!r} needs nms_radius > 0")
+    return keypoint_rows(points, saliency, n, method, radius, seed)
+
+
+def keypoint_rows(points: torch.Tensor, saliency: torch.Tensor, n: int, method: str = "sort",
+                  nms_radius: float | None = None, seed: int = 0) -> torch.Tensor:
+    """Unchecked core of :func:`select_keypoints` (finite inputs, an NMS method with its radius): no host read
+    for ``"sort"`` and ``"prob"`` (the odometry's front-end takes it on the network's own outputs)."""
     candidates = torch.arange(points.shape[0], device=points.device)
     if method.startswith("nms"):
-        if radius is None:
-            raise ValueError(f"method {method!r} needs nms_radius > 0")
-        candidates = local_minima(points, saliency, radius)
+        candidates = local_minima(points, saliency, nms_radius)
     score = saliency[candidates]
     n = min(n, candidates.numel())
     if method.endswith("prob"):

@@ -146,9 +146,9 @@ class TCKDDFrontEnd(FrontEnd):
 
     def select(self, level0: torch.Tensor, descriptors: torch.Tensor, saliency: torch.Tensor) -> TCKDDFeatures:
         """The :class:`TCKDDFeatures` of a described sweep: its ``tckdd_keypoints`` most salient level-0 points."""
-        from ..models.keypoints import select_keypoints
+        from ..models.keypoints import keypoint_rows
 
-        rows = select_keypoints(level0, saliency, min(self.config.tckdd_keypoints, level0.shape[0]))
+        rows = keypoint_rows(level0, saliency, min(self.config.tckdd_keypoints, level0.shape[0]))  # no host read
         return TCKDDFeatures(level0[rows], descriptors[rows], level0, saliency)
 
     def saliency(self) -> tuple[torch.Tensor, torch.Tensor]:

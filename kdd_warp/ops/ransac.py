@@ -181,14 +181,15 @@ def ransac(
     _, rotations, translations, valid = hypothesize(src, tgt, n_hypotheses, sample_size, edge_ratio, seed)
     counts = score_hypotheses(rotations, translations, valid, src.float().contiguous(), tgt.float().contiguous(),
                               inlier_threshold)
-    best = torch.argmax(counts)  # the first maximum: ties go to the lowest hypothesis index
-    start = torch.eye(4, dtype=torch.float64, device=src.device)
-    start[:3, :3], start[:3, 3] = rotations[best], translations[best]
+    best = torch.argmax(counts).view(1)  # the first maximum: ties go to the lowest hypothesis index
+    start = torch.eye(4, dtype=torch.float64, device=src.device)  # (indexed by a 1-element tensor: a 0-d one is
+    start[:3, :3], start[:3, 3] = rotations[best][0], translations[best][0]  # read to the host, a sync each)
     t1 = time.perf_counter()
     refit = refine(start, src, tgt, inlier_threshold, refine_iterations)
     rmse = (torch.where(refit.inliers, _residuals2(refit.transform, src, tgt), 0.0).sum()
             / refit.count.clamp(min=1)).sqrt()
-    found = torch.cat([torch.stack([best, counts[best].long(), valid.sum(), refit.count.long()]).double(), rmse[None],
+    found = torch.cat([torch.cat([best, counts[best].long(), valid.sum()[None], refit.count.long()[None]]).double(),
+                       rmse[None],
                        refit.transform.flatten()]).cpu().numpy()  # the one host read
     best_count = int(found[1])
     info.update(best_hypothesis=int(found[0]), best_count=best_count, valid_hypotheses=int(found[2]))
