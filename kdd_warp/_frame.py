@@ -53,12 +53,11 @@ def local(points: torch.Tensor, origin, dtype: torch.dtype = torch.float32,
     if out is None:
         out = torch.empty(points.shape, dtype=dtype, device=points.device)
     if points.shape[0]:
-        kernel = K.OVERLOADS[_warp.vec3_type(points.dtype), _warp.vec3_type(out.dtype)]
+        source, target = _warp.vec3_type(points.dtype), _warp.vec3_type(out.dtype)
         o = wp.vec3d(*(float(v) for v in np.ravel(origin)))
         with _warp.scoped(points) as device:
-            wp.launch(kernel, points.shape[0], device=device,
-                      inputs=[_warp.to_arg(points, _warp.vec3_type(points.dtype)), o,
-                              _warp.to_arg(out, _warp.vec3_type(out.dtype))])
+            wp.launch(K.OVERLOADS[source, target], points.shape[0], device=device,
+                      inputs=[_warp.to_arg(points, source), o, _warp.to_arg(out, target)])
     return out
 
 

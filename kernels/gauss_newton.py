@@ -17,7 +17,7 @@ EXHAUSTED (``max_iterations`` reached).
 import warp as wp
 
 from .linalg import se3_exp
-from .normal_equations import NormalEquations, clear, no_pairs
+from .normal_equations import NormalEquations, block_sums, clear
 
 BLOCK_DIM = 32  # the module's block: the step folds the partial rows in one warp, 4 rows a lane (on the H100 a step
 # took 13.6 µs so against 16.2 µs in a block of 256 and 14.7 in one of 128, a row a thread: bench/gpu/profile_icp.py).
@@ -232,22 +232,12 @@ def fold_rows(system: NormalEquations, lane: int):
     returns row 0's new ``JᵀWJ`` and ``JᵀWr`` to every thread."""
     H0 = system.H[0]  # read by every thread before the block's sums (a barrier) and thread 0's write
     g0 = system.g[0]
-    H, g, chi2, pairs = no_pairs()
-    for r in range(lane + 1, system.H.shape[0], wp.block_dim()):
-        H += system.H[r]
-        g += system.g[r]
-        chi2 += system.chi2[r]
-        pairs += system.pairs[r]
-        clear(system, r)
-    H_sum = wp.tile_sum(wp.tile(H, preserve_type=True))[0]
-    g_sum = wp.tile_sum(wp.tile(g, preserve_type=True))[0]
-    chi2_sum = wp.tile_sum(wp.tile(chi2))
-    pairs_sum = wp.tile_sum(wp.tile(pairs))
+    H_sum, g_sum, chi2_sum, pairs_sum = block_sums(system, 1, lane)
     if lane == 0:
         system.H[0] = H0 + H_sum
         system.g[0] = g0 + g_sum
-        system.chi2[0] = system.chi2[0] + chi2_sum[0]
-        system.pairs[0] = system.pairs[0] + pairs_sum[0]
+        system.chi2[0] = system.chi2[0] + chi2_sum
+        system.pairs[0] = system.pairs[0] + pairs_sum
     return H0 + H_sum, g0 + g_sum
 
 

@@ -11,7 +11,7 @@ import warp as wp
 
 from .cellgrid import NearestCache, NearestIndex, nearest_cached
 from .gauss_newton import GaussNewtonRun, running
-from .normal_equations import NormalEquations, add_pair, clear, flush, no_pairs
+from .normal_equations import NormalEquations, add_pair, block_sums, flush, no_pairs
 
 wp.set_module_options({"enable_backward": False})
 
@@ -72,15 +72,7 @@ def take_sums(system: NormalEquations, bad: wp.array(dtype=wp.int32), out: wp.ar
     """One block (a tiled launch): every row of ``system`` folded into ``out = [JᵀWJ (36, row major), JᵀWr (6), χ²,
     bad (3)]``, then the rows and ``bad`` zeroed for the next system."""
     _, lane = wp.tid()
-    H, g, chi2, _ = no_pairs()
-    for r in range(lane, system.H.shape[0], wp.block_dim()):
-        H += system.H[r]
-        g += system.g[r]
-        chi2 += system.chi2[r]
-        clear(system, r)
-    H_sum = wp.tile_sum(wp.tile(H, preserve_type=True))[0]
-    g_sum = wp.tile_sum(wp.tile(g, preserve_type=True))[0]
-    chi2_sum = wp.tile_sum(wp.tile(chi2))[0]
+    H_sum, g_sum, chi2_sum, _ = block_sums(system, 0, lane)
     if lane == 0:
         for j in range(6):
             for k in range(6):

@@ -111,6 +111,22 @@ def flush(H: wp.spatial_matrixd, g: wp.spatial_vectord, chi2: wp.float64, pairs:
     wp.atomic_add(out.pairs, row, pairs)
 
 
+@wp.func
+def block_sums(system: NormalEquations, first: int, lane: int):
+    """The sums of ``system``'s rows ``first, first + 1, …`` over the block, every thread told, each row zeroed once
+    read (thread ``lane`` reads rows ``first + lane, first + lane + block_dim, …``; tiles add the threads' shares):
+    ``(H, g, χ², pairs)``. Every thread of the block must call it."""
+    H, g, chi2, pairs = no_pairs()
+    for r in range(first + lane, system.H.shape[0], wp.block_dim()):
+        H += system.H[r]
+        g += system.g[r]
+        chi2 += system.chi2[r]
+        pairs += system.pairs[r]
+        clear(system, r)
+    return (wp.tile_sum(wp.tile(H, preserve_type=True))[0], wp.tile_sum(wp.tile(g, preserve_type=True))[0],
+            wp.tile_sum(wp.tile(chi2))[0], wp.tile_sum(wp.tile(pairs))[0])
+
+
 @wp.kernel
 def fold_partials(out: NormalEquations, rows_per_thread: int):
     """Thread ``k`` adds partial rows ``1 + k·rows_per_thread …`` into row 0 and zeroes them."""

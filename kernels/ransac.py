@@ -137,14 +137,19 @@ def inlier_count(src: wp.array(dtype=wp.vec3d), tgt: wp.array(dtype=wp.vec3d), T
 
 
 @wp.func
-def changed_rows(src: wp.array(dtype=wp.vec3d), tgt: wp.array(dtype=wp.vec3d), T: wp.mat44d, candidate: wp.mat44d,
-                 threshold2: wp.float64, lane: int) -> int:
-    """Over the block: the rows that are inliers of exactly one of ``T`` and ``candidate``."""
+def compared_inliers(src: wp.array(dtype=wp.vec3d), tgt: wp.array(dtype=wp.vec3d), T: wp.mat44d, candidate: wp.mat44d,
+                     threshold2: wp.float64, lane: int):
+    """Over the block, in one pass: the inliers of ``candidate`` and the rows that are inliers of exactly one of
+    ``T`` and ``candidate``."""
     n = int(0)
+    changed = int(0)
     for i in range(lane, src.shape[0], wp.block_dim()):
-        if (residual2(T, src[i], tgt[i]) < threshold2) != (residual2(candidate, src[i], tgt[i]) < threshold2):
+        inlier = residual2(candidate, src[i], tgt[i]) < threshold2
+        if inlier:
             n += 1
-    return wp.tile_sum(wp.tile(n))[0]
+        if inlier != (residual2(T, src[i], tgt[i]) < threshold2):
+            changed += 1
+    return wp.tile_sum(wp.tile(n))[0], wp.tile_sum(wp.tile(changed))[0]
 
 
 @wp.func
@@ -201,10 +206,9 @@ def refine(src: wp.array(dtype=wp.vec3d), tgt: wp.array(dtype=wp.vec3d), start: 
         if n < 3:
             break
         candidate = kabsch_fit(src, tgt, T, threshold2, lane)
-        candidate_n = inlier_count(src, tgt, candidate, threshold2, lane)
+        candidate_n, changed = compared_inliers(src, tgt, T, candidate, threshold2, lane)
         if candidate_n < n:
             break
-        changed = changed_rows(src, tgt, T, candidate, threshold2, lane)
         T = candidate
         n = candidate_n
         if changed == 0:

@@ -299,24 +299,33 @@ def test_cached_icp_system_equals_uncached(device, motion, split):
     m.insert(torch.tensor(pts, device=device))
     source = torch.tensor(np.concatenate([rng.uniform(-4, 16, (800, 3)), pts[:300]]), dtype=torch.float32,
                           device=device)
+    from kdd_warp.structures.voxel_map import ScanInputs
+
+    assert_steps_match_uncached(m, source, ScanInputs(device, split=split), motion, rng, 8)
+
+
+def assert_steps_match_uncached(m: VoxelHashMap, source: torch.Tensor, inputs, motion: str, rng, steps: int) -> None:
+    """``inputs`` (a :class:`ScanInputs`, loaded with ``source`` once: a cache carries over the steps) gives, at each
+    step's transform (``"converging"`` or ``"jumps"``), the pairs of a fresh uncached in-thread system of the same
+    source, and its sums to 1e-12."""
     from kdd_warp.structures.gauss_newton import DeviceGaussNewton
     from kdd_warp.structures.voxel_map import ScanInputs
 
-    gn, inputs = DeviceGaussNewton(device), ScanInputs(device, split=split)
-    inputs.load(source, 0.9, 0.1, 1.0)  # once: the cache carries over the steps
-    cached_launch = m.icp_launcher(inputs, gn).launch
-    fresh_gn, fresh_inputs = DeviceGaussNewton(device), ScanInputs(device, cached=False, split=False)
-    fresh_inputs.load(source, 0.9, 0.1, 1.0)
-    fresh_launch = m.icp_launcher(fresh_inputs, fresh_gn).launch
-    for step in range(8):
+    runs = [(DeviceGaussNewton(m.device), inputs), (DeviceGaussNewton(m.device), ScanInputs(m.device, cached=False,
+                                                                                             split=False))]
+    launches = []
+    for gn, loaded in runs:
+        loaded.load(source, 0.9, 0.1, 1.0)
+        launches.append(m.icp_launcher(loaded, gn).launch)
+    for step in range(steps):
         if motion == "converging":
             xi = np.array([0.3, -0.2, 0.1, 0.02, 0.03, -0.02]) * 0.3**step
         else:
             xi = rng.normal(0, 0.4, 6) * np.array([1, 1, 1, 0.1, 0.1, 0.1])
         T = m.local_pose(se3_exp(xi))
-        cached, fresh = gn.evaluate(cached_launch, T), fresh_gn.evaluate(fresh_launch, T)
-        assert cached[3] == fresh[3] > 0
-        for a, b in zip(cached[:3], fresh[:3], strict=True):
+        tested, fresh = (gn.evaluate(launch, T) for (gn, _), launch in zip(runs, launches, strict=True))
+        assert tested[3] == fresh[3] > 0
+        for a, b in zip(tested[:3], fresh[:3], strict=True):
             torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12 * float(b.abs().max()))
 
 

@@ -9,11 +9,9 @@ import torch
 import warp as wp
 from kdd_warp.kernels import voxel_map as VM
 from kdd_warp.kernels import voxel_search as VS
-from test_voxel_map import planar_voxels
+from test_voxel_map import assert_steps_match_uncached, planar_voxels
 
 from kdd_warp import _warp
-from kdd_warp.se3 import se3_exp
-from kdd_warp.structures.gauss_newton import DeviceGaussNewton
 from kdd_warp.structures.voxel_map import ScanInputs, VoxelHashMap
 
 wp.set_module_options({"enable_backward": False, "block_dim": VS.BLOCK_DIM})
@@ -100,20 +98,6 @@ def test_split_system_equals_in_thread_one(blocks, motion):
     rng = np.random.default_rng(3)
     source = torch.tensor(np.concatenate([rng.uniform(-4, 12, (400, 3)), queries[-200:]]), dtype=torch.float32,
                           device=device)
-    runs = [(DeviceGaussNewton(device), ScanInputs(device, cached=cached, split=split))
-            for cached, split in ((True, True), (False, False))]
-    launches = []
-    for gn, inputs in runs:
-        inputs.load(source, 0.9, 0.1, 1.0)
-        launches.append(m.icp_launcher(inputs, gn).launch)
-    assert runs[0][1].split_searches and not runs[1][1].split_searches
-    for step in range(5):
-        if motion == "converging":
-            xi = np.array([0.3, -0.2, 0.1, 0.02, 0.03, -0.02]) * 0.3**step
-        else:
-            xi = rng.normal(0, 0.4, 6) * np.array([1, 1, 1, 0.1, 0.1, 0.1])
-        T = m.local_pose(se3_exp(xi))
-        split, single = (gn.evaluate(launch, T) for (gn, _), launch in zip(runs, launches, strict=True))
-        assert split[3] == single[3] > 0
-        for a, b in zip(split[:3], single[:3], strict=True):
-            torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12 * float(b.abs().max()))
+    inputs = ScanInputs(device, split=True)
+    assert_steps_match_uncached(m, source, inputs, motion, rng, 5)
+    assert inputs.split_searches

@@ -41,8 +41,8 @@ def _normals(normals: torch.Tensor | None, device: torch.device) -> wp.array:
 
 
 class _Workspace:
-    """A thread's zeroed sums and non-finite flags for :func:`normal_equations` on one device and stream (each call
-    leaves them zeroed: ``take_sums`` folds and clears them), with their kernel views."""
+    """A thread's zeroed sums and non-finite flags for :func:`normal_equations` on one device (each call leaves them
+    zeroed: ``take_sums`` folds and clears them), with their kernel views."""
 
     def __init__(self, device: torch.device):
         self.sums = SystemSums(device)
@@ -54,15 +54,14 @@ _workspaces = threading.local()
 
 
 def _workspace(device: torch.device) -> _Workspace:
-    """This thread's :class:`_Workspace` for ``device`` and its current stream (a call on another stream, or from
-    another thread, never shares one with a call still in flight)."""
-    key = (device, torch._C._cuda_getCurrentRawStream(device.index) if device.type == "cuda" else 0)
-    known = getattr(_workspaces, "by_key", None)
+    """This thread's :class:`_Workspace` for ``device``: a call's last use of it is done when the call returns (its
+    read waits for it, whatever the stream), so only calls from other threads could overlap it."""
+    known = getattr(_workspaces, "by_device", None)
     if known is None:
-        known = _workspaces.by_key = {}
-    if key not in known:
-        known[key] = _Workspace(device)
-    return known[key]
+        known = _workspaces.by_device = {}
+    if device not in known:
+        known[device] = _Workspace(device)
+    return known[device]
 
 
 def normal_equations(src: torch.Tensor, tgt: torch.Tensor, normals: torch.Tensor | None, transform: np.ndarray,
