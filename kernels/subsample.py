@@ -5,6 +5,9 @@ voxel (from the cloud's lower bound, on the device), and the point is taken rela
 (float64), so nothing depends on the distance to the world origin; the key packs that offset (the op refuses
 extents that would alias). Output voxels are ordered by their first point, which makes the result deterministic
 whatever the thread schedule. Point indices are global rows of the stacked batch; each cloud has its own table.
+Each kernel also takes ``limit`` (int64): empty, every launched row is a point; one entry, rows from ``limit[0]`` on
+are padding that the kernel skips (a buffer's capacity launched, its point count on the device: the padded TCKDD
+pyramid, ``kdd_warp.models.padded``).
 """
 
 from typing import Any, NamedTuple
@@ -28,6 +31,12 @@ class Members:
 
 
 @wp.func
+def beyond(limit: wp.array(dtype=wp.int64), i: int) -> bool:
+    """Whether row ``i`` is padding (past the device count ``limit[0]``, when there is one)."""
+    return limit.shape[0] > 0 and wp.int64(i) >= limit[0]
+
+
+@wp.func
 def corner_of(lowest: wp.vec3l, voxel: wp.float64) -> wp.vec3d:
     """The world corner of voxel ``lowest``."""
     return wp.vec3d(wp.float64(lowest[0]), wp.float64(lowest[1]), wp.float64(lowest[2])) * voxel
@@ -43,11 +52,14 @@ def insert_points(
     table: FirstPoints,
     cells: wp.array(dtype=wp.vec3l),
     local: wp.array(dtype=wp.vec3d),
+    limit: wp.array(dtype=wp.int64),
 ):
     """Point ``offset + i`` of cloud ``cloud`` (lower bound ``lower[cloud]``): its voxel relative to the cloud's
     lowest voxel, where ``local`` is non-empty its coordinates relative to that voxel's corner, and its insertion
     into the cloud's first-point table (global point index)."""
     i = offset + wp.tid()
+    if beyond(limit, i):
+        return
     p = wp.vec3d(points[i])
     lowest = voxel_coord(wp.vec3d(lower[cloud]), voxel)
     c = voxel_coord(p, voxel) - lowest
@@ -58,9 +70,15 @@ def insert_points(
 
 
 @wp.kernel
-def mark_first(table: FirstPoints, offset: int, flags: wp.array(dtype=wp.int32), first_of: wp.array(dtype=wp.int32)):
-    """For point ``offset + i`` of the table's cloud: the first point of its voxel, and whether it is that point."""
+def mark_first(table: FirstPoints, offset: int, flags: wp.array(dtype=wp.int32), first_of: wp.array(dtype=wp.int32),
+               limit: wp.array(dtype=wp.int64)):
+    """For point ``offset + i`` of the table's cloud: the first point of its voxel, and whether it is that point
+    (padding rows: not, and their own)."""
     i = offset + wp.tid()
+    if beyond(limit, i):
+        first_of[i] = i
+        flags[i] = 0
+        return
     f = table.first[table.slot[i]]
     first_of[i] = f
     flags[i] = wp.where(f == i, 1, 0)
@@ -72,10 +90,13 @@ def assign_rows(
     rank: wp.array(dtype=wp.int64),
     inverse: wp.array(dtype=wp.int64),
     first_points: wp.array(dtype=wp.int64),
+    limit: wp.array(dtype=wp.int64),
 ):
     """``inverse[i]``: the output row of point i's voxel, ``rank[f] - 1`` (``rank`` the inclusive count of first
     points) for its first point ``f``; each voxel's first point lands at its row of ``first_points``."""
     i = wp.tid()
+    if beyond(limit, i):
+        return
     f = first_of[i]
     row = rank[f] - wp.int64(1)
     inverse[i] = row
@@ -86,11 +107,13 @@ def assign_rows(
 @wp.kernel
 def accumulate_offsets(
     members: Members, first_of: wp.array(dtype=wp.int32), sums: wp.array(dtype=wp.vec3),
-    counts: wp.array(dtype=wp.float32)
+    counts: wp.array(dtype=wp.float32), limit: wp.array(dtype=wp.int64)
 ):
     """Sum ``p - anchor`` per voxel in float32 (the anchor is the voxel's first point: the offsets are within a
     voxel, so the float32 sums stay small and precise)."""
     i = wp.tid()
+    if beyond(limit, i):
+        return
     row = int(members.inverse[i])
     wp.atomic_add(sums, row, wp.vec3(members.points[i] - members.points[first_of[i]]))
     wp.atomic_add(counts, row, 1.0)
@@ -106,12 +129,15 @@ def finish_barycenter(
     sums: wp.array(dtype=wp.vec3),
     counts: wp.array(dtype=wp.float32),
     out: wp.array(dtype=Any),
+    limit: wp.array(dtype=wp.int64),
 ):
     """For each first point ``offset + i`` of cloud ``cloud``: its voxel's barycentre, in world coordinates and
-    the output dtype."""
+    the output dtype (a voxel past ``out``'s rows, when the voxels outgrow a capacity, is not written)."""
     i = offset + wp.tid()
-    if first_of[i] == i:
-        row = int(members.inverse[i])
+    if beyond(limit, i):
+        return
+    row = int(members.inverse[i])
+    if first_of[i] == i and row < out.shape[0]:
         local = members.points[i] + wp.vec3d(sums[row] / counts[row])
         world = local + corner_of(voxel_coord(wp.vec3d(lower[cloud]), members.voxel), members.voxel)
         out[row] = type(out[row])(world)
@@ -170,10 +196,11 @@ def _declare_overloads() -> dict:
         overloads[vec] = Overloads(
             wp.overload(insert_points, {"points": points, "offset": int, "lower": points, "cloud": int,
                                         "voxel": wp.float64, "table": FirstPoints, "cells": wp.array(dtype=wp.vec3l),
-                                        "local": wp.array(dtype=wp.vec3d)}),
+                                        "local": wp.array(dtype=wp.vec3d), "limit": wp.array(dtype=wp.int64)}),
             wp.overload(finish_barycenter, {"members": Members, "offset": int, "lower": points, "cloud": int,
                                             "first_of": wp.array(dtype=wp.int32), "sums": wp.array(dtype=wp.vec3),
-                                            "counts": wp.array(dtype=wp.float32), "out": points}),
+                                            "counts": wp.array(dtype=wp.float32), "out": points,
+                                            "limit": wp.array(dtype=wp.int64)}),
             wp.overload(count_voxels, {"points": points, "lower": points, "voxels": wp.array(dtype=wp.float64),
                                        "keys": wp.array2d(dtype=wp.int64), "counts": wp.array(dtype=wp.int32)}))
     return overloads

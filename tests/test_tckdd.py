@@ -217,9 +217,9 @@ def test_padded_pyramid_gives_the_unpadded_outputs(device, rotations):
 
 @pytest.mark.parametrize("rotations", [1, 3])
 def test_graphed_network_follows_changing_sweeps(device, rotations):
-    """GraphedNetwork over clouds of changing size: capacities grow only when a level outgrows them (a capture each
-    time on CUDA, the replay otherwise) and every cloud gets the eager pass's outputs; ``describe`` takes it on
-    CUDA."""
+    """GraphedNetwork over clouds of changing size: capacities grow only when the input or a level outgrows them (a
+    capture each time on CUDA, the replay otherwise) and every cloud gets the eager pyramid's level-0 points and
+    pass's outputs; ``describe`` takes it on CUDA."""
     from kdd_warp.models import tckdd
     from kdd_warp.models.graphed import GraphedNetwork
 
@@ -227,14 +227,17 @@ def test_graphed_network_follows_changing_sweeps(device, rotations):
     graphed = GraphedNetwork(model, rotations)
     growths, previous = 0, None
     for n, seed in ((2500, 1), (2000, 2), (4000, 3), (2600, 4), (4100, 5)):
-        pyramid = model.pyramid((scene(n, seed, (16.0, 16.0, 2.0)) - torch.tensor([8.0, 8.0, 1.0])).to(device))
+        points = (scene(n, seed, (16.0, 16.0, 2.0)) - torch.tensor([8.0, 8.0, 1.0])).to(device)
+        pyramid = model.pyramid(points)
         with torch.no_grad():
             expected = (model.forward_averaged(pyramid, rotations) if rotations > 1
                         else model.forward_pyramid(pyramid))
-            got = graphed(pyramid)
-        growths += graphed.capacities != previous
-        previous = list(graphed.capacities)
+            level0, *got = graphed(points)
+        state = [graphed.input_capacity, *graphed.capacities]
+        growths += state != previous
+        previous = state
         assert all(c >= p.shape[0] for c, p in zip(graphed.capacities, pyramid.points, strict=True))
+        torch.testing.assert_close(level0, pyramid.points[0], atol=1e-5, rtol=0)
         for a, b in zip(got, expected, strict=True):
             assert a.shape == b.shape
             torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)

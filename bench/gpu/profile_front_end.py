@@ -1,5 +1,6 @@
-"""Where the TCKDD front-end's time goes, piece by piece: the pyramid, the network, keypoint selection, matching,
-RANSAC and the map's saliency lookup, each synchronised, with its kernel launches and host syncs on CUDA.
+"""Where the TCKDD front-end's time goes, piece by piece: the description (pyramid and network), keypoint
+selection, matching, RANSAC and the map's saliency lookup, each synchronised, with its kernel launches and host
+syncs on CUDA.
 
     python bench/gpu/profile_front_end.py [--device cuda] [--sweeps 12] [--azimuth 2000] [--rotations 1] [--floor]
                                           [--top N] [--eager]
@@ -10,7 +11,8 @@ milliseconds and, on CUDA, the launches and synchronisations per sweep (``torch.
 kernels too). ``--floor`` runs the same pieces on clouds of 320 points in eight clusters 100 m apart, whose kernels
 cost next to nothing: what is left is the host's cost (Python, views, launches, syncs), the floor that a GPU run of
 the real sweeps cannot go below while it is host-bound. On CUDA the network runs as ``describe`` runs it, a replayed
-graph at padded level sizes (``kdd_warp.models.graphed``); ``--eager`` runs it launch by launch instead.
+graph at padded level sizes with the pyramid inside it (``kdd_warp.models.graphed``: the piece ``describe``);
+``--eager`` runs the pyramid and the network launch by launch instead.
 """
 
 from __future__ import annotations
@@ -36,25 +38,27 @@ def clusters(n: int, device: str) -> list[torch.Tensor]:
 
 
 def pieces(front_end, previous, points: torch.Tensor, rotations: int, graphed: bool) -> dict:
-    """The front-end's work on one sweep against the ``previous`` features, as named closures run in order; the
-    network as ``describe`` runs it on CUDA (a replayed graph) with ``graphed``, else eagerly."""
+    """The front-end's work on one sweep against the ``previous`` features, as named closures run in order: with
+    ``graphed``, ``describe`` (on CUDA the pyramid and the network in one replayed graph), else the pyramid and the
+    network eagerly, apart."""
     from kdd_warp.ops.matching import mutual_pairs
 
     model, state = front_end.model, {}
 
+    def describe():
+        state["level0"], *state["out"] = model.describe(points, rotations)
+
     def pyramid():
         state["pyramid"] = model.pyramid(points)
+        state["level0"] = state["pyramid"].points[0]
 
     def network():
         p = state["pyramid"]
         with torch.no_grad():
-            if graphed:
-                state["out"] = model.graphed(rotations)(p)
-            else:
-                state["out"] = model.forward_averaged(p, rotations) if rotations > 1 else model.forward_pyramid(p)
+            state["out"] = model.forward_averaged(p, rotations) if rotations > 1 else model.forward_pyramid(p)
 
     def keypoints():
-        state["features"] = front_end.select(state["pyramid"].points[0], *state["out"])
+        state["features"] = front_end.select(state["level0"], *state["out"])
 
     def matching():
         state["matches"] = mutual_pairs(state["features"].descriptors, previous.descriptors)
@@ -62,7 +66,8 @@ def pieces(front_end, previous, points: torch.Tensor, rotations: int, graphed: b
     def ransac():
         front_end.ransac(state["features"], previous, state["matches"])
 
-    return {"pyramid": pyramid, "network": network, "keypoints": keypoints, "matching": matching, "ransac": ransac}
+    described = {"describe": describe} if graphed else {"pyramid": pyramid, "network": network}
+    return {**described, "keypoints": keypoints, "matching": matching, "ransac": ransac}
 
 
 def main() -> None:
@@ -114,7 +119,7 @@ def main() -> None:
     total = sum(statistics.median(v) for v in ms.values())
     print(f"{args.device}: TCKDD front-end{' host floor' if args.floor else ''}, {clouds[1].shape[0]} points a sweep, "
           f"rotations {args.rotations}{', eager network' if args.eager or not cuda else ''}, "
-          f"median of {len(ms['pyramid'])} sweeps: {total:.2f} ms")
+          f"median of {len(ms['keypoints'])} sweeps: {total:.2f} ms")
     for name, values in ms.items():
         extra = ""
         if cuda:

@@ -178,14 +178,17 @@ class TCKDD(nn.Module):
             mean_descriptor, mean_saliency = mean_descriptor + descriptors[r], mean_saliency + saliency[r]
         return nn.functional.normalize(mean_descriptor, dim=1), mean_saliency / rotations
 
-    def pyramid(self, points: torch.Tensor, lengths: torch.Tensor | None = None) -> Pyramid:
-        """Checked pyramid construction for ``points [N, 3]`` (a stacked batch with ``lengths``). A non-empty input
-        whose pyramid has a level of fewer than 2 points (a cloud smaller than the coarsest voxel) is a
-        ``ValueError``: the network's GroupNorm cannot normalise one point."""
+    def _check_input(self, points: torch.Tensor) -> None:
         check_points("points", points, finite=False)  # the level-0 subsample reads the bounds: it checks them
         device = self.descriptor_head.weight.device
         if points.device != device:
             raise ValueError(f"points is on {points.device} but the model is on {device}: move one of them")
+
+    def pyramid(self, points: torch.Tensor, lengths: torch.Tensor | None = None) -> Pyramid:
+        """Checked pyramid construction for ``points [N, 3]`` (a stacked batch with ``lengths``). A non-empty input
+        whose pyramid has a level of fewer than 2 points (a cloud smaller than the coarsest voxel) is a
+        ``ValueError``: the network's GroupNorm cannot normalise one point."""
+        self._check_input(points)
         pyramid = build_pyramid(points, check_lengths("lengths", lengths, points.shape[0], points.device),
                                 self.preset)
         sizes = [p.shape[0] for p in pyramid.points]
@@ -222,13 +225,14 @@ class TCKDD(nn.Module):
     def describe(self, points: torch.Tensor, rotations: int | None = None):
         """Evaluation-mode :meth:`forward` of one cloud averaged over ``rotations`` turns (default: the model's),
         without gradients and without changing the model (safe on a shared :func:`load_cached` model): a
-        :class:`Description`. On CUDA (with :data:`CUDA_GRAPHS`) the network runs as a replayed graph at padded
-        level sizes (:mod:`.graphed`), the same outputs up to float32 rounding."""
-        pyramid = self.pyramid(points)
+        :class:`Description`. On CUDA (with :data:`CUDA_GRAPHS`) the pyramid and the network run as one replayed
+        graph at padded level sizes (:mod:`.graphed`), the same outputs up to float32 rounding."""
         rotations = self.rotations if rotations is None else rotations
-        if CUDA_GRAPHS and pyramid.points[0].is_cuda and pyramid.points[0].shape[0]:
-            descriptors, saliency = self.graphed(rotations)(pyramid)
-        elif rotations == 1:
+        if CUDA_GRAPHS and points.is_cuda and points.shape[0]:
+            self._check_input(points)
+            return Description(*self.graphed(rotations)(points))
+        pyramid = self.pyramid(points)
+        if rotations == 1:
             descriptors, saliency = self.forward_pyramid(pyramid)
         else:
             descriptors, saliency = self.forward_averaged(pyramid, rotations)

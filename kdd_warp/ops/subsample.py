@@ -59,7 +59,7 @@ def _cloud_bounds(points: torch.Tensor, lengths: list[int]) -> tuple[torch.Tenso
     return lo, hi
 
 
-def _check_extent(values: list[float], voxel_size: float, clouds: int) -> None:
+def check_extent(values: list[float], voxel_size: float, clouds: int) -> None:
     """The host read of the cloud bounds (``[lo (B×3), hi (B×3)]``): finite, within the coordinate limit, and each
     cloud under ``2^BITS`` voxels along every axis."""
     if not all(map(math.isfinite, values)):
@@ -107,10 +107,23 @@ def grid_subsample(
     return subsample(points, voxel_size, cloud_lengths, mode)
 
 
-def _first_points(points: torch.Tensor, lo: torch.Tensor, voxel_size: float, lengths: list[int], with_local: bool):
+_NO_LIMIT: dict[str, wp.array] = {}  # by Warp device: the kernels' empty ``limit`` (every launched row a point)
+
+
+def no_limit(device: str) -> wp.array:
+    """The subsample kernels' empty ``limit`` on Warp ``device`` (made once)."""
+    limit = _NO_LIMIT.get(device)
+    if limit is None:
+        limit = _NO_LIMIT[device] = wp.empty(0, dtype=wp.int64, device=device)
+    return limit
+
+
+def _first_points(points: torch.Tensor, lo: torch.Tensor, voxel_size: float, lengths: list[int], with_local: bool,
+                  limit: wp.array | None = None):
     """Per point (global rows): its voxel relative to its cloud's lowest voxel (int64 ``[N, 3]``), with
     ``with_local`` its coordinates relative to that voxel's corner (float64 ``[N, 3]``, else empty), the first point
-    of its voxel (int32 ``[N]``) and whether it is that point (int32 flags ``[N]``). One table per cloud."""
+    of its voxel (int32 ``[N]``) and whether it is that point (int32 flags ``[N]``). One table per cloud; ``limit``:
+    a one-cloud buffer's device count (rows past it are padding, see ``kernels/subsample.py``)."""
     n, device = points.shape[0], points.device
     starts = offsets(lengths)
     clouds = [(b, s0, s1) for b, (s0, s1) in enumerate(zip(starts, starts[1:], strict=False)) if s1 > s0]
@@ -122,19 +135,20 @@ def _first_points(points: torch.Tensor, lo: torch.Tensor, voxel_size: float, len
     local = torch.empty((n if with_local else 0, 3), dtype=torch.float64, device=device)
     vec = _warp.vec3_type(points.dtype)
     with _warp.scoped(points) as wdevice:
+        limit = no_limit(wdevice) if limit is None else limit
         w_points, w_lo = _warp.to_arg(points, vec), _warp.to_arg(lo, vec)
         w_cells, w_local = _warp.to_arg(cells, wp.vec3l), _warp.to_arg(local, wp.vec3d)
         tables = [first_point_table(keys[b0:b1], first[b0:b1], slot) for b0, b1 in zip(bases, bases[1:], strict=False)]
         for (b, s0, s1), table in zip(clouds, tables, strict=True):
             wp.launch(K.OVERLOADS[vec].insert_points, s1 - s0, device=wdevice,
-                      inputs=[w_points, s0, w_lo, b, wp.float64(voxel_size), table, w_cells, w_local])
+                      inputs=[w_points, s0, w_lo, b, wp.float64(voxel_size), table, w_cells, w_local, limit])
         w_first_of, w_flags = _warp.to_arg(first_of), _warp.to_arg(flags)
         for (_, s0, s1), table in zip(clouds, tables, strict=True):
-            wp.launch(K.mark_first, s1 - s0, device=wdevice, inputs=[table, s0, w_flags, w_first_of])
+            wp.launch(K.mark_first, s1 - s0, device=wdevice, inputs=[table, s0, w_flags, w_first_of, limit])
     return cells, local, first_of, flags
 
 
-def _output_rows(first_of: torch.Tensor, flags: torch.Tensor):
+def _output_rows(first_of: torch.Tensor, flags: torch.Tensor, limit: wp.array | None = None):
     """``(rank [N + 1], inverse [N], first_points [N])``: ``rank[i]`` the first points among rows ``< i``, each
     point's output row and, at each output row, its voxel's first point (the first ``S`` entries are set)."""
     n = first_of.shape[0]
@@ -143,18 +157,19 @@ def _output_rows(first_of: torch.Tensor, flags: torch.Tensor):
     inverse, first_points = torch.empty(n, dtype=torch.int64, device=first_of.device), torch.empty_like(rank[1:])
     with _warp.scoped(first_of) as wdevice:
         wp.launch(K.assign_rows, n, device=wdevice, inputs=[_warp.to_arg(first_of), _warp.to_arg(rank[1:]),
-                                                           _warp.to_arg(inverse), _warp.to_arg(first_points)])
+                                                           _warp.to_arg(inverse), _warp.to_arg(first_points),
+                                                           no_limit(wdevice) if limit is None else limit])
     return rank, inverse, first_points
 
 
 def _read_sizes(rank: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, voxel_size: float,
                 lengths: list[int]) -> tuple[torch.Tensor, int, list[int]]:
     """The call's one host read: the voxels per cloud (int64 ``[B]`` on the device, their total, and the same per
-    cloud on the host), with the bounds checked (:func:`_check_extent`)."""
+    cloud on the host), with the bounds checked (:func:`check_extent`)."""
     one = len(lengths) == 1  # one cloud: its total is rank's last entry, on the device already (no copies)
     ends = rank[-1:] if one else rank[_warp.to_device(offsets(lengths)[1:], torch.int64, rank.device)]
     summary = torch.cat([ends.double(), lo.flatten().double(), hi.flatten().double()]).tolist()
-    _check_extent(summary[len(lengths):], voxel_size, len(lengths))
+    check_extent(summary[len(lengths):], voxel_size, len(lengths))
     totals = [int(v) for v in summary[: len(lengths)]]
     voxels = [b - a for a, b in zip([0, *totals[:-1]], totals, strict=True)]
     return ends if one else _warp.to_device(voxels, torch.int64, rank.device), totals[-1], voxels
@@ -163,7 +178,7 @@ def _read_sizes(rank: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, voxel_si
 def voxel_counts(points: torch.Tensor, voxel_sizes: list[float]) -> list[int]:
     """Unchecked: the occupied voxels of one non-empty cloud at each of ``voxel_sizes`` (the ``"first"``
     subsample's sizes; one launch and one host read for all). The caller bounds the sizes so that keys do not
-    alias (:func:`_check_extent`'s rule) and the tables' memory (``voxel_sizes`` × twice the points × 8 bytes)."""
+    alias (:func:`check_extent`'s rule) and the tables' memory (``voxel_sizes`` × twice the points × 8 bytes)."""
     points, device = points.contiguous(), points.device
     lo, _ = _cloud_bounds(points, [points.shape[0]])
     keys = torch.full((len(voxel_sizes), table_capacity(points.shape[0])), -1, dtype=torch.int64, device=device)
@@ -226,16 +241,46 @@ def subsample_counts(points: torch.Tensor, voxel_size: float, lengths: list[int]
             wp.launch(K.nearest_center_index, n, device=wdevice, inputs=[members, w_best_d2, _warp.to_arg(best_idx)])
             sub_lengths, s, voxels = _read_sizes(rank, lo, hi, voxel_size, lengths)
             return Subsampled(points[best_idx[:s].long()], sub_lengths, inverse), voxels
-        w_first_of = _warp.to_arg(first_of)
-        sums, counts = torch.zeros((n, 3), dtype=torch.float32, device=device), torch.zeros(n, device=device)
-        w_sums, w_counts = _warp.to_arg(sums, wp.vec3), _warp.to_arg(counts)
-        wp.launch(K.accumulate_offsets, n, device=wdevice, inputs=[members, w_first_of, w_sums, w_counts])
-        sub_lengths, s, voxels = _read_sizes(rank, lo, hi, voxel_size, lengths)  # counts stays held for w_counts
-        vec = _warp.vec3_type(points.dtype)
+        finish = _accumulate(members, first_of, no_limit(wdevice), wdevice)
+        sub_lengths, s, voxels = _read_sizes(rank, lo, hi, voxel_size, lengths)
         out = torch.empty((s, 3), dtype=points.dtype, device=device)
+        finish(lo, lengths, out)
+    return Subsampled(out, sub_lengths, inverse), voxels
+
+
+def _accumulate(members: K.Members, first_of: torch.Tensor, limit: wp.array, wdevice: str):
+    """Launch the barycentre sums over ``members``' points; returns ``finish(lo, lengths, out)``, which launches
+    the barycentres into ``out`` (each cloud's rows, ``lo`` its lower bounds; the sums stay held by it). Call both
+    within a Warp scope on ``wdevice``."""
+    n, device = first_of.shape[0], first_of.device
+    w_first_of = _warp.to_arg(first_of)
+    sums, counts = torch.zeros((n, 3), dtype=torch.float32, device=device), torch.zeros(n, device=device)
+    w_sums, w_counts = _warp.to_warp(sums, wp.vec3), _warp.to_warp(counts)  # views: they hold the sums for finish
+    wp.launch(K.accumulate_offsets, n, device=wdevice, inputs=[members, w_first_of, w_sums, w_counts, limit])
+
+    def finish(lo: torch.Tensor, lengths: list[int], out: torch.Tensor) -> None:
+        vec = _warp.vec3_type(out.dtype)
         w_out, w_lo = _warp.to_arg(out, vec), _warp.to_arg(lo, vec)
         for b, (s0, s1) in enumerate(zip(offsets(lengths), offsets(lengths)[1:], strict=False)):
             if s1 > s0:
                 wp.launch(K.OVERLOADS[vec].finish_barycenter, s1 - s0, device=wdevice,
-                          inputs=[members, s0, w_lo, b, w_first_of, w_sums, w_counts, w_out])
-    return Subsampled(out, sub_lengths, inverse), voxels
+                          inputs=[members, s0, w_lo, b, w_first_of, w_sums, w_counts, w_out, limit])
+
+    return finish
+
+
+def barycenters_within(points: torch.Tensor, count: torch.Tensor, lo: torch.Tensor, voxel_size: float,
+                       out: torch.Tensor) -> torch.Tensor:
+    """Unchecked and graph-ready (no host read, no allocation that depends on a count): the ``"barycenter"``
+    subsample of the first ``count[0]`` rows of one float32 cloud ``points [C, 3]`` (contiguous; ``count`` int64
+    ``[1]`` and their lower bound ``lo [1, 3]`` on its device) written to ``out [C', 3]`` float32: its first
+    ``min(S, C')`` rows, the rest zero, as :func:`subsample` orders them. Returns ``S`` (int64 ``[1]``), the
+    voxels, which exceed ``C'`` when the subsample outgrows ``out``."""
+    with _warp.scoped(points) as wdevice:
+        limit = _warp.to_warp(count)
+        cells, local, first_of, flags = _first_points(points, lo, voxel_size, [points.shape[0]], True, limit)
+        rank, inverse, _ = _output_rows(first_of, flags, limit)
+        finish = _accumulate(_members(local, cells, inverse, voxel_size), first_of, limit, wdevice)
+        out.zero_()
+        finish(lo, [points.shape[0]], out)
+    return rank[count]

@@ -1,0 +1,111 @@
+"""The TCKDD pyramid of one cloud at fixed level capacities, built on the device with no host read and no
+allocation that depends on a count: what :class:`~.graphed.GraphedNetwork` captures with the network in one graph.
+
+The cloud sits in the first ``count[0]`` rows of an input buffer; level ``l`` is a buffer of ``capacities[l]``
+rows, its first ``real[l]`` points (:func:`~kdd_warp.ops.subsample.barycenters_within`) and then zero rows; its
+neighbour tables come from ``kernels/pyramid.py`` (a cell grid built from the device count, the searches in
+``ops.neighbors``' local frames and order). The result is :meth:`~.pyramid.Pyramid.padded` of
+:func:`~.pyramid.build_pyramid`'s pyramid, the same values, while every level fits its capacity; the true level
+sizes come back with the input's bounds in one summary, which the caller reads once to check both.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+import warp as wp
+
+from .. import _warp
+from ..kernels import cellgrid
+from ..kernels import pyramid as K
+from ..ops.subsample import barycenters_within
+from .pyramid import LEVELS, UPSAMPLE_REACH, Preset, Pyramid
+
+_MIN_BUCKETS = 1024
+
+
+class Padded(NamedTuple):
+    """A padded pyramid and its ``summary`` (float64 ``[LEVELS + 6]`` on the device): each level's true size (above
+    its capacity when the level outgrew it), then the input's lower and upper bounds."""
+
+    pyramid: Pyramid
+    summary: torch.Tensor
+
+
+def _masked_bounds(points: torch.Tensor, count: torch.Tensor, rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(lower [1, 3], upper [1, 3])`` of the first ``count[0]`` rows (row 0 stands in for the rest)."""
+    real = (rows[:points.shape[0]] < count)[:, None]
+    lo, hi = torch.aminmax(torch.where(real, points, points[:1]), dim=0)
+    return lo[None], hi[None]
+
+
+def _grid(local: torch.Tensor, buckets: torch.Tensor, mask: int, cell: float) -> cellgrid.CellGrid:
+    """The cell grid over ``local`` points bucketed by :func:`~kdd_warp.kernels.pyramid.local_buckets`."""
+    order = torch.argsort(buckets, stable=True)
+    starts = torch.searchsorted(buckets[order], torch.arange(mask + 2, dtype=torch.int32, device=local.device),
+                                out_int32=True)
+    grid = cellgrid.CellGrid()
+    grid.points, grid.ids, grid.starts = (_warp.to_warp(local[order], wp.vec3), _warp.to_warp(order.int()),
+                                          _warp.to_warp(starts))
+    empty = _warp.to_warp(local[:0], wp.vec3)  # the bucket boxes serve nearest searches only
+    grid.lower, grid.upper, grid.inv_cell, grid.mask = empty, empty, 1.0 / cell, mask
+    return grid
+
+
+def build_padded(points: torch.Tensor, count: torch.Tensor, preset: Preset, capacities: list[int],
+                 rows: torch.Tensor) -> Padded:
+    """Unchecked: the :class:`Padded` pyramid of the first ``count[0]`` (int64 ``[1]``) rows of ``points [C, 3]``
+    (float32, contiguous), level ``l`` at ``capacities[l]`` rows; ``rows``: ``arange`` over at least the largest of
+    ``C`` and the capacities (int64, the same device)."""
+    levels, counts, sizes, frames = [], [], [], []
+    lo, hi = input_bounds = _masked_bounds(points, count, rows)
+    source = points
+    for level, capacity in enumerate(capacities):
+        out = torch.empty((capacity, 3), dtype=torch.float32, device=points.device)
+        size = barycenters_within(source, count, lo, preset.voxel_size * 2**level, out)
+        count = size.clamp(max=capacity)
+        lo, hi = _masked_bounds(out, count, rows)
+        levels.append(out)
+        counts.append(count)
+        sizes.append(size)
+        frames.append(0.5 * (lo.double() + hi.double()))  # ops.neighbors' origin: the support box's centre
+        source = out
+    grids = []
+    with _warp.scoped(points) as device:
+        for level, (cloud, count, origin) in enumerate(zip(levels, counts, frames, strict=True)):
+            buckets = max(_MIN_BUCKETS, 1 << (2 * cloud.shape[0] - 1).bit_length())
+            local = torch.empty_like(cloud)
+            bucket = torch.empty(cloud.shape[0], dtype=torch.int32, device=cloud.device)
+            wp.launch(K.local_buckets, cloud.shape[0], device=device,
+                      inputs=[_warp.to_warp(cloud, wp.vec3), _warp.to_warp(count), _warp.to_warp(origin, wp.vec3d),
+                              1.0 / preset.radius_at(level), buckets - 1, _warp.to_warp(local, wp.vec3),
+                              _warp.to_warp(bucket)])
+            grids.append(_grid(local, bucket, buckets - 1, preset.radius_at(level)))
+
+        def table(support: int, query: int | None, radius: float, width: int) -> torch.Tensor:
+            """The ``[capacities[query], width]`` rows of level ``query``'s points (None: the supports' own) in
+            level ``support``'s grid."""
+            rows_of = support if query is None else query
+            out = torch.empty((capacities[rows_of], width), dtype=torch.int64, device=points.device)
+            queries = levels[support][:0] if query is None else levels[query]
+            kernel = K.RADIUS_ROWS[next(c for c in K.ROW_CAPACITIES if c >= width)]
+            wp.launch(kernel, capacities[rows_of], device=device,
+                      inputs=[grids[support], _warp.to_warp(queries, wp.vec3), _warp.to_warp(counts[rows_of]),
+                              _warp.to_warp(frames[support], wp.vec3d), radius, capacities[support],
+                              _warp.to_warp(out)])
+            return out
+
+        limits = preset.neighbor_limits
+        neighbors = [table(l, None, preset.radius_at(l), limits[l]) for l in range(LEVELS)]
+        pools = [table(l, l + 1, preset.radius_at(l + 1), limits[l + 1]) for l in range(LEVELS - 1)]
+        upsamples = [table(l + 1, l, UPSAMPLE_REACH * preset.voxel_size * 2 ** (l + 1), 1) for l in range(LEVELS - 1)]
+    real = torch.cat(counts)
+    summary = torch.cat([torch.cat(sizes).double(), *(b.double().flatten() for b in input_bounds)])
+    return Padded(Pyramid(levels, [[c] for c in capacities], neighbors, pools, upsamples, real), summary)
+
+
+def arange_for(capacities: list[int], input_capacity: int, device: torch.device) -> torch.Tensor:
+    """The ``rows`` argument of :func:`build_padded` for these capacities."""
+    return torch.arange(max(input_capacity, *capacities), dtype=torch.int64, device=device)
+
