@@ -141,7 +141,7 @@ def test_front_end_modes_equal_single_runs(device, config):
     drives = [(seq[:4] + seq[7:], schedule(7, 7), True), (drive_sweeps(2, 6), schedule(7, 6, first=1), False)]
     batch, singles = run_both(device, config, drives)
     assert_same_runs(batch, singles, exact=device == "cpu")
-    if config.front_end.front_end_schedule == "doubt":
+    if batch.drives[0].schedule == "doubt":
         dropout = batch.drives[0].frames[4]
         assert dropout.doubt and "tckdd" in dropout.front_end
         if device == "cpu":  # taken here; on CUDA the better-supported of two close registrations may differ

@@ -264,7 +264,7 @@ def test_front_end_runs_only_when_the_prediction_is_in_doubt():
     constructed supports: test_guess.py; a sweep in doubt: the 46 m jump below)."""
     frames, _, _, _ = sequence(False)
     odo = run(frames, OdometryConfig(mode="fpfh"), stamps=False, n=5)
-    assert odo.config.front_end.front_end_schedule == "doubt" and odo.frames[1].front_end == "fpfh"
+    assert odo.schedule == "doubt" and odo.frames[1].front_end == "fpfh"
     assert all(r.front_end == "" and not r.doubt and not r.unexplained for r in odo.frames[2:])
     assert all(0.5 < r.support <= 1.0 for r in odo.frames[1:])
 
@@ -455,6 +455,23 @@ def test_auto_mode_follows_the_shipped_weights(tmp_path, monkeypatch):
     assert OdometryConfig(model_path=str(tmp_path / "x.pt"), mode="icp").front_end.resolved_mode() == "icp"
     with pytest.raises(ValueError, match="checkpoint"):
         KDDOdometry(OdometryConfig(model_path=str(tmp_path / "missing.pt")))  # auto + a model path = tckdd
+
+
+def test_auto_schedule_runs_tckdd_on_every_sweep_on_cuda_only(device):
+    """``front_end_schedule="auto"`` (the default): every sweep for the TCKDD front-end on CUDA, the doubt rule for
+    every other front-end and on the CPU; a named schedule is kept. The odometry resolves it (the config keeps
+    ``"auto"``) and its summary reports the resolved one."""
+    from kdd_warp.odometry.config import resolve_schedule
+
+    assert [resolve_schedule("auto", mode, kind) for mode in ("tckdd", "fpfh", "icp") for kind in ("cuda", "cpu")] \
+        == ["always", "doubt", "doubt", "doubt", "doubt", "doubt"]
+    assert resolve_schedule("doubt", "tckdd", "cuda") == "doubt"
+    assert resolve_schedule("always", "icp", "cpu") == "always"
+    config = OdometryConfig(mode="tckdd")
+    odo = KDDOdometry(config, device=device)
+    expected = "always" if device.startswith("cuda") else "doubt"
+    assert config.front_end.front_end_schedule == "auto" and odo.schedule == expected
+    assert odo.front_end_summary().schedule == expected
 
 
 def test_config_yaml_roundtrip_and_validation(tmp_path):

@@ -14,7 +14,7 @@ from typing import Any, Literal, get_args
 from .._limits import MAX_POINTS_PER_VOXEL
 
 Mode = Literal["auto", "icp", "fpfh", "tckdd"]
-Schedule = Literal["doubt", "always"]
+Schedule = Literal["auto", "doubt", "always"]
 MODES: tuple[str, ...] = get_args(Mode)
 SCHEDULES: tuple[str, ...] = get_args(Schedule)
 
@@ -100,6 +100,14 @@ class BootstrapConfig:
     __post_init__ = _check_fields
 
 
+def resolve_schedule(schedule: str, mode: str, device_type: str) -> str:
+    """The front-end schedule a run takes: ``"auto"`` is ``"always"`` for the TCKDD front-end on CUDA, where it costs
+    little next to the sweep, and ``"doubt"`` elsewhere (on the CPU a TCKDD pass costs ~1 s)."""
+    if schedule != "auto":
+        return schedule
+    return "always" if mode == "tckdd" and device_type == "cuda" else "doubt"
+
+
 @dataclass
 class FrontEndConfig:
     """The scan-to-scan front-end (:mod:`.frontend`) and when it runs (:class:`~.policy.FrontEndPolicy`).
@@ -109,12 +117,14 @@ class FrontEndConfig:
     (FPFH + RANSAC on the ``fpfh_voxel_size`` subsample) or ``"tckdd"`` (the ``tckdd_keypoints`` most salient TCKDD
     keypoints of the checkpoint ``model_path``, by default the shipped LiDAR weights, averaged over
     ``tckdd_rotations`` z-turns). ``front_end_schedule``: ``"doubt"`` runs the front-end on a sweep whose
-    constant-velocity registration is in doubt, ``"always"`` on every sweep. ``ransac_*``: RANSAC's hypotheses,
+    constant-velocity registration is in doubt, ``"always"`` on every sweep, ``"auto"`` ``"always"`` for the TCKDD
+    front-end on CUDA (one replayed graph and RANSAC on the device: ~11 ms a sweep on an H100) and ``"doubt"``
+    otherwise (:func:`resolve_schedule`). ``ransac_*``: RANSAC's hypotheses,
     inlier distance (m) and fewest inliers.
     """
 
     mode: Mode = setting("auto", choices=MODES)
-    front_end_schedule: Schedule = setting("doubt", choices=SCHEDULES)
+    front_end_schedule: Schedule = setting("auto", choices=SCHEDULES)
     model_path: str | None = None
     tckdd_keypoints: int = setting(2000, ge=1)
     tckdd_rotations: int = setting(1, ge=1)

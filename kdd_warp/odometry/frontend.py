@@ -93,7 +93,7 @@ class FrontEnd:
         if matches.shape[0] < c.ransac_min_inliers:
             return Motion(None, 0)
         fit = self.ransac(current, previous, matches)
-        inliers = int(fit.inliers.sum())
+        inliers = fit.count
         if fit.transform is None or inliers < c.ransac_min_inliers:
             return Motion(None, inliers)
         return Motion(fit.transform, inliers)

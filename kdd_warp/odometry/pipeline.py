@@ -46,7 +46,7 @@ from ..structures.sweep import ScanPreprocessor
 from ..structures.voxel_map import ScanInputs, VoxelHashMap
 from ..summary import FrontEndSummary
 from .bootstrap import Bootstrap
-from .config import OdometryConfig
+from .config import OdometryConfig, resolve_schedule
 from .context import Candidate, Guess, Phase, Sweep
 from .frontend import FPFHFrontEnd, TCKDDFrontEnd
 from .guess import GuessValidation
@@ -125,10 +125,11 @@ class KDDOdometry:
             front_end = TCKDDFrontEnd(c.front_end, self.device, saliency_radius=2.0 * data.beta * v)
         elif self.mode == "fpfh":
             front_end = FPFHFrontEnd(c.front_end)
+        self.schedule = resolve_schedule(c.front_end.front_end_schedule, self.mode, self.device.type)
         # the first motion (no velocity yet) is guessed by FPFH unless the mode's front-end runs on every sweep
-        cheap_start = front_end is None or (self.mode == "tckdd" and c.front_end.front_end_schedule == "doubt")
+        cheap_start = front_end is None or (self.mode == "tckdd" and self.schedule == "doubt")
         first_front_end = FPFHFrontEnd(c.front_end) if cheap_start else front_end
-        self.policy = FrontEndPolicy(c.front_end.front_end_schedule, front_end, first_front_end,
+        self.policy = FrontEndPolicy(self.schedule, front_end, first_front_end,
                                      GuessValidation(c.validation), self.preprocess, self.map,
                                      c.validation.guess_support_radius)
         self._gauss_newton = DeviceGaussNewton(self.device)  # solve and update on the device, buffers reused
@@ -151,7 +152,7 @@ class KDDOdometry:
         for record in self.frames:
             for name in filter(None, record.front_end.split("+")):
                 runs[name] = runs.get(name, 0) + 1
-        return FrontEndSummary(self.mode, self.config.front_end.front_end_schedule, runs,
+        return FrontEndSummary(self.mode, self.schedule, runs,
                                guesses_taken=sum(r.guess == "ransac" for r in self.frames),
                                doubts=sum(r.doubt for r in self.frames),
                                unexplained=[r.index for r in self.frames if r.unexplained],

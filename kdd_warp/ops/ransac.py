@@ -62,12 +62,13 @@ class RansacFit(NamedTuple):
 class MatchFit(NamedTuple):
     """The outcome of :func:`ransac_matches`: ``transform`` 4×4 float64 numpy ``T_target_source`` in the inputs'
     frame (``None`` when fewer than 3 inliers support one), ``inliers [C]`` bool mask over the matches,
-    ``inlier_rmse`` (float64), ``info``."""
+    ``inlier_rmse`` (float64), ``info`` and the inliers' ``count`` (read with the rest: no sum to read)."""
 
     transform: np.ndarray | None
     inliers: torch.Tensor
     inlier_rmse: float
     info: dict
+    count: int = 0
 
 
 def _check_inputs(src_points, tgt_points, correspondences) -> None:
@@ -166,10 +167,13 @@ def refine(transform: torch.Tensor, src: torch.Tensor, tgt: torch.Tensor, inlier
 
 def ransac(
     src: torch.Tensor, tgt: torch.Tensor, n_hypotheses: int, sample_size: int, inlier_threshold: float,
-    edge_ratio: float, seed: int, refine_iterations: int,
+    edge_ratio: float, seed: int, refine_iterations: int, origins: torch.Tensor | None = None,
 ) -> RansacFit:
     """RANSAC on matched point rows ``src[i] <-> tgt[i]`` (float64, already in a local frame): the hypotheses drawn
     and scored, the best refined on its inliers, and what the caller needs read in one host read.
+
+    ``origins`` (``[2, 3]`` float64 on the device, or None): the frames' origins of ``src`` and ``tgt``, read with
+    the rest; the transform then maps the source's frame onto the target's (``S_tgt T S_src⁻¹``).
 
     Returns a :class:`RansacFit`; its transform is ``None`` when no hypothesis survived or fewer than
     ``max(3, sample_size)`` correspondences were given.
@@ -188,15 +192,18 @@ def ransac(
     refit = refine(start, src, tgt, inlier_threshold, refine_iterations)
     rmse = (torch.where(refit.inliers, _residuals2(refit.transform, src, tgt), 0.0).sum()
             / refit.count.clamp(min=1)).sqrt()
+    frames = origins.flatten() if origins is not None else torch.zeros(6, dtype=torch.float64, device=src.device)
     found = torch.cat([torch.cat([best, counts[best].long(), valid.sum()[None], refit.count.long()[None]]).double(),
-                       rmse[None],
-                       refit.transform.flatten()]).cpu().numpy()  # the one host read
+                       rmse[None], frames, refit.transform.flatten()]).cpu().numpy()  # the one host read
     best_count = int(found[1])
     info.update(best_hypothesis=int(found[0]), best_count=best_count, valid_hypotheses=int(found[2]))
     info["timings"].update(hypotheses=t1 - t0, refine=time.perf_counter() - t1)  # queued; refine: to the read
     if best_count == 0:
         return RansacFit(None, torch.zeros(src.shape[0], dtype=torch.bool, device=src.device), 0.0, info)
-    return RansacFit(found[5:].reshape(4, 4), refit.inliers, float(found[4]), info, int(found[3]))
+    transform = found[11:].reshape(4, 4)
+    if origins is not None:
+        transform = _frame.translation(found[8:11]) @ transform @ _frame.translation(-found[5:8])
+    return RansacFit(transform, refit.inliers, float(found[4]), info, int(found[3]))
 
 
 def ransac_matches(
@@ -204,18 +211,19 @@ def ransac_matches(
     sample_size: int, inlier_threshold: float, edge_ratio: float, seed: int, refine_iterations: int,
 ) -> MatchFit:
     """Unchecked core of :func:`ransac_register` (the one RANSAC-on-matches rule of ``register()`` and the odometry
-    front-ends): the matched rows ``src_points[matches[:, 0]] <-> tgt_points[matches[:, 1]]`` in float64, each set
-    relative to its float64 box centre (so the float32 scoring does not depend on where the origins are), then
-    :func:`ransac`; at least 3 inliers make a transform."""
-    src, tgt = src_points[matches[:, 0]], tgt_points[matches[:, 1]]
-    o_src, o_tgt = ([0.0] * 3, [0.0] * 3) if not matches.shape[0] else (
-        _frame.centre(*box) for box in _frame.many_bounds([src, tgt], ["src_points", "tgt_points"]))
-    src, tgt = _frame.local(src, o_src, torch.float64), _frame.local(tgt, o_tgt, torch.float64)
-    fit = ransac(src, tgt, n_hypotheses, sample_size, inlier_threshold, edge_ratio, seed, refine_iterations)
+    front-ends; finite points, valid matches): the matched rows ``src_points[matches[:, 0]] <->
+    tgt_points[matches[:, 1]]`` in float64, each set relative to its float64 box centre (so the float32 scoring does
+    not depend on where the origins are; the centres stay on the device and come back in :func:`ransac`'s one read),
+    then :func:`ransac`; at least 3 inliers make a transform."""
+    src, tgt = src_points[matches[:, 0]].double(), tgt_points[matches[:, 1]].double()
+    origins = None
+    if matches.shape[0]:
+        origins = torch.stack([0.5 * (lo + hi) for lo, hi in (torch.aminmax(src, dim=0), torch.aminmax(tgt, dim=0))])
+        src, tgt = src - origins[0], tgt - origins[1]
+    fit = ransac(src, tgt, n_hypotheses, sample_size, inlier_threshold, edge_ratio, seed, refine_iterations, origins)
     if fit.transform is None or fit.count < 3:
-        return MatchFit(None, fit.inliers, 0.0, fit.info)
-    T = _frame.translation(o_tgt) @ fit.transform @ _frame.translation(-np.asarray(o_src))
-    return MatchFit(T, fit.inliers, fit.inlier_rmse, fit.info)
+        return MatchFit(None, fit.inliers, 0.0, fit.info, fit.count)
+    return MatchFit(fit.transform, fit.inliers, fit.inlier_rmse, fit.info, fit.count)
 
 
 def ransac_register(
@@ -276,7 +284,7 @@ def ransac_register(
     return RegistrationResult(
         transformation=fit.transform,
         inliers=pairs[fit.inliers].cpu().numpy(),
-        fitness=int(fit.inliers.sum()) / pairs.shape[0],
+        fitness=fit.count / pairs.shape[0],
         inlier_rmse=fit.inlier_rmse,
         converged=True,
         timings=timings,
