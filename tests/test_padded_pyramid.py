@@ -83,13 +83,13 @@ def test_outgrown_capacities_are_reported_not_overrun(device):
     rows that fit), the counts are clamped to the capacities, every index stays inside its support level (the build
     never writes or reads past a buffer)."""
     preset = PRESETS["kitti"]
-    points = lidar_like(4000, 2)
+    points = lidar_like(4000, 2).to(device)
     sizes = [p.shape[0] for p in build_pyramid(points, [points.shape[0]], preset).points]
     capacities = [max(2, s // 3) for s in sizes]
-    buffer, count = padded_input(points, 0, 0.0, device)
+    buffer, count = padded_input(points.cpu(), 0, 0.0, device)
     got = build_padded(buffer, count, preset, capacities, arange_for(capacities, buffer.shape[0], device))
     found = got.summary[:LEVELS].long()
-    assert found[0] == sizes[0] and (found > torch.tensor(capacities)).all()
+    assert found[0] == sizes[0] and (found.cpu() > torch.tensor(capacities)).all()
     assert got.pyramid.real.tolist() == capacities
     for level, table in enumerate(got.pyramid.neighbors):
         assert table.min() >= 0 and table.max() <= capacities[level]

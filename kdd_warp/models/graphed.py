@@ -24,7 +24,7 @@ import warp as wp
 from .. import _frame, _warp
 from ..ops.subsample import check_extent
 from .padded import arange_for, build_padded
-from .pyramid import LEVELS, build_pyramid
+from .pyramid import LEVELS, build_pyramid, turn_matrices
 
 HEADROOM = 1.125  # a grown capacity: this much over the level that outgrew it
 ALIGN = 256  # capacities are multiples of this
@@ -50,7 +50,8 @@ class GraphedNetwork:
         self.captures = 0  # graphs captured so far (one per growth)
         self._points: torch.Tensor | None = None  # the static input buffer and its count
         self._count: _warp.Staged | None = None
-        self._rows: torch.Tensor | None = None
+        self._rows: torch.Tensor | None = None  # build_padded's row numbers and the turns: static, made outside
+        self._turns: torch.Tensor | None = None
         self._outputs: tuple[torch.Tensor, ...] | None = None  # level 0, descriptors, saliency, summary
         self._graph: torch.cuda.CUDAGraph | None = None
 
@@ -58,8 +59,8 @@ class GraphedNetwork:
         n = points.shape[0]
         if self._points is None:  # the first cloud sizes the levels from its eager pyramid
             self._grow(n, [p.shape[0] for p in build_pyramid(points, [n], self.model.preset).points])
-        elif n > self.input_capacity:
-            self._grow(n, self.capacities)
+        elif n > self.input_capacity:  # the levels likely grow with the input: one capture for both
+            self._grow(n, [math.ceil(c * n / self.input_capacity) for c in self.capacities])
         while True:
             self._points[:n].copy_(points)
             self._count.write(n)
@@ -99,6 +100,7 @@ class GraphedNetwork:
         self._points = torch.zeros((self.input_capacity, 3), dtype=torch.float32, device=device)
         self._count = _warp.Staged((1,), torch.int64, device)
         self._rows = arange_for(self.capacities, self.input_capacity, device)
+        self._turns = turn_matrices(self.rotations, device)
         self._graph = self._capture() if device.type == "cuda" else None
 
     def _forward(self) -> tuple[torch.Tensor, ...]:
@@ -107,7 +109,8 @@ class GraphedNetwork:
         if self.rotations == 1:
             descriptors, saliency = self.model.forward_pyramid(pyramid)
         else:
-            descriptors, saliency = self.model.forward_turned(pyramid.turned(self.rotations), self.rotations)
+            turned = pyramid.turned(self.rotations, self._turns)
+            descriptors, saliency = self.model.forward_turned(turned, self.rotations)
         return pyramid.points[0], descriptors, saliency, padded.summary
 
     def _capture(self) -> torch.cuda.CUDAGraph | None:

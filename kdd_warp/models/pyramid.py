@@ -81,12 +81,11 @@ class Pyramid:
                        [table(n, c[l], sizes[l + 1], c[l + 1]) for l, n in enumerate(self.upsamples)],
                        _warp.to_device(sizes, torch.int64, device))
 
-    def turned(self, rotations: int) -> Pyramid:
+    def turned(self, rotations: int, turns: torch.Tensor | None = None) -> Pyramid:
         """``rotations`` copies of this one-cloud pyramid stacked, copy ``r`` turned about z by ``2·pi·r /
-        rotations`` (the same neighbourhoods, each copy's indices into its own rows)."""
-        angles = [2 * math.pi * r / rotations for r in range(rotations)]
-        turns_t = _warp.to_device([[[math.cos(a), math.sin(a), 0.0], [-math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]]
-                                   for a in angles], torch.float32, self.points[0].device)  # [R, 3, 3], turns of rows
+        rotations`` (the same neighbourhoods, each copy's indices into its own rows); ``turns``: the
+        :func:`turn_matrices`, when the caller holds them (a graph capture cannot copy them to the device)."""
+        turns_t = turn_matrices(rotations, self.points[0].device) if turns is None else turns
         sizes = [p.shape[0] for p in self.points]
 
         def stacked(index: torch.Tensor, supports: int) -> torch.Tensor:
@@ -99,6 +98,13 @@ class Pyramid:
                        [stacked(n, sizes[l]) for l, n in enumerate(self.neighbors)],
                        [stacked(n, sizes[l]) for l, n in enumerate(self.pools)],
                        [stacked(n, sizes[l + 1]) for l, n in enumerate(self.upsamples)], self.real)
+
+
+def turn_matrices(rotations: int, device: torch.device) -> torch.Tensor:
+    """``[R, 3, 3]`` float32 turns about z by ``2·pi·r / R``, transposed (they turn row vectors: ``p @ turn``)."""
+    angles = [2 * math.pi * r / rotations for r in range(rotations)]
+    return _warp.to_device([[[math.cos(a), math.sin(a), 0.0], [-math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]]
+                            for a in angles], torch.float32, device)
 
 
 def get_preset(preset: str | Preset) -> Preset:
