@@ -59,8 +59,8 @@ class GraphedNetwork:
         n = points.shape[0]
         if self._points is None:  # the first cloud sizes the levels from its eager pyramid
             self._grow(n, [p.shape[0] for p in build_pyramid(points, [n], self.model.preset).points])
-        elif n > self.input_capacity:  # the levels likely grow with the input: one capture for both
-            self._grow(n, [math.ceil(c * n / self.input_capacity) for c in self.capacities])
+        elif n > self.input_capacity:  # the levels are sized by their own overflow (a cloud's level sizes follow
+            self._grow(n, self.capacities)  # its extent and density, not its point count)
         while True:
             self._points[:n].copy_(points)
             self._count.write(n)
