@@ -1,14 +1,15 @@
-"""The TCKDD pyramid's neighbour tables at fixed capacities (``kdd_warp.models.padded``): kernels launched over a
-level buffer's capacity that read the level's point count on the device, so one captured graph serves every sweep
-that fits.
+"""The TCKDD pyramid's neighbour tables at fixed capacities (``kdd_warp.models.padded``): kernels launched over a level
+buffer's capacity that read the level's point count on the device, so one captured graph serves every sweep that
+fits.
 
-A level's supports are bucketed into a :class:`~kdd_warp.kernels.cellgrid.CellGrid` (cells of the level's radius)
-in the level's local frame (``p − origin`` in float64, rounded once to float32; the origin is the box centre that
-``ops.neighbors`` takes, so the distances are its distances); rows past the count go to bucket ``mask + 1``, past
-every real one, so ``starts[mask + 1]`` is the count. A query keeps the nearest ``H`` supports within the radius
-(ties by the lower row) in a thread-local max-heap, the half radius first (a dense neighbourhood holds ``H`` there
-already), and writes its row ascending, padded with the support capacity: ``ops.neighbors.radius_search``'s rows.
-Distinct cells of a box may share a bucket: a point counts only in the visit of its own cell.
+A level's supports are bucketed into :class:`~kdd_warp.kernels.cellgrid.CellGrid` s (cells of the search radius: the
+level's own, and the next level's for the pooling rows) in the level's local frame (``p − origin`` in float64,
+rounded once to float32; the origin is the box centre that ``ops.neighbors`` takes, so the distances are its
+distances); rows past the count go to bucket ``mask + 1``, past every real one, so ``starts[mask + 1]`` is the
+count. A query keeps the nearest ``H`` supports within the radius (ties by the lower row) in a thread-local
+max-heap, the half radius first (a dense neighbourhood holds ``H`` there already), and writes its row ascending,
+padded with the support capacity: ``ops.neighbors.radius_search``'s rows. Distinct cells of a box may share a
+bucket: a point counts only in the visit of its own cell.
 """
 
 import warp as wp
@@ -52,11 +53,13 @@ def radius_rows_kernel(capacity: int):
     Ids = wp.types.vector(length=capacity, dtype=wp.int32)
 
     @wp.kernel
-    def radius_rows(grid: CellGrid, queries: wp.array(dtype=wp.vec3), count: wp.array(dtype=wp.int64),
-                    origin: wp.array(dtype=wp.vec3d), radius: float, pad: wp.int64, out: wp.array2d(dtype=wp.int64)):
-        """Row ``t`` of ``out``: the nearest ``H`` grid points within ``radius`` of query ``t`` (``queries`` in world
-        coordinates, the first ``count[0]`` real) by grid row; without ``queries`` the grid's own points, thread
-        ``t`` taking sorted point ``t`` (neighbouring threads share cells). Padding rows hold ``pad`` only."""
+    def radius_rows(grid: CellGrid, queries: wp.array(dtype=wp.vec3), order: wp.array(dtype=wp.int32),
+                    count: wp.array(dtype=wp.int64), origin: wp.array(dtype=wp.vec3d), radius: float, pad: wp.int64,
+                    out: wp.array2d(dtype=wp.int64)):
+        """Row ``order[t]`` of ``out``: the nearest ``H`` grid points within ``radius`` of that query (``queries`` in
+        world coordinates, the first ``count[0]`` real; ``order`` their own grid's cell order, so that neighbouring
+        threads share cells) by grid row; without ``queries`` the grid's own points, thread ``t`` taking sorted point
+        ``t``. Padding rows hold ``pad`` only."""
         t = wp.tid()
         H = out.shape[1]
         if queries.shape[0] == 0:
@@ -64,9 +67,9 @@ def radius_rows_kernel(capacity: int):
             real = t < grid.starts[grid.mask + 1]
             q = grid.points[t]
         else:
-            row = t
-            q = wp.vec3(wp.vec3d(queries[t]) - origin[0])
-            real = wp.int64(t) < count[0] and is_finite(q)
+            row = int(order[t])
+            q = wp.vec3(wp.vec3d(queries[row]) - origin[0])
+            real = wp.int64(row) < count[0] and is_finite(q)
         d = Dists()
         ix = Ids()
         n = int(0)

@@ -1,12 +1,13 @@
-"""The TCKDD pyramid of one cloud at fixed level capacities, built on the device with no host read and no
-allocation that depends on a count: what :class:`~.graphed.GraphedNetwork` captures with the network in one graph.
+"""The TCKDD pyramid of one cloud at fixed level capacities, built on the device with no host read and no allocation
+that depends on a count: what :class:`~.graphed.GraphedNetwork` captures with the network in one graph.
 
-The cloud sits in the first ``count[0]`` rows of an input buffer; level ``l`` is a buffer of ``capacities[l]``
-rows, its first ``real[l]`` points (:func:`~kdd_warp.ops.subsample.barycenters_within`) and then zero rows; its
-neighbour tables come from ``kernels/pyramid.py`` (a cell grid built from the device count, the searches in
-``ops.neighbors``' local frames and order). The result is :meth:`~.pyramid.Pyramid.padded` of
-:func:`~.pyramid.build_pyramid`'s pyramid, the same values, while every level fits its capacity; the true level
-sizes come back with the input's bounds in one summary, which the caller reads once to check both.
+The cloud sits in the first ``count[0]`` rows of an input buffer; level ``l`` is a buffer of ``capacities[l]`` rows,
+its first ``real[l]`` points (:func:`~kdd_warp.ops.subsample.barycenters_within`) and then zero rows; its neighbour
+tables come from ``kernels/pyramid.py`` (cell grids built from the device count, of the level's radius and, for the
+pooling rows, of the next level's; the searches in ``ops.neighbors``' local frames and order). The result is
+:meth:`~.pyramid.Pyramid.padded` of :func:`~.pyramid.build_pyramid`'s pyramid, the same values, while every level
+fits its capacity; the true level sizes come back with the input's bounds in one summary, which the caller reads
+once to check both.
 """
 
 from __future__ import annotations
@@ -71,35 +72,43 @@ def build_padded(points: torch.Tensor, count: torch.Tensor, preset: Preset, capa
         sizes.append(size)
         frames.append(0.5 * (lo.double() + hi.double()))  # ops.neighbors' origin: the support box's centre
         source = out
-    grids = []
     with _warp.scoped(points) as device:
-        for level, (cloud, count, origin) in enumerate(zip(levels, counts, frames, strict=True)):
-            buckets = max(_MIN_BUCKETS, 1 << (2 * cloud.shape[0] - 1).bit_length())
-            local = torch.empty_like(cloud)
-            bucket = torch.empty(cloud.shape[0], dtype=torch.int32, device=cloud.device)
-            wp.launch(K.local_buckets, cloud.shape[0], device=device,
-                      inputs=[_warp.to_warp(cloud, wp.vec3), _warp.to_warp(count), _warp.to_warp(origin, wp.vec3d),
-                              1.0 / preset.radius_at(level), buckets - 1, _warp.to_warp(local, wp.vec3),
-                              _warp.to_warp(bucket)])
-            grids.append(_grid(local, bucket, buckets - 1, preset.radius_at(level)))
+        grids: dict[tuple[int, int], cellgrid.CellGrid] = {}
 
-        def table(support: int, query: int | None, radius: float, width: int) -> torch.Tensor:
+        def grid(level: int, scale: int) -> cellgrid.CellGrid:
+            """Level ``level``'s cell grid of the radius of level ``scale`` (its own, or the next one's: the pooling
+            rows' radius), made once."""
+            if (level, scale) not in grids:
+                cloud, cell = levels[level], preset.radius_at(scale)
+                buckets = max(_MIN_BUCKETS, 1 << (2 * cloud.shape[0] - 1).bit_length())
+                local = torch.empty_like(cloud)
+                bucket = torch.empty(cloud.shape[0], dtype=torch.int32, device=cloud.device)
+                wp.launch(K.local_buckets, cloud.shape[0], device=device,
+                          inputs=[_warp.to_warp(cloud, wp.vec3), _warp.to_warp(counts[level]),
+                                  _warp.to_warp(frames[level], wp.vec3d), 1.0 / cell, buckets - 1,
+                                  _warp.to_warp(local, wp.vec3), _warp.to_warp(bucket)])
+                grids[level, scale] = _grid(local, bucket, buckets - 1, cell)
+            return grids[level, scale]
+
+        def table(support: int, scale: int, query: int | None, radius: float, width: int) -> torch.Tensor:
             """The ``[capacities[query], width]`` rows of level ``query``'s points (None: the supports' own) in
-            level ``support``'s grid."""
+            level ``support``'s grid of level ``scale``'s radius; the queries taken in their own grid's order."""
             rows_of = support if query is None else query
             out = torch.empty((capacities[rows_of], width), dtype=torch.int64, device=points.device)
             queries = levels[support][:0] if query is None else levels[query]
+            order = grid(rows_of, rows_of).ids
             kernel = K.RADIUS_ROWS[next(c for c in K.ROW_CAPACITIES if c >= width)]
             wp.launch(kernel, capacities[rows_of], device=device,
-                      inputs=[grids[support], _warp.to_warp(queries, wp.vec3), _warp.to_warp(counts[rows_of]),
-                              _warp.to_warp(frames[support], wp.vec3d), radius, capacities[support],
-                              _warp.to_warp(out)])
+                      inputs=[grid(support, scale), _warp.to_warp(queries, wp.vec3), order,
+                              _warp.to_warp(counts[rows_of]), _warp.to_warp(frames[support], wp.vec3d), radius,
+                              capacities[support], _warp.to_warp(out)])
             return out
 
         limits = preset.neighbor_limits
-        neighbors = [table(l, None, preset.radius_at(l), limits[l]) for l in range(LEVELS)]
-        pools = [table(l, l + 1, preset.radius_at(l + 1), limits[l + 1]) for l in range(LEVELS - 1)]
-        upsamples = [table(l + 1, l, UPSAMPLE_REACH * preset.voxel_size * 2 ** (l + 1), 1) for l in range(LEVELS - 1)]
+        neighbors = [table(l, l, None, preset.radius_at(l), limits[l]) for l in range(LEVELS)]
+        pools = [table(l, l + 1, l + 1, preset.radius_at(l + 1), limits[l + 1]) for l in range(LEVELS - 1)]
+        upsamples = [table(l + 1, l + 1, l, UPSAMPLE_REACH * preset.voxel_size * 2 ** (l + 1), 1)
+                     for l in range(LEVELS - 1)]
     real = torch.cat(counts)
     summary = torch.cat([torch.cat(sizes).double(), *(b.double().flatten() for b in input_bounds)])
     return Padded(Pyramid(levels, [[c] for c in capacities], neighbors, pools, upsamples, real), summary)
