@@ -52,16 +52,15 @@ def test_padded_pyramid_equals_the_eager_pyramid_padded(device, offset, fill, he
         for level, (p, q) in enumerate(zip(got.pyramid.points, eager.points, strict=True)):
             torch.testing.assert_close(p[:sizes[level]], q, atol=1e-4 * (1.0 + max(map(abs, offset))), rtol=0)
         levels = [p[:n] for p, n in zip(got.pyramid.points, sizes, strict=True)]
-        expected = build_pyramid(levels[0], [sizes[0]], preset)  # the same level-0 points: the same subsample
-        expected = dataclasses_replace_levels(expected, levels, preset).padded(capacities)
+        expected = searched_again(eager, levels, preset).padded(capacities)
     for field in FIELDS:
         for level, (a, b) in enumerate(zip(getattr(got.pyramid, field), getattr(expected, field), strict=True)):
             assert a.shape == b.shape and torch.equal(a, b), (field, level)
 
 
-def dataclasses_replace_levels(pyramid, levels, preset):
-    """``pyramid`` with its neighbour tables searched again (eagerly) on ``levels``: what the padded build's own
-    level points give."""
+def searched_again(pyramid, levels, preset):
+    """``pyramid`` with ``levels`` as its points and its neighbour tables searched again eagerly on them (what the
+    padded build's own level points give)."""
     from kdd_warp.models.pyramid import UPSAMPLE_REACH
     from kdd_warp.ops.neighbors import radius_search
 
