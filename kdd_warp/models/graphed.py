@@ -21,9 +21,9 @@ import warnings
 import torch
 import warp as wp
 
-from .. import _frame, _warp
+from .. import _warp
 from ..ops.subsample import check_extent
-from .padded import arange_for, build_padded
+from .padded import build_padded
 from .pyramid import LEVELS, build_pyramid, turn_matrices
 
 HEADROOM = 1.125  # a grown capacity: this much over the level that outgrew it
@@ -50,8 +50,7 @@ class GraphedNetwork:
         self.captures = 0  # graphs captured so far (one per growth)
         self._points: torch.Tensor | None = None  # the static input buffer and its count
         self._count: _warp.Staged | None = None
-        self._rows: torch.Tensor | None = None  # build_padded's row numbers and the turns: static, made outside
-        self._turns: torch.Tensor | None = None
+        self._turns: torch.Tensor | None = None  # made outside the capture (a copy to the device cannot be captured)
         self._outputs: tuple[torch.Tensor, ...] | None = None  # level 0, descriptors, saliency, summary
         self._graph: torch.cuda.CUDAGraph | None = None
 
@@ -70,7 +69,7 @@ class GraphedNetwork:
                 self._graph.replay()
             level0, descriptors, saliency, summary = self._outputs
             values = summary.tolist()  # the one host read
-            self._check_bounds(values[LEVELS:])
+            check_extent(values[LEVELS:], self.model.preset.voxel_size, 1)  # finite, in range, keyed
             sizes = [int(v) for v in values[:LEVELS]]
             if all(s <= c for s, c in zip(sizes, self.capacities, strict=True)):
                 break
@@ -82,15 +81,6 @@ class GraphedNetwork:
                              f"GroupNorm cannot normalise one): give a larger cloud")
         return level0[:sizes[0]].clone(), descriptors[:sizes[0]].clone(), saliency[:sizes[0]].clone()
 
-    def _check_bounds(self, bounds: list[float]) -> None:
-        """The eager pyramid's checks of the input, from its bounds in the summary: finite, in range, and within the
-        voxel keys' extent."""
-        if not all(map(math.isfinite, bounds)):
-            raise ValueError("points contains NaN or inf")
-        if max(map(abs, bounds)) > _frame.COORDINATE_LIMIT:
-            raise ValueError(f"points has coordinates beyond ±{_frame.COORDINATE_LIMIT:g} m")
-        check_extent(bounds, self.model.preset.voxel_size, 1)
-
     def _grow(self, n: int, sizes: list[int]) -> None:
         """New static buffers for an input of ``n`` points and levels of ``sizes``, each capacity kept where it holds
         its level, and a new graph."""
@@ -99,12 +89,11 @@ class GraphedNetwork:
         device = self.model.descriptor_head.weight.device
         self._points = torch.zeros((self.input_capacity, 3), dtype=torch.float32, device=device)
         self._count = _warp.Staged((1,), torch.int64, device)
-        self._rows = arange_for(self.capacities, self.input_capacity, device)
         self._turns = turn_matrices(self.rotations, device)
         self._graph = self._capture() if device.type == "cuda" else None
 
     def _forward(self) -> tuple[torch.Tensor, ...]:
-        padded = build_padded(self._points, self._count.tensor, self.model.preset, self.capacities, self._rows)
+        padded = build_padded(self._points, self._count.tensor, self.model.preset, self.capacities)
         pyramid = padded.pyramid
         if self.rotations == 1:
             descriptors, saliency = self.model.forward_pyramid(pyramid)

@@ -21,9 +21,8 @@ from .. import _warp
 from ..kernels import cellgrid
 from ..kernels import pyramid as K
 from ..ops.subsample import barycenters_within
+from ..structures.nearest import bucket_count, sorted_grid
 from .pyramid import LEVELS, UPSAMPLE_REACH, Preset, Pyramid
-
-_MIN_BUCKETS = 1024
 
 
 class Padded(NamedTuple):
@@ -34,39 +33,24 @@ class Padded(NamedTuple):
     summary: torch.Tensor
 
 
-def _masked_bounds(points: torch.Tensor, count: torch.Tensor, rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def _masked_bounds(points: torch.Tensor, count: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """``(lower [1, 3], upper [1, 3])`` of the first ``count[0]`` rows (row 0 stands in for the rest)."""
-    real = (rows[:points.shape[0]] < count)[:, None]
+    real = (torch.arange(points.shape[0], device=points.device) < count)[:, None]
     lo, hi = torch.aminmax(torch.where(real, points, points[:1]), dim=0)
     return lo[None], hi[None]
 
 
-def _grid(local: torch.Tensor, buckets: torch.Tensor, mask: int, cell: float) -> cellgrid.CellGrid:
-    """The cell grid over ``local`` points bucketed by :func:`~kdd_warp.kernels.pyramid.local_buckets`."""
-    order = torch.argsort(buckets, stable=True)
-    starts = torch.searchsorted(buckets[order], torch.arange(mask + 2, dtype=torch.int32, device=local.device),
-                                out_int32=True)
-    grid = cellgrid.CellGrid()
-    grid.points, grid.ids, grid.starts = (_warp.to_warp(local[order], wp.vec3), _warp.to_warp(order.int()),
-                                          _warp.to_warp(starts))
-    empty = _warp.to_warp(local[:0], wp.vec3)  # the bucket boxes serve nearest searches only
-    grid.lower, grid.upper, grid.inv_cell, grid.mask = empty, empty, 1.0 / cell, mask
-    return grid
-
-
-def build_padded(points: torch.Tensor, count: torch.Tensor, preset: Preset, capacities: list[int],
-                 rows: torch.Tensor) -> Padded:
+def build_padded(points: torch.Tensor, count: torch.Tensor, preset: Preset, capacities: list[int]) -> Padded:
     """Unchecked: the :class:`Padded` pyramid of the first ``count[0]`` (int64 ``[1]``) rows of ``points [C, 3]``
-    (float32, contiguous), level ``l`` at ``capacities[l]`` rows; ``rows``: ``arange`` over at least the largest of
-    ``C`` and the capacities (int64, the same device)."""
+    (float32, contiguous), level ``l`` at ``capacities[l]`` rows."""
     levels, counts, sizes, frames = [], [], [], []
-    lo, hi = input_bounds = _masked_bounds(points, count, rows)
+    lo, hi = input_bounds = _masked_bounds(points, count)
     source = points
     for level, capacity in enumerate(capacities):
         out = torch.empty((capacity, 3), dtype=torch.float32, device=points.device)
         size = barycenters_within(source, count, lo, preset.voxel_size * 2**level, out)
         count = size.clamp(max=capacity)
-        lo, hi = _masked_bounds(out, count, rows)
+        lo, hi = _masked_bounds(out, count)
         levels.append(out)
         counts.append(count)
         sizes.append(size)
@@ -80,14 +64,14 @@ def build_padded(points: torch.Tensor, count: torch.Tensor, preset: Preset, capa
             rows' radius), made once."""
             if (level, scale) not in grids:
                 cloud, cell = levels[level], preset.radius_at(scale)
-                buckets = max(_MIN_BUCKETS, 1 << (2 * cloud.shape[0] - 1).bit_length())
+                buckets = bucket_count(cloud.shape[0])
                 local = torch.empty_like(cloud)
                 bucket = torch.empty(cloud.shape[0], dtype=torch.int32, device=cloud.device)
                 wp.launch(K.local_buckets, cloud.shape[0], device=device,
                           inputs=[_warp.to_warp(cloud, wp.vec3), _warp.to_warp(counts[level]),
                                   _warp.to_warp(frames[level], wp.vec3d), 1.0 / cell, buckets - 1,
                                   _warp.to_warp(local, wp.vec3), _warp.to_warp(bucket)])
-                grids[level, scale] = _grid(local, bucket, buckets - 1, cell)
+                grids[level, scale] = sorted_grid(local, bucket, buckets - 1, cell, boxes=False)
             return grids[level, scale]
 
         def table(support: int, scale: int, query: int | None, radius: float, width: int) -> torch.Tensor:
@@ -112,9 +96,4 @@ def build_padded(points: torch.Tensor, count: torch.Tensor, preset: Preset, capa
     real = torch.cat(counts)
     summary = torch.cat([torch.cat(sizes).double(), *(b.double().flatten() for b in input_bounds)])
     return Padded(Pyramid(levels, [[c] for c in capacities], neighbors, pools, upsamples, real), summary)
-
-
-def arange_for(capacities: list[int], input_capacity: int, device: torch.device) -> torch.Tensor:
-    """The ``rows`` argument of :func:`build_padded` for these capacities."""
-    return torch.arange(max(input_capacity, *capacities), dtype=torch.int64, device=device)
 

@@ -29,29 +29,46 @@ class Nearest(NamedTuple):
     d2: torch.Tensor
 
 
+def bucket_count(n: int) -> int:
+    """The buckets of a cell grid over ``n`` points: a power of two ``>= 2n`` (and ``>= 1024``)."""
+    return max(_MIN_BUCKETS, 1 << (2 * max(n, 1) - 1).bit_length())
+
+
 def cell_grid(points: torch.Tensor, cell: float) -> K.CellGrid:
     """A :class:`~kdd_warp.kernels.cellgrid.CellGrid` of ``cell`` over float32 contiguous ``points`` (its Warp
     arrays hold the tensors they view)."""
     n, device = points.shape[0], points.device
-    buckets = max(_MIN_BUCKETS, 1 << (2 * max(n, 1) - 1).bit_length())
+    buckets = bucket_count(n)
     bucket = torch.empty(n, dtype=torch.int32, device=device)
     if n:
         with _warp.scoped(points) as wdevice:
             wp.launch(K.point_buckets, n, device=wdevice,
                       inputs=[_warp.to_warp(points, wp.vec3), 1.0 / cell, buckets - 1, _warp.to_warp(bucket)])
+    return sorted_grid(points, bucket, buckets - 1, cell)
+
+
+def sorted_grid(points: torch.Tensor, bucket: torch.Tensor, mask: int, cell: float, boxes: bool = True) -> K.CellGrid:
+    """The :class:`~kdd_warp.kernels.cellgrid.CellGrid` of ``cell`` over float32 contiguous ``points`` whose rows
+    fall in ``bucket`` (int32 ``[N]``, each at most ``mask``, or ``mask + 1`` for a row in no bucket: it sorts past
+    every real one), with each bucket's bounding box where ``boxes`` (every row in a bucket then; without, the boxes
+    are empty: they serve nearest searches only). Graph-ready: no host read."""
+    device = points.device
     order = torch.argsort(bucket, stable=True)
     sorted_buckets = bucket.long()[order]
     # bucket b's rows start after the points of lower buckets (bincount would read its size back: a sync on CUDA)
-    starts = torch.searchsorted(sorted_buckets, torch.arange(buckets + 1, device=device), out_int32=True)
+    starts = torch.searchsorted(sorted_buckets, torch.arange(mask + 2, device=device), out_int32=True)
     sorted_points = points[order].contiguous()
-    rows = sorted_buckets.unsqueeze(1).expand(-1, 3)
-    lower = torch.full((buckets, 3), float("inf"), device=device).scatter_reduce_(0, rows, sorted_points, "amin")
-    upper = torch.full((buckets, 3), -float("inf"), device=device).scatter_reduce_(0, rows, sorted_points, "amax")
     grid = K.CellGrid()
     grid.points, grid.ids, grid.starts = (_warp.to_warp(sorted_points, wp.vec3), _warp.to_warp(order.int()),
                                           _warp.to_warp(starts))
-    grid.lower, grid.upper = _warp.to_warp(lower, wp.vec3), _warp.to_warp(upper, wp.vec3)
-    grid.inv_cell, grid.mask = 1.0 / cell, buckets - 1
+    if boxes:
+        rows = sorted_buckets.unsqueeze(1).expand(-1, 3)
+        lower = torch.full((mask + 1, 3), float("inf"), device=device).scatter_reduce_(0, rows, sorted_points, "amin")
+        upper = torch.full((mask + 1, 3), -float("inf"), device=device).scatter_reduce_(0, rows, sorted_points, "amax")
+        grid.lower, grid.upper = _warp.to_warp(lower, wp.vec3), _warp.to_warp(upper, wp.vec3)
+    else:
+        grid.lower = grid.upper = _warp.to_warp(points[:0], wp.vec3)
+    grid.inv_cell, grid.mask = 1.0 / cell, mask
     return grid
 
 
