@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from kdd_warp.models.padded import arange_for, build_padded
+from kdd_warp.models.padded import build_padded
 from kdd_warp.models.pyramid import LEVELS, PRESETS, build_pyramid
 
 FIELDS = ("points", "neighbors", "pools", "upsamples")
@@ -42,7 +42,7 @@ def test_padded_pyramid_equals_the_eager_pyramid_padded(device, offset, fill, he
     sizes = [p.shape[0] for p in eager.points]
     capacities = [max(2, int(headroom * s)) for s in sizes]
     buffer, count = padded_input(points, 123, fill, device)
-    got = build_padded(buffer, count, preset, capacities, arange_for(capacities, buffer.shape[0], device))
+    got = build_padded(buffer, count, preset, capacities)
     assert got.summary[:LEVELS].tolist() == sizes and got.pyramid.real.tolist() == sizes
     lo, hi = torch.aminmax(points.double(), dim=0)
     assert got.summary[LEVELS:].tolist() == torch.cat([lo, hi]).tolist()
@@ -86,7 +86,7 @@ def test_outgrown_capacities_are_reported_not_overrun(device):
     sizes = [p.shape[0] for p in build_pyramid(points, [points.shape[0]], preset).points]
     capacities = [max(2, s // 3) for s in sizes]
     buffer, count = padded_input(points.cpu(), 0, 0.0, device)
-    got = build_padded(buffer, count, preset, capacities, arange_for(capacities, buffer.shape[0], device))
+    got = build_padded(buffer, count, preset, capacities)
     found = got.summary[:LEVELS].long()
     assert found[0] == sizes[0] and (found.cpu() > torch.tensor(capacities)).all()
     assert got.pyramid.real.tolist() == capacities
@@ -101,6 +101,7 @@ def test_graphed_description_checks_the_input(device):
     ``ValueError`` (after the replay: the build itself never faults on them), and a good cloud still works after."""
     from kdd_warp.models.tckdd import TCKDD
 
+    torch.manual_seed(0)  # the learned weights come from torch's global generator: not from the tests run before
     model = TCKDD("kitti", width=0.0625, seed=5).eval().to(device)
     graphed = model.graphed(1)
     good = lidar_like(3000, 3).to(device)

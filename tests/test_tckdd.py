@@ -196,6 +196,7 @@ def test_padded_pyramid_gives_the_unpadded_outputs(device, rotations):
     """A pyramid padded to larger level sizes (padding rows without neighbours, GroupNorm over the real rows) gives
     its real rows the unpadded pass's descriptors and saliency, one turn or several stacked; the padding rows stay
     finite."""
+    torch.manual_seed(0)  # the learned weights come from torch's global generator: not from the tests run before
     model = TCKDD("kitti", width=0.0625, seed=4).eval().to(device)
     pyramid = model.pyramid((scene(2500, 11) - torch.tensor([6.0, 6.0, 1.0])).to(device))
     sizes = [p.shape[0] for p in pyramid.points]
@@ -223,6 +224,7 @@ def test_graphed_network_follows_changing_sweeps(device, rotations):
     from kdd_warp.models import tckdd
     from kdd_warp.models.graphed import GraphedNetwork
 
+    torch.manual_seed(0)  # the learned weights come from torch's global generator: not from the tests run before
     model = TCKDD("kitti", width=0.0625, seed=5).eval().to(device)
     graphed = GraphedNetwork(model, rotations)
     growths, previous = 0, None
